@@ -1,0 +1,50 @@
+"""Shared fixtures: PyBullet in DIRECT mode as the independent oracle, random configurations."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import robot  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def bullet():
+    """A headless PyBullet client; yields the pybullet module bound to it."""
+    import pybullet as p
+
+    client = p.connect(p.DIRECT)
+    try:
+        yield p, client
+    finally:
+        p.disconnect(client)
+
+
+@pytest.fixture(scope="session")
+def stock_panda(bullet):
+    """pybullet_data's franka_panda/panda.urdf, fixed base: its link frames are the DH frames."""
+    import pybullet_data
+
+    p, client = bullet
+    path = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
+    return p.loadURDF(path, useFixedBase=True, physicsClientId=client)
+
+
+def random_configurations(n: int, seed: int, limits: robot.PandaLimits = robot.PandaLimits()) -> np.ndarray:
+    """(n, 7) [rad] uniform within the nominal joint limits."""
+    rng = np.random.default_rng(seed)
+    return rng.uniform(limits.q_min, limits.q_max, size=(n, 7))
+
+
+def set_joints(p, client, body, q, dq=None):
+    """Put the 7 arm joints of ``body`` at q (and dq)."""
+    for j in range(7):
+        p.resetJointState(body, j, float(q[j]), 0.0 if dq is None else float(dq[j]), physicsClientId=client)
+
+
+def as_t(x) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x), dtype=torch.float64)
