@@ -12,6 +12,30 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import robot  # noqa: E402
 
 
+# PyBullet link indices of the stock panda.urdf for our FRAMES (link0 is the base, -1).
+BULLET_LINK = {"link1": 0, "link2": 1, "link3": 2, "link4": 3, "link5": 4, "link6": 5,
+               "link7": 6, "flange": 7, "hand": 8}
+GRASPTARGET = 11  # panda_grasptarget sits at hand * Tz(0.105); our TCP is hand * Tz(0.1034)
+
+
+def bullet_pose(p, client, body, link):
+    """URDF link frame (R (3, 3), p (3,)) of ``link``, computed by PyBullet."""
+    st = p.getLinkState(body, link, computeForwardKinematics=1, physicsClientId=client)
+    return np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3), np.array(st[4])
+
+
+def bullet_frame_velocity(p, client, body, link):
+    """Linear velocity of the URDF link frame origin and angular velocity, from PyBullet.
+
+    PyBullet reports the velocity of the link's centre of mass; move it to the frame origin
+    with PyBullet's own angular velocity.
+    """
+    st = p.getLinkState(body, link, computeLinkVelocity=1, computeForwardKinematics=1,
+                        physicsClientId=client)
+    w = np.array(st[7])
+    return np.array(st[6]) - np.cross(w, np.array(st[0]) - np.array(st[4])), w, np.array(st[4])
+
+
 @pytest.fixture(scope="session")
 def bullet():
     """A headless PyBullet client; yields the pybullet module bound to it."""

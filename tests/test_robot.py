@@ -5,21 +5,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import as_t, random_configurations, set_joints
+from conftest import (BULLET_LINK, GRASPTARGET, as_t, bullet_frame_velocity, bullet_pose,
+                      random_configurations, set_joints)
 
 import robot
-
-# PyBullet link indices of the stock panda.urdf for our FRAMES (link0 is the base, -1).
-BULLET_LINK = {"link1": 0, "link2": 1, "link3": 2, "link4": 3, "link5": 4, "link6": 5,
-               "link7": 6, "flange": 7, "hand": 8}
-GRASPTARGET = 11  # panda_grasptarget sits at hand * Tz(0.105); our TCP is hand * Tz(0.1034)
-
-
-def bullet_pose(p, client, body, link):
-    """URDF link frame (R (3, 3), p (3,)) of ``link``, computed by PyBullet."""
-    st = p.getLinkState(body, link, computeForwardKinematics=1, physicsClientId=client)
-    return np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3), np.array(st[4])
-
 
 # ------------------------------------------------------------------------------- kinematics
 def test_fk_matches_pybullet_for_every_frame_on_random_configurations(bullet, stock_panda):
@@ -64,18 +53,6 @@ def test_float32_fk_agrees_with_float64():
     assert (p32.double() - p64).abs().max() < 1e-5
 
 
-def _bullet_frame_velocity(p, client, body, link):
-    """Linear velocity of the URDF link frame origin and angular velocity, from PyBullet.
-
-    PyBullet reports the velocity of the link's centre of mass; move it to the frame origin
-    with PyBullet's own angular velocity.
-    """
-    st = p.getLinkState(body, link, computeLinkVelocity=1, computeForwardKinematics=1,
-                        physicsClientId=client)
-    w = np.array(st[7])
-    return np.array(st[6]) - np.cross(w, np.array(st[0]) - np.array(st[4])), w, np.array(st[4])
-
-
 def test_tcp_and_wrist_velocity_match_pybullet_link_velocity(bullet, stock_panda):
     p, client = bullet
     q = random_configurations(60, seed=2)
@@ -86,11 +63,11 @@ def test_tcp_and_wrist_velocity_match_pybullet_link_velocity(bullet, stock_panda
     p_tcp = kin.frame("tcp")[1].numpy()
     for n in range(len(q)):
         set_joints(p, client, stock_panda, q[n], dq[n])
-        v_gt, w_gt, p_gt = _bullet_frame_velocity(p, client, stock_panda, GRASPTARGET)
+        v_gt, w_gt, p_gt = bullet_frame_velocity(p, client, stock_panda, GRASPTARGET)
         v_ref = v_gt + np.cross(w_gt, p_tcp[n] - p_gt)  # rigid offset to our TCP
         np.testing.assert_allclose(v_tcp[n].numpy(), v_ref, atol=1e-6)
         np.testing.assert_allclose(w_tcp[n].numpy(), w_gt, atol=1e-6)
-        v7, _, _ = _bullet_frame_velocity(p, client, stock_panda, BULLET_LINK["link7"])
+        v7, _, _ = bullet_frame_velocity(p, client, stock_panda, BULLET_LINK["link7"])
         np.testing.assert_allclose(v_wrist[n].numpy(), v7, atol=1e-6)
 
 
@@ -299,7 +276,7 @@ def test_capsules_cover_pybullet_meshes_on_random_configurations(bullet, stock_p
     meshes, and the two assign the joint housings to different links. This test measures
     the gap and prints every failing pair; it bounds the share of "capsules clear, meshes
     touch" configurations at 2 % (measured: about 1 %) so that a broken capsule table or
-    pair list fails loudly. `python bench/capsules.py` prints the full per-pair report.
+    pair list fails loudly. Run with ``pytest -s`` for the per-pair report.
     """
     p, client = bullet
     q = random_configurations(300, seed=18)
