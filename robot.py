@@ -368,16 +368,20 @@ class Kinematics:
 
 
 def forward_kinematics(q: torch.Tensor, model: PandaModel = PANDA) -> Kinematics:
-    """Poses of all ``FRAMES`` for joint angles ``q: (..., 7) [rad]``.
+    """Poses of all ``FRAMES`` for joint angles ``q: (..., 7) [rad]``."""
+    check_joints(q)
+    return _forward_kinematics(_soa(q), q.shape[:-1], model)
+
+
+def _forward_kinematics(qs: torch.Tensor, batch_shape: torch.Size, model: PandaModel) -> Kinematics:
+    """Internal FK for ``qs: (7, N)``, without input checks.
 
     Per joint, R_i = R_{i-1} Rx(alpha_i) Rz(q_i) and p_i = p_{i-1} + a_i x_{i-1} + d_i z_i,
     written on the axis columns so that each step is a handful of elementwise ops.
     """
-    check_joints(q)
-    qs = _soa(q)  # (7, N)
     c, s = torch.cos(qs), torch.sin(qs)
     n = qs.shape[1]
-    X = torch.zeros(3, n, dtype=q.dtype, device=q.device)
+    X = torch.zeros(3, n, dtype=qs.dtype, device=qs.device)
     Y, Z, p = X.clone(), X.clone(), X.clone()
     X[0], Y[1], Z[2] = 1.0, 1.0, 1.0
     axes, origin = [torch.stack([X, Y, Z])], [p]
@@ -397,7 +401,7 @@ def forward_kinematics(q: torch.Tensor, model: PandaModel = PANDA) -> Kinematics
     hand = torch.stack([ch * X + sh * Y, ch * Y - sh * X, Z])  # flange * Rz(hand_yaw)
     axes += [axes[-1], hand, hand]  # flange, hand, tcp
     origin += [flange, flange, flange + model.tcp_d * Z]
-    return Kinematics(torch.stack(axes), torch.stack(origin), q.shape[:-1])
+    return Kinematics(torch.stack(axes), torch.stack(origin), batch_shape)
 
 
 def _velocity(kin: Kinematics, dqs: torch.Tensor, frame: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -627,7 +631,7 @@ def state_checks(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, point_
     The hot path of constraint checking: FK and the capsule points are computed once and
     shared.
     """
-    kin = forward_kinematics(qs.T, model)
+    kin = _forward_kinematics(qs, torch.Size([qs.shape[1]]), model)
     v, w = _velocity(kin, dqs, point_frame)
     d, A, B = _pair_distances(kin, model)
     return StateChecks(tau=_rnea(kin, dqs, ddqs, model), v_point=v, w_hand=w,
