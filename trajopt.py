@@ -1,0 +1,403 @@
+"""Trajectory optimisation of one throw: the eq. (2) curve, batched Adam, SLSQP and COBYLA.
+
+Step 1 of the paper's pipeline (Sec. II-A and IV-A). A throw is the curve
+
+    q(t) = q0 + (qT - q0)(3 - 2s)s^2 + s^2 (s - 1)^2 Phi(s) w,   s = t / T,
+
+with B Gaussian bases phi_i(s) = exp(-B^2 (s - (i-1)/(B-1))^2), w: (B, 7), plus the
+release time eta in (0, T). It starts and ends at rest by construction. Its time
+derivatives up to the third come from the closed form (:func:`curve_basis`).
+
+- :func:`adam` solves many problems at once with a ReLU penalty on the 46 constraint
+  rows. Each problem has its own Adam state and stops on its own; a converged problem
+  leaves the batch. Collocation times are re-drawn (stratified) every iteration, so no
+  instant of [0, T] goes unseen, and every candidate is confirmed on a dense grid.
+- :func:`scipy_solve` runs the paper's SLSQP and COBYLA baselines on one problem, with
+  gradients from torch where the method uses them.
+- :func:`dense_check` is the validity filter of the dataset: at least 1,000 points over
+  [0, T] against the safety-margined limits.
+
+Conventions: rad, s, m. ``P`` problems, ``L`` time samples, ``B`` bases, 7 joints.
+Solvers use ``throw_task.solver_limits()``; success is an error below 0.01 m with the ball
+coming down through the target height.
+
+Usage:
+>>> import trajopt, throw_task, torch
+>>> tau = torch.tensor([[1.5, 0.0, 0.1]]).expand(64, 3)
+>>> res = trajopt.adam(tau, trajopt.initial_params(64, seed=0))
+>>> res.converged.float().mean()
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+import robot
+import throw_task as tt
+
+
+# --------------------------------------------------------------------------------------
+# The eq. (2) curve
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CurveConfig:
+    """Shape of the parametric throw curve (paper Sec. IV-A)."""
+
+    n_bases: int = 20  # B, Gaussian bases of the residual
+    horizon: float = 5.0  # T [s]; at rest at t = 0 and t = T
+
+
+def curve_basis(s: torch.Tensor, n_bases: int) -> tuple[torch.Tensor, ...]:
+    """The boundary-respecting parts of eq. (2) and their s-derivatives of order 0-3.
+
+    ``s: (...)`` phase in [0, 1] -> ``(h, beta)``, each a tuple of 4 tensors:
+    ``h[k]: (...)`` is d^k/ds^k of h(s) = (3 - 2s)s^2; ``beta[k]: (..., B)`` of
+    beta_i(s) = s^2 (s - 1)^2 phi_i(s), phi_i(s) = exp(-B^2 (s - c_i)^2).
+    """
+    k = float(n_bases) ** 2
+    c = torch.linspace(0.0, 1.0, n_bases, dtype=s.dtype, device=s.device)
+    h = (s * s * (3 - 2 * s), 6 * s * (1 - s), 6 - 12 * s, torch.full_like(s, -12.0))
+    g = (s * s * (s - 1) ** 2, 2 * s * (s - 1) * (2 * s - 1), 12 * s * s - 12 * s + 2, 24 * s - 12)
+    u = s.unsqueeze(-1) - c  # (..., B)
+    phi = torch.exp(-k * u * u)
+    dphi = (phi, -2 * k * u * phi, (4 * k * k * u * u - 2 * k) * phi,
+            (12 * k * k * u - 8 * k ** 3 * u ** 3) * phi)
+    g = tuple(x.unsqueeze(-1) for x in g)
+    beta = (g[0] * dphi[0],
+            g[1] * dphi[0] + g[0] * dphi[1],
+            g[2] * dphi[0] + 2 * g[1] * dphi[1] + g[0] * dphi[2],
+            g[3] * dphi[0] + 3 * g[2] * dphi[1] + 3 * g[1] * dphi[2] + g[0] * dphi[3])
+    return h, beta
+
+
+@dataclass
+class CurveParams:
+    """A batch of eq. (2) throws."""
+
+    q0: torch.Tensor  # (P, 7) [rad] start configuration
+    qT: torch.Tensor  # (P, 7) [rad] end configuration
+    w: torch.Tensor  # (P, B, 7) [rad] residual weights
+    eta: torch.Tensor  # (P,) [s] release time
+
+    def pack(self) -> torch.Tensor:
+        """(P, 14 + 7B + 1): the optimisation vector."""
+        return torch.cat([self.q0, self.qT, self.w.flatten(1), self.eta[:, None]], 1)
+
+    @staticmethod
+    def unpack(x: torch.Tensor, n_bases: int) -> CurveParams:
+        P = x.shape[0]
+        return CurveParams(x[:, :7], x[:, 7:14], x[:, 14:14 + 7 * n_bases].reshape(P, n_bases, 7), x[:, -1])
+
+    def __getitem__(self, idx) -> CurveParams:
+        return CurveParams(self.q0[idx], self.qT[idx], self.w[idx], self.eta[idx])
+
+
+@dataclass
+class States:
+    """Joint trajectory samples and their exact time derivatives, each (P, L, 7)."""
+
+    q: torch.Tensor  # [rad]
+    dq: torch.Tensor  # [rad/s]
+    ddq: torch.Tensor  # [rad/s^2]
+    dddq: torch.Tensor  # [rad/s^3]
+
+
+def evaluate(params: CurveParams, t: torch.Tensor, config: CurveConfig = CurveConfig()) -> States:
+    """Evaluate the curves at times ``t``: (L,) shared, or (P, L) per problem [s]."""
+    T = config.horizon
+    h, beta = curve_basis(t / T, config.n_bases)
+    delta = (params.qT - params.q0)[:, None, :]  # (P, 1, 7)
+    out = []
+    for k in range(4):
+        hk = h[k].unsqueeze(-1) if t.dim() == 2 else h[k][None, :, None]  # (P or 1, L, 1)
+        x = delta * hk + beta[k] @ params.w  # (P, L, 7)
+        if k == 0:
+            x = x + params.q0[:, None, :]
+        out.append(x / T ** k)
+    return States(*out)
+
+
+def release(params: CurveParams, config: CurveConfig = CurveConfig()) -> tuple[torch.Tensor, torch.Tensor]:
+    """q(eta), dq(eta): each (P, 7)."""
+    st = evaluate(params, params.eta[:, None], config)
+    return st.q[:, 0], st.dq[:, 0]
+
+
+def initial_params(n: int, seed: int, limits: robot.PandaLimits | None = None,
+                   config: CurveConfig = CurveConfig(), eta: float = 2.0,
+                   dtype: torch.dtype = torch.float32) -> CurveParams:
+    """The paper's initialisation: w = 0, eta = 2, q0, qT = q_min + (q_max - q_min) sigmoid(v), v ~ N(0, I).
+
+    Drawn from ``torch.Generator().manual_seed(seed)``, so a seed gives the same n problems.
+    """
+    limits = tt.solver_limits() if limits is None else limits
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(limits.q_min, dtype=dtype), torch.tensor(limits.q_max, dtype=dtype)
+    v = torch.randn(2, n, 7, generator=g, dtype=dtype)
+    q = lo + (hi - lo) * torch.sigmoid(v)
+    return CurveParams(q[0], q[1], torch.zeros(n, config.n_bases, 7, dtype=dtype),
+                       torch.full((n,), eta, dtype=dtype))
+
+
+def release_bounds(curve: CurveConfig = CurveConfig()) -> tuple[float, float]:
+    """Bounds on eta [s] shared by every solver: 4 % of T from either end, inside (0, T)."""
+    return 0.04 * curve.horizon, 0.96 * curve.horizon
+
+
+# --------------------------------------------------------------------------------------
+# Objective, penalty, validity
+# --------------------------------------------------------------------------------------
+def dense_times(n_points: int, config: CurveConfig = CurveConfig(), dtype=torch.float32) -> torch.Tensor:
+    """(n_points,) uniform grid over [0, T], both ends included."""
+    return torch.linspace(0.0, config.horizon, n_points, dtype=dtype)
+
+
+@dataclass
+class Check:
+    """Dense validity of a batch of throws."""
+
+    valid: torch.Tensor  # (P,) bool: every row <= 0 everywhere, error < tolerance, ball crosses h
+    error: torch.Tensor  # (P,) [m]
+    crosses: torch.Tensor  # (P,) bool
+    worst: torch.Tensor  # (P, 8) worst normalised row value per category over the grid
+
+
+def dense_check(params: CurveParams, tau: torch.Tensor, limits: robot.PandaLimits | None = None,
+                config: CurveConfig = CurveConfig(), n_points: int = 1001, error_tol: float = 0.01,
+                chunk: int = 20_000, compiled: bool = False) -> Check:
+    """Judge throws on ``n_points`` (>= 1,000) times over [0, T] against ``limits``.
+
+    ``limits`` defaults to the safety-margined solver limits, as the dataset filter requires.
+    """
+    if n_points < 1000:
+        raise ValueError(f"the dense check needs at least 1,000 points over [0, T], got {n_points}")
+    limits = tt.solver_limits() if limits is None else limits
+    with torch.no_grad():
+        t = dense_times(n_points, config, params.q0.dtype)
+        worst = []
+        per = max(1, chunk // n_points)
+        for i in range(0, params.q0.shape[0], per):
+            st = evaluate(params[i:i + per], t, config)
+            C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=compiled)
+            worst.append(tt.category_worst(C).amax(1))
+        worst = torch.cat(worst)
+        q_eta, dq_eta = release(params, config)
+        err, crosses = tt.task_error(q_eta, dq_eta, tau, task_space=None)
+        inside = (params.eta > 0) & (params.eta < config.horizon)
+        valid = (worst <= 0).all(1) & (err < error_tol) & crosses & inside
+    return Check(valid=valid, error=err, crosses=crosses, worst=worst)
+
+
+# --------------------------------------------------------------------------------------
+# Batched Adam
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AdamConfig:
+    """Batched Adam with a ReLU penalty (paper Sec. IV-A; the improvements are noted)."""
+
+    max_iters: int = 3000  # per problem; the paper used 10,000
+    n_points: int = 40  # collocation times per iteration, stratified and re-drawn each time
+    lr: float = 0.05  # Adam step for q0, qT [rad] and w
+    lr_eta: float = 0.02  # Adam step for eta [s]
+    betas: tuple = (0.9, 0.999)
+    # Weight of sum_rows mean_t ReLU(C) against J (error^2 in m^2 + w1 jerk). It must beat
+    # the task's pull at the limits: a heavier task term (e.g. (error / 5 cm)^2) parks far
+    # throws at a violating compromise (0/50 converged at (2.0, 0, 0.3) in 800 iterations,
+    # against 50/50 with this balance).
+    penalty: float = 10.0
+    error_tol: float = 0.01  # [m] convergence: error below this and every row satisfied
+    dense_points: int = 1001  # validity grid of a candidate
+    compiled: bool = False  # torch.compile the constraint vector (faster for long runs)
+    seed: int = 0  # seed of the collocation jitter
+
+
+@dataclass
+class AdamResult:
+    """Outcome per problem."""
+
+    params: CurveParams  # (P, ...) final (converged or last) parameters
+    converged: torch.Tensor  # (P,) bool: passed the dense check
+    iterations: torch.Tensor  # (P,) long
+    seconds: torch.Tensor  # (P,) wall time until the problem left the batch [s]
+    error: torch.Tensor  # (P,) [m] at the end
+    history: list = field(default_factory=list)  # (iteration, active, converged so far) every 100 iterations
+
+
+def penalised_loss(params: CurveParams, tau: torch.Tensor, t: torch.Tensor, limits: robot.PandaLimits,
+                   cfg: AdamConfig, curve: CurveConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-problem loss (P,), max constraint row over t (P,), and task error (P,)."""
+    st = evaluate(params, t, curve)
+    C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=cfg.compiled)  # (P, L, 46)
+    q_eta, dq_eta = release(params, curve)
+    J = tt.objective(q_eta, dq_eta, st.dddq, t if t.dim() == 1 else t[0], tau, task_space=None)
+    viol = torch.relu(C).mean(1).sum(-1)
+    loss = J.total + cfg.penalty * viol
+    return loss, C.amax((1, 2)), J.error
+
+
+def adam(tau: torch.Tensor, init: CurveParams, cfg: AdamConfig = AdamConfig(),
+         limits: robot.PandaLimits | None = None, curve: CurveConfig = CurveConfig(),
+         progress=None) -> AdamResult:
+    """Solve P throw problems ``tau: (P, 3)`` from ``init`` at once; each stops on its own.
+
+    A problem is a candidate when every row is satisfied at this iteration's collocation
+    points and its error is below ``cfg.error_tol``; it converges when the candidate also
+    passes :func:`dense_check`, and then leaves the batch. ``progress(it, n_active,
+    n_converged)`` is called every 100 iterations when given.
+    """
+    limits = tt.solver_limits() if limits is None else limits
+    P = tau.shape[0]
+    dtype = init.q0.dtype
+    x = init.pack().detach().clone()
+    m, v = torch.zeros_like(x), torch.zeros_like(x)
+    steps = torch.zeros(P, dtype=dtype)
+    lr = torch.full_like(x[0], cfg.lr)
+    lr[-1] = cfg.lr_eta
+    b1, b2 = cfg.betas
+    converged = torch.zeros(P, dtype=torch.bool)
+    iters = torch.zeros(P, dtype=torch.long)
+    seconds = torch.zeros(P, dtype=torch.float64)
+    error = torch.full((P,), float("inf"), dtype=dtype)
+    active = torch.arange(P)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    L, T = cfg.n_points, curve.horizon
+    eta_bounds = release_bounds(curve)
+    start = time.perf_counter()
+    history = []
+    for it in range(cfg.max_iters):
+        if active.numel() == 0:
+            break
+        t = (torch.arange(L, dtype=dtype) + torch.rand(L, generator=gen, dtype=dtype)) * (T / L)
+        xa = x[active].requires_grad_(True)
+        pa = CurveParams.unpack(xa, curve.n_bases)
+        loss, cmax, err = penalised_loss(pa, tau[active], t, limits, cfg, curve)
+        (grad,) = torch.autograd.grad(loss.sum(), xa)
+        with torch.no_grad():
+            error[active] = err.detach()
+            iters[active] = it + 1
+            candidate = (cmax <= 0) & (err < cfg.error_tol)
+            if bool(candidate.any()):
+                idx = active[candidate]
+                ok = dense_check(CurveParams.unpack(x[idx], curve.n_bases), tau[idx], limits, curve,
+                                 cfg.dense_points, cfg.error_tol, compiled=cfg.compiled).valid
+                done = idx[ok]
+                converged[done] = True
+                seconds[done] = time.perf_counter() - start
+            # Adam, per problem (its own step count), only on the problems still active.
+            keep = ~converged[active]
+            a, g = active[keep], grad[keep]
+            steps[a] += 1
+            m[a] = b1 * m[a] + (1 - b1) * g
+            v[a] = b2 * v[a] + (1 - b2) * g * g
+            mh = m[a] / (1 - b1 ** steps[a])[:, None]
+            vh = v[a] / (1 - b2 ** steps[a])[:, None]
+            x[a] = x[a] - lr * mh / (vh.sqrt() + 1e-8)
+            x[a, -1] = x[a, -1].clamp(*eta_bounds)
+            active = a
+        if it % 100 == 0 or active.numel() == 0:
+            history.append((it, int(active.numel()), int(converged.sum())))
+            if progress is not None:
+                progress(it, int(active.numel()), int(converged.sum()))
+    seconds[~converged] = time.perf_counter() - start
+    return AdamResult(params=CurveParams.unpack(x, curve.n_bases), converged=converged, iterations=iters,
+                      seconds=seconds, error=error, history=history)
+
+
+# --------------------------------------------------------------------------------------
+# SciPy baselines
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ScipyConfig:
+    """The paper's SLSQP / COBYLA baselines on the same curve, objective and constraints."""
+
+    method: str = "SLSQP"  # "SLSQP" or "COBYLA"
+    n_points: int = 40  # fixed collocation grid for the constraints
+    max_iters: int = 300
+    error_tol: float = 0.01  # [m]
+    dense_points: int = 1001
+    time_limit: float = 120.0  # [s] wall-clock cap per problem
+
+
+@dataclass
+class ScipyResult:
+    params: CurveParams  # (1, ...)
+    converged: bool  # passed the dense check
+    seconds: float
+    iterations: int
+    error: float  # [m]
+    message: str
+
+
+def scipy_solve(tau: torch.Tensor, init: CurveParams, cfg: ScipyConfig = ScipyConfig(),
+                limits: robot.PandaLimits | None = None, curve: CurveConfig = CurveConfig()) -> ScipyResult:
+    """One problem ``tau: (3,)`` from ``init`` (batch of 1) with ``scipy.optimize.minimize``.
+
+    Objective: the paper's J. Constraints: the 46 rows at every collocation point as
+    inequalities (SciPy's convention c(x) >= 0, so -C), and the error bound as one more.
+    SLSQP gets exact Jacobians from torch; COBYLA is derivative-free.
+    """
+    from scipy.optimize import minimize
+
+    if cfg.method not in ("SLSQP", "COBYLA"):
+        raise ValueError(f"ScipyConfig.method={cfg.method!r}; accepted: SLSQP, COBYLA")
+    limits = tt.solver_limits() if limits is None else limits
+    t = torch.linspace(0.0, curve.horizon, cfg.n_points, dtype=torch.float64)
+    tau64 = tau.reshape(1, 3).to(torch.float64)
+    lo, hi = release_bounds(curve)
+
+    def parts(xv):
+        x = torch.as_tensor(xv, dtype=torch.float64).reshape(1, -1).requires_grad_(True)
+        p = CurveParams.unpack(x, curve.n_bases)
+        st = evaluate(p, t, curve)
+        C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits).reshape(-1)
+        q_eta, dq_eta = release(p, curve)
+        J = tt.objective(q_eta, dq_eta, st.dddq, t, tau64, task_space=None)
+        return x, J, C
+
+    cache = {}
+
+    def fun(xv, with_grad):
+        key = xv.tobytes()
+        if key not in cache:
+            x, J, C = parts(xv)
+            out = {"J": float(J.total), "C": C.detach().numpy(), "err": float(J.error)}
+            if with_grad:
+                out["dJ"] = torch.autograd.grad(J.total.sum(), x, retain_graph=True)[0].numpy().ravel()
+                out["dC"] = torch.autograd.functional.jacobian(
+                    lambda y: parts(y.detach().numpy())[2], x.detach()).reshape(C.shape[0], -1).numpy()
+            cache.clear()
+            cache[key] = out
+        return cache[key]
+
+    grad = cfg.method == "SLSQP"
+    cons = [{"type": "ineq", "fun": lambda xv: -fun(xv, grad)["C"]},
+            {"type": "ineq", "fun": lambda xv: np.array([cfg.error_tol - fun(xv, grad)["err"]])}]
+    if grad:
+        cons[0]["jac"] = lambda xv: -fun(xv, True)["dC"]
+    x0 = init.pack().detach().to(torch.float64).numpy().ravel()
+    deadline = time.perf_counter() + cfg.time_limit
+    iterations = [0]
+
+    def callback(*_):
+        iterations[0] += 1
+        if time.perf_counter() > deadline:
+            raise StopIteration  # SciPy >= 1.11 stops cleanly on StopIteration in callbacks
+
+    bounds = [(None, None)] * (x0.size - 1) + [(lo, hi)]
+    start = time.perf_counter()
+    kwargs = {"jac": (lambda xv: fun(xv, True)["dJ"])} if grad else {}
+    if cfg.method == "COBYLA":
+        cons.append({"type": "ineq", "fun": lambda xv: np.array([xv[-1] - lo, hi - xv[-1]])})
+        bounds = None
+    res = minimize(lambda xv: fun(xv, grad)["J"], x0, method=cfg.method, constraints=cons, bounds=bounds,
+                   options={"maxiter": cfg.max_iters}, callback=callback, **kwargs)
+    seconds = time.perf_counter() - start
+    params = CurveParams.unpack(torch.as_tensor(res.x, dtype=torch.float64).reshape(1, -1), curve.n_bases)
+    check = dense_check(params, tau64, limits, curve, cfg.dense_points, cfg.error_tol)
+    return ScipyResult(params=params, converged=bool(check.valid[0]), seconds=seconds,
+                       iterations=int(getattr(res, "nit", iterations[0]) or iterations[0]),
+                       error=float(check.error[0]), message=str(res.message))
