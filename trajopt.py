@@ -349,35 +349,40 @@ def scipy_solve(tau: torch.Tensor, init: CurveParams, cfg: ScipyConfig = ScipyCo
     tau64 = tau.reshape(1, 3).to(torch.float64)
     lo, hi = release_bounds(curve)
 
-    def parts(xv):
-        x = torch.as_tensor(xv, dtype=torch.float64).reshape(1, -1).requires_grad_(True)
-        p = CurveParams.unpack(x, curve.n_bases)
+    def values(x: torch.Tensor) -> torch.Tensor:
+        """x: (D,) -> [J, error, C rows...]: everything SciPy asks for, in one vector."""
+        p = CurveParams.unpack(x.reshape(1, -1), curve.n_bases)
         st = evaluate(p, t, curve)
         C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits).reshape(-1)
         q_eta, dq_eta = release(p, curve)
         J = tt.objective(q_eta, dq_eta, st.dddq, t, tau64, task_space=None)
-        return x, J, C
+        return torch.cat([J.total, J.error, C])
 
-    cache = {}
+    cache: dict = {}
+    grad = cfg.method == "SLSQP"
 
-    def fun(xv, with_grad):
+    def at(xv: np.ndarray) -> dict:
+        """Values (and, for SLSQP, their Jacobian by forward-mode AD) at xv, cached for the last x."""
         key = xv.tobytes()
         if key not in cache:
-            x, J, C = parts(xv)
-            out = {"J": float(J.total), "C": C.detach().numpy(), "err": float(J.error)}
-            if with_grad:
-                out["dJ"] = torch.autograd.grad(J.total.sum(), x, retain_graph=True)[0].numpy().ravel()
-                out["dC"] = torch.autograd.functional.jacobian(
-                    lambda y: parts(y.detach().numpy())[2], x.detach()).reshape(C.shape[0], -1).numpy()
+            x = torch.as_tensor(xv, dtype=torch.float64)
+            with torch.no_grad():
+                out = {"f": values(x).numpy()}
+            if grad:
+                out["df"] = torch.autograd.functional.jacobian(values, x, vectorize=True,
+                                                               strategy="forward-mode").numpy()
             cache.clear()
             cache[key] = out
         return cache[key]
 
-    grad = cfg.method == "SLSQP"
-    cons = [{"type": "ineq", "fun": lambda xv: -fun(xv, grad)["C"]},
-            {"type": "ineq", "fun": lambda xv: np.array([cfg.error_tol - fun(xv, grad)["err"]])}]
+    # SciPy's inequality convention is c(x) >= 0: -C for the rows, tol - error for the task.
+    sign = np.concatenate([[-1.0], -np.ones(tt.N_CONSTRAINTS * cfg.n_points)])
+    offset = np.concatenate([[cfg.error_tol], np.zeros(tt.N_CONSTRAINTS * cfg.n_points)])
+    cons = [{"type": "ineq", "fun": lambda xv: offset + sign * at(xv)["f"][1:]}]
+    kwargs = {}
     if grad:
-        cons[0]["jac"] = lambda xv: -fun(xv, True)["dC"]
+        cons[0]["jac"] = lambda xv: sign[:, None] * at(xv)["df"][1:]
+        kwargs["jac"] = lambda xv: at(xv)["df"][0]
     x0 = init.pack().detach().to(torch.float64).numpy().ravel()
     deadline = time.perf_counter() + cfg.time_limit
     iterations = [0]
@@ -388,12 +393,11 @@ def scipy_solve(tau: torch.Tensor, init: CurveParams, cfg: ScipyConfig = ScipyCo
             raise StopIteration  # SciPy >= 1.11 stops cleanly on StopIteration in callbacks
 
     bounds = [(None, None)] * (x0.size - 1) + [(lo, hi)]
-    start = time.perf_counter()
-    kwargs = {"jac": (lambda xv: fun(xv, True)["dJ"])} if grad else {}
-    if cfg.method == "COBYLA":
+    if cfg.method == "COBYLA":  # eta's bounds as constraints, the form COBYLA takes everywhere
         cons.append({"type": "ineq", "fun": lambda xv: np.array([xv[-1] - lo, hi - xv[-1]])})
         bounds = None
-    res = minimize(lambda xv: fun(xv, grad)["J"], x0, method=cfg.method, constraints=cons, bounds=bounds,
+    start = time.perf_counter()
+    res = minimize(lambda xv: at(xv)["f"][0], x0, method=cfg.method, constraints=cons, bounds=bounds,
                    options={"maxiter": cfg.max_iters}, callback=callback, **kwargs)
     seconds = time.perf_counter() - start
     params = CurveParams.unpack(torch.as_tensor(res.x, dtype=torch.float64).reshape(1, -1), curve.n_bases)
@@ -401,3 +405,85 @@ def scipy_solve(tau: torch.Tensor, init: CurveParams, cfg: ScipyConfig = ScipyCo
     return ScipyResult(params=params, converged=bool(check.valid[0]), seconds=seconds,
                        iterations=int(getattr(res, "nit", iterations[0]) or iterations[0]),
                        error=float(check.error[0]), message=str(res.message))
+
+
+# --------------------------------------------------------------------------------------
+# The throwing dataset
+# --------------------------------------------------------------------------------------
+DATASET_FORMAT = "dmmp-throw-dataset"
+DATASET_VERSION = 1
+_PER_THROW = ("q0", "qT", "w", "eta", "tau", "task_index", "run_index", "iterations", "seconds", "error")
+_PER_TASK = ("tasks", "attempts", "valid", "task_seconds")
+
+
+@dataclass
+class ThrowDataset:
+    """Valid throws (M of them) for K tasks, with solver statistics; one file on disk."""
+
+    q0: torch.Tensor  # (M, 7) [rad]
+    qT: torch.Tensor  # (M, 7) [rad]
+    w: torch.Tensor  # (M, B, 7)
+    eta: torch.Tensor  # (M,) [s]
+    tau: torch.Tensor  # (M, 3) [m] target of each throw
+    task_index: torch.Tensor  # (M,) long, row of `tasks`
+    run_index: torch.Tensor  # (M,) long, which of the task's runs (its initialisation)
+    iterations: torch.Tensor  # (M,) long, Adam iterations to converge
+    seconds: torch.Tensor  # (M,) float64, wall time until it left its batch [s]
+    error: torch.Tensor  # (M,) [m] landing error
+    tasks: torch.Tensor  # (K, 3) [m]
+    attempts: torch.Tensor  # (K,) long, optimisations run per task
+    valid: torch.Tensor  # (K,) long, of which valid
+    task_seconds: torch.Tensor  # (K,) float64, wall time per task [s]
+    config: dict  # how it was made: curve, adam, seeds, command
+
+    @property
+    def params(self) -> CurveParams:
+        return CurveParams(self.q0, self.qT, self.w, self.eta)
+
+    def __len__(self) -> int:
+        return int(self.q0.shape[0])
+
+    def save(self, path) -> None:
+        """Write atomically (a temporary file, then a rename), so a crash never leaves half a file."""
+        import os
+
+        blob = {"format": DATASET_FORMAT, "format_version": DATASET_VERSION, "config": self.config}
+        blob.update({k: getattr(self, k) for k in _PER_THROW + _PER_TASK})
+        tmp = f"{path}.tmp"
+        torch.save(blob, tmp)
+        os.replace(tmp, path)
+
+    @staticmethod
+    def load(path) -> ThrowDataset:
+        """Read a dataset written by :meth:`save`; a clear ``ValueError`` for anything else."""
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # truncated, not a torch file, or holding code
+            raise ValueError(f"{path}: not a readable DMMP throw dataset ({type(exc).__name__}: {exc}). "
+                             "Recreate it with `python train.py collect`.") from exc
+        if not isinstance(blob, dict) or blob.get("format") != DATASET_FORMAT:
+            raise ValueError(f"{path}: not a DMMP throw dataset (no '{DATASET_FORMAT}' header)")
+        version = blob.get("format_version")
+        if version != DATASET_VERSION:
+            raise ValueError(f"{path}: dataset format version {version}, this code reads version "
+                             f"{DATASET_VERSION}. Recreate it with `python train.py collect`.")
+        missing = [k for k in _PER_THROW + _PER_TASK if k not in blob]
+        if missing:
+            raise ValueError(f"{path}: dataset lacks {', '.join(missing)}")
+        m = blob["q0"].shape[0]
+        bad = [k for k in _PER_THROW if blob[k].shape[0] != m]
+        if bad:
+            raise ValueError(f"{path}: fields {', '.join(bad)} do not have one row per throw ({m})")
+        return ThrowDataset(config=blob["config"], **{k: blob[k] for k in _PER_THROW + _PER_TASK})
+
+    @staticmethod
+    def concatenate(parts: list[ThrowDataset], config: dict) -> ThrowDataset:
+        """Join per-task parts (each with its own `tasks` rows) into one dataset."""
+        offset, fields = 0, {k: [] for k in _PER_THROW + _PER_TASK}
+        for part in parts:
+            for k in _PER_THROW + _PER_TASK:
+                fields[k].append(part.task_index + offset if k == "task_index" else getattr(part, k))
+            offset += part.tasks.shape[0]
+        return ThrowDataset(config=config, **{k: torch.cat(v) for k, v in fields.items()})
