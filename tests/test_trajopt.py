@@ -1,0 +1,162 @@
+"""trajopt.py: the eq. (2) curve against finite differences, Adam against an independent landing check."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+import throw_task as tt
+import trajopt
+
+CURVE = trajopt.CurveConfig()
+
+
+def random_params(n: int, seed: int) -> trajopt.CurveParams:
+    g = torch.Generator().manual_seed(seed)
+    p = trajopt.initial_params(n, seed=seed, dtype=torch.float64)
+    w = 0.3 * torch.randn(n, CURVE.n_bases, 7, generator=g, dtype=torch.float64)
+    return trajopt.CurveParams(p.q0, p.qT, w, p.eta)
+
+
+# ------------------------------------------------------------------------------- curve
+def test_curve_meets_its_boundary_conditions():
+    p = random_params(5, seed=0)
+    st = trajopt.evaluate(p, torch.tensor([0.0, CURVE.horizon], dtype=torch.float64))
+    torch.testing.assert_close(st.q[:, 0], p.q0)
+    torch.testing.assert_close(st.q[:, 1], p.qT)
+    assert st.dq.abs().max() < 1e-12  # at rest at both ends
+
+
+def test_curve_derivatives_match_central_finite_differences():
+    p = random_params(3, seed=1)
+    t = torch.linspace(0.3, 4.7, 23, dtype=torch.float64)
+    h = 1e-5
+    st, plus, minus = (trajopt.evaluate(p, x) for x in (t, t + h, t - h))
+    for lower, higher in (("q", "dq"), ("dq", "ddq"), ("ddq", "dddq")):
+        fd = (getattr(plus, lower) - getattr(minus, lower)) / (2 * h)
+        exact = getattr(st, higher)
+        assert (fd - exact).abs().max() <= 1e-5 * (1 + exact.abs().max()), higher
+
+
+def test_curve_evaluates_per_problem_times_like_shared_times():
+    p = random_params(4, seed=2)
+    t = torch.linspace(0, 5, 9, dtype=torch.float64)
+    shared = trajopt.evaluate(p, t)
+    per = trajopt.evaluate(p, t.expand(4, 9))
+    torch.testing.assert_close(shared.dddq, per.dddq)
+    q_eta, dq_eta = trajopt.release(p)
+    for i in range(4):
+        one = trajopt.evaluate(p[i:i + 1], p.eta[i:i + 1])
+        torch.testing.assert_close(q_eta[i], one.q[0, 0])
+        torch.testing.assert_close(dq_eta[i], one.dq[0, 0])
+
+
+def test_initialisation_is_the_papers_and_reproducible():
+    a, b, c = (trajopt.initial_params(32, seed=s) for s in (7, 7, 8))
+    torch.testing.assert_close(a.q0, b.q0)
+    assert not torch.allclose(a.q0, c.q0)
+    assert bool((a.w == 0).all()) and bool((a.eta == 2.0).all())
+    lim = tt.solver_limits()
+    for q in (a.q0, a.qT):
+        assert bool((q > torch.tensor(lim.q_min)).all()) and bool((q < torch.tensor(lim.q_max)).all())
+
+
+# ------------------------------------------------------------------------------- validity
+def test_dense_check_rejects_a_limit_broken_only_between_coarse_samples():
+    # One basis on joint 7 makes a smooth acceleration bump; scale it so that its peak is 1 %
+    # over the margined limit, and put 100 coarse samples so that the peak falls between two.
+    base = trajopt.CurveParams(torch.zeros(1, 7, dtype=torch.float64), torch.zeros(1, 7, dtype=torch.float64),
+                               torch.zeros(1, CURVE.n_bases, 7, dtype=torch.float64),
+                               torch.tensor([2.0], dtype=torch.float64))
+    q_home = torch.tensor([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8], dtype=torch.float64)
+    base.q0[:] = q_home
+    base.qT[:] = q_home
+    base.w[0, 9, 6] = 1.0
+    fine = torch.linspace(0, 5, 200_001, dtype=torch.float64)
+    ddq = trajopt.evaluate(base, fine).ddq[0, :, 6].abs()
+    limit = tt.solver_limits().ddq_max[6]
+    base.w[0, 9, 6] = 1.01 * limit / float(ddq.max())
+    t_peak = float(fine[trajopt.evaluate(base, fine).ddq[0, :, 6].abs().argmax()])
+    spacing = 5.0 / 100
+    coarse = torch.tensor([t_peak + (k + 0.5) * spacing for k in range(-50, 50)], dtype=torch.float64)
+    coarse = coarse[(coarse >= 0) & (coarse <= 5)]
+    st = trajopt.evaluate(base, coarse)
+    sat = tt.satisfaction(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
+    assert bool(sat.all[0]), "the coarse samples should miss the violation"
+    check = trajopt.dense_check(base, torch.tensor([[1.5, 0.0, 0.1]], dtype=torch.float64))
+    assert not bool(check.valid[0])
+    jal = check.worst[0, tt.CATEGORIES.index("JAL")]
+    assert 0 < float(jal) < 0.02
+    others = [i for i, c in enumerate(tt.CATEGORIES) if c not in ("JAL", "JTL")]
+    assert bool((check.worst[0, others] <= 0).all())
+    with pytest.raises(ValueError, match="at least 1,000"):
+        trajopt.dense_check(base, torch.tensor([[1.5, 0.0, 0.1]]), n_points=100)
+
+
+# ------------------------------------------------------------------------------- Adam
+@pytest.fixture(scope="module")
+def adam_solution():
+    tau = torch.tensor([[1.3, 0.0, 0.1]]).expand(12, 3)
+    res = trajopt.adam(tau, trajopt.initial_params(12, seed=3), trajopt.AdamConfig(max_iters=800))
+    return tau, res
+
+
+def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.ndarray) -> float:
+    """TCP from FK, its velocity from the Jacobian, then the closed-form ballistic descent through z = h."""
+    q, dq = torch.tensor(q_eta, dtype=torch.float64), torch.tensor(dq_eta, dtype=torch.float64)
+    p = robot.forward_kinematics(q).frame("tcp")[1].numpy()
+    v = (robot.jacobian(q, "tcp")[:3] @ dq).numpy()
+    g, h = robot.PANDA.gravity, target[2]
+    disc = v[2] ** 2 + 2 * g * (p[2] - h)
+    assert disc >= 0, "the ball never reaches the target height"
+    t = (v[2] + math.sqrt(disc)) / g
+    landing = p + v * t - np.array([0.0, 0.0, 0.5 * g * t * t])
+    return float(np.linalg.norm(landing[:2] - target[:2]))
+
+
+def test_short_adam_run_converges_to_a_valid_throw(adam_solution):
+    tau, res = adam_solution
+    assert int(res.converged.sum()) >= 6, res.history
+    ok = res.converged
+    params = res.params[ok]
+    nominal = trajopt.dense_check(params, tau[ok].double(), robot.PandaLimits(), n_points=2001)
+    assert bool(nominal.valid.all())  # valid against the margined limits implies the nominal ones
+    q_eta, dq_eta = trajopt.release(params)
+    for i in range(int(ok.sum())):
+        err = independent_landing_error(q_eta[i].double().numpy(), dq_eta[i].double().numpy(),
+                                        tau[0].double().numpy())
+        assert err < 0.01
+    assert bool((res.iterations[ok] < 800).all())
+
+
+def test_converged_problems_leave_the_batch(adam_solution):
+    _, res = adam_solution
+    ok = res.converged
+    # Converged problems stop at their own iteration; the stragglers ran to the cap.
+    assert int(res.iterations[ok].unique().numel()) > 1
+    assert bool((res.iterations[~ok] == 800).all())
+    active = [a for _, a, _ in res.history]
+    assert active == sorted(active, reverse=True)
+
+
+def test_slsqp_baseline_accepts_an_already_valid_throw(adam_solution):
+    tau, res = adam_solution
+    i = int(torch.nonzero(res.converged)[0])
+    init = trajopt.CurveParams.unpack(res.params[i:i + 1].pack().double(), CURVE.n_bases)
+    out = trajopt.scipy_solve(tau[0].double(), init, trajopt.ScipyConfig(method="SLSQP", max_iters=5,
+                                                                        time_limit=60))
+    assert out.converged, out.message
+    assert out.error < 0.01
+
+
+def test_cobyla_baseline_stops_within_its_budget_and_reports_honestly():
+    tau = torch.tensor([1.5, 0.0, 0.1], dtype=torch.float64)
+    init = trajopt.initial_params(1, seed=4, dtype=torch.float64)
+    out = trajopt.scipy_solve(tau, init, trajopt.ScipyConfig(method="COBYLA", max_iters=200, time_limit=20))
+    recheck = trajopt.dense_check(out.params, tau.reshape(1, 3))
+    assert out.converged == bool(recheck.valid[0])
+    assert out.seconds < 30
+    with pytest.raises(ValueError, match="SLSQP, COBYLA"):
+        trajopt.scipy_solve(tau, init, trajopt.ScipyConfig(method="BFGS"))
