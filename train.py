@@ -37,11 +37,11 @@ DEFAULT_WORKDIR = os.path.join("runs", "collect")
 class CollectConfig:
     """What a collection run does; stored in every unit and in the dataset."""
 
-    runs_per_task: int = 64  # N optimisations per task (the paper: 300)
+    runs_per_task: int = 128  # N optimisations per task (the paper: 300); about 5 min for all 40 tasks
     seed: int = 0  # base seed; task i uses seed * 100003 + i
     max_iters: int = 1500  # Adam iterations before a run gives up
     n_points: int = 40  # collocation points per Adam iteration
-    compiled: bool = False  # torch.compile the constraint vector
+    compiled: bool = True  # torch.compile the constraint vector: 2x faster after a ~1.5 min compile
     tasks: str = "seen"  # which grid: "seen" (40 tasks) or "unseen" (27 tasks)
     first_tasks: int = 0  # only the first k tasks of the grid (0: all); for smoke tests
 
@@ -150,7 +150,7 @@ def _add_collect_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--max-iters", type=int, default=d.max_iters)
     ap.add_argument("--points", type=int, default=d.n_points, help="collocation points per iteration")
-    ap.add_argument("--compile", action="store_true", help="torch.compile the constraints (2x faster)")
+    ap.add_argument("--no-compile", action="store_true", help="run the constraints eagerly (no compile)")
     ap.add_argument("--tasks", choices=("seen", "unseen"), default=d.tasks)
     ap.add_argument("--first-tasks", type=int, default=0, help="only the first k tasks (smoke tests)")
     ap.add_argument("--workdir", default=DEFAULT_WORKDIR, help="where finished tasks are kept")
@@ -161,7 +161,7 @@ def _collect_config(args) -> CollectConfig:
     if args.runs_per_task < 1 or args.max_iters < 1 or args.points < 2:
         raise SystemExit("train.py: --runs-per-task and --max-iters must be >= 1, --points >= 2")
     return CollectConfig(runs_per_task=args.runs_per_task, seed=args.seed, max_iters=args.max_iters,
-                         n_points=args.points, compiled=args.compile, tasks=args.tasks,
+                         n_points=args.points, compiled=not args.no_compile, tasks=args.tasks,
                          first_tasks=args.first_tasks)
 
 

@@ -8,7 +8,7 @@ import torch
 import train
 import trajopt
 
-TINY = train.CollectConfig(runs_per_task=4, max_iters=60, first_tasks=3)
+TINY = train.CollectConfig(runs_per_task=4, max_iters=60, first_tasks=3, compiled=False)
 
 
 def _quiet(*_args, **_kwargs):
@@ -63,7 +63,7 @@ def test_collect_resumes_without_redoing_finished_tasks(unsharded, tmp_path):
 def test_resume_with_other_settings_is_refused(unsharded):
     _, work = unsharded
     with pytest.raises(ValueError, match="Use the same settings"):
-        other = train.CollectConfig(runs_per_task=5, max_iters=60, first_tasks=3)
+        other = train.CollectConfig(runs_per_task=5, max_iters=60, first_tasks=3, compiled=False)
         train.collect(other, str(work), log=_quiet)
 
 
