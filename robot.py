@@ -297,6 +297,12 @@ def _make_capsule_index(model: PandaModel, dtype: torch.dtype, device: torch.dev
     )
 
 
+def build_constants(model: PandaModel, dtype: torch.dtype, device: torch.device) -> None:
+    """Build the cached model tensors for one dtype/device now, outside any ``torch.compile`` trace."""
+    _inertials(model, dtype, device)
+    _capsule_index(model, dtype, device)
+
+
 def capsule_pairs(model: PandaModel = PANDA) -> list[tuple[str, str]]:
     """Names of the checked capsule pairs, in the order of :func:`capsule_pair_distances`."""
     names = [cap[0] for cap in model.capsules]

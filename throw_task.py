@@ -275,7 +275,11 @@ def constraint_vector(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq
     """
     robot.check_same_shape(q, ("dq", dq), ("ddq", ddq), ("dddq", dddq))
     states = [x.reshape(-1, robot.N_JOINTS).T.contiguous() for x in (q, dq, ddq, dddq)]
-    rows = (_compiled_rows() if compiled else _constraint_rows)(*states, limits, model)  # (46, N)
+    if compiled:
+        robot.build_constants(model, q.dtype, q.device)
+        rows = _compiled_rows()(*states, limits, model)
+    else:
+        rows = _constraint_rows(*states, limits, model)  # (46, N)
     return rows.T.reshape(*q.shape[:-1], N_CONSTRAINTS)
 
 

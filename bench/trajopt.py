@@ -110,10 +110,10 @@ def main(argv=None) -> int:
     print(f"trajopt bench: Adam {adam_attempts} attempts per r; SLSQP/COBYLA {scipy_attempts} per r at "
           f"r = {r_scipy}, {time_limit:.0f} s cap; {torch.get_num_threads()} threads")
 
-    if args.compile:  # compile (static, then dynamic shapes) before anything is timed
-        warm = torch.tensor([[1.5, 0.0, 0.0]]).expand(adam_attempts, 3)
+    if args.compile:  # compile every shape kind (full, shrinking, single) before anything is timed
+        warm = torch.tensor([[1.1, 0.0, 0.0]]).expand(adam_attempts, 3)
         trajopt.adam(warm, trajopt.initial_params(adam_attempts, seed=args.seed + 999),
-                     trajopt.AdamConfig(max_iters=30, compiled=True))
+                     trajopt.AdamConfig(max_iters=400, compiled=True))
     rows = []
     tasks = [(r, 0.0) for r in r_all] + [(2.0, 0.3)]
     for r, h in tasks:

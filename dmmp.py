@@ -1,0 +1,330 @@
+"""The networks of DMMP: encoder, differentiable decoder, latent flow (paper Sec. II-B, II-C).
+
+- :class:`Encoder` g((q_1..q_L), eta) -> z in R^m.
+- :class:`Decoder` f(z, t) = (q(z, t), eta(z)) with the linear-basis form of eq. (4),
+  u(z, t) = sum_b psi_b(z) theta_b(t), squashed into the joint range:
+  q = q_mid + q_half * tanh(u). Time derivatives up to the third are exact: theta(t) is an
+  MLP of the scalar t whose derivatives are carried through every layer in closed form
+  (:class:`TaylorMLP`), and the squash is differentiated by Faa di Bruno's formula. No
+  derivative of psi is ever needed.
+- :class:`BasisCache`: theta and its three derivatives evaluated once on a fixed time grid,
+  so that decoding a batch of z is one matrix product (plus the squash).
+- :class:`LatentFlow` v(nu, tau, z): a task-conditioned velocity field trained by flow
+  matching on the straight (optimal-transport) path z_nu = (1 - nu) z0 + nu z1 and sampled
+  by Euler steps of d nu = 0.1 (paper Sec. II-C, IV). Its flow time is called ``nu`` here
+  (the paper's s), because ``s`` is the trajectory phase t / T everywhere else.
+
+Conventions: rad, s, m; ``z: (B, m)`` latent, ``t: (L,)`` time [s], ``tau: (B, 3)`` target;
+``q: (B, L, 7)``. Normalisation statistics are buffers, so they travel with a checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+import throw_task as tt
+import trajopt
+
+CHECKPOINT_FORMAT = "dmmp-throw-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DMMPConfig:
+    """Sizes of the DMMP networks. The paper: 1024-wide GELU MLPs of 4-6 layers."""
+
+    latent_dim: int = 32  # m
+    n_bases: int = 100  # N_b of eq. (4)
+    width: int = 256  # hidden units per layer
+    depth: int = 4  # hidden layers per MLP
+    time_width: int = 128  # hidden units of theta(t)
+    encoder_points: int = 100  # L time samples the encoder reads
+    horizon: float = 5.0  # T [s]
+    flow_width: int = 256
+    flow_depth: int = 4
+
+
+# --------------------------------------------------------------------------------------
+# Building blocks
+# --------------------------------------------------------------------------------------
+def mlp(n_in: int, n_out: int, width: int, depth: int) -> nn.Sequential:
+    """GELU MLP with ``depth`` hidden layers."""
+    layers, d = [], n_in
+    for _ in range(depth):
+        layers += [nn.Linear(d, width), nn.GELU()]
+        d = width
+    layers.append(nn.Linear(d, n_out))
+    return nn.Sequential(*layers)
+
+
+def _gelu_derivatives(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """GELU(x) = x Phi(x) and its first three derivatives, in closed form."""
+    pdf = torch.exp(-0.5 * x * x) / math.sqrt(2 * math.pi)
+    cdf = 0.5 * (1 + torch.erf(x / math.sqrt(2)))
+    return x * cdf, cdf + x * pdf, pdf * (2 - x * x), x * pdf * (x * x - 4)
+
+
+class TaylorMLP(nn.Module):
+    """An MLP of one scalar input whose outputs come with exact 1st-3rd input derivatives.
+
+    Each layer carries (h, h', h'', h''') with respect to the input: a linear layer maps the
+    value with its bias and the derivatives without it; GELU applies Faa di Bruno's formula
+    y''' = g''' h'^3 + 3 g'' h' h'' + g' h'''. Plain autograd then differentiates all four
+    with respect to the weights.
+    """
+
+    def __init__(self, n_out: int, width: int, depth: int):
+        super().__init__()
+        dims = [1] + [width] * depth + [n_out]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+
+    def forward(self, x: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
+        """``x: (L,)`` -> list of ``order + 1`` tensors (L, n_out): d^k/dx^k of the output."""
+        h = [x[:, None]] + [torch.ones_like(x[:, None])] + [torch.zeros_like(x[:, None])] * 2
+        h = h[:order + 1]
+        for i, layer in enumerate(self.layers):
+            h = [layer(h[0])] + [h[k] @ layer.weight.T for k in range(1, len(h))]
+            if i < len(self.layers) - 1:
+                g = _gelu_derivatives(h[0])
+                out = [g[0]]
+                if len(h) > 1:
+                    out.append(g[1] * h[1])
+                if len(h) > 2:
+                    out.append(g[2] * h[1] * h[1] + g[1] * h[2])
+                if len(h) > 3:
+                    out.append(g[3] * h[1] ** 3 + 3 * g[2] * h[1] * h[2] + g[1] * h[3])
+                h = out
+        return h
+
+
+def _squash(u: list[torch.Tensor], mid: torch.Tensor, half: torch.Tensor) -> list[torch.Tensor]:
+    """q = mid + half tanh(u) and its time derivatives from those of u (Faa di Bruno)."""
+    y = torch.tanh(u[0])
+    s1 = 1 - y * y
+    d1, d2, d3 = s1, -2 * y * s1, s1 * (6 * y * y - 2)  # d^k tanh / du^k
+    out = [mid + half * y]
+    if len(u) > 1:
+        out.append(half * d1 * u[1])
+    if len(u) > 2:
+        out.append(half * (d2 * u[1] * u[1] + d1 * u[2]))
+    if len(u) > 3:
+        out.append(half * (d3 * u[1] ** 3 + 3 * d2 * u[1] * u[2] + d1 * u[3]))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Autoencoder
+# --------------------------------------------------------------------------------------
+class Encoder(nn.Module):
+    """g((q_1..q_L), eta) -> z. Inputs are standardised with buffers fitted to the data."""
+
+    def __init__(self, cfg: DMMPConfig):
+        super().__init__()
+        n_in = cfg.encoder_points * 7 + 1
+        self.net = mlp(n_in, cfg.latent_dim, cfg.width, cfg.depth)
+        self.register_buffer("in_mean", torch.zeros(n_in))
+        self.register_buffer("in_std", torch.ones(n_in))
+
+    def forward(self, q: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+        """``q: (B, L, 7) [rad]``, ``eta: (B,) [s]`` -> ``z: (B, m)``."""
+        x = torch.cat([q.flatten(1), eta[:, None]], 1)
+        return self.net((x - self.in_mean) / self.in_std)
+
+
+@dataclass
+class Decoded:
+    """Decoded trajectories and their exact time derivatives, each (B, L, 7), and eta (B,).
+
+    Derivatives above the order asked for are None.
+    """
+
+    eta: torch.Tensor  # [s] in (0, T)
+    q: torch.Tensor  # [rad]
+    dq: torch.Tensor | None = None  # [rad/s]
+    ddq: torch.Tensor | None = None  # [rad/s^2]
+    dddq: torch.Tensor | None = None  # [rad/s^3]
+
+
+class Decoder(nn.Module):
+    """f(z, t): q(z, t) = q_mid + q_half tanh(sum_b psi_b(z) theta_b(t)), eta(z) = T sigmoid(.)."""
+
+    def __init__(self, cfg: DMMPConfig, q_min: torch.Tensor, q_max: torch.Tensor):
+        super().__init__()
+        self.cfg = cfg
+        self.psi = mlp(cfg.latent_dim, cfg.n_bases, cfg.width, cfg.depth)
+        self.eta_head = mlp(cfg.latent_dim, 1, cfg.width, max(1, cfg.depth // 2))
+        self.theta = TaylorMLP(cfg.n_bases * 7, cfg.time_width, 3)
+        # The squash keeps every decoded joint inside [q_min, q_max] by construction.
+        self.register_buffer("q_mid", 0.5 * (q_max + q_min))
+        self.register_buffer("q_half", 0.5 * (q_max - q_min))
+
+    def basis(self, t: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
+        """theta and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors (L, N_b, 7)."""
+        T = self.cfg.horizon
+        s = 2 * t / T - 1  # phase mapped to [-1, 1]
+        out = self.theta(s, order)
+        return [x.reshape(t.shape[0], self.cfg.n_bases, 7) * (2 / T) ** k for k, x in enumerate(out)]
+
+    def release_time(self, z: torch.Tensor) -> torch.Tensor:
+        """eta(z): (B,) [s], inside the solvers' release bounds (4 %-96 % of T) by construction."""
+        lo, hi = trajopt.release_bounds(trajopt.CurveConfig(horizon=self.cfg.horizon))
+        return lo + (hi - lo) * torch.sigmoid(self.eta_head(z)[:, 0])
+
+    def decode_with_basis(self, z: torch.Tensor, theta: list[torch.Tensor]) -> Decoded:
+        """Decode with a precomputed basis (e.g. :class:`BasisCache`): one matrix product per order."""
+        psi = self.psi(z)  # (B, N_b)
+        u = [torch.einsum("bn,lnj->blj", psi, th) for th in theta]
+        return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
+
+    def forward(self, z: torch.Tensor, t: torch.Tensor, order: int = 3) -> Decoded:
+        """``z: (B, m)``, ``t: (L,) [s]`` -> :class:`Decoded` with derivatives up to ``order``."""
+        return self.decode_with_basis(z, self.basis(t, order))
+
+    def at_times(self, z: torch.Tensor, t: torch.Tensor) -> Decoded:
+        """Each trajectory at its own times ``t: (B, K)`` (e.g. its release): q etc. (B, K, 7)."""
+        B, K = t.shape
+        theta = self.basis(t.reshape(-1))  # (B K, N_b, 7)
+        psi = self.psi(z)
+        u = [torch.einsum("bn,bknj->bkj", psi, th.reshape(B, K, self.cfg.n_bases, 7)) for th in theta]
+        return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
+
+
+class BasisCache:
+    """theta(t) and its derivatives on a fixed grid, evaluated once after training."""
+
+    def __init__(self, decoder: Decoder, t: torch.Tensor):
+        with torch.no_grad():
+            self.t = t
+            self.theta = [x.detach() for x in decoder.basis(t)]
+
+    def decode(self, decoder: Decoder, z: torch.Tensor) -> Decoded:
+        """``z: (B, m)`` -> trajectories on the cached grid."""
+        return decoder.decode_with_basis(z, self.theta)
+
+
+def reconstruction_weight(t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+    """c(t) = exp(-4 (t - eta)^2) of the paper's Sec. IV: ``t: (L,)``, ``eta: (B,)`` -> (B, L)."""
+    return torch.exp(-4.0 * (t[None, :] - eta[:, None]) ** 2)
+
+
+def reconstruction_loss(q_hat: torch.Tensor, eta_hat: torch.Tensor, q: torch.Tensor, eta: torch.Tensor,
+                        t: torch.Tensor) -> torch.Tensor:
+    """Eq. (3): the c(t)-weighted integral of |q_hat - q|^2 over [0, T] plus (eta_hat - eta)^2.
+
+    ``q_hat, q: (B, L, 7)`` on the uniform grid ``t: (L,)``; ``eta_hat, eta: (B,)``. Returns
+    the batch mean (trapezoidal rule in t).
+    """
+    c = reconstruction_weight(t, eta)  # weighted around each throw's own release time
+    sq = ((q_hat - q) ** 2).sum(-1)
+    return (torch.trapezoid(c * sq, t, dim=-1) + (eta_hat - eta) ** 2).mean()
+
+
+# --------------------------------------------------------------------------------------
+# Latent flow
+# --------------------------------------------------------------------------------------
+class LatentFlow(nn.Module):
+    """v(nu, tau, z): flow matching in a standardised latent space (buffers ``z_mean``, ``z_std``)."""
+
+    def __init__(self, latent_dim: int, cond_dim: int, width: int, depth: int):
+        super().__init__()
+        self.net = mlp(latent_dim + cond_dim + 1, latent_dim, width, depth)
+        self.register_buffer("z_mean", torch.zeros(latent_dim))
+        self.register_buffer("z_std", torch.ones(latent_dim))
+        self.register_buffer("c_mean", torch.zeros(cond_dim))
+        self.register_buffer("c_std", torch.ones(cond_dim))
+
+    def fit_normalisation(self, z: torch.Tensor, cond: torch.Tensor) -> None:
+        """Set the buffers from training latents ``z: (N, m)`` and conditions ``cond: (N, c)``."""
+        self.z_mean.copy_(z.mean(0))
+        self.z_std.copy_(z.std(0).clamp_min(1e-6))
+        self.c_mean.copy_(cond.mean(0))
+        self.c_std.copy_(cond.std(0).clamp_min(1e-6))
+
+    def velocity(self, nu: torch.Tensor, cond: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``nu: (B,)`` flow time in [0, 1], ``cond: (B, c)``, standardised ``x: (B, m)`` -> (B, m)."""
+        c = (cond - self.c_mean) / self.c_std
+        return self.net(torch.cat([x, c, nu[:, None]], 1))
+
+    def loss(self, z: torch.Tensor, cond: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """Conditional flow matching on x_nu = (1 - nu) x0 + nu x1, target x1 - x0 (batch mean)."""
+        x1 = (z - self.z_mean) / self.z_std
+        x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
+        nu = torch.rand(x1.shape[0], generator=generator, dtype=x1.dtype, device=x1.device)
+        x = (1 - nu[:, None]) * x0 + nu[:, None] * x1
+        return ((self.velocity(nu, cond, x) - (x1 - x0)) ** 2).sum(-1).mean()
+
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None, d_nu: float = 0.1,
+               x0: torch.Tensor | None = None) -> torch.Tensor:
+        """z ~ p(z | cond) for ``cond: (B, c)``: Euler steps of ``d_nu`` from x0 ~ N(0, I) -> (B, m)."""
+        B = cond.shape[0]
+        m = self.z_mean.shape[0]
+        x = torch.randn(B, m, generator=generator, dtype=cond.dtype, device=cond.device) if x0 is None else x0
+        n = int(round(1.0 / d_nu))
+        for i in range(n):
+            nu = torch.full((B,), i / n, dtype=cond.dtype, device=cond.device)
+            x = x + self.velocity(nu, cond, x) / n
+        return x * self.z_std + self.z_mean
+
+
+# --------------------------------------------------------------------------------------
+# The model and its checkpoint
+# --------------------------------------------------------------------------------------
+class DMMP(nn.Module):
+    """Encoder, decoder and latent flow of one DMMP model (conditioned on tau = (r, h))."""
+
+    def __init__(self, cfg: DMMPConfig = DMMPConfig(), q_min=None, q_max=None):
+        super().__init__()
+        lim = tt.solver_limits()
+        q_min = torch.tensor(lim.q_min) if q_min is None else torch.as_tensor(q_min)
+        q_max = torch.tensor(lim.q_max) if q_max is None else torch.as_tensor(q_max)
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.decoder = Decoder(cfg, q_min.float(), q_max.float())
+        self.flow = LatentFlow(cfg.latent_dim, 2, cfg.flow_width, cfg.flow_depth)
+
+    @staticmethod
+    def condition(tau: torch.Tensor) -> torch.Tensor:
+        """The flow's condition for targets ``tau: (B, 3)`` at theta = 0: (r, h), (B, 2)."""
+        r = torch.linalg.vector_norm(tau[:, :2], dim=-1)
+        return torch.stack([r, tau[:, 2]], -1)
+
+
+def save_checkpoint(path, model: DMMP, stage: str, extra: dict | None = None) -> None:
+    """Write config, weights and buffers (tensors and plain values only), atomically."""
+    import os
+
+    blob = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "stage": stage,
+            "config": asdict(model.cfg), "state_dict": model.state_dict(), "extra": extra or {}}
+    tmp = f"{path}.tmp"
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, map_location: str = "cpu") -> tuple[DMMP, dict]:
+    """Rebuild a :class:`DMMP` from a checkpoint with ``torch.load(weights_only=True)``.
+
+    A missing file raises ``FileNotFoundError`` naming ``python train.py``; anything that
+    is not a checkpoint of this format version raises ``ValueError``.
+    """
+    try:
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no DMMP checkpoint at {path}; train one with `python train.py`") from None
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable DMMP checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a DMMP checkpoint (no '{CHECKPOINT_FORMAT}' header)")
+    if blob.get("format_version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint format version {blob.get('format_version')}, this code reads "
+                         f"version {CHECKPOINT_VERSION}; retrain with `python train.py`")
+    try:
+        model = DMMP(DMMPConfig(**blob["config"]))
+        model.load_state_dict(blob["state_dict"])
+    except (TypeError, RuntimeError, KeyError) as exc:
+        raise ValueError(f"{path}: checkpoint does not fit this code's DMMP ({exc})") from exc
+    return model, blob

@@ -1,0 +1,121 @@
+"""dmmp.py: decoder derivatives against autograd and finite differences, the basis cache,
+flow matching on a known conditional distribution, and the checkpoint format."""
+
+import math
+
+import pytest
+import torch
+
+import dmmp
+import throw_task as tt
+
+TINY = dmmp.DMMPConfig(latent_dim=4, n_bases=8, width=32, depth=2, time_width=16, encoder_points=10,
+                       flow_width=32, flow_depth=2)
+
+
+@pytest.fixture()
+def model():
+    torch.manual_seed(0)
+    return dmmp.DMMP(TINY).double()
+
+
+def test_decoder_time_derivatives_equal_autograd(model):
+    z = torch.randn(1, TINY.latent_dim, dtype=torch.float64)
+    t = torch.linspace(0.2, 4.8, 9, dtype=torch.float64).requires_grad_(True)
+    d = model.decoder(z, t)
+    for j in range(7):
+        (dq,) = torch.autograd.grad(d.q[0, :, j].sum(), t, create_graph=True)
+        (ddq,) = torch.autograd.grad(dq.sum(), t, create_graph=True)
+        (dddq,) = torch.autograd.grad(ddq.sum(), t, create_graph=True)
+        torch.testing.assert_close(d.dq[0, :, j], dq)
+        torch.testing.assert_close(d.ddq[0, :, j], ddq)
+        torch.testing.assert_close(d.dddq[0, :, j], dddq)
+
+
+def test_decoder_time_derivatives_equal_central_differences(model):
+    z = torch.randn(3, TINY.latent_dim, dtype=torch.float64)
+    t = torch.linspace(0.1, 4.9, 11, dtype=torch.float64)
+    h = 1e-5
+    with torch.no_grad():
+        d, plus, minus = model.decoder(z, t), model.decoder(z, t + h), model.decoder(z, t - h)
+    for lower, higher in (("q", "dq"), ("dq", "ddq"), ("ddq", "dddq")):
+        fd = (getattr(plus, lower) - getattr(minus, lower)) / (2 * h)
+        assert (fd - getattr(d, higher)).abs().max() < 1e-6 * (1 + getattr(d, higher).abs().max())
+
+
+def test_cached_basis_decode_equals_network_decode(model):
+    t = torch.linspace(0, 5, 101, dtype=torch.float64)
+    cache = dmmp.BasisCache(model.decoder, t)
+    z = torch.randn(6, TINY.latent_dim, dtype=torch.float64)
+    with torch.no_grad():
+        a, b = model.decoder(z, t), cache.decode(model.decoder, z)
+    for name in ("q", "dq", "ddq", "dddq", "eta"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name))
+
+
+def test_decoder_stays_inside_joint_limits_and_horizon_by_construction(model):
+    z = 50 * torch.randn(64, TINY.latent_dim, dtype=torch.float64)
+    with torch.no_grad():
+        d = model.decoder(z, torch.linspace(0, 5, 51, dtype=torch.float64), order=0)
+    lim = tt.solver_limits()
+    assert bool((d.q >= torch.tensor(lim.q_min, dtype=torch.float64) - 1e-6).all())  # float32 buffers
+    assert bool((d.q <= torch.tensor(lim.q_max, dtype=torch.float64) + 1e-6).all())
+    assert bool(((d.eta >= 0.2 - 1e-9) & (d.eta <= 4.8 + 1e-9)).all())
+    assert d.dq is None  # not asked for
+
+
+def test_reconstruction_weight_peaks_at_the_release():
+    t = torch.linspace(0, 5, 501)
+    c = dmmp.reconstruction_weight(t, torch.tensor([2.0]))
+    assert float(c.max()) == pytest.approx(1.0) and float(t[c.argmax()]) == pytest.approx(2.0)
+    assert float(c[0, 300]) == pytest.approx(math.exp(-4.0), rel=1e-5)  # one second later
+
+
+def test_flow_matching_learns_a_two_mode_conditional_distribution():
+    # p(x | c): two equally likely modes at (+-(1 + c), c), std 0.1, for c in [0, 1].
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    n = 4096
+    c = torch.rand(n, 1, generator=g)
+    sign = torch.where(torch.rand(n, generator=g) < 0.5, -1.0, 1.0)
+    x = torch.stack([sign * (1 + c[:, 0]), c[:, 0]], 1) + 0.1 * torch.randn(n, 2, generator=g)
+    flow = dmmp.LatentFlow(2, 1, width=128, depth=3)
+    flow.fit_normalisation(x, c)
+    opt = torch.optim.Adam(flow.parameters(), lr=2e-3)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 2000)
+    for _ in range(2000):
+        idx = torch.randint(0, n, (256,), generator=g)
+        loss = flow.loss(x[idx], c[idx], generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+    for cond in (0.2, 0.8):
+        with torch.no_grad():
+            s = flow.sample(torch.full((2000, 1), cond), generator=g)
+        right = (s[:, 0] - (1 + cond)).abs() < 0.35
+        left = (s[:, 0] + (1 + cond)).abs() < 0.35
+        assert 0.35 < float(right.float().mean()) < 0.65  # both modes, about equally
+        # (a single Gaussian of the same spread would put about a quarter there)
+        assert float((left | right).float().mean()) > 0.85
+        assert float(s[left | right, 1].mean()) == pytest.approx(cond, abs=0.1)
+        assert float(s[right, 0].mean()) == pytest.approx(1 + cond, abs=0.1)
+
+
+def test_checkpoint_round_trips_and_rejects_other_versions_and_corrupt_files(model, tmp_path):
+    path = tmp_path / "model.pt"
+    model = model.float()
+    dmmp.save_checkpoint(path, model, stage="fit")
+    again, blob = dmmp.load_checkpoint(path)
+    assert blob["stage"] == "fit" and again.cfg == TINY
+    for (k, a), (_, b) in zip(model.state_dict().items(), again.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=k)
+    blob["format_version"] = 0
+    torch.save(blob, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="format version 0"):
+        dmmp.load_checkpoint(tmp_path / "old.pt")
+    (tmp_path / "bad.pt").write_bytes(path.read_bytes()[:500])
+    with pytest.raises(ValueError, match="not a readable DMMP checkpoint"):
+        dmmp.load_checkpoint(tmp_path / "bad.pt")
+    with pytest.raises(FileNotFoundError, match="python train.py"):
+        dmmp.load_checkpoint(tmp_path / "missing.pt")
