@@ -328,3 +328,118 @@ def load_checkpoint(path, map_location: str = "cpu") -> tuple[DMMP, dict]:
     except (TypeError, RuntimeError, KeyError) as exc:
         raise ValueError(f"{path}: checkpoint does not fit this code's DMMP ({exc})") from exc
     return model, blob
+
+
+# --------------------------------------------------------------------------------------
+# Planning: sample, decode, reject, verify (paper Sec. IV-C)
+# --------------------------------------------------------------------------------------
+@dataclass
+class Plan:
+    """The outcome of one planning call. Only ``chosen`` has passed the dense check."""
+
+    tau: torch.Tensor  # (3,) [m] target
+    theta: float  # [rad] azimuth served by turning joint 1
+    z: torch.Tensor  # (K, m) latents of the K candidates that passed rejection sampling
+    eta: torch.Tensor  # (K,) [s] their release times
+    error: torch.Tensor  # (K,) [m] their predicted landing errors
+    n_candidates: int  # n sampled
+    chosen: int | None  # row of z that passed the dense check; None: no feasible plan
+    ms: dict  # wall time per phase [ms]: sample, decode, check, verify, total
+
+    @property
+    def feasible(self) -> bool:
+        return self.chosen is not None
+
+    @property
+    def n_feasible(self) -> int:
+        return int(self.z.shape[0])
+
+
+class Planner:
+    """Rejection-sampling planner over a trained DMMP (the paper's DMMFP + TMO + RS).
+
+    ``plan(tau, n)`` samples n latents from p(z | tau), decodes them on a cached grid of
+    ``check_points`` times, keeps those whose 46 rows hold at every point (safety-margined
+    limits) and whose landing error is below ``success_tol``, then verifies the preferred one
+    on a dense grid of at least 1 kHz. A candidate that fails the dense check is dropped and
+    the next one is tried; a plan is never returned as feasible without passing it.
+    """
+
+    def __init__(self, model: DMMP, check_points: int = 100, dense_hz: float = 1000.0,
+                 success_tol: float = tt.SUCCESS_TOLERANCE, compiled: bool = False):
+        self.model = model.eval()
+        T = model.cfg.horizon
+        dtype = next(model.parameters()).dtype
+        self.t = torch.linspace(0.0, T, check_points, dtype=dtype)
+        self.t_dense = torch.linspace(0.0, T, int(math.ceil(dense_hz * T)) + 1, dtype=dtype)
+        self.cache = BasisCache(model.decoder, self.t)
+        self.dense_cache = BasisCache(model.decoder, self.t_dense)
+        self.limits = tt.solver_limits()
+        self.success_tol = success_tol
+        self.compiled = compiled
+
+    def _rows(self, d: Decoded, theta: float) -> torch.Tensor:
+        q = tt.rotate_joint1(d.q, theta) if theta else d.q
+        return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, compiled=self.compiled)
+
+    def release_error(self, z: torch.Tensor, tau: torch.Tensor,
+                      theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Landing error (B,) [m] and crossing flag (B,) of the decoded throws for target ``tau: (3,)``."""
+        eta = self.model.decoder.release_time(z)
+        d = self.model.decoder.at_times(z, eta[:, None])
+        q_eta = tt.rotate_joint1(d.q[:, 0], theta) if theta else d.q[:, 0]
+        return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
+
+    def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """n latents from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
+        cond = DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
+        return self.model.flow.sample(cond, generator=generator)
+
+    def plan(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
+             prefer=None) -> Plan:
+        """Plan a throw at ``tau: (3,)`` [m] (any azimuth). ``prefer(z, decoded) -> order`` ranks
+        the feasible candidates (default: smallest predicted error first)."""
+        import time
+
+        tt.TaskSpace().check(tau)
+        tau = tau.to(self.t.dtype)
+        _, theta_t, _ = tt.polar_from_task(tau)
+        theta = float(theta_t)
+        ms = {}
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            z = self.sample(tau, n, generator)
+            t1 = time.perf_counter()
+            d = self.cache.decode(self.model.decoder, z)
+            t2 = time.perf_counter()
+            ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
+            err, crosses = self.release_error(z, tau, theta)
+            keep = ok_rows & crosses & (err < self.success_tol)
+            t3 = time.perf_counter()
+            z_ok, err_ok, eta_ok = z[keep], err[keep], d.eta[keep]
+            if prefer is None:
+                order = torch.argsort(err_ok)
+            else:
+                order = prefer(z_ok, Decoded(eta_ok, d.q[keep], d.dq[keep], d.ddq[keep], d.dddq[keep]))
+            z_ok, err_ok, eta_ok = z_ok[order], err_ok[order], eta_ok[order]
+            chosen = None
+            for i in range(z_ok.shape[0]):
+                if self.verify(z_ok[i:i + 1], theta):
+                    chosen = i
+                    break
+            t4 = time.perf_counter()
+        ms.update(sample=1e3 * (t1 - t0), decode=1e3 * (t2 - t1), check=1e3 * (t3 - t2),
+                  verify=1e3 * (t4 - t3), total=1e3 * (t4 - t0))
+        return Plan(tau=tau, theta=theta, z=z_ok, eta=eta_ok, error=err_ok, n_candidates=n,
+                    chosen=chosen, ms=ms)
+
+    def verify(self, z: torch.Tensor, theta: float) -> bool:
+        """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [0, T], margined limits)."""
+        d = self.dense_cache.decode(self.model.decoder, z)
+        return bool(self._rows(d, theta).amax() <= 0)
+
+    def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float) -> Decoded:
+        """The throw of ``z: (1, m)`` at times ``t: (L,)``, joint 1 turned by ``theta``."""
+        with torch.no_grad():
+            d = self.model.decoder(z, t.to(self.t.dtype))
+        return Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -144,6 +145,292 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.Thro
     return data
 
 
+# --------------------------------------------------------------------------------------
+# Steps 2-4: fit the manifold, learn the latent flow, Trajectory Manifold Optimisation
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """Step 2: the autoencoder on eq. (3)."""
+
+    steps: int = 6000
+    batch: int = 128
+    lr: float = 1e-3  # cosine-decayed to zero
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowConfig:
+    """Step 3: flow matching of p(z | tau) on the encoded dataset."""
+
+    steps: int = 8000
+    batch: int = 256
+    lr: float = 1e-3  # cosine-decayed to zero
+
+
+@dataclasses.dataclass(frozen=True)
+class TMOConfig:
+    """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
+
+    steps: int = 3000
+    batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
+    times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
+    lr: float = 1e-4
+    w_recon: float = 1.0  # weight of the reconstruction loss on a data batch
+    recon_batch: int = 64
+    task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
+    constraint_weight: float = 10.0  # W, the same for every (normalised) row
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Sizes and budgets of one pipeline run."""
+
+    name: str
+    model: object  # dmmp.DMMPConfig
+    fit: FitConfig
+    flow: FlowConfig
+    tmo: TMOConfig
+
+
+def presets() -> dict:
+    """quick (<= 3 min, for tests), default (<= 60 min on 2 cores), paper (the paper's sizes)."""
+    import dmmp
+
+    small = dmmp.DMMPConfig(width=64, depth=2, time_width=32, n_bases=32, flow_width=64, flow_depth=2,
+                            encoder_points=50)
+    return {
+        "quick": Preset("quick", small, FitConfig(steps=300, batch=64), FlowConfig(steps=400, batch=128),
+                        TMOConfig(steps=60, batch=16, times=16, recon_batch=16)),
+        "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), TMOConfig()),
+        "paper": Preset("paper", dmmp.DMMPConfig(width=1024, depth=5, time_width=512, flow_width=1024,
+                                                 flow_depth=5),
+                        FitConfig(steps=20000), FlowConfig(steps=20000), TMOConfig(steps=10000)),
+    }
+
+
+def _cosine(opt, steps: int):
+    """Learning rate decayed from its start value to zero over ``steps`` (half a cosine)."""
+    def factor(k: int) -> float:
+        return 0.5 * (1 + math.cos(math.pi * min(k, steps) / steps))
+
+    return torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+def _dataset_tensors(data: trajopt.ThrowDataset, points: int, device) -> tuple:
+    """Trajectories of the dataset on ``points`` uniform times: q (M, L, 7), eta (M,), tau (M, 3), t (L,)."""
+    t = trajopt.dense_times(points, dtype=torch.float32)
+    with torch.no_grad():
+        q = trajopt.evaluate(data.params, t).q
+    return q.to(device), data.eta.to(device), data.tau.to(device), t.to(device)
+
+
+class _Curve:
+    """Training curve of one stage: printed every `every` steps, saved as CSV and PNG."""
+
+    def __init__(self, stage: str, total: int, out_dir: str, log, every: int = 100):
+        self.stage, self.total, self.out_dir, self.log, self.every = stage, total, out_dir, log, every
+        self.rows: list[dict] = []
+        self.start = time.perf_counter()
+
+    def add(self, step: int, **values: float) -> None:
+        self.rows.append({"step": step, **values})
+        if step % self.every == 0 or step == self.total:
+            rate = step / max(time.perf_counter() - self.start, 1e-9)
+            left = (self.total - step) / max(rate, 1e-9)
+            parts = " ".join(f"{k}={v:.4g}" for k, v in values.items())
+            self.log(f"  {self.stage} {step:6d}/{self.total} {parts} | {rate:.1f} steps/s, "
+                     f"~{left / 60:.1f} min left", flush=True)
+
+    def save(self) -> None:
+        import csv
+
+        if not self.rows:
+            return
+        path = os.path.join(self.out_dir, f"curve_{self.stage}.csv")
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(self.rows[0]))
+            w.writeheader()
+            w.writerows(self.rows)
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:  # plots are optional
+            return
+        keys = [k for k in self.rows[0] if k != "step"]
+        fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3), squeeze=False)
+        steps = [r["step"] for r in self.rows]
+        for ax, k in zip(axes[0], keys):
+            ax.plot(steps, [r[k] for r in self.rows])
+            ax.set(title=f"{self.stage}: {k}", xlabel="step", yscale="log" if min(r[k] for r in self.rows) > 0
+                   else "linear")
+        fig.tight_layout()
+        fig.savefig(os.path.join(self.out_dir, f"curve_{self.stage}.png"), dpi=100)
+        plt.close(fig)
+
+
+def _save_partial(path: str, step: int, model, opt, sched, curve: _Curve) -> None:
+    blob = {"step": step, "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+            "rows": curve.rows}
+    torch.save(blob, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def _resume_partial(path: str, model, opt, sched, curve: _Curve, log) -> int:
+    if not os.path.exists(path):
+        return 0
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    model.load_state_dict(blob["model"])
+    opt.load_state_dict(blob["opt"])
+    sched.load_state_dict(blob["sched"])
+    curve.rows = blob["rows"]
+    log(f"  resuming {curve.stage} at step {blob['step']} from {path}")
+    return int(blob["step"])
+
+
+def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: str, log, seed: int,
+          save_every: int = 500) -> None:
+    """Run ``step_fn(generator) -> dict of losses`` ``steps`` times with Adam + cosine decay, resumably."""
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = _cosine(opt, steps)
+    curve = _Curve(stage, steps, out_dir, log)
+    partial = os.path.join(out_dir, f"{stage}.partial.pt")
+    start = _resume_partial(partial, model, opt, sched, curve, log)
+    g = torch.Generator().manual_seed(seed + start)
+    for step in range(start + 1, steps + 1):
+        losses = step_fn(g)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+        sched.step()
+        curve.add(step, **{k: float(v) for k, v in losses.items()})
+        if step % save_every == 0:
+            _save_partial(partial, step, model, opt, sched, curve)
+    curve.save()
+    if os.path.exists(partial):
+        os.remove(partial)
+
+
+def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
+    """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2)."""
+    import dmmp
+
+    q, eta, _, t = _dataset_tensors(data, model.cfg.encoder_points, device)
+    x = torch.cat([q.flatten(1), eta[:, None]], 1)
+    model.encoder.in_mean.copy_(x.mean(0))
+    model.encoder.in_std.copy_(x.std(0).clamp_min(1e-3))
+    M = q.shape[0]
+
+    def step(g):
+        idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
+        z = model.encoder(q[idx], eta[idx])
+        d = model.decoder(z, t, order=0)
+        loss = dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t)
+        return {"loss": loss}
+
+    params = list(model.encoder.parameters()) + list(model.decoder.parameters())
+    _loop("fit", cfg.steps, model, params, cfg.lr, step, out_dir, log, seed)
+
+
+def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
+    """Step 3: p(z | tau) by flow matching on the frozen encoder's latents."""
+    import dmmp
+
+    q, eta, tau, _ = _dataset_tensors(data, model.cfg.encoder_points, device)
+    with torch.no_grad():
+        z = model.encoder(q, eta)
+    cond = dmmp.DMMP.condition(tau)
+    model.flow.fit_normalisation(z, cond)
+    M = z.shape[0]
+
+    def step(g):
+        idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
+        return {"loss": model.flow.loss(z[idx], cond[idx], generator=g)}
+
+    _loop("flow", cfg.steps, model, list(model.flow.parameters()), cfg.lr, step, out_dir, log, seed)
+
+
+def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.TaskSpace()) -> torch.Tensor:
+    """tau ~ U(T) at theta = 0: (n, 3)."""
+    u = torch.rand(n, 2, generator=generator)
+    r = space.r_min + (space.r_max - space.r_min) * u[:, 0]
+    h = space.h_min + (space.h_max - space.h_min) * u[:, 1]
+    return torch.stack([r, torch.zeros_like(r), h], 1)
+
+
+def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, log=print, seed: int = 0,
+                                     device="cpu") -> None:
+    """Step 4 (TMO): only the decoder learns; encoder and flow stay frozen."""
+    import dmmp
+
+    q, eta, _, t_grid = _dataset_tensors(data, model.cfg.encoder_points, device)
+    with torch.no_grad():
+        z_data = model.encoder(q, eta)
+    M, T = q.shape[0], model.cfg.horizon
+    limits = tt.solver_limits()
+    for p in list(model.encoder.parameters()) + list(model.flow.parameters()):
+        p.requires_grad_(False)
+    w1 = tt.ObjectiveConfig().w_jerk
+
+    def step(g):
+        tau = sample_tasks(cfg.batch, g).to(device)
+        with torch.no_grad():
+            z = model.flow.sample(dmmp.DMMP.condition(tau), generator=g)
+        k = cfg.times
+        t = (torch.arange(k) + torch.rand(cfg.batch, k, generator=g)).to(device) * (T / k)
+        d = model.decoder.at_times(z, t)
+        C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, limits)  # (B, K, 46)
+        penalty = (torch.relu(C) ** 2).sum(-1).mean()
+        rel = model.decoder.at_times(z, d.eta[:, None])
+        err, _ = tt.task_error(rel.q[:, 0], rel.dq[:, 0], tau, task_space=None)
+        jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
+        task = (cfg.task_weight * err ** 2).mean() + w1 * jerk
+        idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)
+        rec = model.decoder(z_data[idx], t_grid, order=0)
+        recon = dmmp.reconstruction_loss(rec.q, rec.eta, q[idx], eta[idx], t_grid)
+        loss = cfg.w_recon * recon + task + cfg.constraint_weight * penalty
+        return {"loss": loss, "recon": recon.detach(), "error_m": err.detach().mean(),
+                "violation": penalty.detach()}
+
+    _loop("tmo", cfg.steps, model, list(model.decoder.parameters()), cfg.lr, step, out_dir, log, seed)
+    for p in model.parameters():
+        p.requires_grad_(True)
+
+
+def run_pipeline(preset: Preset, data_path: str, out_dir: str, log=print, seed: int = 0, device="cpu"):
+    """Steps 2-4 with a checkpoint after each; a finished stage is loaded instead of rerun."""
+    import dmmp
+
+    data = trajopt.ThrowDataset.load(data_path)
+    os.makedirs(out_dir, exist_ok=True)
+    torch.manual_seed(seed)
+    model = dmmp.DMMP(preset.model).to(device)
+    extra = {"preset": preset.name, "data": data_path, "n_throws": len(data), "seed": seed,
+             "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow),
+             "tmo": dataclasses.asdict(preset.tmo)}
+    log(f"train: preset {preset.name}, {len(data)} throws from {data_path}, into {out_dir}, device {device}")
+    stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
+              ("tmo", trajectory_manifold_optimisation, preset.tmo))
+    for k, (name, run, cfg) in enumerate(stages):
+        path = os.path.join(out_dir, f"{name}.pt")
+        if os.path.exists(path):
+            loaded, blob = dmmp.load_checkpoint(path)
+            if blob.get("extra", {}).get("preset") != preset.name:
+                raise ValueError(f"{path} belongs to preset {blob.get('extra', {}).get('preset')!r}, "
+                                 f"not {preset.name!r}; use another --out-dir")
+            model.load_state_dict(loaded.state_dict())
+            log(f"stage {name}: done before, loaded {path}")
+            continue
+        log(f"stage {name}:")
+        t0 = time.perf_counter()
+        model.train()
+        run(model, data, cfg, out_dir, log, seed + k, device)
+        seconds = time.perf_counter() - t0
+        dmmp.save_checkpoint(path, model, stage=name, extra={**extra, f"{name}_seconds": seconds})
+        log(f"stage {name}: {time.perf_counter() - t0:.0f} s, checkpoint {path}")
+    return model
+
+
 def _add_collect_args(ap: argparse.ArgumentParser) -> None:
     d = CollectConfig()
     ap.add_argument("--runs-per-task", type=int, default=d.runs_per_task, help="N optimisations per task")
@@ -169,6 +456,15 @@ def main(argv=None) -> int:
     usage = __doc__.split("Commands:")[1].split("Collection works")[0]
     ap = argparse.ArgumentParser(description="DMMP offline pipeline", epilog="commands:" + usage,
                                  formatter_class=argparse.RawTextHelpFormatter)
+    size = ap.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="tiny models, about 3 minutes (for tests)")
+    size.add_argument("--paper", action="store_true", help="the paper's sizes (1024 wide); hours on a CPU")
+    ap.add_argument("--data", default=DEFAULT_DATASET, help="the throw dataset (default: the shipped one)")
+    ap.add_argument("--out-dir", default=None, help="stage checkpoints, curves (default runs/dmmp_<preset>)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="where the final model goes (default checkpoints/dmmp.pt, or dmmp_<preset>.pt)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     sub = ap.add_subparsers(dest="command")
     p_collect = sub.add_parser("collect", help="step 1: trajectory optimisation for every task")
     _add_collect_args(p_collect)
@@ -176,11 +472,10 @@ def main(argv=None) -> int:
     p_merge = sub.add_parser("merge", help="join finished shards into one dataset")
     _add_collect_args(p_merge)
     args = ap.parse_args(argv)
-    if args.command is None:
-        ap.print_help()
-        return 2
-    cfg = _collect_config(args)
     try:
+        if args.command is None:
+            return _train(args)
+        cfg = _collect_config(args)
         if args.command == "collect":
             collect(cfg, args.workdir, args.shard)
             if args.shard[1] == 1:
@@ -190,9 +485,27 @@ def main(argv=None) -> int:
                       "once every shard is")
         else:
             merge(cfg, args.workdir, args.out)
-    except ValueError as exc:
+    except (ValueError, FileNotFoundError) as exc:
         print(f"train.py: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _train(args) -> int:
+    """Steps 2-4 from the dataset, then copy the final model to --checkpoint."""
+    import shutil
+
+    name = "quick" if args.quick else "paper" if args.paper else "default"
+    preset = presets()[name]
+    out_dir = args.out_dir or os.path.join("runs", f"dmmp_{name}")
+    default_name = "dmmp.pt" if name == "default" else f"dmmp_{name}.pt"
+    final = args.checkpoint or os.path.join("checkpoints", default_name)
+    if not os.path.exists(args.data):
+        raise FileNotFoundError(f"no dataset at {args.data}; make one with `python train.py collect`")
+    run_pipeline(preset, args.data, out_dir, seed=args.seed, device=args.device)
+    os.makedirs(os.path.dirname(final) or ".", exist_ok=True)
+    shutil.copyfile(os.path.join(out_dir, "tmo.pt"), final)
+    print(f"train: final model -> {final}")
     return 0
 
 

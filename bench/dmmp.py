@@ -1,0 +1,135 @@
+"""DMMP on the seen and unseen task grids: the DMMFP, DMMFP + TMO and DMMFP + TMO + RS rows.
+
+For every task it samples 100 latents, decodes them, and judges each throw on a dense grid
+(1,001 points over [0, T]) against the nominal limits: success (landing error < 4 cm, the
+ball coming down through the target height) and the per-category satisfaction of Table I.
+The RS row judges the samples that rejection sampling kept (100 check points, margined
+limits), and counts how many it kept. It also times a whole planning call (sample 100,
+decode, check, verify the chosen one densely) beside one batched-Adam optimisation of the
+same task, in the same process.
+
+Run:
+    python bench/dmmp.py                                   # checkpoints/dmmp.pt (+ the pre-TMO one)
+    python bench/dmmp.py --checkpoint runs/dmmp_quick/tmo.pt --before-tmo runs/dmmp_quick/flow.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import dmmp  # noqa: E402
+import robot  # noqa: E402
+import throw_task as tt  # noqa: E402
+import trajopt  # noqa: E402
+
+
+def judge(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor, t_dense: torch.Tensor) -> dict:
+    """Success and per-category satisfaction of decoded throws ``z: (B, m)`` for ``tau: (3,)``."""
+    with torch.no_grad():
+        d = model.decoder(z, t_dense)
+        sat = tt.satisfaction(d.q, d.dq, d.ddq, d.dddq, robot.PandaLimits())
+        rel = model.decoder.at_times(z, d.eta[:, None])
+        err, crosses = tt.task_error(rel.q[:, 0], rel.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
+    success = crosses & (err < tt.SUCCESS_TOLERANCE)
+    return {"n": z.shape[0], "success": success.float().sum().item(), "error": err.sum().item(),
+            **{c: sat[c].float().sum().item() for c in tt.CATEGORIES}}
+
+
+def add(total: dict, part: dict) -> None:
+    for k, v in part.items():
+        total[k] = total.get(k, 0.0) + v
+
+
+def row(total: dict) -> dict:
+    n = max(total.get("n", 0.0), 1.0)
+    out = {"SR": 100 * total["success"] / n, "Error": total["error"] / n}
+    out.update({c: 100 * total[c] / n for c in tt.CATEGORIES})
+    return out
+
+
+def adam_time(tau: torch.Tensor) -> float:
+    """Wall time [s] of one batched-Adam optimisation of ``tau`` until its first valid throw."""
+    start = time.perf_counter()
+    for seed in range(20):
+        res = trajopt.adam(tau.reshape(1, 3).float(), trajopt.initial_params(1, seed=seed),
+                           trajopt.AdamConfig(max_iters=3000))
+        if bool(res.converged[0]):
+            break
+    return time.perf_counter() - start
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default=os.path.join("checkpoints", "dmmp.pt"))
+    ap.add_argument("--before-tmo", default=os.path.join("checkpoints", "dmmp_flow.pt"),
+                    help="the checkpoint after the flow stage, for the DMMFP row ('' to skip)")
+    ap.add_argument("--samples", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--compile", action="store_true", help="torch.compile the rejection check")
+    ap.add_argument("--out", default=os.path.join("results", "dmmp.md"))
+    args = ap.parse_args(argv)
+
+    model, _ = dmmp.load_checkpoint(args.checkpoint)
+    rows_of = {"DMMFP + TMO": model}
+    if args.before_tmo and os.path.exists(args.before_tmo):
+        rows_of = {"DMMFP": dmmp.load_checkpoint(args.before_tmo)[0], **rows_of}
+    t_dense = torch.linspace(0, model.cfg.horizon, 1001)
+    grids = {"seen": tt.seen_tasks(torch.float32), "unseen": tt.unseen_tasks(torch.float32)}
+    table, kept_all, plan_ms, adam_s = {}, {}, [], []
+    planner = dmmp.Planner(model, compiled=args.compile)
+    planner.plan(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
+    for grid, tasks in grids.items():
+        for name, m in rows_of.items():
+            total = {}
+            for i, tau in enumerate(tasks):
+                g = torch.Generator().manual_seed(args.seed * 1000 + i)
+                with torch.no_grad():
+                    z = m.flow.sample(dmmp.DMMP.condition(tau[None]).expand(args.samples, 2), generator=g)
+                add(total, judge(m, z, tau, t_dense))
+            table[(name, grid)] = row(total)
+        total, kept = {}, []
+        for i, tau in enumerate(tasks):
+            plan = planner.plan(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i))
+            plan_ms.append(plan.ms["total"])
+            kept.append(plan.n_feasible)
+            if plan.n_feasible:
+                add(total, judge(model, plan.z, tau, t_dense))
+        table[("DMMFP + TMO + RS", grid)] = row(total) if total else {}
+        kept_all[grid] = kept
+        print(f"{grid}: kept per task min {min(kept)}, mean {statistics.mean(kept):.1f} of {args.samples}",
+              flush=True)
+    for tau in (grids["seen"][0], grids["seen"][-1]):
+        adam_s.append(adam_time(tau))
+
+    cols = ["SR", "Error"] + list(tt.CATEGORIES)
+    lines = ["| method | grid | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for (name, grid), r in table.items():
+        if r:
+            lines.append(f"| {name} | {grid} | " + " | ".join(
+                f"{r[c]:.3f}" if c == "Error" else f"{r[c]:.1f}" for c in cols) + " |")
+    med = statistics.median(plan_ms)
+    kept_text = "; ".join(f"{g} min {min(k)} mean {statistics.mean(k):.1f}" for g, k in kept_all.items())
+    summary = [
+        "", f"RS kept per task: {kept_text} (of {args.samples})",
+        f"planning time (sample {args.samples}, decode, check, verify): median {med:.1f} ms over "
+        f"{len(plan_ms)} calls; one Adam TO of the same tasks: {', '.join(f'{s:.2f} s' for s in adam_s)}; "
+        f"ratio {statistics.mean(adam_s) * 1e3 / med:.0f}x",
+    ]
+    text = "\n".join(lines + summary)
+    print(text)
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as f:
+        f.write(f"Measured by `python bench/dmmp.py --checkpoint {args.checkpoint}`\n\n{text}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,70 @@
+"""`python train.py --quick` end to end, and what its checkpoint plans."""
+
+import os
+
+import pytest
+import torch
+
+import dmmp
+import throw_task as tt
+import train
+
+DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "throws.pt")
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    ck = out / "final.pt"
+    assert train.main(_args(out, ck)) == 0
+    return out, ck
+
+
+def _args(out, ck) -> list:
+    return ["--quick", "--data", DATA, "--out-dir", str(out / "stages"), "--checkpoint", str(ck)]
+
+
+def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
+    out, ck = quick_run
+    model, blob = dmmp.load_checkpoint(ck)
+    assert blob["stage"] == "tmo" and blob["extra"]["preset"] == "quick"
+    for stage in ("fit", "flow", "tmo"):
+        assert (out / "stages" / f"{stage}.pt").exists()
+        assert (out / "stages" / f"curve_{stage}.csv").exists()
+    # The flow's normalisation travelled with the weights.
+    std = model.flow.z_std
+    assert float(std.min()) > 0 and not torch.allclose(std, torch.ones_like(std))
+
+
+def test_rerun_resumes_from_the_stage_checkpoints(quick_run, capsys):
+    out, ck = quick_run
+    assert train.main(_args(out, ck)) == 0
+    text = capsys.readouterr().out
+    assert text.count("done before, loaded") == 3
+
+
+def test_plans_from_the_quick_checkpoint_never_fail_the_dense_check(quick_run):
+    _, ck = quick_run
+    model, _ = dmmp.load_checkpoint(ck)
+    planner = dmmp.Planner(model)
+    lim = tt.solver_limits()
+    t = torch.linspace(0, model.cfg.horizon, 5001)
+    for tau in (torch.tensor([1.4, 0.0, 0.1]), torch.tensor([1.0, 1.0, 0.2])):
+        plan = planner.plan(tau, 100, torch.Generator().manual_seed(0))
+        assert plan.n_candidates == 100 and plan.n_feasible <= 100
+        if plan.feasible:
+            d = planner.trajectory(plan.z[plan.chosen:plan.chosen + 1], t, plan.theta)
+            C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, lim)
+            assert float(C.max()) <= 0
+            assert float(plan.error[plan.chosen]) < tt.SUCCESS_TOLERANCE
+        else:
+            assert plan.chosen is None and plan.z.shape[0] == plan.n_feasible
+    with pytest.raises(ValueError, match="outside the task space"):
+        planner.plan(torch.tensor([3.0, 0.0, 0.1]), 10)
+
+
+def test_missing_dataset_or_checkpoint_names_the_command(tmp_path, capsys):
+    assert train.main(["--quick", "--data", str(tmp_path / "none.pt"), "--out-dir", str(tmp_path)]) == 2
+    assert "python train.py collect" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="python train.py"):
+        dmmp.load_checkpoint(tmp_path / "none.pt")
