@@ -42,6 +42,7 @@ class DMMPConfig:
     width: int = 256  # hidden units per layer
     depth: int = 4  # hidden layers per MLP
     time_width: int = 128  # hidden units of theta(t)
+    time_freqs: int = 16  # Fourier features sin / cos(pi k s), k = 1..K, of the phase fed to theta(t)
     encoder_points: int = 100  # L time samples the encoder reads
     horizon: float = 5.0  # T [s]
     flow_width: int = 256
@@ -71,21 +72,36 @@ def _gelu_derivatives(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
 class TaylorMLP(nn.Module):
     """An MLP of one scalar input whose outputs come with exact 1st-3rd input derivatives.
 
-    Each layer carries (h, h', h'', h''') with respect to the input: a linear layer maps the
-    value with its bias and the derivatives without it; GELU applies Faa di Bruno's formula
-    y''' = g''' h'^3 + 3 g'' h' h'' + g' h'''. Plain autograd then differentiates all four
-    with respect to the weights.
+    The input x is first lifted to Fourier features [x, sin(pi k x), cos(pi k x)], k = 1..K,
+    whose derivatives are known in closed form (they let a small MLP represent the sharp
+    motion around a release without fighting its spectral bias). Each layer then carries
+    the value and its first three x-derivatives: a linear layer maps the value with its bias
+    and the derivatives without it; GELU applies Faa di Bruno's formula
+    d3y = g3 dh^3 + 3 g2 dh d2h + g1 d3h. Plain autograd differentiates all four with
+    respect to the weights.
     """
 
-    def __init__(self, n_out: int, width: int, depth: int):
+    def __init__(self, n_out: int, width: int, depth: int, n_freq: int = 0):
         super().__init__()
-        dims = [1] + [width] * depth + [n_out]
+        self.register_buffer("freq", math.pi * torch.arange(1, n_freq + 1, dtype=torch.float32))
+        dims = [1 + 2 * n_freq] + [width] * depth + [n_out]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+
+    def features(self, x: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """Fourier features of ``x: (L,)`` and their x-derivatives: ``order + 1`` tensors (L, 1 + 2K)."""
+        a = self.freq.to(x.dtype)
+        ax = x[:, None] * a
+        sin, cos = torch.sin(ax), torch.cos(ax)
+        one, zero = torch.ones_like(x[:, None]), torch.zeros_like(x[:, None])
+        out = [torch.cat([x[:, None], sin, cos], 1),
+               torch.cat([one, a * cos, -a * sin], 1),
+               torch.cat([zero, -a ** 2 * sin, -a ** 2 * cos], 1),
+               torch.cat([zero, -a ** 3 * cos, a ** 3 * sin], 1)]
+        return out[:order + 1]
 
     def forward(self, x: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
         """``x: (L,)`` -> list of ``order + 1`` tensors (L, n_out): d^k/dx^k of the output."""
-        h = [x[:, None]] + [torch.ones_like(x[:, None])] + [torch.zeros_like(x[:, None])] * 2
-        h = h[:order + 1]
+        h = self.features(x, order)
         for i, layer in enumerate(self.layers):
             h = [layer(h[0])] + [h[k] @ layer.weight.T for k in range(1, len(h))]
             if i < len(self.layers) - 1:
@@ -157,7 +173,7 @@ class Decoder(nn.Module):
         self.cfg = cfg
         self.psi = mlp(cfg.latent_dim, cfg.n_bases, cfg.width, cfg.depth)
         self.eta_head = mlp(cfg.latent_dim, 1, cfg.width, max(1, cfg.depth // 2))
-        self.theta = TaylorMLP(cfg.n_bases * 7, cfg.time_width, 3)
+        self.theta = TaylorMLP(cfg.n_bases * 7, cfg.time_width, 3, cfg.time_freqs)
         # The squash keeps every decoded joint inside [q_min, q_max] by construction.
         self.register_buffer("q_mid", 0.5 * (q_max + q_min))
         self.register_buffer("q_half", 0.5 * (q_max - q_min))

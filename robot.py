@@ -244,11 +244,16 @@ class _Inertials:
     inertia: torch.Tensor  # (7, 3, 3, 1) [kg m^2] about the COM, link axes
 
 
-def _inertials(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _Inertials:
-    key = ("inertials", model, dtype, device)
+def _cached(build, model: PandaModel, dtype: torch.dtype, device: torch.device):
+    """``build(model, dtype, device)``, computed once per key and kept in ``_CACHE``."""
+    key = (build.__name__, model, dtype, device)
     if key not in _CACHE:
-        _CACHE[key] = _make_inertials(model, dtype, device)
+        _CACHE[key] = build(model, dtype, device)
     return _CACHE[key]
+
+
+def _inertials(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _Inertials:
+    return _cached(_make_inertials, model, dtype, device)
 
 
 def _make_inertials(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _Inertials:
@@ -274,10 +279,7 @@ class _CapsuleIndex:
 
 
 def _capsule_index(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _CapsuleIndex:
-    key = ("capsules", model, dtype, device)
-    if key not in _CACHE:
-        _CACHE[key] = _make_capsule_index(model, dtype, device)
-    return _CACHE[key]
+    return _cached(_make_capsule_index, model, dtype, device)
 
 
 def _make_capsule_index(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _CapsuleIndex:

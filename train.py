@@ -152,7 +152,7 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.Thro
 class FitConfig:
     """Step 2: the autoencoder on eq. (3)."""
 
-    steps: int = 6000
+    steps: int = 30000  # about 5 min here; the loss still falls at 12,000
     batch: int = 128
     lr: float = 1e-3  # cosine-decayed to zero
 
@@ -170,14 +170,14 @@ class FlowConfig:
 class TMOConfig:
     """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
 
-    steps: int = 3000
+    steps: int = 15000  # about 28 min here (9 steps/s)
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
-    lr: float = 1e-4
+    lr: float = 1e-3
     w_recon: float = 1.0  # weight of the reconstruction loss on a data batch
     recon_batch: int = 64
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
-    constraint_weight: float = 10.0  # W, the same for every (normalised) row
+    constraint_weight: float = 1000.0  # W, the same for every (normalised) row: a 3 % excess costs 0.9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -303,7 +303,7 @@ def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: st
         losses["loss"].backward()
         opt.step()
         sched.step()
-        curve.add(step, **{k: float(v) for k, v in losses.items()})
+        curve.add(step, **{k: float(v.detach()) for k, v in losses.items()})
         if step % save_every == 0:
             _save_partial(partial, step, model, opt, sched, curve)
     curve.save()
@@ -465,6 +465,8 @@ def main(argv=None) -> int:
                     help="where the final model goes (default checkpoints/dmmp.pt, or dmmp_<preset>.pt)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    for stage in ("fit", "flow", "tmo"):
+        ap.add_argument(f"--{stage}-steps", type=int, default=None, help=f"override the {stage} steps")
     sub = ap.add_subparsers(dest="command")
     p_collect = sub.add_parser("collect", help="step 1: trajectory optimisation for every task")
     _add_collect_args(p_collect)
@@ -497,6 +499,13 @@ def _train(args) -> int:
 
     name = "quick" if args.quick else "paper" if args.paper else "default"
     preset = presets()[name]
+    for stage in ("fit", "flow", "tmo"):
+        steps = getattr(args, f"{stage}_steps")
+        if steps is not None:
+            if steps < 1:
+                raise ValueError(f"--{stage}-steps must be >= 1, got {steps}")
+            stage_cfg = dataclasses.replace(getattr(preset, stage), steps=steps)
+            preset = dataclasses.replace(preset, **{stage: stage_cfg})
     out_dir = args.out_dir or os.path.join("runs", f"dmmp_{name}")
     default_name = "dmmp.pt" if name == "default" else f"dmmp_{name}.pt"
     final = args.checkpoint or os.path.join("checkpoints", default_name)
