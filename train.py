@@ -1,7 +1,10 @@
-"""The offline pipeline. Step 1 (paper Sec. II-A, IV-A): collect valid throws by trajectory optimisation.
+"""The offline pipeline of DMMP (paper Sec. II, IV): data, manifold, latent flow, TMO.
 
 Commands:
-    python train.py collect                          # all 40 seen tasks, default runs per task
+    python train.py                                  # steps 2-4 from the shipped dataset (~35 min here)
+    python train.py --quick                          # tiny models, seconds (what the tests run)
+    python train.py --paper                          # the paper's 1024-wide networks (hours on a CPU)
+    python train.py collect                          # step 1: all 40 seen tasks, default runs per task
     python train.py collect --runs-per-task 300      # the paper's N
     python train.py collect --shard 3/8              # one of 8 shards (any scheduler can run them)
     python train.py merge                            # join the finished shards into one dataset
@@ -12,6 +15,11 @@ throws whichever shard or machine runs it. Each finished task is written to
 ``<workdir>/units/task_XX.pt`` at once; a killed run resumes where it stopped. Only throws
 that pass the dense check (1,001 points over [0, T], safety-margined limits, error < 1 cm)
 are kept. The merged dataset is one file (``trajopt.ThrowDataset``, format version 1).
+
+Steps 2-4 write ``<out-dir>/{fit,flow,tmo}.pt`` (``dmmp.save_checkpoint``) and a training
+curve per stage (``curve_<stage>.csv`` and ``.png``); a finished stage is loaded, not rerun,
+and a stage in progress resumes from its last partial checkpoint (every 500 steps). The
+final model is copied to ``checkpoints/dmmp.pt`` (``dmmp_<preset>.pt`` for other presets).
 
 Units: rad, s, m. Tasks: ``throw_task.seen_tasks()`` (r in 1.1..2.0, h in 0..0.3).
 """
@@ -457,7 +465,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="DMMP offline pipeline", epilog="commands:" + usage,
                                  formatter_class=argparse.RawTextHelpFormatter)
     size = ap.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="tiny models, about 3 minutes (for tests)")
+    size.add_argument("--quick", action="store_true", help="tiny models, seconds (what the tests run)")
     size.add_argument("--paper", action="store_true", help="the paper's sizes (1024 wide); hours on a CPU")
     ap.add_argument("--data", default=DEFAULT_DATASET, help="the throw dataset (default: the shipped one)")
     ap.add_argument("--out-dir", default=None, help="stage checkpoints, curves (default runs/dmmp_<preset>)")
