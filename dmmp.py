@@ -398,10 +398,10 @@ class Planner:
         q = tt.rotate_joint1(d.q, theta) if theta else d.q
         return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, compiled=self.compiled)
 
-    def release_error(self, z: torch.Tensor, tau: torch.Tensor,
+    def release_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor,
                       theta: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """Landing error (B,) [m] and crossing flag (B,) of the decoded throws for target ``tau: (3,)``."""
-        eta = self.model.decoder.release_time(z)
+        """Landing error (B,) [m] and crossing flag (B,) of throws ``z: (B, m)`` released at
+        ``eta: (B,)`` [s] (their decoded release times), for the target ``tau: (3,)``."""
         d = self.model.decoder.at_times(z, eta[:, None])
         q_eta = tt.rotate_joint1(d.q[:, 0], theta) if theta else d.q[:, 0]
         return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
@@ -429,7 +429,7 @@ class Planner:
             d = self.cache.decode(self.model.decoder, z)
             t2 = time.perf_counter()
             ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
-            err, crosses = self.release_error(z, tau, theta)
+            err, crosses = self.release_error(z, d.eta, tau, theta)
             keep = ok_rows & crosses & (err < self.success_tol)
             t3 = time.perf_counter()
             z_ok, err_ok, eta_ok = z[keep], err[keep], d.eta[keep]
