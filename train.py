@@ -240,7 +240,8 @@ class _Curve:
         self.start = time.perf_counter()
 
     def add(self, step: int, **values: float) -> None:
-        self.rows.append({"step": step, **values})
+        if step % max(1, self.total // 2000) == 0 or step == self.total:  # at most ~2,000 rows
+            self.rows.append({"step": step, **values})
         if step % self.every == 0 or step == self.total:
             rate = step / max(time.perf_counter() - self.start, 1e-9)
             left = (self.total - step) / max(rate, 1e-9)
