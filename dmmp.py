@@ -209,6 +209,15 @@ class Decoder(nn.Module):
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
 
+    def landing_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor,
+                      theta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Landing error (B,) [m] and crossing flag (B,) of throws ``z: (B, m)`` released at
+        ``eta: (B,)`` [s], joint 1 turned by ``theta``, for targets ``tau: (3,)`` or (B, 3)."""
+        d = self.at_times(z, eta[:, None])
+        q_eta = tt.rotate_joint1(d.q[:, 0], theta) if theta else d.q[:, 0]
+        return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
+
+
 class BasisCache:
     """theta(t) and its derivatives on a fixed grid, evaluated once after training."""
 
@@ -398,14 +407,6 @@ class Planner:
         q = tt.rotate_joint1(d.q, theta) if theta else d.q
         return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, compiled=self.compiled)
 
-    def release_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor,
-                      theta: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """Landing error (B,) [m] and crossing flag (B,) of throws ``z: (B, m)`` released at
-        ``eta: (B,)`` [s] (their decoded release times), for the target ``tau: (3,)``."""
-        d = self.model.decoder.at_times(z, eta[:, None])
-        q_eta = tt.rotate_joint1(d.q[:, 0], theta) if theta else d.q[:, 0]
-        return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
-
     def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n latents from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
         cond = DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
@@ -429,7 +430,7 @@ class Planner:
             d = self.cache.decode(self.model.decoder, z)
             t2 = time.perf_counter()
             ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
-            err, crosses = self.release_error(z, d.eta, tau, theta)
+            err, crosses = self.model.decoder.landing_error(z, d.eta, tau, theta)
             keep = ok_rows & crosses & (err < self.success_tol)
             t3 = time.perf_counter()
             z_ok, err_ok, eta_ok = z[keep], err[keep], d.eta[keep]

@@ -390,8 +390,7 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         d = model.decoder.at_times(z, t)
         C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, limits)  # (B, K, 46)
         penalty = (torch.relu(C) ** 2).sum(-1).mean()
-        rel = model.decoder.at_times(z, d.eta[:, None])
-        err, _ = tt.task_error(rel.q[:, 0], rel.dq[:, 0], tau, task_space=None)
+        err, _ = model.decoder.landing_error(z, d.eta, tau)
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
         task = (cfg.task_weight * err ** 2).mean() + w1 * jerk
         idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)

@@ -36,8 +36,7 @@ def judge(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor, t_dense: torch.T
     with torch.no_grad():
         d = model.decoder(z, t_dense)
         sat = tt.satisfaction(d.q, d.dq, d.ddq, d.dddq, robot.PandaLimits())
-        rel = model.decoder.at_times(z, d.eta[:, None])
-        err, crosses = tt.task_error(rel.q[:, 0], rel.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
+        err, crosses = model.decoder.landing_error(z, d.eta, tau)
     success = crosses & (err < tt.SUCCESS_TOLERANCE)
     return {"n": z.shape[0], "success": success.float().sum().item(), "error": err.sum().item(),
             **{c: sat[c].float().sum().item() for c in tt.CATEGORIES}}

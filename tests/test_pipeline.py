@@ -68,3 +68,24 @@ def test_missing_dataset_or_checkpoint_names_the_command(tmp_path, capsys):
     assert "python train.py collect" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="python train.py"):
         dmmp.load_checkpoint(tmp_path / "none.pt")
+
+
+def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check():
+    # The quick model rarely has a feasible candidate; the shipped one does for this target.
+    from test_trajopt import independent_landing_error
+
+    path = os.path.join(os.path.dirname(DATA), "..", "checkpoints", "dmmp.pt")
+    model, _ = dmmp.load_checkpoint(path)
+    planner = dmmp.Planner(model)
+    tau = torch.tensor([1.5, 0.0, 0.1])
+    plan = planner.plan(tau, 100, torch.Generator().manual_seed(0))
+    assert plan.feasible, f"{plan.n_feasible} kept"
+    z = plan.z[plan.chosen:plan.chosen + 1]
+    d = planner.trajectory(z, torch.linspace(0, model.cfg.horizon, 5001), 0.0)
+    assert float(tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, tt.solver_limits()).max()) <= 0
+    with torch.no_grad():
+        rel = model.decoder.at_times(z, plan.eta[plan.chosen:plan.chosen + 1, None])
+    q_eta, dq_eta = (x[0, 0].double().numpy() for x in (rel.q, rel.dq))
+    err = independent_landing_error(q_eta, dq_eta, tau.double().numpy())
+    assert err == pytest.approx(float(plan.error[plan.chosen]), abs=1e-3)
+    assert err < tt.SUCCESS_TOLERANCE
