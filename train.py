@@ -163,6 +163,9 @@ class FitConfig:
     steps: int = 30000  # about 5 min here; the loss still falls at 12,000
     batch: int = 128
     lr: float = 1e-3  # cosine-decayed to zero
+    recon_floor: float = 0.1  # added to c(t) of eq. (3); 0 is the paper's weight
+    recon_derivatives: int = 2  # also fit dq (1) and ddq (2); 0 is the paper's loss
+    recon_time_scale: float = 0.25  # [s] converts dq, ddq errors to radians
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,9 +184,14 @@ class TMOConfig:
     steps: int = 15000  # about 28 min here (9 steps/s)
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
-    lr: float = 1e-3
+    lr: float = 3e-4  # after a linear warm-up; 1e-3 without one wrecked the manifold in its first steps
+    warmup: int = 500  # steps of linear learning-rate warm-up
+    grad_clip: float = 1.0  # global gradient-norm clip (0: off); the ReLU^2 penalty has rare huge gradients
     w_recon: float = 1.0  # weight of the reconstruction loss on a data batch
     recon_batch: int = 64
+    recon_floor: float = 0.1  # as FitConfig
+    recon_derivatives: int = 2
+    recon_time_scale: float = 0.25
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
     constraint_weight: float = 1000.0  # W, the same for every (normalised) row: a 3 % excess costs 0.9
 
@@ -207,7 +215,7 @@ def presets() -> dict:
                             encoder_points=50)
     return {
         "quick": Preset("quick", small, FitConfig(steps=300, batch=64), FlowConfig(steps=400, batch=128),
-                        TMOConfig(steps=60, batch=16, times=16, recon_batch=16)),
+                        TMOConfig(steps=60, batch=16, times=16, recon_batch=16, warmup=10)),
         "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), TMOConfig()),
         "paper": Preset("paper", dmmp.DMMPConfig(width=1024, depth=5, time_width=512, flow_width=1024,
                                                  flow_depth=5),
@@ -215,20 +223,43 @@ def presets() -> dict:
     }
 
 
-def _cosine(opt, steps: int):
-    """Learning rate decayed from its start value to zero over ``steps`` (half a cosine)."""
+def _cosine(opt, steps: int, warmup: int = 0):
+    """Learning rate: linear warm-up over ``warmup`` steps, then half a cosine to zero at ``steps``."""
     def factor(k: int) -> float:
-        return 0.5 * (1 + math.cos(math.pi * min(k, steps) / steps))
+        if k < warmup:
+            return (k + 1) / warmup
+        return 0.5 * (1 + math.cos(math.pi * min(k - warmup, steps - warmup) / max(steps - warmup, 1)))
 
     return torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
 def _dataset_tensors(data: trajopt.ThrowDataset, points: int, device) -> tuple:
     """Trajectories of the dataset on ``points`` uniform times: q (M, L, 7), eta (M,), tau (M, 3), t (L,)."""
+    q, _, eta, tau, t = _dataset_states(data, points, device)
+    return q, eta, tau, t
+
+
+def _dataset_states(data: trajopt.ThrowDataset, points: int, device) -> tuple:
+    """As :func:`_dataset_tensors`, with the exact derivatives: q, (dq, ddq), eta, tau, t."""
     t = trajopt.dense_times(points, dtype=torch.float32)
     with torch.no_grad():
-        q = trajopt.evaluate(data.params, t).q
-    return q.to(device), data.eta.to(device), data.tau.to(device), t.to(device)
+        st = trajopt.evaluate(data.params, t)
+    return (st.q.to(device), (st.dq.to(device), st.ddq.to(device)), data.eta.to(device),
+            data.tau.to(device), t.to(device))
+
+
+def _recon(model, z, idx, q, dq, eta, t, floor: float, derivatives: int, time_scale: float):
+    """Reconstruction loss of latents ``z`` against dataset rows ``idx`` (dmmp.reconstruction_loss)."""
+    import dmmp
+
+    d = model.decoder(z, t, order=derivatives)
+    extra = {}
+    if derivatives >= 1:
+        extra.update(dq_hat=d.dq, dq=dq[0][idx])
+    if derivatives >= 2:
+        extra.update(ddq_hat=d.ddq, ddq=dq[1][idx])
+    return dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t, floor=floor, time_scale=time_scale,
+                                    **extra)
 
 
 class _Curve:
@@ -298,10 +329,14 @@ def _resume_partial(path: str, model, opt, sched, curve: _Curve, log) -> int:
 
 
 def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: str, log, seed: int,
-          save_every: int = 500) -> None:
-    """Run ``step_fn(generator) -> dict of losses`` ``steps`` times with Adam + cosine decay, resumably."""
+          save_every: int = 500, warmup: int = 0, grad_clip: float = 0.0) -> None:
+    """Run ``step_fn(generator) -> dict of losses`` ``steps`` times with Adam + cosine decay, resumably.
+
+    ``grad_clip > 0`` clips the global gradient norm (the curve then logs it as ``grad``).
+    """
+    params = list(params)
     opt = torch.optim.Adam(params, lr=lr)
-    sched = _cosine(opt, steps)
+    sched = _cosine(opt, steps, warmup)
     curve = _Curve(stage, steps, out_dir, log)
     partial = os.path.join(out_dir, f"{stage}.partial.pt")
     start = _resume_partial(partial, model, opt, sched, curve, log)
@@ -310,6 +345,8 @@ def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: st
         losses = step_fn(g)
         opt.zero_grad()
         losses["loss"].backward()
+        if grad_clip > 0:
+            losses["grad"] = torch.nn.utils.clip_grad_norm_(params, grad_clip)
         opt.step()
         sched.step()
         curve.add(step, **{k: float(v.detach()) for k, v in losses.items()})
@@ -322,9 +359,7 @@ def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: st
 
 def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
     """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2)."""
-    import dmmp
-
-    q, eta, _, t = _dataset_tensors(data, model.cfg.encoder_points, device)
+    q, dq, eta, _, t = _dataset_states(data, model.cfg.encoder_points, device)
     x = torch.cat([q.flatten(1), eta[:, None]], 1)
     model.encoder.in_mean.copy_(x.mean(0))
     model.encoder.in_std.copy_(x.std(0).clamp_min(1e-3))
@@ -333,8 +368,8 @@ def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int
     def step(g):
         idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
         z = model.encoder(q[idx], eta[idx])
-        d = model.decoder(z, t, order=0)
-        loss = dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t)
+        loss = _recon(model, z, idx, q, dq, eta, t, cfg.recon_floor, cfg.recon_derivatives,
+                      cfg.recon_time_scale)
         return {"loss": loss}
 
     params = list(model.encoder.parameters()) + list(model.decoder.parameters())
@@ -372,7 +407,7 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
     """Step 4 (TMO): only the decoder learns; encoder and flow stay frozen."""
     import dmmp
 
-    q, eta, _, t_grid = _dataset_tensors(data, model.cfg.encoder_points, device)
+    q, dq, eta, _, t_grid = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z_data = model.encoder(q, eta)
     M, T = q.shape[0], model.cfg.horizon
@@ -394,13 +429,14 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
         task = (cfg.task_weight * err ** 2).mean() + w1 * jerk
         idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)
-        rec = model.decoder(z_data[idx], t_grid, order=0)
-        recon = dmmp.reconstruction_loss(rec.q, rec.eta, q[idx], eta[idx], t_grid)
+        recon = _recon(model, z_data[idx], idx, q, dq, eta, t_grid, cfg.recon_floor, cfg.recon_derivatives,
+                       cfg.recon_time_scale)
         loss = cfg.w_recon * recon + task + cfg.constraint_weight * penalty
         return {"loss": loss, "recon": recon.detach(), "error_m": err.detach().mean(),
                 "violation": penalty.detach()}
 
-    _loop("tmo", cfg.steps, model, list(model.decoder.parameters()), cfg.lr, step, out_dir, log, seed)
+    _loop("tmo", cfg.steps, model, list(model.decoder.parameters()), cfg.lr, step, out_dir, log, seed,
+          warmup=cfg.warmup, grad_clip=cfg.grad_clip)
     for p in model.parameters():
         p.requires_grad_(True)
 
