@@ -219,16 +219,24 @@ class Decoder(nn.Module):
 
 
 class BasisCache:
-    """theta(t) and its derivatives on a fixed grid, evaluated once after training."""
+    """theta(t) and its derivatives on a fixed grid, evaluated once after training.
+
+    Stored as matrices (N_b, L * 7), so decoding a batch of z is one matrix product per
+    derivative order, psi(z) @ Theta_k, plus the squash.
+    """
 
     def __init__(self, decoder: Decoder, t: torch.Tensor):
         with torch.no_grad():
             self.t = t
-            self.theta = [x.detach() for x in decoder.basis(t)]
+            self.theta = [x.detach() for x in decoder.basis(t)]  # (L, N_b, 7) each
+            self.matrices = [x.permute(1, 0, 2).reshape(x.shape[1], -1).contiguous() for x in self.theta]
 
-    def decode(self, decoder: Decoder, z: torch.Tensor) -> Decoded:
-        """``z: (B, m)`` -> trajectories on the cached grid."""
-        return decoder.decode_with_basis(z, self.theta)
+    def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3) -> Decoded:
+        """``z: (B, m)`` -> trajectories on the cached grid, derivatives up to ``order``."""
+        psi = decoder.psi(z)  # (B, N_b)
+        L = self.t.shape[0]
+        u = [(psi @ M).reshape(z.shape[0], L, 7) for M in self.matrices[:order + 1]]
+        return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
 
 
 def reconstruction_weight(t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:

@@ -202,7 +202,7 @@ def find_transition(start: Boundary, end: Boundary, cfg: TransitionConfig = Tran
             C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits)
             loss = (torch.relu(C + 0.01) ** 2).sum(-1).mean()
             tried += 1
-            if float(loss) == 0.0:
+            if float(loss.detach()) == 0.0:
                 break
             opt.zero_grad()
             loss.backward()

@@ -194,6 +194,7 @@ class TMOConfig:
     recon_time_scale: float = 0.25
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
     constraint_weight: float = 1000.0  # W, the same for every (normalised) row: a 3 % excess costs 0.9
+    constraint_offset: float = 0.0  # penalise C + offset: > 0 keeps a buffer inside the margined limits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -424,7 +425,7 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         t = (torch.arange(k) + torch.rand(cfg.batch, k, generator=g)).to(device) * (T / k)
         d = model.decoder.at_times(z, t)
         C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, limits)  # (B, K, 46)
-        penalty = (torch.relu(C) ** 2).sum(-1).mean()
+        penalty = (torch.relu(C + cfg.constraint_offset) ** 2).sum(-1).mean()
         err, _ = model.decoder.landing_error(z, d.eta, tau)
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
         task = (cfg.task_weight * err ** 2).mean() + w1 * jerk

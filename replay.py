@@ -1,0 +1,1227 @@
+"""Plan logs in MCAP, and an independent replay of a logged throw in headless PyBullet.
+
+A plan log holds one throw as the robot would execute it: the joint trajectory at >= 500 Hz
+with its exact derivatives and the torques, the plan(s) (target, release, predicted landing,
+constraint margins, which model made it), the link frames and a 3D scene for Foxglove, and
+the run's metadata. :func:`write_log` writes it (``plan.py`` calls it), :func:`read_log` reads
+it back, and :func:`replay` checks it without the project's own kinematics and dynamics:
+PyBullet's stock ``panda.urdf`` drives the kinematics, link velocities, mesh distances and the
+flight of a simulated ball; ``calculateInverseDynamics`` on a URDF of the project's inertials
+gives the torques. Every limit is the nominal ``robot.PandaLimits()`` (SPEC section 2), as the
+paper's evaluation (Sec. IV) judges; the log is never trusted to say it is within limits.
+
+Usage::
+
+    python replay.py runs/plan.mcap                      # table of checks; exit 0, 1 or 2
+    python replay.py runs/plan.mcap --json               # exactly one JSON object on stdout
+    python replay.py runs/plan.mcap --plot fig7.png      # the paper's Fig. 7: trajectories vs limits
+    python replay.py runs/plan.mcap --gui                # watch it (PyBullet GUI, real time)
+
+Exit codes: 0 = the ball lands within ``throw_task.SUCCESS_TOLERANCE`` (0.04 m) and every check
+holds; 1 = a check fails (the report says which, where and by how much); 2 = the file is
+missing, unreadable, truncated, not MCAP or not a plan log, or the arguments are bad.
+
+The file (SPEC section 6; JSON messages with ``jsonschema`` schemas, zstd chunks)
+--------------------------------------------------------------------------------
+- Log time = integer nanoseconds from the trajectory's t = 0. Every message's own time stamp
+  is ``{sec, nsec}`` and equals its log time.
+- ``/joint_states`` (``dmmp.JointTrajectoryPoint``): one message per trajectory sample with
+  ``names`` (panda_joint1..7), ``position`` [rad], ``velocity`` [rad/s], ``acceleration``
+  [rad/s^2], ``jerk`` [rad/s^3] and ``effort`` [N m] (rigid-body inverse dynamics of
+  ``robot.inverse_dynamics``, no friction), 7 numbers each.
+- ``/plan`` (``dmmp.Plan``): one message per plan, at its stamp (0 for the first plan, the
+  switch time for a replan); 3-vectors as ``{x, y, z}`` objects, the release time as
+  ``{sec, nsec}`` on the log's timeline. The last plan is the one executed.
+- ``/tf`` (``foxglove.FrameTransforms``) at 50 Hz: the pose of every frame of
+  ``robot.FRAMES`` (link0..link7 = DH frames, flange, hand, tcp) and of the ball, each with
+  parent ``world`` (= the robot base frame, z up), so any frame's pose is read directly.
+  The ball sits at the TCP until the release and then follows the drag-free flight of the
+  plan in effect down to the target height.
+- ``/scene`` (``foxglove.SceneUpdate``) at every plan stamp: the target box (0.2 x 0.2 x 0.1 m,
+  its top at the target height), the ball (a sphere locked to the ``ball`` frame) and the
+  predicted flight (a line strip from the release down to the target height, g = 9.81).
+- Metadata records (the caller's, e.g. ``command``, ``run``, ``versions``; the writer adds
+  ``versions`` when the caller gives none) and JSON attachments (e.g. the model config).
+
+Replay conventions
+------------------
+Units rad, m, s, N m; world frame = robot base, z up, gravity -z. The arm is kinematic: its
+7 joints are reset to the logged state (cubic Hermite interpolation onto the 1 kHz physics
+clock when the log has another rate) at every physics tick, the fingers stay closed, and
+physics steps run from the release on (before it nothing in the world moves by itself).
+At the release time of the last plan a ball is
+created at PyBullet's TCP (the hand frame moved 0.1034 m along its z, libfranka's F_T_EE, not
+``panda_grasptarget``) with PyBullet's TCP velocity, collides with nothing, and is stepped at
+1 kHz until it comes down through the target height. Shapes: L log samples, K physics ticks.
+
+Checks (all against the nominal limits; tolerances and their reasons in :class:`ReplayConfig`):
+joint position, velocity, acceleration and jerk from the logged values at every sample; the
+torque from ``calculateInverseDynamics`` on ``robot.urdf_text`` (the project's inertials, not
+the stock URDF's placeholders) at every sample, and its agreement with the logged effort;
+the wrist speed (``PandaLimits.cartesian_point``) and the hand's angular speed from PyBullet's
+link velocities at every tick; self-collision as the stock meshes' distances on
+``robot.PANDA.checked_link_pairs`` and floor clearance as the distance of link3..hand to
+``plane.urdf``, both every 10 ms (the meshes are convex hulls, slightly larger than SPEC's
+capsules: a throw the capsules pass can touch here, see tests/test_robot.py); the logged
+derivatives against central differences; the plan's release state against PyBullet's TCP; and
+the landing error in the plane z = h against ``throw_task.SUCCESS_TOLERANCE``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+import robot
+import throw_task as tt
+
+LIBRARY = "dmmp-throw"
+TOPIC_JOINTS = "/joint_states"
+TOPIC_PLAN = "/plan"
+TOPIC_TF = "/tf"
+TOPIC_SCENE = "/scene"
+SCHEMA_JOINTS = "dmmp.JointTrajectoryPoint"
+SCHEMA_PLAN = "dmmp.Plan"
+SCHEMA_TF = "foxglove.FrameTransforms"
+SCHEMA_SCENE = "foxglove.SceneUpdate"
+TOPIC_SCHEMAS = {TOPIC_JOINTS: SCHEMA_JOINTS, TOPIC_PLAN: SCHEMA_PLAN, TOPIC_TF: SCHEMA_TF,
+                 TOPIC_SCENE: SCHEMA_SCENE}
+MIN_RATE = 500.0  # [Hz] slowest accepted trajectory sample rate
+TF_RATE = 50.0  # [Hz] of /tf
+WORLD = "world"  # parent frame of every /tf transform: the robot base frame
+BALL_FRAME = "ball"
+TARGET_BOX = (0.2, 0.2, 0.1)  # [m] size of the target box drawn in /scene; its top is at the target
+BALL_RADIUS = 0.02  # [m] drawn and simulated
+_NS = 1_000_000_000
+_UNIFORM_TOL = 1e-3  # time steps may differ from their mean by this fraction (1 us at 1 kHz)
+
+
+# --------------------------------------------------------------------------------------
+# Messages and schemas
+# --------------------------------------------------------------------------------------
+@dataclass
+class PlanMessage:
+    """One message on ``/plan``: what the planner decided, and what it predicts."""
+
+    stamp: float  # [s] log time (0 for the first plan, the switch time for a replan)
+    target: tuple  # (x, y, z) [m] box centre top, robot base frame (= PyBullet world)
+    release_time: float  # [s] on the log's timeline
+    release_position: tuple  # (3,) [m] TCP at release
+    release_velocity: tuple  # (3,) [m/s] TCP linear velocity at release
+    predicted_landing: tuple  # (3,) [m] where the ball comes down through z = target z
+    predicted_error_m: float  # [m] distance from predicted_landing to the target in that plane
+    constraint_margins: dict  # category -> worst normalised constraint value (<= 0 satisfied)
+    model: dict  # str -> str: model name, checkpoint path and sha256, stage, ...
+
+
+@dataclass
+class Log:
+    """A plan log read back by :func:`read_log`."""
+
+    t: np.ndarray  # (L,) [s] uniform, from 0
+    q: np.ndarray  # (L, 7) [rad]
+    dq: np.ndarray  # (L, 7) [rad/s]
+    ddq: np.ndarray  # (L, 7) [rad/s^2]
+    dddq: np.ndarray  # (L, 7) [rad/s^3]
+    effort: np.ndarray  # (L, 7) [N m] as logged
+    plans: list  # [PlanMessage], by stamp; the last one is executed
+    metadata: dict  # name -> {str: str}
+    attachments: dict  # name -> decoded JSON (application/json) or bytes
+    path: str = ""
+
+
+class LogError(ValueError):
+    """A file that is not a readable plan log; the message names the file and the problem."""
+
+
+class ReplayError(RuntimeError):
+    """The replay cannot run here (e.g. ``--gui`` without a display)."""
+
+
+def _time(sec: float) -> dict:
+    ns = _to_ns(sec)
+    return {"sec": ns // _NS, "nsec": ns % _NS}
+
+
+def _to_ns(sec: float) -> int:
+    return int(round(float(sec) * _NS))
+
+
+def _ns_of(stamp: dict) -> int:
+    sec, nsec = stamp["sec"], stamp["nsec"]
+    if not (isinstance(sec, int) and isinstance(nsec, int) and 0 <= nsec < _NS):
+        raise ValueError(f"bad time stamp {stamp!r}: sec and nsec must be integers, 0 <= nsec < 1e9")
+    return sec * _NS + nsec
+
+
+def _xyz(v) -> dict:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def _from_xyz(d: dict) -> tuple:
+    return (float(d["x"]), float(d["y"]), float(d["z"]))
+
+
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
+                                          "nsec": {"type": "integer", "minimum": 0}}}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
+_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
+_JOINTS7 = {"type": "array", "items": {"type": "number"}, "minItems": 7, "maxItems": 7}
+
+
+def _schemas() -> dict:
+    """name -> JSON schema of every schema in the file (Foxglove's by their exact names)."""
+    joints = {
+        "title": SCHEMA_JOINTS, "type": "object",
+        "description": "One sample of the planned joint trajectory and its exact time derivatives.",
+        "properties": {
+            "timestamp": _TIME,
+            "names": {"type": "array", "items": {"type": "string"}},
+            "position": dict(_JOINTS7, description="[rad]"),
+            "velocity": dict(_JOINTS7, description="[rad/s]"),
+            "acceleration": dict(_JOINTS7, description="[rad/s^2]"),
+            "jerk": dict(_JOINTS7, description="[rad/s^3]"),
+            "effort": dict(_JOINTS7, description="[N m] rigid-body inverse dynamics, no friction"),
+        },
+    }
+    plan = {
+        "title": SCHEMA_PLAN, "type": "object",
+        "description": "A throw plan; 3-vectors as {x, y, z} in the robot base frame [m, m/s].",
+        "properties": {
+            "timestamp": _TIME,
+            "target": _VEC3,
+            "release_time": dict(_TIME, description="on the log's timeline"),
+            "release_position": _VEC3,
+            "release_velocity": _VEC3,
+            "predicted_landing": _VEC3,
+            "predicted_error_m": {"type": "number"},
+            "constraint_margins": {"type": "object", "additionalProperties": {"type": "number"},
+                                   "description": "category -> worst normalised row (<= 0 satisfied)"},
+            "model": {"type": "object", "additionalProperties": {"type": "string"}},
+        },
+    }
+    tf = {
+        "title": SCHEMA_TF, "type": "object",
+        "properties": {"transforms": {"type": "array", "items": {"type": "object", "properties": {
+            "timestamp": _TIME, "parent_frame_id": {"type": "string"},
+            "child_frame_id": {"type": "string"}, "translation": _VEC3, "rotation": _QUAT}}}},
+    }
+    primitive = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR}}
+    line = {"type": "object", "properties": {
+        "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+        "pose": _POSE, "thickness": {"type": "number"}, "scale_invariant": {"type": "boolean"},
+        "points": {"type": "array", "items": _VEC3}, "color": _COLOR,
+        "colors": {"type": "array", "items": _COLOR},
+        "indices": {"type": "array", "items": {"type": "integer"}}}}
+    any_list = {"type": "array", "items": {"type": "object"}}
+    scene = {
+        "title": SCHEMA_SCENE, "type": "object",
+        "properties": {
+            "deletions": any_list,
+            "entities": {"type": "array", "items": {"type": "object", "properties": {
+                "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
+                "lifetime": _TIME, "frame_locked": {"type": "boolean"}, "metadata": any_list,
+                "arrows": any_list, "cubes": {"type": "array", "items": primitive},
+                "spheres": {"type": "array", "items": primitive}, "cylinders": any_list,
+                "lines": {"type": "array", "items": line}, "triangles": any_list, "texts": any_list,
+                "models": any_list}}},
+        },
+    }
+    return {SCHEMA_JOINTS: joints, SCHEMA_PLAN: plan, SCHEMA_TF: tf, SCHEMA_SCENE: scene}
+
+
+def _dumps(obj) -> bytes:
+    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+
+
+# --------------------------------------------------------------------------------------
+# Writer
+# --------------------------------------------------------------------------------------
+def _check_trajectory(t, q, dq, ddq, dddq) -> tuple[np.ndarray, ...]:
+    """Validated float64 copies of ``t: (L,)`` and the four ``(L, 7)`` arrays."""
+    t = np.asarray(t, dtype=np.float64)
+    if t.ndim != 1 or t.shape[0] < 3:
+        raise ValueError(f"t must be a 1-D time grid of at least 3 samples [s], got shape {t.shape}")
+    out = [t]
+    for name, x in (("q", q), ("dq", dq), ("ddq", ddq), ("dddq", dddq)):
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (t.shape[0], robot.N_JOINTS):
+            raise ValueError(f"{name} must have shape (L, 7) = ({t.shape[0]}, 7) like t, got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or infinite values")
+        out.append(x)
+    if not np.isfinite(t).all():
+        raise ValueError("t contains NaN or infinite values")
+    _check_uniform(t, "t")
+    return tuple(out)
+
+
+def _check_uniform(t: np.ndarray, what: str) -> float:
+    """Raise ``ValueError`` unless ``t`` starts at 0, is uniform and at >= MIN_RATE; return its step."""
+    if abs(t[0]) > 1e-9:
+        raise ValueError(f"{what} must start at 0 s, starts at {t[0]:.9g} s")
+    steps = np.diff(t)
+    h = (t[-1] - t[0]) / (t.shape[0] - 1)
+    if h <= 0 or np.abs(steps - h).max() > _UNIFORM_TOL * h:
+        raise ValueError(f"{what} must be uniform and increasing: steps range from {steps.min():.9g} s "
+                         f"to {steps.max():.9g} s")
+    if 1.0 / h < MIN_RATE * (1 - 1e-9):
+        raise ValueError(f"{what} is sampled at {1.0 / h:.6g} Hz; logs need at least {MIN_RATE:g} Hz "
+                         "(plan.py writes 1 kHz)")
+    return float(h)
+
+
+def _vector(x, name: str) -> tuple:
+    v = np.asarray(x, dtype=np.float64).reshape(-1)
+    if v.shape != (3,) or not np.isfinite(v).all():
+        raise ValueError(f"{name} must be 3 finite numbers (x, y, z), got {x!r}")
+    return tuple(float(c) for c in v)
+
+
+def _finite(value, name: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return x
+
+
+def _check_plans(plans, t_end: float) -> list[PlanMessage]:
+    if not isinstance(plans, (list, tuple)) or len(plans) == 0:
+        raise ValueError("plans must be a non-empty list of PlanMessage (the executed plan last)")
+    out, last = [], -math.inf
+    for k, pm in enumerate(plans):
+        name = f"plans[{k}]"
+        if not isinstance(pm, PlanMessage):
+            raise ValueError(f"{name} must be a PlanMessage, got {type(pm).__name__}")
+        for attr in ("stamp", "release_time", "predicted_error_m"):
+            _finite(getattr(pm, attr), f"{name}.{attr}")
+        if not -1e-9 <= pm.stamp <= t_end + 1e-9:
+            raise ValueError(f"{name}.stamp = {pm.stamp} s lies outside the trajectory [0, {t_end:.6g}] s")
+        if pm.stamp < last:
+            raise ValueError(f"{name}.stamp = {pm.stamp} s comes before the previous plan's {last} s; "
+                             "give the plans in time order")
+        if not 0.0 <= pm.release_time <= t_end:
+            raise ValueError(f"{name}.release_time = {pm.release_time} s lies outside the trajectory "
+                             f"[0, {t_end:.6g}] s")
+        margins = {}
+        for key, value in dict(pm.constraint_margins).items():
+            if not isinstance(key, str):
+                raise ValueError(f"{name}.constraint_margins must map category names to numbers, "
+                                 f"got key {key!r}")
+            margins[key] = _finite(value, f"{name}.constraint_margins[{key!r}]")
+        model = dict(pm.model)
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in model.items()):
+            raise ValueError(f"{name}.model must map str to str, got {model!r}")
+        out.append(PlanMessage(
+            stamp=float(pm.stamp), target=_vector(pm.target, f"{name}.target"),
+            release_time=float(pm.release_time),
+            release_position=_vector(pm.release_position, f"{name}.release_position"),
+            release_velocity=_vector(pm.release_velocity, f"{name}.release_velocity"),
+            predicted_landing=_vector(pm.predicted_landing, f"{name}.predicted_landing"),
+            predicted_error_m=float(pm.predicted_error_m), constraint_margins=margins, model=model))
+        last = pm.stamp
+    return out
+
+
+def _check_metadata(metadata) -> dict[str, dict[str, str]]:
+    """Caller metadata with scalar values turned into strings (MCAP metadata is str -> str)."""
+    out = {}
+    for name, record in (metadata or {}).items():
+        if not isinstance(name, str) or not isinstance(record, dict):
+            raise ValueError(f"metadata must map names to {{str: str}} records, got {name!r}: {record!r}")
+        entry = {}
+        for key, value in record.items():
+            if not isinstance(key, str) or not isinstance(value, (str, int, float, bool)):
+                raise ValueError(f"metadata[{name!r}] must map str to str (or a number), "
+                                 f"got {key!r}: {value!r}")
+            entry[key] = value if isinstance(value, str) else str(value)
+        out[name] = entry
+    return out
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of Python and the packages a log depends on (no imports of them needed)."""
+    out = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+    for name in ("mcap", "pybullet"):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _quaternion(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` -> unit quaternions ``(..., 4)`` as (x, y, z, w), w >= 0."""
+    m = R.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    # Shepperd: take the largest of 4w^2, 4x^2, 4y^2, 4z^2 for a well-conditioned square root.
+    cand = np.stack([1 + tr, 1 + 2 * m[:, 0, 0] - tr, 1 + 2 * m[:, 1, 1] - tr, 1 + 2 * m[:, 2, 2] - tr], 1)
+    k = cand.argmax(1)
+    out = np.empty((m.shape[0], 4))
+    for i in range(m.shape[0]):
+        a = m[i]
+        s = 2.0 * math.sqrt(max(cand[i, k[i]], 1e-300))
+        if k[i] == 0:
+            x, y, z, w = a[2, 1] - a[1, 2], a[0, 2] - a[2, 0], a[1, 0] - a[0, 1], s * s / 4
+        elif k[i] == 1:
+            x, y, z, w = s * s / 4, a[0, 1] + a[1, 0], a[0, 2] + a[2, 0], a[2, 1] - a[1, 2]
+        elif k[i] == 2:
+            x, y, z, w = a[0, 1] + a[1, 0], s * s / 4, a[1, 2] + a[2, 1], a[0, 2] - a[2, 0]
+        else:
+            x, y, z, w = a[0, 2] + a[2, 0], a[1, 2] + a[2, 1], s * s / 4, a[1, 0] - a[0, 1]
+        qv = np.array([x, y, z, w]) / s
+        out[i] = qv if qv[3] >= 0 else -qv
+    return out.reshape(*R.shape[:-2], 4)
+
+
+def _flight_time(p0, v0, h: float, gravity: float = robot.PANDA.gravity) -> float | None:
+    """Drag-free flight time [s] until the ball from ``p0, v0: (3,)`` comes down through z = h, or None."""
+    vz, D = v0[2], v0[2] ** 2 + 2 * gravity * (p0[2] - h)
+    if D < 0:
+        return None
+    t = (vz + math.sqrt(D)) / gravity
+    return t if t > 0 else None
+
+
+def _ball_point(p0, v0, s: float, gravity: float = robot.PANDA.gravity) -> np.ndarray:
+    """Drag-free position (3,) [m] at ``s`` seconds after leaving ``p0`` with ``v0``."""
+    return np.asarray(p0) + np.asarray(v0) * s - np.array([0.0, 0.0, 0.5 * gravity * s * s])
+
+
+def _plan_at(plans: list[PlanMessage], ns: int) -> PlanMessage:
+    """The plan in effect at log time ``ns``: the last one stamped at or before it."""
+    current = plans[0]
+    for pm in plans:
+        if _to_ns(pm.stamp) <= ns:
+            current = pm
+    return current
+
+
+def _ball_position(pm: PlanMessage, t: float, p_tcp: np.ndarray) -> np.ndarray:
+    """Where /tf puts the ball at time t: at the TCP before release, then the plan's predicted flight."""
+    if t < pm.release_time:
+        return p_tcp
+    s = t - pm.release_time
+    t_f = _flight_time(pm.release_position, pm.release_velocity, pm.target[2])
+    if t_f is not None:
+        s = min(s, t_f)
+    return _ball_point(pm.release_position, pm.release_velocity, s)
+
+
+def _scene(pm: PlanMessage, stamp_ns: int) -> dict:
+    """SceneUpdate of one plan: target box, ball (locked to the ``ball`` frame), predicted flight."""
+    stamp = {"sec": stamp_ns // _NS, "nsec": stamp_ns % _NS}
+    identity = {"position": _xyz((0, 0, 0)), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+    def entity(eid: str, frame: str, locked: bool, **prims) -> dict:
+        e = {"timestamp": stamp, "frame_id": frame, "id": eid, "lifetime": {"sec": 0, "nsec": 0},
+             "frame_locked": locked, "metadata": [], "arrows": [], "cubes": [], "spheres": [],
+             "cylinders": [], "lines": [], "triangles": [], "texts": [], "models": []}
+        e.update(prims)
+        return e
+
+    x, y, z = pm.target
+    box = {"pose": {"position": _xyz((x, y, z - 0.5 * TARGET_BOX[2])),
+                    "orientation": identity["orientation"]},
+           "size": _xyz(TARGET_BOX), "color": {"r": 0.55, "g": 0.35, "b": 0.15, "a": 0.8}}
+    d = 2 * BALL_RADIUS
+    ball = {"pose": identity, "size": _xyz((d, d, d)), "color": {"r": 1.0, "g": 0.4, "b": 0.0, "a": 1.0}}
+    t_f = _flight_time(pm.release_position, pm.release_velocity, z)
+    s = np.linspace(0.0, 1.0 if t_f is None else t_f, 60)
+    points = [_xyz(_ball_point(pm.release_position, pm.release_velocity, si)) for si in s]
+    line = {"type": 0, "pose": identity, "thickness": 0.01, "scale_invariant": False, "points": points,
+            "color": {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0}, "colors": [], "indices": []}
+    landing = {"pose": {"position": _xyz(pm.predicted_landing), "orientation": identity["orientation"]},
+               "size": _xyz((0.03, 0.03, 0.03)), "color": {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0}}
+    return {"deletions": [], "entities": [
+        entity("target", WORLD, False, cubes=[box]),
+        entity("ball", BALL_FRAME, True, spheres=[ball]),
+        entity("flight", WORLD, False, lines=[line], spheres=[landing]),
+    ]}
+
+
+def write_log(path, t, q, dq, ddq, dddq, plans: list[PlanMessage],
+              metadata: dict[str, dict[str, str]] | None = None,
+              attachments: dict[str, dict] | None = None) -> str:
+    """Write a plan log (format in the module docstring) atomically; return ``path``.
+
+    ``t: (L,) [s]`` uniform from 0 at >= 500 Hz; ``q, dq, ddq, dddq: (L, 7)`` [rad, rad/s,
+    rad/s^2, rad/s^3], the exact derivatives; ``plans``: at least one, in time order, the
+    executed one last. The effort is computed here (``robot.inverse_dynamics``, float64) and
+    the frames with ``robot.forward_kinematics``. ``metadata``: name -> {str: str} (numbers
+    are turned into strings); ``versions`` is added when missing. ``attachments``: name ->
+    a JSON-serialisable dict, stored as ``application/json``. Raises ``ValueError`` naming
+    the bad input.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    t, q, dq, ddq, dddq = _check_trajectory(t, q, dq, ddq, dddq)
+    plans = _check_plans(plans, float(t[-1]))
+    metadata = _check_metadata(metadata)
+    metadata.setdefault("versions", package_versions())
+    attachments = dict(attachments or {})
+    blobs = {}
+    for name, obj in attachments.items():
+        try:
+            blobs[name] = _dumps(obj)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"attachments[{name!r}] is not JSON-serialisable without NaN: {exc}") from None
+
+    path = os.fspath(path)
+    if os.path.dirname(path):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "wb") as f:
+            writer = Writer(f, compression=CompressionType.ZSTD)
+            try:
+                writer.start(profile="", library=LIBRARY)
+                channels = {}
+                for topic, schema_name in TOPIC_SCHEMAS.items():
+                    sid = writer.register_schema(schema_name, "jsonschema", _dumps(_schemas()[schema_name]))
+                    channels[topic] = writer.register_channel(topic, "json", sid)
+                for name, record in metadata.items():
+                    writer.add_metadata(name, record)
+                for name, blob in blobs.items():
+                    writer.add_attachment(create_time=0, log_time=0, name=name, media_type="application/json",
+                                          data=blob)
+                for topic, ns, msg in _messages(t, q, dq, ddq, dddq, plans):
+                    writer.add_message(channels[topic], log_time=ns, publish_time=ns, data=_dumps(msg))
+            finally:
+                writer.finish()
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)  # never leave half a log behind
+        raise
+    return path
+
+
+def _messages(t: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, dddq: np.ndarray,
+              plans: list[PlanMessage]):
+    """Every message of the log as ``(topic, log time [ns], JSON-able dict)``; inputs as :func:`write_log`."""
+    as_t = {"dtype": torch.float64}
+    with torch.no_grad():
+        effort = robot.inverse_dynamics(torch.tensor(q, **as_t), torch.tensor(dq, **as_t),
+                                        torch.tensor(ddq, **as_t)).numpy()  # (L, 7) [N m]
+    ns = [_to_ns(x) for x in t]
+
+    def stamp(n: int) -> dict:
+        return {"sec": n // _NS, "nsec": n % _NS}
+
+    for pm in plans:
+        n = _to_ns(pm.stamp)
+        yield TOPIC_PLAN, n, {
+            "timestamp": stamp(n), "target": _xyz(pm.target), "release_time": _time(pm.release_time),
+            "release_position": _xyz(pm.release_position), "release_velocity": _xyz(pm.release_velocity),
+            "predicted_landing": _xyz(pm.predicted_landing), "predicted_error_m": pm.predicted_error_m,
+            "constraint_margins": pm.constraint_margins, "model": pm.model}
+        yield TOPIC_SCENE, n, _scene(pm, n)
+    names = list(robot.JOINT_NAMES)
+    for i in range(t.shape[0]):
+        yield TOPIC_JOINTS, ns[i], {
+            "timestamp": stamp(ns[i]), "names": names, "position": q[i].tolist(), "velocity": dq[i].tolist(),
+            "acceleration": ddq[i].tolist(), "jerk": dddq[i].tolist(), "effort": effort[i].tolist()}
+    # /tf at TF_RATE: the samples nearest to multiples of 1 / TF_RATE.
+    h = (t[-1] - t[0]) / (t.shape[0] - 1)
+    tf_index = np.unique(np.round(np.arange(0.0, t[-1] + 1e-9, 1.0 / TF_RATE) / h).astype(int))
+    tf_index = tf_index[tf_index < t.shape[0]]
+    with torch.no_grad():
+        kin = robot.forward_kinematics(torch.tensor(q[tf_index], **as_t))
+    p_world_frame = kin.p_world_frame.numpy()  # (N, F, 3) [m]
+    quat_world_frame = _quaternion(kin.R_world_frame.numpy())  # (N, F, 4) as (x, y, z, w)
+    tcp = robot.FRAMES.index("tcp")
+    for n, i in enumerate(tf_index):
+        transforms = [{"timestamp": stamp(ns[i]), "parent_frame_id": WORLD, "child_frame_id": frame,
+                       "translation": _xyz(p_world_frame[n, k]),
+                       "rotation": dict(zip("xyzw", quat_world_frame[n, k].tolist()))}
+                      for k, frame in enumerate(robot.FRAMES)]
+        ball = _ball_position(_plan_at(plans, ns[i]), float(t[i]), p_world_frame[n, tcp])
+        transforms.append({"timestamp": stamp(ns[i]), "parent_frame_id": WORLD, "child_frame_id": BALL_FRAME,
+                           "translation": _xyz(ball), "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})
+        yield TOPIC_TF, ns[i], {"transforms": transforms}
+
+
+# --------------------------------------------------------------------------------------
+# Reader
+# --------------------------------------------------------------------------------------
+def _read_errors() -> tuple:
+    """Exception types that mean "this file cannot be decoded as a plan log"."""
+    import struct
+
+    from mcap.exceptions import McapError
+
+    errors = [McapError, ValueError, KeyError, TypeError, IndexError, AttributeError, EOFError,
+              struct.error, UnicodeDecodeError]
+    try:
+        import zstandard
+
+        errors.append(zstandard.ZstdError)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+def read_log(path) -> Log:
+    """Read a plan log written by :func:`write_log`; raise :class:`LogError` for anything else.
+
+    Returns arrays ``t: (L,)``, ``q, dq, ddq, dddq, effort: (L, 7)``, the plans in time order,
+    metadata and attachments. Chunk CRCs are validated; message log times must equal the
+    messages' own time stamps, and the joint samples must be uniform from t = 0 at >= 500 Hz.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise LogError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise LogError(f"{path}: is a directory, expected an .mcap plan log")
+    if os.path.getsize(path) == 0:
+        raise LogError(f"{path}: empty file, not an MCAP plan log")
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise LogError(f"{path}: cannot open ({exc.strerror})") from None
+    with f:
+        try:
+            return _read(f, path)
+        except LogError:
+            raise
+        except _read_errors() as exc:
+            raise LogError(f"{path}: {_describe(exc)}") from None
+
+
+def _describe(exc: Exception) -> str:
+    """A user-facing reason for a decoding failure."""
+    import struct
+
+    from mcap.exceptions import EndOfFile, InvalidMagic, RecordLengthLimitExceeded
+
+    detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    if isinstance(exc, InvalidMagic):
+        return "not an MCAP file (it does not start with the MCAP magic bytes)"
+    if isinstance(exc, (EndOfFile, RecordLengthLimitExceeded, EOFError, struct.error)):
+        return (f"truncated or corrupt MCAP file: it ends inside a record ({detail}); "
+                "was the writer interrupted?")
+    if type(exc).__name__ in ("CRCValidationError", "ZstdError"):
+        return f"corrupt MCAP file: a data chunk fails its check ({detail})"
+    if isinstance(exc, (json.JSONDecodeError, UnicodeDecodeError)):
+        return f"a message is not valid JSON ({detail})"
+    if isinstance(exc, KeyError):
+        return f"a message lacks the field {exc}; not a plan log of this format"
+    return f"cannot be read as a plan log ({detail})"
+
+
+def _read(f, path: str) -> Log:
+    from mcap.reader import make_reader
+
+    reader = make_reader(f, validate_crcs=True)
+    header = reader.get_header()
+    summary = reader.get_summary()
+    if summary is None:
+        raise LogError(f"{path}: truncated or unfinished MCAP file (no summary section); was the writer "
+                       "interrupted?")
+    found = {}
+    for channel in summary.channels.values():
+        schema = summary.schemas.get(channel.schema_id)
+        found[channel.topic] = (schema.name if schema is not None else "", channel.message_encoding)
+    for topic in (TOPIC_JOINTS, TOPIC_PLAN):
+        want = (TOPIC_SCHEMAS[topic], "json")
+        if found.get(topic) != want:
+            have = ", ".join(f"{k} ({v[0] or 'no schema'})" for k, v in sorted(found.items())) or "none"
+            raise LogError(f"{path}: not a DMMP plan log: needs topic {topic} with schema {want[0]} (JSON); "
+                           f"the file has {have} (written by {header.library!r})")
+
+    ns, rows = [], {k: [] for k in ("position", "velocity", "acceleration", "jerk", "effort")}
+    plans = []
+    for _, channel, message in reader.iter_messages(topics=[TOPIC_JOINTS, TOPIC_PLAN]):
+        msg = json.loads(message.data)
+        stamp = _ns_of(msg["timestamp"])
+        if stamp != message.log_time:
+            raise LogError(f"{path}: a {channel.topic} message is logged at {message.log_time} ns but "
+                           f"stamped {stamp} ns; log times must equal the message time stamps")
+        if channel.topic == TOPIC_JOINTS:
+            if list(msg["names"]) != list(robot.JOINT_NAMES):
+                raise LogError(f"{path}: joint names {msg['names']} at {stamp} ns; expected "
+                               f"{', '.join(robot.JOINT_NAMES)}")
+            ns.append(stamp)
+            for key, out in rows.items():
+                out.append(msg[key])
+        else:
+            plans.append(PlanMessage(
+                stamp=stamp / _NS, target=_from_xyz(msg["target"]),
+                release_time=_ns_of(msg["release_time"]) / _NS,
+                release_position=_from_xyz(msg["release_position"]),
+                release_velocity=_from_xyz(msg["release_velocity"]),
+                predicted_landing=_from_xyz(msg["predicted_landing"]),
+                predicted_error_m=float(msg["predicted_error_m"]),
+                constraint_margins={str(k): float(v) for k, v in msg["constraint_margins"].items()},
+                model={str(k): str(v) for k, v in msg["model"].items()}))
+    if len(ns) < 3:
+        raise LogError(f"{path}: {len(ns)} samples on {TOPIC_JOINTS}; a plan log needs a trajectory")
+    if not plans:
+        raise LogError(f"{path}: no message on {TOPIC_PLAN}; a plan log needs at least one plan")
+    expected = summary.statistics.channel_message_counts if summary.statistics else {}
+    for cid, channel in summary.channels.items():
+        if channel.topic in (TOPIC_JOINTS, TOPIC_PLAN) and cid in expected:
+            got = len(ns) if channel.topic == TOPIC_JOINTS else len(plans)
+            if got != expected[cid]:
+                raise LogError(f"{path}: {got} messages on {channel.topic}, the summary counts "
+                               f"{expected[cid]}")
+    t = np.array(ns, dtype=np.float64) / _NS
+    try:
+        _check_uniform(t, TOPIC_JOINTS + " time stamps")
+    except ValueError as exc:
+        raise LogError(f"{path}: {exc}") from None
+    for k, pm in enumerate(plans):
+        if not 0.0 <= pm.release_time <= t[-1]:
+            raise LogError(f"{path}: plan {k} releases at {pm.release_time} s, outside the logged "
+                           f"trajectory [0, {t[-1]:.6g}] s")
+    arrays = {}
+    for key, values in rows.items():
+        a = np.array(values, dtype=np.float64)
+        if a.shape != (t.shape[0], robot.N_JOINTS) or not np.isfinite(a).all():
+            raise LogError(f"{path}: {TOPIC_JOINTS} field {key!r} must hold 7 finite numbers per sample")
+        arrays[key] = a
+    metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    attachments = {}
+    for a in reader.iter_attachments():
+        attachments[a.name] = json.loads(a.data) if a.media_type == "application/json" else bytes(a.data)
+    return Log(t=t, q=arrays["position"], dq=arrays["velocity"], ddq=arrays["acceleration"],
+               dddq=arrays["jerk"], effort=arrays["effort"], plans=plans, metadata=metadata,
+               attachments=attachments, path=path)
+
+
+# --------------------------------------------------------------------------------------
+# Replay in PyBullet
+# --------------------------------------------------------------------------------------
+# PyBullet link indices of pybullet_data's franka_panda/panda.urdf (link0 is the base, -1).
+# The hand's collision meshes include both fingers (9, 10): they are part of the Franka Hand,
+# and SPEC's hand capsules are drawn around them.
+BULLET_LINKS = {"link0": (-1,), "link1": (0,), "link2": (1,), "link3": (2,), "link4": (3,),
+                "link5": (4,), "link6": (5,), "link7": (6,), "hand": (8, 9, 10)}
+BULLET_WRIST = 6  # panda_link7: its frame origin is the wrist of the Cartesian limit
+BULLET_FLANGE = 7  # panda_link8
+BULLET_HAND = 8  # panda_hand: the hand frame of robot.FRAMES
+FLOOR_LINKS = ("link3", "link4", "link5", "link6", "link7", "hand")  # SPEC section 5
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """How the replay simulates and how strictly it judges (limits are always the nominal ones)."""
+
+    physics_rate: float = 1000.0  # [Hz] physics tick; the arm is reset to the log at every tick
+    collision_period: float = 0.01  # [s] mesh distances (self and floor) every this often (10 ticks)
+    query_distance: float = 1.0  # [m] search radius of getClosestPoints; farther reads as this
+    ball_radius: float = BALL_RADIUS  # [m]
+    ball_mass: float = 0.05  # [kg]
+    max_flight_time: float = 5.0  # [s] after the release; a ball still up by then has failed
+    # Derivative consistency: |central difference - logged| <= fd_fraction x the limit of the
+    # logged derivative, on the log's own samples. The error of (f(t+h) - f(t-h)) / 2h against
+    # f'(t) is h^2/6 |f'''|. At 1 kHz, 1 % of the limit allows |q'''| up to 6 * 0.01 * 2.175
+    # / h^2 = 1.3e5 rad/s^3 for the velocity, 13x the largest jerk limit, so no log within the
+    # jerk limit can fail it (3.3e4 at 500 Hz, still above); |q''''| up to 4.5e5 rad/s^4 and
+    # |q^(5)| up to 2.3e8 rad/s^5 for the acceleration and jerk, orders above any smooth throw
+    # (dataset throws use < 1e-5 of the limit). A logged derivative off by more than 1 % of
+    # its limit is not the derivative of the logged signal.
+    fd_fraction: float = 0.01
+    # PyBullet's Featherstone ID on robot.urdf_text (10 significant digits) against the
+    # logged RNEA: 3e-10 to 1.3e-9 N m measured on dataset throws; 1e-6 leaves room for the
+    # rounding of the URDF; a wrong inertial or a stale effort column is off by far more.
+    torque_agreement: float = 1e-6  # [N m]
+    # The plan's release state against PyBullet's TCP at the logged release time (measured
+    # 1e-8 m, 1e-7 m/s; the tolerances admit a float32 planner).
+    release_position_tol: float = 1e-3  # [m]
+    release_velocity_tol: float = 1e-2  # [m/s]
+
+
+@dataclass
+class CheckResult:
+    """One check of the replay: ``worst`` against ``limit`` in the sense ``sense``."""
+
+    name: str
+    ok: bool
+    worst: float  # the worst value over the check's samples
+    limit: float  # what it is compared with, same unit
+    sense: str  # "<=": worst must not exceed limit; ">=" / ">": worst must stay above it
+    unit: str
+    time: float | None  # [s] on the log's timeline where the worst value happened
+    where: str  # joint, link pair or link of the worst value
+    note: str = ""  # how it was measured
+
+    def to_json(self) -> dict:
+        worst = self.worst if math.isfinite(self.worst) else None  # JSON has no infinity
+        return {"name": self.name, "ok": self.ok, "worst": worst, "limit": self.limit, "sense": self.sense,
+                "unit": self.unit, "time": self.time, "where": self.where, "note": self.note}
+
+
+@dataclass
+class Series:
+    """Time series the report keeps for the plot."""
+
+    t: np.ndarray  # (K,) [s] physics ticks
+    point_speed: np.ndarray  # (K,) [m/s] PyBullet, the Cartesian-limit point (the wrist by default)
+    hand_angular_speed: np.ndarray  # (K,) [rad/s] PyBullet, hand
+    tau: np.ndarray  # (L, 7) [N m] PyBullet inverse dynamics at the log samples
+
+
+@dataclass
+class Report:
+    """Result of :func:`replay`."""
+
+    file: str
+    checks: list  # [CheckResult]
+    landing_error_m: float | None  # [m] in the plane z = h; None if the ball never came down through h
+    landing_point: tuple | None  # (3,) [m] PyBullet's crossing of z = h
+    predicted_landing: tuple  # (3,) [m] from the plan
+    release_time: float  # [s]
+    duration: float  # [s] of the log
+    rate: float  # [Hz] of the log
+    pair_minima: dict  # "linkA-linkB" -> (min mesh distance [m], time [s])
+    series: Series | None = field(default=None, repr=False)
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+    @property
+    def failed(self) -> list:
+        return [c for c in self.checks if not c.ok]
+
+    @property
+    def landing_vs_predicted_m(self) -> float | None:
+        """[m] horizontal distance between PyBullet's landing and the plan's prediction."""
+        if self.landing_point is None:
+            return None
+        return float(np.linalg.norm(np.subtract(self.landing_point, self.predicted_landing)[:2]))
+
+    def to_json(self) -> dict:
+        return {"file": self.file, "ok": self.ok, "landing_error_m": self.landing_error_m,
+                "landing_point": self.landing_point, "predicted_landing": self.predicted_landing,
+                "landing_vs_predicted_m": self.landing_vs_predicted_m, "release_time": self.release_time,
+                "checks": [c.to_json() for c in self.checks],
+                "pair_minima": {k: {"distance": d, "time": t} for k, (d, t) in self.pair_minima.items()}}
+
+    def table(self) -> str:
+        """A readable report."""
+        lines = [f"replay of {self.file}: {self.duration:.3f} s at {self.rate:.0f} Hz, release at "
+                 f"{self.release_time:.4f} s, nominal limits", ""]
+        rows = [("check", "", "worst", "limit", "t [s]", "where")]
+        for c in self.checks:
+            rows.append((c.name, "ok" if c.ok else "FAIL", f"{c.worst:.6g} {c.unit}",
+                         f"{c.sense} {c.limit:.6g} {c.unit}", "-" if c.time is None else f"{c.time:.3f}",
+                         c.where))
+        widths = [max(len(r[k]) for r in rows) for k in range(6)]
+        for r in rows:
+            lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip())
+        notes = [f"  {c.name}: {c.note}" for c in self.checks if c.note]
+        if notes:
+            lines += ["", "how:"] + notes
+        if self.pair_minima:
+            lines += ["", "self-distance per checked pair (stock panda.urdf meshes):"]
+            for name, (d, t) in sorted(self.pair_minima.items(), key=lambda kv: kv[1][0]):
+                lines.append(f"  {name:<12} {d:8.4f} m at {t:.3f} s")
+        lines.append("")
+        if self.landing_error_m is None:
+            lines.append("landing: the ball never came down through the target height")
+        else:
+            lines.append(f"landing: {self.landing_error_m:.4f} m from the target in PyBullet; "
+                         f"{self.landing_vs_predicted_m:.4f} m from the plan's predicted landing")
+        if self.ok:
+            lines.append("RESULT: OK")
+        else:
+            lines.append("RESULT: FAIL: " + "; ".join(
+                f"{c.name} ({c.worst:.6g} {c.unit}, limit {c.sense} {c.limit:.6g} {c.unit}"
+                + ("" if c.time is None else f" at {c.time:.3f} s")
+                + (f", {c.where}" if c.where else "") + ")" for c in self.failed))
+        return "\n".join(lines)
+
+
+def _hermite(t: np.ndarray, y: np.ndarray, dy: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """Cubic Hermite interpolation of samples ``y, dy: (L, 7)`` on the uniform ``t: (L,)`` at ``tq: (K,)``."""
+    h = (t[-1] - t[0]) / (t.shape[0] - 1)
+    i = np.clip(np.floor((tq - t[0]) / h).astype(int), 0, t.shape[0] - 2)
+    s = ((tq - t[i]) / h)[:, None]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * y[i] + h10 * h * dy[i] + h01 * y[i + 1] + h11 * h * dy[i + 1]
+
+
+def _joint_check(name: str, values: np.ndarray, limit: tuple, t: np.ndarray, unit: str,
+                 note: str = "") -> CheckResult:
+    """|values| <= limit for ``values: (L, 7)``, ``limit: (7,)``; the worst is the largest ratio."""
+    limit = np.asarray(limit, dtype=np.float64)
+    ratio = np.abs(values) / limit
+    i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
+    return CheckResult(name, bool(ratio.max() <= 1.0), float(abs(values[i, j])), float(limit[j]), "<=",
+                       unit, float(t[i]), robot.JOINT_NAMES[j], note)
+
+
+def _position_check(q: np.ndarray, limits: robot.PandaLimits, t: np.ndarray) -> CheckResult:
+    lo, hi = np.array(limits.q_min), np.array(limits.q_max)
+    half = 0.5 * (hi - lo)
+    excess = np.maximum((q - hi) / half, (lo - q) / half)  # <= 0 inside, in half ranges
+    i, j = np.unravel_index(np.argmax(excess), excess.shape)
+    upper = (q[i, j] - hi[j]) >= (lo[j] - q[i, j])
+    return CheckResult("joint position", bool(excess.max() <= 0.0), float(q[i, j]),
+                       float(hi[j] if upper else lo[j]), "<=" if upper else ">=", "rad", float(t[i]),
+                       robot.JOINT_NAMES[j], "logged positions, every sample; worst = nearest its bound")
+
+
+def _fd_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np.ndarray, unit: str,
+              fraction: float) -> CheckResult:
+    """Central differences of ``f: (L, 7)`` against the logged derivative ``df`` on interior samples."""
+    limit = np.asarray(limit, dtype=np.float64)
+    h = (t[-1] - t[0]) / (t.shape[0] - 1)
+    fd = (f[2:] - f[:-2]) / (2 * h)
+    err = np.abs(fd - df[1:-1])
+    ratio = err / limit
+    i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
+    return CheckResult(name, bool(ratio.max() <= fraction), float(err[i, j]), float(fraction * limit[j]),
+                       "<=", unit, float(t[i + 1]), robot.JOINT_NAMES[j],
+                       f"|central difference - logged| <= {fraction:g} x limit, h = {h * 1e3:.3g} ms")
+
+
+@dataclass
+class _Measured:
+    """What the PyBullet run measured (internal); judged by :func:`_judge`."""
+
+    t: np.ndarray  # (K,) [s] physics ticks
+    point_speed: np.ndarray  # (K,) [m/s] linear speed of the Cartesian-limit point
+    hand_angular_speed: np.ndarray  # (K,) [rad/s]
+    tau: np.ndarray  # (L, 7) [N m] PyBullet ID at the log samples
+    pair_min: dict  # "linkA-linkB" -> (min mesh distance [m], time [s])
+    floor_min: tuple  # (lowest mesh distance to the floor [m], time [s], link)
+    release_error: tuple  # ([m], [m/s]) PyBullet's TCP against the plan's release state
+    landing: np.ndarray | None  # (3,) [m] crossing of z = h going down
+    landing_time: float  # [s]
+    failure: str  # why the ball did not come down through z = h, or ""
+    stride: int  # collision checks every this many ticks
+
+
+def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimits) -> _Measured:
+    """Drive PyBullet along ``log`` and throw the ball of its last plan (module docstring)."""
+    import pybullet as p
+    import pybullet_data
+
+    model = robot.PANDA
+    plan = log.plans[-1]
+    h_target = plan.target[2]
+    dt = 1.0 / config.physics_rate
+    n_ticks = int(math.floor(float(log.t[-1]) / dt + 1e-9)) + 1
+    t_sim = np.arange(n_ticks) * dt
+    q_sim = _hermite(log.t, log.q, log.dq, t_sim)  # (K, 7); exact at the samples of a 1 kHz log
+    dq_sim = _hermite(log.t, log.dq, log.ddq, t_sim)
+    stride = max(1, int(round(config.collision_period / dt)))
+    point_link, point_offset = {"wrist": (BULLET_WRIST, 0.0), "flange": (BULLET_FLANGE, 0.0),
+                                "tcp": (BULLET_HAND, model.tcp_d)}[limits.cartesian_point]
+
+    if gui and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or
+                                                       os.environ.get("WAYLAND_DISPLAY")):
+        raise ReplayError("--gui needs a display (DISPLAY is not set); run without --gui")
+    client = p.connect(p.GUI if gui else p.DIRECT)
+    if client < 0:
+        raise ReplayError("PyBullet could not open a " + ("GUI" if gui else "DIRECT") + " client")
+    try:
+        def call(fn, *args, **kw):
+            return fn(*args, physicsClientId=client, **kw)
+
+        call(p.setGravity, 0, 0, -model.gravity)
+        call(p.setTimeStep, dt)
+        data = pybullet_data.getDataPath()
+        arm = call(p.loadURDF, os.path.join(data, "franka_panda", "panda.urdf"), useFixedBase=True)
+        floor = call(p.loadURDF, os.path.join(data, "plane.urdf"))
+        with tempfile.TemporaryDirectory() as tmp:  # the project's inertials, for the torques only
+            urdf = os.path.join(tmp, "panda_dmmp.urdf")
+            with open(urdf, "w") as f:
+                f.write(robot.urdf_text(model, hand_as_link=True))
+            dyn = call(p.loadURDF, urdf, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE)
+
+        def set_arm(q, dq):
+            for j in range(robot.N_JOINTS):
+                call(p.resetJointState, arm, j, float(q[j]), float(dq[j]))
+
+        def point_velocity(link: int, offset: float):
+            """Position and linear velocity of the link frame's origin moved ``offset`` along its z,
+            and the link's angular velocity. PyBullet reports the COM's velocity: move it rigidly."""
+            st = call(p.getLinkState, arm, link, computeLinkVelocity=1, computeForwardKinematics=1)
+            R = np.array(call(p.getMatrixFromQuaternion, st[5])).reshape(3, 3)
+            x = np.array(st[4]) + offset * R[:, 2]
+            w = np.array(st[7])
+            return x, np.array(st[6]) + np.cross(w, x - np.array(st[0])), w
+
+        def distance(body_a, links_a, body_b, links_b) -> float:
+            """Smallest signed mesh distance [m] between two link groups; query_distance if farther."""
+            best = config.query_distance
+            for la in links_a:
+                for lb in links_b:
+                    for pt in call(p.getClosestPoints, body_a, body_b, config.query_distance,
+                                   linkIndexA=la, linkIndexB=lb):
+                        best = min(best, pt[8])
+            return float(best)
+
+        # Torques at the log samples themselves (no interpolation), so they compare with the effort.
+        tau = np.array([call(p.calculateInverseDynamics, dyn, log.q[i].tolist(), log.dq[i].tolist(),
+                             log.ddq[i].tolist()) for i in range(log.t.shape[0])])
+
+        pair_min = {f"{a}-{b}": (math.inf, 0.0) for a, b in model.checked_link_pairs}
+        floor_min = (math.inf, 0.0, "")
+        speed, w_hand = np.zeros(n_ticks), np.zeros(n_ticks)
+        k_release = min(int(math.floor(plan.release_time / dt + 1e-9)), n_ticks - 1)
+        ball, prev, landing, failure = None, None, None, ""
+        t_ball = t_landing = step = 0.0
+        release_error = (math.inf, math.inf)
+        max_steps = int(config.max_flight_time / dt) + 2
+        ball_steps, k = 0, 0
+        while k < n_ticks or (landing is None and not failure):
+            if k < n_ticks:
+                set_arm(q_sim[k], dq_sim[k])
+                speed[k] = np.linalg.norm(point_velocity(point_link, point_offset)[1])
+                w_hand[k] = np.linalg.norm(point_velocity(BULLET_HAND, 0.0)[2])
+                if k % stride == 0 or k == n_ticks - 1:
+                    for a, b in model.checked_link_pairs:
+                        d = distance(arm, BULLET_LINKS[a], arm, BULLET_LINKS[b])
+                        if d < pair_min[f"{a}-{b}"][0]:
+                            pair_min[f"{a}-{b}"] = (d, float(t_sim[k]))
+                    for name in FLOOR_LINKS:
+                        d = distance(arm, BULLET_LINKS[name], floor, (-1,))
+                        if d < floor_min[0]:
+                            floor_min = (d, float(t_sim[k]), name)
+            if ball is None and k == k_release:
+                # The arm at the exact release time, then the ball at PyBullet's TCP with its velocity.
+                eta = np.array([plan.release_time])
+                set_arm(_hermite(log.t, log.q, log.dq, eta)[0], _hermite(log.t, log.dq, log.ddq, eta)[0])
+                p_tcp, v_tcp, _ = point_velocity(BULLET_HAND, model.tcp_d)
+                release_error = (float(np.linalg.norm(p_tcp - plan.release_position)),
+                                 float(np.linalg.norm(v_tcp - plan.release_velocity)))
+                shape = call(p.createCollisionShape, p.GEOM_SPHERE, radius=config.ball_radius)
+                ball = call(p.createMultiBody, baseMass=config.ball_mass, baseCollisionShapeIndex=shape,
+                            basePosition=p_tcp.tolist())
+                call(p.setCollisionFilterGroupMask, ball, -1, 0, 0)  # collides with nothing
+                call(p.changeDynamics, ball, -1, linearDamping=0.0, angularDamping=0.0)
+                call(p.resetBaseVelocity, ball, linearVelocity=v_tcp.tolist())
+                prev, t_ball = p_tcp, plan.release_time
+                # A first step to the next tick keeps the ball on the physics clock.
+                first = (k + 1) * dt - plan.release_time
+                step = first if first > 1e-9 else dt
+                call(p.setTimeStep, step)
+            if ball is not None and landing is None and not failure:
+                call(p.stepSimulation)
+                call(p.setTimeStep, dt)
+                ball_steps += 1
+                cur = np.array(call(p.getBasePositionAndOrientation, ball)[0])
+                if cur[2] < prev[2] and cur[2] < h_target:  # falling, and below the target height
+                    if prev[2] >= h_target:  # came down through it during this step
+                        a = (prev[2] - h_target) / (prev[2] - cur[2])
+                        landing, t_landing = prev + a * (cur - prev), t_ball + a * step
+                    else:
+                        failure = "its apex stayed below the target height"
+                elif ball_steps > max_steps:
+                    failure = f"still in flight {config.max_flight_time:g} s after the release"
+                prev, t_ball, step = cur, t_ball + step, dt
+            if gui:
+                time.sleep(dt)
+            k += 1
+    finally:
+        p.disconnect(client)
+    return _Measured(t=t_sim, point_speed=speed, hand_angular_speed=w_hand, tau=tau, pair_min=pair_min,
+                     floor_min=floor_min, release_error=release_error, landing=landing,
+                     landing_time=t_landing, failure=failure, stride=stride)
+
+
+def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimits) -> list[CheckResult]:
+    """Every check of the replay, in report order."""
+    t, plan = log.t, log.plans[-1]
+    every = f"every {m.stride / config.physics_rate * 1e3:.3g} ms"
+    checks = [
+        _position_check(log.q, limits, t),
+        _joint_check("joint velocity", log.dq, limits.dq_max, t, "rad/s", "logged, every sample"),
+        _joint_check("joint acceleration", log.ddq, limits.ddq_max, t, "rad/s^2", "logged, every sample"),
+        _joint_check("joint jerk", log.dddq, limits.dddq_max, t, "rad/s^3", "logged, every sample"),
+        _joint_check("joint torque", m.tau, limits.tau_max, t, "N m",
+                     "PyBullet calculateInverseDynamics, robot.urdf_text inertials, every sample"),
+    ]
+    agree = np.abs(m.tau - log.effort)
+    i, j = np.unravel_index(np.argmax(agree), agree.shape)
+    checks.append(CheckResult("logged torque", bool(agree.max() <= config.torque_agreement),
+                              float(agree[i, j]), config.torque_agreement, "<=", "N m", float(t[i]),
+                              robot.JOINT_NAMES[j], "|PyBullet ID - logged effort|, every sample"))
+    for name, series, limit, unit, where in (
+            (f"{limits.cartesian_point} speed", m.point_speed, limits.v_max, "m/s", limits.cartesian_point),
+            ("hand angular speed", m.hand_angular_speed, limits.w_max, "rad/s", "hand")):
+        k = int(np.argmax(series))
+        checks.append(CheckResult(name, bool(series.max() <= limit), float(series[k]), limit, "<=", unit,
+                                  float(m.t[k]), where,
+                                  f"PyBullet link velocity, {config.physics_rate:g} Hz"))
+    pair = min(m.pair_min, key=lambda name: m.pair_min[name][0])
+    d_pair, t_pair = m.pair_min[pair]
+    checks.append(CheckResult("self-collision", bool(d_pair > limits.min_self_distance), d_pair,
+                              limits.min_self_distance, ">", "m", t_pair, pair,
+                              f"stock panda.urdf mesh distances, {len(m.pair_min)} checked pairs "
+                              f"(hand = hand + fingers), {every}"))
+    d_floor, t_floor, link = m.floor_min
+    checks.append(CheckResult("floor clearance", bool(d_floor > limits.min_floor_clearance), d_floor,
+                              limits.min_floor_clearance, ">", "m", t_floor, link,
+                              f"mesh distance of link3..hand (fingers incl.) to plane.urdf, {every}"))
+    frac = config.fd_fraction
+    checks += [
+        _fd_check("velocity = d/dt position", log.q, log.dq, limits.dq_max, t, "rad/s", frac),
+        _fd_check("acceleration = d/dt velocity", log.dq, log.ddq, limits.ddq_max, t, "rad/s^2", frac),
+        _fd_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac),
+        CheckResult("release position", m.release_error[0] <= config.release_position_tol,
+                    m.release_error[0], config.release_position_tol, "<=", "m", plan.release_time, "tcp",
+                    "plan's release_position vs PyBullet's TCP at the release time"),
+        CheckResult("release velocity", m.release_error[1] <= config.release_velocity_tol,
+                    m.release_error[1], config.release_velocity_tol, "<=", "m/s", plan.release_time, "tcp",
+                    "plan's release_velocity vs PyBullet's TCP velocity at the release time"),
+    ]
+    how = f"PyBullet ball at {config.physics_rate:g} Hz; distance to the target in the plane z = h"
+    if m.landing is not None:
+        error = float(np.linalg.norm(m.landing[:2] - np.array(plan.target[:2])))
+        checks.append(CheckResult("landing", error < tt.SUCCESS_TOLERANCE, error, tt.SUCCESS_TOLERANCE, "<=",
+                                  "m", m.landing_time, "ball", how))
+    else:
+        checks.append(CheckResult("landing", False, math.inf, tt.SUCCESS_TOLERANCE, "<=", "m", None, "ball",
+                                  f"never came down through z = {plan.target[2]:.3f} m: {m.failure}"))
+    return checks
+
+
+def replay(log: Log, gui: bool = False, config: ReplayConfig = ReplayConfig()) -> Report:
+    """Replay ``log``'s last plan in PyBullet and check it against the nominal limits.
+
+    ``log.t: (L,)``, ``log.q .. log.effort: (L, 7)``. The arm follows the log at
+    ``config.physics_rate`` (K ticks); see the module docstring for what is simulated and
+    :class:`ReplayConfig` for the tolerances. Returns a :class:`Report`; a failing throw is
+    a report with failed checks, not an exception.
+    """
+    limits = robot.PandaLimits()
+    m = _simulate(log, gui, config, limits)
+    plan = log.plans[-1]
+    error = None if m.landing is None else float(np.linalg.norm(m.landing[:2] - np.array(plan.target[:2])))
+    t = log.t
+    return Report(file=log.path, checks=_judge(log, m, config, limits), landing_error_m=error,
+                  landing_point=None if m.landing is None else tuple(float(x) for x in m.landing),
+                  predicted_landing=tuple(plan.predicted_landing), release_time=plan.release_time,
+                  duration=float(t[-1]), rate=(t.shape[0] - 1) / float(t[-1] - t[0]), pair_minima=m.pair_min,
+                  series=Series(t=m.t, point_speed=m.point_speed, hand_angular_speed=m.hand_angular_speed,
+                                tau=m.tau))
+
+
+# --------------------------------------------------------------------------------------
+# Plot (the paper's Fig. 7)
+# --------------------------------------------------------------------------------------
+def plot(log: Log, report: Report, path: str) -> None:
+    """Joint positions, velocities, accelerations, torques and Cartesian speeds over time,
+    each normalised by its nominal limit (+-1 dashed), the release time marked; a PNG at ``path``.
+
+    Raises ``ImportError`` when matplotlib is missing.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lim = robot.PandaLimits()
+    lo, hi = np.array(lim.q_min), np.array(lim.q_max)
+    panels = [
+        ("position\n(q - mid) / half range", log.t, (log.q - 0.5 * (lo + hi)) / (0.5 * (hi - lo))),
+        ("velocity / limit", log.t, log.dq / np.array(lim.dq_max)),
+        ("acceleration / limit", log.t, log.ddq / np.array(lim.ddq_max)),
+        ("torque / limit", log.t, report.series.tau / np.array(lim.tau_max)),
+    ]
+    fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
+    for ax, (label, t, y) in zip(axes, panels):
+        for j in range(robot.N_JOINTS):
+            ax.plot(t, y[:, j], lw=1, label=f"J{j + 1}")
+        ax.set_ylabel(label)
+    s = report.series
+    axes[4].plot(s.t, s.point_speed / lim.v_max, lw=1,
+                 label=f"{lim.cartesian_point} speed / {lim.v_max:g} m/s")
+    axes[4].plot(s.t, s.hand_angular_speed / lim.w_max, lw=1,
+                 label=f"hand angular speed / {lim.w_max:g} rad/s")
+    axes[4].set_ylabel("Cartesian / limit")
+    axes[4].legend(loc="upper right", fontsize=7)
+    axes[0].legend(loc="upper right", ncol=7, fontsize=7)
+    for k, ax in enumerate(axes):
+        for y in ((-1, 1) if k < 4 else (1,)):
+            ax.axhline(y, color="k", ls="--", lw=0.8)
+        ax.axvline(report.release_time, color="r", lw=0.8)
+    axes[-1].set_xlabel("t [s] (red: release)")
+    err = "no landing" if report.landing_error_m is None else f"landing error {report.landing_error_m:.3f} m"
+    axes[0].set_title(f"{os.path.basename(report.file)}: {err}, {'OK' if report.ok else 'FAIL'}")
+    fig.tight_layout()
+    if os.path.dirname(path):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
+def _replay_quietly(log: Log, gui: bool) -> Report:
+    """:func:`replay` with file descriptor 1 sent to stderr, so that nothing PyBullet prints from C
+    can reach stdout, which ``--json`` keeps for the one JSON object."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        return replay(log, gui=gui)
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="replay.py", description="Check a DMMP plan log (.mcap) in PyBullet: "
+                                 "limits, self-collision, floor, derivatives and where the ball lands. "
+                                 "Exit 0 = lands within 0.04 m and every check holds, 1 = a check fails, "
+                                 "2 = unreadable file or bad arguments.")
+    ap.add_argument("path", help="plan log written by plan.py (replay.write_log)")
+    ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    ap.add_argument("--gui", action="store_true", help="show the replay in PyBullet's GUI, in real time")
+    ap.add_argument("--plot", metavar="PNG", help="write the paper's Fig. 7 for this log (needs matplotlib)")
+    args = ap.parse_args(argv)
+    try:
+        log = read_log(args.path)
+    except LogError as exc:
+        print(f"replay.py: {exc}", file=sys.stderr)
+        return 2
+    try:
+        report = _replay_quietly(log, args.gui) if args.json else replay(log, gui=args.gui)
+    except ReplayError as exc:
+        print(f"replay.py: {exc}", file=sys.stderr)
+        return 2
+    if args.plot:
+        try:
+            plot(log, report, args.plot)
+        except ImportError:
+            print("replay.py: matplotlib is not installed; no plot written", file=sys.stderr)
+        except OSError as exc:
+            print(f"replay.py: cannot write the plot {args.plot}: {exc}", file=sys.stderr)
+            return 2
+        else:
+            print(f"replay.py: wrote {args.plot}", file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps(report.to_json(), allow_nan=False))
+    else:
+        print(report.table())
+    return 0 if report.ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,374 @@
+"""replay.py: the MCAP plan log round trip, and PyBullet replays of real throws from the shipped dataset.
+
+Each log is built from a dataset throw (eq. (2) curve, exact derivatives at 1 kHz), with its
+release state and predicted landing from throw_task, as plan.py will write them. The replay is
+the independent judge: PyBullet's stock panda.urdf, its link velocities, mesh distances and a
+simulated ball, against the nominal limits.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import replay
+import robot
+import throw_task as tt
+import trajopt
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATASET = os.path.join(ROOT, "data", "throws.pt")
+TASKS = (0, 26, 39)  # (1.1, 0, 0), (1.7, 0, 0.2) and the farthest, highest (2.0, 0, 0.3)
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return trajopt.ThrowDataset.load(DATASET)
+
+
+def first_throw_of_task(dataset, task: int) -> int:
+    return int(torch.nonzero(dataset.task_index == task)[0])
+
+
+def throw_log(dataset, i: int, rate: float = 1000.0, speed: float = 1.0, shift=(0.0, 0.0, 0.0)):
+    """Throw ``i`` sampled at ``rate`` [Hz] on a clock ``speed`` times faster (q(t) -> q(speed t), each
+    derivative scaled by speed^k), target moved by ``shift`` [m]. Returns (t, q, dq, ddq, dddq, plan)."""
+    params = trajopt.CurveParams(*(x[i:i + 1].double() for x in (dataset.q0, dataset.qT, dataset.w,
+                                                                  dataset.eta)))
+    horizon = trajopt.CurveConfig().horizon / speed
+    t = torch.arange(int(round(horizon * rate)) + 1, dtype=torch.float64) / rate
+    st = trajopt.evaluate(params, t * speed)
+    q, dq, ddq, dddq = (x[0].numpy() * speed ** k for k, x in enumerate((st.q, st.dq, st.ddq, st.dddq)))
+    q_eta, dq_eta = trajopt.release(params)
+    p, v = tt.release_state(q_eta, dq_eta * speed)
+    tau = dataset.tau[i].double()
+    landing = tt.ballistic_crossing(p, v, tau[2]).point[0]
+    plan = replay.PlanMessage(
+        stamp=0.0, target=tuple((tau.numpy() + np.array(shift)).tolist()),
+        release_time=float(params.eta[0]) / speed, release_position=tuple(p[0].tolist()),
+        release_velocity=tuple(v[0].tolist()), predicted_landing=tuple(landing.tolist()),
+        predicted_error_m=float(torch.linalg.vector_norm(landing[:2] - tau[:2])),
+        constraint_margins={"JL": -0.1, "JVL": -0.05}, model={"name": "dataset", "index": str(i)})
+    return t.numpy(), q, dq, ddq, dddq, plan
+
+
+def run_main(argv, capsys) -> tuple[int, str, str]:
+    rc = replay.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def checks_of(report_json: dict) -> dict:
+    return {c["name"]: c for c in report_json["checks"]}
+
+
+@pytest.fixture(scope="module")
+def far_throw_path(dataset, tmp_path_factory):
+    """The log of the first throw at (2.0, 0, 0.3)."""
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 39))
+    return replay.write_log(str(tmp_path_factory.mktemp("logs") / "far.mcap"), t, q, dq, ddq, dddq, [plan])
+
+
+# ------------------------------------------------------------------------------- dataset throws
+@pytest.mark.parametrize("task", TASKS)
+def test_dataset_throw_replays_in_pybullet_onto_its_target_with_every_check_holding(dataset, tmp_path, task):
+    i = first_throw_of_task(dataset, task)
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, i)
+    path = replay.write_log(str(tmp_path / "throw.mcap"), t, q, dq, ddq, dddq, [plan])
+    report = replay.replay(replay.read_log(path))
+    assert report.ok, report.table()
+    assert report.landing_error_m < tt.SUCCESS_TOLERANCE
+    # PyBullet's ball against the closed-form flight: the 1 kHz semi-implicit Euler step lowers
+    # the ball by about g dt t_flight / 2 (1-3 mm here), nothing else differs.
+    assert report.landing_vs_predicted_m < 0.005, report.landing_vs_predicted_m
+    checks = {c.name: c for c in report.checks}
+    assert checks["logged torque"].worst < 1e-6  # PyBullet ID on the project's inertials vs the RNEA
+    assert checks["release position"].worst < 1e-6 and checks["release velocity"].worst < 1e-5
+    assert checks["self-collision"].worst > 0.0 and checks["floor clearance"].worst > 0.0
+    assert set(report.pair_minima) == {f"{a}-{b}" for a, b in robot.PANDA.checked_link_pairs}
+    assert "every 10 ms" in checks["self-collision"].note
+
+
+def test_a_500_hz_log_is_interpolated_onto_the_1_khz_physics_clock(dataset, tmp_path):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 13), rate=500.0)
+    report = replay.replay(replay.read_log(replay.write_log(str(tmp_path / "slow.mcap"), t, q, dq, ddq, dddq,
+                                                            [plan])))
+    assert report.ok, report.table()
+    assert report.series.t.shape == (5001,) and report.rate == pytest.approx(500.0)
+    assert report.landing_vs_predicted_m < 0.005
+
+
+def test_cli_exits_0_for_a_dataset_throw_and_json_prints_exactly_one_object(far_throw_path):
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "replay.py"), far_throw_path, "--json"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    obj = json.loads(proc.stdout)  # the whole of stdout is one JSON document ...
+    assert isinstance(obj, dict) and proc.stdout.strip().count("\n") == 0  # ... on one line
+    assert {"checks", "landing_error_m", "ok", "file"} <= set(obj)
+    assert obj["ok"] is True and obj["file"] == far_throw_path
+    assert obj["landing_error_m"] < tt.SUCCESS_TOLERANCE
+    assert all(c["ok"] for c in obj["checks"])
+    assert "Traceback" not in proc.stderr
+
+
+def test_table_names_every_check_and_the_result(far_throw_path, capsys):
+    rc, out, _ = run_main([far_throw_path], capsys)
+    assert rc == 0
+    for name in ("joint position", "joint velocity", "joint torque", "wrist speed", "self-collision",
+                 "floor clearance", "velocity = d/dt position", "landing"):
+        assert name in out
+    assert out.rstrip().endswith("RESULT: OK")
+
+
+def test_plot_writes_a_png(far_throw_path, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    png = tmp_path / "fig7.png"
+    rc, _, _ = run_main([far_throw_path, "--plot", png], capsys)
+    assert rc == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------------------- failures
+def test_a_faster_clock_breaks_the_velocity_limit_and_exits_1(dataset, tmp_path, capsys):
+    # The same path 1.5x faster: velocities x1.5 beyond the limit, derivatives still consistent.
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 39), speed=1.5)
+    path = replay.write_log(str(tmp_path / "fast.mcap"), t, q, dq, ddq, dddq, [plan])
+    rc, out, _ = run_main([path, "--json"], capsys)
+    assert rc == 1
+    checks = checks_of(json.loads(out))
+    velocity = checks["joint velocity"]
+    assert not velocity["ok"] and velocity["worst"] > velocity["limit"]
+    assert velocity["where"] in robot.JOINT_NAMES and 0.0 < velocity["time"] < t[-1]
+    assert velocity["worst"] == pytest.approx(np.abs(dq / np.array(robot.PandaLimits().dq_max)).max()
+                                              * velocity["limit"])
+    for name in ("velocity = d/dt position", "acceleration = d/dt velocity", "jerk = d/dt acceleration",
+                 "logged torque", "joint position"):
+        assert checks[name]["ok"], name
+
+
+def test_a_tampered_velocity_fails_the_derivative_check(dataset, tmp_path, capsys):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
+    dq = dq.copy()
+    dq[:, 3] += 0.05  # [rad/s], no longer the derivative of q (tolerance 1 % of 2.175 rad/s)
+    path = replay.write_log(str(tmp_path / "tampered.mcap"), t, q, dq, ddq, dddq, [plan])
+    rc, out, _ = run_main([path, "--json"], capsys)
+    assert rc == 1
+    checks = checks_of(json.loads(out))
+    fd = checks["velocity = d/dt position"]
+    assert not fd["ok"] and fd["where"] == "panda_joint4"
+    assert fd["worst"] == pytest.approx(0.05, abs=1e-3)
+    assert checks["joint velocity"]["ok"]  # still within the limit: only the consistency check sees it
+
+
+def test_a_target_moved_10_cm_away_lands_10_cm_off_and_exits_1(dataset, tmp_path, capsys):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26), shift=(0.10, 0.0, 0.0))
+    path = replay.write_log(str(tmp_path / "moved.mcap"), t, q, dq, ddq, dddq, [plan])
+    rc, out, _ = run_main([path, "--json"], capsys)
+    assert rc == 1
+    obj = json.loads(out)
+    assert 0.08 < obj["landing_error_m"] < 0.12
+    failed = [c["name"] for c in obj["checks"] if not c["ok"]]
+    assert failed == ["landing"]
+
+
+@pytest.mark.parametrize("q, failing, where", [
+    ((0.0, -1.7, 0.0, -3.0, 0.0, 0.4, 0.0), "self-collision", "hand-"),  # elbow shut, the hand in the base
+    ((0.0, 1.7, 0.0, -0.3, 0.0, 1.0, 0.0), "floor clearance", "hand"),  # leaning forward into the floor
+])
+def test_a_pose_inside_the_robot_or_the_floor_fails_the_mesh_check(tmp_path, capsys, q, failing, where):
+    # One second at rest there: within every joint limit, the capsule model agrees it is a collision.
+    kin = robot.forward_kinematics(torch.tensor(q, dtype=torch.float64))
+    capsule = robot.self_distance(kin) if failing == "self-collision" else robot.floor_clearance(kin)
+    assert float(capsule) < -0.03
+    t = np.arange(1001) / 1000.0
+    q_t = np.tile(q, (t.shape[0], 1))
+    zero = np.zeros_like(q_t)
+    p_tcp = kin.frame("tcp")[1].numpy()
+    plan = replay.PlanMessage(stamp=0.0, target=(1.5, 0.0, 0.0), release_time=0.5,
+                              release_position=tuple(p_tcp), release_velocity=(0.0, 0.0, 0.0),
+                              predicted_landing=(p_tcp[0], p_tcp[1], 0.0), predicted_error_m=1.0,
+                              constraint_margins={}, model={})
+    path = replay.write_log(str(tmp_path / "pose.mcap"), t, q_t, zero, zero, zero, [plan])
+    rc, out, _ = run_main([path, "--json"], capsys)
+    assert rc == 1
+    check = checks_of(json.loads(out))[failing]
+    assert not check["ok"] and check["worst"] < 0.0 and check["limit"] == 0.0
+    assert check["where"].startswith(where)
+
+
+@pytest.fixture(scope="module")
+def broken_files(far_throw_path, tmp_path_factory):
+    """A truncated log, random bytes, an empty file and a valid MCAP without our topics."""
+    from mcap.writer import CompressionType, Writer
+
+    d = tmp_path_factory.mktemp("broken")
+    blob = open(far_throw_path, "rb").read()
+    files = {"truncated": d / "truncated.mcap", "cut near the end": d / "cut.mcap",
+             "random": d / "random.mcap", "empty": d / "empty.mcap", "foreign": d / "foreign.mcap"}
+    files["truncated"].write_bytes(blob[: len(blob) // 2])
+    files["cut near the end"].write_bytes(blob[:-20])
+    files["random"].write_bytes(np.random.default_rng(0).bytes(4096))
+    files["empty"].write_bytes(b"")
+    with open(files["foreign"], "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        try:
+            w.start(profile="", library="someone else")
+            cid = w.register_channel("/chatter", "json", w.register_schema("std.String", "jsonschema", b"{}"))
+            w.add_message(cid, log_time=0, publish_time=0, data=b'{"data": "hello"}')
+        finally:
+            w.finish()
+    return files
+
+
+@pytest.mark.parametrize("kind, words", [
+    ("truncated", "truncated"), ("cut near the end", "truncated"), ("random", "not an MCAP file"),
+    ("empty", "empty file"), ("foreign", "not a DMMP plan log"), ("missing", "no such file")])
+def test_unreadable_files_exit_2_with_a_message_naming_the_file(broken_files, tmp_path, capsys, kind, words):
+    path = broken_files.get(kind, tmp_path / "missing.mcap")
+    rc, out, err = run_main([path], capsys)
+    assert rc == 2
+    assert out == ""
+    assert str(path) in err and words in err, err
+    assert "Traceback" not in err
+    with pytest.raises(replay.LogError):
+        replay.read_log(path)
+
+
+def test_foreign_mcap_message_lists_what_the_file_has(broken_files, capsys):
+    _, _, err = run_main([broken_files["foreign"], "--json"], capsys)
+    assert "/chatter" in err and replay.SCHEMA_JOINTS in err
+
+
+def test_bad_arguments_exit_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        replay.main(["--no-such-flag"])
+    assert exc.value.code == 2
+
+
+# ------------------------------------------------------------------------------- the file format
+def test_round_trip_preserves_arrays_plans_metadata_and_attachments(dataset, tmp_path):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
+    replan = replay.PlanMessage(**{**plan.__dict__, "stamp": 1.25, "release_time": plan.release_time + 1e-3,
+                                   "model": {"name": "replanned"}})
+    metadata = {"command": {"argv": "plan.py --target 1.1 0 0"}, "run": {"seed": 7}}
+    attachments = {"model_config.json": {"n_bases": 20, "widths": [64, 64]}}
+    path = replay.write_log(str(tmp_path / "sub" / "dir" / "log.mcap"), t, q, dq, ddq, dddq, [plan, replan],
+                            metadata=metadata, attachments=attachments)
+    assert os.path.exists(path) and not os.path.exists(path + ".tmp")  # atomic, parents created
+    log = replay.read_log(path)
+    np.testing.assert_allclose(log.t, t, atol=1e-9, rtol=0)  # integer nanoseconds
+    for name, x in (("q", q), ("dq", dq), ("ddq", ddq), ("dddq", dddq)):
+        np.testing.assert_array_equal(getattr(log, name), x, err_msg=name)  # JSON floats round-trip exactly
+    tau = robot.inverse_dynamics(*(torch.tensor(x) for x in (q, dq, ddq))).numpy()
+    np.testing.assert_allclose(log.effort, tau, atol=1e-12, rtol=0)
+    assert len(log.plans) == 2
+    for got, want in zip(log.plans, (plan, replan)):
+        assert got.stamp == pytest.approx(want.stamp, abs=1e-9)
+        assert got.release_time == pytest.approx(want.release_time, abs=1e-9)
+        for name in ("target", "release_position", "release_velocity", "predicted_landing",
+                     "predicted_error_m", "constraint_margins", "model"):
+            assert getattr(got, name) == getattr(want, name), name
+    assert log.metadata["command"] == metadata["command"]
+    assert log.metadata["run"] == {"seed": "7"}  # MCAP metadata is str -> str
+    assert set(log.metadata["versions"]) == {"python", "torch", "numpy", "mcap", "pybullet"}  # added
+    assert log.attachments == attachments
+
+
+def test_file_is_zstd_mcap_with_our_topics_and_foxglove_schemas(far_throw_path):
+    from mcap.reader import make_reader
+
+    with open(far_throw_path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_header().library == "dmmp-throw"
+        summary = reader.get_summary()
+        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+        schema_of = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        assert schema_of == {"/joint_states": "dmmp.JointTrajectoryPoint", "/plan": "dmmp.Plan",
+                             "/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate"}
+        assert {summary.schemas[c.schema_id].encoding for c in summary.channels.values()} == {"jsonschema"}
+        counts = {c.topic: summary.statistics.channel_message_counts[cid]
+                  for cid, c in summary.channels.items()}
+        assert counts == {"/joint_states": 5001, "/plan": 1, "/tf": 251, "/scene": 1}  # 1 kHz, 50 Hz over 5 s
+        tf, scene = [], None
+        for _, channel, message in reader.iter_messages(topics=["/tf", "/scene"]):
+            msg = json.loads(message.data)
+            if channel.topic == "/tf":
+                tf.append((message.log_time, msg))
+            else:
+                scene = msg
+    log = replay.read_log(far_throw_path)
+    # /tf: every frame's pose from world; the TCP's rotation and position match FK at that time.
+    ns, msg = tf[100]  # t = 2.0 s
+    frames = {tr["child_frame_id"]: tr for tr in msg["transforms"]}
+    assert set(frames) == set(robot.FRAMES) | {"ball"}
+    assert {tr["parent_frame_id"] for tr in frames.values()} == {"world"}
+    stamp = frames["tcp"]["timestamp"]
+    assert stamp["sec"] * 10**9 + stamp["nsec"] == ns == 2 * 10**9
+    kin = robot.forward_kinematics(torch.tensor(log.q[2000]))
+    R, p = (x.numpy() for x in kin.frame("tcp"))
+    x, y, z, w = (frames["tcp"]["rotation"][k] for k in "xyzw")
+    R_q = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    np.testing.assert_allclose(R_q, R, atol=1e-12)
+    np.testing.assert_allclose([frames["tcp"]["translation"][k] for k in "xyz"], p, atol=1e-12)
+    # /scene: the box's top at the target height, the flight ending there near the predicted landing.
+    plan = log.plans[-1]
+    entities = {e["id"]: e for e in scene["entities"]}
+    cube = entities["target"]["cubes"][0]
+    assert cube["pose"]["position"]["z"] + cube["size"]["z"] / 2 == pytest.approx(plan.target[2])
+    points = entities["flight"]["lines"][0]["points"]
+    assert [points[0][k] for k in "xyz"] == pytest.approx(plan.release_position)
+    assert [points[-1][k] for k in "xyz"] == pytest.approx(plan.predicted_landing, abs=1e-9)
+    assert entities["ball"]["frame_id"] == "ball" and entities["ball"]["frame_locked"] is True
+
+
+def test_reader_rejects_log_times_that_disagree_with_the_stamps(tmp_path):
+    from mcap.writer import CompressionType, Writer
+
+    path = tmp_path / "shifted.mcap"
+    joint = {"names": list(robot.JOINT_NAMES), **{k: [0.0] * 7 for k in
+             ("position", "velocity", "acceleration", "jerk", "effort")}}
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        try:
+            w.start(profile="", library="dmmp-throw")
+            cid = w.register_channel("/joint_states", "json",
+                                     w.register_schema(replay.SCHEMA_JOINTS, "jsonschema", b"{}"))
+            w.register_channel("/plan", "json", w.register_schema(replay.SCHEMA_PLAN, "jsonschema", b"{}"))
+            for i in range(3):
+                stamp = {"sec": 0, "nsec": i * 1_000_000}
+                w.add_message(cid, log_time=i * 1_000_000 + (500 if i == 2 else 0), publish_time=0,
+                              data=json.dumps({"timestamp": stamp, **joint}).encode())
+        finally:
+            w.finish()
+    with pytest.raises(replay.LogError, match="log times must equal"):
+        replay.read_log(path)
+
+
+def test_writer_rejects_bad_inputs_with_errors_naming_them(dataset, tmp_path):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
+    path = str(tmp_path / "bad.mcap")
+    bad_t = t.copy()
+    bad_t[10] += 3e-4
+    nan_q = q.copy()
+    nan_q[5, 2] = np.nan
+    late = replay.PlanMessage(**{**plan.__dict__, "release_time": 9.0})
+    cases = [
+        (dict(q=q[:, :6]), r"q must have shape \(L, 7\)"),
+        (dict(q=nan_q), "q contains NaN"),
+        (dict(t=bad_t), "uniform"),
+        (dict(t=t[::5], q=q[::5], dq=dq[::5], ddq=ddq[::5], dddq=dddq[::5]), "200 Hz"),
+        (dict(t=t + 0.5), "start at 0"),
+        (dict(plans=[]), "at least one|non-empty"),
+        (dict(plans=[late]), r"plans\[0\].release_time"),
+    ]
+    for change, match in cases:
+        args = {"t": t, "q": q, "dq": dq, "ddq": ddq, "dddq": dddq, "plans": [plan], **change}
+        with pytest.raises(ValueError, match=match):
+            replay.write_log(path, **args)
+    assert not os.path.exists(path) and not os.path.exists(path + ".tmp")
