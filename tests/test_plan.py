@@ -171,3 +171,21 @@ def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tm
     assert code == 3
     assert "--n" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp_path, capsys):
+    import replay
+
+    out = tmp_path / "retarget.mcap"
+    code = plan.main(["--target", "1.3", "0.0", "--theta", "0.2", "--retarget", "1.7", "0.2",
+                      "--theta2", "-0.2", "--at", "1.0", "--json", "--out", str(out)])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert len(summary["switch_times"]) == 2 and summary["switch_times"][0] == pytest.approx(1.0)
+    assert summary["replan_ms"] > 0
+    log = replay.read_log(str(out))
+    assert len(log.plans) == 2 and log.plans[-1].stamp == pytest.approx(summary["switch_times"][-1])
+    report = replay.replay(log)
+    failed = [c.name for c in report.checks if not c.ok]
+    assert report.ok, (failed, report.landing_error_m)
+    assert report.landing_error_m < tt.SUCCESS_TOLERANCE
