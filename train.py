@@ -160,7 +160,7 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.Thro
 class FitConfig:
     """Step 2: the autoencoder on eq. (3)."""
 
-    steps: int = 30000  # about 5 min here; the loss still falls at 12,000
+    steps: int = 30000  # about 7 min alone here (70 steps/s, with the dq, ddq terms); 14 min sharing the CPU
     batch: int = 128
     lr: float = 1e-3  # cosine-decayed to zero
     recon_floor: float = 0.1  # added to c(t) of eq. (3); 0 is the paper's weight
@@ -172,7 +172,7 @@ class FitConfig:
 class FlowConfig:
     """Step 3: flow matching of p(z | tau) on the encoded dataset."""
 
-    steps: int = 8000
+    steps: int = 30000  # about 2 min; 8,000 left flow samples 0.23 m off (median), 30,000 0.18 m
     batch: int = 256
     lr: float = 1e-3  # cosine-decayed to zero
 
@@ -181,7 +181,7 @@ class FlowConfig:
 class TMOConfig:
     """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
 
-    steps: int = 15000  # about 28 min here (9 steps/s)
+    steps: int = 12000  # about 23 min here (8.7 steps/s)
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
     lr: float = 3e-4  # after a linear warm-up; 1e-3 without one wrecked the manifold in its first steps
@@ -194,7 +194,7 @@ class TMOConfig:
     recon_time_scale: float = 0.25
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
     constraint_weight: float = 1000.0  # W, the same for every (normalised) row: a 3 % excess costs 0.9
-    constraint_offset: float = 0.0  # penalise C + offset: > 0 keeps a buffer inside the margined limits
+    constraint_offset: float = 0.02  # penalise C + offset: a 2 % buffer inside the margined limits
 
 
 @dataclasses.dataclass(frozen=True)
