@@ -336,8 +336,10 @@ def plan_throw(planner, tau: torch.Tensor, n: int, generator: torch.Generator,
                     torch.zeros(1, 7, dtype=q_current.dtype))
     pieces, release, i = _join(planner, plan, theta, rest, 0.0, transition_cfg)
     ms = 1e3 * (time.perf_counter() - t0)
+    stamps = [0.0] + [pc.t0 for pc in pieces[1:]]  # and one at the end of the transition, if any
     return Throw(tau, pieces, release, float(plan.error[i]), n, plan.n_feasible, ms,
-                 plans=[(0.0, tau, plan.z[i:i + 1], theta, release, float(plan.eta[i]))])
+                 switch_times=tuple(stamps[1:]),
+                 plans=[(st, tau, plan.z[i:i + 1], theta, release, float(plan.eta[i])) for st in stamps])
 
 
 def _join(planner, plan, theta: float, current: Boundary, t_now: float, cfg: TransitionConfig):
@@ -381,9 +383,9 @@ def retarget(planner, throw: Throw, tau2: torch.Tensor, at: float, n: int, gener
     pieces = kept + new
     switches = tuple(float(p.t0) for p in new)
     return Throw(tau2, pieces, release, float(plan.error[i]), n, plan.n_feasible, throw.plan_ms, ms,
-                 switch_times=switches,
-                 plans=throw.plans + [(switches[-1], tau2, plan.z[i:i + 1], plan.theta, release,
-                                       float(plan.eta[i]))])
+                 switch_times=tuple(s for s in throw.switch_times if s < at) + switches,
+                 plans=[pl for pl in throw.plans if pl[0] < at] + [(sw, tau2, plan.z[i:i + 1], plan.theta, release, float(plan.eta[i]))
+                                      for sw in switches])  # one /plan message at each switch
 
 
 def _state_at(planner, pieces: list[Piece], t: float) -> Boundary:

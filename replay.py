@@ -882,12 +882,17 @@ def _position_check(q: np.ndarray, limits: robot.PandaLimits, t: np.ndarray) -> 
 
 
 def _fd_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np.ndarray, unit: str,
-              fraction: float) -> CheckResult:
-    """Central differences of ``f: (L, 7)`` against the logged derivative ``df`` on interior samples."""
+              fraction: float, skip: tuple = ()) -> CheckResult:
+    """Central differences of ``f: (L, 7)`` against the logged derivative ``df`` on interior samples.
+
+    ``skip``: times [s] whose neighbouring samples are left out (a switch where ``df`` may jump).
+    """
     limit = np.asarray(limit, dtype=np.float64)
     h = (t[-1] - t[0]) / (t.shape[0] - 1)
     fd = (f[2:] - f[:-2]) / (2 * h)
     err = np.abs(fd - df[1:-1])
+    for ts in skip:  # the central difference straddles the jump of df at a switch
+        err[np.abs(t[1:-1] - ts) <= 1.5 * h] = 0.0
     ratio = err / limit
     i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
     return CheckResult(name, bool(ratio.max() <= fraction), float(err[i, j]), float(fraction * limit[j]),
@@ -1080,7 +1085,10 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
     checks += [
         _fd_check("velocity = d/dt position", log.q, log.dq, limits.dq_max, t, "rad/s", frac),
         _fd_check("acceleration = d/dt velocity", log.dq, log.ddq, limits.ddq_max, t, "rad/s^2", frac),
-        _fd_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac),
+        # At a re-targeting switch q, dq, ddq are continuous but the jerk may jump (a finite step):
+        # the samples next to each plan stamp after t = 0 are left out of this one check.
+        _fd_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac,
+                  skip=tuple(pm.stamp for pm in log.plans if pm.stamp > 0)),
         CheckResult("release position", m.release_error[0] <= config.release_position_tol,
                     m.release_error[0], config.release_position_tol, "<=", "m", plan.release_time, "tcp",
                     "plan's release_position vs PyBullet's TCP at the release time"),

@@ -184,8 +184,24 @@ def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp
     assert len(summary["switch_times"]) == 2 and summary["switch_times"][0] == pytest.approx(1.0)
     assert summary["replan_ms"] > 0
     log = replay.read_log(str(out))
-    assert len(log.plans) == 2 and log.plans[-1].stamp == pytest.approx(summary["switch_times"][-1])
+    # one /plan message at t = 0 and one at each switch; the last describes the executed throw
+    assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *summary["switch_times"]])
     report = replay.replay(log)
     failed = [c.name for c in report.checks if not c.ok]
     assert report.ok, (failed, report.landing_error_m)
     assert report.landing_error_m < tt.SUCCESS_TOLERANCE
+
+
+def test_plan_from_a_given_configuration_joins_the_nearest_candidate_and_replays(tmp_path, capsys):
+    import replay
+
+    out = tmp_path / "from_q.mcap"
+    q_c = ["0.1", "-0.4", "0.0", "-2.2", "0.0", "1.9", "0.8"]
+    code = plan.main(["--target", "1.6", "0.1", "--q-current", *q_c, "--json", "--out", str(out)])
+    assert code == 0
+    json.loads(capsys.readouterr().out)
+    log = replay.read_log(str(out))
+    assert log.q[0] == pytest.approx([float(x) for x in q_c], abs=1e-6)  # starts where the robot is
+    assert abs(log.dq[0]).max() < 1e-9 and abs(log.ddq[0]).max() < 1e-9  # at rest
+    report = replay.replay(log)
+    assert report.ok, ([c.name for c in report.checks if not c.ok], report.landing_error_m)
