@@ -195,6 +195,10 @@ class TMOConfig:
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
     constraint_weight: float = 1000.0  # W, the same for every (normalised) row: a 3 % excess costs 0.9
     constraint_offset: float = 0.02  # penalise C + offset: a 2 % buffer inside the margined limits
+    # The rate limits peak at the release, an instant that 32 random times rarely hit: also
+    # check each trajectory at eta + k * release_spread / release_points for |k| <= points // 2.
+    release_points: int = 5
+    release_spread: float = 0.1  # [s] total width of those extra times around eta
 
 
 @dataclasses.dataclass(frozen=True)
@@ -423,6 +427,12 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
             z = model.flow.sample(dmmp.DMMP.condition(tau), generator=g)
         k = cfg.times
         t = (torch.arange(k) + torch.rand(cfg.batch, k, generator=g)).to(device) * (T / k)
+        if cfg.release_points > 0:
+            with torch.no_grad():
+                eta_z = model.decoder.release_time(z)
+            n = cfg.release_points
+            offsets = (torch.arange(n, device=device) - (n - 1) / 2) * (cfg.release_spread / max(n - 1, 1))
+            t = torch.cat([t, (eta_z[:, None] + offsets).clamp(0.0, T)], 1)
         d = model.decoder.at_times(z, t)
         C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, limits)  # (B, K, 46)
         penalty = (torch.relu(C + cfg.constraint_offset) ** 2).sum(-1).mean()
