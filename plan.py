@@ -382,10 +382,11 @@ def retarget(planner, throw: Throw, tau2: torch.Tensor, at: float, n: int, gener
             kept.append(dataclasses.replace(pc, t1=min(pc.t1, at)))
     pieces = kept + new
     switches = tuple(float(p.t0) for p in new)
+    new_plans = [(sw, tau2, plan.z[i:i + 1], plan.theta, release, float(plan.eta[i]))
+                 for sw in switches]  # one /plan message at each switch
     return Throw(tau2, pieces, release, float(plan.error[i]), n, plan.n_feasible, throw.plan_ms, ms,
                  switch_times=tuple(s for s in throw.switch_times if s < at) + switches,
-                 plans=[pl for pl in throw.plans if pl[0] < at] + [(sw, tau2, plan.z[i:i + 1], plan.theta, release, float(plan.eta[i]))
-                                      for sw in switches])  # one /plan message at each switch
+                 plans=[pl for pl in throw.plans if pl[0] < at] + new_plans)
 
 
 def _state_at(planner, pieces: list[Piece], t: float) -> Boundary:

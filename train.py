@@ -193,7 +193,7 @@ class TMOConfig:
     recon_derivatives: int = 2
     recon_time_scale: float = 0.25
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
-    constraint_weight: float = 1000.0  # W, the same for every (normalised) row: a 3 % excess costs 0.9
+    constraint_weight: float = 10000.0  # W, the same for every (normalised) row: a 3 % excess costs 9
     constraint_offset: float = 0.02  # penalise C + offset: a 2 % buffer inside the margined limits
     # The rate limits peak at the release, an instant that 32 random times rarely hit: also
     # check each trajectory at eta + k * release_spread / release_points for |k| <= points // 2.
