@@ -186,10 +186,32 @@ def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp
     log = replay.read_log(str(out))
     # one /plan message at t = 0 and one at each switch; the last describes the executed throw
     assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *summary["switch_times"]])
+    # every topic, on a monotonic clock
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        times = {}
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            times.setdefault(channel.topic, []).append(message.log_time)
+    assert topics == {"/joint_states", "/plan", "/tf", "/scene"}
+    for topic, ts in times.items():
+        assert all(b >= a for a, b in zip(ts, ts[1:])), topic
+    assert (log.t[1:] > log.t[:-1]).all()
+    # continuous q, dq, ddq at both switches, read from the log itself
+    lim = robot.PandaLimits()
+    dt = float(log.t[1] - log.t[0])
+    for sw in summary["switch_times"]:
+        k = int(round(sw / dt))
+        assert abs(log.q[k] - log.q[k - 1]).max() <= max(lim.dq_max) * dt
+        assert abs(log.dq[k] - log.dq[k - 1]).max() <= max(lim.ddq_max) * dt
+        assert abs(log.ddq[k] - log.ddq[k - 1]).max() <= max(lim.dddq_max) * dt
     report = replay.replay(log)
     failed = [c.name for c in report.checks if not c.ok]
     assert report.ok, (failed, report.landing_error_m)
     assert report.landing_error_m < tt.SUCCESS_TOLERANCE
+    assert report.landing_vs_predicted_m < 0.005  # PyBullet's ball vs the plan's predicted landing
 
 
 def test_plan_from_a_given_configuration_joins_the_nearest_candidate_and_replays(tmp_path, capsys):
