@@ -416,9 +416,9 @@ class Planner:
                  success_tol: float = tt.SUCCESS_TOLERANCE, compiled: bool = False):
         self.model = model.eval()
         T = model.cfg.horizon
-        dtype = next(model.parameters()).dtype
-        self.t = torch.linspace(0.0, T, check_points, dtype=dtype)
-        self.t_dense = torch.linspace(0.0, T, int(math.ceil(dense_hz * T)) + 1, dtype=dtype)
+        dtype, device = next(model.parameters()).dtype, next(model.parameters()).device
+        self.t = torch.linspace(0.0, T, check_points, dtype=dtype, device=device)
+        self.t_dense = torch.linspace(0.0, T, int(math.ceil(dense_hz * T)) + 1, dtype=dtype, device=device)
         self.cache = BasisCache(model.decoder, self.t)
         self.dense_cache = BasisCache(model.decoder, self.t_dense)
         self.limits = tt.solver_limits()
@@ -441,7 +441,7 @@ class Planner:
         import time
 
         tt.TaskSpace().check(tau)
-        tau = tau.to(self.t.dtype)
+        tau = tau.to(dtype=self.t.dtype, device=self.t.device)
         _, theta_t, _ = tt.polar_from_task(tau)
         theta = float(theta_t)
         ms = {}
@@ -480,5 +480,5 @@ class Planner:
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float) -> Decoded:
         """The throw of ``z: (1, m)`` at times ``t: (L,)``, joint 1 turned by ``theta``."""
         with torch.no_grad():
-            d = self.model.decoder(z, t.to(self.t.dtype))
+            d = self.model.decoder(z, t.to(dtype=self.t.dtype, device=self.t.device))
         return Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)

@@ -488,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default=None, help="MCAP path (default: a timestamped file under plans/)")
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     ap.add_argument("--compile", action="store_true", help="torch.compile the checks (slow first call)")
-    ap.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    ap.add_argument("--device", default="cpu", help="torch device (default cpu; only the CPU is tested)")
     return ap
 
 
