@@ -306,11 +306,17 @@ class LatentFlow(nn.Module):
         return ((self.velocity(nu, cond, x) - (x1 - x0)) ** 2).sum(-1).mean()
 
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None, d_nu: float = 0.1,
-               x0: torch.Tensor | None = None) -> torch.Tensor:
-        """z ~ p(z | cond) for ``cond: (B, c)``: Euler steps of ``d_nu`` from x0 ~ N(0, I) -> (B, m)."""
+               x0: torch.Tensor | None = None, temperature: float = 1.0) -> torch.Tensor:
+        """z ~ p(z | cond) for ``cond: (B, c)``: Euler steps of ``d_nu`` from x0 ~ N(0, I) -> (B, m).
+
+        ``temperature`` < 1 draws x0 ~ N(0, temperature^2 I): samples nearer the modes, less
+        diverse (1 is the paper's sampler).
+        """
         B = cond.shape[0]
         m = self.z_mean.shape[0]
-        x = torch.randn(B, m, generator=generator, dtype=cond.dtype, device=cond.device) if x0 is None else x0
+        if x0 is None:
+            x0 = temperature * torch.randn(B, m, generator=generator, dtype=cond.dtype, device=cond.device)
+        x = x0
         n = int(round(1.0 / d_nu))
         for i in range(n):
             nu = torch.full((B,), i / n, dtype=cond.dtype, device=cond.device)
@@ -413,7 +419,10 @@ class Planner:
     """
 
     def __init__(self, model: DMMP, check_points: int = 100, dense_hz: float = 1000.0,
-                 success_tol: float = tt.SUCCESS_TOLERANCE, compiled: bool = False):
+                 success_tol: float = tt.SUCCESS_TOLERANCE, compiled: bool = False, temperature: float = 1.0):
+        if not 0.0 < temperature <= 1.0:
+            raise ValueError(f"temperature must be in (0, 1], got {temperature}")
+        self.temperature = temperature  # of the flow's x0; 1 = the paper's sampler
         self.model = model.eval()
         T = model.cfg.horizon
         dtype, device = next(model.parameters()).dtype, next(model.parameters()).device
@@ -432,7 +441,7 @@ class Planner:
     def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n latents from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
         cond = DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
-        return self.model.flow.sample(cond, generator=generator)
+        return self.model.flow.sample(cond, generator=generator, temperature=self.temperature)
 
     def plan(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
              prefer=None) -> Plan:

@@ -321,7 +321,7 @@ def plan_throw(planner, tau: torch.Tensor, n: int, generator: torch.Generator,
     plan = planner.plan(tau, n, generator)
     theta = plan.theta
     if plan.n_feasible == 0:
-        raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling")
+        raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
     if q_current is None:
         if not plan.feasible:
             raise NoFeasiblePlan(f"{plan.n_feasible} of {n} candidates passed the 100-point check, "
@@ -373,7 +373,7 @@ def retarget(planner, throw: Throw, tau2: torch.Tensor, at: float, n: int, gener
     current = _state_at(planner, throw.pieces, at)
     plan = planner.plan(tau2, n, generator)
     if plan.n_feasible == 0:
-        raise NoFeasiblePlan(f"none of {n} candidates for the new target passed rejection sampling")
+        raise NoFeasiblePlan(f"none of {n} candidates for the new target passed rejection sampling", n)
     new, release, i = _join(planner, plan, plan.theta, current, at, transition_cfg)
     ms = 1e3 * (time.perf_counter() - t0)
     kept = []
@@ -484,6 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the box moves to (R2, H2)")
     ap.add_argument("--theta2", default="0", help="the moved box's azimuth [rad] (default 0)")
     ap.add_argument("--at", default=None, help="log time [s] when the box moves (with --retarget)")
+    ap.add_argument("--temperature", default="1", help="flow sampling temperature in (0, 1] (default 1, the "
+                    "paper's sampler; 0.5 keeps about 1.6x as many candidates, less diverse)")
     ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
     ap.add_argument("--out", default=None, help="MCAP path (default: a timestamped file under plans/)")
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
@@ -504,7 +506,8 @@ def main(argv=None) -> int:
         print(f"plan.py: {exc}", file=sys.stderr)
         return 2
     except NoFeasiblePlan as exc:
-        print(f"plan.py: no feasible plan: {exc}. Try more samples (--n 300) or a nearer target; "
+        more = 3 * int(exc.args[1]) if len(exc.args) > 1 else 300
+        print(f"plan.py: no feasible plan: {exc.args[0]}. Try more samples (--n {more}) or a nearer target; "
               "nothing was logged.", file=sys.stderr)
         return 3
 
@@ -521,6 +524,9 @@ def _run(args, argv: list) -> int:
     if seed_f != int(seed_f) or seed_f < 0:
         raise BadInput(f"--seed: {args.seed!r}; accepted: a non-negative integer")
     n, seed = int(n_f), int(seed_f)
+    (temperature,) = _finite("--temperature", [args.temperature])
+    if not 0.0 < temperature <= 1.0:
+        raise BadInput(f"--temperature: {args.temperature!r}; accepted: a number in (0, 1]")
     q_c = _q_current(args.q_current) if args.q_current is not None else None
     tau2 = at = None
     if args.retarget is not None:
@@ -540,7 +546,7 @@ def _run(args, argv: list) -> int:
               "`python train.py`)", file=sys.stderr)
         return 4
     identity = checkpoint_identity(args.checkpoint, blob)
-    planner = dmmp.Planner(model.to(args.device), compiled=args.compile)
+    planner = dmmp.Planner(model.to(args.device), compiled=args.compile, temperature=temperature)
     g = torch.Generator().manual_seed(seed)
     if args.compile:  # compile outside the timed call
         planner.plan(tau, n, torch.Generator().manual_seed(seed + 1))

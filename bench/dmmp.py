@@ -73,6 +73,8 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--compile", action="store_true", help="torch.compile the rejection check")
+    ap.add_argument("--temperature", type=float, default=1.0,
+                    help="flow sampling temperature of the RS planner (1: the paper's sampler)")
     ap.add_argument("--out", default=os.path.join("results", "dmmp.md"))
     args = ap.parse_args(argv)
 
@@ -83,7 +85,7 @@ def main(argv=None) -> int:
     t_dense = torch.linspace(0, model.cfg.horizon, 1001)
     grids = {"seen": tt.seen_tasks(torch.float32), "unseen": tt.unseen_tasks(torch.float32)}
     table, kept_all, plan_ms, adam_s = {}, {}, [], []
-    planner = dmmp.Planner(model, compiled=args.compile)
+    planner = dmmp.Planner(model, compiled=args.compile, temperature=args.temperature)
     planner.plan(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
     for grid, tasks in grids.items():
         for name, m in rows_of.items():
