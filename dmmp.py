@@ -228,8 +228,8 @@ class BasisCache:
     def __init__(self, decoder: Decoder, t: torch.Tensor):
         with torch.no_grad():
             self.t = t
-            self.theta = [x.detach() for x in decoder.basis(t)]  # (L, N_b, 7) each
-            self.matrices = [x.permute(1, 0, 2).reshape(x.shape[1], -1).contiguous() for x in self.theta]
+            self.matrices = [x.permute(1, 0, 2).reshape(x.shape[1], -1).contiguous()  # from (L, N_b, 7)
+                             for x in decoder.basis(t)]
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3) -> Decoded:
         """``z: (B, m)`` -> trajectories on the cached grid, derivatives up to ``order``."""

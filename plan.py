@@ -303,14 +303,31 @@ class NoFeasiblePlan(RuntimeError):
     """No candidate (or no transition) passed every check."""
 
 
-def _choose_nearest(planner, plan, q_c: torch.Tensor, theta: float, lead: float):
-    """Order the feasible candidates of ``plan`` by the nearest rule: list of (row, t*, distance)."""
-    with torch.no_grad():
-        d = planner.cache.decode(planner.model.decoder, plan.z)
-        q = tt.rotate_joint1(d.q, theta) if theta else d.q
-        dist, j = nearest_switch(q_c, q, planner.t, plan.eta, lead)
-    order = torch.argsort(dist)
-    return [(int(i), float(planner.t[j[i]]), float(dist[i])) for i in order if math.isfinite(dist[i])]
+class NearestRule:
+    """The paper's nearest rule as the planner's ranking (``dmmp.Planner.plan(prefer=...)``).
+
+    Ranks the candidates that passed rejection sampling by min_{t < eta - lead} |q_c - q(t)|
+    on the planner's grid, from the decoded trajectories the planner already has, and keeps
+    each one's distance and t* (in the ranked order) for :func:`_join`.
+    """
+
+    def __init__(self, planner, q_c: torch.Tensor, theta: float, lead: float = 0.05):
+        self.planner, self.q_c, self.theta, self.lead = planner, q_c, theta, lead
+        self.dist = self.t_star = None
+
+    def __call__(self, z: torch.Tensor, d) -> torch.Tensor:
+        q = tt.rotate_joint1(d.q, self.theta) if self.theta else d.q
+        dist, j = nearest_switch(self.q_c, q, self.planner.t, d.eta, self.lead)
+        order = torch.argsort(dist)
+        self.dist, self.t_star = dist[order], self.planner.t[j[order]]
+        return order
+
+
+def _plan_nearest(planner, tau: torch.Tensor, n: int, generator: torch.Generator, q_c: torch.Tensor):
+    """``planner.plan`` ranked by the nearest rule from configuration ``q_c: (7,)``."""
+    _, theta, _ = tt.polar_from_task(tau)
+    rule = NearestRule(planner, q_c, float(theta))
+    return planner.plan(tau, n, generator, prefer=rule), rule
 
 
 def plan_throw(planner, tau: torch.Tensor, n: int, generator: torch.Generator,
@@ -318,7 +335,10 @@ def plan_throw(planner, tau: torch.Tensor, n: int, generator: torch.Generator,
                transition_cfg: TransitionConfig = TransitionConfig()) -> Throw:
     """Plan (and, with ``q_current: (7,)`` at rest, join) a throw at ``tau: (3,)`` [m]."""
     t0 = time.perf_counter()
-    plan = planner.plan(tau, n, generator)
+    if q_current is None:
+        plan = planner.plan(tau, n, generator)
+    else:
+        plan, rule = _plan_nearest(planner, tau, n, generator, q_current)
     theta = plan.theta
     if plan.n_feasible == 0:
         raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
@@ -334,7 +354,7 @@ def plan_throw(planner, tau: torch.Tensor, n: int, generator: torch.Generator,
                      plans=[(0.0, tau, plan.z[i:i + 1], theta, release, release)])
     rest = Boundary(q_current[None], torch.zeros(1, 7, dtype=q_current.dtype),
                     torch.zeros(1, 7, dtype=q_current.dtype))
-    pieces, release, i = _join(planner, plan, theta, rest, 0.0, transition_cfg)
+    pieces, release, i = _join(planner, plan, rule, rest, 0.0, transition_cfg)
     ms = 1e3 * (time.perf_counter() - t0)
     stamps = [0.0] + [pc.t0 for pc in pieces[1:]]  # and one at the end of the transition, if any
     return Throw(tau, pieces, release, float(plan.error[i]), n, plan.n_feasible, ms,
@@ -342,11 +362,22 @@ def plan_throw(planner, tau: torch.Tensor, n: int, generator: torch.Generator,
                  plans=[(st, tau, plan.z[i:i + 1], theta, release, float(plan.eta[i])) for st in stamps])
 
 
-def _join(planner, plan, theta: float, current: Boundary, t_now: float, cfg: TransitionConfig):
-    """Pieces from state ``current`` at log time ``t_now`` into the nearest feasible candidate."""
+def _join(planner, plan, rule: NearestRule, current: Boundary, t_now: float, cfg: TransitionConfig):
+    """Pieces from state ``current`` at log time ``t_now`` into the nearest feasible candidate.
+
+    ``plan`` was ranked by ``rule``; its ``chosen`` row is the nearest one that passed the
+    dense check, and the rows before it failed it. Later rows are checked only if no
+    feasible transition into the chosen one exists.
+    """
     T = planner.model.cfg.horizon
-    for i, t_star, dist in _choose_nearest(planner, plan, current.q[0], theta, lead=0.05):
-        if not planner.verify(plan.z[i:i + 1], theta):
+    theta = plan.theta
+    if plan.chosen is None:
+        raise NoFeasiblePlan(f"{plan.n_feasible} candidates passed the 100-point check, none the dense one")
+    for i in range(plan.chosen, plan.n_feasible):
+        dist, t_star = float(rule.dist[i]), float(rule.t_star[i])
+        if not math.isfinite(dist):
+            break  # ranked last: no time before its release (minus the lead) to join it
+        if i != plan.chosen and not planner.verify(plan.z[i:i + 1], theta):
             continue
         end = plan_state(planner, plan.z[i:i + 1], t_star, theta)
         if dist < 1e-9 and float(current.dq.abs().max()) < 1e-9 and t_star == 0.0:
@@ -371,10 +402,10 @@ def retarget(planner, throw: Throw, tau2: torch.Tensor, at: float, n: int, gener
                          f"release; got {at}")
     t0 = time.perf_counter()
     current = _state_at(planner, throw.pieces, at)
-    plan = planner.plan(tau2, n, generator)
+    plan, rule = _plan_nearest(planner, tau2, n, generator, current.q[0])
     if plan.n_feasible == 0:
         raise NoFeasiblePlan(f"none of {n} candidates for the new target passed rejection sampling", n)
-    new, release, i = _join(planner, plan, plan.theta, current, at, transition_cfg)
+    new, release, i = _join(planner, plan, rule, current, at, transition_cfg)
     ms = 1e3 * (time.perf_counter() - t0)
     kept = []
     for pc in throw.pieces:  # cut the old pieces at the switch
