@@ -238,14 +238,9 @@ def _cosine(opt, steps: int, warmup: int = 0):
     return torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
-def _dataset_tensors(data: trajopt.ThrowDataset, points: int, device) -> tuple:
-    """Trajectories of the dataset on ``points`` uniform times: q (M, L, 7), eta (M,), tau (M, 3), t (L,)."""
-    q, _, eta, tau, t = _dataset_states(data, points, device)
-    return q, eta, tau, t
-
-
 def _dataset_states(data: trajopt.ThrowDataset, points: int, device) -> tuple:
-    """As :func:`_dataset_tensors`, with the exact derivatives: q, (dq, ddq), eta, tau, t."""
+    """The dataset's trajectories on ``points`` uniform times, with their exact derivatives:
+    q (M, L, 7), (dq, ddq) (M, L, 7) each, eta (M,), tau (M, 3), t (L,)."""
     t = trajopt.dense_times(points, dtype=torch.float32)
     with torch.no_grad():
         st = trajopt.evaluate(data.params, t)
@@ -385,7 +380,7 @@ def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 
     """Step 3: p(z | tau) by flow matching on the frozen encoder's latents."""
     import dmmp
 
-    q, eta, tau, _ = _dataset_tensors(data, model.cfg.encoder_points, device)
+    q, _, eta, tau, _ = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z = model.encoder(q, eta)
     cond = dmmp.DMMP.condition(tau)
