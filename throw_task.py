@@ -350,3 +350,46 @@ def satisfaction(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: tor
     limits = robot.PandaLimits() if limits is None else limits
     worst = category_worst(constraint_vector(q, dq, ddq, dddq, limits, model)).amax(-2)
     return Satisfaction(ok=worst <= 0.0, worst=worst)
+
+
+# --------------------------------------------------------------------------------------
+# Table I metrics
+# --------------------------------------------------------------------------------------
+@dataclass
+class ThrowMetrics:
+    """The paper's Table I judgement of a batch of B throws."""
+
+    error: torch.Tensor  # (B,) [m] landing error (the surrogate where the ball never crosses z = h)
+    crosses: torch.Tensor  # (B,) bool: the ball comes down through the target height
+    success: torch.Tensor  # (B,) bool: crosses and error < tolerance
+    ok: torch.Tensor  # (B, 8) bool per category, CATEGORIES order, every time sample
+
+
+def throw_metrics(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
+                  q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
+                  limits: robot.PandaLimits | None = None, tolerance: float = SUCCESS_TOLERANCE,
+                  model: robot.PandaModel = robot.PANDA) -> ThrowMetrics:
+    """Success, landing error and per-category satisfaction of throws (paper Sec. IV-C).
+
+    ``q .. dddq: (B, L, 7)`` on the caller's time grid; ``q_eta, dq_eta: (B, 7)`` the
+    release state; ``tau: (3,)`` or ``(B, 3)`` [m] the target. A throw succeeds when the
+    ball comes down through z = h within ``tolerance`` of the target; the categories are
+    judged against ``limits`` (None: nominal) at every sample.
+    """
+    sat = satisfaction(q, dq, ddq, dddq, limits, model)
+    err, crosses = task_error(q_eta, dq_eta, tau.to(q_eta).expand(q_eta.shape[0], 3), model, task_space=None)
+    return ThrowMetrics(error=err, crosses=crosses, success=crosses & (err < tolerance), ok=sat.ok)
+
+
+def summarise(parts: list[ThrowMetrics]) -> dict:
+    """Pool batches into one Table I row: ``n``, ``SR`` [%], ``Error`` [m, mean], and each
+    category [% satisfied]. An empty pool gives ``{"n": 0}``."""
+    parts = [p for p in parts if p.error.numel()]
+    if not parts:
+        return {"n": 0}
+    success = torch.cat([p.success for p in parts]).double()
+    ok = torch.cat([p.ok for p in parts]).double()
+    row = {"n": int(success.numel()), "SR": 100 * float(success.mean()),
+           "Error": float(torch.cat([p.error for p in parts]).double().mean())}
+    row.update({c: 100 * float(ok[:, i].mean()) for i, c in enumerate(CATEGORIES)})
+    return row

@@ -4,6 +4,8 @@ Commands:
     python train.py                                  # steps 2-4 from the shipped dataset (~35 min here)
     python train.py --quick                          # tiny models, seconds (what the tests run)
     python train.py --paper                          # the paper's 1024-wide networks (hours on a CPU)
+    python train.py --model mmp                      # Table I baseline: discrete AE + mixture prior
+    python train.py --model mmfp                     # Table I baseline: discrete AE + latent flow
     python train.py collect                          # step 1: all 40 seen tasks, default runs per task
     python train.py collect --runs-per-task 300      # the paper's N
     python train.py collect --shard 3/8              # one of 8 shards (any scheduler can run them)
@@ -20,6 +22,9 @@ Steps 2-4 write ``<out-dir>/{fit,flow,tmo}.pt`` (``dmmp.save_checkpoint``) and a
 curve per stage (``curve_<stage>.csv`` and ``.png``); a finished stage is loaded, not rerun,
 and a stage in progress resumes from its last partial checkpoint (every 500 steps). The
 final model is copied to ``checkpoints/dmmp.pt`` (``dmmp_<preset>.pt`` for other presets).
+The baselines (``--model mmp|mmfp``) share ``runs/baselines_<preset>``: one ``fit.pt`` (the
+discrete autoencoder, trained by whichever runs first) and ``mmp.pt`` / ``mmfp.pt``; they end in
+``checkpoints/<model>.pt``.
 
 Units: rad, s, m. Tasks: ``throw_task.seen_tasks()`` (r in 1.1..2.0, h in 0..0.3).
 """
@@ -481,6 +486,144 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, log=print, seed: 
     return model
 
 
+# --------------------------------------------------------------------------------------
+# The baselines of Table I: MMP and MMFP on a discrete-time autoencoder
+# --------------------------------------------------------------------------------------
+GMM_COMPONENTS = (1, 2, 3, 4, 6, 8)  # candidates for the MMP mixtures, chosen on held-out latents
+
+
+def baseline_config(preset: Preset, kind: str):
+    """The MMP / MMFP config of a preset: DMMP's latent size, widths, depths and L."""
+    import dmmp
+
+    m = preset.model
+    return dmmp.MMPConfig(prior=kind, latent_dim=m.latent_dim, encoder_points=m.encoder_points, width=m.width,
+                          depth=m.depth, horizon=m.horizon, flow_width=m.flow_width, flow_depth=m.flow_depth)
+
+
+def fit_discrete_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0,
+                          device="cpu") -> None:
+    """The baselines' autoencoder on the same loss as DMMP's step 2 (eq. (3) with the same floor
+    and derivative terms), its dq and ddq from finite differences on the L-point grid."""
+    import dmmp
+
+    q, dq, eta, _, t = _dataset_states(data, model.cfg.encoder_points, device)
+    x = torch.cat([q.flatten(1), eta[:, None]], 1)
+    model.encoder.in_mean.copy_(x.mean(0))
+    model.encoder.in_std.copy_(x.std(0).clamp_min(1e-3))
+    M = q.shape[0]
+
+    def step(g):
+        idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
+        d = model.decoder(model.encoder(q[idx], eta[idx]))
+        extra = {}
+        if cfg.recon_derivatives >= 1:
+            extra.update(dq_hat=d.dq, dq=dq[0][idx])
+        if cfg.recon_derivatives >= 2:
+            extra.update(ddq_hat=d.ddq, ddq=dq[1][idx])
+        loss = dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t, floor=cfg.recon_floor,
+                                        time_scale=cfg.recon_time_scale, **extra)
+        return {"loss": loss}
+
+    params = list(model.encoder.parameters()) + list(model.decoder.parameters())
+    _loop("fit", cfg.steps, model, params, cfg.lr, step, out_dir, log, seed)
+
+
+def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cpu",
+                 candidates: tuple = GMM_COMPONENTS, held_out: float = 0.2) -> dict:
+    """MMP's prior: one full-covariance Gaussian mixture per seen task over its standardised latents.
+
+    The number of components k is the candidate with the largest held-out log-likelihood
+    summed over tasks (a random ``held_out`` share of each task's latents); the mixtures are
+    then refitted on all latents with that k. Writes ``gmm_selection.csv``; returns
+    ``{k: held-out log-likelihood per latent}``.
+    """
+    import csv
+
+    import dmmp
+
+    q, _, eta, tau, _ = _dataset_states(data, model.cfg.encoder_points, device)
+    with torch.no_grad():
+        z = model.encoder(q, eta)
+    cond = dmmp.DMMP.condition(tau)
+    model.flow.fit_normalisation(z, cond)
+    x = ((z - model.flow.z_mean) / model.flow.z_std).double()
+    g = torch.Generator().manual_seed(seed)
+    tasks = sorted(set(data.task_index.tolist()))
+    groups = [x[(data.task_index == i).to(x.device)] for i in tasks]
+    splits = []
+    for xs in groups:
+        perm = torch.randperm(xs.shape[0], generator=g).to(x.device)
+        n_test = max(1, int(round(held_out * xs.shape[0])))
+        splits.append((xs[perm[n_test:]], xs[perm[:n_test]]))
+    smallest = min(train.shape[0] for train, _ in splits)
+    scores = {}
+    for k in [k for k in candidates if k <= smallest]:
+        ll = [dmmp.gmm_log_prob(test, *dmmp.fit_gmm(train, k, g)) for train, test in splits]
+        scores[k] = float(torch.cat(ll).mean())
+        log(f"  mmp: k = {k}: held-out log-likelihood {scores[k]:.2f} per latent", flush=True)
+    best = max(scores, key=scores.get)
+    fits = [dmmp.fit_gmm(xs, best, g) for xs in groups]
+    cond_t = torch.stack([cond[(data.task_index == i).to(cond.device)][0] for i in tasks])
+    model.set_mixtures(cond_t, *(torch.stack([f[j] for f in fits]).float() for j in range(3)))
+    log(f"  mmp: {best} component(s) per task, {len(tasks)} tasks")
+    with open(os.path.join(out_dir, "gmm_selection.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["components", "held_out_log_likelihood_per_latent", "chosen"])
+        for k, v in scores.items():
+            w.writerow([k, f"{v:.4f}", int(k == best)])
+    return scores
+
+
+def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, log=print, seed: int = 0,
+                 device="cpu"):
+    """MMP or MMFP: the discrete autoencoder (``fit.pt``), then its prior (``<kind>.pt``):
+    mixtures for ``mmp``, the flow of step 3 (same config) for ``mmfp``. Resumable as
+    :func:`run_pipeline`. Both baselines share one ``out_dir`` by default, so the second
+    one reuses the first one's autoencoder (the issue's "same discrete-time autoencoder")."""
+    import dmmp
+
+    data = trajopt.ThrowDataset.load(data_path)
+    os.makedirs(out_dir, exist_ok=True)
+    torch.manual_seed(seed)
+    model = dmmp.DiscreteMMP(baseline_config(preset, kind)).to(device)
+    extra = {"preset": preset.name, "model": kind, "data": data_path, "n_throws": len(data), "seed": seed,
+             "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow)}
+    log(f"train: {kind.upper()} baseline, preset {preset.name}, {len(data)} throws, into {out_dir}")
+    path = os.path.join(out_dir, "fit.pt")
+    if os.path.exists(path):
+        loaded, blob = dmmp.load_checkpoint(path, kinds=("mmp", "mmfp"))
+        if blob.get("extra", {}).get("preset") != preset.name:
+            raise ValueError(f"{path} belongs to preset {blob.get('extra', {}).get('preset')!r}, "
+                             f"not {preset.name!r}; use another --out-dir")
+        model.load_state_dict(loaded.state_dict())
+        log(f"stage fit: done before, loaded {path}")
+    else:
+        log("stage fit:")
+        t0 = time.perf_counter()
+        model.train()
+        fit_discrete_manifold(model, data, preset.fit, out_dir, log, seed, device)
+        seconds = time.perf_counter() - t0
+        dmmp.save_checkpoint(path, model, stage="fit", extra={**extra, "fit_seconds": seconds})
+        log(f"stage fit: {time.perf_counter() - t0:.0f} s, checkpoint {path}")
+    path = os.path.join(out_dir, f"{kind}.pt")
+    if os.path.exists(path):
+        model.load_state_dict(dmmp.load_checkpoint(path, kinds=(kind,))[0].state_dict())
+        log(f"stage prior: done before, loaded {path}")
+        return model
+    log("stage prior:")
+    t0 = time.perf_counter()
+    if kind == "mmp":
+        extra["gmm_selection"] = {str(k): v for k, v in fit_mixtures(model, data, out_dir, log, seed + 1,
+                                                                      device).items()}
+    else:
+        fit_flow(model, data, preset.flow, out_dir, log, seed + 1, device)
+    seconds = time.perf_counter() - t0
+    dmmp.save_checkpoint(path, model, stage="prior", extra={**extra, "prior_seconds": seconds})
+    log(f"stage prior: {time.perf_counter() - t0:.0f} s, checkpoint {path}")
+    return model
+
+
 def _add_collect_args(ap: argparse.ArgumentParser) -> None:
     d = CollectConfig()
     ap.add_argument("--runs-per-task", type=int, default=d.runs_per_task, help="N optimisations per task")
@@ -515,6 +658,8 @@ def main(argv=None) -> int:
                     help="where the final model goes (default checkpoints/dmmp.pt, or dmmp_<preset>.pt)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    ap.add_argument("--model", choices=("dmmp", "mmp", "mmfp"), default="dmmp",
+                    help="dmmp (steps 2-4), or a Table I baseline: mmp (mixture prior) / mmfp (flow)")
     for stage in ("fit", "flow", "tmo"):
         ap.add_argument(f"--{stage}-steps", type=int, default=None, help=f"override the {stage} steps")
     sub = ap.add_subparsers(dest="command")
@@ -556,14 +701,22 @@ def _train(args) -> int:
                 raise ValueError(f"--{stage}-steps must be >= 1, got {steps}")
             stage_cfg = dataclasses.replace(getattr(preset, stage), steps=steps)
             preset = dataclasses.replace(preset, **{stage: stage_cfg})
-    out_dir = args.out_dir or os.path.join("runs", f"dmmp_{name}")
-    default_name = "dmmp.pt" if name == "default" else f"dmmp_{name}.pt"
+    prefix = "dmmp" if args.model == "dmmp" else args.model
+    out_dir = args.out_dir or os.path.join("runs", f"{'dmmp' if prefix == 'dmmp' else 'baselines'}_{name}")
+    default_name = f"{prefix}.pt" if name == "default" else f"{prefix}_{name}.pt"
     final = args.checkpoint or os.path.join("checkpoints", default_name)
     if not os.path.exists(args.data):
         raise FileNotFoundError(f"no dataset at {args.data}; make one with `python train.py collect`")
-    run_pipeline(preset, args.data, out_dir, seed=args.seed, device=args.device)
+    if args.model == "dmmp":
+        run_pipeline(preset, args.data, out_dir, seed=args.seed, device=args.device)
+        last = "tmo.pt"
+    else:
+        if args.tmo_steps is not None:
+            raise ValueError(f"--tmo-steps: the {args.model.upper()} baseline has no TMO stage")
+        run_baseline(preset, args.model, args.data, out_dir, seed=args.seed, device=args.device)
+        last = f"{args.model}.pt"
     os.makedirs(os.path.dirname(final) or ".", exist_ok=True)
-    shutil.copyfile(os.path.join(out_dir, "tmo.pt"), final)
+    shutil.copyfile(os.path.join(out_dir, last), final)
     print(f"train: final model -> {final}")
     return 0
 

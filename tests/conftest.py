@@ -11,6 +11,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import robot  # noqa: E402
 
+DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "throws.pt")
+
 
 # PyBullet link indices of the stock panda.urdf for our FRAMES (link0 is the base, -1).
 BULLET_LINK = {"link1": 0, "link2": 1, "link3": 2, "link4": 3, "link5": 4, "link6": 5,
@@ -72,3 +74,19 @@ def set_joints(p, client, body, q, dq=None):
 
 def as_t(x) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=torch.float64)
+
+
+def quick_args(out, ck) -> list:
+    """``train.py --quick`` on the shipped dataset into ``out / "stages"``, final model ``ck``."""
+    return ["--quick", "--data", DATA, "--out-dir", str(out / "stages"), "--checkpoint", str(ck)]
+
+
+@pytest.fixture(scope="session")
+def quick_run(tmp_path_factory):
+    """One `python train.py --quick` run for the whole session: (out dir, final checkpoint)."""
+    import train
+
+    out = tmp_path_factory.mktemp("quick")
+    ck = out / "final.pt"
+    assert train.main(quick_args(out, ck)) == 0
+    return out, ck

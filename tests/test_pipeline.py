@@ -8,20 +8,9 @@ import torch
 import dmmp
 import throw_task as tt
 import train
+from conftest import quick_args
 
 DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "throws.pt")
-
-
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("quick")
-    ck = out / "final.pt"
-    assert train.main(_args(out, ck)) == 0
-    return out, ck
-
-
-def _args(out, ck) -> list:
-    return ["--quick", "--data", DATA, "--out-dir", str(out / "stages"), "--checkpoint", str(ck)]
 
 
 def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
@@ -38,7 +27,7 @@ def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
 
 def test_rerun_resumes_from_the_stage_checkpoints(quick_run, capsys):
     out, ck = quick_run
-    assert train.main(_args(out, ck)) == 0
+    assert train.main(quick_args(out, ck)) == 0
     text = capsys.readouterr().out
     assert text.count("done before, loaded") == 3
 
