@@ -13,6 +13,9 @@
   matching on the straight (optimal-transport) path z_nu = (1 - nu) z0 + nu z1 and sampled
   by Euler steps of d nu = 0.1 (paper Sec. II-C, IV). Its flow time is called ``nu`` here
   (the paper's s), because ``s`` is the trajectory phase t / T everywhere else.
+- :class:`DiscreteMMP`: the Table I baselines on a discrete-time autoencoder (the decoder
+  writes q at L grid times plus eta; derivatives by :func:`finite_differences`), with a
+  Gaussian mixture per seen task (MMP, :func:`fit_gmm`) or the same latent flow (MMFP).
 
 Conventions: rad, s, m; ``z: (B, m)`` latent, ``t: (L,)`` time [s], ``tau: (B, 3)`` target;
 ``q: (B, L, 7)``. Normalisation statistics are buffers, so they travel with a checkpoint.
