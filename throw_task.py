@@ -382,8 +382,9 @@ def throw_metrics(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: to
 
 
 def summarise(parts: list[ThrowMetrics]) -> dict:
-    """Pool batches into one Table I row: ``n``, ``SR`` [%], ``Error`` [m, mean], and each
-    category [% satisfied]. An empty pool gives ``{"n": 0}``."""
+    """Pool batches into one Table I row: ``n``, ``SR`` [%], ``Error`` [m, mean], each
+    category [% satisfied] and ``All`` [% satisfying every category]. An empty pool gives
+    ``{"n": 0}``."""
     parts = [p for p in parts if p.error.numel()]
     if not parts:
         return {"n": 0}
@@ -392,4 +393,5 @@ def summarise(parts: list[ThrowMetrics]) -> dict:
     row = {"n": int(success.numel()), "SR": 100 * float(success.mean()),
            "Error": float(torch.cat([p.error for p in parts]).double().mean())}
     row.update({c: 100 * float(ok[:, i].mean()) for i, c in enumerate(CATEGORIES)})
+    row["All"] = 100 * float(ok.all(1).mean())  # every category at once
     return row

@@ -1,8 +1,8 @@
 """The paper's Table I on this machine, with the figures of its Sec. IV (Fig. 6, 7, 8).
 
 Rows: TO (Adam), TO (SLSQP), TO (COBYLA), MMP, MMFP, DMMFP, DMMFP + TMO, DMMFP + TMO + RS.
-Columns: SR, Error and the per-category satisfaction (JL .. COL, + FLR) on the seen and the
-unseen grid, # Traj and Time. The paper's row is printed under each measured row.
+Columns: SR, Error and the per-category satisfaction (JL .. COL, + FLR, + All: every category)
+on the seen and the unseen grid, # Traj and Time. The paper's row is printed under each measured row.
 
 How each row is judged (``throw_task.throw_metrics``, nominal limits, success = the ball
 comes down through z = h within 4 cm of the target):
@@ -47,7 +47,7 @@ import robot  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
 
-COLS = ("SR", "Error", "JL", "JVL", "JAL", "JJL", "CVL", "JTL", "COL", "FLR")
+COLS = ("SR", "Error", "JL", "JVL", "JAL", "JJL", "CVL", "JTL", "COL", "FLR", "All")
 ROWS = ("TO (Adam)", "TO (SLSQP)", "TO (COBYLA)", "MMP", "MMFP", "DMMFP", "DMMFP + TMO", "DMMFP + TMO + RS")
 # The paper's Table I (seen, unseen: SR, Error, JL, JVL, JAL, JJL, CVL, JTL, COL; # Traj; Time).
 PAPER = {
@@ -225,8 +225,8 @@ def build_table(measured: dict, counts: dict) -> tuple[list[str], list[dict]]:
                          + " | ".join(_fmt(c, summary.get(c)) for c in COLS)
                          + f" | {traj} | {_time_text(seconds)} |")
             paper = PAPER[name]
-            lines.append("| | *paper* | | " + " | ".join(f"*{v:g}*" for v in paper[k]) + " | - | "
-                         f"*{paper[2]}* | *{paper[3]}* |")
+            cells = [f"*{v:g}*" for v in paper[k]] + ["-"] * (len(COLS) - len(paper[k]))
+            lines.append("| | *paper* | | " + " | ".join(cells) + f" | *{paper[2]}* | *{paper[3]}* |")
             rows.append({"method": name, "grid": grid, "n": summary.get("n", 0),
                          **{c: summary.get(c, "") for c in COLS}, "traj": traj,
                          "time_median_s": statistics.median(seconds) if seconds else "",
@@ -488,7 +488,8 @@ def main(argv=None) -> int:
         "at 1,001 times with exact derivatives.",
         "- MMP: one Gaussian mixture per seen task (components chosen on held-out latents); an unseen "
         "task takes the mixture of its nearest seen task.",
-        "- FLR (floor clearance) is this project's extra category; the paper has no such column.",
+        "- FLR (floor clearance) is this project's extra category, All the share of throws that satisfy "
+        "every category at once; the paper has neither column.",
         "- Italic rows: the paper's Table I (RTX 3090 for the learned rows; its # Traj for RS is the "
         "number kept).",
     ]

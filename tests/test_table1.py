@@ -102,6 +102,7 @@ def test_summarise_pools_batches_into_percentages():
     row = tt.summarise([a, b])
     assert row["n"] == 4 and row["SR"] == pytest.approx(50.0) and row["Error"] == pytest.approx(0.075)
     assert row["JVL"] == pytest.approx(75.0) and row["JL"] == pytest.approx(100.0)
+    assert row["All"] == pytest.approx(75.0)
     assert tt.summarise([]) == {"n": 0}
 
 
