@@ -129,10 +129,17 @@ def run_to(jobs: list[dict], workers: int, log=print) -> list[dict]:
             report(solve_problem(j))
     else:
         import multiprocessing as mp
+        import signal
 
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for r in pool.imap_unordered(solve_problem, jobs):
-                report(r)
+        # A SIGTERM (kill, a scheduler's timeout) must not leave the workers running on: turn it
+        # into SystemExit, so that the pool's context manager terminates them.
+        previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+        try:
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for r in pool.imap_unordered(solve_problem, jobs):
+                    report(r)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     return out
 
 
