@@ -393,5 +393,5 @@ def summarise(parts: list[ThrowMetrics]) -> dict:
     row = {"n": int(success.numel()), "SR": 100 * float(success.mean()),
            "Error": float(torch.cat([p.error for p in parts]).double().mean())}
     row.update({c: 100 * float(ok[:, i].mean()) for i, c in enumerate(CATEGORIES)})
-    row["All"] = 100 * float(ok.all(1).mean())  # every category at once
+    row["All"] = 100 * float((ok > 0).all(1).double().mean())  # every category at once
     return row
