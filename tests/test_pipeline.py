@@ -8,6 +8,7 @@ import torch
 import dmmp
 import throw_task as tt
 import train
+import trajopt
 from conftest import quick_args
 
 DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "throws.pt")
@@ -78,3 +79,25 @@ def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check
     err = independent_landing_error(q_eta, dq_eta, tau.double().numpy())
     assert err == pytest.approx(float(plan.error[plan.chosen]), abs=1e-3)
     assert err < tt.SUCCESS_TOLERANCE
+
+
+def test_task_coordinates_span_the_task_space_corners():
+    tau = torch.tensor([[1.1, 0.0, 0.0], [0.0, 2.0, 0.3], [1.55 * 0.6, 1.55 * 0.8, 0.15]])
+    assert torch.allclose(train.task_coordinates(tau), torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0]]),
+                          atol=1e-6)
+
+
+def test_shipped_model_latents_carry_the_task_in_their_first_two_coordinates():
+    model, blob = dmmp.load_checkpoint(os.path.join(os.path.dirname(DATA), "..", "checkpoints", "dmmp.pt"))
+    assert blob["extra"]["fit"]["task_latent_weight"] > 0
+    data = trajopt.ThrowDataset.load(DATA)
+    q, _, eta, tau, _ = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    with torch.no_grad():
+        z = model.encoder(q, eta)
+        coords = train.task_coordinates(tau)
+        assert float((z[:, :2] - coords).abs().max()) < 0.05
+        # and so do the flow's samples for a target between the grid tasks
+        tau_new = torch.tensor([[1.63, 0.0, 0.17]])
+        g = torch.Generator().manual_seed(0)
+        zs = model.flow.sample(dmmp.DMMP.condition(tau_new).expand(200, 2), generator=g)
+        assert float((zs[:, :2] - train.task_coordinates(tau_new)).abs().median()) < 0.05
