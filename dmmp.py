@@ -330,17 +330,23 @@ class LatentFlow(nn.Module):
 # --------------------------------------------------------------------------------------
 # The model and its checkpoint
 # --------------------------------------------------------------------------------------
+def _joint_range(q_min, q_max) -> tuple[torch.Tensor, torch.Tensor]:
+    """The decoders' squash range (7,) each, float32: the given one, or the margined joint range."""
+    lim = tt.solver_limits()
+    q_min = torch.tensor(lim.q_min) if q_min is None else torch.as_tensor(q_min)
+    q_max = torch.tensor(lim.q_max) if q_max is None else torch.as_tensor(q_max)
+    return q_min.float(), q_max.float()
+
+
 class DMMP(nn.Module):
     """Encoder, decoder and latent flow of one DMMP model (conditioned on tau = (r, h))."""
 
     def __init__(self, cfg: DMMPConfig = DMMPConfig(), q_min=None, q_max=None):
         super().__init__()
-        lim = tt.solver_limits()
-        q_min = torch.tensor(lim.q_min) if q_min is None else torch.as_tensor(q_min)
-        q_max = torch.tensor(lim.q_max) if q_max is None else torch.as_tensor(q_max)
+        q_min, q_max = _joint_range(q_min, q_max)
         self.cfg = cfg
         self.encoder = Encoder(cfg)
-        self.decoder = Decoder(cfg, q_min.float(), q_max.float())
+        self.decoder = Decoder(cfg, q_min, q_max)
         self.flow = LatentFlow(cfg.latent_dim, 2, cfg.flow_width, cfg.flow_depth)
 
     @staticmethod
@@ -641,12 +647,10 @@ class DiscreteMMP(nn.Module):
         super().__init__()
         if cfg.prior not in ("mmp", "mmfp"):
             raise ValueError(f"MMPConfig.prior={cfg.prior!r}; accepted: 'mmp', 'mmfp'")
-        lim = tt.solver_limits()
-        q_min = torch.tensor(lim.q_min) if q_min is None else torch.as_tensor(q_min)
-        q_max = torch.tensor(lim.q_max) if q_max is None else torch.as_tensor(q_max)
+        q_min, q_max = _joint_range(q_min, q_max)
         self.cfg = cfg
         self.encoder = Encoder(cfg)
-        self.decoder = DiscreteDecoder(cfg, q_min.float(), q_max.float())
+        self.decoder = DiscreteDecoder(cfg, q_min, q_max)
         self.flow = LatentFlow(cfg.latent_dim, 2, cfg.flow_width, cfg.flow_depth)
         self._gmm_buffers(cfg.n_tasks, cfg.components)
 

@@ -375,9 +375,9 @@ def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: st
         os.remove(partial)
 
 
-def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
-    """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2) (with the floor and
-    derivative terms of ``cfg``), plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
+def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, device, recon) -> None:
+    """The fit loop shared by DMMP and the baselines: encoder input standardisation, then
+    ``recon(z, idx, q, dq, eta, t)`` plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
     q, dq, eta, tau, t = _dataset_states(data, model.cfg.encoder_points, device)
     x = torch.cat([q.flatten(1), eta[:, None]], 1)
     model.encoder.in_mean.copy_(x.mean(0))
@@ -388,8 +388,7 @@ def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int
     def step(g):
         idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
         z = model.encoder(q[idx], eta[idx])
-        loss = _recon(model, z, idx, q, dq, eta, t, cfg.recon_floor, cfg.recon_derivatives,
-                      cfg.recon_time_scale)
+        loss = recon(z, idx, q, dq, eta, t)
         if cfg.task_latent_weight > 0:
             task = ((z[:, :2] - coords[idx]) ** 2).sum(-1).mean()
             return {"loss": loss + cfg.task_latent_weight * task, "recon": loss.detach(),
@@ -398,6 +397,16 @@ def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int
 
     params = list(model.encoder.parameters()) + list(model.decoder.parameters())
     _loop("fit", cfg.steps, model, params, cfg.lr, step, out_dir, log, seed)
+
+
+def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
+    """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2) (with the floor and
+    derivative terms of ``cfg``), plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
+    def recon(z, idx, q, dq, eta, t):
+        return _recon(model, z, idx, q, dq, eta, t, cfg.recon_floor, cfg.recon_derivatives,
+                      cfg.recon_time_scale)
+
+    _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
 
 
 def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
@@ -527,32 +536,17 @@ def fit_discrete_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, 
     finite differences on the L-point grid."""
     import dmmp
 
-    q, dq, eta, tau, t = _dataset_states(data, model.cfg.encoder_points, device)
-    x = torch.cat([q.flatten(1), eta[:, None]], 1)
-    model.encoder.in_mean.copy_(x.mean(0))
-    model.encoder.in_std.copy_(x.std(0).clamp_min(1e-3))
-    M = q.shape[0]
-    coords = task_coordinates(tau)
-
-    def step(g):
-        idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
-        z = model.encoder(q[idx], eta[idx])
+    def recon(z, idx, q, dq, eta, t):
         d = model.decoder(z)
         extra = {}
         if cfg.recon_derivatives >= 1:
             extra.update(dq_hat=d.dq, dq=dq[0][idx])
         if cfg.recon_derivatives >= 2:
             extra.update(ddq_hat=d.ddq, ddq=dq[1][idx])
-        loss = dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t, floor=cfg.recon_floor,
+        return dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t, floor=cfg.recon_floor,
                                         time_scale=cfg.recon_time_scale, **extra)
-        if cfg.task_latent_weight > 0:
-            task = ((z[:, :2] - coords[idx]) ** 2).sum(-1).mean()
-            return {"loss": loss + cfg.task_latent_weight * task, "recon": loss.detach(),
-                    "task": task.detach()}
-        return {"loss": loss}
 
-    params = list(model.encoder.parameters()) + list(model.decoder.parameters())
-    _loop("fit", cfg.steps, model, params, cfg.lr, step, out_dir, log, seed)
+    _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
 
 
 def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cpu",
