@@ -26,32 +26,16 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import dmmp  # noqa: E402
-import robot  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
 
 
-def judge(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor, t_dense: torch.Tensor) -> dict:
-    """Success and per-category satisfaction of decoded throws ``z: (B, m)`` for ``tau: (3,)``."""
+def judge(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor, t_dense: torch.Tensor) -> tt.ThrowMetrics:
+    """Table I judgement (``throw_task.throw_metrics``) of decoded throws ``z: (B, m)`` for ``tau: (3,)``."""
     with torch.no_grad():
         d = model.decoder(z, t_dense)
-        sat = tt.satisfaction(d.q, d.dq, d.ddq, d.dddq, robot.PandaLimits())
-        err, crosses = model.decoder.landing_error(z, d.eta, tau)
-    success = crosses & (err < tt.SUCCESS_TOLERANCE)
-    return {"n": z.shape[0], "success": success.float().sum().item(), "error": err.sum().item(),
-            **{c: sat[c].float().sum().item() for c in tt.CATEGORIES}}
-
-
-def add(total: dict, part: dict) -> None:
-    for k, v in part.items():
-        total[k] = total.get(k, 0.0) + v
-
-
-def row(total: dict) -> dict:
-    n = max(total.get("n", 0.0), 1.0)
-    out = {"SR": 100 * total["success"] / n, "Error": total["error"] / n}
-    out.update({c: 100 * total[c] / n for c in tt.CATEGORIES})
-    return out
+        rel = model.decoder.at_times(z, d.eta[:, None])
+        return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, rel.q[:, 0], rel.dq[:, 0], tau)
 
 
 def adam_time(tau: torch.Tensor) -> float:
@@ -89,21 +73,21 @@ def main(argv=None) -> int:
     planner.plan(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
     for grid, tasks in grids.items():
         for name, m in rows_of.items():
-            total = {}
+            parts = []
             for i, tau in enumerate(tasks):
                 g = torch.Generator().manual_seed(args.seed * 1000 + i)
                 with torch.no_grad():
                     z = m.flow.sample(dmmp.DMMP.condition(tau[None]).expand(args.samples, 2), generator=g)
-                add(total, judge(m, z, tau, t_dense))
-            table[(name, grid)] = row(total)
-        total, kept = {}, []
+                parts.append(judge(m, z, tau, t_dense))
+            table[(name, grid)] = tt.summarise(parts)
+        parts, kept = [], []
         for i, tau in enumerate(tasks):
             plan = planner.plan(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i))
             plan_ms.append(plan.ms["total"])
             kept.append(plan.n_feasible)
             if plan.n_feasible:
-                add(total, judge(model, plan.z, tau, t_dense))
-        table[("DMMFP + TMO + RS", grid)] = row(total) if total else {}
+                parts.append(judge(model, plan.z, tau, t_dense))
+        table[("DMMFP + TMO + RS", grid)] = tt.summarise(parts)
         kept_all[grid] = kept
         print(f"{grid}: kept per task min {min(kept)}, mean {statistics.mean(kept):.1f} of {args.samples}",
               flush=True)
@@ -113,7 +97,7 @@ def main(argv=None) -> int:
     cols = ["SR", "Error"] + list(tt.CATEGORIES)
     lines = ["| method | grid | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for (name, grid), r in table.items():
-        if r:
+        if r["n"]:
             lines.append(f"| {name} | {grid} | " + " | ".join(
                 f"{r[c]:.3f}" if c == "Error" else f"{r[c]:.1f}" for c in cols) + " |")
     med = statistics.median(plan_ms)
