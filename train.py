@@ -199,7 +199,7 @@ class FlowConfig:
 class TMOConfig:
     """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
 
-    steps: int = 12000  # about 23 min here (8.7 steps/s)
+    steps: int = 16000  # about 37 min here (7.2 steps/s)
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
     lr: float = 3e-4  # after a linear warm-up; 1e-3 without one wrecked the manifold in its first steps
@@ -212,11 +212,21 @@ class TMOConfig:
     recon_time_scale: float = 0.25
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
     constraint_weight: float = 10000.0  # W, the same for every (normalised) row: a 3 % excess costs 9
+    # Both weights grow geometrically over the run, by this factor at its end (1: constant, the
+    # paper's). As the landing error shrinks, its gradient (~ weight x error) shrinks with it and
+    # the reconstruction and jerk terms take over; growing weights keep pulling the error down,
+    # and the constraint weight grows with the task's so that precision is not bought with limits.
+    weight_growth: float = 100.0  # 12,000 steps at 1: SR 76 / 79 %; 16,000 at 100: 94 / 96 %
     constraint_offset: float = 0.02  # penalise C + offset: a 2 % buffer inside the margined limits
     # The rate limits peak at the release, an instant that 32 random times rarely hit: also
     # check each trajectory at eta + k * release_spread / release_points for |k| <= points // 2.
     release_points: int = 5
     release_spread: float = 0.1  # [s] total width of those extra times around eta
+
+    def weights(self, step: int) -> tuple[float, float]:
+        """(task weight, constraint weight W) at ``step`` of ``steps``."""
+        grow = self.weight_growth ** (min(max(step, 0), self.steps) / self.steps)
+        return self.task_weight * grow, self.constraint_weight * grow
 
 
 @dataclasses.dataclass(frozen=True)
@@ -348,7 +358,8 @@ def _resume_partial(path: str, model, opt, sched, curve: _Curve, log) -> int:
 
 def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: str, log, seed: int,
           save_every: int = 500, warmup: int = 0, grad_clip: float = 0.0) -> None:
-    """Run ``step_fn(generator) -> dict of losses`` ``steps`` times with Adam + cosine decay, resumably.
+    """Run ``step_fn(generator, step) -> dict of losses`` for step = 1..``steps`` with Adam + cosine
+    decay, resumably.
 
     ``grad_clip > 0`` clips the global gradient norm (the curve then logs it as ``grad``).
     """
@@ -360,7 +371,7 @@ def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: st
     start = _resume_partial(partial, model, opt, sched, curve, log)
     g = torch.Generator().manual_seed(seed + start)
     for step in range(start + 1, steps + 1):
-        losses = step_fn(g)
+        losses = step_fn(g, step)
         opt.zero_grad()
         losses["loss"].backward()
         if grad_clip > 0:
@@ -385,7 +396,7 @@ def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, 
     M = q.shape[0]
     coords = task_coordinates(tau)
 
-    def step(g):
+    def step(g, k):
         idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
         z = model.encoder(q[idx], eta[idx])
         loss = recon(z, idx, q, dq, eta, t)
@@ -420,7 +431,7 @@ def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 
     model.flow.fit_normalisation(z, cond)
     M = z.shape[0]
 
-    def step(g):
+    def step(g, k):
         idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
         return {"loss": model.flow.loss(z[idx], cond[idx], generator=g)}
 
@@ -449,7 +460,8 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         p.requires_grad_(False)
     w1 = tt.ObjectiveConfig().w_jerk
 
-    def step(g):
+    def step(g, k):
+        w_task, w_constraint = cfg.weights(k)
         tau = sample_tasks(cfg.batch, g).to(device)
         with torch.no_grad():
             z = model.flow.sample(dmmp.DMMP.condition(tau), generator=g)
@@ -466,11 +478,11 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         penalty = (torch.relu(C + cfg.constraint_offset) ** 2).sum(-1).mean()
         err, _ = model.decoder.landing_error(z, d.eta, tau)
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
-        task = (cfg.task_weight * err ** 2).mean() + w1 * jerk
+        task = (w_task * err ** 2).mean() + w1 * jerk
         idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)
         recon = _recon(model, z_data[idx], idx, q, dq, eta, t_grid, cfg.recon_floor, cfg.recon_derivatives,
                        cfg.recon_time_scale)
-        loss = cfg.w_recon * recon + task + cfg.constraint_weight * penalty
+        loss = cfg.w_recon * recon + task + w_constraint * penalty
         return {"loss": loss, "recon": recon.detach(), "error_m": err.detach().mean(),
                 "violation": penalty.detach()}
 

@@ -101,3 +101,25 @@ def test_shipped_model_latents_carry_the_task_in_their_first_two_coordinates():
         g = torch.Generator().manual_seed(0)
         zs = model.flow.sample(dmmp.DMMP.condition(tau_new).expand(200, 2), generator=g)
         assert float((zs[:, :2] - train.task_coordinates(tau_new)).abs().median()) < 0.05
+
+
+def test_tmo_weights_grow_geometrically_from_the_configured_to_growth_times_them():
+    cfg = train.TMOConfig(steps=1000, task_weight=100.0, constraint_weight=1e4, weight_growth=100.0)
+    assert cfg.weights(0) == pytest.approx((100.0, 1e4))
+    assert cfg.weights(500) == pytest.approx((1e3, 1e5))  # half-way: sqrt(100) times
+    assert cfg.weights(1000) == pytest.approx((1e4, 1e6))
+    assert cfg.weights(5000) == pytest.approx((1e4, 1e6))  # clamped past the end (a resumed longer run)
+    flat = train.TMOConfig(steps=1000, weight_growth=1.0)
+    assert flat.weights(0) == flat.weights(1000) == (flat.task_weight, flat.constraint_weight)
+
+
+def test_shipped_checkpoint_was_trained_with_the_default_preset():
+    """The README's claim that `python train.py` reproduces the shipped model rests on this."""
+    import dataclasses
+
+    _, blob = dmmp.load_checkpoint(os.path.join(os.path.dirname(DATA), "..", "checkpoints", "dmmp.pt"))
+    default = train.presets()["default"]
+    assert blob["extra"]["preset"] == "default" and blob["stage"] == "tmo"
+    for stage in ("fit", "flow", "tmo"):
+        assert blob["extra"][stage] == dataclasses.asdict(getattr(default, stage)), stage
+    assert blob["config"] == dataclasses.asdict(default.model)
