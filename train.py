@@ -199,7 +199,7 @@ class FlowConfig:
 class TMOConfig:
     """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
 
-    steps: int = 16000  # about 37 min here (7.2 steps/s)
+    steps: int = 19000  # about 43 min here (7.4 steps/s)
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
     lr: float = 3e-4  # after a linear warm-up; 1e-3 without one wrecked the manifold in its first steps
@@ -216,7 +216,8 @@ class TMOConfig:
     # paper's). As the landing error shrinks, its gradient (~ weight x error) shrinks with it and
     # the reconstruction and jerk terms take over; growing weights keep pulling the error down,
     # and the constraint weight grows with the task's so that precision is not bought with limits.
-    weight_growth: float = 100.0  # 12,000 steps at 1: SR 76 / 79 %; 16,000 at 100: 94 / 96 %
+    # SR seen / unseen: 12,000 steps at 1: 76 / 79 %; 16,000 at 100: 94 / 96 %; 19,000 at 300: 95.5 / 97.2 %
+    weight_growth: float = 300.0
     constraint_offset: float = 0.02  # penalise C + offset: a 2 % buffer inside the margined limits
     # The rate limits peak at the release, an instant that 32 random times rarely hit: also
     # check each trajectory at eta + k * release_spread / release_points for |k| <= points // 2.
