@@ -1,7 +1,7 @@
 """The offline pipeline of DMMP (paper Sec. II, IV): data, manifold, latent flow, TMO.
 
 Commands:
-    python train.py                                  # steps 2-4 from the shipped dataset (~35 min here)
+    python train.py                                  # steps 2-4 from the shipped dataset (~53 min here)
     python train.py --quick                          # tiny models, seconds (what the tests run)
     python train.py --paper                          # the paper's 1024-wide networks (hours on a CPU)
     python train.py --model mmp                      # Table I baseline: discrete AE + mixture prior
