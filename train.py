@@ -174,7 +174,8 @@ class FitConfig:
     # Weight of |z[:, :2] - (r, h) scaled to [-1, 1]|^2: two latent coordinates made to carry
     # the task (this project's extension; 0 is the paper's unsupervised autoencoder). Without
     # it the tasks' latents overlap in ways no decoder of z alone can undo (README "Task
-    # coordinates in the latent"): TMO stalled at 0.085 m mean error, with it 0.0xx m.
+    # coordinates in the latent"): TMO stalled at 0.085 m mean error, with it 0.034 m (before
+    # the growing TMO weights of TMOConfig.weight_growth, which took it to 0.015 m).
     task_latent_weight: float = 1.0
 
 
