@@ -112,7 +112,8 @@ def main(argv=None) -> int:
     print(text)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
-        f.write(f"Measured by `python bench/dmmp.py --checkpoint {args.checkpoint}`\n\n{text}\n")
+        cmd = " ".join(["python bench/dmmp.py"] + list(sys.argv[1:] if argv is None else argv))
+        f.write(f"Measured by `{cmd}`\n\n{text}\n")
     return 0
 
 
