@@ -389,9 +389,9 @@ def summarise(parts: list[ThrowMetrics]) -> dict:
     if not parts:
         return {"n": 0}
     success = torch.cat([p.success for p in parts]).double()
-    ok = torch.cat([p.ok for p in parts]).double()
+    ok = torch.cat([p.ok for p in parts])  # (N, 8) bool
     row = {"n": int(success.numel()), "SR": 100 * float(success.mean()),
            "Error": float(torch.cat([p.error for p in parts]).double().mean())}
-    row.update({c: 100 * float(ok[:, i].mean()) for i, c in enumerate(CATEGORIES)})
-    row["All"] = 100 * float((ok > 0).all(1).double().mean())  # every category at once
+    row.update({c: 100 * float(ok[:, i].double().mean()) for i, c in enumerate(CATEGORIES)})
+    row["All"] = 100 * float(ok.all(1).double().mean())  # every category at once
     return row
