@@ -24,6 +24,7 @@ Conventions: rad, s, m; ``z: (B, m)`` latent, ``t: (L,)`` time [s], ``tau: (B, 3
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass
 
 import torch
@@ -50,6 +51,16 @@ class DMMPConfig:
     horizon: float = 5.0  # T [s]
     flow_width: int = 256
     flow_depth: int = 4
+    # [s] width of the end windows of the at-rest construction (rest_correction): every
+    # theta_b has dq = ddq = 0 at t = 0 and t = T, so every decoded trajectory starts and ends
+    # at rest, whatever z. It must lie in (0, T / 2); there is no way to switch it off.
+    rest_window: float = 0.5
+
+    def __post_init__(self):
+        if not 0.0 < self.rest_window < 0.5 * self.horizon:
+            raise ValueError(f"DMMPConfig.rest_window = {self.rest_window} s; accepted: (0, horizon / 2) = "
+                             f"(0, {0.5 * self.horizon}) s (the decoder is at rest at both ends by "
+                             "construction)")
 
 
 # --------------------------------------------------------------------------------------
@@ -120,6 +131,55 @@ class TaylorMLP(nn.Module):
         return h
 
 
+def _septic_window(x: torch.Tensor) -> list[torch.Tensor]:
+    """w(x) = 1 - S(x), S(x) = 35x^4 - 84x^5 + 70x^6 - 20x^7 the septic smoothstep on [0, 1]
+    (w = 0 beyond), and its first three x-derivatives: 4 tensors shaped like ``x >= 0``.
+
+    w(0) = 1 with w', w'', w''' = 0 there; w = 0 with all three derivatives 0 for x >= 1.
+    """
+    x = x.clamp(0.0, 1.0)
+    x2, x3, om = x * x, x ** 3, 1 - x
+    return [1 - x2 * x2 * (35 - 84 * x + 70 * x2 - 20 * x3),
+            -140 * x3 * om ** 3,
+            -420 * x2 * om ** 2 * (1 - 2 * x),
+            -840 * x * om * (1 - 5 * x + 5 * x2)]
+
+
+def rest_correction(t: torch.Tensor, ends: list[list[torch.Tensor]], horizon: float,
+                    window: float) -> list[torch.Tensor]:
+    """What to subtract from a time basis so that its velocity and acceleration vanish at
+    t = 0 and t = T, with its time derivatives up to the third, on ``t: (L,) [s]``.
+
+    ``ends[e] = [v_e, a_e]``, each (N,): the basis functions' first and second time
+    derivatives at end e (0: t = 0, 1: t = T = ``horizon``). Per end the correction is
+    c_e(t) = (v_e d + a_e d^2 / 2) w(|d| / window), d = t - t_e, w the septic window
+    (:func:`_septic_window`). c_e has value 0, slope v_e, curvature a_e and jerk 0 at t_e,
+    and vanishes with three derivatives beyond ``window``: the corrected basis keeps its end
+    positions and end jerks, is unchanged outside the two windows, and is C^3 everywhere.
+    Returns 4 tensors (L, N): the correction and its 1st-3rd time derivatives.
+    """
+    with torch.set_grad_enabled(torch.is_grad_enabled() and t.requires_grad):
+        coef = _rest_coefficients(t, horizon, window)
+    E = torch.stack([ends[0][0], ends[0][1], ends[1][0], ends[1][1]])  # (4, N)
+    return [c @ E for c in coef]  # each (L, 4) @ (4, N)
+
+
+def _rest_coefficients(t: torch.Tensor, horizon: float, window: float) -> list[torch.Tensor]:
+    """The t-functions of :func:`rest_correction` that multiply v_0, a_0, v_T, a_T: 4 (L, 4)."""
+    binom = ((1,), (1, 1), (1, 2, 1), (1, 3, 3, 1))
+    coef = [[] for _ in range(4)]
+    for e, t_end in enumerate((0.0, horizon)):
+        d = t - t_end  # (L,)
+        sign = 1.0 if e == 0 else -1.0  # |d| = sign * d on this end's side of [0, T]
+        w = _septic_window(sign * d / window)
+        w = [w[k] * (sign / window) ** k for k in range(4)]  # d^k w / dt^k
+        one, zero = torch.ones_like(d), torch.zeros_like(d)
+        for p in ([d, one, zero, zero], [0.5 * d * d, d, one, zero]):  # d^i/dt^i of d and d^2 / 2
+            for k in range(4):
+                coef[k].append(sum(binom[k][i] * p[i] * w[k - i] for i in range(k + 1)))
+    return [torch.stack(c, 1) for c in coef]
+
+
 def _squash(u: list[torch.Tensor], mid: torch.Tensor, half: torch.Tensor) -> list[torch.Tensor]:
     """q = mid + half tanh(u) and its time derivatives from those of u (Faa di Bruno)."""
     y = torch.tanh(u[0])
@@ -182,11 +242,20 @@ class Decoder(nn.Module):
         self.register_buffer("q_half", 0.5 * (q_max - q_min))
 
     def basis(self, t: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
-        """theta and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors (L, N_b, 7)."""
+        """theta and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors (L, N_b, 7).
+
+        theta is the network's basis minus :func:`rest_correction`, so every theta_b has zero
+        velocity and acceleration at t = 0 and t = T. Then q = mid + half tanh(sum_b psi_b
+        theta_b) has dq = ddq = 0 at both ends for every z: each term of dq and ddq of the
+        squash holds u' or u''.
+        """
         T = self.cfg.horizon
-        s = 2 * t / T - 1  # phase mapped to [-1, 1]
-        out = self.theta(s, order)
-        return [x.reshape(t.shape[0], self.cfg.n_bases, 7) * (2 / T) ** k for k, x in enumerate(out)]
+        scale = [(2 / T) ** k for k in range(4)]  # d/dt of the phase 2 t / T - 1
+        raw = self.theta(2 * t / T - 1, order)
+        ends = self.theta(torch.tensor([-1.0, 1.0], dtype=t.dtype, device=t.device), 2)
+        ends = [[ends[1][e] * scale[1], ends[2][e] * scale[2]] for e in range(2)]  # (v, a) per end
+        corr = rest_correction(t, ends, T, self.cfg.rest_window)
+        return [(x * scale[k] - corr[k]).reshape(t.shape[0], self.cfg.n_bases, 7) for k, x in enumerate(raw)]
 
     def release_time(self, z: torch.Tensor) -> torch.Tensor:
         """eta(z): (B,) [s], inside the solvers' release bounds (4 %-96 % of T) by construction."""
@@ -416,13 +485,39 @@ def load_checkpoint(path, map_location: str = "cpu", kinds: tuple = ("dmmp",)):
 # --------------------------------------------------------------------------------------
 # Planning: sample, decode, reject, verify (paper Sec. IV-C)
 # --------------------------------------------------------------------------------------
+class OutOfTime(RuntimeError):
+    """A planning step was asked to start after its deadline (``time.perf_counter()`` seconds)."""
+
+
+def _check_deadline(deadline: float | None, what: str) -> None:
+    if deadline is not None and time.perf_counter() > deadline:
+        raise OutOfTime(f"the time budget ran out before {what}")
+
+
+@dataclass
+class Candidates:
+    """The latents that passed rejection sampling for one target, in sampling order (K of them)."""
+
+    tau: torch.Tensor  # (3,) [m] target
+    theta: float  # [rad] azimuth served by turning joint 1
+    z: torch.Tensor  # (K, m)
+    eta: torch.Tensor  # (K,) [s] release times (plan time)
+    error: torch.Tensor  # (K,) [m] predicted landing errors
+    q: torch.Tensor  # (K, L, 7) [rad] on the planner's grid ``Planner.t``, joint 1 turned by theta
+    n_sampled: int
+    ms: dict  # wall time per phase [ms]: sample, decode, check
+
+    def __len__(self) -> int:
+        return int(self.z.shape[0])
+
+
 @dataclass
 class Plan:
     """The outcome of one planning call. Only ``chosen`` has passed the dense check."""
 
     tau: torch.Tensor  # (3,) [m] target
     theta: float  # [rad] azimuth served by turning joint 1
-    z: torch.Tensor  # (K, m) latents of the K candidates that passed rejection sampling
+    z: torch.Tensor  # (K, m) latents of the K candidates that passed rejection sampling, best first
     eta: torch.Tensor  # (K,) [s] their release times
     error: torch.Tensor  # (K,) [m] their predicted landing errors
     n_candidates: int  # n sampled
@@ -441,22 +536,31 @@ class Plan:
 class Planner:
     """Rejection-sampling planner over a trained DMMP (the paper's DMMFP + TMO + RS).
 
-    ``plan(tau, n)`` samples n latents from p(z | tau), decodes them on a cached grid of
-    ``check_points`` times, keeps those whose 46 rows hold at every point (safety-margined
-    limits) and whose landing error is below ``success_tol``, then verifies the preferred one
-    on a dense grid of at least 1 kHz. A candidate that fails the dense check is dropped and
-    the next one is tried; a plan is never returned as feasible without passing it.
+    ``candidates(tau, n)`` samples n latents from p(z | tau), decodes them on a cached grid of
+    ``check_points`` times and keeps those whose 46 rows hold at every point (safety-margined
+    limits) and whose landing error is below ``success_tol``. ``plan(tau, n)`` ranks them by
+    predicted error and verifies the best on a dense grid of at least 1 kHz; a candidate that
+    fails the dense check is dropped and the next one tried, so a plan is never returned as
+    feasible without passing it. Other rankings (the nearest rule of ``plan.py``) take the
+    candidates and call :meth:`verify` themselves.
+
+    The network runs in its own dtype (float32); :meth:`trajectory`, what a robot is sent,
+    runs a float64 copy of the decoder, so that the positions carry no float32 rounding.
     """
 
     def __init__(self, model: DMMP, check_points: int = 100, dense_hz: float = 1000.0,
                  success_tol: float = tt.SUCCESS_TOLERANCE, compiled: bool = False, temperature: float = 1.0):
+        import copy
+
         if not 0.0 < temperature <= 1.0:
             raise ValueError(f"temperature must be in (0, 1], got {temperature}")
         self.temperature = temperature  # of the flow's x0; 1 = the paper's sampler
         self.model = model.eval()
+        self.decoder64 = copy.deepcopy(model.decoder).double().eval()
         T = model.cfg.horizon
         dtype, device = next(model.parameters()).dtype, next(model.parameters()).device
         self.t = torch.linspace(0.0, T, check_points, dtype=dtype, device=device)
+        self.dense_hz = dense_hz
         self.t_dense = torch.linspace(0.0, T, int(math.ceil(dense_hz * T)) + 1, dtype=dtype, device=device)
         self.cache = BasisCache(model.decoder, self.t)
         self.dense_cache = BasisCache(model.decoder, self.t_dense)
@@ -473,53 +577,61 @@ class Planner:
         cond = DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
         return self.model.flow.sample(cond, generator=generator, temperature=self.temperature)
 
-    def plan(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
-             prefer=None) -> Plan:
-        """Plan a throw at ``tau: (3,)`` [m] (any azimuth). ``prefer(z, decoded) -> order`` ranks
-        the feasible candidates (default: smallest predicted error first)."""
-        import time
+    def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
+                   deadline: float | None = None) -> Candidates:
+        """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep the feasible ones.
 
+        ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
+        :class:`OutOfTime` is raised.
+        """
         tt.TaskSpace().check(tau)
         tau = tau.to(dtype=self.t.dtype, device=self.t.device)
         _, theta_t, _ = tt.polar_from_task(tau)
         theta = float(theta_t)
-        ms = {}
         with torch.no_grad():
+            _check_deadline(deadline, "sampling")
             t0 = time.perf_counter()
             z = self.sample(tau, n, generator)
+            _check_deadline(deadline, "decoding")
             t1 = time.perf_counter()
             d = self.cache.decode(self.model.decoder, z)
+            _check_deadline(deadline, "the rejection check")
             t2 = time.perf_counter()
             ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
             err, crosses = self.model.decoder.landing_error(z, d.eta, tau, theta)
             keep = ok_rows & crosses & (err < self.success_tol)
             t3 = time.perf_counter()
-            z_ok, err_ok, eta_ok = z[keep], err[keep], d.eta[keep]
-            if prefer is None:
-                order = torch.argsort(err_ok)
-            else:
-                order = prefer(z_ok, Decoded(eta_ok, d.q[keep], d.dq[keep], d.ddq[keep], d.dddq[keep]))
-            z_ok, err_ok, eta_ok = z_ok[order], err_ok[order], eta_ok[order]
-            chosen = None
-            for i in range(z_ok.shape[0]):
-                if self.verify(z_ok[i:i + 1], theta):
-                    chosen = i
-                    break
-            t4 = time.perf_counter()
-        ms.update(sample=1e3 * (t1 - t0), decode=1e3 * (t2 - t1), check=1e3 * (t3 - t2),
-                  verify=1e3 * (t4 - t3), total=1e3 * (t4 - t0))
-        return Plan(tau=tau, theta=theta, z=z_ok, eta=eta_ok, error=err_ok, n_candidates=n,
-                    chosen=chosen, ms=ms)
+        q = d.q[keep]
+        return Candidates(tau=tau, theta=theta, z=z[keep], eta=d.eta[keep], error=err[keep],
+                          q=tt.rotate_joint1(q, theta) if theta else q, n_sampled=n,
+                          ms={"sample": 1e3 * (t1 - t0), "decode": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2)})
 
-    def verify(self, z: torch.Tensor, theta: float) -> bool:
-        """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [0, T], margined limits)."""
-        d = self.dense_cache.decode(self.model.decoder, z)
-        return bool(self._rows(d, theta).amax() <= 0)
+    def plan(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None) -> Plan:
+        """Plan a throw at ``tau: (3,)`` [m]: the feasible candidate of smallest predicted error."""
+        t0 = time.perf_counter()
+        c = self.candidates(tau, n, generator)
+        order = torch.argsort(c.error)
+        z, err, eta = c.z[order], c.error[order], c.eta[order]
+        t1 = time.perf_counter()
+        chosen = next((i for i in range(z.shape[0]) if self.verify(z[i:i + 1], c.theta)), None)
+        t2 = time.perf_counter()
+        ms = {**c.ms, "verify": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
+        return Plan(tau=c.tau, theta=c.theta, z=z, eta=eta, error=err, n_candidates=n, chosen=chosen, ms=ms)
+
+    def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
+        """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits)."""
+        with torch.no_grad():
+            d = self.dense_cache.decode(self.model.decoder, z)
+            if t_from > 0:
+                k = int(math.floor(t_from * self.dense_hz))
+                d = Decoded(d.eta, d.q[:, k:], d.dq[:, k:], d.ddq[:, k:], d.dddq[:, k:])
+            return bool(self._rows(d, theta).amax() <= 0)
 
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float) -> Decoded:
-        """The throw of ``z: (1, m)`` at times ``t: (L,)``, joint 1 turned by ``theta``."""
+        """The throw of ``z: (1, m)`` at times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
+        float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7), eta (1,)."""
         with torch.no_grad():
-            d = self.model.decoder(z, t.to(dtype=self.t.dtype, device=self.t.device))
+            d = self.decoder64(z.to(torch.float64), t.to(dtype=torch.float64, device=self.t.device))
         return Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)
 
 

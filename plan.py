@@ -1,34 +1,49 @@
-"""Plan a throw in milliseconds, re-target it mid-motion, and log the plan to MCAP (paper Sec. IV-C).
+"""Plan a throw in milliseconds, re-target it while the arm moves, and log it to MCAP (paper Sec. IV-C).
 
 What a user runs:
 
     python plan.py --target 1.5 0.1                       # r = 1.5 m, h = 0.1 m, theta = 0
     python plan.py --target 1.5 0.1 --theta 0.4 --json    # one JSON object on stdout
     python plan.py --target 1.3 0.0 --retarget 1.9 0.3 --theta2 -0.3 --at 1.2
+    python plan.py --target 1.5 0.1 --track box.json      # a box that keeps moving
+    python plan.py --serve < requests.jsonl               # load once, answer one JSON line per request
     python replay.py plans/<the printed log>.mcap         # check it in PyBullet
 
 The planner (``dmmp.Planner``, DMMFP + TMO + RS) samples n candidates for
 tau = (R cos TH, R sin TH, H) and keeps the feasible ones. Which one is executed:
 
-- without ``--q-current``: the one with the smallest predicted landing error, from its t = 0
-  (the robot is assumed to stand at that plan's start);
+- without ``--q-current``: the one with the smallest predicted landing error, from its t = 0.
+  Every decoded throw is at rest at t = 0 and t = T (``dmmp.rest_correction``), so the log
+  starts at rest at that plan's first configuration, ``q_start`` in the summary: the robot must
+  be moved there first;
 - with ``--q-current q1..q7`` (the robot at rest there): the paper's nearest rule,
-  (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, reached by a transition trajectory.
+  (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, reached by a transition, so the log starts
+  exactly at q_c, at rest.
+
+Transitions are computed by Ruckig (time-optimal, jerk-limited, all joints synchronised,
+durations on the 1 kHz grid) from the current (q, dq, ddq) to (q, dq, ddq) of the new plan at
+t*, under the safety-margined velocity, acceleration and jerk limits, and then checked against
+all 46 constraint rows at 1 kHz (torque, Cartesian speed, collision and floor are outside
+Ruckig's model). A transition that fails is retried with the rate limits scaled by
+``TransitionConfig.scales``, then with the next (i*, t*) candidates. Re-targeting runs under a
+hard time budget (``TransitionConfig.budget_ms``), checked before every step; when it runs out,
+or nothing is feasible, the current plan is kept and the summary says why.
 
 Re-targeting (``--retarget R2 H2 [--theta2 TH2] --at T1``): the robot follows the first plan
-until T1, the box moves, the planner samples for the new target, picks (i*, t*) by the
-nearest rule (t* < eta_i*), and joins it with a transition from the current (q, dq, ddq) to
-(q, dq, ddq) of the new plan at t*. The transition is the paper's eq. (8) extended to match
-accelerations as well: a quintic Hermite base plus s^3 (s - 1)^3 Phi(s) w, so q, dq and ddq
-are continuous at both switches (an acceleration jump is an infinite jerk). Its weights w
-come from random Gaussian draws over a few durations; where all fail, a short Adam run on
-the ReLU penalty of the constraint rows. The executed trajectory (first plan, transition,
-new plan through its release and on to its end) is checked at 1 kHz against the
-safety-margined limits before anything is logged.
+until T1 and switches there. Tracking (``--track FILE``): FILE holds ``{"box": [[t, r, h,
+theta], ...]}``, the box as reported at log times t (from 0, increasing); a report triggers a
+replan at most every ``SWITCH_DELAY`` = 0.1 s, and a replan triggered at t switches at t + 0.1 s
+from the executed trajectory's state then, so 0.1 s is its budget. No switch happens later than
+``SAFE_SWITCH_MARGIN`` = 0.15 s before the current plan's release: the wind-up into a release is
+where the arm is fastest, and a transition there would have to undo it.
+
+The executed trajectory (plans and transitions, evaluated in float64 whatever the network's
+dtype) is checked at 1 kHz against the safety-margined limits before anything is logged. It
+ends at rest, at the last plan's t = T.
 
 Exit codes: 0 a feasible plan was found and logged; 2 bad input (the message says what is
 accepted); 3 no feasible candidate (nothing is logged); 4 no usable checkpoint (train one
-with ``python train.py``).
+with ``python train.py``). ``--serve`` exits 0 at end of input.
 
 Units and frames: rad, s, m; targets in the robot base frame (z up, the floor at z = 0).
 Log times are seconds from the executed trajectory's t = 0.
@@ -43,185 +58,106 @@ import hashlib
 import json
 import math
 import os
+import queue
 import sys
+import threading
 import time
 
+import numpy as np
 import torch
 
+import dmmp
 import throw_task as tt
 import trajopt
 
 DEFAULT_CHECKPOINT = os.path.join("checkpoints", "dmmp.pt")
 LOG_RATE_HZ = 1000.0  # /joint_states rate, also the rate of the feasibility check of the executed trajectory
+SWITCH_DELAY = 0.1  # [s] tracking: a replan triggered at t switches at t + SWITCH_DELAY
+SAFE_SWITCH_MARGIN = 0.15  # [s] no switch later than this before the current plan's release
 
 
 # --------------------------------------------------------------------------------------
-# Transition trajectories (eq. (8) with matched accelerations)
+# Transitions (Ruckig)
 # --------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class TransitionConfig:
-    """How transitions are searched (sizes chosen for <= 100 ms re-targeting on 2 cores)."""
+    """How a transition into a new plan is searched, and the time bound of a replan."""
 
-    durations: tuple = (0.5, 0.7, 1.0, 1.4, 2.0)  # [s] tried, shortest feasible preferred
-    n_bases: int = 10  # Gaussian bases of the residual
-    draws: int = 24  # random w per duration (the first is w = 0, the plain quintic)
-    w_std: float = 2.0  # [rad] std of the random w (the s^3 (s-1)^3 factor is <= 1/64)
-    check_points: int = 60  # coarse check per candidate, before the dense (1 kHz) one
-    opt_iters: int = 80  # Adam iterations of the fallback optimisation
-    opt_lr: float = 0.2
-    seed: int = 0
+    scales: tuple = (1.0, 0.7, 0.5, 0.35)  # fractions of the margined dq, ddq, dddq limits, tried in turn
+    max_candidates: int = 6  # (i*, t*) candidates tried, in the nearest rule's order
+    lead: float = 0.05  # [s] the new plan is joined at t* < eta - lead (before its release)
+    budget_ms: float = 85.0  # [ms] hard bound on one re-targeting call, checked before every step
 
 
 @dataclasses.dataclass
 class Boundary:
-    """Joint state at one end of a transition: each (P, 7)."""
+    """Joint state at one end of a transition: each (1, 7), float64."""
 
     q: torch.Tensor  # [rad]
     dq: torch.Tensor  # [rad/s]
     ddq: torch.Tensor  # [rad/s^2]
 
 
-def transition_basis(s: torch.Tensor, n_bases: int) -> tuple[list, list]:
-    """The quintic Hermite functions and the residual bases, with s-derivatives of order 0-3.
+class RuckigTransition:
+    """A jerk-limited, time-synchronised transition computed by Ruckig, on local time [0, duration]."""
 
-    ``s: (...)`` phase in [0, 1] -> ``(H, beta)``. ``H[k]`` is a list of six tensors (...,):
-    the k-th s-derivative of h_q0, h_q1, h_v0, h_v1, h_a0, h_a1 (value, slope and curvature
-    at s = 0 and s = 1). ``beta[k]: (..., B)`` is the k-th s-derivative of
-    s^3 (s - 1)^3 phi_i(s), phi_i(s) = exp(-B^2 (s - c_i)^2), whose value, slope and
-    curvature vanish at both ends.
-    """
-    one = torch.ones_like(s)
-    s2, s3, s4, s5 = s * s, s ** 3, s ** 4, s ** 5
-    h = [  # value, then d/ds, d2/ds2, d3/ds3 of each Hermite function
-        [1 - 10 * s3 + 15 * s4 - 6 * s5, -30 * s2 + 60 * s3 - 30 * s4, -60 * s + 180 * s2 - 120 * s3,
-         -60 * one + 360 * s - 360 * s2],
-        [10 * s3 - 15 * s4 + 6 * s5, 30 * s2 - 60 * s3 + 30 * s4, 60 * s - 180 * s2 + 120 * s3,
-         60 * one - 360 * s + 360 * s2],
-        [s - 6 * s3 + 8 * s4 - 3 * s5, one - 18 * s2 + 32 * s3 - 15 * s4, -36 * s + 96 * s2 - 60 * s3,
-         -36 * one + 192 * s - 180 * s2],
-        [-4 * s3 + 7 * s4 - 3 * s5, -12 * s2 + 28 * s3 - 15 * s4, -24 * s + 84 * s2 - 60 * s3,
-         -24 * one + 168 * s - 180 * s2],
-        [0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5, s - 4.5 * s2 + 6 * s3 - 2.5 * s4,
-         one - 9 * s + 18 * s2 - 10 * s3, -9 * one + 36 * s - 30 * s2],
-        [0.5 * s3 - s4 + 0.5 * s5, 1.5 * s2 - 4 * s3 + 2.5 * s4, 3 * s - 12 * s2 + 10 * s3,
-         3 * one - 24 * s + 30 * s2],
-    ]
-    H = [[f[k] for f in h] for k in range(4)]
-    u = s * s - s  # s (s - 1); g = u^3
-    du = 2 * s - 1
-    g = [u ** 3, 3 * u * u * du, 6 * u * du * du + 6 * u * u, 6 * du ** 3 + 36 * u * du]
-    k2 = float(n_bases) ** 2
-    c = torch.linspace(0.0, 1.0, n_bases, dtype=s.dtype, device=s.device)
-    a = s.unsqueeze(-1) - c
-    phi = torch.exp(-k2 * a * a)
-    b = -2 * k2 * a  # phi' = b phi
-    dphi = [phi, b * phi, (b * b - 2 * k2) * phi, (b ** 3 - 6 * k2 * b) * phi]
-    g = [x.unsqueeze(-1) for x in g]
-    beta = [g[0] * dphi[0],
-            g[1] * dphi[0] + g[0] * dphi[1],
-            g[2] * dphi[0] + 2 * g[1] * dphi[1] + g[0] * dphi[2],
-            g[3] * dphi[0] + 3 * g[2] * dphi[1] + 3 * g[1] * dphi[2] + g[0] * dphi[3]]
-    return H, beta
+    def __init__(self, trajectory, scale: float):
+        self.trajectory = trajectory
+        self.duration = float(trajectory.duration)  # [s], a multiple of 1 ms
+        self.scale = scale  # of the margined rate limits it was computed with
+        # Ruckig's profiles are piecewise-constant jerk: per joint, the phase end times and jerks.
+        self._ends, self._jerks = [], []
+        for p in trajectory.profiles[0]:
+            self._ends.append(np.cumsum(list(p.brake.t) + list(p.t) + list(p.accel.t)))
+            self._jerks.append(np.array(list(p.brake.j) + list(p.j) + list(p.accel.j)))
+
+    def states(self, t: np.ndarray) -> trajopt.States:
+        """q, dq, ddq, dddq at local times ``t: (L,) [s]`` in [0, duration]: each (1, L, 7), float64."""
+        t = np.clip(np.asarray(t, dtype=np.float64), 0.0, self.duration)
+        pva = np.array([[*self.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
+        jerk = np.stack([j[np.minimum(np.searchsorted(e, t, side="right"), len(j) - 1)]
+                         for e, j in zip(self._ends, self._jerks)], -1)  # (L, 7)
+        out = [torch.from_numpy(np.ascontiguousarray(pva[:, k]))[None] for k in range(3)]
+        return trajopt.States(*out, torch.from_numpy(jerk)[None])
 
 
-def transition(start: Boundary, end: Boundary, duration: torch.Tensor, w: torch.Tensor,
-               t: torch.Tensor) -> trajopt.States:
-    """Transitions from ``start`` to ``end`` (each (P, 7)) over ``duration: (P,) [s]``.
+def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0) -> RuckigTransition | None:
+    """The time-optimal transition from ``start`` to ``end`` (each (1, 7)) under ``scale`` x the
+    velocity, acceleration and jerk limits of ``limits`` (``robot.PandaLimits``), all joints
+    finishing together on the 1 kHz grid. None where Ruckig finds none (e.g. an end
+    acceleration above the scaled limit)."""
+    from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, RuckigError, Trajectory
 
-    ``w: (P, B, 7)`` residual weights; ``t: (P, L) [s]`` times in [0, duration] per
-    transition. Returns q, dq, ddq, dddq, each (P, L, 7), exact derivatives in t. At t = 0
-    the state equals ``start``, at t = duration ``end``, up to the second derivative.
-    """
-    D = duration[:, None]  # (P, 1)
-    H, beta = transition_basis(t / D, w.shape[1])
-    out = []
-    for k in range(4):
-        hk = [x.unsqueeze(-1) for x in H[k]]  # each (P, L, 1)
-        x = (hk[0] * start.q[:, None] + hk[1] * end.q[:, None]
-             + D[..., None] * (hk[2] * start.dq[:, None] + hk[3] * end.dq[:, None])
-             + D[..., None] ** 2 * (hk[4] * start.ddq[:, None] + hk[5] * end.ddq[:, None])
-             + beta[k] @ w)
-        out.append(x / D[..., None] ** k)
-    return trajopt.States(*out)
-
-
-@dataclasses.dataclass
-class Transition:
-    """A feasible transition: its duration [s], weights (B, 7), and how it was found."""
-
-    duration: float
-    w: torch.Tensor
-    method: str  # "random" or "optimised"
-    tried: int  # candidates evaluated
+    inp = InputParameter(7)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = (
+        x[0].tolist() for x in (start.q, start.dq, start.ddq))
+    inp.target_position, inp.target_velocity, inp.target_acceleration = (
+        x[0].tolist() for x in (end.q, end.dq, end.ddq))
+    inp.max_velocity = [scale * v for v in limits.dq_max]
+    inp.max_acceleration = [scale * a for a in limits.ddq_max]
+    inp.max_jerk = [scale * j for j in limits.dddq_max]
+    inp.duration_discretization = DurationDiscretization.Discrete
+    traj = Trajectory(7)
+    try:
+        result = Ruckig(7, 1.0 / LOG_RATE_HZ).calculate(inp, traj)
+    except RuckigError:
+        return None
+    if result not in (Result.Working, Result.Finished):
+        return None
+    return RuckigTransition(traj, scale)
 
 
-def _rows_max(st: trajopt.States, limits, compiled: bool) -> torch.Tensor:
-    return tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=compiled).amax(-1)
+def transition_ok(tr: RuckigTransition, limits, compiled: bool = False) -> bool:
+    """All 46 rows <= 0 against ``limits`` at every 1 kHz sample of the transition, both ends included."""
+    n = int(round(tr.duration * LOG_RATE_HZ)) + 1
+    st = tr.states(np.arange(n) / LOG_RATE_HZ)
+    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=compiled)
+    return bool(rows.amax() <= 0)
 
 
-def find_transition(start: Boundary, end: Boundary, cfg: TransitionConfig = TransitionConfig(),
-                    limits=None, compiled: bool = False) -> Transition | None:
-    """A transition between two single states (``start``, ``end``: each (1, 7)) that satisfies
-    every constraint row at 1 kHz against ``limits`` (default: the safety-margined ones).
-
-    Random draws first (all durations, ``cfg.draws`` each), judged at ``cfg.check_points``
-    points; the feasible one of shortest duration and smallest mean-square jerk is then
-    checked densely. If none passes, a short Adam optimisation of w per duration. None
-    when nothing is feasible.
-    """
-    limits = tt.solver_limits() if limits is None else limits
-    dtype = start.q.dtype
-    g = torch.Generator().manual_seed(cfg.seed)
-    nd, nw, B = len(cfg.durations), cfg.draws, cfg.n_bases
-    P = nd * nw
-    D = torch.tensor(cfg.durations, dtype=dtype).repeat_interleave(nw)
-    w = cfg.w_std * torch.randn(P, B, 7, generator=g, dtype=dtype)
-    w[::nw] = 0.0  # the plain quintic of each duration
-    ex = [Boundary(b.q.expand(P, 7), b.dq.expand(P, 7), b.ddq.expand(P, 7)) for b in (start, end)]
-    u = torch.linspace(0.0, 1.0, cfg.check_points, dtype=dtype)
-    with torch.no_grad():
-        st = transition(ex[0], ex[1], D, w, u[None] * D[:, None])
-        worst = _rows_max(st, limits, compiled).amax(-1)  # (P,)
-        jerk = (st.dddq ** 2).mean((1, 2))
-    order = torch.argsort(D * 1e6 + jerk.clamp_max(1e5))  # shortest first, then the smoothest
-    tried = P
-    for i in order.tolist():
-        if worst[i] > 0:
-            continue
-        if dense_ok(start, end, float(D[i]), w[i], limits, compiled):
-            return Transition(float(D[i]), w[i].clone(), "random", tried)
-    for k, dur in enumerate(cfg.durations):  # fallback: optimise w for each duration
-        best = w[k * nw:(k + 1) * nw][torch.argmin(worst[k * nw:(k + 1) * nw])].clone()
-        x = best.clone().requires_grad_(True)
-        opt = torch.optim.Adam([x], lr=cfg.opt_lr)
-        Dk = torch.full((1,), dur, dtype=dtype)
-        for _ in range(cfg.opt_iters):
-            tk = (torch.arange(cfg.check_points, dtype=dtype) + torch.rand(cfg.check_points, generator=g,
-                                                                           dtype=dtype)) / cfg.check_points
-            st = transition(start, end, Dk, x[None], (tk * dur)[None])
-            C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits)
-            loss = (torch.relu(C + 0.01) ** 2).sum(-1).mean()
-            tried += 1
-            if float(loss.detach()) == 0.0:
-                break
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        if dense_ok(start, end, dur, x.detach(), limits, compiled):
-            return Transition(dur, x.detach().clone(), "optimised", tried)
-    return None
-
-
-def dense_ok(start: Boundary, end: Boundary, duration: float, w: torch.Tensor, limits,
-             compiled: bool = False) -> bool:
-    """All 46 rows <= 0 at 1 kHz (and both ends) over one transition; ``w: (B, 7)``."""
-    n = int(math.ceil(duration * LOG_RATE_HZ)) + 1
-    t = torch.linspace(0.0, duration, n, dtype=w.dtype)
-    with torch.no_grad():
-        st = transition(start, end, torch.tensor([duration], dtype=w.dtype), w[None], t[None])
-        return bool(_rows_max(st, limits, compiled).amax() <= 0)
-
-
+# --------------------------------------------------------------------------------------
+# The nearest rule
+# --------------------------------------------------------------------------------------
 def nearest_switch(q_c: torch.Tensor, q: torch.Tensor, t: torch.Tensor, eta: torch.Tensor,
                    min_lead: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, for every candidate.
@@ -231,10 +167,26 @@ def nearest_switch(q_c: torch.Tensor, q: torch.Tensor, t: torch.Tensor, eta: tor
     (K,) [rad] (inf if no admissible t) and the grid index of its t* (K,); the caller takes
     the argmin over candidates (or tries them in order of distance).
     """
-    dist = torch.linalg.vector_norm(q - q_c, dim=-1)  # (K, L)
+    dist = torch.linalg.vector_norm(q - q_c.to(q.dtype), dim=-1)  # (K, L)
     dist = torch.where(t[None, :] < (eta[:, None] - min_lead), dist, torch.full_like(dist, math.inf))
     d, j = dist.min(-1)
     return d, j
+
+
+@dataclasses.dataclass
+class Ranking:
+    """Candidates in the nearest rule's order: rows of ``dmmp.Candidates``, distance, t*."""
+
+    rows: torch.Tensor  # (K,) long
+    dist: torch.Tensor  # (K,) [rad], ascending (inf: no admissible t*)
+    t_star: torch.Tensor  # (K,) [s] plan time of the switch into each
+
+
+def nearest_rule(cands: dmmp.Candidates, t: torch.Tensor, q_c: torch.Tensor, lead: float) -> Ranking:
+    """Rank ``cands`` (decoded on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``."""
+    dist, j = nearest_switch(q_c, cands.q, t, cands.eta, lead)
+    order = torch.argsort(dist)
+    return Ranking(rows=order, dist=dist[order], t_star=t[j[order]])
 
 
 # --------------------------------------------------------------------------------------
@@ -247,17 +199,15 @@ class Piece:
     kind: str  # "plan" or "transition"
     t0: float
     t1: float
-    # plan: the latent (1, m), its azimuth and the plan time at t0; transition: boundaries and weights
-    z: torch.Tensor | None = None
-    theta: float = 0.0
-    offset: float = 0.0  # plan time = log time - t0 + offset
-    start: Boundary | None = None
-    end: Boundary | None = None
-    w: torch.Tensor | None = None
+    z: torch.Tensor | None = None  # plan: the latent (1, m)
+    theta: float = 0.0  # plan: azimuth [rad]
+    offset: float = 0.0  # plan: plan time = log time - t0 + offset
+    transition: RuckigTransition | None = None
 
 
 def sample_pieces(planner, pieces: list[Piece], t: torch.Tensor) -> trajopt.States:
-    """Evaluate the executed trajectory at log times ``t: (L,)``: each state (L, 7)."""
+    """Evaluate the executed trajectory at log times ``t: (L,) [s]``: each state (L, 7), float64."""
+    t = t.to(torch.float64)
     parts = []
     for k, pc in enumerate(pieces):
         last = k == len(pieces) - 1
@@ -269,17 +219,42 @@ def sample_pieces(planner, pieces: list[Piece], t: torch.Tensor) -> trajopt.Stat
             d = planner.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta)
             parts.append(trajopt.States(d.q[0], d.dq[0], d.ddq[0], d.dddq[0]))
         else:
-            dur = pc.t1 - pc.t0
-            st = transition(pc.start, pc.end, torch.tensor([dur], dtype=pc.w.dtype), pc.w[None],
-                            (tk - pc.t0)[None].to(pc.w.dtype))
+            st = pc.transition.states((tk - pc.t0).numpy())
             parts.append(trajopt.States(st.q[0], st.dq[0], st.ddq[0], st.dddq[0]))
     return trajopt.States(*[torch.cat([getattr(p, f) for p in parts]) for f in ("q", "dq", "ddq", "dddq")])
 
 
 def plan_state(planner, z: torch.Tensor, t: float, theta: float) -> Boundary:
     """(q, dq, ddq) of plan ``z: (1, m)`` at plan time ``t`` [s], joint 1 turned by theta: each (1, 7)."""
-    d = planner.trajectory(z, torch.tensor([t]), theta)
+    d = planner.trajectory(z, torch.tensor([t], dtype=torch.float64), theta)
     return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
+
+
+@dataclasses.dataclass
+class PlanRecord:
+    """One plan as the log's /plan topic describes it."""
+
+    stamp: float  # [s] log time from which it is in effect (0, or a switch)
+    tau: torch.Tensor  # (3,) [m] its target
+    z: torch.Tensor  # (1, m)
+    theta: float  # [rad]
+    release_time: float  # [s] log time of its release
+    eta: float  # [s] plan time of its release
+
+
+@dataclasses.dataclass
+class Replan:
+    """One re-targeting attempt."""
+
+    trigger: float  # [s] log time the replan started from (the box report it answers)
+    switch: float  # [s] log time of the switch it planned
+    target: list  # [m] (3,)
+    ms: float  # wall time of the call
+    ok: bool  # False: the current plan was kept
+    reason: str = ""  # why not, when not ok
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass
@@ -287,162 +262,216 @@ class Throw:
     """Everything the log and the summary need about the executed throw."""
 
     tau: torch.Tensor  # (3,) [m] the final target
-    pieces: list
+    pieces: list  # of Piece, back to back from t = 0
     release_time: float  # [s] log time of the release
     error: float  # [m] predicted landing error of the executed throw
     n_candidates: int
     n_feasible: int
     plan_ms: float  # the first planning call
-    replan_ms: float | None = None  # re-targeting: sampling, selection and transition
-    switch_times: tuple = ()
-    # per plan: (stamp [s], tau (3,), z (1, m), theta [rad], release log time [s], release plan time [s])
-    plans: list = dataclasses.field(default_factory=list)
+    plans: list  # of PlanRecord, in time order; the last is executed
+    replans: list = dataclasses.field(default_factory=list)  # of Replan
+
+    @property
+    def switch_times(self) -> tuple:
+        """[s] log times where one piece hands over to the next (continuous in q, dq, ddq)."""
+        return tuple(float(p.t0) for p in self.pieces[1:])
+
+    @property
+    def end_time(self) -> float:
+        return float(self.pieces[-1].t1)
 
 
 class NoFeasiblePlan(RuntimeError):
     """No candidate (or no transition) passed every check."""
 
 
-class NearestRule:
-    """The paper's nearest rule as the planner's ranking (``dmmp.Planner.plan(prefer=...)``).
+@dataclasses.dataclass
+class Join:
+    """The pieces from a given state into one candidate, and which one."""
 
-    Ranks the candidates that passed rejection sampling by min_{t < eta - lead} |q_c - q(t)|
-    on the planner's grid, from the decoded trajectories the planner already has, and keeps
-    each one's distance and t* (in the ranked order) for :func:`_join`.
-    """
-
-    def __init__(self, planner, q_c: torch.Tensor, theta: float, lead: float = 0.05):
-        self.planner, self.q_c, self.theta, self.lead = planner, q_c, theta, lead
-        self.dist = self.t_star = None
-
-    def __call__(self, z: torch.Tensor, d) -> torch.Tensor:
-        q = tt.rotate_joint1(d.q, self.theta) if self.theta else d.q
-        dist, j = nearest_switch(self.q_c, q, self.planner.t, d.eta, self.lead)
-        order = torch.argsort(dist)
-        self.dist, self.t_star = dist[order], self.planner.t[j[order]]
-        return order
+    pieces: list  # of Piece
+    release_time: float  # [s] log time of the candidate's release
+    row: int  # its row in the candidates
+    tries: int  # Ruckig transitions computed and checked
 
 
-def _plan_nearest(planner, tau: torch.Tensor, n: int, generator: torch.Generator, q_c: torch.Tensor):
-    """``planner.plan`` ranked by the nearest rule from configuration ``q_c: (7,)``."""
-    _, theta, _ = tt.polar_from_task(tau)
-    rule = NearestRule(planner, q_c, float(theta))
-    return planner.plan(tau, n, generator, prefer=rule), rule
+def join(planner, cands: dmmp.Candidates, ranking: Ranking, current: Boundary, t_now: float,
+         cfg: TransitionConfig, deadline: float | None = None) -> Join | None:
+    """Pieces from state ``current`` (each (1, 7)) at log time ``t_now`` into the nearest candidate
+    that can be joined: in the ranking's order (at most ``cfg.max_candidates``), a dense check of
+    the candidate from t*, then a Ruckig transition per scale of ``cfg.scales`` until one holds
+    every row at 1 kHz. None when nothing is feasible; :class:`dmmp.OutOfTime` past ``deadline``."""
+    T = planner.model.cfg.horizon
+    limits = planner.limits
+    tries = 0
+    for k in range(min(len(ranking.rows), cfg.max_candidates)):
+        dist = float(ranking.dist[k])
+        if not math.isfinite(dist):
+            break  # ranked last: no time before its release to join it
+        i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
+        z = cands.z[i:i + 1]
+        dmmp._check_deadline(deadline, "checking a candidate")
+        if not planner.verify(z, cands.theta, t_from=t_star):
+            continue
+        release = float(cands.eta[i])
+        end = plan_state(planner, z, t_star, cands.theta)
+        at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
+        if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
+            return Join([Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)], t_now + release, i, tries)
+        for scale in cfg.scales:
+            dmmp._check_deadline(deadline, "a transition")
+            tries += 1
+            tr = ruckig_transition(current, end, limits, scale)
+            if tr is None or not transition_ok(tr, limits, planner.compiled):
+                continue
+            t1 = t_now + tr.duration
+            pieces = [Piece("transition", t_now, t1, transition=tr),
+                      Piece("plan", t1, t1 + (T - t_star), z=z, theta=cands.theta, offset=t_star)]
+            return Join(pieces, t1 + (release - t_star), i, tries)
+    return None
 
 
 def plan_throw(planner, tau: torch.Tensor, n: int, generator: torch.Generator,
-               q_current: torch.Tensor | None = None,
-               transition_cfg: TransitionConfig = TransitionConfig()) -> Throw:
+               q_current: torch.Tensor | None = None, cfg: TransitionConfig = TransitionConfig()) -> Throw:
     """Plan (and, with ``q_current: (7,)`` at rest, join) a throw at ``tau: (3,)`` [m]."""
     t0 = time.perf_counter()
+    T = planner.model.cfg.horizon
     if q_current is None:
         plan = planner.plan(tau, n, generator)
-    else:
-        plan, rule = _plan_nearest(planner, tau, n, generator, q_current)
-    theta = plan.theta
-    if plan.n_feasible == 0:
-        raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
-    if q_current is None:
+        if plan.n_feasible == 0:
+            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
         if not plan.feasible:
             raise NoFeasiblePlan(f"{plan.n_feasible} of {n} candidates passed the 100-point check, "
                                  "none the dense one")
         i = plan.chosen
-        pieces = [Piece("plan", 0.0, planner.model.cfg.horizon, z=plan.z[i:i + 1], theta=theta)]
+        z, release = plan.z[i:i + 1], float(plan.eta[i])
         ms = 1e3 * (time.perf_counter() - t0)
-        release = float(plan.eta[i])
-        return Throw(tau, pieces, release, float(plan.error[i]), n, plan.n_feasible, ms,
-                     plans=[(0.0, tau, plan.z[i:i + 1], theta, release, release)])
-    rest = Boundary(q_current[None], torch.zeros(1, 7, dtype=q_current.dtype),
-                    torch.zeros(1, 7, dtype=q_current.dtype))
-    pieces, release, i = _join(planner, plan, rule, rest, 0.0, transition_cfg)
+        return Throw(tau, [Piece("plan", 0.0, T, z=z, theta=plan.theta)], release, float(plan.error[i]), n,
+                     plan.n_feasible, ms, plans=[PlanRecord(0.0, tau, z, plan.theta, release, release)])
+    cands = planner.candidates(tau, n, generator)
+    if len(cands) == 0:
+        raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
+    q_c = q_current.to(torch.float64).reshape(1, 7)
+    rest = Boundary(q_c, torch.zeros_like(q_c), torch.zeros_like(q_c))
+    ranking = nearest_rule(cands, planner.t, q_c[0], cfg.lead)
+    joined = join(planner, cands, ranking, rest, 0.0, cfg)
+    if joined is None:
+        raise NoFeasiblePlan(f"{len(cands)} candidates passed rejection sampling, but no feasible "
+                             f"transition from --q-current into the nearest {cfg.max_candidates} was found")
     ms = 1e3 * (time.perf_counter() - t0)
-    stamps = [0.0] + [pc.t0 for pc in pieces[1:]]  # and one at the end of the transition, if any
-    return Throw(tau, pieces, release, float(plan.error[i]), n, plan.n_feasible, ms,
-                 switch_times=tuple(stamps[1:]),
-                 plans=[(st, tau, plan.z[i:i + 1], theta, release, float(plan.eta[i])) for st in stamps])
+    i = joined.row
+    z, eta = cands.z[i:i + 1], float(cands.eta[i])
+    records = [PlanRecord(pc.t0, tau, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
+    return Throw(tau, joined.pieces, joined.release_time, float(cands.error[i]), n, len(cands), ms,
+                 plans=records)
 
 
-def _join(planner, plan, rule: NearestRule, current: Boundary, t_now: float, cfg: TransitionConfig):
-    """Pieces from state ``current`` at log time ``t_now`` into the nearest feasible candidate.
-
-    ``plan`` was ranked by ``rule``; its ``chosen`` row is the nearest one that passed the
-    dense check, and the rows before it failed it. Later rows are checked only if no
-    feasible transition into the chosen one exists.
-    """
-    T = planner.model.cfg.horizon
-    theta = plan.theta
-    if plan.chosen is None:
-        raise NoFeasiblePlan(f"{plan.n_feasible} candidates passed the 100-point check, none the dense one")
-    for i in range(plan.chosen, plan.n_feasible):
-        dist, t_star = float(rule.dist[i]), float(rule.t_star[i])
-        if not math.isfinite(dist):
-            break  # ranked last: no time before its release (minus the lead) to join it
-        if i != plan.chosen and not planner.verify(plan.z[i:i + 1], theta):
-            continue
-        end = plan_state(planner, plan.z[i:i + 1], t_star, theta)
-        if dist < 1e-9 and float(current.dq.abs().max()) < 1e-9 and t_star == 0.0:
-            return ([Piece("plan", t_now, t_now + T, z=plan.z[i:i + 1], theta=theta)],
-                    t_now + float(plan.eta[i]), i)
-        tr = find_transition(current, end, cfg, compiled=planner.compiled)
-        if tr is None:
-            continue
-        t1 = t_now + tr.duration
-        pieces = [Piece("transition", t_now, t1, start=current, end=end, w=tr.w),
-                  Piece("plan", t1, t1 + (T - t_star), z=plan.z[i:i + 1], theta=theta, offset=t_star)]
-        return pieces, t1 + (float(plan.eta[i]) - t_star), i
-    raise NoFeasiblePlan(f"{plan.n_feasible} candidates passed rejection sampling, but no feasible "
-                         "transition into any of them was found")
-
-
-def retarget(planner, throw: Throw, tau2: torch.Tensor, at: float, n: int, generator: torch.Generator,
-             transition_cfg: TransitionConfig = TransitionConfig()) -> Throw:
-    """Follow ``throw`` until log time ``at`` [s], then switch to a plan for ``tau2: (3,)``."""
-    if not 0.0 < at < throw.release_time:
-        raise ValueError(f"--at must lie in (0, {throw.release_time:.3f}) s, before the first plan's "
-                         f"release; got {at}")
-    t0 = time.perf_counter()
-    current = _state_at(planner, throw.pieces, at)
-    plan, rule = _plan_nearest(planner, tau2, n, generator, current.q[0])
-    if plan.n_feasible == 0:
-        raise NoFeasiblePlan(f"none of {n} candidates for the new target passed rejection sampling", n)
-    new, release, i = _join(planner, plan, rule, current, at, transition_cfg)
-    ms = 1e3 * (time.perf_counter() - t0)
-    kept = []
-    for pc in throw.pieces:  # cut the old pieces at the switch
-        if pc.t0 < at:
-            kept.append(dataclasses.replace(pc, t1=min(pc.t1, at)))
-    pieces = kept + new
-    switches = tuple(float(p.t0) for p in new)
-    new_plans = [(sw, tau2, plan.z[i:i + 1], plan.theta, release, float(plan.eta[i]))
-                 for sw in switches]  # one /plan message at each switch
-    return Throw(tau2, pieces, release, float(plan.error[i]), n, plan.n_feasible, throw.plan_ms, ms,
-                 switch_times=tuple(s for s in throw.switch_times if s < at) + switches,
-                 plans=[pl for pl in throw.plans if pl[0] < at] + new_plans)
-
-
-def _state_at(planner, pieces: list[Piece], t: float) -> Boundary:
-    st = sample_pieces(planner, pieces, torch.tensor([t], dtype=planner.t.dtype))
+def state_at(planner, throw: Throw, t: float) -> Boundary:
+    """The executed trajectory's (q, dq, ddq) at log time ``t`` [s]: each (1, 7)."""
+    st = sample_pieces(planner, throw.pieces, torch.tensor([t], dtype=torch.float64))
     return Boundary(st.q[:1], st.dq[:1], st.ddq[:1])
 
 
+def last_safe_switch(throw: Throw) -> float:
+    """[s] the latest log time at which ``throw`` may still switch to another plan."""
+    return throw.release_time - SAFE_SWITCH_MARGIN
+
+
+def retarget(planner, throw: Throw, tau2: torch.Tensor, at: float, n: int, generator: torch.Generator,
+             cfg: TransitionConfig = TransitionConfig(), trigger: float | None = None) -> Throw:
+    """Follow ``throw`` until log time ``at`` [s], then switch to a plan for ``tau2: (3,)``.
+
+    The call is bounded by ``cfg.budget_ms``. When the budget runs out, when nothing is
+    feasible, or when ``at`` is past :func:`last_safe_switch`, the returned throw is ``throw``
+    itself with one more :class:`Replan` saying why (``ok`` False). ``trigger`` (default ``at``)
+    is the log time the replan answers, recorded with it.
+    """
+    start = time.perf_counter()
+    deadline = start + cfg.budget_ms / 1e3
+    trigger = at if trigger is None else trigger
+    target = [float(x) for x in tau2]
+
+    def kept(reason: str) -> Throw:
+        ms = 1e3 * (time.perf_counter() - start)
+        failed = Replan(trigger, at, target, ms, False, reason)
+        return dataclasses.replace(throw, replans=[*throw.replans, failed])
+
+    if at > last_safe_switch(throw) + 1e-9:
+        return kept(f"the switch at {at:.3f} s would come after the last safe switch point "
+                    f"{last_safe_switch(throw):.3f} s ({SAFE_SWITCH_MARGIN} s before the release)")
+    current = state_at(planner, throw, at)
+    try:
+        cands = planner.candidates(tau2, n, generator, deadline)
+        if len(cands) == 0:
+            return kept(f"none of {n} candidates for the new target passed rejection sampling")
+        ranking = nearest_rule(cands, planner.t, current.q[0], cfg.lead)
+        joined = join(planner, cands, ranking, current, at, cfg, deadline)
+    except dmmp.OutOfTime as exc:
+        return kept(f"out of time ({cfg.budget_ms:.0f} ms budget): {exc}")
+    if joined is None:
+        return kept(f"no feasible transition into the nearest {cfg.max_candidates} of {len(cands)} "
+                    "candidates")
+    ms = 1e3 * (time.perf_counter() - start)
+    i = joined.row
+    z, eta = cands.z[i:i + 1], float(cands.eta[i])
+    pieces = [dataclasses.replace(pc, t1=min(pc.t1, at)) for pc in throw.pieces if pc.t0 < at] + joined.pieces
+    records = [pl for pl in throw.plans if pl.stamp < at] + [
+        PlanRecord(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
+    return Throw(tau2, pieces, joined.release_time, float(cands.error[i]), n, len(cands), throw.plan_ms,
+                 plans=records, replans=[*throw.replans, Replan(trigger, at, target, ms, True)])
+
+
+def track(planner, throw: Throw, reports: list, n: int, generator: torch.Generator,
+          cfg: TransitionConfig = TransitionConfig()) -> Throw:
+    """Follow a moving box: ``reports`` is a list of (t [s], tau (3,)) in time order.
+
+    A report known at trigger time t_r (at most one trigger per ``SWITCH_DELAY``; the latest
+    report known then wins) re-targets with a switch at t_r + ``SWITCH_DELAY`` from the state
+    the executed trajectory has then; the call's own budget is ``min(cfg.budget_ms,
+    SWITCH_DELAY)``. Reports that leave the target unchanged trigger nothing. Once the next
+    switch would fall after :func:`last_safe_switch`, later reports are ignored.
+    """
+    cfg = dataclasses.replace(cfg, budget_ms=min(cfg.budget_ms, 1e3 * SWITCH_DELAY))
+    last_trigger, k = -math.inf, 0
+    while k < len(reports):
+        t_trig = _on_grid(max(reports[k][0], last_trigger + SWITCH_DELAY))
+        while k + 1 < len(reports) and reports[k + 1][0] <= t_trig + 1e-9:
+            k += 1  # the latest report known at the trigger
+        tau = reports[k][1]
+        k += 1
+        if float((tau - throw.tau).abs().max()) < 1e-9:
+            continue
+        t_switch = _on_grid(t_trig + SWITCH_DELAY)
+        if t_switch > last_safe_switch(throw) + 1e-9:
+            break
+        throw = retarget(planner, throw, tau, t_switch, n, generator, cfg, trigger=t_trig)
+        last_trigger = t_trig
+    return throw
+
+
+def _on_grid(t: float) -> float:
+    return round(t * LOG_RATE_HZ) / LOG_RATE_HZ
+
+
 def executed_trajectory(planner, throw: Throw, rate_hz: float = LOG_RATE_HZ) -> tuple:
-    """The executed trajectory at ``rate_hz`` over the whole throw: t (L,), States (L, 7 each)."""
-    end = throw.pieces[-1].t1
-    n = int(math.floor(end * rate_hz + 1e-9)) + 1
+    """The executed trajectory at ``rate_hz`` over the whole throw, float64: t (L,), States (L, 7 each)."""
+    n = int(math.floor(throw.end_time * rate_hz + 1e-9)) + 1
     t = torch.arange(n, dtype=torch.float64) / rate_hz
-    return t, sample_pieces(planner, throw.pieces, t.to(planner.t.dtype))
+    return t, sample_pieces(planner, throw.pieces, t)
 
 
 # --------------------------------------------------------------------------------------
-# Command line
+# Input checks (shared by the command line and --serve)
 # --------------------------------------------------------------------------------------
 class BadInput(ValueError):
-    """Bad command-line input (exit 2)."""
+    """Bad input (exit 2 on the command line, an error answer in --serve)."""
 
 
 def _finite(name: str, values) -> list[float]:
     out = []
     for v in values:
+        if isinstance(v, bool):
+            raise BadInput(f"{name}: {v!r} is not a number")
         try:
             x = float(v)
         except (TypeError, ValueError):
@@ -465,24 +494,63 @@ def _target(r: float, h: float, theta: float, flag: str) -> torch.Tensor:
     return tau
 
 
-def _q_current(values) -> torch.Tensor:
+def _q_current(values, flag: str = "--q-current") -> torch.Tensor:
+    """(7,) float64 [rad]: the commanded start must be the robot's configuration to the bit."""
     import robot
 
+    values = list(values)
+    if len(values) != 7:
+        raise BadInput(f"{flag}: {len(values)} numbers; accepted: 7 joint angles [rad]")
     lim = robot.PandaLimits()
-    q = _finite("--q-current", values)
+    q = _finite(flag, values)
     bad = [i for i in range(7) if not lim.q_min[i] <= q[i] <= lim.q_max[i]]
     if bad:
         j = bad[0]
-        raise BadInput(f"--q-current: joint {j + 1} = {q[j]} rad is outside its limits "
+        raise BadInput(f"{flag}: joint {j + 1} = {q[j]} rad is outside its limits "
                        f"[{lim.q_min[j]}, {lim.q_max[j]}] rad")
     margin = tt.solver_limits()
     if any(not margin.q_min[i] <= q[i] <= margin.q_max[i] for i in range(7)):
         j = next(i for i in range(7) if not margin.q_min[i] <= q[i] <= margin.q_max[i])
-        raise BadInput(f"--q-current: joint {j + 1} = {q[j]} rad is within 0.02 rad of its limit; the "
+        raise BadInput(f"{flag}: joint {j + 1} = {q[j]} rad is within 0.02 rad of its limit; the "
                        f"planner needs it inside [{margin.q_min[j]:.4f}, {margin.q_max[j]:.4f}] rad")
-    return torch.tensor(q, dtype=torch.float32)
+    return torch.tensor(q, dtype=torch.float64)
 
 
+def _count(name: str, value, lo: int, hi: int) -> int:
+    (x,) = _finite(name, [value])
+    if x != int(x) or not lo <= x <= hi:
+        raise BadInput(f"{name}: {value!r}; accepted: an integer in [{lo}, {hi}]")
+    return int(x)
+
+
+def read_track(path: str) -> list:
+    """The box reports of a ``--track`` file: [(t [s], tau (3,) [m]), ...], checked."""
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except OSError as exc:
+        raise BadInput(f"--track: cannot read {path}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise BadInput(f"--track: {path} is not JSON ({exc})") from None
+    rows = doc.get("box") if isinstance(doc, dict) else None
+    if not isinstance(rows, list) or not rows:
+        raise BadInput(f'--track: {path} must hold {{"box": [[t, r, h, theta], ...]}} with at least one '
+                       'report')
+    out, last = [], -math.inf
+    for k, row in enumerate(rows):
+        if not isinstance(row, (list, tuple)) or len(row) != 4:
+            raise BadInput(f"--track: box[{k}] = {row!r}; accepted: [t, r, h, theta]")
+        t, r, h, theta = _finite(f"--track box[{k}]", row)
+        if t < 0 or t <= last:
+            raise BadInput(f"--track: box[{k}] has t = {t} s; the times must start at >= 0 and increase")
+        out.append((_on_grid(t), _target(r, h, theta, f"--track box[{k}]")))
+        last = t
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# The log
+# --------------------------------------------------------------------------------------
 def checkpoint_identity(path: str, blob: dict) -> dict:
     """Model identity for the log: path, sha256 of the file, stage, preset, format version."""
     h = hashlib.sha256()
@@ -500,11 +568,138 @@ def default_log_path() -> str:
     return os.path.join("plans", f"plan-{stamp}.mcap")
 
 
+def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict,
+                   blob: dict, argv: list, seed: int) -> str:
+    """Write the executed throw through :func:`replay.write_log` (atomically)."""
+    import replay
+    import robot
+
+    margins = tt.category_worst(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, robot.PandaLimits()))
+    margins = margins.amax(0)
+    messages = []
+    for pl in throw.plans:  # a superseded plan: its release had it run
+        rel = plan_state(planner, pl.z, pl.eta, pl.theta)
+        p, v = tt.release_state(rel.q, rel.dq)
+        cross = tt.ballistic_crossing(p, v, float(pl.tau[2]))
+        err = float(torch.linalg.vector_norm(cross.point[0] - pl.tau.double()))
+        messages.append(replay.PlanMessage(
+            stamp=float(pl.stamp), target=tuple(float(x) for x in pl.tau),
+            release_time=float(pl.release_time),
+            release_position=tuple(float(x) for x in p[0]), release_velocity=tuple(float(x) for x in v[0]),
+            predicted_landing=tuple(float(x) for x in cross.point[0]), predicted_error_m=err,
+            constraint_margins={c: float(margins[i]) for i, c in enumerate(tt.CATEGORIES)}, model=identity))
+    meta = {"command": {"argv": json.dumps(["plan.py", *argv])},
+            "run": {"seed": str(seed), "switch_times": json.dumps(list(throw.switch_times)),
+                    "plan_ms": f"{throw.plan_ms:.3f}",
+                    "replans": json.dumps([r.to_json() for r in throw.replans])}}
+    attachments = {"model_config.json": {"config": blob.get("config", {}), "extra": blob.get("extra", {})}}
+    arr = [x.detach().double().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq)]
+    return replay.write_log(path, t.numpy(), *arr, plans=messages, metadata=meta, attachments=attachments)
+
+
+class LogWriter:
+    """Writes logs on a background thread, one at a time, in submission order.
+
+    ``submit`` returns at once; ``close`` waits for every pending log. Each log is written
+    atomically (a temporary file, then a rename), so none is ever left half-written; a log
+    that fails to write is reported on stderr and in :attr:`errors`.
+    """
+
+    def __init__(self):
+        self._jobs: queue.Queue = queue.Queue()
+        self.errors: list[str] = []
+        self._thread = threading.Thread(target=self._run, name="plan-log-writer", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            path, args = job
+            try:
+                write_plan_log(path, *args)
+            except Exception as exc:  # keep serving; say which log was lost and why
+                self.errors.append(f"{path}: {type(exc).__name__}: {exc}")
+                print(f"plan.py: could not write {path}: {exc}", file=sys.stderr, flush=True)
+
+    def submit(self, path: str, *args) -> None:
+        self._jobs.put((path, args))
+
+    def close(self) -> None:
+        self._jobs.put(None)
+        self._thread.join()
+
+
+# --------------------------------------------------------------------------------------
+# One request: plan, optionally re-target or track, check, summarise
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Request:
+    """What to plan (the command line's or one --serve line's)."""
+
+    tau: torch.Tensor  # (3,) [m]
+    n: int = 100
+    seed: int = 0
+    q_current: torch.Tensor | None = None  # (7,) float64 [rad]
+    retarget: torch.Tensor | None = None  # (3,) [m]
+    at: float | None = None  # [s]
+    reports: list | None = None  # --track: [(t, tau)]
+    out: str | None = None
+
+
+def run_request(planner, req: Request, cfg: TransitionConfig = TransitionConfig()) -> tuple:
+    """Plan ``req`` and check the executed trajectory: ``(throw, t, states, summary dict)``.
+
+    Raises :class:`NoFeasiblePlan` (nothing to log) and :class:`BadInput`.
+    """
+    g = torch.Generator().manual_seed(req.seed)
+    throw = plan_throw(planner, req.tau, req.n, g, req.q_current, cfg)
+    if req.retarget is not None:
+        if not 0.0 < req.at < throw.release_time:
+            raise BadInput(f"--at must lie in (0, {throw.release_time:.3f}) s, before the first plan's "
+                           f"release; got {req.at}")
+        throw = retarget(planner, throw, req.retarget, req.at, req.n, g, cfg)
+    if req.reports is not None:
+        throw = track(planner, throw, req.reports, req.n, g, cfg)
+    t, st = executed_trajectory(planner, throw)
+    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
+    if float(rows.amax()) > 0:  # never log an infeasible plan as feasible
+        raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {float(rows.amax()):.3g}")
+    summary = {"target": [float(x) for x in throw.tau], "release_time": throw.release_time,
+               "predicted_error_m": throw.error, "n_candidates": throw.n_candidates,
+               "n_feasible": throw.n_feasible, "plan_ms": throw.plan_ms,
+               "q_start": [float(x) for x in st.q[0]], "duration": float(t[-1])}
+    if req.retarget is not None or req.reports is not None:
+        summary.update(switch_times=list(throw.switch_times), replan_ms=[r.ms for r in throw.replans],
+                       replans=[r.to_json() for r in throw.replans])
+    return throw, t, st, summary
+
+
+def _print_summary(summary: dict, throw: Throw) -> None:
+    x, y, z = summary["target"]
+    print(f"target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {throw.release_time:.3f} s, predicted error "
+          f"{1e3 * throw.error:.1f} mm, {throw.n_feasible}/{throw.n_candidates} feasible, planned in "
+          f"{throw.plan_ms:.1f} ms")
+    print("start at rest at q_start = [" + ", ".join(f"{q:.6f}" for q in summary["q_start"])
+          + "] rad  (move the robot there first)")
+    for r in throw.replans:
+        tx, ty, tz = r.target
+        what = (f"switched at {r.switch:.3f} s" if r.ok else f"kept the current plan: {r.reason}")
+        print(f"replan at {r.trigger:.3f} s for ({tx:.3f}, {ty:.3f}, {tz:.3f}) m in {r.ms:.1f} ms: {what}")
+    if "switch_times" in summary:
+        print("switches at " + (", ".join(f"{s:.3f}" for s in summary["switch_times"]) or "none") + " s")
+    print(f"log: {summary['log']}  (check it: python replay.py {summary['log']})")
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description="Plan a throw with DMMP and log it to MCAP.",
                                  epilog="exit codes: 0 planned and logged, 2 bad input, "
                                         "3 no feasible candidate, 4 no usable checkpoint")
-    ap.add_argument("--target", nargs=2, metavar=("R", "H"), required=True,
+    ap.add_argument("--target", nargs=2, metavar=("R", "H"), default=None,
                     help="box distance r in [1.1, 2.0] m and height h in [0, 0.3] m")
     ap.add_argument("--theta", default="0", help="box azimuth [rad], in [-pi, pi] (default 0)")
     ap.add_argument("--n", default="100", help="candidates sampled (default 100)")
@@ -515,6 +710,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the box moves to (R2, H2)")
     ap.add_argument("--theta2", default="0", help="the moved box's azimuth [rad] (default 0)")
     ap.add_argument("--at", default=None, help="log time [s] when the box moves (with --retarget)")
+    ap.add_argument("--track", default=None, metavar="FILE",
+                    help='JSON {"box": [[t, r, h, theta], ...]}: the box as reported while the arm moves')
+    ap.add_argument("--budget-ms", default=str(TransitionConfig().budget_ms),
+                    help="hard time bound of one re-targeting call [ms] "
+                         f"(default {TransitionConfig().budget_ms:g})")
+    ap.add_argument("--serve", action="store_true",
+                    help="load once, then answer one JSON request per stdin line with one JSON line")
     ap.add_argument("--temperature", default="1", help="flow sampling temperature in (0, 1] (default 1, the "
                     "paper's sampler; 0.5 keeps about 1.6x as many candidates, less diverse)")
     ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
@@ -525,14 +727,15 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
+def main(argv=None, stdin=None, stdout=None) -> int:
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:  # argparse prints its own message
         return 2 if exc.code else 0
     try:
-        return _run(args, argv if argv is not None else sys.argv[1:])
+        return _run(args, argv if argv is not None else sys.argv[1:], stdin or sys.stdin,
+                    stdout or sys.stdout)
     except BadInput as exc:
         print(f"plan.py: {exc}", file=sys.stderr)
         return 2
@@ -543,33 +746,41 @@ def main(argv=None) -> int:
         return 3
 
 
-def _run(args, argv: list) -> int:
-    import dmmp
-
+def _request_from_args(args) -> Request:
+    if args.target is None:
+        raise BadInput("--target R H is required (or --serve)")
     r, h = _finite("--target", args.target)
     (theta,) = _finite("--theta", [args.theta])
-    tau = _target(r, h, theta, "--target")
-    n_f, seed_f = _finite("--n", [args.n])[0], _finite("--seed", [args.seed])[0]
-    if n_f != int(n_f) or not 1 <= n_f <= 100000:
-        raise BadInput(f"--n: {args.n!r}; accepted: an integer in [1, 100000]")
-    if seed_f != int(seed_f) or seed_f < 0:
-        raise BadInput(f"--seed: {args.seed!r}; accepted: a non-negative integer")
-    n, seed = int(n_f), int(seed_f)
-    (temperature,) = _finite("--temperature", [args.temperature])
-    if not 0.0 < temperature <= 1.0:
-        raise BadInput(f"--temperature: {args.temperature!r}; accepted: a number in (0, 1]")
-    q_c = _q_current(args.q_current) if args.q_current is not None else None
-    tau2 = at = None
+    req = Request(tau=_target(r, h, theta, "--target"), n=_count("--n", args.n, 1, 100000),
+                  seed=_count("--seed", args.seed, 0, 2 ** 62), out=args.out)
+    if args.q_current is not None:
+        req.q_current = _q_current(args.q_current)
+    if args.retarget is not None and args.track is not None:
+        raise BadInput("--retarget and --track exclude each other; a track can hold a single move")
     if args.retarget is not None:
         r2, h2 = _finite("--retarget", args.retarget)
         (theta2,) = _finite("--theta2", [args.theta2])
-        tau2 = _target(r2, h2, theta2, "--retarget")
+        req.retarget = _target(r2, h2, theta2, "--retarget")
         if args.at is None:
             raise BadInput("--retarget needs --at T1 (the log time [s] when the box moves)")
         (at,) = _finite("--at", [args.at])
-        at = round(at * LOG_RATE_HZ) / LOG_RATE_HZ  # on the log's 1 kHz grid
+        req.at = _on_grid(at)  # on the log's 1 kHz grid
     elif args.at is not None:
         raise BadInput("--at is only meaningful with --retarget R2 H2")
+    if args.track is not None:
+        req.reports = read_track(args.track)
+    return req
+
+
+def _run(args, argv: list, stdin, stdout) -> int:
+    (temperature,) = _finite("--temperature", [args.temperature])
+    if not 0.0 < temperature <= 1.0:
+        raise BadInput(f"--temperature: {args.temperature!r}; accepted: a number in (0, 1]")
+    (budget,) = _finite("--budget-ms", [args.budget_ms])
+    if budget < 0:
+        raise BadInput(f"--budget-ms: {args.budget_ms!r}; accepted: a number >= 0")
+    cfg = TransitionConfig(budget_ms=budget)
+    req = None if args.serve else _request_from_args(args)
     try:
         model, blob = dmmp.load_checkpoint(args.checkpoint)
     except (FileNotFoundError, ValueError) as exc:
@@ -578,77 +789,93 @@ def _run(args, argv: list) -> int:
         return 4
     identity = checkpoint_identity(args.checkpoint, blob)
     planner = dmmp.Planner(model.to(args.device), compiled=args.compile, temperature=temperature)
-    g = torch.Generator().manual_seed(seed)
-    if args.compile:  # compile outside the timed call
-        planner.plan(tau, n, torch.Generator().manual_seed(seed + 1))
-    throw = plan_throw(planner, tau, n, g, q_c)
-    if tau2 is not None:
-        try:
-            throw = retarget(planner, throw, tau2, at, n, g)
-        except ValueError as exc:
-            raise BadInput(str(exc)) from None
-    t, st = executed_trajectory(planner, throw)
-    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
-    if float(rows.amax()) > 0:  # never log an infeasible plan as feasible
-        raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {float(rows.amax()):.3g}")
+    if args.compile or args.serve:  # compile (or warm up) outside the timed calls
+        warm_up(planner)
+    if args.serve:
+        return serve(planner, identity, blob, stdin, stdout, cfg)
+    throw, t, st, summary = run_request(planner, req, cfg)
     path = args.out or default_log_path()
-    write_plan_log(path, planner, throw, t, st, identity, blob, argv, seed)
-    summary = {"target": [float(x) for x in throw.tau], "release_time": throw.release_time,
-               "predicted_error_m": throw.error, "n_candidates": throw.n_candidates,
-               "n_feasible": throw.n_feasible, "plan_ms": throw.plan_ms, "log": path}
-    if tau2 is not None:
-        summary.update(switch_times=list(throw.switch_times), replan_ms=throw.replan_ms)
+    write_plan_log(path, planner, throw, t, st, identity, blob, argv, req.seed)
+    summary["log"] = path
     if args.json:
-        print(json.dumps(summary, allow_nan=False))
+        print(json.dumps(summary, allow_nan=False), file=stdout)
     else:
-        x, y, z = summary["target"]
-        print(f"target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {throw.release_time:.3f} s, predicted error "
-              f"{1e3 * throw.error:.1f} mm, {throw.n_feasible}/{throw.n_candidates} feasible, planned in "
-              f"{throw.plan_ms:.1f} ms")
-        if tau2 is not None:
-            switches = ", ".join(f"{s:.3f}" for s in throw.switch_times)
-            print(f"re-targeted at {at:.3f} s: switches at {switches} s, "
-                  f"replanned in {throw.replan_ms:.1f} ms")
-        print(f"log: {path}  (check it: python replay.py {path})")
+        _print_summary(summary, throw)
     return 0
 
 
-def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict,
-                   blob: dict, argv: list, seed: int) -> str:
-    """Write the executed throw through :func:`replay.write_log`."""
-    import numpy as np
+def warm_up(planner) -> None:
+    """One planning and one re-targeting call on a fixed target, so the first answer is not the slowest."""
+    g = torch.Generator().manual_seed(12345)
+    tau = tt.task_from_polar(torch.tensor(1.5), torch.tensor(0.0), torch.tensor(0.1)).float()
+    try:
+        throw = plan_throw(planner, tau, 100, g)
+        retarget(planner, throw, tau, _on_grid(0.5 * throw.release_time), 100, g)
+    except NoFeasiblePlan:
+        pass
 
-    import replay
-    import robot
 
-    margins = tt.category_worst(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, robot.PandaLimits()))
-    margins = margins.amax(0)
-    messages = []
-    for stamp, tau, z, theta, release, eta in throw.plans:  # a superseded plan: its release had it run
-        rel = plan_state(planner, z, eta, theta)
-        p, v = tt.release_state(rel.q.double(), rel.dq.double())
-        cross = tt.ballistic_crossing(p, v, float(tau[2]))
-        err = float(torch.linalg.vector_norm(cross.point[0] - tau.double()))
-        messages.append(replay.PlanMessage(
-            stamp=float(stamp), target=tuple(float(x) for x in tau), release_time=float(release),
-            release_position=tuple(float(x) for x in p[0]), release_velocity=tuple(float(x) for x in v[0]),
-            predicted_landing=tuple(float(x) for x in cross.point[0]), predicted_error_m=err,
-            constraint_margins={c: float(margins[i]) for i, c in enumerate(tt.CATEGORIES)}, model=identity))
-    from importlib import metadata
+# --------------------------------------------------------------------------------------
+# --serve: a planner that stays loaded
+# --------------------------------------------------------------------------------------
+SERVE_FIELDS = ("target", "theta", "q_current", "n", "seed", "out")
 
-    versions = {"python": sys.version.split()[0], "torch": torch.__version__, "numpy": np.__version__}
-    for dist in ("mcap", "pybullet", "scipy"):
-        try:
-            versions[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            versions[dist] = "missing"
-    meta = {"command": {"argv": json.dumps(["plan.py", *argv])},
-            "run": {"seed": str(seed), "switch_times": json.dumps(list(throw.switch_times)),
-                    "plan_ms": f"{throw.plan_ms:.3f}"},
-            "versions": versions}
-    attachments = {"model_config.json": {"config": blob.get("config", {}), "extra": blob.get("extra", {})}}
-    arr = [x.detach().double().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq)]
-    return replay.write_log(path, t.numpy(), *arr, plans=messages, metadata=meta, attachments=attachments)
+
+def parse_request(line: str) -> Request:
+    """One --serve request line -> :class:`Request`; :class:`BadInput` naming what is wrong."""
+    try:
+        obj = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise BadInput(f"not JSON ({exc.msg} at column {exc.colno})") from None
+    if not isinstance(obj, dict):
+        raise BadInput('a request is a JSON object, e.g. {"target": [1.5, 0.1], "theta": 0.2}')
+    unknown = sorted(set(obj) - set(SERVE_FIELDS))
+    if unknown:
+        raise BadInput(f"unknown field(s) {', '.join(unknown)}; accepted: {', '.join(SERVE_FIELDS)}")
+    target = obj.get("target")
+    if not isinstance(target, list) or len(target) != 2:
+        raise BadInput('"target" is required: [r, h] with r in [1.1, 2.0] m and h in [0, 0.3] m')
+    r, h = _finite("target", target)
+    (theta,) = _finite("theta", [obj.get("theta", 0.0)])
+    req = Request(tau=_target(r, h, theta, "target"), n=_count("n", obj.get("n", 100), 1, 100000),
+                  seed=_count("seed", obj.get("seed", 0), 0, 2 ** 62))
+    if obj.get("q_current") is not None:
+        if not isinstance(obj["q_current"], list):
+            raise BadInput('"q_current" is a list of 7 joint angles [rad]')
+        req.q_current = _q_current(obj["q_current"], "q_current")
+    if obj.get("out") is not None:
+        if not isinstance(obj["out"], str) or not obj["out"]:
+            raise BadInput('"out" is a file path (a non-empty string)')
+        req.out = obj["out"]
+    return req
+
+
+def serve(planner, identity: dict, blob: dict, stdin, stdout,
+          cfg: TransitionConfig = TransitionConfig()) -> int:
+    """Answer one JSON line per request line until end of input; logs are written in the background.
+
+    Every answer holds ``"ok"``; a good one the fields of ``--json`` (its ``log`` may still be
+    being written; end of input waits for every pending log), a bad one ``"error"``.
+    """
+    writer = LogWriter()
+    try:
+        for k, line in enumerate(stdin):
+            if not line.strip():
+                continue
+            try:
+                req = parse_request(line)
+                throw, t, st, summary = run_request(planner, req, cfg)
+                path = req.out or default_log_path()
+                writer.submit(path, planner, throw, t, st, identity, blob, ["--serve", f"request {k + 1}"],
+                              req.seed)
+                answer = {"ok": True, **summary, "log": path}
+            except (BadInput, NoFeasiblePlan) as exc:
+                answer = {"ok": False, "error": str(exc.args[0]) if exc.args else type(exc).__name__}
+            stdout.write(json.dumps(answer, allow_nan=False) + "\n")
+            stdout.flush()
+    finally:
+        writer.close()
+    return 0
 
 
 if __name__ == "__main__":

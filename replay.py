@@ -882,22 +882,99 @@ def _position_check(q: np.ndarray, limits: robot.PandaLimits, t: np.ndarray) -> 
 
 
 def _fd_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np.ndarray, unit: str,
-              fraction: float, skip: tuple = ()) -> CheckResult:
+              fraction: float, d2f: np.ndarray | None = None) -> CheckResult:
     """Central differences of ``f: (L, 7)`` against the logged derivative ``df`` on interior samples.
 
-    ``skip``: times [s] whose neighbouring samples are left out (a switch where ``df`` may jump).
+    ``d2f: (L, 7)``, the logged derivative of ``df``, admits the motion a jerk-limited generator
+    (Ruckig) makes, whose ``d2f`` steps between samples: where it steps by D between samples
+    k-1, k, k+1, the central difference of ``f`` at k differs from ``df`` by at most h D / 4,
+    and that is added to the tolerance there (0 where ``d2f`` is smooth).
     """
     limit = np.asarray(limit, dtype=np.float64)
     h = (t[-1] - t[0]) / (t.shape[0] - 1)
     fd = (f[2:] - f[:-2]) / (2 * h)
     err = np.abs(fd - df[1:-1])
-    for ts in skip:  # the central difference straddles the jump of df at a switch
-        err[np.abs(t[1:-1] - ts) <= 1.5 * h] = 0.0
+    allowed = np.broadcast_to(fraction * limit, err.shape)
+    if d2f is not None:
+        step = np.abs(np.diff(d2f, axis=0))  # (L - 1, 7)
+        allowed = allowed + 0.25 * h * np.maximum(step[:-1], step[1:])
+    ratio = err / allowed
+    i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
+    note = f"|central difference - logged| <= {fraction:g} x limit, h = {h * 1e3:.3g} ms"
+    if d2f is not None:
+        note += " (+ h/4 x the step of the logged next derivative, where it steps)"
+    return CheckResult(name, bool(ratio.max() <= 1.0), float(err[i, j]), float(allowed[i, j]),
+                       "<=", unit, float(t[i + 1]), robot.JOINT_NAMES[j], note)
+
+
+def _bracket_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np.ndarray, unit: str,
+                   fraction: float) -> CheckResult:
+    """The logged derivative ``df: (L, 7)`` of ``f`` lies between the backward and the forward
+    difference of ``f`` at every interior sample, within ``fraction`` x ``limit``.
+
+    Exact for a derivative that is smooth (both differences are within O(h) of it, on either
+    side) and for one that steps between samples, as a jerk-limited profile's jerk does (the
+    difference over the interval with the step is a mean of the values on both sides).
+    """
+    limit = np.asarray(limit, dtype=np.float64)
+    h = (t[-1] - t[0]) / (t.shape[0] - 1)
+    d = np.diff(f, axis=0) / h  # (L - 1, 7)
+    lo, hi = np.minimum(d[:-1], d[1:]), np.maximum(d[:-1], d[1:])
+    x = df[1:-1]
+    err = np.maximum(lo - x, x - hi).clip(min=0.0)
     ratio = err / limit
     i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
     return CheckResult(name, bool(ratio.max() <= fraction), float(err[i, j]), float(fraction * limit[j]),
                        "<=", unit, float(t[i + 1]), robot.JOINT_NAMES[j],
-                       f"|central difference - logged| <= {fraction:g} x limit, h = {h * 1e3:.3g} ms")
+                       f"distance of the logged value outside [backward, forward difference] <= {fraction:g} "
+                       f"x limit, h = {h * 1e3:.3g} ms")
+
+
+CONTROLLER_RATE = 1000.0  # [Hz] what libfranka / franky / franka_ros stream joint positions at
+
+
+def robot_ready_checks(t: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray,
+                       limits: robot.PandaLimits, rest_speed: float = 1e-3) -> list[CheckResult]:
+    """The controller's view of a log (``t: (L,)``, ``q, dq, ddq: (L, 7)``): what a 1 kHz
+    joint-position controller would see if it were sent ``q`` sample by sample.
+
+    - the log is at the controller's rate;
+    - the first and the last sample are at rest: |dq| <= ``rest_speed`` and |ddq| <= the jerk
+      limit x h, so that stepping into it from standing keeps the jerk within the limit;
+    - the positions, differenced backwards as the controller does (standing at the first
+      sample before it and at the last one after it), keep the nominal velocity, acceleration
+      and jerk limits. This sees what the exact derivatives of the log do not: float32
+      rounding (1e-7 rad) becomes 1e2-1e3 rad/s^3 in a third difference at 1 kHz, and a
+      motion that does not start or end at rest becomes a step.
+    """
+    h = (t[-1] - t[0]) / (t.shape[0] - 1)
+    rate = 1.0 / h
+    out = [CheckResult("stream rate", bool(abs(rate - CONTROLLER_RATE) <= 1e-3 * CONTROLLER_RATE), rate,
+                       CONTROLLER_RATE, "=", "Hz", None, "/joint_states",
+                       "samples are streamed one per controller cycle")]
+    jerk_h = np.asarray(limits.dddq_max) * h
+    for name, k in (("start at rest", 0), ("end at rest", -1)):
+        v = np.abs(dq[k]) / rest_speed
+        a = np.abs(ddq[k]) / jerk_h
+        ratio = np.maximum(v, a)
+        j = int(np.argmax(ratio))
+        speed = bool(v[j] >= a[j])
+        out.append(CheckResult(
+            name, bool(ratio.max() <= 1.0), float(abs(dq[k, j]) if speed else abs(ddq[k, j])),
+            float(rest_speed if speed else jerk_h[j]), "<=", "rad/s" if speed else "rad/s^2", float(t[k]),
+            robot.JOINT_NAMES[j], f"|dq| <= {rest_speed:g} rad/s and |ddq| <= jerk limit x h at the "
+            f"{'first' if k == 0 else 'last'} sample"))
+    padded = np.concatenate([np.repeat(q[:1], 3, 0), q, np.repeat(q[-1:], 3, 0)])
+    t_pad = t[0] + h * (np.arange(padded.shape[0]) - 3)
+    x = padded
+    for name, lim, unit in (("controller velocity", limits.dq_max, "rad/s"),
+                            ("controller acceleration", limits.ddq_max, "rad/s^2"),
+                            ("controller jerk", limits.dddq_max, "rad/s^3")):
+        x = np.diff(x, axis=0) / h
+        check = _joint_check(name, x, lim, t_pad[-x.shape[0]:], unit,
+                             "backward differences of the logged positions, standing before and after")
+        out.append(check)
+    return out
 
 
 @dataclass
@@ -1084,11 +1161,10 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
     frac = config.fd_fraction
     checks += [
         _fd_check("velocity = d/dt position", log.q, log.dq, limits.dq_max, t, "rad/s", frac),
-        _fd_check("acceleration = d/dt velocity", log.dq, log.ddq, limits.ddq_max, t, "rad/s^2", frac),
-        # At a re-targeting switch q, dq, ddq are continuous but the jerk may jump (a finite step):
-        # the samples next to each plan stamp after t = 0 are left out of this one check.
-        _fd_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac,
-                  skip=tuple(pm.stamp for pm in log.plans if pm.stamp > 0)),
+        # The jerk may step (at a switch, inside a Ruckig transition); q, dq and ddq stay continuous.
+        _fd_check("acceleration = d/dt velocity", log.dq, log.ddq, limits.ddq_max, t, "rad/s^2", frac,
+                  d2f=log.dddq),
+        _bracket_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac),
         CheckResult("release position", m.release_error[0] <= config.release_position_tol,
                     m.release_error[0], config.release_position_tol, "<=", "m", plan.release_time, "tcp",
                     "plan's release_position vs PyBullet's TCP at the release time"),
@@ -1096,6 +1172,7 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
                     m.release_error[1], config.release_velocity_tol, "<=", "m/s", plan.release_time, "tcp",
                     "plan's release_velocity vs PyBullet's TCP velocity at the release time"),
     ]
+    checks += robot_ready_checks(t, log.q, log.dq, log.ddq, limits)
     how = f"PyBullet ball at {config.physics_rate:g} Hz; distance to the target in the plane z = h"
     if m.landing is not None:
         error = float(np.linalg.norm(m.landing[:2] - np.array(plan.target[:2])))

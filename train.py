@@ -58,6 +58,7 @@ class CollectConfig:
     compiled: bool = True  # torch.compile the constraint vector: 2x faster after a ~1.5 min compile
     tasks: str = "seen"  # which grid: "seen" (40 tasks) or "unseen" (27 tasks)
     first_tasks: int = 0  # only the first k tasks of the grid (0: all); for smoke tests
+    curve: str = "eq2"  # trajopt.CurveConfig.form: "eq2" (the paper's) or "c2" (zero end acceleration)
 
 
 def _tasks(cfg: CollectConfig) -> torch.Tensor:
@@ -86,7 +87,9 @@ def collect_task(task_index: int, tau: torch.Tensor, cfg: CollectConfig, log=pri
     adam_cfg = trajopt.AdamConfig(max_iters=cfg.max_iters, n_points=cfg.n_points, compiled=cfg.compiled,
                                   seed=seed)
     start = time.perf_counter()
-    res = trajopt.adam(tau.expand(n, 3), trajopt.initial_params(n, seed=seed), adam_cfg)
+    curve = trajopt.CurveConfig(form=cfg.curve)
+    res = trajopt.adam(tau.expand(n, 3), trajopt.initial_params(n, seed=seed, config=curve), adam_cfg,
+                       curve=curve)
     elapsed = time.perf_counter() - start
     ok = res.converged
     k = int(ok.sum())
@@ -97,7 +100,7 @@ def collect_task(task_index: int, tau: torch.Tensor, cfg: CollectConfig, log=pri
         error=res.error[ok], tasks=tau.reshape(1, 3).clone(), attempts=torch.tensor([n]),
         valid=torch.tensor([k]), task_seconds=torch.tensor([elapsed], dtype=torch.float64),
         config={"collect": dataclasses.asdict(cfg), "adam": dataclasses.asdict(adam_cfg),
-                "curve": dataclasses.asdict(trajopt.CurveConfig()), "task_index": task_index})
+                "curve": dataclasses.asdict(curve), "task_index": task_index})
 
 
 def _unit_path(workdir: str, i: int) -> str:
@@ -273,7 +276,7 @@ def _dataset_states(data: trajopt.ThrowDataset, points: int, device) -> tuple:
     q (M, L, 7), (dq, ddq) (M, L, 7) each, eta (M,), tau (M, 3), t (L,)."""
     t = trajopt.dense_times(points, dtype=torch.float32)
     with torch.no_grad():
-        st = trajopt.evaluate(data.params, t)
+        st = trajopt.evaluate(data.params, t, data.curve)
     return (st.q.to(device), (st.dq.to(device), st.ddq.to(device)), data.eta.to(device),
             data.tau.to(device), t.to(device))
 
@@ -667,6 +670,8 @@ def _add_collect_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--no-compile", action="store_true", help="run the constraints eagerly (no compile)")
     ap.add_argument("--tasks", choices=("seen", "unseen"), default=d.tasks)
     ap.add_argument("--first-tasks", type=int, default=0, help="only the first k tasks (smoke tests)")
+    ap.add_argument("--curve", choices=trajopt.CURVE_FORMS, default=d.curve,
+                    help="throw curve: eq2 (the paper's eq. (2), default) or c2 (zero end acceleration too)")
     ap.add_argument("--workdir", default=DEFAULT_WORKDIR, help="where finished tasks are kept")
     ap.add_argument("--out", default=DEFAULT_DATASET, help="the merged dataset file")
 
@@ -676,7 +681,7 @@ def _collect_config(args) -> CollectConfig:
         raise SystemExit("train.py: --runs-per-task and --max-iters must be >= 1, --points >= 2")
     return CollectConfig(runs_per_task=args.runs_per_task, seed=args.seed, max_iters=args.max_iters,
                          n_points=args.points, compiled=not args.no_compile, tasks=args.tasks,
-                         first_tasks=args.first_tasks)
+                         first_tasks=args.first_tasks, curve=args.curve)
 
 
 def main(argv=None) -> int:

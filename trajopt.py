@@ -5,7 +5,10 @@ Step 1 of the paper's pipeline (Sec. II-A and IV-A). A throw is the curve
     q(t) = q0 + (qT - q0)(3 - 2s)s^2 + s^2 (s - 1)^2 Phi(s) w,   s = t / T,
 
 with B Gaussian bases phi_i(s) = exp(-B^2 (s - (i-1)/(B-1))^2), w: (B, 7), plus the
-release time eta in (0, T). It starts and ends at rest by construction. Its time
+release time eta in (0, T). It starts and ends with zero velocity by construction (its
+acceleration steps there). ``CurveConfig(form="c2")`` is the C2 variant, quintic blend
+10s^3 - 15s^4 + 6s^5 and residual s^3 (s - 1)^3 Phi(s) w, whose acceleration is zero at
+both ends too. Its time
 derivatives up to the third come from the closed form (:func:`curve_basis`).
 
 - :func:`adam` solves many problems at once with a ReLU penalty on the 46 constraint
@@ -49,19 +52,41 @@ class CurveConfig:
 
     n_bases: int = 20  # B, Gaussian bases of the residual
     horizon: float = 5.0  # T [s]; at rest at t = 0 and t = T
+    # "eq2": the paper's eq. (2), cubic blend and s^2 (s - 1)^2 residual: zero velocity at both
+    # ends, but an acceleration step there (6 (qT - q0) / T^2 plus the residual's curvature).
+    # "c2": quintic blend 10s^3 - 15s^4 + 6s^5 and s^3 (s - 1)^3 residual: zero velocity and
+    # acceleration at both ends, so a controller standing still can step into it.
+    form: str = "eq2"
+
+    def __post_init__(self):
+        if self.form not in CURVE_FORMS:
+            raise ValueError(f"CurveConfig.form = {self.form!r}; accepted: {', '.join(CURVE_FORMS)}")
 
 
-def curve_basis(s: torch.Tensor, n_bases: int) -> tuple[torch.Tensor, ...]:
-    """The boundary-respecting parts of eq. (2) and their s-derivatives of order 0-3.
+CURVE_FORMS = ("eq2", "c2")
+
+
+def curve_basis(s: torch.Tensor, n_bases: int, form: str = "eq2") -> tuple[torch.Tensor, ...]:
+    """The boundary-respecting parts of the throw curve and their s-derivatives of order 0-3.
 
     ``s: (...)`` phase in [0, 1] -> ``(h, beta)``, each a tuple of 4 tensors:
-    ``h[k]: (...)`` is d^k/ds^k of h(s) = (3 - 2s)s^2; ``beta[k]: (..., B)`` of
-    beta_i(s) = s^2 (s - 1)^2 phi_i(s), phi_i(s) = exp(-B^2 (s - c_i)^2).
+    ``h[k]: (...)`` is d^k/ds^k of the blend h(s); ``beta[k]: (..., B)`` of
+    beta_i(s) = g(s) phi_i(s), phi_i(s) = exp(-B^2 (s - c_i)^2). ``form`` "eq2" (the paper's):
+    h = (3 - 2s)s^2, g = s^2 (s - 1)^2; "c2": h = 10s^3 - 15s^4 + 6s^5, g = s^3 (s - 1)^3.
     """
     k = float(n_bases) ** 2
     c = torch.linspace(0.0, 1.0, n_bases, dtype=s.dtype, device=s.device)
-    h = (s * s * (3 - 2 * s), 6 * s * (1 - s), 6 - 12 * s, torch.full_like(s, -12.0))
-    g = (s * s * (s - 1) ** 2, 2 * s * (s - 1) * (2 * s - 1), 12 * s * s - 12 * s + 2, 24 * s - 12)
+    if form == "eq2":
+        h = (s * s * (3 - 2 * s), 6 * s * (1 - s), 6 - 12 * s, torch.full_like(s, -12.0))
+        g = (s * s * (s - 1) ** 2, 2 * s * (s - 1) * (2 * s - 1), 12 * s * s - 12 * s + 2, 24 * s - 12)
+    elif form == "c2":
+        s2 = s * s
+        h = (s ** 3 * (10 - 15 * s + 6 * s2), 30 * s2 * (1 - s) ** 2, 60 * s * (1 - s) * (1 - 2 * s),
+             60 * (1 - 6 * s + 6 * s2))
+        u, du = s2 - s, 2 * s - 1  # g = u^3
+        g = (u ** 3, 3 * u * u * du, 6 * u * du * du + 6 * u * u, 6 * du ** 3 + 36 * u * du)
+    else:
+        raise ValueError(f"curve form {form!r}; accepted: {', '.join(CURVE_FORMS)}")
     u = s.unsqueeze(-1) - c  # (..., B)
     phi = torch.exp(-k * u * u)
     dphi = (phi, -2 * k * u * phi, (4 * k * k * u * u - 2 * k) * phi,
@@ -109,7 +134,7 @@ class States:
 def evaluate(params: CurveParams, t: torch.Tensor, config: CurveConfig = CurveConfig()) -> States:
     """Evaluate the curves at times ``t``: (L,) shared, or (P, L) per problem [s]."""
     T = config.horizon
-    h, beta = curve_basis(t / T, config.n_bases)
+    h, beta = curve_basis(t / T, config.n_bases, config.form)
     delta = (params.qT - params.q0)[:, None, :]  # (P, 1, 7)
     out = []
     for k in range(4):
@@ -439,6 +464,11 @@ class ThrowDataset:
     @property
     def params(self) -> CurveParams:
         return CurveParams(self.q0, self.qT, self.w, self.eta)
+
+    @property
+    def curve(self) -> CurveConfig:
+        """The curve the throws were optimised on (datasets without a form are eq. (2)'s)."""
+        return CurveConfig(**self.config.get("curve", {}))
 
     def __len__(self) -> int:
         return int(self.q0.shape[0])

@@ -64,6 +64,54 @@ def test_decoder_stays_inside_joint_limits_and_horizon_by_construction(model):
     assert d.dq is None  # not asked for
 
 
+def test_untrained_decoder_is_at_rest_at_both_ends_for_any_latent(model):
+    z = 5 * torch.randn(256, TINY.latent_dim, dtype=torch.float64)  # far outside any training latent
+    with torch.no_grad():
+        d = model.decoder(z, torch.tensor([0.0, TINY.horizon], dtype=torch.float64))
+        moving = model.decoder(z, torch.tensor([1.0, 2.5], dtype=torch.float64))
+    assert float(d.dq.abs().max()) < 1e-12 and float(d.ddq.abs().max()) < 1e-12
+    assert float(moving.dq.abs().max()) > 1e-2  # the construction stops the ends only
+    assert float(d.dddq.abs().max()) > 0  # the end jerk is kept: a rest-to-rest start is smooth
+
+
+def test_rest_correction_changes_nothing_outside_its_windows_nor_end_positions_or_jerks(model):
+    dec = model.decoder
+    T, win = TINY.horizon, TINY.rest_window
+    t = torch.linspace(0.0, T, 501, dtype=torch.float64)
+    with torch.no_grad():
+        corrected = dec.basis(t)
+        raw = [x.reshape(t.shape[0], TINY.n_bases, 7) * (2 / T) ** k
+               for k, x in enumerate(dec.theta(2 * t / T - 1, 3))]
+    outside = (t >= win) & (t <= T - win)
+    ends = torch.tensor([0, t.shape[0] - 1])
+    for k in range(4):
+        torch.testing.assert_close(corrected[k][outside], raw[k][outside], rtol=0, atol=1e-12)
+    for k in (0, 3):  # value and jerk at both ends are the network's own
+        torch.testing.assert_close(corrected[k][ends], raw[k][ends], rtol=0, atol=1e-10)
+    for k in (1, 2):
+        assert float(corrected[k][ends].abs().max()) < 1e-12
+        assert float(raw[k][ends].abs().max()) > 1e-3  # the network alone is not at rest
+
+
+def test_rest_correction_derivatives_equal_central_differences_across_the_window_edges(model):
+    z = torch.randn(2, TINY.latent_dim, dtype=torch.float64)
+    t = torch.tensor([0.0, 0.01, 0.2, 0.49, 0.5, 0.51, 4.49, 4.5, 4.51, 4.99, 5.0], dtype=torch.float64)
+    h = 1e-6  # the window is C^3: its 4th derivative steps at the window's edge, so the jerk's
+    # central difference errs by O(h) there
+    with torch.no_grad():
+        d, plus, minus = model.decoder(z, t), model.decoder(z, t + h), model.decoder(z, t - h)
+    for lower, higher in (("q", "dq"), ("dq", "ddq"), ("ddq", "dddq")):
+        fd = (getattr(plus, lower) - getattr(minus, lower)) / (2 * h)
+        # at t = 0 and T the difference reaches past the horizon, where the window's clamp ends
+        assert (fd - getattr(d, higher))[:, 1:-1].abs().max() < 1e-4 * (1 + getattr(d, higher).abs().max())
+
+
+def test_rest_window_outside_the_horizon_is_refused():
+    for window in (0.0, -0.1, 2.5, 3.0):
+        with pytest.raises(ValueError, match="rest_window"):
+            dmmp.DMMPConfig(rest_window=window)
+
+
 def test_reconstruction_weight_peaks_at_the_release():
     t = torch.linspace(0, 5, 501)
     c = dmmp.reconstruction_weight(t, torch.tensor([2.0]))

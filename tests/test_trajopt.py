@@ -27,13 +27,31 @@ def test_curve_meets_its_boundary_conditions():
     torch.testing.assert_close(st.q[:, 0], p.q0)
     torch.testing.assert_close(st.q[:, 1], p.qT)
     assert st.dq.abs().max() < 1e-12  # at rest at both ends
+    assert st.ddq.abs().max() > 1e-2  # eq. (2): its acceleration steps at the ends
 
 
-def test_curve_derivatives_match_central_finite_differences():
+def test_c2_curve_meets_position_velocity_and_acceleration_at_both_ends():
+    curve = trajopt.CurveConfig(form="c2")
+    p = random_params(5, seed=0)
+    st = trajopt.evaluate(p, torch.tensor([0.0, CURVE.horizon], dtype=torch.float64), curve)
+    torch.testing.assert_close(st.q[:, 0], p.q0)
+    torch.testing.assert_close(st.q[:, 1], p.qT)
+    assert st.dq.abs().max() < 1e-12 and st.ddq.abs().max() < 1e-12
+    assert st.dddq.abs().max() > 1e-3  # a true rest-to-rest curve still has an end jerk
+
+
+def test_unknown_curve_form_is_refused_naming_the_accepted_ones():
+    with pytest.raises(ValueError, match="eq2, c2"):
+        trajopt.CurveConfig(form="cubic")
+
+
+@pytest.mark.parametrize("form", trajopt.CURVE_FORMS)
+def test_curve_derivatives_match_central_finite_differences(form):
+    curve = trajopt.CurveConfig(form=form)
     p = random_params(3, seed=1)
     t = torch.linspace(0.3, 4.7, 23, dtype=torch.float64)
     h = 1e-5
-    st, plus, minus = (trajopt.evaluate(p, x) for x in (t, t + h, t - h))
+    st, plus, minus = (trajopt.evaluate(p, x, curve) for x in (t, t + h, t - h))
     for lower, higher in (("q", "dq"), ("dq", "ddq"), ("ddq", "dddq")):
         fd = (getattr(plus, lower) - getattr(minus, lower)) / (2 * h)
         exact = getattr(st, higher)
