@@ -489,7 +489,7 @@ class OutOfTime(RuntimeError):
     """A planning step was asked to start after its deadline (``time.perf_counter()`` seconds)."""
 
 
-def _check_deadline(deadline: float | None, what: str) -> None:
+def check_deadline(deadline: float | None, what: str) -> None:
     if deadline is not None and time.perf_counter() > deadline:
         raise OutOfTime(f"the time budget ran out before {what}")
 
@@ -589,13 +589,13 @@ class Planner:
         _, theta_t, _ = tt.polar_from_task(tau)
         theta = float(theta_t)
         with torch.no_grad():
-            _check_deadline(deadline, "sampling")
+            check_deadline(deadline, "sampling")
             t0 = time.perf_counter()
             z = self.sample(tau, n, generator)
-            _check_deadline(deadline, "decoding")
+            check_deadline(deadline, "decoding")
             t1 = time.perf_counter()
             d = self.cache.decode(self.model.decoder, z)
-            _check_deadline(deadline, "the rejection check")
+            check_deadline(deadline, "the rejection check")
             t2 = time.perf_counter()
             ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
             err, crosses = self.model.decoder.landing_error(z, d.eta, tau, theta)

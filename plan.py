@@ -74,6 +74,7 @@ DEFAULT_CHECKPOINT = os.path.join("checkpoints", "dmmp.pt")
 LOG_RATE_HZ = 1000.0  # /joint_states rate, also the rate of the feasibility check of the executed trajectory
 SWITCH_DELAY = 0.1  # [s] tracking: a replan triggered at t switches at t + SWITCH_DELAY
 SAFE_SWITCH_MARGIN = 0.15  # [s] no switch later than this before the current plan's release
+RUCKIG_HEADROOM = 1e-6  # Ruckig's limits sit this fraction inside the checked ones (it saturates them)
 
 
 # --------------------------------------------------------------------------------------
@@ -133,6 +134,7 @@ def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0
         x[0].tolist() for x in (start.q, start.dq, start.ddq))
     inp.target_position, inp.target_velocity, inp.target_acceleration = (
         x[0].tolist() for x in (end.q, end.dq, end.ddq))
+    scale = scale * (1.0 - RUCKIG_HEADROOM)  # Ruckig meets its limits exactly; the check wants <= 0
     inp.max_velocity = [scale * v for v in limits.dq_max]
     inp.max_acceleration = [scale * a for a in limits.ddq_max]
     inp.max_jerk = [scale * j for j in limits.dddq_max]
@@ -145,6 +147,20 @@ def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0
     if result not in (Result.Working, Result.Finished):
         return None
     return RuckigTransition(traj, scale)
+
+
+def transition_into(start: Boundary, end: Boundary, limits, scales: tuple = TransitionConfig().scales,
+                    compiled: bool = False, deadline: float | None = None) -> tuple:
+    """The first of Ruckig's transitions at ``scales`` x the rate limits that holds every row of
+    ``limits`` at 1 kHz: ``(RuckigTransition or None, how many were tried)``. A transition that
+    breaks a limit outside Ruckig's model (torque, Cartesian speed, collision, floor) is
+    replaced by the next, slower one. :class:`dmmp.OutOfTime` past ``deadline``."""
+    for k, scale in enumerate(scales):
+        dmmp.check_deadline(deadline, "a transition")
+        tr = ruckig_transition(start, end, limits, scale)
+        if tr is not None and transition_ok(tr, limits, compiled):
+            return tr, k + 1
+    return None, len(scales)
 
 
 def transition_ok(tr: RuckigTransition, limits, compiled: bool = False) -> bool:
@@ -310,7 +326,7 @@ def join(planner, cands: dmmp.Candidates, ranking: Ranking, current: Boundary, t
             break  # ranked last: no time before its release to join it
         i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
         z = cands.z[i:i + 1]
-        dmmp._check_deadline(deadline, "checking a candidate")
+        dmmp.check_deadline(deadline, "checking a candidate")
         if not planner.verify(z, cands.theta, t_from=t_star):
             continue
         release = float(cands.eta[i])
@@ -318,12 +334,9 @@ def join(planner, cands: dmmp.Candidates, ranking: Ranking, current: Boundary, t
         at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
         if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
             return Join([Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)], t_now + release, i, tries)
-        for scale in cfg.scales:
-            dmmp._check_deadline(deadline, "a transition")
-            tries += 1
-            tr = ruckig_transition(current, end, limits, scale)
-            if tr is None or not transition_ok(tr, limits, planner.compiled):
-                continue
+        tr, n_tried = transition_into(current, end, limits, cfg.scales, planner.compiled, deadline)
+        tries += n_tried
+        if tr is not None:
             t1 = t_now + tr.duration
             pieces = [Piece("transition", t_now, t1, transition=tr),
                       Piece("plan", t1, t1 + (T - t_star), z=z, theta=cands.theta, offset=t_star)]
@@ -427,11 +440,11 @@ def track(planner, throw: Throw, reports: list, n: int, generator: torch.Generat
 
     A report known at trigger time t_r (at most one trigger per ``SWITCH_DELAY``; the latest
     report known then wins) re-targets with a switch at t_r + ``SWITCH_DELAY`` from the state
-    the executed trajectory has then; the call's own budget is ``min(cfg.budget_ms,
-    SWITCH_DELAY)``. Reports that leave the target unchanged trigger nothing. Once the next
-    switch would fall after :func:`last_safe_switch`, later reports are ignored.
+    the executed trajectory has then. Each call is bounded by ``cfg.budget_ms``; the command
+    line caps it at ``SWITCH_DELAY``, so that a plan is ready by its switch. Reports that leave
+    the target unchanged trigger nothing. Once the next switch would fall after
+    :func:`last_safe_switch`, later reports are ignored.
     """
-    cfg = dataclasses.replace(cfg, budget_ms=min(cfg.budget_ms, 1e3 * SWITCH_DELAY))
     last_trigger, k = -math.inf, 0
     while k < len(reports):
         t_trig = _on_grid(max(reports[k][0], last_trigger + SWITCH_DELAY))
@@ -660,8 +673,9 @@ def run_request(planner, req: Request, cfg: TransitionConfig = TransitionConfig(
             raise BadInput(f"--at must lie in (0, {throw.release_time:.3f}) s, before the first plan's "
                            f"release; got {req.at}")
         throw = retarget(planner, throw, req.retarget, req.at, req.n, g, cfg)
-    if req.reports is not None:
-        throw = track(planner, throw, req.reports, req.n, g, cfg)
+    if req.reports is not None:  # a replan must be ready by its switch, SWITCH_DELAY after its trigger
+        tracking = dataclasses.replace(cfg, budget_ms=min(cfg.budget_ms, 1e3 * SWITCH_DELAY))
+        throw = track(planner, throw, req.reports, req.n, g, tracking)
     t, st = executed_trajectory(planner, throw)
     rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
     if float(rows.amax()) > 0:  # never log an infeasible plan as feasible

@@ -908,13 +908,15 @@ def _fd_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np.ndar
 
 
 def _bracket_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np.ndarray, unit: str,
-                   fraction: float) -> CheckResult:
+                   fraction: float, skip: tuple = ()) -> CheckResult:
     """The logged derivative ``df: (L, 7)`` of ``f`` lies between the backward and the forward
     difference of ``f`` at every interior sample, within ``fraction`` x ``limit``.
 
     Exact for a derivative that is smooth (both differences are within O(h) of it, on either
     side) and for one that steps between samples, as a jerk-limited profile's jerk does (the
     difference over the interval with the step is a mean of the values on both sides).
+    ``skip``: times [s] of switches between pieces, whose first phase may be shorter than a
+    sample (a new jerk that lasts less than h after the switch); their neighbours are left out.
     """
     limit = np.asarray(limit, dtype=np.float64)
     h = (t[-1] - t[0]) / (t.shape[0] - 1)
@@ -922,6 +924,8 @@ def _bracket_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np
     lo, hi = np.minimum(d[:-1], d[1:]), np.maximum(d[:-1], d[1:])
     x = df[1:-1]
     err = np.maximum(lo - x, x - hi).clip(min=0.0)
+    for ts in skip:
+        err[np.abs(t[1:-1] - ts) <= 1.5 * h] = 0.0
     ratio = err / limit
     i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
     return CheckResult(name, bool(ratio.max() <= fraction), float(err[i, j]), float(fraction * limit[j]),
@@ -1164,7 +1168,8 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
         # The jerk may step (at a switch, inside a Ruckig transition); q, dq and ddq stay continuous.
         _fd_check("acceleration = d/dt velocity", log.dq, log.ddq, limits.ddq_max, t, "rad/s^2", frac,
                   d2f=log.dddq),
-        _bracket_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac),
+        _bracket_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac,
+                       skip=tuple(pm.stamp for pm in log.plans if pm.stamp > 0)),
         CheckResult("release position", m.release_error[0] <= config.release_position_tol,
                     m.release_error[0], config.release_position_tol, "<=", "m", plan.release_time, "tcp",
                     "plan's release_position vs PyBullet's TCP at the release time"),

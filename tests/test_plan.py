@@ -1,9 +1,12 @@
 """plan.py: transitions (closed form vs finite differences), the nearest rule, the CLI contract."""
 
+import functools
 import json
 import math
 import os
+import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -17,43 +20,64 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp.pt")
 
 
-def test_hermite_functions_have_unit_boundary_values_and_the_residual_vanishes_at_both_ends():
-    s = torch.tensor([0.0, 1.0], dtype=torch.float64)
-    H, beta = plan.transition_basis(s, 10)
-    # h_q0, h_q1, h_v0, h_v1, h_a0, h_a1: function f has derivative f // 2 equal to 1 at end f % 2
-    for f in range(6):
-        order, end = f // 2, f % 2
-        for k in range(3):
-            for e in range(2):
-                want = 1.0 if (k == order and e == end) else 0.0
-                assert float(H[k][f][e]) == pytest.approx(want, abs=1e-12), (f, k, e)
-    for k in range(3):
-        assert float(beta[k].abs().max()) < 1e-12
+@functools.lru_cache(maxsize=1)
+def _dataset() -> trajopt.ThrowDataset:
+    return trajopt.ThrowDataset.load(os.path.join(ROOT, "data", "throws.pt"))
 
 
-def test_transition_derivatives_equal_finite_differences_and_match_both_boundaries():
-    g = torch.Generator().manual_seed(0)
-    P, B = 3, 10
+def _dataset_states(i: int, t: float) -> plan.Boundary:
+    """(q, dq, ddq) of dataset throw ``i`` at time ``t`` [s], float64: each (1, 7)."""
+    data = _dataset()
+    params = trajopt.CurveParams(*(x[i:i + 1].double() for x in (data.q0, data.qT, data.w, data.eta)))
+    st = trajopt.evaluate(params, torch.tensor([t], dtype=torch.float64), data.curve)
+    return plan.Boundary(st.q[:, 0], st.dq[:, 0], st.ddq[:, 0])
 
-    def rnd(*shape, scale=1.0):
-        return scale * torch.randn(*shape, generator=g, dtype=torch.float64)
 
-    start = plan.Boundary(rnd(P, 7), rnd(P, 7), rnd(P, 7, scale=3.0))
-    end = plan.Boundary(rnd(P, 7), rnd(P, 7), rnd(P, 7, scale=3.0))
-    D = torch.tensor([0.5, 1.0, 1.7], dtype=torch.float64)
-    w = rnd(P, B, 7)
-    t = torch.rand(P, 50, generator=g, dtype=torch.float64) * D[:, None] * 0.9 + 0.05 * D[:, None]
-    st = plan.transition(start, end, D, w, t)
-    h = 1e-6
-    up = plan.transition(start, end, D, w, t + h)
-    dn = plan.transition(start, end, D, w, t - h)
-    for lo, hi_, name in ((st.dq, (up.q - dn.q) / (2 * h), "dq"), (st.ddq, (up.dq - dn.dq) / (2 * h), "ddq"),
-                          (st.dddq, (up.ddq - dn.ddq) / (2 * h), "dddq")):
-        assert torch.allclose(lo, hi_, rtol=1e-6, atol=1e-5), name
-    ends = plan.transition(start, end, D, w, torch.stack([torch.zeros(P, dtype=torch.float64), D], 1))
-    for a, b in ((ends.q[:, 0], start.q), (ends.dq[:, 0], start.dq), (ends.ddq[:, 0], start.ddq),
-                 (ends.q[:, 1], end.q), (ends.dq[:, 1], end.dq), (ends.ddq[:, 1], end.ddq)):
-        assert torch.allclose(a, b, atol=1e-10)
+def test_ruckig_transition_meets_both_states_and_holds_the_rate_limits_at_1khz():
+    start, end = _dataset_states(0, 1.0), _dataset_states(200, 1.5)  # two throws, both moving
+    lim = tt.solver_limits()
+    tr = plan.ruckig_transition(start, end, lim)
+    assert tr is not None and tr.duration > 0
+    assert abs(tr.duration * 1000 - round(tr.duration * 1000)) < 1e-9  # on the 1 kHz grid
+    ends = tr.states(np.array([0.0, tr.duration]))
+    for got, want in ((ends.q, (start.q, end.q)), (ends.dq, (start.dq, end.dq)),
+                      (ends.ddq, (start.ddq, end.ddq))):
+        assert float((got[0, 0] - want[0][0]).abs().max()) < 1e-9
+        assert float((got[0, 1] - want[1][0]).abs().max()) < 1e-9
+    t = np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0
+    st = tr.states(t)
+    for x, limit in ((st.dq, lim.dq_max), (st.ddq, lim.ddq_max), (st.dddq, lim.dddq_max)):
+        assert bool((x[0].abs() <= torch.tensor(limit, dtype=torch.float64) * (1 + 1e-9)).all())
+    # the jerk read from Ruckig's profiles is the derivative of its acceleration
+    h = 1e-7
+    mid = t[1:-1] + 3e-4  # off the 1 ms grid
+    fd = (tr.states(mid + h).ddq - tr.states(mid - h).ddq) / (2 * h)
+    close = (fd - tr.states(mid).dddq).abs() <= 1e-6 * max(lim.dddq_max)
+    assert float(close.double().mean()) > 0.98  # all but the few samples within h of a phase switch
+
+
+def test_a_transition_that_breaks_the_torque_limit_is_caught_and_replaced_by_a_slower_one():
+    import dataclasses
+
+    start, end = _dataset_states(0, 1.0), _dataset_states(5, 1.0)
+    lim = tt.solver_limits()
+    fast, slow = plan.ruckig_transition(start, end, lim, 1.0), plan.ruckig_transition(start, end, lim, 0.35)
+
+    def peak_torque(tr):
+        t = np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0
+        st = tr.states(t)
+        return robot.inverse_dynamics(st.q[0], st.dq[0], st.ddq[0]).abs().amax(0)
+
+    p_fast, p_slow = peak_torque(fast), peak_torque(slow)
+    j = int(torch.argmax(p_fast / p_slow))
+    assert float(p_fast[j]) > 1.05 * float(p_slow[j])
+    tau_max = list(lim.tau_max)
+    tau_max[j] = float(p_fast[j] + p_slow[j]) / 2  # between the two: the fast one breaks it
+    tight = dataclasses.replace(lim, tau_max=tuple(tau_max))
+    assert not plan.transition_ok(fast, tight) and plan.transition_ok(fast, lim)
+    tr, tried = plan.transition_into(start, end, tight)
+    assert tr is not None and tried >= 2 and tr.scale < 1.0
+    assert plan.transition_ok(tr, tight)
 
 
 def test_nearest_switch_only_considers_times_before_the_release():
@@ -67,22 +91,6 @@ def test_nearest_switch_only_considers_times_before_the_release():
     assert float(dist[1]) == pytest.approx(0.1 * math.sqrt(7), rel=1e-5)
     dist, _ = plan.nearest_switch(q_c, q, t, torch.tensor([0.0, 0.0]))
     assert torch.isinf(dist).all()
-
-
-def test_found_transition_between_two_dataset_throws_holds_every_limit_at_2khz():
-    data = trajopt.ThrowDataset.load(os.path.join(ROOT, "data", "throws.pt"))
-    a, b = data.params[0:1], data.params[200:201]
-    sa = trajopt.evaluate(a, torch.tensor([1.0]))
-    sb = trajopt.evaluate(b, torch.tensor([1.5]))
-    start = plan.Boundary(sa.q[:, 0], sa.dq[:, 0], sa.ddq[:, 0])
-    end = plan.Boundary(sb.q[:, 0], sb.dq[:, 0], sb.ddq[:, 0])
-    tr = plan.find_transition(start, end)
-    assert tr is not None
-    t = torch.linspace(0, tr.duration, int(2000 * tr.duration) + 1)
-    st = plan.transition(start, end, torch.tensor([tr.duration]), tr.w[None], t[None])
-    sat = tt.satisfaction(st.q[0], st.dq[0], st.ddq[0], st.dddq[0], tt.solver_limits())
-    assert all(bool(sat[c]) for c in tt.CATEGORIES), {c: float(sat.worst[..., i]) for i, c in
-                                                       enumerate(tt.CATEGORIES)}
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +110,8 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
     tau2 = tt.task_from_polar(torch.tensor(1.8), torch.tensor(-0.3), torch.tensor(0.25)).float()
     throw = plan.plan_throw(planner, tau1, 100, g)
     at = round(0.5 * throw.release_time, 3)
-    moved = plan.retarget(planner, throw, tau2, at, 100, g)
+    moved = plan.retarget(planner, throw, tau2, at, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    assert moved.replans[-1].ok, moved.replans[-1].reason
     assert moved.switch_times[0] == pytest.approx(at) and len(moved.switch_times) == 2
     t, st = plan.executed_trajectory(planner, moved)
     rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
@@ -127,8 +136,14 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     for key in ("target", "release_time", "predicted_error_m", "n_candidates", "n_feasible", "plan_ms",
-                "log"):
+                "q_start", "log"):
         assert key in summary
+    import replay
+
+    log = replay.read_log(str(out))
+    assert log.q[0] == pytest.approx(summary["q_start"], abs=1e-12)  # the robot must be moved here first
+    assert abs(log.dq[0]).max() < 1e-9 and abs(log.ddq[0]).max() < 1e-9  # at rest there
+    assert abs(log.dq[-1]).max() < 1e-9 and abs(log.ddq[-1]).max() < 1e-9  # and at the end
     assert summary["target"] == pytest.approx([1.5 * math.cos(0.3), 1.5 * math.sin(0.3), 0.1], abs=1e-6)
     assert summary["n_candidates"] == 100 and 1 <= summary["n_feasible"] <= 100
     assert summary["predicted_error_m"] < tt.SUCCESS_TOLERANCE
@@ -160,13 +175,13 @@ def test_missing_checkpoint_names_the_training_command(capsys, tmp_path):
 
 
 def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tmp_path):
-    real = dmmp.Planner.plan
+    real = dmmp.Planner.candidates
 
-    def none_kept(self, tau, n=100, generator=None, prefer=None):
-        p = real(self, tau, n, generator, prefer)
-        return dmmp.Plan(p.tau, p.theta, p.z[:0], p.eta[:0], p.error[:0], n, None, p.ms)
+    def none_kept(self, tau, n=100, generator=None, deadline=None):
+        c = real(self, tau, n, generator, deadline)
+        return dmmp.Candidates(c.tau, c.theta, c.z[:0], c.eta[:0], c.error[:0], c.q[:0], n, c.ms)
 
-    monkeypatch.setattr(dmmp.Planner, "plan", none_kept)
+    monkeypatch.setattr(dmmp.Planner, "candidates", none_kept)
     out = tmp_path / "x.mcap"
     code = plan.main(["--target", "1.5", "0.1", "--out", str(out)])
     assert code == 3
@@ -179,11 +194,11 @@ def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp
 
     out = tmp_path / "retarget.mcap"
     code = plan.main(["--target", "1.3", "0.0", "--theta", "0.2", "--retarget", "1.7", "0.2",
-                      "--theta2", "-0.2", "--at", "1.0", "--json", "--out", str(out)])
+                      "--theta2", "-0.2", "--at", "1.0", "--budget-ms", "10000", "--json", "--out", str(out)])
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     assert len(summary["switch_times"]) == 2 and summary["switch_times"][0] == pytest.approx(1.0)
-    assert summary["replan_ms"] > 0
+    assert len(summary["replan_ms"]) == 1 and summary["replan_ms"][0] > 0 and summary["replans"][0]["ok"]
     log = replay.read_log(str(out))
     # one /plan message at t = 0 and one at each switch; the last describes the executed throw
     assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *summary["switch_times"]])
@@ -224,7 +239,149 @@ def test_plan_from_a_given_configuration_joins_the_nearest_candidate_and_replays
     assert code == 0
     json.loads(capsys.readouterr().out)
     log = replay.read_log(str(out))
-    assert log.q[0] == pytest.approx([float(x) for x in q_c], abs=1e-6)  # starts where the robot is
+    assert log.q[0] == pytest.approx([float(x) for x in q_c], abs=1e-9)  # starts where the robot is
     assert abs(log.dq[0]).max() < 1e-9 and abs(log.ddq[0]).max() < 1e-9  # at rest
     report = replay.replay(log)
     assert report.ok, ([c.name for c in report.checks if not c.ok], report.landing_error_m)
+
+
+def test_plan_from_q_current_starts_exactly_there_at_rest_in_float64(planner, tmp_path, capsys):
+    q_c = [0.123456789012, -0.4, 0.05, -2.2, 0.0, 1.9, 0.8]
+    out = tmp_path / "exact.mcap"
+    argv = ["--target", "1.5", "0.05", "--q-current", *map(repr, q_c), "--json", "--out", str(out)]
+    assert plan.main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    import replay
+
+    log = replay.read_log(str(out))
+    assert np.abs(log.q[0] - np.array(q_c)).max() <= 1e-9
+    assert summary["q_start"] == pytest.approx(q_c, abs=1e-9)
+    assert np.abs(log.dq[0]).max() == 0.0 and np.abs(log.ddq[0]).max() == 0.0
+
+
+def test_an_exhausted_time_budget_keeps_the_current_plan_and_returns_at_once(planner):
+    g = torch.Generator().manual_seed(5)
+    tau1 = tt.task_from_polar(torch.tensor(1.3), torch.tensor(0.0), torch.tensor(0.0)).float()
+    tau2 = tt.task_from_polar(torch.tensor(1.9), torch.tensor(1.5), torch.tensor(0.25)).float()
+    throw = plan.plan_throw(planner, tau1, 100, g)
+    at = round(0.5 * throw.release_time, 3)
+    for budget in (0.0, 5.0):
+        t0 = time.perf_counter()
+        kept = plan.retarget(planner, throw, tau2, at, 100, g, plan.TransitionConfig(budget_ms=budget))
+        elapsed = 1e3 * (time.perf_counter() - t0)
+        assert not kept.replans[-1].ok and "out of time" in kept.replans[-1].reason
+        assert kept.pieces == throw.pieces and kept.tau is throw.tau  # the current plan, unchanged
+        # the budget is checked before every step; the longest single step (the 100 x 100-point
+        # rejection check) is the most it can overrun by
+        assert elapsed < budget + 60.0, elapsed
+    ok = plan.retarget(planner, throw, tau2, at, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    assert ok.replans[-1].ok and ok.replans[-1].ms < 1e4
+
+
+def test_no_switch_is_planned_after_the_last_safe_switch_point(planner):
+    g = torch.Generator().manual_seed(6)
+    tau = tt.task_from_polar(torch.tensor(1.5), torch.tensor(0.0), torch.tensor(0.1)).float()
+    throw = plan.plan_throw(planner, tau, 100, g)
+    late = round(throw.release_time - 0.5 * plan.SAFE_SWITCH_MARGIN, 3)
+    kept = plan.retarget(planner, throw, tau, late, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    assert not kept.replans[-1].ok and "last safe switch point" in kept.replans[-1].reason
+    assert kept.pieces == throw.pieces
+
+
+def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_safe_point(planner, tmp_path):
+    import replay
+
+    box = {"box": [[0.0, 1.5, 0.1, 0.0], [0.3, 1.55, 0.1, 0.1], [0.6, 1.6, 0.12, 0.2],
+                   [5.0, 1.2, 0.0, -0.5]]}  # the last report comes after any safe switch point
+    track = tmp_path / "box.json"
+    track.write_text(json.dumps(box))
+    reports = plan.read_track(str(track))
+    g = torch.Generator().manual_seed(0)
+    throw = plan.plan_throw(planner, reports[0][1], 100, g)
+    # the time bound is the command line's business (and bench/track.py's); here a loaded CI
+    # machine must not turn a replan into a kept plan
+    throw = plan.track(planner, throw, reports, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    replans = throw.replans
+    assert [r.trigger for r in replans] == pytest.approx([0.3, 0.6])  # t = 0 equals the start: no replan
+    assert [r.switch for r in replans] == pytest.approx([0.4, 0.7])  # SWITCH_DELAY after each report
+    assert all(r.ok for r in replans), replans
+    # each replan switches into a transition and from it into its plan; a replan that comes while
+    # the previous transition runs cuts it, so there are 3 or 4 switches
+    assert {0.4, 0.7} <= set(throw.switch_times) and len(throw.switch_times) in (3, 4)
+    # the throw goes to the last report before the last safe switch point
+    want = tt.task_from_polar(torch.tensor(1.6), torch.tensor(0.2), torch.tensor(0.12))
+    torch.testing.assert_close(throw.tau.double(), want.double(), atol=1e-6, rtol=0)
+    t, st = plan.executed_trajectory(planner, throw)
+    model, blob = dmmp.load_checkpoint(CHECKPOINT)
+    out = str(tmp_path / "track.mcap")
+    plan.write_plan_log(out, planner, throw, t, st, plan.checkpoint_identity(CHECKPOINT, blob), blob, [], 0)
+    log = replay.read_log(out)
+    assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *throw.switch_times])
+    lim = robot.PandaLimits()
+    dt = float(log.t[1] - log.t[0])
+    for sw in throw.switch_times:  # q, dq, ddq continuous at every switch, read from the log
+        k = int(round(sw / dt))
+        assert abs(log.q[k] - log.q[k - 1]).max() <= max(lim.dq_max) * dt
+        assert abs(log.dq[k] - log.dq[k - 1]).max() <= max(lim.ddq_max) * dt
+        assert abs(log.ddq[k] - log.ddq[k - 1]).max() <= max(lim.dddq_max) * dt
+    report = replay.replay(log)
+    assert report.ok, report.table()
+
+
+def test_track_on_the_command_line_reports_every_replan_within_the_switch_delay(tmp_path, capsys):
+    track = tmp_path / "box.json"
+    track.write_text(json.dumps({"box": [[0.0, 1.5, 0.1, 0.0], [0.4, 1.6, 0.1, 0.1]]}))
+    out = tmp_path / "track.mcap"
+    code = plan.main(["--target", "1.5", "0.1", "--track", str(track), "--budget-ms", "10000", "--json",
+                      "--out", str(out)])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert len(summary["replans"]) == 1 and summary["replans"][0]["switch"] == pytest.approx(0.5)
+    assert len(summary["replan_ms"]) == 1
+    # capped at the switch delay whatever --budget-ms says: kept, or ready in time
+    assert summary["replan_ms"][0] <= 1e3 * plan.SWITCH_DELAY + 60.0
+    assert out.exists()
+
+
+@pytest.mark.parametrize("doc, needle", [
+    ("not json", "not JSON"),
+    ('{"box": []}', "at least one report"),
+    ('{"box": [[0.0, 1.5, 0.1]]}', "[t, r, h, theta]"),
+    ('{"box": [[0.5, 1.5, 0.1, 0.0], [0.2, 1.6, 0.1, 0.0]]}', "increase"),
+    ('{"box": [[0.0, 2.5, 0.1, 0.0]]}', "r in [1.1, 2.0]"),
+])
+def test_bad_track_files_exit_2_naming_what_is_wrong(doc, needle, tmp_path, capsys):
+    track = tmp_path / "box.json"
+    track.write_text(doc)
+    code = plan.main(["--target", "1.5", "0.1", "--track", str(track), "--out", str(tmp_path / "x.mcap")])
+    assert code == 2
+    assert needle in capsys.readouterr().err
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_serve_answers_every_line_in_order_and_survives_bad_requests(tmp_path):
+    import io
+
+    import replay
+
+    good1, good2 = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    lines = [json.dumps({"target": [1.5, 0.1], "theta": 0.2, "out": str(good1)}),
+             "this is not json",
+             json.dumps({"target": [2.5, 0.1]}),
+             json.dumps({"theta": 0.1}),
+             json.dumps({"target": [1.4, 0.0], "speed": 3}),
+             json.dumps({"target": [1.7, 0.2], "q_current": [0.1, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8], "seed": 3,
+                         "out": str(good2)})]
+    stdout = io.StringIO()
+    assert plan.main(["--serve"], stdin=io.StringIO("\n".join(lines) + "\n"), stdout=stdout) == 0
+    answers = [json.loads(x) for x in stdout.getvalue().splitlines()]
+    assert [a["ok"] for a in answers] == [True, False, False, False, False, True]
+    for a, needle in zip(answers[1:5], ("not JSON", "r in [1.1, 2.0]", '"target" is required', "speed")):
+        assert needle in a["error"]
+    assert answers[0]["log"] == str(good1) and answers[5]["log"] == str(good2)
+    assert answers[0]["target"] == pytest.approx([1.5 * math.cos(0.2), 1.5 * math.sin(0.2), 0.1], abs=1e-6)
+    # end of input waited for the background writer: both logs are whole and replay
+    for path, a in ((good1, answers[0]), (good2, answers[5])):
+        log = replay.read_log(str(path))
+        assert log.q[0] == pytest.approx(a["q_start"], abs=1e-12)
+    assert not list(tmp_path.glob("*.tmp"))

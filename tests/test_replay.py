@@ -97,7 +97,8 @@ def test_a_500_hz_log_is_interpolated_onto_the_1_khz_physics_clock(dataset, tmp_
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 13), rate=500.0)
     report = replay.replay(replay.read_log(replay.write_log(str(tmp_path / "slow.mcap"), t, q, dq, ddq, dddq,
                                                             [plan])))
-    assert report.ok, report.table()
+    # every check holds but the controller's stream rate: a 500 Hz log is not one sample per 1 kHz cycle
+    assert [c.name for c in report.failed] == ["stream rate"], report.table()
     assert report.series.t.shape == (5001,) and report.rate == pytest.approx(500.0)
     assert report.landing_vs_predicted_m < 0.005
 
@@ -148,6 +149,123 @@ def test_a_faster_clock_breaks_the_velocity_limit_and_exits_1(dataset, tmp_path,
     for name in ("velocity = d/dt position", "acceleration = d/dt velocity", "jerk = d/dt acceleration",
                  "logged torque", "joint position"):
         assert checks[name]["ok"], name
+
+
+def test_a_log_cut_to_start_while_moving_fails_the_robot_ready_checks_and_exits_1(dataset, tmp_path, capsys):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26))
+    k = 1000  # start the log 1 s into the throw, the arm already moving
+    plan = replay.PlanMessage(**{**plan.__dict__, "release_time": plan.release_time - t[k]})
+    path = replay.write_log(str(tmp_path / "cut.mcap"), t[:-k], q[k:], dq[k:], ddq[k:], dddq[k:], [plan])
+    rc, out, _ = run_main([path, "--json"], capsys)
+    assert rc == 1
+    checks = checks_of(json.loads(out))
+    start = checks["start at rest"]
+    assert not start["ok"] and start["time"] == 0.0 and start["where"] in robot.JOINT_NAMES
+    assert start["worst"] == pytest.approx(np.abs(dq[k]).max(), rel=1e-6)
+    assert checks["end at rest"]["ok"]
+    assert not checks["controller acceleration"]["ok"]  # standing, then moving: a velocity step
+
+
+def test_a_log_whose_last_sample_still_moves_fails_end_at_rest_and_exits_1(dataset, tmp_path, capsys):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26))
+    k = 3500  # stop logging at 3.5 s, well after the release, while the arm still decelerates
+    path = replay.write_log(str(tmp_path / "short.mcap"), t[:k], q[:k], dq[:k], ddq[:k], dddq[:k], [plan])
+    rc, out, _ = run_main([path, "--json"], capsys)
+    assert rc == 1
+    checks = checks_of(json.loads(out))
+    end = checks["end at rest"]
+    assert not end["ok"] and end["time"] == pytest.approx(t[k - 1])
+    assert checks["start at rest"]["ok"]
+
+
+def test_controller_differences_of_a_rest_to_rest_bang_bang_motion_are_its_jerk():
+    # Ruckig's rest-to-rest motion has piecewise-constant jerk: the third backward difference of
+    # its samples is exactly the jerk of a phase wherever the stencil lies inside one, and a mean
+    # of neighbouring phases where it does not, so its maximum is the largest phase jerk.
+    import plan
+
+    import dataclasses
+
+    zero = torch.zeros(1, 7, dtype=torch.float64)
+    gentle = dataclasses.replace(tt.solver_limits(), dddq_max=(200.0,) * 7)  # jerk phases of 10-100 ms
+    goal = plan.Boundary(torch.full((1, 7), 0.3, dtype=torch.float64), zero, zero)
+    tr = plan.ruckig_transition(plan.Boundary(zero, zero, zero), goal, gentle)
+    t = np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0
+    st = tr.states(t)
+    q, dq, ddq, dddq = (x[0].numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
+    nominal = robot.PandaLimits()
+    checks = {c.name: c for c in replay.robot_ready_checks(t, q, dq, ddq, nominal)}
+    assert all(c.ok for c in checks.values()), checks
+    jerk = checks["controller jerk"]
+    j = robot.JOINT_NAMES.index(jerk.where)
+    assert jerk.worst == pytest.approx(np.abs(dddq[:, j]).max(), rel=1e-6)
+    checks = {c.name: c for c in replay.robot_ready_checks(t, 20 * q, 20 * dq, 20 * ddq, nominal)}
+    assert not checks["controller jerk"].ok  # 4000 rad/s^3 on every joint: above joint 2's 3750
+
+
+def test_float32_positions_break_the_controllers_jerk_and_exit_1(tmp_path, capsys):
+    # The planner's network runs in float32; positions evaluated in float32 carry 1e-7 rad of
+    # rounding, which a 1 kHz controller's third difference turns into thousands of rad/s^3.
+    import dmmp
+    import plan
+
+    model, _ = dmmp.load_checkpoint(os.path.join(ROOT, "checkpoints", "dmmp.pt"))
+    planner = dmmp.Planner(model)
+    g = torch.Generator().manual_seed(0)
+    lim = robot.PandaLimits()
+    t = torch.arange(5001, dtype=torch.float64) / 1000.0
+    found = None
+    for r, h in ((1.8, 0.2), (1.65, 0.15), (2.0, 0.3), (1.5, 0.1)):
+        tau = torch.tensor([r, 0.0, h])
+        throw = plan.plan_throw(planner, tau, 100, g)
+        z = throw.pieces[0].z
+        with torch.no_grad():
+            q32 = model.decoder(z, t.float(), order=0).q[0].double().numpy()
+        rr = replay.robot_ready_checks(t.numpy(), q32, np.zeros_like(q32), np.zeros_like(q32), lim)
+        if not {c.name: c for c in rr}["controller jerk"].ok:
+            found = throw
+            break
+    assert found is not None, "float32 positions of four plans all kept the jerk limit"
+    t_log, st = plan.executed_trajectory(planner, found)
+    exact = [x.numpy() for x in (st.q, st.dq, st.ddq, st.dddq)]
+    msgs = [replay.PlanMessage(stamp=0.0, target=tuple(float(x) for x in found.tau),
+                               release_time=found.release_time,
+                               release_position=(0.0, 0.0, 0.0), release_velocity=(0.0, 0.0, 0.0),
+                               predicted_landing=tuple(float(x) for x in found.tau), predicted_error_m=0.0,
+                               constraint_margins={}, model={})]
+    path = replay.write_log(str(tmp_path / "f32.mcap"), t_log.numpy(), q32, *exact[1:], msgs)
+    rc, out, _ = run_main([path, "--json"], capsys)
+    assert rc == 1
+    checks = checks_of(json.loads(out))
+    assert not checks["controller jerk"]["ok"] and checks["joint jerk"]["ok"]  # the exact jerk is fine
+    path64 = replay.write_log(str(tmp_path / "f64.mcap"), t_log.numpy(), *exact, msgs)
+    rc, out, _ = run_main([path64, "--json"], capsys)
+    assert checks_of(json.loads(out))["controller jerk"]["ok"]  # the same plan in float64
+
+
+def test_a_jerk_that_steps_between_samples_is_consistent_and_a_wrong_jerk_is_not():
+    import plan
+
+    lim = tt.solver_limits()
+    start = plan.Boundary(torch.zeros(1, 7, dtype=torch.float64), torch.zeros(1, 7, dtype=torch.float64),
+                          torch.zeros(1, 7, dtype=torch.float64))
+    end = plan.Boundary(torch.full((1, 7), 0.4, dtype=torch.float64), torch.zeros(1, 7, dtype=torch.float64),
+                        torch.zeros(1, 7, dtype=torch.float64))
+    tr = plan.ruckig_transition(start, end, lim)
+    n = int(round(tr.duration * 1000)) + 1
+    t = np.arange(n) / 1000.0
+    st = tr.states(t)
+    q, dq, ddq, dddq = (x[0].numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
+    assert len(np.unique(np.round(dddq[:, 0]))) >= 3  # bang-bang jerk: it steps
+    nominal = robot.PandaLimits()
+    acc = replay._fd_check("a", dq, ddq, nominal.ddq_max, t, "rad/s^2", 0.01, d2f=dddq)
+    jerk = replay._bracket_check("j", ddq, dddq, nominal.dddq_max, t, "rad/s^3", 0.01)
+    assert acc.ok and jerk.ok, (acc, jerk)
+    assert not replay._fd_check("a", dq, ddq, nominal.ddq_max, t, "rad/s^2", 0.01).ok  # without the allowance
+    wrong = dddq.copy()
+    wrong[n // 2, 4] += 0.05 * nominal.dddq_max[4]
+    bad = replay._bracket_check("j", ddq, wrong, nominal.dddq_max, t, "rad/s^3", 0.01)
+    assert not bad.ok and bad.where == "panda_joint5" and bad.time == pytest.approx(t[n // 2])
 
 
 def test_a_tampered_velocity_fails_the_derivative_check(dataset, tmp_path, capsys):
