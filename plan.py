@@ -58,9 +58,7 @@ import hashlib
 import json
 import math
 import os
-import queue
 import sys
-import threading
 import time
 
 import numpy as np
@@ -581,9 +579,10 @@ def default_log_path() -> str:
     return os.path.join("plans", f"plan-{stamp}.mcap")
 
 
-def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict,
-                   blob: dict, argv: list, seed: int) -> str:
-    """Write the executed throw through :func:`replay.write_log` (atomically)."""
+def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict, blob: dict,
+                 argv: list, seed: int) -> dict:
+    """The keyword arguments of :func:`replay.write_log` for the executed throw (arrays, /plan
+    messages, metadata, attachments): plain numpy and Python values, cheap to send to a writer."""
     import replay
     import robot
 
@@ -606,42 +605,60 @@ def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajop
                     "plan_ms": f"{throw.plan_ms:.3f}",
                     "replans": json.dumps([r.to_json() for r in throw.replans])}}
     attachments = {"model_config.json": {"config": blob.get("config", {}), "extra": blob.get("extra", {})}}
-    arr = [x.detach().double().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq)]
-    return replay.write_log(path, t.numpy(), *arr, plans=messages, metadata=meta, attachments=attachments)
+    q, dq, ddq, dddq = (x.detach().double().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
+    return {"t": t.numpy(), "q": q, "dq": dq, "ddq": ddq, "dddq": dddq, "plans": messages, "metadata": meta,
+            "attachments": attachments}
+
+
+def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict,
+                   blob: dict, argv: list, seed: int) -> str:
+    """Write the executed throw through :func:`replay.write_log` (atomically)."""
+    import replay
+
+    return replay.write_log(path, **log_contents(planner, throw, t, st, identity, blob, argv, seed))
+
+
+def _writer_process(jobs) -> None:
+    """The body of :class:`LogWriter`'s process: write each (path, contents) until None."""
+    import replay
+
+    while True:
+        job = jobs.get()
+        if job is None:
+            return
+        path, contents = job
+        try:
+            replay.write_log(path, **contents)
+        except Exception as exc:  # keep serving; say which log was lost and why
+            print(f"plan.py: could not write {path}: {type(exc).__name__}: {exc}", file=sys.stderr,
+                  flush=True)
 
 
 class LogWriter:
-    """Writes logs on a background thread, one at a time, in submission order.
+    """Writes logs in a separate process, one at a time, in submission order.
 
-    ``submit`` returns at once; ``close`` waits for every pending log. Each log is written
-    atomically (a temporary file, then a rename), so none is ever left half-written; a log
-    that fails to write is reported on stderr and in :attr:`errors`.
+    A log takes 0.2-0.4 s to encode (5,000 JSON messages and the frames), mostly pure Python:
+    on a thread it would hold the interpreter lock against the planner, so it runs in its own
+    process and the planner only hands it numpy arrays. ``submit`` returns at once; ``close``
+    waits for every pending log. Each log is written atomically (a temporary file, then a
+    rename), so none is ever left half-written.
     """
 
     def __init__(self):
-        self._jobs: queue.Queue = queue.Queue()
-        self.errors: list[str] = []
-        self._thread = threading.Thread(target=self._run, name="plan-log-writer", daemon=True)
-        self._thread.start()
+        import multiprocessing
 
-    def _run(self) -> None:
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            path, args = job
-            try:
-                write_plan_log(path, *args)
-            except Exception as exc:  # keep serving; say which log was lost and why
-                self.errors.append(f"{path}: {type(exc).__name__}: {exc}")
-                print(f"plan.py: could not write {path}: {exc}", file=sys.stderr, flush=True)
+        ctx = multiprocessing.get_context("spawn")  # a clean interpreter: no forked torch threads
+        self._jobs = ctx.Queue()
+        self._proc = ctx.Process(target=_writer_process, args=(self._jobs,), name="plan-log-writer",
+                                 daemon=True)
+        self._proc.start()
 
-    def submit(self, path: str, *args) -> None:
-        self._jobs.put((path, args))
+    def submit(self, path: str, contents: dict) -> None:
+        self._jobs.put((path, contents))
 
     def close(self) -> None:
         self._jobs.put(None)
-        self._thread.join()
+        self._proc.join()
 
 
 # --------------------------------------------------------------------------------------
@@ -880,8 +897,8 @@ def serve(planner, identity: dict, blob: dict, stdin, stdout,
                 req = parse_request(line)
                 throw, t, st, summary = run_request(planner, req, cfg)
                 path = req.out or default_log_path()
-                writer.submit(path, planner, throw, t, st, identity, blob, ["--serve", f"request {k + 1}"],
-                              req.seed)
+                writer.submit(path, log_contents(planner, throw, t, st, identity, blob,
+                                                 ["--serve", f"request {k + 1}"], req.seed))
                 answer = {"ok": True, **summary, "log": path}
             except (BadInput, NoFeasiblePlan) as exc:
                 answer = {"ok": False, "error": str(exc.args[0]) if exc.args else type(exc).__name__}

@@ -1,108 +1,176 @@
-"""Planning and re-targeting times of plan.py on this machine (issue: plan.py targets).
+"""Planning and re-targeting times of plan.py, as bounds: p50, p99 and max over many trials.
 
-- planning: ``dmmp.Planner.plan`` for n = 100 (sample, decode, 100-point rejection check,
-  dense 1 kHz verification of the chosen plan) plus selection; no process start-up, no file
-  writing. Target: <= 25 ms median.
-- re-targeting: ``plan.retarget`` (state at the switch, sample and check 100 candidates for
-  the new target, the nearest rule, the transition search and its 1 kHz check). Target:
-  <= 100 ms median.
+- planning: ``plan.plan_throw`` for n = 100 (sample, decode, 100-point rejection check, dense
+  1 kHz verification of the chosen plan). Target: <= 25 ms median, compiled.
+- re-targeting: ``plan.retarget`` with the default ``TransitionConfig`` (its hard time budget
+  included): the state at the switch, 100 candidates for the new target, the nearest rule, a
+  dense check of the chosen candidate from t*, Ruckig transitions and their 1 kHz check.
+  Targets: max <= 100 ms eager, p50 <= 25 ms compiled. A call that runs out of its budget
+  keeps the current plan; those are counted ("kept").
+- ``--serve``: a ``python plan.py --serve`` process, timed from this client: the first answer
+  after start-up, then each answer from writing the request line to reading the answer line.
+  Target: first answer within 10 s, median <= 40 ms.
 
-Targets are drawn uniformly from the task space (r, h) with theta in [-0.5, 0.5] rad; the
-switch time is uniform in [0.3, 0.8] x the first plan's release time.
+Trials: the first target uniform in the task space with theta in [-1, 1] rad; the second
+likewise with theta2 - theta uniform in [-2, 2] rad (clipped to [-pi, pi]); the switch uniform
+in [0.3, 0.8] x the first release time, and never after the last safe switch point.
 
 Run:
-    python bench/plan.py                  # eager
-    python bench/plan.py --compile        # torch.compile'd constraint checks
+    python bench/plan.py                           # eager and compiled, 200 trials each, and --serve
+    python bench/plan.py --trials 40 --modes eager  # quicker
 Writes results/plan_timing.md (and prints it).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import statistics
+import subprocess
 import sys
+import time
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
 import plan  # noqa: E402
 import throw_task as tt  # noqa: E402
 
 
-def random_target(g: torch.Generator) -> torch.Tensor:
-    u = torch.rand(3, generator=g)
+def random_pair(g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """(tau1, tau2, u): two targets and a uniform number for the switch time."""
     sp = tt.TaskSpace()
-    r = sp.r_min + (sp.r_max - sp.r_min) * u[0]
-    h = sp.h_min + (sp.h_max - sp.h_min) * u[1]
-    return tt.task_from_polar(r, (u[2] - 0.5), h).float()
+    u = torch.rand(7, generator=g, dtype=torch.float64).tolist()
+
+    def target(a, b, theta):
+        return tt.task_from_polar(torch.tensor(sp.r_min + (sp.r_max - sp.r_min) * a), torch.tensor(theta),
+                                  torch.tensor(sp.h_min + (sp.h_max - sp.h_min) * b)).float()
+
+    theta1 = -1.0 + 2.0 * u[2]
+    theta2 = min(max(theta1 - 2.0 + 4.0 * u[5], -math.pi), math.pi)
+    return target(u[0], u[1], theta1), target(u[3], u[4], theta2), u[6]
 
 
-def pct(xs, q):
+def pct(xs: list, q: float) -> float:
     xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(q * len(xs)))]
+    return xs[min(len(xs) - 1, int(math.ceil(q * len(xs))) - 1)]
+
+
+def row(name: str, xs: list, target: str, extra: str = "") -> str:
+    if not xs:
+        return f"| {name} | - | - | - | {target} | 0 | {extra} |"
+    return (f"| {name} | {statistics.median(xs):.1f} | {pct(xs, 0.99):.1f} | {max(xs):.1f} | {target} | "
+            f"{len(xs)} | {extra} |")
+
+
+def time_planner(planner, trials: int, n: int, seed: int) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    plan.warm_up(planner)
+    out = {"plan": [], "replan": [], "kept": 0, "reasons": {}, "no_plan": 0, "durations": []}
+    for _ in range(trials):
+        tau1, tau2, u = random_pair(g)
+        try:
+            throw = plan.plan_throw(planner, tau1, n, g)
+        except plan.NoFeasiblePlan:
+            out["no_plan"] += 1
+            continue
+        out["plan"].append(throw.plan_ms)
+        at = plan._on_grid((0.3 + 0.5 * u) * throw.release_time)
+        at = min(at, math.floor(plan.last_safe_switch(throw) * 1e3) / 1e3)
+        moved = plan.retarget(planner, throw, tau2, at, n, g)
+        rp = moved.replans[-1]
+        out["replan"].append(rp.ms)
+        if rp.ok:
+            out["durations"].append(moved.pieces[-2].t1 - moved.pieces[-2].t0)
+        else:
+            out["kept"] += 1
+            key = rp.reason.split(":")[0]
+            out["reasons"][key] = out["reasons"].get(key, 0) + 1
+    return out
+
+
+def time_serve(requests: int, seed: int, checkpoint: str) -> dict:
+    """Client-side times of a ``plan.py --serve`` process [ms]."""
+    g = torch.Generator().manual_seed(seed)
+    start = time.perf_counter()
+    cmd = [sys.executable, os.path.join(ROOT, "plan.py"), "--serve", "--checkpoint", checkpoint]
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True, cwd=ROOT, bufsize=1)
+    times, first, failed = [], None, 0
+    out_dir = os.path.join(ROOT, "plans", "bench_serve")
+    try:
+        for k in range(requests + 1):
+            tau, _, _ = random_pair(g)
+            r, theta, h = (float(x) for x in tt.polar_from_task(tau))
+            req = {"target": [r, h], "theta": theta, "seed": k, "out": os.path.join(out_dir, f"{k}.mcap")}
+            t0 = time.perf_counter()
+            proc.stdin.write(json.dumps(req) + "\n")
+            proc.stdin.flush()
+            answer = json.loads(proc.stdout.readline())
+            t1 = time.perf_counter()
+            failed += not answer["ok"]
+            if first is None:
+                first = 1e3 * (t1 - start)  # start-up, model load, warm-up and the first answer
+            else:
+                times.append(1e3 * (t1 - t0))
+        proc.stdin.close()
+        t_close = time.perf_counter()
+        proc.wait(timeout=600)
+        drain = 1e3 * (time.perf_counter() - t_close)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return {"first": first, "answers": times, "failed": failed, "drain": drain, "exit": proc.returncode}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=os.path.join("checkpoints", "dmmp.pt"))
-    ap.add_argument("--trials", type=int, default=40)
+    ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--modes", default="eager,compiled", help="comma-separated: eager, compiled")
+    ap.add_argument("--serve-requests", type=int, default=100, help="0: no --serve row")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--out", default=os.path.join("results", "plan_timing.md"))
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     model, _ = dmmp.load_checkpoint(args.checkpoint)
-    planner = dmmp.Planner(model, compiled=args.compile)
-    g = torch.Generator().manual_seed(args.seed)
-    for _ in range(3):  # warm-up (and compile)
-        th = plan.plan_throw(planner, random_target(g), args.n, g)
-        plan.retarget(planner, th, random_target(g), 0.5 * th.release_time, args.n, g)
-    plan_ms, replan_ms, phases, durations = [], [], [], []
-    failures = {"plan": 0, "retarget": 0}
-    for _ in range(args.trials):
-        tau1, tau2 = random_target(g), random_target(g)
-        try:
-            th = plan.plan_throw(planner, tau1, args.n, g)
-        except plan.NoFeasiblePlan:
-            failures["plan"] += 1
-            continue
-        plan_ms.append(th.plan_ms)
-        at = round(float(0.3 + 0.5 * torch.rand(1, generator=g)) * th.release_time, 3)
-        try:
-            moved = plan.retarget(planner, th, tau2, at, args.n, g)
-        except plan.NoFeasiblePlan:
-            failures["retarget"] += 1
-            continue
-        replan_ms.append(moved.replan_ms)
-        durations.append(moved.pieces[-2].t1 - moved.pieces[-2].t0 if len(moved.pieces) > 2 else 0.0)
-    # phase split of the planner alone
-    for _ in range(20):
-        p = planner.plan(random_target(g), args.n, g)
-        phases.append(p.ms)
-    split = {k: statistics.median(x[k] for x in phases) for k in phases[0]}
-    lines = [
-        f"Measured by `python bench/plan.py{' --compile' if args.compile else ''}` "
-        f"({args.trials} trials, n = {args.n}, {torch.get_num_threads()} threads, "
-        f"checkpoint {args.checkpoint})",
-        "",
-        "| | median [ms] | p90 [ms] | max [ms] | target | calls | failed |",
-        "|---|---|---|---|---|---|---|",
-        f"| planning (plan_throw) | {statistics.median(plan_ms):.1f} | {pct(plan_ms, 0.9):.1f} | "
-        f"{max(plan_ms):.1f} | 25 | {len(plan_ms)} | {failures['plan']} |",
-        f"| re-targeting (retarget) | {statistics.median(replan_ms):.1f} | {pct(replan_ms, 0.9):.1f} | "
-        f"{max(replan_ms):.1f} | 100 | {len(replan_ms)} | {failures['retarget']} |",
-        "",
-        "planner phases (median ms): " + ", ".join(f"{k} {v:.1f}" for k, v in split.items()),
-        f"transition durations [s]: median {statistics.median(durations):.2f}, "
-        f"max {max(durations):.2f}" if durations else "",
-    ]
-    text = "\n".join(lines)
+    budget = plan.TransitionConfig().budget_ms
+    lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+             f" ({args.trials} trials per mode, n = {args.n}, {torch.get_num_threads()} torch threads, "
+             f"checkpoint {args.checkpoint}, re-targeting budget {budget:g} ms). Times in ms.", "",
+             "| | p50 | p99 | max | target | calls | notes |", "|---|---|---|---|---|---|---|"]
+    notes = []
+    for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
+        if mode not in ("eager", "compiled"):
+            raise SystemExit(f"bench/plan.py: unknown mode {mode!r}; accepted: eager, compiled")
+        planner = dmmp.Planner(model, compiled=mode == "compiled")
+        t0 = time.perf_counter()
+        res = time_planner(planner, args.trials, args.n, args.seed)
+        print(f"{mode}: {len(res['plan'])} trials in {time.perf_counter() - t0:.0f} s", flush=True)
+        kept = f"kept the current plan: {res['kept']}" + (
+            " (" + ", ".join(f"{k}: {v}" for k, v in res["reasons"].items()) + ")" if res["reasons"] else "")
+        lines.append(row(f"planning, {mode}", res["plan"], "p50 <= 25 (compiled)",
+                         f"no feasible plan: {res['no_plan']}"))
+        lines.append(row(f"re-targeting, {mode}", res["replan"],
+                         "max <= 100" if mode == "eager" else "p50 <= 25", kept))
+        if res["durations"]:
+            notes.append(f"{mode}: transition durations median {statistics.median(res['durations']):.3f} s, "
+                         f"max {max(res['durations']):.3f} s")
+    if args.serve_requests > 0:
+        s = time_serve(args.serve_requests, args.seed, args.checkpoint)
+        lines.append(row("--serve answer (client side)", s["answers"], "p50 <= 40",
+                         f"first answer {s['first'] / 1e3:.2f} s after start (target <= 10 s); "
+                         f"{s['failed']} not ok; end of input waited {s['drain'] / 1e3:.2f} s for the "
+                         f"pending logs; exit {s['exit']}"))
+    text = "\n".join(lines + [""] + notes)
     print(text)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
