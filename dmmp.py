@@ -145,13 +145,12 @@ def _septic_window(x: torch.Tensor) -> list[torch.Tensor]:
             -840 * x * om * (1 - 5 * x + 5 * x2)]
 
 
-def rest_correction(t: torch.Tensor, ends: list[list[torch.Tensor]], horizon: float,
-                    window: float) -> list[torch.Tensor]:
+def rest_correction(t: torch.Tensor, ends: torch.Tensor, horizon: float, window: float) -> list[torch.Tensor]:
     """What to subtract from a time basis so that its velocity and acceleration vanish at
     t = 0 and t = T, with its time derivatives up to the third, on ``t: (L,) [s]``.
 
-    ``ends[e] = [v_e, a_e]``, each (N,): the basis functions' first and second time
-    derivatives at end e (0: t = 0, 1: t = T = ``horizon``). Per end the correction is
+    ``ends: (4, N)``: the basis functions' (v_0, a_0, v_T, a_T), their first and second time
+    derivatives at t = 0 and at t = T = ``horizon``. Per end e the correction is
     c_e(t) = (v_e d + a_e d^2 / 2) w(|d| / window), d = t - t_e, w the septic window
     (:func:`_septic_window`). c_e has value 0, slope v_e, curvature a_e and jerk 0 at t_e,
     and vanishes with three derivatives beyond ``window``: the corrected basis keeps its end
@@ -160,8 +159,7 @@ def rest_correction(t: torch.Tensor, ends: list[list[torch.Tensor]], horizon: fl
     """
     with torch.set_grad_enabled(torch.is_grad_enabled() and t.requires_grad):
         coef = _rest_coefficients(t, horizon, window)
-    E = torch.stack([ends[0][0], ends[0][1], ends[1][0], ends[1][1]])  # (4, N)
-    return [c @ E for c in coef]  # each (L, 4) @ (4, N)
+    return [c @ ends for c in coef]  # each (L, 4) @ (4, N)
 
 
 def _rest_coefficients(t: torch.Tensor, horizon: float, window: float) -> list[torch.Tensor]:
@@ -241,6 +239,17 @@ class Decoder(nn.Module):
         self.register_buffer("q_mid", 0.5 * (q_max + q_min))
         self.register_buffer("q_half", 0.5 * (q_max - q_min))
 
+    def _rest_terms(self, t: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """The correction of :func:`rest_correction` in factored form: its t-functions, 4 tensors
+        (L, 4) for orders 0-3, and E (4, N_b, 7), the basis' (v_0, a_0, v_T, a_T) [per s, s^2]."""
+        T = self.cfg.horizon
+        ends = self.theta(torch.tensor([-1.0, 1.0], dtype=t.dtype, device=t.device), 2)
+        v, a = ends[1] * (2 / T), ends[2] * (2 / T) ** 2  # (2, N_b 7) each: at t = 0 and t = T
+        E = torch.stack([v[0], a[0], v[1], a[1]]).reshape(4, self.cfg.n_bases, 7)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and t.requires_grad):
+            coef = _rest_coefficients(t, T, self.cfg.rest_window)
+        return coef, E
+
     def basis(self, t: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
         """theta and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors (L, N_b, 7).
 
@@ -249,13 +258,11 @@ class Decoder(nn.Module):
         theta_b) has dq = ddq = 0 at both ends for every z: each term of dq and ddq of the
         squash holds u' or u''.
         """
-        T = self.cfg.horizon
-        scale = [(2 / T) ** k for k in range(4)]  # d/dt of the phase 2 t / T - 1
-        raw = self.theta(2 * t / T - 1, order)
-        ends = self.theta(torch.tensor([-1.0, 1.0], dtype=t.dtype, device=t.device), 2)
-        ends = [[ends[1][e] * scale[1], ends[2][e] * scale[2]] for e in range(2)]  # (v, a) per end
-        corr = rest_correction(t, ends, T, self.cfg.rest_window)
-        return [(x * scale[k] - corr[k]).reshape(t.shape[0], self.cfg.n_bases, 7) for k, x in enumerate(raw)]
+        T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
+        raw = self.theta(2 * t / T - 1, order)  # phase 2 t / T - 1: d/dt = 2 / T
+        _, E = self._rest_terms(t)
+        corr = rest_correction(t, E.reshape(4, -1), T, self.cfg.rest_window)
+        return [x.reshape(L, N, 7) * (2 / T) ** k - corr[k].reshape(L, N, 7) for k, x in enumerate(raw)]
 
     def release_time(self, z: torch.Tensor) -> torch.Tensor:
         """eta(z): (B,) [s], inside the solvers' release bounds (4 %-96 % of T) by construction."""
@@ -263,23 +270,38 @@ class Decoder(nn.Module):
         return lo + (hi - lo) * torch.sigmoid(self.eta_head(z)[:, 0])
 
     def decode_with_basis(self, z: torch.Tensor, theta: list[torch.Tensor]) -> Decoded:
-        """Decode with a precomputed basis (e.g. :class:`BasisCache`): one matrix product per order."""
+        """Decode with a precomputed basis (e.g. :meth:`basis`): one contraction per order."""
         psi = self.psi(z)  # (B, N_b)
         u = [torch.einsum("bn,lnj->blj", psi, th) for th in theta]
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
     def forward(self, z: torch.Tensor, t: torch.Tensor, order: int = 3) -> Decoded:
-        """``z: (B, m)``, ``t: (L,) [s]`` -> :class:`Decoded` with derivatives up to ``order``."""
-        return self.decode_with_basis(z, self.basis(t, order))
+        """``z: (B, m)``, ``t: (L,) [s]`` -> :class:`Decoded` with derivatives up to ``order``.
+
+        Equal to ``decode_with_basis(z, basis(t))``; the time scale and the rest correction are
+        applied after the contraction with psi(z), where they cost (B, L, 7), not (L, N_b, 7).
+        """
+        T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
+        psi = self.psi(z)  # (B, N_b)
+        raw = self.theta(2 * t / T - 1, order)
+        coef, E = self._rest_terms(t)
+        pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
+        u = [torch.einsum("bn,lnj->blj", psi, x.reshape(L, N, 7)) * (2 / T) ** k
+             - torch.einsum("lc,bcj->blj", coef[k], pE) for k, x in enumerate(raw)]
+        return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
     def at_times(self, z: torch.Tensor, t: torch.Tensor) -> Decoded:
         """Each trajectory at its own times ``t: (B, K)`` (e.g. its release): q etc. (B, K, 7)."""
         B, K = t.shape
-        theta = self.basis(t.reshape(-1))  # (B K, N_b, 7)
+        T, N = self.cfg.horizon, self.cfg.n_bases
+        flat = t.reshape(-1)
+        raw = self.theta(2 * flat / T - 1, 3)  # (B K, N_b 7) each
+        coef, E = self._rest_terms(flat)
         psi = self.psi(z)
-        u = [torch.einsum("bn,bknj->bkj", psi, th.reshape(B, K, self.cfg.n_bases, 7)) for th in theta]
+        pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
+        u = [torch.einsum("bn,bknj->bkj", psi, x.reshape(B, K, N, 7)) * (2 / T) ** k
+             - torch.einsum("bkc,bcj->bkj", coef[k].reshape(B, K, 4), pE) for k, x in enumerate(raw)]
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
-
 
     def landing_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor,
                       theta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
