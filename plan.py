@@ -581,9 +581,9 @@ def default_log_path() -> str:
 
 def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict, blob: dict,
                  argv: list, seed: int) -> dict:
-    """The keyword arguments of :func:`replay.write_log` for the executed throw (arrays, /plan
+    """The keyword arguments of :func:`planlog.write_log` for the executed throw (arrays, /plan
     messages, metadata, attachments): plain numpy and Python values, cheap to send to a writer."""
-    import replay
+    import planlog
     import robot
 
     margins = tt.category_worst(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, robot.PandaLimits()))
@@ -594,7 +594,7 @@ def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, ide
         p, v = tt.release_state(rel.q, rel.dq)
         cross = tt.ballistic_crossing(p, v, float(pl.tau[2]))
         err = float(torch.linalg.vector_norm(cross.point[0] - pl.tau.double()))
-        messages.append(replay.PlanMessage(
+        messages.append(planlog.PlanMessage(
             stamp=float(pl.stamp), target=tuple(float(x) for x in pl.tau),
             release_time=float(pl.release_time),
             release_position=tuple(float(x) for x in p[0]), release_velocity=tuple(float(x) for x in v[0]),
@@ -612,15 +612,15 @@ def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, ide
 
 def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict,
                    blob: dict, argv: list, seed: int) -> str:
-    """Write the executed throw through :func:`replay.write_log` (atomically)."""
-    import replay
+    """Write the executed throw through :func:`planlog.write_log` (atomically)."""
+    import planlog
 
-    return replay.write_log(path, **log_contents(planner, throw, t, st, identity, blob, argv, seed))
+    return planlog.write_log(path, **log_contents(planner, throw, t, st, identity, blob, argv, seed))
 
 
 def _writer_process(jobs) -> None:
     """The body of :class:`LogWriter`'s process: write each (path, contents) until None."""
-    import replay
+    import planlog
 
     while True:
         job = jobs.get()
@@ -628,7 +628,7 @@ def _writer_process(jobs) -> None:
             return
         path, contents = job
         try:
-            replay.write_log(path, **contents)
+            planlog.write_log(path, **contents)
         except Exception as exc:  # keep serving; say which log was lost and why
             print(f"plan.py: could not write {path}: {type(exc).__name__}: {exc}", file=sys.stderr,
                   flush=True)

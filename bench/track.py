@@ -36,6 +36,7 @@ sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
 import plan  # noqa: E402
+import planlog  # noqa: E402
 import replay  # noqa: E402
 import throw_task as tt  # noqa: E402
 
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
             path = os.path.join(tmp, f"{k}.mcap")
             plan.write_plan_log(path, planner, throw, t, st, identity, blob, ["bench/track.py"], req.seed)
             with contextlib.redirect_stdout(io.StringIO()):
-                report = replay.replay(replay.read_log(path))
+                report = replay.replay(planlog.read_log(path))
             landing = report.landing_point
             miss = (math.inf if landing is None
                     else math.hypot(landing[0] - float(final[0]), landing[1] - float(final[1])))

@@ -1,5 +1,6 @@
 """Shared fixtures: PyBullet in DIRECT mode as the independent oracle, random configurations."""
 
+import math
 import os
 import sys
 
@@ -9,9 +10,14 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import planlog  # noqa: E402
 import robot  # noqa: E402
+import throw_task as tt  # noqa: E402
+import trajopt  # noqa: E402
 
-DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "throws.pt")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA = os.path.join(ROOT, "data", "throws.pt")
+CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp.pt")
 
 
 # PyBullet link indices of the stock panda.urdf for our FRAMES (link0 is the base, -1).
@@ -90,3 +96,55 @@ def quick_run(tmp_path_factory):
     ck = out / "final.pt"
     assert train.main(quick_args(out, ck)) == 0
     return out, ck
+
+
+@pytest.fixture(scope="session")
+def dataset():
+    """The shipped dataset, loaded once."""
+    return trajopt.ThrowDataset.load(DATA)
+
+
+def first_throw_of_task(dataset, task: int) -> int:
+    return int(torch.nonzero(dataset.task_index == task)[0])
+
+
+def throw_log(dataset, i: int, rate: float = 1000.0, speed: float = 1.0, shift=(0.0, 0.0, 0.0)):
+    """Throw ``i`` sampled at ``rate`` [Hz] on a clock ``speed`` times faster (q(t) -> q(speed t), each
+    derivative scaled by speed^k), target moved by ``shift`` [m]. Returns (t, q, dq, ddq, dddq, plan)."""
+    params = trajopt.CurveParams(*(x[i:i + 1].double() for x in (dataset.q0, dataset.qT, dataset.w,
+                                                                  dataset.eta)))
+    horizon = trajopt.CurveConfig().horizon / speed
+    t = torch.arange(int(round(horizon * rate)) + 1, dtype=torch.float64) / rate
+    st = trajopt.evaluate(params, t * speed)
+    q, dq, ddq, dddq = (x[0].numpy() * speed ** k for k, x in enumerate((st.q, st.dq, st.ddq, st.dddq)))
+    q_eta, dq_eta = trajopt.release(params)
+    p, v = tt.release_state(q_eta, dq_eta * speed)
+    tau = dataset.tau[i].double()
+    landing = tt.ballistic_crossing(p, v, tau[2]).point[0]
+    plan = planlog.PlanMessage(
+        stamp=0.0, target=tuple((tau.numpy() + np.array(shift)).tolist()),
+        release_time=float(params.eta[0]) / speed, release_position=tuple(p[0].tolist()),
+        release_velocity=tuple(v[0].tolist()), predicted_landing=tuple(landing.tolist()),
+        predicted_error_m=float(torch.linalg.vector_norm(landing[:2] - tau[:2])),
+        constraint_margins={"JL": -0.1, "JVL": -0.05}, model={"name": "dataset", "index": str(i)})
+    return t.numpy(), q, dq, ddq, dddq, plan
+
+
+@pytest.fixture(scope="session")
+def far_throw_path(dataset, tmp_path_factory):
+    """The log of the first throw at (2.0, 0, 0.3)."""
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 39))
+    return planlog.write_log(str(tmp_path_factory.mktemp("logs") / "far.mcap"), t, q, dq, ddq, dddq, [plan])
+
+
+def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.ndarray) -> float:
+    """TCP from FK, its velocity from the Jacobian, then the closed-form ballistic descent through z = h."""
+    q, dq = torch.tensor(q_eta, dtype=torch.float64), torch.tensor(dq_eta, dtype=torch.float64)
+    p = robot.forward_kinematics(q).frame("tcp")[1].numpy()
+    v = (robot.jacobian(q, "tcp")[:3] @ dq).numpy()
+    g, h = robot.PANDA.gravity, target[2]
+    disc = v[2] ** 2 + 2 * g * (p[2] - h)
+    assert disc >= 0, "the ball never reaches the target height"
+    t = (v[2] + math.sqrt(disc)) / g
+    landing = p + v * t - np.array([0.0, 0.0, 0.5 * g * t * t])
+    return float(np.linalg.norm(landing[:2] - target[:2]))

@@ -1,22 +1,14 @@
 """The shipped dataset (data/throws.pt): every task covered, and its throws valid by independent checks."""
 
-import os
 
 import numpy as np
-import pytest
 import torch
-from test_trajopt import independent_landing_error
+from conftest import independent_landing_error
 
 import robot
 import throw_task as tt
 import trajopt
 
-PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "throws.pt")
-
-
-@pytest.fixture(scope="module")
-def dataset():
-    return trajopt.ThrowDataset.load(PATH)
 
 
 def test_shipped_dataset_covers_every_seen_task_with_at_least_30_throws(dataset):

@@ -74,6 +74,33 @@ def test_untrained_decoder_is_at_rest_at_both_ends_for_any_latent(model):
     assert float(d.dddq.abs().max()) > 0  # the end jerk is kept: a rest-to-rest start is smooth
 
 
+def test_shipped_model_is_at_rest_at_both_ends_over_1000_random_latents():
+    from conftest import CHECKPOINT
+
+    shipped, _ = dmmp.load_checkpoint(CHECKPOINT)
+    g = torch.Generator().manual_seed(0)
+    flow = shipped.flow
+    # latents spread twice as wide as the training latents, and the flow's own samples
+    z = torch.cat([flow.z_mean + 2 * flow.z_std * torch.randn(500, flow.z_mean.shape[0], generator=g),
+                   flow.sample(_task_conditions(500, g), generator=g)])
+    with torch.no_grad():
+        d = shipped.decoder(z, torch.tensor([0.0, shipped.cfg.horizon]))
+        moving = shipped.decoder(z, torch.tensor([1.5]))
+    assert z.shape[0] == 1000
+    assert float(d.dq.abs().max()) < 1e-5 and float(d.ddq.abs().max()) < 1e-5
+    assert float(moving.dq.abs().max()) > 0.1  # a real throw in between
+    lim = tt.solver_limits()
+    assert bool((d.dddq.abs() <= torch.tensor(lim.dddq_max)).all())  # the end jerk stays within limits
+
+
+def _task_conditions(n: int, g: torch.Generator) -> torch.Tensor:
+    """Flow conditions (r, h) uniform over the task space: (n, 2)."""
+    space = tt.TaskSpace()
+    u = torch.rand(n, 2, generator=g)
+    return torch.stack([space.r_min + (space.r_max - space.r_min) * u[:, 0],
+                        space.h_min + (space.h_max - space.h_min) * u[:, 1]], 1)
+
+
 def test_rest_correction_changes_nothing_outside_its_windows_nor_end_positions_or_jerks(model):
     dec = model.decoder
     T, win = TINY.horizon, TINY.rest_window

@@ -9,9 +9,7 @@ import dmmp
 import throw_task as tt
 import train
 import trajopt
-from conftest import quick_args
-
-DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "throws.pt")
+from conftest import DATA, quick_args
 
 
 def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
@@ -62,7 +60,7 @@ def test_missing_dataset_or_checkpoint_names_the_command(tmp_path, capsys):
 
 def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check():
     # The quick model rarely has a feasible candidate; the shipped one does for this target.
-    from test_trajopt import independent_landing_error
+    from conftest import independent_landing_error
 
     path = os.path.join(os.path.dirname(DATA), "..", "checkpoints", "dmmp.pt")
     model, _ = dmmp.load_checkpoint(path)

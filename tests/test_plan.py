@@ -15,9 +15,7 @@ import plan
 import robot
 import throw_task as tt
 import trajopt
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp.pt")
+from conftest import CHECKPOINT, ROOT
 
 
 @functools.lru_cache(maxsize=1)
@@ -138,9 +136,9 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     for key in ("target", "release_time", "predicted_error_m", "n_candidates", "n_feasible", "plan_ms",
                 "q_start", "log"):
         assert key in summary
-    import replay
+    import planlog
 
-    log = replay.read_log(str(out))
+    log = planlog.read_log(str(out))
     assert log.q[0] == pytest.approx(summary["q_start"], abs=1e-12)  # the robot must be moved here first
     assert abs(log.dq[0]).max() < 1e-9 and abs(log.ddq[0]).max() < 1e-9  # at rest there
     assert abs(log.dq[-1]).max() < 1e-9 and abs(log.ddq[-1]).max() < 1e-9  # and at the end
@@ -190,6 +188,7 @@ def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tm
 
 
 def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp_path, capsys):
+    import planlog
     import replay
 
     out = tmp_path / "retarget.mcap"
@@ -199,7 +198,7 @@ def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp
     summary = json.loads(capsys.readouterr().out)
     assert len(summary["switch_times"]) == 2 and summary["switch_times"][0] == pytest.approx(1.0)
     assert len(summary["replan_ms"]) == 1 and summary["replan_ms"][0] > 0 and summary["replans"][0]["ok"]
-    log = replay.read_log(str(out))
+    log = planlog.read_log(str(out))
     # one /plan message at t = 0 and one at each switch; the last describes the executed throw
     assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *summary["switch_times"]])
     # every topic, on a monotonic clock
@@ -231,6 +230,7 @@ def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp
 
 
 def test_plan_from_a_given_configuration_joins_the_nearest_candidate_and_replays(tmp_path, capsys):
+    import planlog
     import replay
 
     out = tmp_path / "from_q.mcap"
@@ -238,7 +238,7 @@ def test_plan_from_a_given_configuration_joins_the_nearest_candidate_and_replays
     code = plan.main(["--target", "1.6", "0.1", "--q-current", *q_c, "--json", "--out", str(out)])
     assert code == 0
     json.loads(capsys.readouterr().out)
-    log = replay.read_log(str(out))
+    log = planlog.read_log(str(out))
     assert log.q[0] == pytest.approx([float(x) for x in q_c], abs=1e-9)  # starts where the robot is
     assert abs(log.dq[0]).max() < 1e-9 and abs(log.ddq[0]).max() < 1e-9  # at rest
     report = replay.replay(log)
@@ -251,9 +251,9 @@ def test_plan_from_q_current_starts_exactly_there_at_rest_in_float64(planner, tm
     argv = ["--target", "1.5", "0.05", "--q-current", *map(repr, q_c), "--json", "--out", str(out)]
     assert plan.main(argv) == 0
     summary = json.loads(capsys.readouterr().out)
-    import replay
+    import planlog
 
-    log = replay.read_log(str(out))
+    log = planlog.read_log(str(out))
     assert np.abs(log.q[0] - np.array(q_c)).max() <= 1e-9
     assert summary["q_start"] == pytest.approx(q_c, abs=1e-9)
     assert np.abs(log.dq[0]).max() == 0.0 and np.abs(log.ddq[0]).max() == 0.0
@@ -289,6 +289,7 @@ def test_no_switch_is_planned_after_the_last_safe_switch_point(planner):
 
 
 def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_safe_point(planner, tmp_path):
+    import planlog
     import replay
 
     box = {"box": [[0.0, 1.5, 0.1, 0.0], [0.3, 1.55, 0.1, 0.1], [0.6, 1.6, 0.12, 0.2],
@@ -315,7 +316,7 @@ def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_
     model, blob = dmmp.load_checkpoint(CHECKPOINT)
     out = str(tmp_path / "track.mcap")
     plan.write_plan_log(out, planner, throw, t, st, plan.checkpoint_identity(CHECKPOINT, blob), blob, [], 0)
-    log = replay.read_log(out)
+    log = planlog.read_log(out)
     assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *throw.switch_times])
     lim = robot.PandaLimits()
     dt = float(log.t[1] - log.t[0])
@@ -362,7 +363,7 @@ def test_bad_track_files_exit_2_naming_what_is_wrong(doc, needle, tmp_path, caps
 def test_serve_answers_every_line_in_order_and_survives_bad_requests(tmp_path):
     import io
 
-    import replay
+    import planlog
 
     good1, good2 = tmp_path / "a.mcap", tmp_path / "b.mcap"
     lines = [json.dumps({"target": [1.5, 0.1], "theta": 0.2, "out": str(good1)}),
@@ -382,6 +383,6 @@ def test_serve_answers_every_line_in_order_and_survives_bad_requests(tmp_path):
     assert answers[0]["target"] == pytest.approx([1.5 * math.cos(0.2), 1.5 * math.sin(0.2), 0.1], abs=1e-6)
     # end of input waited for the background writer: both logs are whole and replay
     for path, a in ((good1, answers[0]), (good2, answers[5])):
-        log = replay.read_log(str(path))
+        log = planlog.read_log(str(path))
         assert log.q[0] == pytest.approx(a["q_start"], abs=1e-12)
     assert not list(tmp_path.glob("*.tmp"))

@@ -15,45 +15,13 @@ import numpy as np
 import pytest
 import torch
 
+import planlog
 import replay
+from conftest import ROOT, first_throw_of_task, throw_log
 import robot
 import throw_task as tt
-import trajopt
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DATASET = os.path.join(ROOT, "data", "throws.pt")
 TASKS = (0, 26, 39)  # (1.1, 0, 0), (1.7, 0, 0.2) and the farthest, highest (2.0, 0, 0.3)
-
-
-@pytest.fixture(scope="module")
-def dataset():
-    return trajopt.ThrowDataset.load(DATASET)
-
-
-def first_throw_of_task(dataset, task: int) -> int:
-    return int(torch.nonzero(dataset.task_index == task)[0])
-
-
-def throw_log(dataset, i: int, rate: float = 1000.0, speed: float = 1.0, shift=(0.0, 0.0, 0.0)):
-    """Throw ``i`` sampled at ``rate`` [Hz] on a clock ``speed`` times faster (q(t) -> q(speed t), each
-    derivative scaled by speed^k), target moved by ``shift`` [m]. Returns (t, q, dq, ddq, dddq, plan)."""
-    params = trajopt.CurveParams(*(x[i:i + 1].double() for x in (dataset.q0, dataset.qT, dataset.w,
-                                                                  dataset.eta)))
-    horizon = trajopt.CurveConfig().horizon / speed
-    t = torch.arange(int(round(horizon * rate)) + 1, dtype=torch.float64) / rate
-    st = trajopt.evaluate(params, t * speed)
-    q, dq, ddq, dddq = (x[0].numpy() * speed ** k for k, x in enumerate((st.q, st.dq, st.ddq, st.dddq)))
-    q_eta, dq_eta = trajopt.release(params)
-    p, v = tt.release_state(q_eta, dq_eta * speed)
-    tau = dataset.tau[i].double()
-    landing = tt.ballistic_crossing(p, v, tau[2]).point[0]
-    plan = replay.PlanMessage(
-        stamp=0.0, target=tuple((tau.numpy() + np.array(shift)).tolist()),
-        release_time=float(params.eta[0]) / speed, release_position=tuple(p[0].tolist()),
-        release_velocity=tuple(v[0].tolist()), predicted_landing=tuple(landing.tolist()),
-        predicted_error_m=float(torch.linalg.vector_norm(landing[:2] - tau[:2])),
-        constraint_margins={"JL": -0.1, "JVL": -0.05}, model={"name": "dataset", "index": str(i)})
-    return t.numpy(), q, dq, ddq, dddq, plan
 
 
 def run_main(argv, capsys) -> tuple[int, str, str]:
@@ -66,20 +34,13 @@ def checks_of(report_json: dict) -> dict:
     return {c["name"]: c for c in report_json["checks"]}
 
 
-@pytest.fixture(scope="module")
-def far_throw_path(dataset, tmp_path_factory):
-    """The log of the first throw at (2.0, 0, 0.3)."""
-    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 39))
-    return replay.write_log(str(tmp_path_factory.mktemp("logs") / "far.mcap"), t, q, dq, ddq, dddq, [plan])
-
-
 # ------------------------------------------------------------------------------- dataset throws
 @pytest.mark.parametrize("task", TASKS)
 def test_dataset_throw_replays_in_pybullet_onto_its_target_with_every_check_holding(dataset, tmp_path, task):
     i = first_throw_of_task(dataset, task)
     t, q, dq, ddq, dddq, plan = throw_log(dataset, i)
-    path = replay.write_log(str(tmp_path / "throw.mcap"), t, q, dq, ddq, dddq, [plan])
-    report = replay.replay(replay.read_log(path))
+    path = planlog.write_log(str(tmp_path / "throw.mcap"), t, q, dq, ddq, dddq, [plan])
+    report = replay.replay(planlog.read_log(path))
     assert report.ok, report.table()
     assert report.landing_error_m < tt.SUCCESS_TOLERANCE
     # PyBullet's ball against the closed-form flight: the 1 kHz semi-implicit Euler step lowers
@@ -95,8 +56,8 @@ def test_dataset_throw_replays_in_pybullet_onto_its_target_with_every_check_hold
 
 def test_a_500_hz_log_is_interpolated_onto_the_1_khz_physics_clock(dataset, tmp_path):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 13), rate=500.0)
-    report = replay.replay(replay.read_log(replay.write_log(str(tmp_path / "slow.mcap"), t, q, dq, ddq, dddq,
-                                                            [plan])))
+    path = planlog.write_log(str(tmp_path / "slow.mcap"), t, q, dq, ddq, dddq, [plan])
+    report = replay.replay(planlog.read_log(path))
     # every check holds but the controller's stream rate: a 500 Hz log is not one sample per 1 kHz cycle
     assert [c.name for c in report.failed] == ["stream rate"], report.table()
     assert report.series.t.shape == (5001,) and report.rate == pytest.approx(500.0)
@@ -137,7 +98,7 @@ def test_plot_writes_a_png(far_throw_path, tmp_path, capsys):
 def test_a_faster_clock_breaks_the_velocity_limit_and_exits_1(dataset, tmp_path, capsys):
     # The same path 1.5x faster: velocities x1.5 beyond the limit, derivatives still consistent.
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 39), speed=1.5)
-    path = replay.write_log(str(tmp_path / "fast.mcap"), t, q, dq, ddq, dddq, [plan])
+    path = planlog.write_log(str(tmp_path / "fast.mcap"), t, q, dq, ddq, dddq, [plan])
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     checks = checks_of(json.loads(out))
@@ -154,8 +115,8 @@ def test_a_faster_clock_breaks_the_velocity_limit_and_exits_1(dataset, tmp_path,
 def test_a_log_cut_to_start_while_moving_fails_the_robot_ready_checks_and_exits_1(dataset, tmp_path, capsys):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26))
     k = 1000  # start the log 1 s into the throw, the arm already moving
-    plan = replay.PlanMessage(**{**plan.__dict__, "release_time": plan.release_time - t[k]})
-    path = replay.write_log(str(tmp_path / "cut.mcap"), t[:-k], q[k:], dq[k:], ddq[k:], dddq[k:], [plan])
+    plan = planlog.PlanMessage(**{**plan.__dict__, "release_time": plan.release_time - t[k]})
+    path = planlog.write_log(str(tmp_path / "cut.mcap"), t[:-k], q[k:], dq[k:], ddq[k:], dddq[k:], [plan])
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     checks = checks_of(json.loads(out))
@@ -169,7 +130,7 @@ def test_a_log_cut_to_start_while_moving_fails_the_robot_ready_checks_and_exits_
 def test_a_log_whose_last_sample_still_moves_fails_end_at_rest_and_exits_1(dataset, tmp_path, capsys):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26))
     k = 3500  # stop logging at 3.5 s, well after the release, while the arm still decelerates
-    path = replay.write_log(str(tmp_path / "short.mcap"), t[:k], q[:k], dq[:k], ddq[:k], dddq[:k], [plan])
+    path = planlog.write_log(str(tmp_path / "short.mcap"), t[:k], q[:k], dq[:k], ddq[:k], dddq[:k], [plan])
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     checks = checks_of(json.loads(out))
@@ -228,17 +189,17 @@ def test_float32_positions_break_the_controllers_jerk_and_exit_1(tmp_path, capsy
     assert found is not None, "float32 positions of four plans all kept the jerk limit"
     t_log, st = plan.executed_trajectory(planner, found)
     exact = [x.numpy() for x in (st.q, st.dq, st.ddq, st.dddq)]
-    msgs = [replay.PlanMessage(stamp=0.0, target=tuple(float(x) for x in found.tau),
+    msgs = [planlog.PlanMessage(stamp=0.0, target=tuple(float(x) for x in found.tau),
                                release_time=found.release_time,
                                release_position=(0.0, 0.0, 0.0), release_velocity=(0.0, 0.0, 0.0),
                                predicted_landing=tuple(float(x) for x in found.tau), predicted_error_m=0.0,
                                constraint_margins={}, model={})]
-    path = replay.write_log(str(tmp_path / "f32.mcap"), t_log.numpy(), q32, *exact[1:], msgs)
+    path = planlog.write_log(str(tmp_path / "f32.mcap"), t_log.numpy(), q32, *exact[1:], msgs)
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     checks = checks_of(json.loads(out))
     assert not checks["controller jerk"]["ok"] and checks["joint jerk"]["ok"]  # the exact jerk is fine
-    path64 = replay.write_log(str(tmp_path / "f64.mcap"), t_log.numpy(), *exact, msgs)
+    path64 = planlog.write_log(str(tmp_path / "f64.mcap"), t_log.numpy(), *exact, msgs)
     rc, out, _ = run_main([path64, "--json"], capsys)
     assert checks_of(json.loads(out))["controller jerk"]["ok"]  # the same plan in float64
 
@@ -272,7 +233,7 @@ def test_a_tampered_velocity_fails_the_derivative_check(dataset, tmp_path, capsy
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
     dq = dq.copy()
     dq[:, 3] += 0.05  # [rad/s], no longer the derivative of q (tolerance 1 % of 2.175 rad/s)
-    path = replay.write_log(str(tmp_path / "tampered.mcap"), t, q, dq, ddq, dddq, [plan])
+    path = planlog.write_log(str(tmp_path / "tampered.mcap"), t, q, dq, ddq, dddq, [plan])
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     checks = checks_of(json.loads(out))
@@ -284,7 +245,7 @@ def test_a_tampered_velocity_fails_the_derivative_check(dataset, tmp_path, capsy
 
 def test_a_target_moved_10_cm_away_lands_10_cm_off_and_exits_1(dataset, tmp_path, capsys):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26), shift=(0.10, 0.0, 0.0))
-    path = replay.write_log(str(tmp_path / "moved.mcap"), t, q, dq, ddq, dddq, [plan])
+    path = planlog.write_log(str(tmp_path / "moved.mcap"), t, q, dq, ddq, dddq, [plan])
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     obj = json.loads(out)
@@ -306,11 +267,11 @@ def test_a_pose_inside_the_robot_or_the_floor_fails_the_mesh_check(tmp_path, cap
     q_t = np.tile(q, (t.shape[0], 1))
     zero = np.zeros_like(q_t)
     p_tcp = kin.frame("tcp")[1].numpy()
-    plan = replay.PlanMessage(stamp=0.0, target=(1.5, 0.0, 0.0), release_time=0.5,
+    plan = planlog.PlanMessage(stamp=0.0, target=(1.5, 0.0, 0.0), release_time=0.5,
                               release_position=tuple(p_tcp), release_velocity=(0.0, 0.0, 0.0),
                               predicted_landing=(p_tcp[0], p_tcp[1], 0.0), predicted_error_m=1.0,
                               constraint_margins={}, model={})
-    path = replay.write_log(str(tmp_path / "pose.mcap"), t, q_t, zero, zero, zero, [plan])
+    path = planlog.write_log(str(tmp_path / "pose.mcap"), t, q_t, zero, zero, zero, [plan])
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     check = checks_of(json.loads(out))[failing]
@@ -352,13 +313,13 @@ def test_unreadable_files_exit_2_with_a_message_naming_the_file(broken_files, tm
     assert out == ""
     assert str(path) in err and words in err, err
     assert "Traceback" not in err
-    with pytest.raises(replay.LogError):
-        replay.read_log(path)
+    with pytest.raises(planlog.LogError):
+        planlog.read_log(path)
 
 
 def test_foreign_mcap_message_lists_what_the_file_has(broken_files, capsys):
     _, _, err = run_main([broken_files["foreign"], "--json"], capsys)
-    assert "/chatter" in err and replay.SCHEMA_JOINTS in err
+    assert "/chatter" in err and planlog.SCHEMA_JOINTS in err
 
 
 def test_bad_arguments_exit_2(capsys):
@@ -368,125 +329,3 @@ def test_bad_arguments_exit_2(capsys):
 
 
 # ------------------------------------------------------------------------------- the file format
-def test_round_trip_preserves_arrays_plans_metadata_and_attachments(dataset, tmp_path):
-    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
-    replan = replay.PlanMessage(**{**plan.__dict__, "stamp": 1.25, "release_time": plan.release_time + 1e-3,
-                                   "model": {"name": "replanned"}})
-    metadata = {"command": {"argv": "plan.py --target 1.1 0 0"}, "run": {"seed": 7}}
-    attachments = {"model_config.json": {"n_bases": 20, "widths": [64, 64]}}
-    path = replay.write_log(str(tmp_path / "sub" / "dir" / "log.mcap"), t, q, dq, ddq, dddq, [plan, replan],
-                            metadata=metadata, attachments=attachments)
-    assert os.path.exists(path) and not os.path.exists(path + ".tmp")  # atomic, parents created
-    log = replay.read_log(path)
-    np.testing.assert_allclose(log.t, t, atol=1e-9, rtol=0)  # integer nanoseconds
-    for name, x in (("q", q), ("dq", dq), ("ddq", ddq), ("dddq", dddq)):
-        np.testing.assert_array_equal(getattr(log, name), x, err_msg=name)  # JSON floats round-trip exactly
-    tau = robot.inverse_dynamics(*(torch.tensor(x) for x in (q, dq, ddq))).numpy()
-    np.testing.assert_allclose(log.effort, tau, atol=1e-12, rtol=0)
-    assert len(log.plans) == 2
-    for got, want in zip(log.plans, (plan, replan)):
-        assert got.stamp == pytest.approx(want.stamp, abs=1e-9)
-        assert got.release_time == pytest.approx(want.release_time, abs=1e-9)
-        for name in ("target", "release_position", "release_velocity", "predicted_landing",
-                     "predicted_error_m", "constraint_margins", "model"):
-            assert getattr(got, name) == getattr(want, name), name
-    assert log.metadata["command"] == metadata["command"]
-    assert log.metadata["run"] == {"seed": "7"}  # MCAP metadata is str -> str
-    assert set(log.metadata["versions"]) == {"python", "torch", "numpy", "mcap", "pybullet"}  # added
-    assert log.attachments == attachments
-
-
-def test_file_is_zstd_mcap_with_our_topics_and_foxglove_schemas(far_throw_path):
-    from mcap.reader import make_reader
-
-    with open(far_throw_path, "rb") as f:
-        reader = make_reader(f, validate_crcs=True)
-        assert reader.get_header().library == "dmmp-throw"
-        summary = reader.get_summary()
-        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
-        schema_of = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert schema_of == {"/joint_states": "dmmp.JointTrajectoryPoint", "/plan": "dmmp.Plan",
-                             "/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate"}
-        assert {summary.schemas[c.schema_id].encoding for c in summary.channels.values()} == {"jsonschema"}
-        counts = {c.topic: summary.statistics.channel_message_counts[cid]
-                  for cid, c in summary.channels.items()}
-        assert counts == {"/joint_states": 5001, "/plan": 1, "/tf": 251, "/scene": 1}  # 1 kHz, 50 Hz over 5 s
-        tf, scene = [], None
-        for _, channel, message in reader.iter_messages(topics=["/tf", "/scene"]):
-            msg = json.loads(message.data)
-            if channel.topic == "/tf":
-                tf.append((message.log_time, msg))
-            else:
-                scene = msg
-    log = replay.read_log(far_throw_path)
-    # /tf: every frame's pose from world; the TCP's rotation and position match FK at that time.
-    ns, msg = tf[100]  # t = 2.0 s
-    frames = {tr["child_frame_id"]: tr for tr in msg["transforms"]}
-    assert set(frames) == set(robot.FRAMES) | {"ball"}
-    assert {tr["parent_frame_id"] for tr in frames.values()} == {"world"}
-    stamp = frames["tcp"]["timestamp"]
-    assert stamp["sec"] * 10**9 + stamp["nsec"] == ns == 2 * 10**9
-    kin = robot.forward_kinematics(torch.tensor(log.q[2000]))
-    R, p = (x.numpy() for x in kin.frame("tcp"))
-    x, y, z, w = (frames["tcp"]["rotation"][k] for k in "xyzw")
-    R_q = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    np.testing.assert_allclose(R_q, R, atol=1e-12)
-    np.testing.assert_allclose([frames["tcp"]["translation"][k] for k in "xyz"], p, atol=1e-12)
-    # /scene: the box's top at the target height, the flight ending there near the predicted landing.
-    plan = log.plans[-1]
-    entities = {e["id"]: e for e in scene["entities"]}
-    cube = entities["target"]["cubes"][0]
-    assert cube["pose"]["position"]["z"] + cube["size"]["z"] / 2 == pytest.approx(plan.target[2])
-    points = entities["flight"]["lines"][0]["points"]
-    assert [points[0][k] for k in "xyz"] == pytest.approx(plan.release_position)
-    assert [points[-1][k] for k in "xyz"] == pytest.approx(plan.predicted_landing, abs=1e-9)
-    assert entities["ball"]["frame_id"] == "ball" and entities["ball"]["frame_locked"] is True
-
-
-def test_reader_rejects_log_times_that_disagree_with_the_stamps(tmp_path):
-    from mcap.writer import CompressionType, Writer
-
-    path = tmp_path / "shifted.mcap"
-    joint = {"names": list(robot.JOINT_NAMES), **{k: [0.0] * 7 for k in
-             ("position", "velocity", "acceleration", "jerk", "effort")}}
-    with open(path, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
-        try:
-            w.start(profile="", library="dmmp-throw")
-            cid = w.register_channel("/joint_states", "json",
-                                     w.register_schema(replay.SCHEMA_JOINTS, "jsonschema", b"{}"))
-            w.register_channel("/plan", "json", w.register_schema(replay.SCHEMA_PLAN, "jsonschema", b"{}"))
-            for i in range(3):
-                stamp = {"sec": 0, "nsec": i * 1_000_000}
-                w.add_message(cid, log_time=i * 1_000_000 + (500 if i == 2 else 0), publish_time=0,
-                              data=json.dumps({"timestamp": stamp, **joint}).encode())
-        finally:
-            w.finish()
-    with pytest.raises(replay.LogError, match="log times must equal"):
-        replay.read_log(path)
-
-
-def test_writer_rejects_bad_inputs_with_errors_naming_them(dataset, tmp_path):
-    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
-    path = str(tmp_path / "bad.mcap")
-    bad_t = t.copy()
-    bad_t[10] += 3e-4
-    nan_q = q.copy()
-    nan_q[5, 2] = np.nan
-    late = replay.PlanMessage(**{**plan.__dict__, "release_time": 9.0})
-    cases = [
-        (dict(q=q[:, :6]), r"q must have shape \(L, 7\)"),
-        (dict(q=nan_q), "q contains NaN"),
-        (dict(t=bad_t), "uniform"),
-        (dict(t=t[::5], q=q[::5], dq=dq[::5], ddq=ddq[::5], dddq=dddq[::5]), "200 Hz"),
-        (dict(t=t + 0.5), "start at 0"),
-        (dict(plans=[]), "at least one|non-empty"),
-        (dict(plans=[late]), r"plans\[0\].release_time"),
-    ]
-    for change, match in cases:
-        args = {"t": t, "q": q, "dq": dq, "ddq": ddq, "dddq": dddq, "plans": [plan], **change}
-        with pytest.raises(ValueError, match=match):
-            replay.write_log(path, **args)
-    assert not os.path.exists(path) and not os.path.exists(path + ".tmp")

@@ -15,9 +15,7 @@ import robot
 import throw_task as tt
 import train
 import trajopt
-from conftest import DATA
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import DATA, ROOT
 
 
 @pytest.fixture(scope="module")

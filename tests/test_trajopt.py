@@ -1,14 +1,13 @@
 """trajopt.py: the eq. (2) curve against finite differences, Adam against an independent landing check."""
 
-import math
 
-import numpy as np
 import pytest
 import torch
 
 import robot
 import throw_task as tt
 import trajopt
+from conftest import independent_landing_error
 
 CURVE = trajopt.CurveConfig()
 
@@ -119,19 +118,6 @@ def adam_solution():
     tau = torch.tensor([[1.3, 0.0, 0.1]]).expand(12, 3)
     res = trajopt.adam(tau, trajopt.initial_params(12, seed=3), trajopt.AdamConfig(max_iters=800))
     return tau, res
-
-
-def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.ndarray) -> float:
-    """TCP from FK, its velocity from the Jacobian, then the closed-form ballistic descent through z = h."""
-    q, dq = torch.tensor(q_eta, dtype=torch.float64), torch.tensor(dq_eta, dtype=torch.float64)
-    p = robot.forward_kinematics(q).frame("tcp")[1].numpy()
-    v = (robot.jacobian(q, "tcp")[:3] @ dq).numpy()
-    g, h = robot.PANDA.gravity, target[2]
-    disc = v[2] ** 2 + 2 * g * (p[2] - h)
-    assert disc >= 0, "the ball never reaches the target height"
-    t = (v[2] + math.sqrt(disc)) / g
-    landing = p + v * t - np.array([0.0, 0.0, 0.5 * g * t * t])
-    return float(np.linalg.norm(landing[:2] - target[:2]))
 
 
 def test_short_adam_run_converges_to_a_valid_throw(adam_solution):
