@@ -29,8 +29,10 @@ The file (SPEC section 6; JSON messages with ``jsonschema`` schemas, zstd chunks
   The ball sits at the TCP until the release and then follows the drag-free flight of the
   plan in effect down to the target height.
 - ``/scene`` (``foxglove.SceneUpdate``) at every plan stamp: the target box (0.2 x 0.2 x 0.1 m,
-  its top at the target height), the ball (a sphere locked to the ``ball`` frame) and the
-  predicted flight (a line strip from the release down to the target height, g = 9.81).
+  its top at the target height), the ball (a sphere locked to the ``ball`` frame), the
+  predicted flight (a line strip from the release down to the target height, g = 9.81), and
+  the arm: SPEC's collision capsules (a cylinder and two spheres each), locked to their link
+  frames, so Foxglove's 3D panel shows the arm swinging with no URDF.
 - Metadata records (the caller's, e.g. ``command``, ``run``, ``versions``; the writer adds
   ``versions`` when the caller gives none) and JSON attachments (e.g. the model config).
 
@@ -181,6 +183,9 @@ def _schemas() -> dict:
             "child_frame_id": {"type": "string"}, "translation": _VEC3, "rotation": _QUAT}}}},
     }
     primitive = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR}}
+    cylinder = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR,
+                                                 "bottom_scale": {"type": "number"},
+                                                 "top_scale": {"type": "number"}}}
     line = {"type": "object", "properties": {
         "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
         "pose": _POSE, "thickness": {"type": "number"}, "scale_invariant": {"type": "boolean"},
@@ -196,7 +201,8 @@ def _schemas() -> dict:
                 "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
                 "lifetime": _TIME, "frame_locked": {"type": "boolean"}, "metadata": any_list,
                 "arrows": any_list, "cubes": {"type": "array", "items": primitive},
-                "spheres": {"type": "array", "items": primitive}, "cylinders": any_list,
+                "spheres": {"type": "array", "items": primitive},
+                "cylinders": {"type": "array", "items": cylinder},
                 "lines": {"type": "array", "items": line}, "triangles": any_list, "texts": any_list,
                 "models": any_list}}},
         },
@@ -410,11 +416,47 @@ def _scene(pm: PlanMessage, stamp_ns: int) -> dict:
             "color": {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0}, "colors": [], "indices": []}
     landing = {"pose": {"position": _xyz(pm.predicted_landing), "orientation": identity["orientation"]},
                "size": _xyz((0.03, 0.03, 0.03)), "color": {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0}}
+    arm = [entity(f"arm/{name}", frame, True, **prims) for name, frame, prims in _arm_capsules()]
     return {"deletions": [], "entities": [
         entity("target", WORLD, False, cubes=[box]),
         entity("ball", BALL_FRAME, True, spheres=[ball]),
         entity("flight", WORLD, False, lines=[line], spheres=[landing]),
+        *arm,
     ]}
+
+
+ARM_COLOR = {"r": 0.85, "g": 0.85, "b": 0.9, "a": 1.0}  # the Panda's light grey
+
+
+def _arm_capsules() -> list[tuple[str, str, dict]]:
+    """SPEC's collision capsules as Foxglove primitives, each in its link's frame: a cylinder
+    from A to B and a sphere at each end, radius r. ``(capsule name, frame, primitives)``.
+
+    Frame-locked to the ``/tf`` frames of the same names, they draw the arm swinging in
+    Foxglove's 3D panel with no URDF and no set-up.
+    """
+    out = []
+    for name, frame, r, a, b in robot.PANDA.capsules:
+        a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        axis = b - a
+        length = float(np.linalg.norm(axis))
+        z = axis / length
+        # the rotation taking the cylinder's z axis onto A -> B: about z x d by the angle between them
+        cross, cos = np.cross([0.0, 0.0, 1.0], z), float(z[2])
+        if np.linalg.norm(cross) < 1e-12:
+            quat = (0.0, 0.0, 0.0, 1.0) if cos > 0 else (1.0, 0.0, 0.0, 0.0)
+        else:
+            half = 0.5 * math.acos(max(-1.0, min(1.0, cos)))
+            u = cross / np.linalg.norm(cross) * math.sin(half)
+            quat = (float(u[0]), float(u[1]), float(u[2]), math.cos(half))
+        orientation = dict(zip("xyzw", quat))
+        cylinder = {"pose": {"position": _xyz(0.5 * (a + b)), "orientation": orientation},
+                    "size": _xyz((2 * r, 2 * r, length)), "bottom_scale": 1.0, "top_scale": 1.0,
+                    "color": ARM_COLOR}
+        ends = [{"pose": {"position": _xyz(p), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                 "size": _xyz((2 * r, 2 * r, 2 * r)), "color": ARM_COLOR} for p in (a, b)]
+        out.append((name, frame, {"cylinders": [cylinder], "spheres": ends}))
+    return out
 
 
 def write_log(path, t, q, dq, ddq, dddq, plans: list[PlanMessage],

@@ -134,3 +134,76 @@ def test_writer_rejects_bad_inputs_with_errors_naming_them(dataset, tmp_path):
         with pytest.raises(ValueError, match=match):
             planlog.write_log(path, **args)
     assert not os.path.exists(path) and not os.path.exists(path + ".tmp")
+
+
+# Foxglove's own message classes (foxglove-sdk) reject unknown fields and wrong types, so building
+# one from every /tf and /scene message checks them against Foxglove's schema definitions.
+def _foxglove(cls_name: str, msg: dict):
+    import foxglove.messages as fm
+
+    nested = {"timestamp": fm.Timestamp, "lifetime": fm.Duration, "pose": fm.Pose, "position": fm.Vector3,
+              "orientation": fm.Quaternion, "rotation": fm.Quaternion, "translation": fm.Vector3,
+              "size": fm.Vector3, "color": fm.Color, "colors": fm.Color, "points": fm.Point3,
+              "cubes": fm.CubePrimitive, "spheres": fm.SpherePrimitive, "cylinders": fm.CylinderPrimitive,
+              "lines": fm.LinePrimitive, "arrows": fm.ArrowPrimitive,
+              "triangles": fm.TriangleListPrimitive,
+              "texts": fm.TextPrimitive, "models": fm.ModelPrimitive, "metadata": fm.KeyValuePair,
+              "entities": fm.SceneEntity, "deletions": fm.SceneEntityDeletion,
+              "transforms": fm.FrameTransform}
+
+    def build(cls, d: dict):
+        kwargs = {}
+        for k, v in d.items():
+            if cls is fm.LinePrimitive and k == "type":
+                line_type = fm.LinePrimitiveLineType
+                kinds = {x.value: x for x in (line_type.LineStrip, line_type.LineLoop, line_type.LineList)}
+                kwargs[k] = kinds[v]
+            elif isinstance(v, list) and k in nested:
+                kwargs[k] = [build(nested[k], x) for x in v]
+            elif isinstance(v, dict):
+                kwargs[k] = build(nested[k], v)
+            else:
+                kwargs[k] = v
+        return cls(**kwargs)
+
+    return build(getattr(fm, cls_name), msg)
+
+
+def test_every_tf_and_scene_message_is_a_valid_foxglove_message_and_draws_the_arm(far_throw_path):
+    pytest.importorskip("foxglove")
+    from mcap.reader import make_reader
+
+    n = {"/tf": 0, "/scene": 0}
+    with open(far_throw_path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=["/tf", "/scene"]):
+            msg = json.loads(message.data)
+            _foxglove("FrameTransforms" if channel.topic == "/tf" else "SceneUpdate", msg)
+            n[channel.topic] += 1
+            if channel.topic == "/scene":
+                arm = [e for e in msg["entities"] if e["id"].startswith("arm/")]
+    assert n == {"/tf": 251, "/scene": 1}
+    # one entity per SPEC capsule, locked to its link's /tf frame, a cylinder and two end spheres
+    assert sorted(e["id"] for e in arm) == sorted(f"arm/{c[0]}" for c in robot.PANDA.capsules)
+    for e, (name, frame, r, a, b) in zip(sorted(arm, key=lambda e: e["id"]), sorted(robot.PANDA.capsules)):
+        assert e["frame_id"] == frame and e["frame_locked"] is True
+        cyl = e["cylinders"][0]
+        assert cyl["size"]["z"] == pytest.approx(np.linalg.norm(np.subtract(b, a)))
+        assert cyl["size"]["x"] == pytest.approx(2 * r)
+        # the cylinder's z axis, rotated by its quaternion, points from A to B
+        x, y, z, w = (cyl["pose"]["orientation"][k] for k in "xyzw")
+        axis = np.array([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])
+        np.testing.assert_allclose(axis, np.subtract(b, a) / np.linalg.norm(np.subtract(b, a)), atol=1e-12)
+        ends = [[s["pose"]["position"][k] for k in "xyz"] for s in e["spheres"]]
+        np.testing.assert_allclose(ends, [a, b], atol=1e-12)
+
+
+def test_the_foxglove_check_rejects_a_misspelled_field():
+    pytest.importorskip("foxglove")
+    good = {"transforms": [{"parent_frame_id": "world", "child_frame_id": "link1",
+                            "translation": {"x": 0.0, "y": 0.0, "z": 0.333},
+                            "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}]}
+    _foxglove("FrameTransforms", good)
+    bad = json.loads(json.dumps(good))
+    bad["transforms"][0]["translation"] = {"x": 0.0, "y": 0.0, "zz": 0.333}
+    with pytest.raises(TypeError):
+        _foxglove("FrameTransforms", bad)
