@@ -481,8 +481,13 @@ def load_checkpoint(path, map_location: str = "cpu", kinds: tuple = ("dmmp",)):
         blob = torch.load(path, map_location=map_location, weights_only=True)
     except FileNotFoundError:
         raise FileNotFoundError(f"no DMMP checkpoint at {path}; train one with `python train.py`") from None
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable DMMP checkpoint ({type(exc).__name__}: {exc})") from exc
+    except Exception as exc:  # truncated, not a torch file, or holding more than tensors and plain values
+        cause = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        if "weights_only" in str(exc):  # torch's advice to load unsafely is the one thing not to do
+            cause = "it holds objects other than tensors and plain values, which a safe load refuses"
+        raise ValueError(f"{path}: not a readable DMMP checkpoint ({type(exc).__name__}: {cause}). "
+                         "Retrain it with `python train.py`, or restore the shipped file "
+                         f"(git checkout -- {path}).") from None
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a DMMP checkpoint (no '{CHECKPOINT_FORMAT}' header)")
     if blob.get("format_version") != CHECKPOINT_VERSION:

@@ -1,7 +1,8 @@
 """The throwing task: task space, ballistics, the objective J and the 46-row constraint vector.
 
 Paper Sec. II (J and C), Sec. IV (task set-up, objective, constraints); SPEC sections 2 and 5.
-Pure, batched, differentiable functions; the optimisers and loops live in ``train.py``.
+Pure, batched, differentiable functions; the optimisers live in ``trajopt.py`` (trajectory
+optimisation) and ``train.py`` (the learning loops).
 
 Conventions
 -----------

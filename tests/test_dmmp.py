@@ -190,7 +190,12 @@ def test_checkpoint_round_trips_and_rejects_other_versions_and_corrupt_files(mod
     with pytest.raises(ValueError, match="format version 0"):
         dmmp.load_checkpoint(tmp_path / "old.pt")
     (tmp_path / "bad.pt").write_bytes(path.read_bytes()[:500])
-    with pytest.raises(ValueError, match="not a readable DMMP checkpoint"):
+    with pytest.raises(ValueError, match="not a readable DMMP checkpoint") as err:
         dmmp.load_checkpoint(tmp_path / "bad.pt")
+    assert "bad.pt" in str(err.value) and "python train.py" in str(err.value)
+    torch.save({"format": dmmp.CHECKPOINT_FORMAT, "config": dmmp.DMMPConfig()}, tmp_path / "pickled.pt")
+    with pytest.raises(ValueError, match="safe load refuses") as err:  # a dataclass needs unpickling
+        dmmp.load_checkpoint(tmp_path / "pickled.pt")
+    assert "weights_only" not in str(err.value)
     with pytest.raises(FileNotFoundError, match="python train.py"):
         dmmp.load_checkpoint(tmp_path / "missing.pt")

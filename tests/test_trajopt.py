@@ -1,5 +1,6 @@
 """trajopt.py: the eq. (2) curve against finite differences, Adam against an independent landing check."""
 
+import math
 
 import pytest
 import torch
@@ -159,8 +160,19 @@ def test_cobyla_baseline_stops_within_its_budget_and_reports_honestly():
     tau = torch.tensor([1.5, 0.0, 0.1], dtype=torch.float64)
     init = trajopt.initial_params(1, seed=4, dtype=torch.float64)
     out = trajopt.scipy_solve(tau, init, trajopt.ScipyConfig(method="COBYLA", max_iters=200, time_limit=20))
-    recheck = trajopt.dense_check(out.params, tau.reshape(1, 3))
-    assert out.converged == bool(recheck.valid[0])
     assert out.seconds < 30
+    # Judge the result independently of scipy_solve's own dense check: the landing from FK and
+    # the Jacobian in closed form, the limits on 4,001 points instead of 1,001.
+    q_eta, dq_eta = trajopt.release(out.params)
+    p = robot.forward_kinematics(q_eta[0]).frame("tcp")[1]
+    v = robot.jacobian(q_eta[0], "tcp")[:3] @ dq_eta[0]
+    reaches = float(v[2]) ** 2 + 2 * robot.PANDA.gravity * (float(p[2]) - float(tau[2])) >= 0
+    err = independent_landing_error(q_eta[0].numpy(), dq_eta[0].numpy(), tau.numpy()) if reaches else math.inf
+    if reaches:
+        assert out.error == pytest.approx(err, abs=1e-9)  # the reported error is the landing error
+    st = trajopt.evaluate(out.params, torch.linspace(0.0, CURVE.horizon, 4001, dtype=torch.float64))
+    sat = tt.satisfaction(st.q[0], st.dq[0], st.ddq[0], st.dddq[0], tt.solver_limits())
+    holds = all(bool(sat[c]) for c in tt.CATEGORIES)
+    assert out.converged == (err < 0.01 and holds and 0 < float(out.params.eta[0]) < CURVE.horizon)
     with pytest.raises(ValueError, match="SLSQP, COBYLA"):
         trajopt.scipy_solve(tau, init, trajopt.ScipyConfig(method="BFGS"))
