@@ -13,9 +13,9 @@
   matching on the straight (optimal-transport) path z_nu = (1 - nu) z0 + nu z1 and sampled
   by Euler steps of d nu = 0.1 (paper Sec. II-C, IV). Its flow time is called ``nu`` here
   (the paper's s), because ``s`` is the trajectory phase t / T everywhere else.
-- :class:`DiscreteMMP`: the Table I baselines on a discrete-time autoencoder (the decoder
-  writes q at L grid times plus eta; derivatives by :func:`finite_differences`), with a
-  Gaussian mixture per seen task (MMP, :func:`fit_gmm`) or the same latent flow (MMFP).
+- :func:`save_checkpoint`, :func:`load_checkpoint`: the checkpoint format (config, weights and
+  buffers; safe loading), for DMMP and for the baselines of ``baselines.py``.
+- :class:`Planner`: rejection sampling over a trained model (DMMFP + TMO + RS, Sec. IV-C).
 
 Conventions: rad, s, m; ``z: (B, m)`` latent, ``t: (L,)`` time [s], ``tau: (B, 3)`` target;
 ``q: (B, L, 7)``. Normalisation statistics are buffers, so they travel with a checkpoint.
@@ -421,7 +421,7 @@ class LatentFlow(nn.Module):
 # --------------------------------------------------------------------------------------
 # The model and its checkpoint
 # --------------------------------------------------------------------------------------
-def _joint_range(q_min, q_max) -> tuple[torch.Tensor, torch.Tensor]:
+def joint_range(q_min, q_max) -> tuple[torch.Tensor, torch.Tensor]:
     """The decoders' squash range (7,) each, float32: the given one, or the margined joint range."""
     lim = tt.solver_limits()
     q_min = torch.tensor(lim.q_min) if q_min is None else torch.as_tensor(q_min)
@@ -434,7 +434,7 @@ class DMMP(nn.Module):
 
     def __init__(self, cfg: DMMPConfig = DMMPConfig(), q_min=None, q_max=None):
         super().__init__()
-        q_min, q_max = _joint_range(q_min, q_max)
+        q_min, q_max = joint_range(q_min, q_max)
         self.cfg = cfg
         self.encoder = Encoder(cfg)
         self.decoder = Decoder(cfg, q_min, q_max)
@@ -451,13 +451,13 @@ MODEL_KINDS = ("dmmp", "mmp", "mmfp")
 
 
 def _kind_of(model) -> str:
-    return model.cfg.prior if isinstance(model, DiscreteMMP) else "dmmp"
+    return getattr(model.cfg, "prior", "dmmp")  # the baselines' configs name their prior
 
 
 def save_checkpoint(path, model, stage: str, extra: dict | None = None) -> None:
     """Write the model kind, config, weights and buffers (tensors and plain values only), atomically.
 
-    ``model`` is a :class:`DMMP` or a :class:`DiscreteMMP` baseline.
+    ``model`` is a :class:`DMMP` or a ``baselines.DiscreteMMP``.
     """
     import os
 
@@ -502,7 +502,9 @@ def load_checkpoint(path, map_location: str = "cpu", kinds: tuple = ("dmmp",)):
         if kind == "dmmp":
             model = DMMP(DMMPConfig(**blob["config"]))
         else:
-            model = DiscreteMMP(MMPConfig(**blob["config"]))
+            import baselines  # here, not at the top: baselines builds on this module
+
+            model = baselines.DiscreteMMP(baselines.MMPConfig(**blob["config"]))
         model.load_state_dict(blob["state_dict"])
     except (TypeError, RuntimeError, KeyError) as exc:
         raise ValueError(f"{path}: checkpoint does not fit this code's {kind.upper()} ({exc})") from exc
@@ -660,171 +662,3 @@ class Planner:
         with torch.no_grad():
             d = self.decoder64(z.to(torch.float64), t.to(dtype=torch.float64, device=self.t.device))
         return Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)
-
-
-# --------------------------------------------------------------------------------------
-# Baselines: MMP (Gaussian-mixture prior) and MMFP (latent flow) on a discrete-time
-# autoencoder (paper Sec. V, Table I)
-# --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class MMPConfig:
-    """Sizes of a discrete-time motion manifold baseline (the same widths as DMMPConfig)."""
-
-    prior: str = "mmfp"  # "mmp": a Gaussian mixture per seen task; "mmfp": the task-conditioned flow
-    latent_dim: int = 32
-    encoder_points: int = 100  # L: the encoder reads, and the decoder writes, q at L uniform times
-    width: int = 256
-    depth: int = 4
-    horizon: float = 5.0  # T [s]
-    flow_width: int = 256
-    flow_depth: int = 4
-    n_tasks: int = 0  # MMP: seen tasks with a mixture (set when the prior is fitted)
-    components: int = 1  # MMP: mixture components per task (chosen on held-out latents)
-
-
-def finite_differences(q: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """dq, ddq, dddq of ``q: (B, L, 7)`` sampled every ``dt`` [s]: repeated second-order
-    differences (central inside, one-sided at both ends; ``torch.gradient``), each (B, L, 7)."""
-    if q.shape[1] < 3:
-        raise ValueError(f"finite differences need at least 3 time samples, got {q.shape[1]}")
-    out, x = [], q
-    for _ in range(3):
-        x = torch.gradient(x, spacing=dt, dim=1, edge_order=2)[0]
-        out.append(x)
-    return out[0], out[1], out[2]
-
-
-def fit_gmm(x: torch.Tensor, k: int, generator: torch.Generator, iters: int = 100,
-            reg: float = 1e-2) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Full-covariance Gaussian mixture by EM: ``x: (N, m)`` -> log weights (k,), means (k, m),
-    Cholesky factors (k, m, m). ``reg`` is added to every covariance diagonal (x is assumed
-    standardised); means start at k distinct random points (k-means++ seeding)."""
-    N, m = x.shape
-    if N < k:
-        raise ValueError(f"a {k}-component mixture needs at least {k} points, got {N}")
-    centres = [x[torch.randint(0, N, (1,), generator=generator)].squeeze(0)]
-    for _ in range(1, k):
-        d2 = torch.cdist(x, torch.stack(centres)).amin(1) ** 2
-        centres.append(x[torch.multinomial(d2 + 1e-12, 1, generator=generator)].squeeze(0))
-    mu = torch.stack(centres)
-    eye = torch.eye(m, dtype=x.dtype, device=x.device)
-    cov = (torch.cov(x.T) + reg * eye).expand(k, m, m).clone()
-    logw = torch.full((k,), -math.log(k), dtype=x.dtype, device=x.device)
-    for _ in range(iters):
-        L = torch.linalg.cholesky(cov)
-        resp = torch.softmax(_gmm_component_log_prob(x, mu, L) + logw, dim=1)  # (N, k)
-        nk = resp.sum(0) + 1e-10
-        logw = torch.log(nk / N)
-        mu = (resp.T @ x) / nk[:, None]
-        diff = x[None] - mu[:, None]  # (k, N, m)
-        cov = torch.einsum("kn,kni,knj->kij", resp.T, diff, diff) / nk[:, None, None] + reg * eye
-    return logw, mu, torch.linalg.cholesky(cov)
-
-
-def _gmm_component_log_prob(x: torch.Tensor, mu: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
-    """log N(x | mu_k, L_k L_k^T): ``x: (N, m)`` -> (N, k)."""
-    m = x.shape[1]
-    diff = (x[None] - mu[:, None]).transpose(1, 2)  # (k, m, N)
-    sol = torch.linalg.solve_triangular(L, diff, upper=False)
-    maha = (sol * sol).sum(1).T  # (N, k)
-    logdet = torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(1)
-    return -0.5 * maha - logdet - 0.5 * m * math.log(2 * math.pi)
-
-
-def gmm_log_prob(x: torch.Tensor, logw: torch.Tensor, mu: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
-    """log p(x) of the mixture for ``x: (N, m)`` -> (N,)."""
-    return torch.logsumexp(_gmm_component_log_prob(x, mu, L) + logw, dim=1)
-
-
-class DiscreteDecoder(nn.Module):
-    """z -> q at the L grid times (squashed into the joint range, as DMMP's) and eta(z).
-
-    The decoder outputs the vectorised trajectory: it has no time input and no time
-    derivatives; velocities and above come from finite differences on the grid.
-    """
-
-    def __init__(self, cfg: MMPConfig, q_min: torch.Tensor, q_max: torch.Tensor):
-        super().__init__()
-        self.cfg = cfg
-        self.net = mlp(cfg.latent_dim, cfg.encoder_points * 7 + 1, cfg.width, cfg.depth)
-        self.register_buffer("q_mid", 0.5 * (q_max + q_min))
-        self.register_buffer("q_half", 0.5 * (q_max - q_min))
-        self.register_buffer("t", torch.linspace(0.0, cfg.horizon, cfg.encoder_points))
-
-    def forward(self, z: torch.Tensor) -> Decoded:
-        """``z: (B, m)`` -> :class:`Decoded` on the grid ``self.t: (L,)`` with finite-difference
-        dq, ddq, dddq."""
-        out = self.net(z)
-        L = self.cfg.encoder_points
-        q = self.q_mid + self.q_half * torch.tanh(out[:, :-1].reshape(-1, L, 7))
-        lo, hi = trajopt.release_bounds(trajopt.CurveConfig(horizon=self.cfg.horizon))
-        eta = lo + (hi - lo) * torch.sigmoid(out[:, -1])
-        return Decoded(eta, q, *finite_differences(q, self.cfg.horizon / (L - 1)))
-
-    def release(self, d: Decoded) -> tuple[torch.Tensor, torch.Tensor]:
-        """q(eta), dq(eta): (B, 7) each, linearly interpolated between the grid samples."""
-        L = self.cfg.encoder_points
-        s = (d.eta / self.cfg.horizon * (L - 1)).clamp(0, L - 1 - 1e-6)
-        i = s.floor().long()
-        a = (s - i)[:, None]
-        rows = torch.arange(d.q.shape[0], device=d.q.device)
-
-        def at(x):
-            return (1 - a) * x[rows, i] + a * x[rows, i + 1]
-
-        return at(d.q), at(d.dq)
-
-
-class DiscreteMMP(nn.Module):
-    """The MMP / MMFP baselines: encoder, discrete-time decoder, and a prior p(z | tau).
-
-    MMP: one Gaussian mixture per seen task (buffers ``gmm_*``); an unseen target takes the
-    mixture of the nearest seen task in normalised (r, h). MMFP: the :class:`LatentFlow` of DMMP.
-    """
-
-    def __init__(self, cfg: MMPConfig = MMPConfig(), q_min=None, q_max=None):
-        super().__init__()
-        if cfg.prior not in ("mmp", "mmfp"):
-            raise ValueError(f"MMPConfig.prior={cfg.prior!r}; accepted: 'mmp', 'mmfp'")
-        q_min, q_max = _joint_range(q_min, q_max)
-        self.cfg = cfg
-        self.encoder = Encoder(cfg)
-        self.decoder = DiscreteDecoder(cfg, q_min, q_max)
-        self.flow = LatentFlow(cfg.latent_dim, 2, cfg.flow_width, cfg.flow_depth)
-        self._gmm_buffers(cfg.n_tasks, cfg.components)
-
-    def _gmm_buffers(self, n_tasks: int, k: int) -> None:
-        m = self.cfg.latent_dim
-        self.register_buffer("gmm_cond", torch.zeros(n_tasks, 2))
-        self.register_buffer("gmm_logw", torch.zeros(n_tasks, k))
-        self.register_buffer("gmm_mu", torch.zeros(n_tasks, k, m))
-        self.register_buffer("gmm_L", torch.eye(m).expand(n_tasks, k, m, m).clone())
-
-    def set_mixtures(self, cond: torch.Tensor, logw: torch.Tensor, mu: torch.Tensor, L: torch.Tensor) -> None:
-        """Install the per-task mixtures: ``cond: (n, 2)`` (r, h), ``logw: (n, k)``, ``mu: (n, k, m)``
-        and ``L: (n, k, m, m)`` in the flow's standardised latent space (``flow.z_mean``, ``z_std``)."""
-        from dataclasses import replace
-
-        self.cfg = replace(self.cfg, n_tasks=cond.shape[0], components=logw.shape[1])
-        self._gmm_buffers(cond.shape[0], logw.shape[1])
-        for name, x in (("gmm_cond", cond), ("gmm_logw", logw), ("gmm_mu", mu), ("gmm_L", L)):
-            getattr(self, name).copy_(x)
-
-    def nearest_task(self, cond: torch.Tensor) -> torch.Tensor:
-        """Index (B,) of the seen task nearest to each ``cond: (B, 2)`` in range-normalised (r, h)."""
-        if self.cfg.n_tasks == 0:
-            raise ValueError("this MMP has no fitted mixtures (train it with `python train.py --model mmp`)")
-        space = tt.TaskSpace()
-        scale = torch.tensor([space.r_max - space.r_min, space.h_max - space.h_min]).to(cond)
-        return torch.cdist(cond / scale, self.gmm_cond / scale).argmin(1)
-
-    def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """n latents (n, m) from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
-        cond = DMMP.condition(tau.reshape(1, 3)).to(self.gmm_mu.dtype).expand(n, 2)
-        if self.cfg.prior == "mmfp":
-            return self.flow.sample(cond, generator=generator)
-        i = int(self.nearest_task(cond[:1])[0])
-        comp = torch.multinomial(torch.softmax(self.gmm_logw[i], 0), n, replacement=True, generator=generator)
-        eps = torch.randn(n, self.cfg.latent_dim, generator=generator, dtype=cond.dtype).to(cond.device)
-        x = self.gmm_mu[i, comp] + torch.einsum("nij,nj->ni", self.gmm_L[i, comp], eps)
-        return x * self.flow.z_std + self.flow.z_mean

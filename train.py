@@ -40,6 +40,8 @@ import time
 
 import torch
 
+import baselines
+import dmmp
 import throw_task as tt
 import trajopt
 
@@ -239,7 +241,7 @@ class Preset:
     """Sizes and budgets of one pipeline run."""
 
     name: str
-    model: object  # dmmp.DMMPConfig
+    model: dmmp.DMMPConfig
     fit: FitConfig
     flow: FlowConfig
     tmo: TMOConfig
@@ -247,8 +249,6 @@ class Preset:
 
 def presets() -> dict:
     """quick (<= 3 min, for tests), default (<= 60 min on 2 cores), paper (the paper's sizes)."""
-    import dmmp
-
     small = dmmp.DMMPConfig(width=64, depth=2, time_width=32, n_bases=32, flow_width=64, flow_depth=2,
                             encoder_points=50)
     return {
@@ -283,8 +283,6 @@ def _dataset_states(data: trajopt.ThrowDataset, points: int, device) -> tuple:
 
 def _recon(model, z, idx, q, dq, eta, t, floor: float, derivatives: int, time_scale: float):
     """Reconstruction loss of latents ``z`` against dataset rows ``idx`` (dmmp.reconstruction_loss)."""
-    import dmmp
-
     d = model.decoder(z, t, order=derivatives)
     extra = {}
     if derivatives >= 1:
@@ -427,8 +425,6 @@ def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int
 
 def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
     """Step 3: p(z | tau) by flow matching on the frozen encoder's latents."""
-    import dmmp
-
     q, _, eta, tau, _ = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z = model.encoder(q, eta)
@@ -454,8 +450,6 @@ def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.Ta
 def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, log=print, seed: int = 0,
                                      device="cpu") -> None:
     """Step 4 (TMO): only the decoder learns; encoder and flow stay frozen."""
-    import dmmp
-
     q, dq, eta, _, t_grid = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z_data = model.encoder(q, eta)
@@ -497,10 +491,29 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         p.requires_grad_(True)
 
 
+def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, extra: dict, log) -> None:
+    """Load stage ``name``'s checkpoint at ``path`` into ``model`` if it exists (it must belong to
+    ``preset_name``), or run ``train() -> dict | None`` and save the model there with ``extra``,
+    the stage's time and whatever ``train`` returned."""
+    if os.path.exists(path):
+        loaded, blob = dmmp.load_checkpoint(path, kinds=kinds)
+        if blob.get("extra", {}).get("preset") != preset_name:
+            raise ValueError(f"{path} belongs to preset {blob.get('extra', {}).get('preset')!r}, "
+                             f"not {preset_name!r}; use another --out-dir")
+        model.load_state_dict(loaded.state_dict())
+        log(f"stage {name}: done before, loaded {path}")
+        return
+    log(f"stage {name}:")
+    t0 = time.perf_counter()
+    model.train()
+    more = train() or {}
+    seconds = time.perf_counter() - t0
+    dmmp.save_checkpoint(path, model, stage=name, extra={**extra, **more, f"{name}_seconds": seconds})
+    log(f"stage {name}: {seconds:.0f} s, checkpoint {path}")
+
+
 def run_pipeline(preset: Preset, data_path: str, out_dir: str, log=print, seed: int = 0, device="cpu"):
     """Steps 2-4 with a checkpoint after each; a finished stage is loaded instead of rerun."""
-    import dmmp
-
     data = trajopt.ThrowDataset.load(data_path)
     os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(seed)
@@ -512,22 +525,8 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, log=print, seed: 
     stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
               ("tmo", trajectory_manifold_optimisation, preset.tmo))
     for k, (name, run, cfg) in enumerate(stages):
-        path = os.path.join(out_dir, f"{name}.pt")
-        if os.path.exists(path):
-            loaded, blob = dmmp.load_checkpoint(path)
-            if blob.get("extra", {}).get("preset") != preset.name:
-                raise ValueError(f"{path} belongs to preset {blob.get('extra', {}).get('preset')!r}, "
-                                 f"not {preset.name!r}; use another --out-dir")
-            model.load_state_dict(loaded.state_dict())
-            log(f"stage {name}: done before, loaded {path}")
-            continue
-        log(f"stage {name}:")
-        t0 = time.perf_counter()
-        model.train()
-        run(model, data, cfg, out_dir, log, seed + k, device)
-        seconds = time.perf_counter() - t0
-        dmmp.save_checkpoint(path, model, stage=name, extra={**extra, f"{name}_seconds": seconds})
-        log(f"stage {name}: {time.perf_counter() - t0:.0f} s, checkpoint {path}")
+        _stage(name, os.path.join(out_dir, f"{name}.pt"), model, preset.name, ("dmmp",),
+               lambda: run(model, data, cfg, out_dir, log, seed + k, device), extra, log)
     return model
 
 
@@ -539,11 +538,10 @@ GMM_COMPONENTS = (1, 2, 3, 4, 6, 8)  # candidates for the MMP mixtures, chosen o
 
 def baseline_config(preset: Preset, kind: str):
     """The MMP / MMFP config of a preset: DMMP's latent size, widths, depths and L."""
-    import dmmp
-
     m = preset.model
-    return dmmp.MMPConfig(prior=kind, latent_dim=m.latent_dim, encoder_points=m.encoder_points, width=m.width,
-                          depth=m.depth, horizon=m.horizon, flow_width=m.flow_width, flow_depth=m.flow_depth)
+    return baselines.MMPConfig(prior=kind, latent_dim=m.latent_dim, encoder_points=m.encoder_points,
+                               width=m.width, depth=m.depth, horizon=m.horizon, flow_width=m.flow_width,
+                               flow_depth=m.flow_depth)
 
 
 def fit_discrete_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0,
@@ -551,8 +549,6 @@ def fit_discrete_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, 
     """The baselines' autoencoder on the same loss as DMMP's step 2 (eq. (3) with the same floor
     and derivative terms, and the same task coordinates in the latent), its dq and ddq from
     finite differences on the L-point grid."""
-    import dmmp
-
     def recon(z, idx, q, dq, eta, t):
         d = model.decoder(z)
         extra = {}
@@ -577,8 +573,6 @@ def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cp
     """
     import csv
 
-    import dmmp
-
     q, _, eta, tau, _ = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z = model.encoder(q, eta)
@@ -596,11 +590,11 @@ def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cp
     smallest = min(train.shape[0] for train, _ in splits)
     scores = {}
     for k in [k for k in candidates if k <= smallest]:
-        ll = [dmmp.gmm_log_prob(test, *dmmp.fit_gmm(train, k, g)) for train, test in splits]
+        ll = [baselines.gmm_log_prob(test, *baselines.fit_gmm(train, k, g)) for train, test in splits]
         scores[k] = float(torch.cat(ll).mean())
         log(f"  mmp: k = {k}: held-out log-likelihood {scores[k]:.2f} per latent", flush=True)
     best = max(scores, key=scores.get)
-    fits = [dmmp.fit_gmm(xs, best, g) for xs in groups]
+    fits = [baselines.fit_gmm(xs, best, g) for xs in groups]
     cond_t = torch.stack([cond[(data.task_index == i).to(cond.device)][0] for i in tasks])
     model.set_mixtures(cond_t, *(torch.stack([f[j] for f in fits]).float() for j in range(3)))
     log(f"  mmp: {best} component(s) per task, {len(tasks)} tasks")
@@ -618,46 +612,24 @@ def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, log=pr
     mixtures for ``mmp``, the flow of step 3 (same config) for ``mmfp``. Resumable as
     :func:`run_pipeline`. Both baselines share one ``out_dir`` by default, so the second
     one reuses the first one's autoencoder (the issue's "same discrete-time autoencoder")."""
-    import dmmp
-
     data = trajopt.ThrowDataset.load(data_path)
     os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(seed)
-    model = dmmp.DiscreteMMP(baseline_config(preset, kind)).to(device)
+    model = baselines.DiscreteMMP(baseline_config(preset, kind)).to(device)
     extra = {"preset": preset.name, "model": kind, "data": data_path, "n_throws": len(data), "seed": seed,
              "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow)}
     log(f"train: {kind.upper()} baseline, preset {preset.name}, {len(data)} throws, into {out_dir}")
-    path = os.path.join(out_dir, "fit.pt")
-    if os.path.exists(path):
-        loaded, blob = dmmp.load_checkpoint(path, kinds=("mmp", "mmfp"))
-        if blob.get("extra", {}).get("preset") != preset.name:
-            raise ValueError(f"{path} belongs to preset {blob.get('extra', {}).get('preset')!r}, "
-                             f"not {preset.name!r}; use another --out-dir")
-        model.load_state_dict(loaded.state_dict())
-        log(f"stage fit: done before, loaded {path}")
-    else:
-        log("stage fit:")
-        t0 = time.perf_counter()
-        model.train()
-        fit_discrete_manifold(model, data, preset.fit, out_dir, log, seed, device)
-        seconds = time.perf_counter() - t0
-        dmmp.save_checkpoint(path, model, stage="fit", extra={**extra, "fit_seconds": seconds})
-        log(f"stage fit: {time.perf_counter() - t0:.0f} s, checkpoint {path}")
-    path = os.path.join(out_dir, f"{kind}.pt")
-    if os.path.exists(path):
-        model.load_state_dict(dmmp.load_checkpoint(path, kinds=(kind,))[0].state_dict())
-        log(f"stage prior: done before, loaded {path}")
-        return model
-    log("stage prior:")
-    t0 = time.perf_counter()
-    if kind == "mmp":
-        extra["gmm_selection"] = {str(k): v for k, v in fit_mixtures(model, data, out_dir, log, seed + 1,
-                                                                      device).items()}
-    else:
+    _stage("fit", os.path.join(out_dir, "fit.pt"), model, preset.name, ("mmp", "mmfp"),
+           lambda: fit_discrete_manifold(model, data, preset.fit, out_dir, log, seed, device), extra, log)
+
+    def prior():
+        if kind == "mmp":
+            scores = fit_mixtures(model, data, out_dir, log, seed + 1, device)
+            return {"gmm_selection": {str(k): v for k, v in scores.items()}}
         fit_flow(model, data, preset.flow, out_dir, log, seed + 1, device)
-    seconds = time.perf_counter() - t0
-    dmmp.save_checkpoint(path, model, stage="prior", extra={**extra, "prior_seconds": seconds})
-    log(f"stage prior: {time.perf_counter() - t0:.0f} s, checkpoint {path}")
+        return None
+
+    _stage("prior", os.path.join(out_dir, f"{kind}.pt"), model, preset.name, (kind,), prior, extra, log)
     return model
 
 

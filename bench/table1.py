@@ -42,6 +42,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import baselines  # noqa: E402
 import dmmp  # noqa: E402
 import robot  # noqa: E402
 import throw_task as tt  # noqa: E402
@@ -146,7 +147,7 @@ def run_to(jobs: list[dict], workers: int, log=print) -> list[dict]:
 # --------------------------------------------------------------------------------------
 # Learned rows
 # --------------------------------------------------------------------------------------
-def judge_discrete(model: dmmp.DiscreteMMP, z: torch.Tensor, tau: torch.Tensor) -> tt.ThrowMetrics:
+def judge_discrete(model: baselines.DiscreteMMP, z: torch.Tensor, tau: torch.Tensor) -> tt.ThrowMetrics:
     """MMP / MMFP throws ``z: (B, m)`` on their own grid, finite-difference derivatives."""
     with torch.no_grad():
         d = model.decoder(z)

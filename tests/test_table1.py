@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import baselines
 import dmmp
 import robot
 import throw_task as tt
@@ -110,7 +111,7 @@ def test_summarise_pools_batches_into_percentages():
 def test_finite_differences_of_a_sine_approach_its_derivatives():
     t = torch.linspace(0, 5, 1001, dtype=torch.float64)
     q = torch.sin(t)[None, :, None].expand(1, -1, 7)
-    dq, ddq, dddq = dmmp.finite_differences(q, float(t[1] - t[0]))
+    dq, ddq, dddq = baselines.finite_differences(q, float(t[1] - t[0]))
     inner = slice(5, -5)
     assert torch.allclose(dq[0, inner, 0], torch.cos(t)[inner], atol=1e-5)
     assert torch.allclose(ddq[0, inner, 0], -torch.sin(t)[inner], atol=1e-4)
@@ -121,7 +122,7 @@ def test_em_recovers_two_separated_gaussians():
     g = torch.Generator().manual_seed(0)
     x = torch.cat([torch.randn(400, 3, generator=g, dtype=torch.float64) * 0.5 + 3,
                    torch.randn(200, 3, generator=g, dtype=torch.float64) * 0.5 - 3])
-    logw, mu, L = dmmp.fit_gmm(x, 2, g, reg=1e-6)
+    logw, mu, L = baselines.fit_gmm(x, 2, g, reg=1e-6)
     order = torch.argsort(mu[:, 0], descending=True)
     assert torch.allclose(logw.exp()[order], torch.tensor([2 / 3, 1 / 3], dtype=torch.float64), atol=0.01)
     assert torch.allclose(mu[order], torch.tensor([[3.0] * 3, [-3.0] * 3], dtype=torch.float64), atol=0.1)
@@ -133,14 +134,14 @@ def test_em_recovers_two_separated_gaussians():
     p = x[:3]
     ref = np.log(sum(float(logw[k].exp()) * multivariate_normal(mu[k].numpy(), cov[k].numpy()).pdf(p.numpy())
                      for k in range(2)))
-    assert np.allclose(dmmp.gmm_log_prob(p, logw, mu, L).numpy(), ref, atol=1e-8)
+    assert np.allclose(baselines.gmm_log_prob(p, logw, mu, L).numpy(), ref, atol=1e-8)
 
 
 def test_discrete_release_interpolates_between_grid_samples():
-    model = dmmp.DiscreteMMP(dmmp.MMPConfig(encoder_points=11, width=16, depth=1))
+    model = baselines.DiscreteMMP(baselines.MMPConfig(encoder_points=11, width=16, depth=1))
     t = model.decoder.t
     q = (t[None, :, None] * torch.arange(1, 8)).expand(1, 11, 7)  # q_j = (j + 1) t
-    d = dmmp.Decoded(torch.tensor([1.25]), q, *dmmp.finite_differences(q, float(t[1] - t[0])))
+    d = dmmp.Decoded(torch.tensor([1.25]), q, *baselines.finite_differences(q, float(t[1] - t[0])))
     q_eta, dq_eta = model.decoder.release(d)
     assert torch.allclose(q_eta[0], 1.25 * torch.arange(1, 8).float())
     assert torch.allclose(dq_eta[0], torch.arange(1, 8).float(), atol=1e-5)
