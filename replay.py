@@ -133,7 +133,7 @@ class Series:
     t: np.ndarray  # (K,) [s] physics ticks
     point_speed: np.ndarray  # (K,) [m/s] PyBullet, the Cartesian-limit point (the wrist by default)
     hand_angular_speed: np.ndarray  # (K,) [rad/s] PyBullet, hand
-    tau: np.ndarray  # (L, 7) [N m] PyBullet inverse dynamics at the log samples
+    torque: np.ndarray  # (L, 7) [N m] PyBullet inverse dynamics at the log samples
 
 
 @dataclass
@@ -342,10 +342,7 @@ def robot_ready_checks(t: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.nda
 class _Measured:
     """What the PyBullet run measured (internal); judged by :func:`_judge`."""
 
-    t: np.ndarray  # (K,) [s] physics ticks
-    point_speed: np.ndarray  # (K,) [m/s] linear speed of the Cartesian-limit point
-    hand_angular_speed: np.ndarray  # (K,) [rad/s]
-    tau: np.ndarray  # (L, 7) [N m] PyBullet ID at the log samples
+    series: Series  # the time series: point and hand speeds per tick, torques per log sample
     pair_min: dict  # "linkA-linkB" -> (min mesh distance [m], time [s])
     floor_min: tuple  # (lowest mesh distance to the floor [m], time [s], link)
     release_error: tuple  # ([m], [m/s]) PyBullet's TCP against the plan's release state
@@ -355,134 +352,190 @@ class _Measured:
     stride: int  # collision checks every this many ticks
 
 
-def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimits) -> _Measured:
-    """Drive PyBullet along ``log`` and throw the ball of its last plan (module docstring)."""
-    import pybullet as p
-    import pybullet_data
+class _World:
+    """A PyBullet client with the stock ``panda.urdf`` (kinematics, velocities, meshes), the floor,
+    and a URDF of the project's inertials (torques only)."""
 
+    def __init__(self, gui: bool, dt: float, model: robot.PandaModel):
+        import pybullet as p
+        import pybullet_data
+
+        if gui and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or
+                                                           os.environ.get("WAYLAND_DISPLAY")):
+            raise ReplayError("--gui needs a display (DISPLAY is not set); run without --gui")
+        self.p = p
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        if self.client < 0:
+            raise ReplayError("PyBullet could not open a " + ("GUI" if gui else "DIRECT") + " client")
+        try:
+            self.call(p.setGravity, 0, 0, -model.gravity)
+            self.call(p.setTimeStep, dt)
+            data = pybullet_data.getDataPath()
+            stock = os.path.join(data, "franka_panda", "panda.urdf")
+            self.arm = self.call(p.loadURDF, stock, useFixedBase=True)
+            self.floor = self.call(p.loadURDF, os.path.join(data, "plane.urdf"))
+            with tempfile.TemporaryDirectory() as tmp:
+                urdf = os.path.join(tmp, "panda_dmmp.urdf")
+                with open(urdf, "w") as f:
+                    f.write(robot.urdf_text(model, hand_as_link=True))
+                self.dyn = self.call(p.loadURDF, urdf, useFixedBase=True,
+                                     flags=p.URDF_USE_INERTIA_FROM_FILE)
+        except BaseException:
+            self.close()
+            raise
+
+    def call(self, fn, *args, **kw):
+        return fn(*args, physicsClientId=self.client, **kw)
+
+    def close(self) -> None:
+        self.p.disconnect(self.client)
+
+    def set_arm(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """Reset the 7 arm joints to ``q, dq: (7,)``."""
+        for j in range(robot.N_JOINTS):
+            self.call(self.p.resetJointState, self.arm, j, float(q[j]), float(dq[j]))
+
+    def point_velocity(self, link: int, offset: float) -> tuple:
+        """Position and linear velocity of the link frame's origin moved ``offset`` along its z,
+        and the link's angular velocity. PyBullet reports the COM's velocity: move it rigidly."""
+        st = self.call(self.p.getLinkState, self.arm, link, computeLinkVelocity=1,
+                       computeForwardKinematics=1)
+        R = np.array(self.call(self.p.getMatrixFromQuaternion, st[5])).reshape(3, 3)
+        x = np.array(st[4]) + offset * R[:, 2]
+        w = np.array(st[7])
+        return x, np.array(st[6]) + np.cross(w, x - np.array(st[0])), w
+
+    def distance(self, body_a, links_a, body_b, links_b, query: float) -> float:
+        """Smallest signed mesh distance [m] between two link groups; ``query`` if farther."""
+        best = query
+        for la in links_a:
+            for lb in links_b:
+                for pt in self.call(self.p.getClosestPoints, body_a, body_b, query, linkIndexA=la,
+                                    linkIndexB=lb):
+                    best = min(best, pt[8])
+        return float(best)
+
+    def torques(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
+        """``calculateInverseDynamics`` on the project's inertials at each of ``q, dq, ddq: (L, 7)``."""
+        return np.array([self.call(self.p.calculateInverseDynamics, self.dyn, q[i].tolist(), dq[i].tolist(),
+                                   ddq[i].tolist()) for i in range(q.shape[0])])
+
+
+class _ArmProbe:
+    """Speeds every tick, mesh distances every ``stride`` ticks, of the arm as the world holds it."""
+
+    def __init__(self, world: _World, n_ticks: int, stride: int, point: tuple, config: ReplayConfig):
+        self.world, self.stride, self.point, self.config = world, stride, point, config
+        self.speed, self.w_hand = np.zeros(n_ticks), np.zeros(n_ticks)
+        self.pair_min = {f"{a}-{b}": (math.inf, 0.0) for a, b in robot.PANDA.checked_link_pairs}
+        self.floor_min = (math.inf, 0.0, "")
+
+    def measure(self, k: int, t: float, last: bool) -> None:
+        w, q = self.world, self.config.query_distance
+        self.speed[k] = np.linalg.norm(w.point_velocity(*self.point)[1])
+        self.w_hand[k] = np.linalg.norm(w.point_velocity(BULLET_HAND, 0.0)[2])
+        if k % self.stride and not last:
+            return
+        for a, b in robot.PANDA.checked_link_pairs:
+            d = w.distance(w.arm, BULLET_LINKS[a], w.arm, BULLET_LINKS[b], q)
+            if d < self.pair_min[f"{a}-{b}"][0]:
+                self.pair_min[f"{a}-{b}"] = (d, t)
+        for name in FLOOR_LINKS:
+            d = w.distance(w.arm, BULLET_LINKS[name], w.floor, (-1,), q)
+            if d < self.floor_min[0]:
+                self.floor_min = (d, t, name)
+
+
+class _Ball:
+    """The ball, from the TCP at the release until it comes down through the target height."""
+
+    def __init__(self, world: _World, log: Log, k: int, dt: float, config: ReplayConfig):
+        plan = log.plans[-1]
+        self.world, self.dt, self.h = world, dt, plan.target[2]
+        self.max_steps = int(config.max_flight_time / dt) + 2
+        self.config = config
+        # The arm at the exact release time, then the ball at PyBullet's TCP with its velocity.
+        eta = np.array([plan.release_time])
+        world.set_arm(_hermite(log.t, log.q, log.dq, eta)[0], _hermite(log.t, log.dq, log.ddq, eta)[0])
+        p_tcp, v_tcp, _ = world.point_velocity(BULLET_HAND, robot.PANDA.tcp_d)
+        self.release_error = (float(np.linalg.norm(p_tcp - plan.release_position)),
+                              float(np.linalg.norm(v_tcp - plan.release_velocity)))
+        p = world.p
+        shape = world.call(p.createCollisionShape, p.GEOM_SPHERE, radius=config.ball_radius)
+        self.body = world.call(p.createMultiBody, baseMass=config.ball_mass, baseCollisionShapeIndex=shape,
+                               basePosition=p_tcp.tolist())
+        world.call(p.setCollisionFilterGroupMask, self.body, -1, 0, 0)  # collides with nothing
+        world.call(p.changeDynamics, self.body, -1, linearDamping=0.0, angularDamping=0.0)
+        world.call(p.resetBaseVelocity, self.body, linearVelocity=v_tcp.tolist())
+        self.prev, self.t = p_tcp, plan.release_time
+        first = (k + 1) * dt - plan.release_time  # a first step to the next tick keeps it on the clock
+        self.step = first if first > 1e-9 else dt
+        self.steps, self.landing, self.landing_time, self.failure = 0, None, 0.0, ""
+
+    @property
+    def done(self) -> bool:
+        return self.landing is not None or bool(self.failure)
+
+    def advance(self) -> None:
+        """One physics step; notes the crossing of z = h going down, or why there is none."""
+        w = self.world
+        w.call(w.p.setTimeStep, self.step)
+        w.call(w.p.stepSimulation)
+        w.call(w.p.setTimeStep, self.dt)
+        self.steps += 1
+        cur = np.array(w.call(w.p.getBasePositionAndOrientation, self.body)[0])
+        if cur[2] < self.prev[2] and cur[2] < self.h:  # falling, and below the target height
+            if self.prev[2] >= self.h:  # came down through it during this step
+                a = (self.prev[2] - self.h) / (self.prev[2] - cur[2])
+                self.landing, self.landing_time = self.prev + a * (cur - self.prev), self.t + a * self.step
+            else:
+                self.failure = "its apex stayed below the target height"
+        elif self.steps > self.max_steps:
+            self.failure = f"still in flight {self.config.max_flight_time:g} s after the release"
+        self.prev, self.t, self.step = cur, self.t + self.step, self.dt
+
+
+def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimits) -> _Measured:
+    """Drive PyBullet along ``log`` and throw the ball of its last plan (module docstring).
+
+    Every physics tick resets the arm to the log and measures it; from the release tick on, the
+    ball also takes one physics step per tick (it collides with nothing, so the arm, reset at
+    every tick, never disturbs it).
+    """
     model = robot.PANDA
     plan = log.plans[-1]
-    h_target = plan.target[2]
     dt = 1.0 / config.physics_rate
     n_ticks = int(math.floor(float(log.t[-1]) / dt + 1e-9)) + 1
     t_sim = np.arange(n_ticks) * dt
     q_sim = _hermite(log.t, log.q, log.dq, t_sim)  # (K, 7); exact at the samples of a 1 kHz log
     dq_sim = _hermite(log.t, log.dq, log.ddq, t_sim)
     stride = max(1, int(round(config.collision_period / dt)))
-    point_link, point_offset = {"wrist": (BULLET_WRIST, 0.0), "flange": (BULLET_FLANGE, 0.0),
-                                "tcp": (BULLET_HAND, model.tcp_d)}[limits.cartesian_point]
-
-    if gui and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or
-                                                       os.environ.get("WAYLAND_DISPLAY")):
-        raise ReplayError("--gui needs a display (DISPLAY is not set); run without --gui")
-    client = p.connect(p.GUI if gui else p.DIRECT)
-    if client < 0:
-        raise ReplayError("PyBullet could not open a " + ("GUI" if gui else "DIRECT") + " client")
+    point = {"wrist": (BULLET_WRIST, 0.0), "flange": (BULLET_FLANGE, 0.0),
+             "tcp": (BULLET_HAND, model.tcp_d)}[limits.cartesian_point]
+    k_release = min(int(math.floor(plan.release_time / dt + 1e-9)), n_ticks - 1)
+    world = _World(gui, dt, model)
     try:
-        def call(fn, *args, **kw):
-            return fn(*args, physicsClientId=client, **kw)
-
-        call(p.setGravity, 0, 0, -model.gravity)
-        call(p.setTimeStep, dt)
-        data = pybullet_data.getDataPath()
-        arm = call(p.loadURDF, os.path.join(data, "franka_panda", "panda.urdf"), useFixedBase=True)
-        floor = call(p.loadURDF, os.path.join(data, "plane.urdf"))
-        with tempfile.TemporaryDirectory() as tmp:  # the project's inertials, for the torques only
-            urdf = os.path.join(tmp, "panda_dmmp.urdf")
-            with open(urdf, "w") as f:
-                f.write(robot.urdf_text(model, hand_as_link=True))
-            dyn = call(p.loadURDF, urdf, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE)
-
-        def set_arm(q, dq):
-            for j in range(robot.N_JOINTS):
-                call(p.resetJointState, arm, j, float(q[j]), float(dq[j]))
-
-        def point_velocity(link: int, offset: float):
-            """Position and linear velocity of the link frame's origin moved ``offset`` along its z,
-            and the link's angular velocity. PyBullet reports the COM's velocity: move it rigidly."""
-            st = call(p.getLinkState, arm, link, computeLinkVelocity=1, computeForwardKinematics=1)
-            R = np.array(call(p.getMatrixFromQuaternion, st[5])).reshape(3, 3)
-            x = np.array(st[4]) + offset * R[:, 2]
-            w = np.array(st[7])
-            return x, np.array(st[6]) + np.cross(w, x - np.array(st[0])), w
-
-        def distance(body_a, links_a, body_b, links_b) -> float:
-            """Smallest signed mesh distance [m] between two link groups; query_distance if farther."""
-            best = config.query_distance
-            for la in links_a:
-                for lb in links_b:
-                    for pt in call(p.getClosestPoints, body_a, body_b, config.query_distance,
-                                   linkIndexA=la, linkIndexB=lb):
-                        best = min(best, pt[8])
-            return float(best)
-
         # Torques at the log samples themselves (no interpolation), so they compare with the effort.
-        tau = np.array([call(p.calculateInverseDynamics, dyn, log.q[i].tolist(), log.dq[i].tolist(),
-                             log.ddq[i].tolist()) for i in range(log.t.shape[0])])
-
-        pair_min = {f"{a}-{b}": (math.inf, 0.0) for a, b in model.checked_link_pairs}
-        floor_min = (math.inf, 0.0, "")
-        speed, w_hand = np.zeros(n_ticks), np.zeros(n_ticks)
-        k_release = min(int(math.floor(plan.release_time / dt + 1e-9)), n_ticks - 1)
-        ball, prev, landing, failure = None, None, None, ""
-        t_ball = t_landing = step = 0.0
-        release_error = (math.inf, math.inf)
-        max_steps = int(config.max_flight_time / dt) + 2
-        ball_steps, k = 0, 0
-        while k < n_ticks or (landing is None and not failure):
+        torque = world.torques(log.q, log.dq, log.ddq)
+        probe = _ArmProbe(world, n_ticks, stride, point, config)
+        ball, k = None, 0
+        while k < n_ticks or not ball.done:
             if k < n_ticks:
-                set_arm(q_sim[k], dq_sim[k])
-                speed[k] = np.linalg.norm(point_velocity(point_link, point_offset)[1])
-                w_hand[k] = np.linalg.norm(point_velocity(BULLET_HAND, 0.0)[2])
-                if k % stride == 0 or k == n_ticks - 1:
-                    for a, b in model.checked_link_pairs:
-                        d = distance(arm, BULLET_LINKS[a], arm, BULLET_LINKS[b])
-                        if d < pair_min[f"{a}-{b}"][0]:
-                            pair_min[f"{a}-{b}"] = (d, float(t_sim[k]))
-                    for name in FLOOR_LINKS:
-                        d = distance(arm, BULLET_LINKS[name], floor, (-1,))
-                        if d < floor_min[0]:
-                            floor_min = (d, float(t_sim[k]), name)
+                world.set_arm(q_sim[k], dq_sim[k])
+                probe.measure(k, float(t_sim[k]), k == n_ticks - 1)
             if ball is None and k == k_release:
-                # The arm at the exact release time, then the ball at PyBullet's TCP with its velocity.
-                eta = np.array([plan.release_time])
-                set_arm(_hermite(log.t, log.q, log.dq, eta)[0], _hermite(log.t, log.dq, log.ddq, eta)[0])
-                p_tcp, v_tcp, _ = point_velocity(BULLET_HAND, model.tcp_d)
-                release_error = (float(np.linalg.norm(p_tcp - plan.release_position)),
-                                 float(np.linalg.norm(v_tcp - plan.release_velocity)))
-                shape = call(p.createCollisionShape, p.GEOM_SPHERE, radius=config.ball_radius)
-                ball = call(p.createMultiBody, baseMass=config.ball_mass, baseCollisionShapeIndex=shape,
-                            basePosition=p_tcp.tolist())
-                call(p.setCollisionFilterGroupMask, ball, -1, 0, 0)  # collides with nothing
-                call(p.changeDynamics, ball, -1, linearDamping=0.0, angularDamping=0.0)
-                call(p.resetBaseVelocity, ball, linearVelocity=v_tcp.tolist())
-                prev, t_ball = p_tcp, plan.release_time
-                # A first step to the next tick keeps the ball on the physics clock.
-                first = (k + 1) * dt - plan.release_time
-                step = first if first > 1e-9 else dt
-                call(p.setTimeStep, step)
-            if ball is not None and landing is None and not failure:
-                call(p.stepSimulation)
-                call(p.setTimeStep, dt)
-                ball_steps += 1
-                cur = np.array(call(p.getBasePositionAndOrientation, ball)[0])
-                if cur[2] < prev[2] and cur[2] < h_target:  # falling, and below the target height
-                    if prev[2] >= h_target:  # came down through it during this step
-                        a = (prev[2] - h_target) / (prev[2] - cur[2])
-                        landing, t_landing = prev + a * (cur - prev), t_ball + a * step
-                    else:
-                        failure = "its apex stayed below the target height"
-                elif ball_steps > max_steps:
-                    failure = f"still in flight {config.max_flight_time:g} s after the release"
-                prev, t_ball, step = cur, t_ball + step, dt
+                ball = _Ball(world, log, k, dt, config)
+            if ball is not None and not ball.done:
+                ball.advance()
             if gui:
                 time.sleep(dt)
             k += 1
     finally:
-        p.disconnect(client)
-    return _Measured(t=t_sim, point_speed=speed, hand_angular_speed=w_hand, tau=tau, pair_min=pair_min,
-                     floor_min=floor_min, release_error=release_error, landing=landing,
-                     landing_time=t_landing, failure=failure, stride=stride)
+        world.close()
+    series = Series(t=t_sim, point_speed=probe.speed, hand_angular_speed=probe.w_hand, torque=torque)
+    return _Measured(series=series, pair_min=probe.pair_min, floor_min=probe.floor_min,
+                     release_error=ball.release_error, landing=ball.landing, landing_time=ball.landing_time,
+                     failure=ball.failure, stride=stride)
 
 
 def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimits) -> list[CheckResult]:
@@ -494,20 +547,21 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
         _joint_check("joint velocity", log.dq, limits.dq_max, t, "rad/s", "logged, every sample"),
         _joint_check("joint acceleration", log.ddq, limits.ddq_max, t, "rad/s^2", "logged, every sample"),
         _joint_check("joint jerk", log.dddq, limits.dddq_max, t, "rad/s^3", "logged, every sample"),
-        _joint_check("joint torque", m.tau, limits.tau_max, t, "N m",
+        _joint_check("joint torque", m.series.torque, limits.tau_max, t, "N m",
                      "PyBullet calculateInverseDynamics, robot.urdf_text inertials, every sample"),
     ]
-    agree = np.abs(m.tau - log.effort)
+    agree = np.abs(m.series.torque - log.effort)
     i, j = np.unravel_index(np.argmax(agree), agree.shape)
     checks.append(CheckResult("logged torque", bool(agree.max() <= config.torque_agreement),
                               float(agree[i, j]), config.torque_agreement, "<=", "N m", float(t[i]),
                               robot.JOINT_NAMES[j], "|PyBullet ID - logged effort|, every sample"))
     for name, series, limit, unit, where in (
-            (f"{limits.cartesian_point} speed", m.point_speed, limits.v_max, "m/s", limits.cartesian_point),
-            ("hand angular speed", m.hand_angular_speed, limits.w_max, "rad/s", "hand")):
+            (f"{limits.cartesian_point} speed", m.series.point_speed, limits.v_max, "m/s",
+             limits.cartesian_point),
+            ("hand angular speed", m.series.hand_angular_speed, limits.w_max, "rad/s", "hand")):
         k = int(np.argmax(series))
         checks.append(CheckResult(name, bool(series.max() <= limit), float(series[k]), limit, "<=", unit,
-                                  float(m.t[k]), where,
+                                  float(m.series.t[k]), where,
                                   f"PyBullet link velocity, {config.physics_rate:g} Hz"))
     pair = min(m.pair_min, key=lambda name: m.pair_min[name][0])
     d_pair, t_pair = m.pair_min[pair]
@@ -563,8 +617,7 @@ def replay(log: Log, gui: bool = False, config: ReplayConfig = ReplayConfig()) -
                   landing_point=None if m.landing is None else tuple(float(x) for x in m.landing),
                   predicted_landing=tuple(plan.predicted_landing), release_time=plan.release_time,
                   duration=float(t[-1]), rate=(t.shape[0] - 1) / float(t[-1] - t[0]), pair_minima=m.pair_min,
-                  series=Series(t=m.t, point_speed=m.point_speed, hand_angular_speed=m.hand_angular_speed,
-                                tau=m.tau))
+                  series=m.series)
 
 
 # --------------------------------------------------------------------------------------
@@ -587,7 +640,7 @@ def plot(log: Log, report: Report, path: str) -> None:
         ("position\n(q - mid) / half range", log.t, (log.q - 0.5 * (lo + hi)) / (0.5 * (hi - lo))),
         ("velocity / limit", log.t, log.dq / np.array(lim.dq_max)),
         ("acceleration / limit", log.t, log.ddq / np.array(lim.ddq_max)),
-        ("torque / limit", log.t, report.series.tau / np.array(lim.tau_max)),
+        ("torque / limit", log.t, report.series.torque / np.array(lim.tau_max)),
     ]
     fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
     for ax, (label, t, y) in zip(axes, panels):
