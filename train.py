@@ -271,26 +271,42 @@ def _cosine(opt, steps: int, warmup: int = 0):
     return torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
-def _dataset_states(data: trajopt.ThrowDataset, points: int, device) -> tuple:
-    """The dataset's trajectories on ``points`` uniform times, with their exact derivatives:
-    q (M, L, 7), (dq, ddq) (M, L, 7) each, eta (M,), tau (M, 3), t (L,)."""
+@dataclasses.dataclass
+class DatasetStates:
+    """The dataset's throws on L uniform times, with their exact derivatives (float32)."""
+
+    q: torch.Tensor  # (M, L, 7) [rad]
+    dq: torch.Tensor  # (M, L, 7) [rad/s]
+    ddq: torch.Tensor  # (M, L, 7) [rad/s^2]
+    eta: torch.Tensor  # (M,) [s]
+    tau: torch.Tensor  # (M, 3) [m] targets
+    t: torch.Tensor  # (L,) [s]
+
+
+def _dataset_states(data: trajopt.ThrowDataset, points: int, device) -> DatasetStates:
+    """The dataset's trajectories on ``points`` uniform times (its own curve form)."""
     t = trajopt.dense_times(points, dtype=torch.float32)
     with torch.no_grad():
         st = trajopt.evaluate(data.params, t, data.curve)
-    return (st.q.to(device), (st.dq.to(device), st.ddq.to(device)), data.eta.to(device),
-            data.tau.to(device), t.to(device))
+    return DatasetStates(st.q.to(device), st.dq.to(device), st.ddq.to(device), data.eta.to(device),
+                         data.tau.to(device), t.to(device))
 
 
-def _recon(model, z, idx, q, dq, eta, t, floor: float, derivatives: int, time_scale: float):
-    """Reconstruction loss of latents ``z`` against dataset rows ``idx`` (dmmp.reconstruction_loss)."""
-    d = model.decoder(z, t, order=derivatives)
+def _recon_terms(d: dmmp.Decoded, ds: DatasetStates, idx: torch.Tensor, derivatives: int) -> dict:
+    """The derivative terms of dmmp.reconstruction_loss for decoded ``d`` against rows ``idx``."""
     extra = {}
     if derivatives >= 1:
-        extra.update(dq_hat=d.dq, dq=dq[0][idx])
+        extra.update(dq_hat=d.dq, dq=ds.dq[idx])
     if derivatives >= 2:
-        extra.update(ddq_hat=d.ddq, ddq=dq[1][idx])
-    return dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t, floor=floor, time_scale=time_scale,
-                                    **extra)
+        extra.update(ddq_hat=d.ddq, ddq=ds.ddq[idx])
+    return extra
+
+
+def _recon(model, z, idx, ds: DatasetStates, floor: float, derivatives: int, time_scale: float):
+    """Reconstruction loss of latents ``z`` against dataset rows ``idx`` (dmmp.reconstruction_loss)."""
+    d = model.decoder(z, ds.t, order=derivatives)
+    return dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=floor,
+                                    time_scale=time_scale, **_recon_terms(d, ds, idx, derivatives))
 
 
 class _Curve:
@@ -391,18 +407,19 @@ def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: st
 
 def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, device, recon) -> None:
     """The fit loop shared by DMMP and the baselines: encoder input standardisation, then
-    ``recon(z, idx, q, dq, eta, t)`` plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
-    q, dq, eta, tau, t = _dataset_states(data, model.cfg.encoder_points, device)
+    ``recon(z, idx, states)`` plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
+    ds = _dataset_states(data, model.cfg.encoder_points, device)
+    q, eta = ds.q, ds.eta
     x = torch.cat([q.flatten(1), eta[:, None]], 1)
     model.encoder.in_mean.copy_(x.mean(0))
     model.encoder.in_std.copy_(x.std(0).clamp_min(1e-3))
     M = q.shape[0]
-    coords = task_coordinates(tau)
+    coords = task_coordinates(ds.tau)
 
     def step(g, k):
         idx = torch.randint(0, M, (cfg.batch,), generator=g).to(device)
         z = model.encoder(q[idx], eta[idx])
-        loss = recon(z, idx, q, dq, eta, t)
+        loss = recon(z, idx, ds)
         if cfg.task_latent_weight > 0:
             task = ((z[:, :2] - coords[idx]) ** 2).sum(-1).mean()
             return {"loss": loss + cfg.task_latent_weight * task, "recon": loss.detach(),
@@ -416,19 +433,18 @@ def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, 
 def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
     """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2) (with the floor and
     derivative terms of ``cfg``), plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
-    def recon(z, idx, q, dq, eta, t):
-        return _recon(model, z, idx, q, dq, eta, t, cfg.recon_floor, cfg.recon_derivatives,
-                      cfg.recon_time_scale)
+    def recon(z, idx, ds):
+        return _recon(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives, cfg.recon_time_scale)
 
     _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
 
 
 def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
     """Step 3: p(z | tau) by flow matching on the frozen encoder's latents."""
-    q, _, eta, tau, _ = _dataset_states(data, model.cfg.encoder_points, device)
+    ds = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
-        z = model.encoder(q, eta)
-    cond = dmmp.DMMP.condition(tau)
+        z = model.encoder(ds.q, ds.eta)
+    cond = dmmp.DMMP.condition(ds.tau)
     model.flow.fit_normalisation(z, cond)
     M = z.shape[0]
 
@@ -450,10 +466,10 @@ def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.Ta
 def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, log=print, seed: int = 0,
                                      device="cpu") -> None:
     """Step 4 (TMO): only the decoder learns; encoder and flow stay frozen."""
-    q, dq, eta, _, t_grid = _dataset_states(data, model.cfg.encoder_points, device)
+    ds = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
-        z_data = model.encoder(q, eta)
-    M, T = q.shape[0], model.cfg.horizon
+        z_data = model.encoder(ds.q, ds.eta)
+    M, T = ds.q.shape[0], model.cfg.horizon
     limits = tt.solver_limits()
     for p in list(model.encoder.parameters()) + list(model.flow.parameters()):
         p.requires_grad_(False)
@@ -479,7 +495,7 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
         task = (w_task * err ** 2).mean() + w1 * jerk
         idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)
-        recon = _recon(model, z_data[idx], idx, q, dq, eta, t_grid, cfg.recon_floor, cfg.recon_derivatives,
+        recon = _recon(model, z_data[idx], idx, ds, cfg.recon_floor, cfg.recon_derivatives,
                        cfg.recon_time_scale)
         loss = cfg.w_recon * recon + task + w_constraint * penalty
         return {"loss": loss, "recon": recon.detach(), "error_m": err.detach().mean(),
@@ -549,15 +565,11 @@ def fit_discrete_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, 
     """The baselines' autoencoder on the same loss as DMMP's step 2 (eq. (3) with the same floor
     and derivative terms, and the same task coordinates in the latent), its dq and ddq from
     finite differences on the L-point grid."""
-    def recon(z, idx, q, dq, eta, t):
+    def recon(z, idx, ds):
         d = model.decoder(z)
-        extra = {}
-        if cfg.recon_derivatives >= 1:
-            extra.update(dq_hat=d.dq, dq=dq[0][idx])
-        if cfg.recon_derivatives >= 2:
-            extra.update(ddq_hat=d.ddq, ddq=dq[1][idx])
-        return dmmp.reconstruction_loss(d.q, d.eta, q[idx], eta[idx], t, floor=cfg.recon_floor,
-                                        time_scale=cfg.recon_time_scale, **extra)
+        return dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
+                                        time_scale=cfg.recon_time_scale,
+                                        **_recon_terms(d, ds, idx, cfg.recon_derivatives))
 
     _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
 
@@ -573,10 +585,10 @@ def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cp
     """
     import csv
 
-    q, _, eta, tau, _ = _dataset_states(data, model.cfg.encoder_points, device)
+    ds = _dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
-        z = model.encoder(q, eta)
-    cond = dmmp.DMMP.condition(tau)
+        z = model.encoder(ds.q, ds.eta)
+    cond = dmmp.DMMP.condition(ds.tau)
     model.flow.fit_normalisation(z, cond)
     x = ((z - model.flow.z_mean) / model.flow.z_std).double()
     g = torch.Generator().manual_seed(seed)

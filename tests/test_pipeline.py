@@ -1,6 +1,5 @@
 """`python train.py --quick` end to end, and what its checkpoint plans."""
 
-import os
 
 import pytest
 import torch
@@ -9,7 +8,7 @@ import dmmp
 import throw_task as tt
 import train
 import trajopt
-from conftest import DATA, quick_args
+from conftest import CHECKPOINT, DATA, quick_args
 
 
 def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
@@ -62,7 +61,7 @@ def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check
     # The quick model rarely has a feasible candidate; the shipped one does for this target.
     from conftest import independent_landing_error
 
-    path = os.path.join(os.path.dirname(DATA), "..", "checkpoints", "dmmp.pt")
+    path = CHECKPOINT
     model, _ = dmmp.load_checkpoint(path)
     planner = dmmp.Planner(model)
     tau = torch.tensor([1.5, 0.0, 0.1])
@@ -86,13 +85,13 @@ def test_task_coordinates_span_the_task_space_corners():
 
 
 def test_shipped_model_latents_carry_the_task_in_their_first_two_coordinates():
-    model, blob = dmmp.load_checkpoint(os.path.join(os.path.dirname(DATA), "..", "checkpoints", "dmmp.pt"))
+    model, blob = dmmp.load_checkpoint(CHECKPOINT)
     assert blob["extra"]["fit"]["task_latent_weight"] > 0
     data = trajopt.ThrowDataset.load(DATA)
-    q, _, eta, tau, _ = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
     with torch.no_grad():
-        z = model.encoder(q, eta)
-        coords = train.task_coordinates(tau)
+        z = model.encoder(ds.q, ds.eta)
+        coords = train.task_coordinates(ds.tau)
         assert float((z[:, :2] - coords).abs().max()) < 0.05
         # and so do the flow's samples for a target between the grid tasks
         tau_new = torch.tensor([[1.63, 0.0, 0.17]])
@@ -115,7 +114,7 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     """The README's claim that `python train.py` reproduces the shipped model rests on this."""
     import dataclasses
 
-    _, blob = dmmp.load_checkpoint(os.path.join(os.path.dirname(DATA), "..", "checkpoints", "dmmp.pt"))
+    _, blob = dmmp.load_checkpoint(CHECKPOINT)
     default = train.presets()["default"]
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "tmo"
     for stage in ("fit", "flow", "tmo"):

@@ -168,9 +168,9 @@ def test_baselines_share_one_autoencoder_and_sample_near_their_latents(quick_bas
     data = trajopt.ThrowDataset.load(DATA)
     tau = data.tasks[5].float()
     z = mmp.sample(tau, 500, torch.Generator().manual_seed(0))
-    q, _, eta, _, _ = train._dataset_states(data, mmp.cfg.encoder_points, "cpu")
+    ds = train._dataset_states(data, mmp.cfg.encoder_points, "cpu")
     with torch.no_grad():
-        z_task = mmp.encoder(q[data.task_index == 5], eta[data.task_index == 5])
+        z_task = mmp.encoder(ds.q[data.task_index == 5], ds.eta[data.task_index == 5])
     assert torch.allclose(z.mean(0), z_task.mean(0), atol=0.25 * float(z_task.std(0).mean()) + 1e-3)
     with pytest.raises(ValueError, match="accepted here: dmmp"):
         dmmp.load_checkpoint(out / "mmp.pt")
