@@ -38,8 +38,15 @@ link velocities at every tick; self-collision as the stock meshes' distances on
 ``robot.PANDA.checked_link_pairs`` and floor clearance as the distance of link3..hand to
 ``plane.urdf``, both every 10 ms (the meshes are convex hulls, slightly larger than SPEC's
 capsules: a throw the capsules pass can touch here, see tests/test_robot.py); the logged
-derivatives against central differences; the plan's release state against PyBullet's TCP; and
-the landing error in the plane z = h against ``throw_task.SUCCESS_TOLERANCE``.
+derivatives against differences of the logged signal (a jerk that steps, as Ruckig's does,
+is admitted: see :func:`_fd_check`, :func:`_bracket_check`); the plan's release state against
+PyBullet's TCP; and the landing error in the plane z = h against ``throw_task.SUCCESS_TOLERANCE``.
+
+Robot-ready (:func:`robot_ready_checks`): what a 1 kHz joint-position controller (libfranka,
+franky, franka_ros) sees when it is sent the logged positions: the stream is at 1 kHz, the
+first and last samples are at rest (|dq| <= 1e-3 rad/s, |ddq| within what one cycle of the
+jerk limit reaches from standing), and the positions differenced backwards, standing before
+the first sample and after the last, keep the nominal velocity, acceleration and jerk limits.
 """
 
 from __future__ import annotations
