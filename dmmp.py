@@ -325,11 +325,24 @@ class BasisCache:
             self.matrices = [x.permute(1, 0, 2).reshape(x.shape[1], -1).contiguous()  # from (L, N_b, 7)
                              for x in decoder.basis(t)]
 
-    def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3) -> Decoded:
-        """``z: (B, m)`` -> trajectories on the cached grid, derivatives up to ``order``."""
+    def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
+               rows: slice | torch.Tensor | None = None) -> Decoded:
+        """``z: (B, m)`` -> trajectories on the cached grid, derivatives up to ``order``.
+
+        ``rows`` (a step-1 slice, or an index tensor, into the grid) decodes only those times.
+        """
         psi = decoder.psi(z)  # (B, N_b)
-        L = self.t.shape[0]
-        u = [(psi @ M).reshape(z.shape[0], L, 7) for M in self.matrices[:order + 1]]
+        B = z.shape[0]
+        if rows is None:
+            u = [(psi @ M).reshape(B, -1, 7) for M in self.matrices[:order + 1]]
+        elif isinstance(rows, slice):
+            start, stop, step = rows.indices(self.t.shape[0])
+            if step != 1:
+                raise ValueError(f"BasisCache.decode: rows must be a step-1 slice, got step {step}")
+            u = [(psi @ M[:, 7 * start:7 * stop]).reshape(B, -1, 7) for M in self.matrices[:order + 1]]
+        else:
+            u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, 7).index_select(1, rows))
+                 for M in self.matrices[:order + 1]]
         return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
 
 
@@ -593,6 +606,9 @@ class Planner:
         self.t_dense = torch.linspace(0.0, T, int(math.ceil(dense_hz * T)) + 1, dtype=dtype, device=device)
         self.cache = BasisCache(model.decoder, self.t)
         self.dense_cache = BasisCache(model.decoder, self.t_dense)
+        # What the robot is sent, in float64, on the same 1 kHz grid: (N_b, L 7) x 4, about 110 MB.
+        t64 = torch.linspace(0.0, T, self.t_dense.shape[0], dtype=torch.float64, device=device)
+        self.dense_cache64 = BasisCache(self.decoder64, t64)
         self.limits = tt.solver_limits()
         self.success_tol = success_tol
         self.compiled = compiled
@@ -649,16 +665,25 @@ class Planner:
 
     def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
         """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits)."""
+        k = int(math.floor(t_from * self.dense_hz + 1e-9))
         with torch.no_grad():
-            d = self.dense_cache.decode(self.model.decoder, z)
-            if t_from > 0:
-                k = int(math.floor(t_from * self.dense_hz))
-                d = Decoded(d.eta, d.q[:, k:], d.dq[:, k:], d.ddq[:, k:], d.dddq[:, k:])
+            d = self.dense_cache.decode(self.model.decoder, z, rows=slice(k, None))
             return bool(self._rows(d, theta).amax() <= 0)
 
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float) -> Decoded:
         """The throw of ``z: (1, m)`` at times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
-        float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7), eta (1,)."""
+        float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7), eta (1,).
+
+        Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
+        """
+        t = t.to(dtype=torch.float64, device=self.t.device)
+        z = z.to(torch.float64)
+        k = torch.round(t * self.dense_hz)
+        on_grid = bool(((t * self.dense_hz - k).abs() < 1e-6).all()) and bool(
+            ((k >= 0) & (k < self.t_dense.shape[0])).all())
         with torch.no_grad():
-            d = self.decoder64(z.to(torch.float64), t.to(dtype=torch.float64, device=self.t.device))
+            if on_grid:
+                d = self.dense_cache64.decode(self.decoder64, z, rows=k.long())
+            else:
+                d = self.decoder64(z, t)
         return Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)

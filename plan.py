@@ -200,7 +200,9 @@ def nearest_rule(cands: dmmp.Candidates, t: torch.Tensor, q_c: torch.Tensor, lea
     """Rank ``cands`` (decoded on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``."""
     dist, j = nearest_switch(q_c, cands.q, t, cands.eta, lead)
     order = torch.argsort(dist)
-    return Ranking(rows=order, dist=dist[order], t_star=t[j[order]])
+    # t* on the 1 kHz grid, so that the joined plan's samples are the ones its dense check saw
+    t_star = torch.round(t[j[order]].double() * LOG_RATE_HZ) / LOG_RATE_HZ
+    return Ranking(rows=order, dist=dist[order], t_star=t_star)
 
 
 # --------------------------------------------------------------------------------------
@@ -222,10 +224,11 @@ class Piece:
 def sample_pieces(planner, pieces: list[Piece], t: torch.Tensor) -> trajopt.States:
     """Evaluate the executed trajectory at log times ``t: (L,) [s]``: each state (L, 7), float64."""
     t = t.to(torch.float64)
+    eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
     parts = []
     for k, pc in enumerate(pieces):
         last = k == len(pieces) - 1
-        m = (t >= pc.t0) & ((t <= pc.t1) if last else (t < pc.t1))
+        m = (t >= pc.t0 - eps) & ((t <= pc.t1 + eps) if last else (t < pc.t1 - eps))
         tk = t[m]
         if tk.numel() == 0:
             continue
@@ -579,15 +582,25 @@ def default_log_path() -> str:
     return os.path.join("plans", f"plan-{stamp}.mcap")
 
 
-def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict, blob: dict,
-                 argv: list, seed: int) -> dict:
-    """The keyword arguments of :func:`planlog.write_log` for the executed throw (arrays, /plan
-    messages, metadata, attachments): plain numpy and Python values, cheap to send to a writer."""
-    import planlog
+def nominal_margins(q, dq, ddq, dddq) -> dict:
+    """Category -> the worst normalised row against the nominal limits over ``q .. dddq: (L, 7)``."""
     import robot
 
-    margins = tt.category_worst(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, robot.PandaLimits()))
-    margins = margins.amax(0)
+    arr = [torch.as_tensor(x, dtype=torch.float64) for x in (q, dq, ddq, dddq)]
+    worst = tt.category_worst(tt.constraint_vector(*arr, robot.PandaLimits())).amax(0)
+    return {c: float(worst[i]) for i, c in enumerate(tt.CATEGORIES)}
+
+
+def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict, blob: dict,
+                 argv: list, seed: int, margins: bool = True) -> dict:
+    """The keyword arguments of :func:`planlog.write_log` for the executed throw (arrays, /plan
+    messages, metadata, attachments): plain numpy and Python values, cheap to send to a writer.
+
+    ``margins=False`` leaves the /plan messages' constraint margins to :func:`complete_contents`
+    (the writer process computes them, off the planner's clock)."""
+    import planlog
+
+    worst = nominal_margins(st.q, st.dq, st.ddq, st.dddq) if margins else {}
     messages = []
     for pl in throw.plans:  # a superseded plan: its release had it run
         rel = plan_state(planner, pl.z, pl.eta, pl.theta)
@@ -599,7 +612,7 @@ def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, ide
             release_time=float(pl.release_time),
             release_position=tuple(float(x) for x in p[0]), release_velocity=tuple(float(x) for x in v[0]),
             predicted_landing=tuple(float(x) for x in cross.point[0]), predicted_error_m=err,
-            constraint_margins={c: float(margins[i]) for i, c in enumerate(tt.CATEGORIES)}, model=identity))
+            constraint_margins=worst, model=identity))
     meta = {"command": {"argv": json.dumps(["plan.py", *argv])},
             "run": {"seed": str(seed), "switch_times": json.dumps(list(throw.switch_times)),
                     "plan_ms": f"{throw.plan_ms:.3f}",
@@ -608,6 +621,15 @@ def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, ide
     q, dq, ddq, dddq = (x.detach().double().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
     return {"t": t.numpy(), "q": q, "dq": dq, "ddq": ddq, "dddq": dddq, "plans": messages, "metadata": meta,
             "attachments": attachments}
+
+
+def complete_contents(contents: dict) -> dict:
+    """Fill the /plan messages' constraint margins that :func:`log_contents` left out."""
+    if all(pm.constraint_margins for pm in contents["plans"]):
+        return contents
+    worst = nominal_margins(contents["q"], contents["dq"], contents["ddq"], contents["dddq"])
+    plans = [dataclasses.replace(pm, constraint_margins=worst) for pm in contents["plans"]]
+    return {**contents, "plans": plans}
 
 
 def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict,
@@ -628,7 +650,7 @@ def _writer_process(jobs) -> None:
             return
         path, contents = job
         try:
-            planlog.write_log(path, **contents)
+            planlog.write_log(path, **complete_contents(contents))
         except Exception as exc:  # keep serving; say which log was lost and why
             print(f"plan.py: could not write {path}: {type(exc).__name__}: {exc}", file=sys.stderr,
                   flush=True)
@@ -898,7 +920,7 @@ def serve(planner, identity: dict, blob: dict, stdin, stdout,
                 throw, t, st, summary = run_request(planner, req, cfg)
                 path = req.out or default_log_path()
                 writer.submit(path, log_contents(planner, throw, t, st, identity, blob,
-                                                 ["--serve", f"request {k + 1}"], req.seed))
+                                                 ["--serve", f"request {k + 1}"], req.seed, margins=False))
                 answer = {"ok": True, **summary, "log": path}
             except (BadInput, NoFeasiblePlan) as exc:
                 answer = {"ok": False, "error": str(exc.args[0]) if exc.args else type(exc).__name__}

@@ -199,3 +199,17 @@ def test_checkpoint_round_trips_and_rejects_other_versions_and_corrupt_files(mod
     assert "weights_only" not in str(err.value)
     with pytest.raises(FileNotFoundError, match="python train.py"):
         dmmp.load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_cached_basis_decodes_a_slice_or_chosen_rows_like_the_whole_grid(model):
+    t = torch.linspace(0, 5, 101, dtype=torch.float64)
+    cache = dmmp.BasisCache(model.decoder, t)
+    z = torch.randn(3, TINY.latent_dim, dtype=torch.float64)
+    rows = torch.tensor([0, 7, 50, 100])
+    with torch.no_grad():
+        whole = cache.decode(model.decoder, z)
+        tail = cache.decode(model.decoder, z, rows=slice(40, None))
+        some = cache.decode(model.decoder, z, rows=rows)
+    for name in ("q", "dq", "ddq", "dddq"):
+        torch.testing.assert_close(getattr(tail, name), getattr(whole, name)[:, 40:])
+        torch.testing.assert_close(getattr(some, name), getattr(whole, name)[:, rows])

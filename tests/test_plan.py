@@ -386,3 +386,21 @@ def test_serve_answers_every_line_in_order_and_survives_bad_requests(tmp_path):
         log = planlog.read_log(str(path))
         assert log.q[0] == pytest.approx(a["q_start"], abs=1e-12)
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_planner_trajectory_reads_the_float64_cache_on_the_1khz_grid_and_evaluates_off_it(planner):
+    g = torch.Generator().manual_seed(1)
+    c = planner.candidates(torch.tensor([1.5, 0.0, 0.1]), 20, g)
+    z = c.z[:1]
+    on = torch.tensor([0.0, 0.25, 1.0, 2.001, 4.999, 5.0], dtype=torch.float64)
+    cached = planner.trajectory(z, on, 0.3)
+    with torch.no_grad():
+        direct = planner.decoder64(z.double(), on)
+    direct_q = tt.rotate_joint1(direct.q, 0.3)
+    pairs = ((cached.q, direct_q), (cached.dq, direct.dq), (cached.ddq, direct.ddq),
+             (cached.dddq, direct.dddq))
+    for a, b in pairs:
+        assert a.dtype == torch.float64
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+    off = planner.trajectory(z, on + 2.5e-4, 0.3)  # between grid points: evaluated, not cached
+    assert float((off.q - cached.q).abs().max()) > 0
