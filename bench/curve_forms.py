@@ -73,13 +73,13 @@ def main(argv=None) -> int:
         z = model.encoder(ds.q[every], ds.eta[every])
         d = model.decoder(z, t, order=2)
         st = trajopt.evaluate(data.params[every], t, data.curve)
-        err, crosses = model.decoder.landing_error(z, data.eta[every], data.tau[every])
+        err, crosses = model.decoder.landing_error(z, d.eta, data.tau[every])
     window = model.cfg.rest_window
     inside = (t < window) | (t > model.cfg.horizon - window)
     dd = (d.ddq - st.ddq).abs().amax(-1)  # (N, 1001)
     dv = (d.dq - st.dq).abs().amax(-1)
     lines += ["", f"Shipped model ({args.checkpoint}) on every 5th training throw ({len(every)}), decoded "
-              "and released at its data's release time:",
+              "and released at its decoded release time:",
               "", "| | in the 0.5 s end windows | elsewhere |", "|---|---|---|",
               f"| joint acceleration error, median / max [rad/s^2] | {float(dd[:, inside].median()):.3f} / "
               f"{float(dd[:, inside].max()):.2f} | {float(dd[:, ~inside].median()):.3f} / "
