@@ -623,7 +623,7 @@ def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, log=pr
     """MMP or MMFP: the discrete autoencoder (``fit.pt``), then its prior (``<kind>.pt``):
     mixtures for ``mmp``, the flow of step 3 (same config) for ``mmfp``. Resumable as
     :func:`run_pipeline`. Both baselines share one ``out_dir`` by default, so the second
-    one reuses the first one's autoencoder (the issue's "same discrete-time autoencoder")."""
+    one reuses the first one's autoencoder (the same discrete-time autoencoder for both)."""
     data = trajopt.ThrowDataset.load(data_path)
     os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(seed)
