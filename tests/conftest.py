@@ -26,6 +26,11 @@ BULLET_LINK = {"link1": 0, "link2": 1, "link3": 2, "link4": 3, "link5": 4, "link
 GRASPTARGET = 11  # panda_grasptarget sits at hand * Tz(0.105); our TCP is hand * Tz(0.1034)
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: takes seconds (training, optimisation, a PyBullet replay); "
+                                       "`python -m pytest -q -m \"not slow\"` leaves them out")
+
+
 def bullet_pose(p, client, body, link):
     """URDF link frame (R (3, 3), p (3,)) of ``link``, computed by PyBullet."""
     st = p.getLinkState(body, link, computeForwardKinematics=1, physicsClientId=client)

@@ -21,6 +21,9 @@ def _assert_same(a: trajopt.ThrowDataset, b: trajopt.ThrowDataset) -> None:
         torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0, atol=0, msg=name)
 
 
+pytestmark = pytest.mark.slow  # every test here runs trajectory optimisation
+
+
 @pytest.fixture(scope="module")
 def unsharded(tmp_path_factory):
     work = tmp_path_factory.mktemp("one")

@@ -2,6 +2,7 @@
 
 
 import numpy as np
+import pytest
 import torch
 from conftest import independent_landing_error
 
@@ -19,6 +20,7 @@ def test_shipped_dataset_covers_every_seen_task_with_at_least_30_throws(dataset)
     assert bool((dataset.valid <= dataset.attempts).all())
 
 
+@pytest.mark.slow
 def test_shipped_throws_pass_a_denser_check_and_land_within_1_cm(dataset):
     g = torch.Generator().manual_seed(0)
     idx = torch.randperm(len(dataset), generator=g)[:150]

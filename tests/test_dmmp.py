@@ -146,6 +146,7 @@ def test_reconstruction_weight_peaks_at_the_release():
     assert float(c[0, 300]) == pytest.approx(math.exp(-4.0), rel=1e-5)  # one second later
 
 
+@pytest.mark.slow
 def test_flow_matching_learns_a_two_mode_conditional_distribution():
     # p(x | c): two equally likely modes at (+-(1 + c), c), std 0.1, for c in [0, 1].
     g = torch.Generator().manual_seed(0)

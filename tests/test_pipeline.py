@@ -11,6 +11,7 @@ import trajopt
 from conftest import CHECKPOINT, DATA, quick_args
 
 
+@pytest.mark.slow
 def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
     out, ck = quick_run
     model, blob = dmmp.load_checkpoint(ck)
@@ -23,6 +24,7 @@ def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
     assert float(std.min()) > 0 and not torch.allclose(std, torch.ones_like(std))
 
 
+@pytest.mark.slow
 def test_rerun_resumes_from_the_stage_checkpoints(quick_run, capsys):
     out, ck = quick_run
     assert train.main(quick_args(out, ck)) == 0
@@ -30,6 +32,7 @@ def test_rerun_resumes_from_the_stage_checkpoints(quick_run, capsys):
     assert text.count("done before, loaded") == 3
 
 
+@pytest.mark.slow
 def test_plans_from_the_quick_checkpoint_never_fail_the_dense_check(quick_run):
     _, ck = quick_run
     model, _ = dmmp.load_checkpoint(ck)
@@ -57,6 +60,7 @@ def test_missing_dataset_or_checkpoint_names_the_command(tmp_path, capsys):
         dmmp.load_checkpoint(tmp_path / "none.pt")
 
 
+@pytest.mark.slow
 def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check():
     # The quick model rarely has a feasible candidate; the shipped one does for this target.
     from conftest import independent_landing_error

@@ -128,6 +128,7 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
     assert bool(crosses) and float(err) < tt.SUCCESS_TOLERANCE + 0.01
 
 
+@pytest.mark.slow
 def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     out = tmp_path / "p.mcap"
     code = plan.main(["--target", "1.5", "0.1", "--theta", "0.3", "--json", "--out", str(out)])
@@ -187,6 +188,7 @@ def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tm
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp_path, capsys):
     import planlog
     import replay
@@ -229,6 +231,7 @@ def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp
     assert report.landing_vs_predicted_m < 0.005  # PyBullet's ball vs the plan's predicted landing
 
 
+@pytest.mark.slow
 def test_plan_from_a_given_configuration_joins_the_nearest_candidate_and_replays(tmp_path, capsys):
     import planlog
     import replay
@@ -245,6 +248,7 @@ def test_plan_from_a_given_configuration_joins_the_nearest_candidate_and_replays
     assert report.ok, ([c.name for c in report.checks if not c.ok], report.landing_error_m)
 
 
+@pytest.mark.slow
 def test_plan_from_q_current_starts_exactly_there_at_rest_in_float64(planner, tmp_path, capsys):
     q_c = [0.123456789012, -0.4, 0.05, -2.2, 0.0, 1.9, 0.8]
     out = tmp_path / "exact.mcap"
@@ -288,6 +292,7 @@ def test_no_switch_is_planned_after_the_last_safe_switch_point(planner):
     assert kept.pieces == throw.pieces
 
 
+@pytest.mark.slow
 def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_safe_point(planner, tmp_path):
     import planlog
     import replay
@@ -329,6 +334,7 @@ def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_
     assert report.ok, report.table()
 
 
+@pytest.mark.slow
 def test_track_on_the_command_line_reports_every_replan_within_the_switch_delay(tmp_path, capsys):
     track = tmp_path / "box.json"
     track.write_text(json.dumps({"box": [[0.0, 1.5, 0.1, 0.0], [0.4, 1.6, 0.1, 0.1]]}))
@@ -360,6 +366,7 @@ def test_bad_track_files_exit_2_naming_what_is_wrong(doc, needle, tmp_path, caps
     assert not (tmp_path / "x.mcap").exists()
 
 
+@pytest.mark.slow
 def test_serve_answers_every_line_in_order_and_survives_bad_requests(tmp_path):
     import io
 

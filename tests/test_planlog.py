@@ -12,6 +12,7 @@ import robot
 from conftest import first_throw_of_task, throw_log
 
 
+@pytest.mark.slow
 def test_round_trip_preserves_arrays_plans_metadata_and_attachments(dataset, tmp_path):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
     replan = planlog.PlanMessage(**{**plan.__dict__, "stamp": 1.25, "release_time": plan.release_time + 1e-3,

@@ -36,6 +36,7 @@ def checks_of(report_json: dict) -> dict:
 
 # ------------------------------------------------------------------------------- dataset throws
 @pytest.mark.parametrize("task", TASKS)
+@pytest.mark.slow
 def test_dataset_throw_replays_in_pybullet_onto_its_target_with_every_check_holding(dataset, tmp_path, task):
     i = first_throw_of_task(dataset, task)
     t, q, dq, ddq, dddq, plan = throw_log(dataset, i)
@@ -54,6 +55,7 @@ def test_dataset_throw_replays_in_pybullet_onto_its_target_with_every_check_hold
     assert "every 10 ms" in checks["self-collision"].note
 
 
+@pytest.mark.slow
 def test_a_500_hz_log_is_interpolated_onto_the_1_khz_physics_clock(dataset, tmp_path):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 13), rate=500.0)
     path = planlog.write_log(str(tmp_path / "slow.mcap"), t, q, dq, ddq, dddq, [plan])
@@ -64,6 +66,7 @@ def test_a_500_hz_log_is_interpolated_onto_the_1_khz_physics_clock(dataset, tmp_
     assert report.landing_vs_predicted_m < 0.005
 
 
+@pytest.mark.slow
 def test_cli_exits_0_for_a_dataset_throw_and_json_prints_exactly_one_object(far_throw_path):
     proc = subprocess.run([sys.executable, os.path.join(ROOT, "replay.py"), far_throw_path, "--json"],
                           capture_output=True, text=True, cwd=ROOT, timeout=120)
@@ -77,6 +80,7 @@ def test_cli_exits_0_for_a_dataset_throw_and_json_prints_exactly_one_object(far_
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow
 def test_table_names_every_check_and_the_result(far_throw_path, capsys):
     rc, out, _ = run_main([far_throw_path], capsys)
     assert rc == 0
@@ -86,6 +90,7 @@ def test_table_names_every_check_and_the_result(far_throw_path, capsys):
     assert out.rstrip().endswith("RESULT: OK")
 
 
+@pytest.mark.slow
 def test_plot_writes_a_png(far_throw_path, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     png = tmp_path / "fig7.png"
@@ -95,6 +100,7 @@ def test_plot_writes_a_png(far_throw_path, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------- failures
+@pytest.mark.slow
 def test_a_faster_clock_breaks_the_velocity_limit_and_exits_1(dataset, tmp_path, capsys):
     # The same path 1.5x faster: velocities x1.5 beyond the limit, derivatives still consistent.
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 39), speed=1.5)
@@ -127,6 +133,7 @@ def test_a_log_cut_to_start_while_moving_fails_the_robot_ready_checks_and_exits_
     assert not checks["controller acceleration"]["ok"]  # standing, then moving: a velocity step
 
 
+@pytest.mark.slow
 def test_a_log_whose_last_sample_still_moves_fails_end_at_rest_and_exits_1(dataset, tmp_path, capsys):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26))
     k = 3500  # stop logging at 3.5 s, well after the release, while the arm still decelerates
@@ -164,6 +171,7 @@ def test_controller_differences_of_a_rest_to_rest_bang_bang_motion_are_its_jerk(
     assert not checks["controller jerk"].ok  # 4000 rad/s^3 on every joint: above joint 2's 3750
 
 
+@pytest.mark.slow
 def test_float32_positions_break_the_controllers_jerk_and_exit_1(tmp_path, capsys):
     # The planner's network runs in float32; positions evaluated in float32 carry 1e-7 rad of
     # rounding, which a 1 kHz controller's third difference turns into thousands of rad/s^3.
@@ -229,6 +237,7 @@ def test_a_jerk_that_steps_between_samples_is_consistent_and_a_wrong_jerk_is_not
     assert not bad.ok and bad.where == "panda_joint5" and bad.time == pytest.approx(t[n // 2])
 
 
+@pytest.mark.slow
 def test_a_tampered_velocity_fails_the_derivative_check(dataset, tmp_path, capsys):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
     dq = dq.copy()
@@ -243,6 +252,7 @@ def test_a_tampered_velocity_fails_the_derivative_check(dataset, tmp_path, capsy
     assert checks["joint velocity"]["ok"]  # still within the limit: only the consistency check sees it
 
 
+@pytest.mark.slow
 def test_a_target_moved_10_cm_away_lands_10_cm_off_and_exits_1(dataset, tmp_path, capsys):
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 26), shift=(0.10, 0.0, 0.0))
     path = planlog.write_log(str(tmp_path / "moved.mcap"), t, q, dq, ddq, dddq, [plan])

@@ -203,6 +203,7 @@ def brute_force_segment_distance(a0, a1, b0, b1, n=801):
     return np.sqrt(((P[:, None, :] - Q[None, :, :]) ** 2).sum(-1).min())
 
 
+@pytest.mark.slow
 def test_segment_distance_matches_brute_force_sampling():
     rng = np.random.default_rng(16)
     cases = [rng.normal(size=(4, 3)) * 0.3 for _ in range(60)]
@@ -234,6 +235,7 @@ def capsule_reference(p, client, body, q):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_capsule_pair_distances_match_a_reference_built_from_pybullet_frames(bullet, stock_panda):
     p, client = bullet
     q = random_configurations(15, seed=17)
@@ -342,6 +344,7 @@ def test_batched_results_equal_a_per_sample_loop():
             torch.testing.assert_close(w[i, j], w1)
 
 
+@pytest.mark.slow
 def test_gradcheck_fk_and_rnea_in_float64():
     q = as_t(random_configurations(2, seed=22)).requires_grad_(True)
     dq = torch.randn(2, 7, dtype=torch.float64, requires_grad=True)

@@ -118,6 +118,7 @@ def test_finite_differences_of_a_sine_approach_its_derivatives():
     assert torch.allclose(dddq[0, inner, 0], -torch.cos(t)[inner], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_em_recovers_two_separated_gaussians():
     g = torch.Generator().manual_seed(0)
     x = torch.cat([torch.randn(400, 3, generator=g, dtype=torch.float64) * 0.5 + 3,
@@ -156,6 +157,7 @@ def quick_baselines(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_baselines_share_one_autoencoder_and_sample_near_their_latents(quick_baselines, capsys):
     out = quick_baselines
     mmp, blob = dmmp.load_checkpoint(out / "mmp.pt", kinds=("mmp",))
@@ -196,6 +198,7 @@ def _table1():
     return mod
 
 
+@pytest.mark.slow
 def test_quick_table_runs_end_to_end_and_is_well_formed(quick_run, quick_baselines, tmp_path):
     table1 = _table1()
     out, ck = quick_run

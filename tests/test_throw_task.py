@@ -265,6 +265,7 @@ def test_self_collision_and_floor_rows_turn_positive_when_capsules_hit():
     assert float(C_low[0, 45]) > 0
 
 
+@pytest.mark.slow
 def test_compiled_constraint_vector_equals_eager():
     rng = np.random.default_rng(4)
     q = as_t(random_configurations(64, seed=5)).float()
@@ -290,6 +291,7 @@ def test_batched_constraints_and_errors_equal_a_per_sample_loop():
             torch.testing.assert_close(err[i, j], tt.task_error(q[i, j], dq[i, j], tau[i, j])[0])
 
 
+@pytest.mark.slow
 def test_gradcheck_throw_error_and_constraint_vector_in_float64():
     rng = np.random.default_rng(8)
     q = as_t(random_configurations(2, seed=9)).requires_grad_(True)

@@ -82,6 +82,7 @@ def test_initialisation_is_the_papers_and_reproducible():
 
 
 # ------------------------------------------------------------------------------- validity
+@pytest.mark.slow
 def test_dense_check_rejects_a_limit_broken_only_between_coarse_samples():
     # One basis on joint 7 makes a smooth acceleration bump; scale it so that its peak is 1 %
     # over the margined limit, and put 100 coarse samples so that the peak falls between two.
@@ -121,6 +122,7 @@ def adam_solution():
     return tau, res
 
 
+@pytest.mark.slow
 def test_short_adam_run_converges_to_a_valid_throw(adam_solution):
     tau, res = adam_solution
     assert int(res.converged.sum()) >= 6, res.history
@@ -136,6 +138,7 @@ def test_short_adam_run_converges_to_a_valid_throw(adam_solution):
     assert bool((res.iterations[ok] < 800).all())
 
 
+@pytest.mark.slow
 def test_converged_problems_leave_the_batch(adam_solution):
     _, res = adam_solution
     ok = res.converged
@@ -146,6 +149,7 @@ def test_converged_problems_leave_the_batch(adam_solution):
     assert active == sorted(active, reverse=True)
 
 
+@pytest.mark.slow
 def test_slsqp_baseline_accepts_an_already_valid_throw(adam_solution):
     tau, res = adam_solution
     i = int(torch.nonzero(res.converged)[0])
@@ -156,6 +160,7 @@ def test_slsqp_baseline_accepts_an_already_valid_throw(adam_solution):
     assert out.error < 0.01
 
 
+@pytest.mark.slow
 def test_cobyla_baseline_stops_within_its_budget_and_reports_honestly():
     tau = torch.tensor([1.5, 0.0, 0.1], dtype=torch.float64)
     init = trajopt.initial_params(1, seed=4, dtype=torch.float64)
