@@ -641,8 +641,17 @@ def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajop
 
 
 def _writer_process(jobs) -> None:
-    """The body of :class:`LogWriter`'s process: write each (path, contents) until None."""
+    """The body of :class:`LogWriter`'s process: write each (path, contents) until None.
+
+    It runs at a lower priority (nice 10): it takes the CPU that the planner leaves, and the
+    answers, not the logs, are what a robot program waits for."""
     import planlog
+
+    try:
+        os.nice(10)
+    except (AttributeError, OSError):  # not on this platform, or not permitted: run as it is
+        pass
+    torch.set_num_threads(1)
 
     while True:
         job = jobs.get()
