@@ -63,8 +63,11 @@ import time
 
 import numpy as np
 import torch
+from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 import dmmp
+import planlog
+import robot
 import throw_task as tt
 import trajopt
 
@@ -125,8 +128,6 @@ def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0
     velocity, acceleration and jerk limits of ``limits`` (``robot.PandaLimits``), all joints
     finishing together on the 1 kHz grid. None where Ruckig finds none (e.g. an end
     acceleration above the scaled limit)."""
-    from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, RuckigError, Trajectory
-
     inp = InputParameter(7)
     inp.current_position, inp.current_velocity, inp.current_acceleration = (
         x[0].tolist() for x in (start.q, start.dq, start.ddq))
@@ -510,8 +511,6 @@ def _target(r: float, h: float, theta: float, flag: str) -> torch.Tensor:
 
 def _q_current(values, flag: str = "--q-current") -> torch.Tensor:
     """(7,) float64 [rad]: the commanded start must be the robot's configuration to the bit."""
-    import robot
-
     values = list(values)
     if len(values) != 7:
         raise BadInput(f"{flag}: {len(values)} numbers; accepted: 7 joint angles [rad]")
@@ -584,8 +583,6 @@ def default_log_path() -> str:
 
 def nominal_margins(q, dq, ddq, dddq) -> dict:
     """Category -> the worst normalised row against the nominal limits over ``q .. dddq: (L, 7)``."""
-    import robot
-
     arr = [torch.as_tensor(x, dtype=torch.float64) for x in (q, dq, ddq, dddq)]
     worst = tt.category_worst(tt.constraint_vector(*arr, robot.PandaLimits())).amax(0)
     return {c: float(worst[i]) for i, c in enumerate(tt.CATEGORIES)}
@@ -598,8 +595,6 @@ def log_contents(planner, throw: Throw, t: torch.Tensor, st: trajopt.States, ide
 
     ``margins=False`` leaves the /plan messages' constraint margins to :func:`complete_contents`
     (the writer process computes them, off the planner's clock)."""
-    import planlog
-
     worst = nominal_margins(st.q, st.dq, st.ddq, st.dddq) if margins else {}
     messages = []
     for pl in throw.plans:  # a superseded plan: its release had it run
@@ -635,8 +630,6 @@ def complete_contents(contents: dict) -> dict:
 def write_plan_log(path: str, planner, throw: Throw, t: torch.Tensor, st: trajopt.States, identity: dict,
                    blob: dict, argv: list, seed: int) -> str:
     """Write the executed throw through :func:`planlog.write_log` (atomically)."""
-    import planlog
-
     return planlog.write_log(path, **log_contents(planner, throw, t, st, identity, blob, argv, seed))
 
 
@@ -645,8 +638,6 @@ def _writer_process(jobs) -> None:
 
     It runs at a lower priority (nice 10): it takes the CPU that the planner leaves, and the
     answers, not the logs, are what a robot program waits for."""
-    import planlog
-
     try:
         os.nice(10)
     except (AttributeError, OSError):  # not on this platform, or not permitted: run as it is
