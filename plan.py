@@ -89,6 +89,9 @@ class TransitionConfig:
     max_candidates: int = 6  # (i*, t*) candidates tried, in the nearest rule's order
     lead: float = 0.05  # [s] the new plan is joined at t* < eta - lead (before its release)
     budget_ms: float = 85.0  # [ms] hard bound on one re-targeting call, checked before every step
+    max_duration: float = 2.0  # [s] longer transitions are not checked (slow to check, late to release)
+    check_us_per_state: float = 5.0  # [us] expected cost of checking one state: a step that would
+    # not finish before the deadline is not started
 
 
 @dataclasses.dataclass
@@ -107,20 +110,38 @@ class RuckigTransition:
         self.trajectory = trajectory
         self.duration = float(trajectory.duration)  # [s], a multiple of 1 ms
         self.scale = scale  # of the margined rate limits it was computed with
-        # Ruckig's profiles are piecewise-constant jerk: per joint, the phase end times and jerks.
-        self._ends, self._jerks = [], []
+        # Ruckig's profiles are piecewise-constant jerk. Per joint: each phase's end time, jerk and
+        # start state (q, dq, ddq); the brake phases (when the start state exceeds the limits) first.
+        self._phases = []
+        self._exact = True  # False: a profile this class does not unpack; then Ruckig evaluates
         for p in trajectory.profiles[0]:
-            self._ends.append(np.cumsum(list(p.brake.t) + list(p.t) + list(p.accel.t)))
-            self._jerks.append(np.array(list(p.brake.j) + list(p.j) + list(p.accel.j)))
+            if p.accel.duration > 0:
+                self._exact = False
+            used = [k for k in range(2) if p.brake.t[k] > 0]
+            t = [p.brake.t[k] for k in used] + list(p.t)
+            start = [[p.brake.p[k], p.brake.v[k], p.brake.a[k]] for k in used] + [
+                [p.p[k], p.v[k], p.a[k]] for k in range(7)]
+            self._phases.append((np.cumsum(t), np.array([p.brake.j[k] for k in used] + list(p.j)),
+                                 np.array(start)))
 
     def states(self, t: np.ndarray) -> trajopt.States:
-        """q, dq, ddq, dddq at local times ``t: (L,) [s]`` in [0, duration]: each (1, L, 7), float64."""
+        """q, dq, ddq, dddq at local times ``t: (L,) [s]`` in [0, duration]: each (1, L, 7), float64.
+
+        Evaluated in closed form from the phases (vectorised; no Python object per sample)."""
         t = np.clip(np.asarray(t, dtype=np.float64), 0.0, self.duration)
-        pva = np.array([[*self.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
-        jerk = np.stack([j[np.minimum(np.searchsorted(e, t, side="right"), len(j) - 1)]
-                         for e, j in zip(self._ends, self._jerks)], -1)  # (L, 7)
-        out = [torch.from_numpy(np.ascontiguousarray(pva[:, k]))[None] for k in range(3)]
-        return trajopt.States(*out, torch.from_numpy(jerk)[None])
+        out = np.empty((4, t.shape[0], 7))
+        for i, (ends, jerk, start) in enumerate(self._phases):
+            k = np.minimum(np.searchsorted(ends, t, side="right"), len(jerk) - 1)
+            d = t - np.concatenate([[0.0], ends[:-1]])[k]
+            j, (q0, v0, a0) = jerk[k], start[k].T
+            out[0, :, i] = q0 + d * (v0 + d * (a0 / 2 + d * j / 6))
+            out[1, :, i] = v0 + d * (a0 + d * j / 2)
+            out[2, :, i] = a0 + d * j
+            out[3, :, i] = j
+        if not self._exact:
+            pva = np.array([[*self.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
+            out[:3] = pva.transpose(1, 0, 2)
+        return trajopt.States(*(torch.from_numpy(np.ascontiguousarray(out[k]))[None] for k in range(4)))
 
 
 def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0) -> RuckigTransition | None:
@@ -148,18 +169,25 @@ def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0
     return RuckigTransition(traj, scale)
 
 
-def transition_into(start: Boundary, end: Boundary, limits, scales: tuple = TransitionConfig().scales,
-                    compiled: bool = False, deadline: float | None = None) -> tuple:
-    """The first of Ruckig's transitions at ``scales`` x the rate limits that holds every row of
-    ``limits`` at 1 kHz: ``(RuckigTransition or None, how many were tried)``. A transition that
-    breaks a limit outside Ruckig's model (torque, Cartesian speed, collision, floor) is
-    replaced by the next, slower one. :class:`dmmp.OutOfTime` past ``deadline``."""
-    for k, scale in enumerate(scales):
+def transition_into(start: Boundary, end: Boundary, limits, cfg: TransitionConfig = TransitionConfig(),
+                    deadline: float | None = None) -> tuple:
+    """The first of Ruckig's transitions at ``cfg.scales`` x the rate limits that holds every row
+    of ``limits`` at 1 kHz: ``(RuckigTransition or None, how many were tried)``. A transition that
+    breaks a limit outside Ruckig's model (torque, Cartesian speed, collision, floor) is replaced
+    by the next, slower one; one longer than ``cfg.max_duration`` is skipped. :class:`dmmp.OutOfTime`
+    when the check would end past ``deadline``. The check runs eagerly (float64, a few thousand
+    states: compiling it for each new length would cost more than it saves)."""
+    for k, scale in enumerate(cfg.scales):
         dmmp.check_deadline(deadline, "a transition")
         tr = ruckig_transition(start, end, limits, scale)
-        if tr is not None and transition_ok(tr, limits, compiled):
+        if tr is None or tr.duration > cfg.max_duration:
+            continue
+        states = tr.duration * LOG_RATE_HZ + 1
+        if deadline is not None:
+            dmmp.check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
+        if transition_ok(tr, limits):
             return tr, k + 1
-    return None, len(scales)
+    return None, len(cfg.scales)
 
 
 def transition_ok(tr: RuckigTransition, limits, compiled: bool = False) -> bool:
@@ -328,7 +356,9 @@ def join(planner, cands: dmmp.Candidates, ranking: Ranking, current: Boundary, t
             break  # ranked last: no time before its release to join it
         i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
         z = cands.z[i:i + 1]
-        dmmp.check_deadline(deadline, "checking a candidate")
+        if deadline is not None:  # the dense check of [t*, T] must end before the deadline
+            states = (T - t_star) * LOG_RATE_HZ
+            dmmp.check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a candidate")
         if not planner.verify(z, cands.theta, t_from=t_star):
             continue
         release = float(cands.eta[i])
@@ -336,7 +366,7 @@ def join(planner, cands: dmmp.Candidates, ranking: Ranking, current: Boundary, t
         at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
         if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
             return Join([Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)], t_now + release, i, tries)
-        tr, n_tried = transition_into(current, end, limits, cfg.scales, planner.compiled, deadline)
+        tr, n_tried = transition_into(current, end, limits, cfg, deadline)
         tries += n_tried
         if tr is not None:
             t1 = t_now + tr.duration

@@ -73,7 +73,7 @@ def test_a_transition_that_breaks_the_torque_limit_is_caught_and_replaced_by_a_s
     tau_max[j] = float(p_fast[j] + p_slow[j]) / 2  # between the two: the fast one breaks it
     tight = dataclasses.replace(lim, tau_max=tuple(tau_max))
     assert not plan.transition_ok(fast, tight) and plan.transition_ok(fast, lim)
-    tr, tried = plan.transition_into(start, end, tight)
+    tr, tried = plan.transition_into(start, end, tight, plan.TransitionConfig(max_duration=10.0))
     assert tr is not None and tried >= 2 and tr.scale < 1.0
     assert plan.transition_ok(tr, tight)
 
@@ -411,3 +411,24 @@ def test_planner_trajectory_reads_the_float64_cache_on_the_1khz_grid_and_evaluat
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
     off = planner.trajectory(z, on + 2.5e-4, 0.3)  # between grid points: evaluated, not cached
     assert float((off.q - cached.q).abs().max()) > 0
+
+
+def test_ruckig_transition_states_in_closed_form_equal_ruckigs_own_evaluation():
+    rng = np.random.default_rng(3)
+    lim = tt.solver_limits()
+    checked = 0
+    for _ in range(20):
+        def state(scale):
+            return plan.Boundary(*(torch.tensor(rng.normal(size=(1, 7)) * s, dtype=torch.float64)
+                                   for s in (0.5, scale, 4 * scale)))
+        start, end = state(1.0), state(0.3)  # a start that may exceed the scaled limits: braking
+        tr = plan.ruckig_transition(start, end, lim, 0.35)
+        if tr is None:
+            continue
+        t = np.linspace(0.0, tr.duration, 777)
+        st = tr.states(t)
+        ref = np.array([[*tr.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
+        for k, x in enumerate((st.q, st.dq, st.ddq)):
+            np.testing.assert_allclose(x[0].numpy(), ref[:, k], atol=1e-9, rtol=0)
+        checked += 1
+    assert checked >= 10
