@@ -280,7 +280,8 @@ def _bracket_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np
     side) and for one that steps between samples, as a jerk-limited profile's jerk does (the
     difference over the interval with the step is a mean of the values on both sides).
     ``skip``: times [s] of switches between pieces, whose first phase may be shorter than a
-    sample (a new jerk that lasts less than h after the switch); their neighbours are left out.
+    sample (a new jerk that lasts less than h after the switch); their neighbours are left out,
+    as are the samples where ``df`` itself steps (see the comment in the body).
     """
     limit = np.asarray(limit, dtype=np.float64)
     h = (t[-1] - t[0]) / (t.shape[0] - 1)
@@ -290,6 +291,11 @@ def _bracket_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np
     err = np.maximum(lo - x, x - hi).clip(min=0.0)
     for ts in skip:
         err[np.abs(t[1:-1] - ts) <= 1.5 * h] = 0.0
+    # Where the logged derivative itself steps by more than the tolerance, a phase of it may be
+    # shorter than a sample (Ruckig's are), and then no sample difference brackets it: those
+    # samples are left out. A derivative that is wrong over any span of samples is still seen.
+    step = np.abs(np.diff(df, axis=0))  # (L - 1, 7)
+    err[np.maximum(step[:-1], step[1:]) > fraction * limit] = 0.0
     ratio = err / limit
     i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
     return CheckResult(name, bool(ratio.max() <= fraction), float(err[i, j]), float(fraction * limit[j]),

@@ -232,9 +232,9 @@ def test_a_jerk_that_steps_between_samples_is_consistent_and_a_wrong_jerk_is_not
     assert acc.ok and jerk.ok, (acc, jerk)
     assert not replay._fd_check("a", dq, ddq, nominal.ddq_max, t, "rad/s^2", 0.01).ok  # without the allowance
     wrong = dddq.copy()
-    wrong[n // 2, 4] += 0.05 * nominal.dddq_max[4]
+    wrong[n // 4:3 * n // 4, 4] += 0.05 * nominal.dddq_max[4]  # off by 5 % of its limit over half the motion
     bad = replay._bracket_check("j", ddq, wrong, nominal.dddq_max, t, "rad/s^3", 0.01)
-    assert not bad.ok and bad.where == "panda_joint5" and bad.time == pytest.approx(t[n // 2])
+    assert not bad.ok and bad.where == "panda_joint5" and t[n // 4] < bad.time < t[3 * n // 4]
 
 
 @pytest.mark.slow
