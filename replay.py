@@ -38,9 +38,10 @@ link velocities at every tick; self-collision as the stock meshes' distances on
 ``robot.PANDA.checked_link_pairs`` and floor clearance as the distance of link3..hand to
 ``plane.urdf``, both every 10 ms (the meshes are convex hulls, slightly larger than SPEC's
 capsules: a throw the capsules pass can touch here, see tests/test_robot.py); the logged
-derivatives against differences of the logged signal (a jerk that steps, as Ruckig's does,
-is admitted: see :func:`_fd_check`, :func:`_bracket_check`); the plan's release state against
-PyBullet's TCP; and the landing error in the plane z = h against ``throw_task.SUCCESS_TOLERANCE``.
+derivatives against differences of the logged signal (a jerk that steps within the jerk
+limit, as Ruckig's does, is admitted: see :func:`_fd_check`, :func:`_bracket_check`); the plan's release state against
+PyBullet's TCP; and the landing error in the plane z = h against
+``throw_task.SUCCESS_TOLERANCE``.
 
 Robot-ready (:func:`robot_ready_checks`): what a 1 kHz joint-position controller (libfranka,
 franky, franka_ros) sees when it is sent the logged positions: the stream is at 1 kHz, the
@@ -246,28 +247,27 @@ def _position_check(q: np.ndarray, limits: robot.PandaLimits, t: np.ndarray) -> 
 
 
 def _fd_check(name: str, f: np.ndarray, df: np.ndarray, limit: tuple, t: np.ndarray, unit: str,
-              fraction: float, d2f: np.ndarray | None = None) -> CheckResult:
+              fraction: float, next_limit: tuple | None = None) -> CheckResult:
     """Central differences of ``f: (L, 7)`` against the logged derivative ``df`` on interior samples.
 
-    ``d2f: (L, 7)``, the logged derivative of ``df``, admits the motion a jerk-limited generator
-    (Ruckig) makes, whose ``d2f`` steps between samples: where it steps by D between samples
-    k-1, k, k+1, the central difference of ``f`` at k differs from ``df`` by at most h D / 4,
-    and that is added to the tolerance there (0 where ``d2f`` is smooth).
+    Tolerance ``fraction`` x ``limit``. ``next_limit`` (the limit of the derivative of ``df``)
+    admits every motion within it, whose ``df`` may bend anywhere between samples: a jerk-limited
+    generator's (Ruckig's) jerk steps, in phases that can be shorter than a sample. For such a
+    ``df``, |central difference - df| <= h / 2 x the largest |d(df)/dt| (``df`` is Lipschitz with
+    that constant over the stencil), and that is added to the tolerance.
     """
     limit = np.asarray(limit, dtype=np.float64)
     h = (t[-1] - t[0]) / (t.shape[0] - 1)
     fd = (f[2:] - f[:-2]) / (2 * h)
     err = np.abs(fd - df[1:-1])
-    allowed = np.broadcast_to(fraction * limit, err.shape)
-    if d2f is not None:
-        step = np.abs(np.diff(d2f, axis=0))  # (L - 1, 7)
-        allowed = allowed + 0.25 * h * np.maximum(step[:-1], step[1:])
+    allowed = fraction * limit
+    note = f"|central difference - logged| <= {fraction:g} x limit, h = {h * 1e3:.3g} ms"
+    if next_limit is not None:
+        allowed = allowed + 0.5 * h * np.asarray(next_limit, dtype=np.float64)
+        note += " (+ h/2 x the next derivative's limit: any motion within it)"
     ratio = err / allowed
     i, j = np.unravel_index(np.argmax(ratio), ratio.shape)
-    note = f"|central difference - logged| <= {fraction:g} x limit, h = {h * 1e3:.3g} ms"
-    if d2f is not None:
-        note += " (+ h/4 x the step of the logged next derivative, where it steps)"
-    return CheckResult(name, bool(ratio.max() <= 1.0), float(err[i, j]), float(allowed[i, j]),
+    return CheckResult(name, bool(ratio.max() <= 1.0), float(err[i, j]), float(allowed[j]),
                        "<=", unit, float(t[i + 1]), robot.JOINT_NAMES[j], note)
 
 
@@ -591,7 +591,7 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
         _fd_check("velocity = d/dt position", log.q, log.dq, limits.dq_max, t, "rad/s", frac),
         # The jerk may step (at a switch, inside a Ruckig transition); q, dq and ddq stay continuous.
         _fd_check("acceleration = d/dt velocity", log.dq, log.ddq, limits.ddq_max, t, "rad/s^2", frac,
-                  d2f=log.dddq),
+                  next_limit=limits.dddq_max),
         _bracket_check("jerk = d/dt acceleration", log.ddq, log.dddq, limits.dddq_max, t, "rad/s^3", frac,
                        skip=tuple(pm.stamp for pm in log.plans if pm.stamp > 0)),
         CheckResult("release position", m.release_error[0] <= config.release_position_tol,

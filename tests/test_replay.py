@@ -227,7 +227,7 @@ def test_a_jerk_that_steps_between_samples_is_consistent_and_a_wrong_jerk_is_not
     q, dq, ddq, dddq = (x[0].numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
     assert len(np.unique(np.round(dddq[:, 0]))) >= 3  # bang-bang jerk: it steps
     nominal = robot.PandaLimits()
-    acc = replay._fd_check("a", dq, ddq, nominal.ddq_max, t, "rad/s^2", 0.01, d2f=dddq)
+    acc = replay._fd_check("a", dq, ddq, nominal.ddq_max, t, "rad/s^2", 0.01, next_limit=nominal.dddq_max)
     jerk = replay._bracket_check("j", ddq, dddq, nominal.dddq_max, t, "rad/s^3", 0.01)
     assert acc.ok and jerk.ok, (acc, jerk)
     assert not replay._fd_check("a", dq, ddq, nominal.ddq_max, t, "rad/s^2", 0.01).ok  # without the allowance
