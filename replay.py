@@ -39,8 +39,8 @@ link velocities at every tick; self-collision as the stock meshes' distances on
 ``plane.urdf``, both every 10 ms (the meshes are convex hulls, slightly larger than SPEC's
 capsules: a throw the capsules pass can touch here, see tests/test_robot.py); the logged
 derivatives against differences of the logged signal (a jerk that steps within the jerk
-limit, as Ruckig's does, is admitted: see :func:`_fd_check`, :func:`_bracket_check`); the plan's release state against
-PyBullet's TCP; and the landing error in the plane z = h against
+limit, as Ruckig's does, is admitted: see :func:`_fd_check`, :func:`_bracket_check`); the
+plan's release state against PyBullet's TCP; and the landing error in the plane z = h against
 ``throw_task.SUCCESS_TOLERANCE``.
 
 Robot-ready (:func:`robot_ready_checks`): what a 1 kHz joint-position controller (libfranka,
