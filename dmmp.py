@@ -683,7 +683,10 @@ class Planner:
             ((k >= 0) & (k < self.t_dense.shape[0])).all())
         with torch.no_grad():
             if on_grid:
-                d = self.dense_cache64.decode(self.decoder64, z, rows=k.long())
+                k = k.long()
+                consecutive = k.numel() > 0 and bool((torch.diff(k) == 1).all())
+                rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
+                d = self.dense_cache64.decode(self.decoder64, z, rows=rows)
             else:
                 d = self.decoder64(z, t)
         return Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)

@@ -477,7 +477,7 @@ def main(argv=None) -> int:
     plan_s = [s for g in grids for s in measured[("DMMFP + TMO + RS", g)][1]]
     n_to = {s: sum(1 for r in to_results if r["solver"] == s) for s in counts}
     notes = [
-        f"Measured by `python bench/table1.py{' --quick' if args.quick else ''}` in "
+        f"Measured by `python bench/table1.py {' '.join(argv if argv is not None else sys.argv[1:])}` in "
         f"{(time.perf_counter() - start) / 60:.1f} min (2-core CPU, torch {torch.__version__}); "
         f"{args.samples} samples per task for the learned rows, "
         f"{len(grids['seen'])} seen and {len(grids['unseen'])} unseen tasks.",
