@@ -1,6 +1,7 @@
 """dmmp.py: decoder derivatives against autograd and finite differences, the basis cache,
 flow matching on a known conditional distribution, and the checkpoint format."""
 
+import copy
 import math
 
 import pytest
@@ -83,11 +84,15 @@ def test_shipped_model_is_at_rest_at_both_ends_over_1000_random_latents():
     # latents spread twice as wide as the training latents, and the flow's own samples
     z = torch.cat([flow.z_mean + 2 * flow.z_std * torch.randn(500, flow.z_mean.shape[0], generator=g),
                    flow.sample(_task_conditions(500, g), generator=g)])
+    ends = torch.tensor([0.0, shipped.cfg.horizon])
     with torch.no_grad():
-        d = shipped.decoder(z, torch.tensor([0.0, shipped.cfg.horizon]))
+        # what the planner checks (the float32 basis cache) and what the robot is sent (float64)
+        cached = dmmp.BasisCache(shipped.decoder, ends).decode(shipped.decoder, z)
+        d = copy.deepcopy(shipped.decoder).double()(z.double(), ends.double())
         moving = shipped.decoder(z, torch.tensor([1.5]))
     assert z.shape[0] == 1000
-    assert float(d.dq.abs().max()) < 1e-5 and float(d.ddq.abs().max()) < 1e-5
+    for x in (cached, d):
+        assert float(x.dq.abs().max()) < 1e-5 and float(x.ddq.abs().max()) < 1e-5
     assert float(moving.dq.abs().max()) > 0.1  # a real throw in between
     lim = tt.solver_limits()
     assert bool((d.dddq.abs() <= torch.tensor(lim.dddq_max)).all())  # the end jerk stays within limits
