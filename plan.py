@@ -759,13 +759,13 @@ def run_request(planner, req: Request, cfg: TransitionConfig = TransitionConfig(
     return throw, t, st, summary
 
 
-def _print_summary(summary: dict, throw: Throw) -> None:
+def _print_summary(summary: dict, throw: Throw, from_q_current: bool = False) -> None:
     x, y, z = summary["target"]
     print(f"target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {throw.release_time:.3f} s, predicted error "
           f"{1e3 * throw.error:.1f} mm, {throw.n_feasible}/{throw.n_candidates} feasible, planned in "
           f"{throw.plan_ms:.1f} ms")
-    print("start at rest at q_start = [" + ", ".join(f"{q:.6f}" for q in summary["q_start"])
-          + "] rad  (move the robot there first)")
+    print("start at rest at q_start = [" + ", ".join(f"{q:.6f}" for q in summary["q_start"]) + "] rad  "
+          + ("(= --q-current)" if from_q_current else "(move the robot there first)"))
     for r in throw.replans:
         tx, ty, tz = r.target
         what = (f"switched at {r.switch:.3f} s" if r.ok else f"kept the current plan: {r.reason}")
@@ -883,7 +883,7 @@ def _run(args, argv: list, stdin, stdout) -> int:
     if args.json:
         print(json.dumps(summary, allow_nan=False), file=stdout)
     else:
-        _print_summary(summary, throw)
+        _print_summary(summary, throw, from_q_current=req.q_current is not None)
     return 0
 
 
