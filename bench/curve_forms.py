@@ -27,6 +27,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
+from bench.common import publish  # noqa: E402
 import throw_task as tt  # noqa: E402
 import train  # noqa: E402
 import trajopt  # noqa: E402
@@ -89,11 +90,7 @@ def main(argv=None) -> int:
               f"{float(dv[:, ~inside].max()):.3f} |",
               "", f"Landing error of the autoencoded throws: median {float(err.median()):.4f} m, "
               f"{100 * float(((err < tt.SUCCESS_TOLERANCE) & crosses).float().mean()):.1f} % within 4 cm."]
-    text = "\n".join(lines)
-    print(text)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text + "\n")
+    publish("\n".join(lines), args.out)
     return 0
 
 

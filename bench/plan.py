@@ -38,6 +38,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
+from bench.common import pct, publish  # noqa: E402
 import plan  # noqa: E402
 import throw_task as tt  # noqa: E402
 
@@ -54,11 +55,6 @@ def random_pair(g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, float]:
     theta1 = -1.0 + 2.0 * u[2]
     theta2 = min(max(theta1 - 2.0 + 4.0 * u[5], -math.pi), math.pi)
     return target(u[0], u[1], theta1), target(u[3], u[4], theta2), u[6]
-
-
-def pct(xs: list, q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(math.ceil(q * len(xs))) - 1)]
 
 
 def row(name: str, xs: list, target: str, extra: str = "") -> str:
@@ -170,11 +166,7 @@ def main(argv=None) -> int:
                          f"first answer {s['first'] / 1e3:.2f} s after start (target <= 10 s); "
                          f"{s['failed']} not ok; end of input waited {s['drain'] / 1e3:.2f} s for the "
                          f"pending logs; exit {s['exit']}"))
-    text = "\n".join(lines + [""] + notes)
-    print(text)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text + "\n")
+    publish("\n".join(lines + [""] + notes), args.out)
     return 0
 
 

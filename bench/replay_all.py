@@ -32,6 +32,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import plan  # noqa: E402
+from bench.common import publish  # noqa: E402
 import replay  # noqa: E402
 import throw_task as tt  # noqa: E402
 
@@ -122,10 +123,7 @@ def main(argv=None) -> int:
     lines += ["", f"re-targeted cases that switched to the new target: {switched} "
               f"of {len(moved)} (the others kept the first plan: refused after the last safe switch point, "
               "or out of the time budget)"]
-    text = "\n".join(lines)
-    print(text)
-    with open(args.out + ".md", "w") as f:
-        f.write(text + "\n")
+    publish("\n".join(lines), args.out + ".md")
     return 0
 
 

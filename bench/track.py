@@ -35,6 +35,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
+from bench.common import pct, publish  # noqa: E402
 import plan  # noqa: E402
 import planlog  # noqa: E402
 import replay  # noqa: E402
@@ -61,11 +62,6 @@ def random_track(g: torch.Generator, duration: float = 1.0, rate: float = 10.0) 
             out.append((t, tt.task_from_polar(torch.tensor(r), torch.tensor(theta), torch.tensor(h)).float()))
         if len(out) == len(times):
             return out
-
-
-def pct(xs: list, q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(math.ceil(q * len(xs))) - 1)]
 
 
 def main(argv=None) -> int:
@@ -146,10 +142,7 @@ def main(argv=None) -> int:
                 else "- | ")
              + (f"{statistics.median(r['switches'] for r in planned):.0f}, "
                 f"{max(r['switches'] for r in planned)} |" if planned else "- |")]
-    text = "\n".join(lines)
-    print(text)
-    with open(args.out + ".md", "w") as f:
-        f.write(text + "\n")
+    publish("\n".join(lines), args.out + ".md")
     return 0
 
 
