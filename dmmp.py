@@ -157,9 +157,15 @@ def rest_correction(t: torch.Tensor, ends: torch.Tensor, horizon: float, window:
     positions and end jerks, is unchanged outside the two windows, and is C^3 everywhere.
     Returns 4 tensors (L, N): the correction and its 1st-3rd time derivatives.
     """
+    return [c @ ends for c in rest_coefficients(t, horizon, window)]  # each (L, 4) @ (4, N)
+
+
+def rest_coefficients(t: torch.Tensor, horizon: float, window: float) -> list[torch.Tensor]:
+    """The t-functions of :func:`rest_correction` that multiply v_0, a_0, v_T, a_T, and their
+    time derivatives: 4 tensors (L, 4) for orders 0-3. They depend on t only, so they carry no
+    gradient unless ``t`` does."""
     with torch.set_grad_enabled(torch.is_grad_enabled() and t.requires_grad):
-        coef = _rest_coefficients(t, horizon, window)
-    return [c @ ends for c in coef]  # each (L, 4) @ (4, N)
+        return _rest_coefficients(t, horizon, window)
 
 
 def _rest_coefficients(t: torch.Tensor, horizon: float, window: float) -> list[torch.Tensor]:
@@ -239,16 +245,12 @@ class Decoder(nn.Module):
         self.register_buffer("q_mid", 0.5 * (q_max + q_min))
         self.register_buffer("q_half", 0.5 * (q_max - q_min))
 
-    def _rest_terms(self, t: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """The correction of :func:`rest_correction` in factored form: its t-functions, 4 tensors
-        (L, 4) for orders 0-3, and E (4, N_b, 7), the basis' (v_0, a_0, v_T, a_T) [per s, s^2]."""
+    def _end_derivatives(self, t: torch.Tensor) -> torch.Tensor:
+        """E (4, N_b, 7): every basis function's (v_0, a_0, v_T, a_T) [1/s, 1/s^2], in ``t``'s dtype."""
         T = self.cfg.horizon
         ends = self.theta(torch.tensor([-1.0, 1.0], dtype=t.dtype, device=t.device), 2)
         v, a = ends[1] * (2 / T), ends[2] * (2 / T) ** 2  # (2, N_b 7) each: at t = 0 and t = T
-        E = torch.stack([v[0], a[0], v[1], a[1]]).reshape(4, self.cfg.n_bases, 7)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and t.requires_grad):
-            coef = _rest_coefficients(t, T, self.cfg.rest_window)
-        return coef, E
+        return torch.stack([v[0], a[0], v[1], a[1]]).reshape(4, self.cfg.n_bases, 7)
 
     def basis(self, t: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
         """theta and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors (L, N_b, 7).
@@ -260,7 +262,7 @@ class Decoder(nn.Module):
         """
         T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
         raw = self.theta(2 * t / T - 1, order)  # phase 2 t / T - 1: d/dt = 2 / T
-        _, E = self._rest_terms(t)
+        E = self._end_derivatives(t)
         corr = rest_correction(t, E.reshape(4, -1), T, self.cfg.rest_window)
         return [x.reshape(L, N, 7) * (2 / T) ** k - corr[k].reshape(L, N, 7) for k, x in enumerate(raw)]
 
@@ -284,7 +286,7 @@ class Decoder(nn.Module):
         T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
         psi = self.psi(z)  # (B, N_b)
         raw = self.theta(2 * t / T - 1, order)
-        coef, E = self._rest_terms(t)
+        coef, E = rest_coefficients(t, T, self.cfg.rest_window), self._end_derivatives(t)
         pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
         u = [torch.einsum("bn,lnj->blj", psi, x.reshape(L, N, 7)) * (2 / T) ** k
              - torch.einsum("lc,bcj->blj", coef[k], pE) for k, x in enumerate(raw)]
@@ -296,7 +298,7 @@ class Decoder(nn.Module):
         T, N = self.cfg.horizon, self.cfg.n_bases
         flat = t.reshape(-1)
         raw = self.theta(2 * flat / T - 1, 3)  # (B K, N_b 7) each
-        coef, E = self._rest_terms(flat)
+        coef, E = rest_coefficients(flat, T, self.cfg.rest_window), self._end_derivatives(flat)
         psi = self.psi(z)
         pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
         u = [torch.einsum("bn,bknj->bkj", psi, x.reshape(B, K, N, 7)) * (2 / T) ** k

@@ -1,7 +1,8 @@
-"""What the benchmarks share: percentiles and writing a result file (imported by bench/*.py)."""
+"""What the benchmarks share: percentiles and writing result files (imported by bench/*.py)."""
 
 from __future__ import annotations
 
+import csv
 import math
 import os
 
@@ -18,3 +19,12 @@ def publish(text: str, path: str) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path, "w") as f:
         f.write(text + "\n")
+
+
+def write_csv(rows: list[dict], path: str) -> None:
+    """One row per dict (the first row's keys are the columns) to ``path`` (folders created)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import io
 import json
 import math
@@ -32,7 +31,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import plan  # noqa: E402
-from bench.common import publish  # noqa: E402
+from bench.common import publish, write_csv  # noqa: E402
 import replay  # noqa: E402
 import throw_task as tt  # noqa: E402
 
@@ -102,11 +101,7 @@ def main(argv=None) -> int:
             why = "" if ok else "FAIL " + (row["failed_checks"] or err.getvalue().strip()[:80])
             print(f"[{k + 1}/{len(todo)}] {grid} r={r:.3f} h={h:.3f} theta={th:+.3f}: plan {rc_plan}, "
                   f"replay {row['replay_exit']}, landing {row['landing_error_m']} {why}", flush=True)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out + ".csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(rows, args.out + ".csv")
     lines = [f"Measured by `python bench/replay_all.py --n {args.n} --random {args.random} --retarget "
              f"{args.retarget}` (checkpoint {args.checkpoint})", "",
              "| targets | planned (exit 0) | replay passed | worst replayed landing [m] | "

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import io
 import math
 import os
@@ -35,7 +34,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
-from bench.common import pct, publish  # noqa: E402
+from bench.common import pct, publish, write_csv  # noqa: E402
 import plan  # noqa: E402
 import planlog  # noqa: E402
 import replay  # noqa: E402
@@ -118,11 +117,7 @@ def main(argv=None) -> int:
                   "box, "
                   f"replay {'ok' if report.ok else 'FAIL ' + row['failed_checks']}: "
                   f"{'success' if row['success'] else 'FAILED'}", flush=True)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out + ".csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(rows, args.out + ".csv")
     n_ok = sum(r["success"] for r in rows)
     n_landed = sum(r["landing_vs_final_m"] != "" and r["landing_vs_final_m"] < tt.SUCCESS_TOLERANCE
                    for r in rows)
