@@ -8,15 +8,17 @@ Commands:
     python train.py --model mmfp                     # Table I baseline: discrete AE + latent flow
     python train.py collect                          # step 1: all 40 seen tasks, default runs per task
     python train.py collect --runs-per-task 300      # the paper's N
-    python train.py collect --shard 3/8              # one of 8 shards (any scheduler can run them)
-    python train.py merge                            # join the finished shards into one dataset
+    python train.py collect --cluster local:2        # the same on Dask: 2 worker processes here
+    python train.py collect --cluster tcp://HOST:8786  # ... or on a running scheduler (cluster.py)
 
 Collection works task by task: all runs of one task form one Adam batch (``trajopt.adam``),
 whose initialisations come from ``seed * 100003 + task`` only, so a task gives the same
-throws whichever shard or machine runs it. Each finished task is written to
-``<workdir>/units/task_XX.pt`` at once; a killed run resumes where it stopped. Only throws
-that pass the dense check (1,001 points over [0, T], safety-margined limits, error < 1 cm)
-are kept. The merged dataset is one file (``trajopt.ThrowDataset``, format version 1).
+throws whichever process or machine runs it, and the dataset is the same bit for bit
+(``ThrowDataset.digest``) in this process or on a cluster. Each finished task is written to
+``<workdir>/units/task_XX.pt`` at once, atomically; a killed run resumes where it stopped.
+Only throws that pass the dense check (1,001 points over [0, T], safety-margined limits,
+error < 1 cm) are kept. The merged dataset is one file (``trajopt.ThrowDataset``, format
+version 1).
 
 Steps 2-4 write ``<out-dir>/{fit,flow,tmo}.pt`` (``dmmp.save_checkpoint``) and a training
 curve per stage (``curve_<stage>.csv`` and ``.png``); a finished stage is loaded, not rerun,
@@ -71,19 +73,9 @@ def _tasks(cfg: CollectConfig) -> torch.Tensor:
     return tasks[:cfg.first_tasks] if cfg.first_tasks > 0 else tasks
 
 
-def parse_shard(text: str) -> tuple[int, int]:
-    """'i/n' with 0 <= i < n -> (i, n)."""
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--shard takes i/n with integers, e.g. 0/4; got {text!r}") from None
-    if n < 1 or not 0 <= i < n:
-        raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= i < n")
-    return i, n
-
-
 def collect_task(task_index: int, tau: torch.Tensor, cfg: CollectConfig, log=print) -> trajopt.ThrowDataset:
-    """Run ``cfg.runs_per_task`` optimisations of one task; keep the valid ones."""
+    """Run ``cfg.runs_per_task`` optimisations of task ``task_index`` (``tau: (3,)`` [m]); keep the
+    valid ones. Deterministic: the same (cfg, task_index) gives the same throws anywhere."""
     seed = cfg.seed * 100_003 + task_index
     n = cfg.runs_per_task
     adam_cfg = trajopt.AdamConfig(max_iters=cfg.max_iters, n_points=cfg.n_points, compiled=cfg.compiled,
@@ -118,30 +110,49 @@ def _load_unit(path: str, cfg: CollectConfig) -> trajopt.ThrowDataset:
     return unit
 
 
-def collect(cfg: CollectConfig, workdir: str, shard: tuple[int, int] = (0, 1), log=print) -> list[int]:
-    """Collect every task of this shard that is not done yet. Returns the task indices it owns."""
+def pending(cfg: CollectConfig, workdir: str, log=print) -> tuple[list[int], list[int]]:
+    """(finished, to do) task indices of a collection in ``workdir``; refuses units made with
+    other settings. Creates ``<workdir>/units``."""
     tasks = _tasks(cfg)
-    i_shard, n_shards = shard
-    mine = [i for i in range(tasks.shape[0]) if i % n_shards == i_shard]
     os.makedirs(os.path.join(workdir, "units"), exist_ok=True)
-    done = [i for i in mine if os.path.exists(_unit_path(workdir, i))]
+    done = [i for i in range(tasks.shape[0]) if os.path.exists(_unit_path(workdir, i))]
     for i in done:
         _load_unit(_unit_path(workdir, i), cfg)  # refuse to mix settings
-    todo = [i for i in mine if i not in done]
-    log(f"collect: shard {i_shard}/{n_shards}, {len(mine)} tasks, {len(done)} already done, "
-        f"{cfg.runs_per_task} runs each, into {workdir}")
-    n_valid, start = 0, time.perf_counter()
-    for k, i in enumerate(todo):
+    return done, [i for i in range(tasks.shape[0]) if i not in done]
+
+
+class Progress:
+    """One line per finished unit: its task, its valid throws, done / total, rate, time left."""
+
+    def __init__(self, cfg: CollectConfig, n_done: int, n_todo: int, log=print):
+        self.tasks, self.cfg, self.log = _tasks(cfg), cfg, log
+        self.n_done, self.n_todo, self.finished, self.valid = n_done, n_todo, 0, 0
+        self.start = time.perf_counter()
+
+    def unit(self, i: int, unit: trajopt.ThrowDataset, where: str = "") -> None:
+        self.finished += 1
+        self.valid += len(unit)
+        elapsed = time.perf_counter() - self.start
+        rate = self.finished / elapsed  # units per second, this run
+        left = (self.n_todo - self.finished) / rate
+        r, h = float(torch.linalg.vector_norm(self.tasks[i, :2])), float(self.tasks[i, 2])
+        self.log(f"  task {i:2d} (r={r:.2f}, h={h:.2f}): {len(unit):3d}/{self.cfg.runs_per_task} valid in "
+                 f"{float(unit.task_seconds[0]):6.1f} s{where} | {self.n_done + self.finished}/"
+                 f"{self.n_done + self.n_todo} tasks, {self.valid} valid this run, "
+                 f"{60 * rate:.2f} tasks/min, ~{left / 60:.1f} min left", flush=True)
+
+
+def collect(cfg: CollectConfig, workdir: str, log=print) -> None:
+    """Collect, in this process, every task of ``cfg`` that has no unit in ``workdir`` yet."""
+    done, todo = pending(cfg, workdir)
+    log(f"collect: {len(done) + len(todo)} tasks, {len(done)} already done, {cfg.runs_per_task} runs each, "
+        f"in this process ({torch.get_num_threads()} torch threads), into {workdir}")
+    progress = Progress(cfg, len(done), len(todo), log)
+    tasks = _tasks(cfg)
+    for i in todo:
         unit = collect_task(i, tasks[i], cfg, log)
         unit.save(_unit_path(workdir, i))
-        n_valid += len(unit)
-        elapsed = time.perf_counter() - start
-        r, h = float(tasks[i, 0]), float(tasks[i, 2])
-        eta_left = elapsed / (k + 1) * (len(todo) - k - 1)
-        log(f"  task {i:2d} (r={r:.2f}, h={h:.2f}): {len(unit):3d}/{cfg.runs_per_task} valid in "
-            f"{float(unit.task_seconds[0]):6.1f} s | {len(done) + k + 1}/{len(mine)} tasks, {n_valid} valid "
-            f"this run, {elapsed / max(n_valid, 1):.2f} s/valid, ~{eta_left / 60:.1f} min left", flush=True)
-    return mine
+        progress.unit(i, unit)
 
 
 def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.ThrowDataset:
@@ -150,7 +161,7 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.Thro
     missing = [i for i in range(tasks.shape[0]) if not os.path.exists(_unit_path(workdir, i))]
     if missing:
         raise ValueError(f"cannot merge: tasks {missing} have no unit in {workdir}/units; "
-                         "run their shards first (python train.py collect --shard i/n)")
+                         "finish the collection first (python train.py collect, same settings)")
     units = [_load_unit(_unit_path(workdir, i), cfg) for i in range(tasks.shape[0])]
     data = trajopt.ThrowDataset.concatenate(units, {
         "collect": dataclasses.asdict(cfg), "adam": units[0].config["adam"],
@@ -159,7 +170,8 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.Thro
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     data.save(out)
     log(f"merge: {len(data)} valid throws over {tasks.shape[0]} tasks "
-        f"(min {int(data.valid.min())}, max {int(data.valid.max())} per task) -> {out}")
+        f"(min {int(data.valid.min())}, max {int(data.valid.max())} per task) -> {out}, "
+        f"digest {data.digest()[:16]}")
     return data
 
 
@@ -182,6 +194,10 @@ class FitConfig:
     # coordinates in the latent"): TMO stalled at 0.085 m mean error, with it 0.034 m (before
     # the growing TMO weights of TMOConfig.weight_growth, which took it to 0.015 m).
     task_latent_weight: float = 1.0
+    # Weight of the landing error^2 [m^2] of each reconstructed throw, released at its decoded
+    # eta (dmmp.Decoder.landing_error): the release state is what success depends on, and eq. (3)
+    # weighs it no more than the rest of the motion. 0 leaves eq. (3) alone.
+    release_weight: float = 0.0
 
 
 def task_coordinates(tau: torch.Tensor, space: tt.TaskSpace = tt.TaskSpace()) -> torch.Tensor:
@@ -434,7 +450,11 @@ def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int
     """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2) (with the floor and
     derivative terms of ``cfg``), plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
     def recon(z, idx, ds):
-        return _recon(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives, cfg.recon_time_scale)
+        loss = _recon(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives, cfg.recon_time_scale)
+        if cfg.release_weight > 0:
+            err, _ = model.decoder.landing_error(z, model.decoder.release_time(z), ds.tau[idx])
+            loss = loss + cfg.release_weight * (err ** 2).mean()
+        return loss
 
     _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
 
@@ -688,23 +708,24 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="command")
     p_collect = sub.add_parser("collect", help="step 1: trajectory optimisation for every task")
     _add_collect_args(p_collect)
-    p_collect.add_argument("--shard", type=parse_shard, default=(0, 1), help="i/n: run only this shard")
-    p_merge = sub.add_parser("merge", help="join finished shards into one dataset")
-    _add_collect_args(p_merge)
+    p_collect.add_argument("--cluster", default=None, metavar="ADDRESS",
+                           help="run the units on Dask: local:N (N worker processes here) or "
+                                "tcp://HOST:PORT (a running scheduler); default: in this process")
+    p_collect.add_argument("--connect-timeout", type=float, default=5.0,
+                           help="[s] how long to try reaching a tcp:// scheduler")
     args = ap.parse_args(argv)
     try:
         if args.command is None:
             return _train(args)
         cfg = _collect_config(args)
-        if args.command == "collect":
-            collect(cfg, args.workdir, args.shard)
-            if args.shard[1] == 1:
-                merge(cfg, args.workdir, args.out)
-            else:
-                print("collect: shard done; run `python train.py merge` with the same settings "
-                      "once every shard is")
+        if args.cluster is None:
+            collect(cfg, args.workdir)
         else:
-            merge(cfg, args.workdir, args.out)
+            import cluster  # Dask is needed only here
+
+            cluster.collect(cfg, args.workdir, cluster.parse_address(args.cluster),
+                            timeout=args.connect_timeout)
+        merge(cfg, args.workdir, args.out)
     except (ValueError, FileNotFoundError) as exc:
         print(f"train.py: {exc}", file=sys.stderr)
         return 2

@@ -439,6 +439,7 @@ DATASET_FORMAT = "dmmp-throw-dataset"
 DATASET_VERSION = 1
 _PER_THROW = ("q0", "qT", "w", "eta", "tau", "task_index", "run_index", "iterations", "seconds", "error")
 _PER_TASK = ("tasks", "attempts", "valid", "task_seconds")
+_TIMINGS = ("seconds", "task_seconds")  # wall-clock, the only fields that differ between equal runs
 
 
 @dataclass
@@ -473,13 +474,27 @@ class ThrowDataset:
     def __len__(self) -> int:
         return int(self.q0.shape[0])
 
+    def digest(self) -> str:
+        """SHA-256 (hex) of every array but the wall-clock timings (``seconds``, ``task_seconds``):
+        two collections with equal digests hold the same throws bit for bit."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for k in _PER_THROW + _PER_TASK:
+            if k in _TIMINGS:
+                continue
+            x = getattr(self, k).detach().cpu().contiguous()
+            h.update(f"{k}:{x.dtype}:{tuple(x.shape)};".encode())
+            h.update(x.numpy().tobytes())
+        return h.hexdigest()
+
     def save(self, path) -> None:
         """Write atomically (a temporary file, then a rename), so a crash never leaves half a file."""
         import os
 
         blob = {"format": DATASET_FORMAT, "format_version": DATASET_VERSION, "config": self.config}
         blob.update({k: getattr(self, k) for k in _PER_THROW + _PER_TASK})
-        tmp = f"{path}.tmp"
+        tmp = f"{path}.{os.getpid()}.tmp"  # one per writer: two processes never share a half-written file
         torch.save(blob, tmp)
         os.replace(tmp, path)
 

@@ -1,5 +1,6 @@
-"""train.py collect / merge: sharding, resuming, and the dataset file format."""
+"""train.py collect in this process: resuming, merging, and the dataset file format."""
 
+import dataclasses
 import os
 
 import pytest
@@ -25,25 +26,28 @@ pytestmark = pytest.mark.slow  # every test here runs trajectory optimisation
 
 
 @pytest.fixture(scope="module")
-def unsharded(tmp_path_factory):
+def one_run(tmp_path_factory):
     work = tmp_path_factory.mktemp("one")
-    train.collect(TINY, str(work), (0, 1), log=_quiet)
+    train.collect(TINY, str(work), log=_quiet)
     return train.merge(TINY, str(work), str(work / "throws.pt"), log=_quiet), work
 
 
-def test_shards_merged_equal_one_unsharded_run(unsharded, tmp_path):
-    one, _ = unsharded
-    for i in range(2):
-        owned = train.collect(TINY, str(tmp_path), (i, 2), log=_quiet)
-        assert owned == [k for k in range(3) if k % 2 == i]
-    merged = train.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
-    _assert_same(one, merged)
+def test_collection_is_deterministic_and_its_digest_ignores_only_timings(one_run, tmp_path):
+    one, _ = one_run
+    train.collect(TINY, str(tmp_path), log=_quiet)
+    again = train.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
+    _assert_same(one, again)
     assert len(one) > 0  # the comparison is about real throws
     assert one.tasks.shape == (3, 3) and int(one.attempts.sum()) == 12
+    assert one.digest() == again.digest()
+    assert not torch.equal(one.task_seconds, again.task_seconds)  # wall clock differs, digest does not
+    moved = dataclasses.replace(one, w=one.w.clone())
+    moved.w.view(-1)[0] = torch.nextafter(moved.w.view(-1)[0], torch.tensor(1.0))  # one ulp
+    assert moved.digest() != one.digest()
 
 
-def test_merged_file_round_trips_with_its_format_version(unsharded):
-    data, work = unsharded
+def test_merged_file_round_trips_with_its_format_version(one_run):
+    data, work = one_run
     again = trajopt.ThrowDataset.load(str(work / "throws.pt"))
     _assert_same(data, again)
     assert again.config["collect"]["runs_per_task"] == 4
@@ -51,33 +55,35 @@ def test_merged_file_round_trips_with_its_format_version(unsharded):
     assert blob["format_version"] == trajopt.DATASET_VERSION
 
 
-def test_collect_resumes_without_redoing_finished_tasks(unsharded, tmp_path):
-    _, work = unsharded
+def test_collect_resumes_without_redoing_finished_tasks(one_run, tmp_path):
+    _, work = one_run
     units = work / "units"
     stamp = os.path.getmtime(units / "task_00.pt")
     os.remove(units / "task_02.pt")
     lines = []
-    train.collect(TINY, str(work), (0, 1), log=lambda *a, **k: lines.append(" ".join(map(str, a))))
+    train.collect(TINY, str(work), log=lambda *a, **k: lines.append(" ".join(map(str, a))))
     assert "2 already done" in lines[0]
     assert os.path.getmtime(units / "task_00.pt") == stamp
     assert (units / "task_02.pt").exists()
 
 
-def test_resume_with_other_settings_is_refused(unsharded):
-    _, work = unsharded
+def test_resume_with_other_settings_is_refused(one_run):
+    _, work = one_run
     with pytest.raises(ValueError, match="Use the same settings"):
         other = train.CollectConfig(runs_per_task=5, max_iters=60, first_tasks=3, compiled=False)
         train.collect(other, str(work), log=_quiet)
 
 
-def test_merge_names_the_missing_tasks(tmp_path):
-    train.collect(TINY, str(tmp_path), (0, 3), log=_quiet)
+def test_merge_names_the_missing_tasks(one_run, tmp_path):
+    _, work = one_run
+    os.makedirs(tmp_path / "units")
+    (tmp_path / "units" / "task_00.pt").write_bytes((work / "units" / "task_00.pt").read_bytes())
     with pytest.raises(ValueError, match=r"tasks \[1, 2\]"):
         train.merge(TINY, str(tmp_path), str(tmp_path / "x.pt"), log=_quiet)
 
 
-def test_corrupt_or_wrong_version_dataset_gets_a_clear_error(unsharded, tmp_path):
-    data, work = unsharded
+def test_corrupt_or_wrong_version_dataset_gets_a_clear_error(one_run, tmp_path):
+    data, work = one_run
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a dataset at all")
     with pytest.raises(ValueError, match="not a readable DMMP throw dataset"):
@@ -97,7 +103,7 @@ def test_corrupt_or_wrong_version_dataset_gets_a_clear_error(unsharded, tmp_path
         trajopt.ThrowDataset.load(str(tmp_path / "other.pt"))
 
 
-def test_command_line_rejects_a_bad_shard(capsys):
-    with pytest.raises(SystemExit):
-        train.main(["collect", "--shard", "3/2"])
-    assert "need 0 <= i < n" in capsys.readouterr().err
+def test_command_line_rejects_a_bad_cluster_address(capsys):
+    assert train.main(["collect", "--cluster", "local:zero"]) == 2
+    err = capsys.readouterr().err
+    assert "'local:zero'" in err and "tcp://HOST:PORT" in err

@@ -1,0 +1,153 @@
+"""Step 1 (paper Sec. IV-A, trajectory optimisation) spread over a Dask cluster.
+
+Run:
+    python train.py collect --cluster local:2                # a LocalCluster: 2 worker processes here
+    python train.py collect --cluster tcp://10.0.0.5:8786    # a running scheduler and its workers
+
+The unit of work is the sequential path's: one task, all of its runs in one Adam batch
+(``train.collect_task``), deterministic given the settings and the task's index. Units go to
+Dask's distributed scheduler; the client writes each result to ``<workdir>/units`` as it
+arrives (atomically), so a crash of the client, the scheduler or a worker loses only the units
+in flight, and the next run skips every finished one. A worker that dies mid-unit is replaced
+by the scheduler, which runs the unit again elsewhere; since a unit is a pure function of
+(settings, task), the dataset is the same, bit for bit (``trajopt.ThrowDataset.digest``),
+whatever the placement, the order of completion or the retries.
+
+Workers on other machines must import this project: start them from the same checkout (or
+image), e.g. ``PYTHONPATH=/path/to/dmmp-throw dask worker tcp://HOST:8786 --nthreads 1``.
+One thread per worker: a unit already keeps a core busy, so use one worker process per core.
+
+Dask is imported only here, and only by ``train.py collect --cluster``; the default
+in-process path does not need it. Units: s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import train
+import trajopt
+
+ACCEPTED = "local:N (N >= 1 worker processes on this machine) or tcp://HOST:PORT (a running scheduler)"
+
+
+@dataclasses.dataclass(frozen=True)
+class ClusterAddress:
+    """Where the units run: ``local`` (``workers`` processes here) or a scheduler at ``url``."""
+
+    kind: str  # "local" or "tcp"
+    workers: int = 0  # for "local"
+    url: str = ""  # for "tcp"
+
+    def __str__(self) -> str:
+        return f"local:{self.workers}" if self.kind == "local" else self.url
+
+
+class ClusterError(ValueError):
+    """The cluster could not be reached or a unit could not be run; names the address."""
+
+
+def parse_address(text: str) -> ClusterAddress:
+    """'local:N' or 'tcp://HOST:PORT' -> :class:`ClusterAddress`; a ``ValueError`` naming the
+    accepted forms for anything else."""
+    if text.startswith("local:"):
+        try:
+            n = int(text[len("local:"):])
+        except ValueError:
+            n = 0
+        if n >= 1:
+            return ClusterAddress("local", workers=n)
+    elif text.startswith("tcp://"):
+        host, _, port = text[len("tcp://"):].rpartition(":")
+        if host and port.isdigit() and 0 < int(port) < 65536:
+            return ClusterAddress("tcp", url=text)
+    raise ValueError(f"--cluster {text!r}: not a cluster address; accepted: {ACCEPTED}")
+
+
+class _Connection:
+    """A Dask client on ``address`` (and the LocalCluster it started, for ``local:N``)."""
+
+    def __init__(self, address: ClusterAddress, timeout: float):
+        import logging
+
+        from distributed import Client, LocalCluster
+
+        self.cluster = None
+        if address.kind == "local":
+            # processes=True: each worker its own interpreter (the GIL would serialise threads);
+            # one thread each, so a worker runs one unit at a time on one core.
+            self.cluster = LocalCluster(n_workers=address.workers, threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.client = Client(self.cluster, timeout=timeout)
+            return
+        try:
+            self.client = Client(address.url, timeout=timeout)
+        except (OSError, TimeoutError) as exc:
+            raise ClusterError(f"cannot reach a Dask scheduler at {address.url} within {timeout:g} s "
+                               f"({type(exc).__name__}: {exc}). Start one with `dask scheduler` and "
+                               f"pass its address; accepted: {ACCEPTED}") from None
+
+    def workers(self) -> int:
+        return len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+_ONE_AT_A_TIME = threading.Lock()  # a worker with several threads still runs one unit at a time
+
+
+def run_unit(task_index: int, settings: dict) -> trajopt.ThrowDataset:
+    """On a worker: ``train.collect_task`` for task ``task_index`` of ``CollectConfig(**settings)``.
+
+    The settings travel as a dict: the client may be ``python train.py``, whose classes live in
+    ``__main__``, which a worker cannot import.
+    """
+    cfg = train.CollectConfig(**settings)
+    with _ONE_AT_A_TIME:
+        return train.collect_task(task_index, train._tasks(cfg)[task_index], cfg, log=lambda *a, **k: None)
+
+
+def collect(cfg: train.CollectConfig, workdir: str, address: ClusterAddress, log=print,
+            timeout: float = 5.0) -> None:
+    """Run every unit of ``cfg`` that has no file in ``workdir`` on the cluster at ``address``,
+    writing each as it arrives. Then ``train.merge`` gives the same dataset as the sequential
+    ``train.collect``."""
+    from distributed import as_completed
+
+    done, todo = train.pending(cfg, workdir)
+    conn = _Connection(address, timeout)
+    try:
+        log(f"collect: {len(done) + len(todo)} tasks, {len(done)} already done, {cfg.runs_per_task} runs "
+            f"each, on the Dask cluster {address} ({conn.workers()} workers now), into {workdir}", flush=True)
+        if todo and conn.workers() == 0:
+            log("collect: the scheduler has no workers yet; the units wait until one joins", flush=True)
+        settings = dataclasses.asdict(cfg)
+        token = unit_token(settings)
+        futures = {conn.client.submit(run_unit, i, settings, key=f"dmmp-collect-{token}-task{i:03d}",
+                                      retries=1): i for i in todo}
+        progress = train.Progress(cfg, len(done), len(todo), log)
+        for future in as_completed(futures):
+            i = futures.pop(future)
+            try:
+                unit = future.result()
+            except Exception as exc:
+                raise ClusterError(f"task {i} failed on the cluster {address} ({type(exc).__name__}: "
+                                   f"{exc}); the {progress.finished} units finished so far are kept in "
+                                   f"{workdir}/units, and a rerun skips them") from exc
+            unit.save(train._unit_path(workdir, i))
+            future.release()
+            progress.unit(i, unit)
+    finally:
+        conn.close()
+
+
+def unit_token(settings: dict) -> str:
+    """A short hash of the collection settings: the scheduler's key of a unit is (settings, task),
+    so two clients asking for the same unit share one computation."""
+    import hashlib
+
+    return hashlib.sha256(repr(sorted(settings.items())).encode()).hexdigest()[:12]

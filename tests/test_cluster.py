@@ -1,0 +1,174 @@
+"""train.py collect --cluster: Dask's scheduler gives the sequential dataset, bit for bit,
+through resumes and a worker killed mid-unit; a bad address fails fast and says which."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+import cluster
+import train
+import trajopt
+from conftest import ROOT
+
+# 4 tasks x 8 short runs, eager: a unit takes about a second, so a kill lands mid-run.
+TINY = train.CollectConfig(runs_per_task=8, max_iters=300, first_tasks=4, compiled=False)
+CLI = ["--first-tasks", "4", "--runs-per-task", "8", "--max-iters", "300", "--no-compile"]
+
+pytestmark = pytest.mark.slow  # every test here runs trajectory optimisation on worker processes
+
+
+def _quiet(*_args, **_kwargs):
+    pass
+
+
+def _wait_for(predicate, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def _units(workdir) -> list[str]:
+    folder = os.path.join(workdir, "units")
+    return sorted(f for f in os.listdir(folder) if f.endswith(".pt")) if os.path.isdir(folder) else []
+
+
+@pytest.fixture(scope="module")
+def sequential(tmp_path_factory):
+    """The reference: the same setting collected in this process."""
+    work = tmp_path_factory.mktemp("sequential")
+    train.collect(TINY, str(work), log=_quiet)
+    data = train.merge(TINY, str(work), str(work / "throws.pt"), log=_quiet)
+    assert len(data) > 0
+    return data
+
+
+def test_local_cluster_of_two_workers_gives_the_sequential_dataset_bit_for_bit(sequential, tmp_path):
+    lines = []
+    cluster.collect(TINY, str(tmp_path), cluster.parse_address("local:2"),
+                    log=lambda *a, **k: lines.append(a[0]))
+    data = train.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
+    assert data.digest() == sequential.digest()
+    assert "2 workers now" in lines[0]
+    assert sum("valid in" in line for line in lines) == 4  # one progress line per unit, as it finished
+    assert "4/4 tasks" in lines[-1] and "min left" in lines[-1]
+
+
+def test_collection_killed_and_resumed_on_a_cluster_skips_finished_units(sequential, tmp_path):
+    work = str(tmp_path)
+    cmd = [sys.executable, "train.py", "collect", "--cluster", "local:2", *CLI, "--workdir", work,
+           "--out", os.path.join(work, "throws.pt")]
+    client = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)  # its own group: the kill takes its workers too
+    try:
+        _wait_for(lambda: _units(work), 120, "the first unit")
+    finally:
+        os.killpg(client.pid, signal.SIGKILL)
+        client.wait()
+    finished = _units(work)
+    assert 1 <= len(finished) < 4, finished  # killed mid-run
+    stamps = {f: os.path.getmtime(os.path.join(work, "units", f)) for f in finished}
+    assert not os.path.exists(os.path.join(work, "throws.pt"))
+    lines = []
+    cluster.collect(TINY, work, cluster.parse_address("local:2"), log=lambda *a, **k: lines.append(a[0]))
+    assert f"{len(finished)} already done" in lines[0]
+    assert sum("valid in" in line for line in lines) == 4 - len(finished)
+    assert {f: os.path.getmtime(os.path.join(work, "units", f)) for f in finished} == stamps
+    data = train.merge(TINY, work, os.path.join(work, "throws.pt"), log=_quiet)
+    assert data.digest() == sequential.digest()
+
+
+def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
+    """Scheduler and workers as separate processes (the `dask` command line) on 127.0.0.1."""
+    from distributed import Client
+
+    env = {**os.environ, "PYTHONPATH": ROOT, "OMP_NUM_THREADS": "1"}
+    scheduler_file = str(tmp_path / "scheduler.json")
+    dask = [sys.executable, "-m", "dask"]
+    watcher = None
+    procs = [subprocess.Popen([*dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", scheduler_file], env=env, cwd=str(tmp_path),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        _wait_for(lambda: os.path.exists(scheduler_file), 60, "the scheduler")
+        workers = {}
+        for name in ("w0", "w1"):  # no nanny: a killed worker stays dead
+            cmd = [*dask, "worker", "--scheduler-file", scheduler_file, "--nthreads", "1", "--no-nanny",
+                   "--no-dashboard", "--name", name]
+            workers[name] = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL,
+                                             stderr=subprocess.DEVNULL)
+            procs.append(workers[name])
+        watcher = Client(scheduler_file=scheduler_file, timeout=30)
+        _wait_for(lambda: len(watcher.scheduler_info(n_workers=-1)["workers"]) == 2, 60, "two workers")
+        address = cluster.parse_address(watcher.scheduler.address)
+        work, errors = str(tmp_path / "work"), []
+
+        def run():
+            try:
+                cluster.collect(TINY, work, address, log=_quiet)
+            except Exception as exc:  # reported below
+                errors.append(exc)
+
+        client = threading.Thread(target=run)
+        client.start()
+        _wait_for(lambda: _units(work), 120, "the first unit")  # the workers are warm and busy
+
+        def busy_worker():
+            processing = watcher.processing()
+            info = watcher.scheduler_info(n_workers=-1)["workers"]
+            return next(((addr, info[addr]["name"]) for addr, keys in processing.items()
+                         if keys and addr in info), None)
+
+        victim, name = _wait_for(busy_worker, 30, "a worker with a unit in hand")
+        held = watcher.processing()[victim]
+        workers[name].send_signal(signal.SIGKILL)
+        client.join(timeout=300)
+        assert not client.is_alive() and not errors, errors
+        assert workers[name].wait(timeout=10) == -signal.SIGKILL
+        assert held  # it was killed holding a unit, which another worker then ran
+        assert len(_units(work)) == 4
+        data = train.merge(TINY, work, os.path.join(work, "throws.pt"), log=_quiet)
+        assert data.digest() == sequential.digest()
+    finally:
+        if watcher is not None:
+            watcher.close()
+        for p in procs[::-1]:
+            p.kill()
+            p.wait()
+
+
+def test_unreachable_scheduler_fails_within_the_timeout_and_names_the_address(tmp_path):
+    t0 = time.monotonic()
+    with pytest.raises(cluster.ClusterError, match=r"tcp://127\.0\.0\.1:9 within 2 s"):
+        cluster.collect(TINY, str(tmp_path), cluster.parse_address("tcp://127.0.0.1:9"), log=_quiet,
+                        timeout=2.0)
+    assert time.monotonic() - t0 < 15
+
+
+@pytest.mark.parametrize("text", ["local:0", "local:", "local:two", "tcp://nohost", "tcp://h:99999",
+                                  "127.0.0.1:8786", ""])
+def test_bad_cluster_address_is_refused_naming_the_accepted_forms(text):
+    with pytest.raises(ValueError, match="accepted: local:N"):
+        cluster.parse_address(text)
+
+
+def test_cluster_addresses_parse():
+    assert cluster.parse_address("local:3") == cluster.ClusterAddress("local", workers=3)
+    assert cluster.parse_address("tcp://10.0.0.5:8786").url == "tcp://10.0.0.5:8786"
+    assert str(cluster.parse_address("local:2")) == "local:2"
+
+
+def test_the_unit_is_a_pure_function_of_settings_and_task():
+    assert cluster.unit_token({"a": 1, "b": 2}) == cluster.unit_token({"b": 2, "a": 1})
+    assert cluster.unit_token({"a": 1}) != cluster.unit_token({"a": 2})
+    unit = cluster.run_unit(1, {**train.CollectConfig().__dict__, "runs_per_task": 2, "max_iters": 5,
+                                "compiled": False})
+    assert isinstance(unit, trajopt.ThrowDataset) and int(unit.attempts[0]) == 2
