@@ -76,9 +76,13 @@ class _Connection:
         self.cluster = None
         if address.kind == "local":
             # processes=True: each worker its own interpreter (the GIL would serialise threads);
-            # one thread each, so a worker runs one unit at a time on one core.
-            self.cluster = LocalCluster(n_workers=address.workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.ERROR)
+            # one thread each, so a worker runs one unit at a time on one core. Dask's sampling
+            # profiler (every 10 ms, holding the GIL) slowed a unit by 9 %: off for our workers.
+            import dask
+
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                self.cluster = LocalCluster(n_workers=address.workers, threads_per_worker=1, processes=True,
+                                            dashboard_address=None, silence_logs=logging.ERROR)
             self.client = Client(self.cluster, timeout=timeout)
             return
         try:
@@ -98,6 +102,28 @@ class _Connection:
 
 
 _ONE_AT_A_TIME = threading.Lock()  # a worker with several threads still runs one unit at a time
+_TUNED: list = []
+
+
+def _tune_worker() -> None:
+    """Undo what slows a unit down in a Dask worker process (measured: 1.8x on one unit).
+
+    Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536. Setting it turns off glibc's
+    dynamic mmap threshold, so every tensor above 128 KiB is mapped and unmapped again on each
+    allocation. Put large thresholds back (glibc only; elsewhere nothing to undo).
+    """
+    if _TUNED:
+        return
+    _TUNED.append(True)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's mallopt parameters
+    libc.mallopt(m_mmap_threshold, 32 << 20)
+    libc.mallopt(m_trim_threshold, 256 << 20)
 
 
 def run_unit(task_index: int, settings: dict) -> trajopt.ThrowDataset:
@@ -107,6 +133,7 @@ def run_unit(task_index: int, settings: dict) -> trajopt.ThrowDataset:
     ``__main__``, which a worker cannot import.
     """
     cfg = train.CollectConfig(**settings)
+    _tune_worker()
     with _ONE_AT_A_TIME:
         return train.collect_task(task_index, train._tasks(cfg)[task_index], cfg, log=lambda *a, **k: None)
 

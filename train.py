@@ -527,15 +527,24 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         p.requires_grad_(True)
 
 
-def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, extra: dict, log) -> None:
+def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, extra: dict, log,
+           same: tuple = ()) -> None:
     """Load stage ``name``'s checkpoint at ``path`` into ``model`` if it exists (it must belong to
-    ``preset_name``), or run ``train() -> dict | None`` and save the model there with ``extra``,
-    the stage's time and whatever ``train`` returned."""
+    ``preset_name``, have ``model``'s sizes and the same ``extra[k]`` for every k in ``same``),
+    or run ``train() -> dict | None`` and save the model there with ``extra``, the stage's time
+    and whatever ``train`` returned."""
     if os.path.exists(path):
         loaded, blob = dmmp.load_checkpoint(path, kinds=kinds)
-        if blob.get("extra", {}).get("preset") != preset_name:
-            raise ValueError(f"{path} belongs to preset {blob.get('extra', {}).get('preset')!r}, "
-                             f"not {preset_name!r}; use another --out-dir")
+        made = blob.get("extra", {})
+        if made.get("preset") != preset_name:
+            raise ValueError(f"{path} belongs to preset {made.get('preset')!r}, not {preset_name!r}; "
+                             "use another --out-dir")
+        differ = [k for k in same if made.get(k) != extra.get(k)]
+        if loaded.cfg != model.cfg:
+            differ.insert(0, "model sizes")
+        if differ:
+            raise ValueError(f"{path} was trained with other settings ({', '.join(differ)} differ from this "
+                             "run's); use another --out-dir, or remove it to retrain that stage")
         model.load_state_dict(loaded.state_dict())
         log(f"stage {name}: done before, loaded {path}")
         return
@@ -554,15 +563,16 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, log=print, seed: 
     os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(seed)
     model = dmmp.DMMP(preset.model).to(device)
-    extra = {"preset": preset.name, "data": data_path, "n_throws": len(data), "seed": seed,
-             "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow),
+    extra = {"preset": preset.name, "data": data_path, "n_throws": len(data), "data_digest": data.digest(),
+             "seed": seed, "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow),
              "tmo": dataclasses.asdict(preset.tmo)}
     log(f"train: preset {preset.name}, {len(data)} throws from {data_path}, into {out_dir}, device {device}")
     stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
               ("tmo", trajectory_manifold_optimisation, preset.tmo))
     for k, (name, run, cfg) in enumerate(stages):
+        same = ("data_digest", "seed") + tuple(s[0] for s in stages[:k + 1])  # this stage and the earlier
         _stage(name, os.path.join(out_dir, f"{name}.pt"), model, preset.name, ("dmmp",),
-               lambda: run(model, data, cfg, out_dir, log, seed + k, device), extra, log)
+               lambda: run(model, data, cfg, out_dir, log, seed + k, device), extra, log, same)
     return model
 
 
@@ -648,11 +658,13 @@ def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, log=pr
     os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(seed)
     model = baselines.DiscreteMMP(baseline_config(preset, kind)).to(device)
-    extra = {"preset": preset.name, "model": kind, "data": data_path, "n_throws": len(data), "seed": seed,
-             "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow)}
+    extra = {"preset": preset.name, "model": kind, "data": data_path, "n_throws": len(data),
+             "data_digest": data.digest(), "seed": seed, "fit": dataclasses.asdict(preset.fit),
+             "flow": dataclasses.asdict(preset.flow)}
     log(f"train: {kind.upper()} baseline, preset {preset.name}, {len(data)} throws, into {out_dir}")
     _stage("fit", os.path.join(out_dir, "fit.pt"), model, preset.name, ("mmp", "mmfp"),
-           lambda: fit_discrete_manifold(model, data, preset.fit, out_dir, log, seed, device), extra, log)
+           lambda: fit_discrete_manifold(model, data, preset.fit, out_dir, log, seed, device), extra, log,
+           ("data_digest", "seed", "fit"))
 
     def prior():
         if kind == "mmp":
@@ -661,7 +673,8 @@ def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, log=pr
         fit_flow(model, data, preset.flow, out_dir, log, seed + 1, device)
         return None
 
-    _stage("prior", os.path.join(out_dir, f"{kind}.pt"), model, preset.name, (kind,), prior, extra, log)
+    _stage("prior", os.path.join(out_dir, f"{kind}.pt"), model, preset.name, (kind,), prior, extra, log,
+           ("data_digest", "seed", "fit", "flow"))
     return model
 
 

@@ -474,6 +474,11 @@ class ThrowDataset:
     def __len__(self) -> int:
         return int(self.q0.shape[0])
 
+    def rows(self, idx: torch.Tensor) -> ThrowDataset:
+        """The throws ``idx: (n,)`` (long indices) of this dataset; the per-task fields are kept whole."""
+        per_throw = {k: getattr(self, k)[idx] for k in _PER_THROW}
+        return ThrowDataset(config=self.config, **per_throw, **{k: getattr(self, k) for k in _PER_TASK})
+
     def digest(self) -> str:
         """SHA-256 (hex) of every array but the wall-clock timings (``seconds``, ``task_seconds``):
         two collections with equal digests hold the same throws bit for bit."""

@@ -35,6 +35,7 @@ sys.path.insert(0, ROOT)
 import dmmp  # noqa: E402
 from bench.common import publish  # noqa: E402
 import throw_task as tt  # noqa: E402
+from bench.table1 import autoencoded_landing  # noqa: E402
 import train  # noqa: E402
 import trajopt  # noqa: E402
 
@@ -61,26 +62,6 @@ def split(data: trajopt.ThrowDataset, every: int = 10) -> tuple[torch.Tensor, to
     return torch.nonzero(~held).flatten(), torch.nonzero(held).flatten()
 
 
-def subset(data: trajopt.ThrowDataset, rows: torch.Tensor) -> trajopt.ThrowDataset:
-    """The throws ``rows`` of ``data`` (per-task fields kept whole)."""
-    per_throw = {k: getattr(data, k)[rows] for k in trajopt._PER_THROW}
-    per_task = {k: getattr(data, k) for k in trajopt._PER_TASK}
-    return trajopt.ThrowDataset(config=data.config, **per_throw, **per_task)
-
-
-def autoencoded_landing(model, data: trajopt.ThrowDataset) -> torch.Tensor:
-    """Landing error (N,) [m] of every throw of ``data`` encoded, decoded and released at its
-    decoded release time (inf where the ball never comes down through the target height)."""
-    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
-    errs = []
-    with torch.no_grad():
-        for rows in torch.arange(len(data)).split(512):
-            z = model.encoder(ds.q[rows], ds.eta[rows])
-            err, crosses = model.decoder.landing_error(z, model.decoder.release_time(z), data.tau[rows])
-            errs.append(torch.where(crosses, err, torch.full_like(err, float("inf"))))
-    return torch.cat(errs)
-
-
 def summary(err: torch.Tensor) -> tuple[float, float, float]:
     """(median [m], share within 4 cm, share within 1 cm)."""
     return (float(err.median()), float((err < tt.SUCCESS_TOLERANCE).float().mean()),
@@ -95,11 +76,11 @@ def run_variant(name: str, steps: int, data, train_rows, held_rows, work: str, l
     out = os.path.join(work, name)
     os.makedirs(out, exist_ok=True)
     t0 = time.perf_counter()
-    train.fit_manifold(model, subset(data, train_rows), cfg, out, log=log, seed=0)
+    train.fit_manifold(model, data.rows(train_rows), cfg, out, log=log, seed=0)
     seconds = time.perf_counter() - t0
     model.eval()
-    tr = summary(autoencoded_landing(model, subset(data, train_rows[::5])))
-    he = summary(autoencoded_landing(model, subset(data, held_rows)))
+    tr = summary(autoencoded_landing(model, data.rows(train_rows[::5])))
+    he = summary(autoencoded_landing(model, data.rows(held_rows)))
     return dict(zip(FIELDS, [name, cfg.steps, round(seconds), *tr, *he]))
 
 

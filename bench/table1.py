@@ -201,6 +201,72 @@ def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, lo
 
 
 # --------------------------------------------------------------------------------------
+# Reconstruction: the autoencoders alone
+# --------------------------------------------------------------------------------------
+RECON_COLS = ("n", "median [cm]", "< 4 cm", "< 1 cm")
+
+
+def autoencoded_landing(model, data: trajopt.ThrowDataset, batch: int = 512) -> torch.Tensor:
+    """Landing error (N,) [m] of every throw of ``data``, encoded, decoded and released at its
+    decoded release time (inf where the ball never comes down through the target height).
+
+    DMMP: the decoder's exact q(eta), dq(eta). MMP / MMFP: their grid, linearly interpolated
+    (``baselines.DiscreteDecoder.release``), as their rows of the table are judged.
+    """
+    import train
+
+    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    out = []
+    with torch.no_grad():
+        for rows in torch.arange(len(data)).split(batch):
+            z = model.encoder(ds.q[rows], ds.eta[rows])
+            if isinstance(model, dmmp.DMMP):
+                err, crosses = model.decoder.landing_error(z, model.decoder.release_time(z), data.tau[rows])
+            else:
+                q_eta, dq_eta = model.decoder.release(model.decoder(z))
+                err, crosses = tt.task_error(q_eta, dq_eta, data.tau[rows], task_space=None)
+            out.append(torch.where(crosses, err, torch.full_like(err, math.inf)))
+    return torch.cat(out)
+
+
+def reconstruction_rows(autoencoders: dict, datasets: dict) -> dict:
+    """{(model, data): {n, median [cm], < 4 cm, < 1 cm}} of :func:`autoencoded_landing`."""
+    out = {}
+    for data_name, data in datasets.items():
+        for name, model in autoencoders.items():
+            err = autoencoded_landing(model, data)
+            out[(name, data_name)] = {"n": len(data), "median [cm]": 100 * float(err.median()),
+                                      "< 4 cm": 100 * float((err < tt.SUCCESS_TOLERANCE).float().mean()),
+                                      "< 1 cm": 100 * float((err < 0.01).float().mean())}
+    return out
+
+
+def reconstruction_table(rows: dict) -> list[str]:
+    lines = ["### Reconstruction: dataset throws through each autoencoder", "",
+             "| autoencoder | throws | " + " | ".join(RECON_COLS) + " |",
+             "|---|---|" + "---|" * len(RECON_COLS)]
+    for (name, data_name), r in rows.items():
+        lines.append(f"| {name} | {data_name} | {r['n']} | {r['median [cm]']:.2f} | {r['< 4 cm']:.1f} % | "
+                     f"{r['< 1 cm']:.1f} % |")
+    return lines + ["", "Each throw is encoded, decoded and released at its decoded release time; the "
+                    "error is where the ball comes down against the throw's own target (the dataset's throws "
+                    "land within 1 cm of it). Success needs < 4 cm.", ""]
+
+
+def reconstruction_data(train_path: str, heldout: list[str], quick: bool) -> dict:
+    """{name: dataset}: every 5th training throw (every 50th with ``quick``) and each held-out file."""
+    data = trajopt.ThrowDataset.load(train_path)
+    rows = torch.arange(0, len(data), 50 if quick else 5)
+    sets = {f"training (every {50 if quick else 5}th)": data.rows(rows)}
+    for path in heldout:
+        if os.path.exists(path):
+            held = trajopt.ThrowDataset.load(path)
+            sets[f"held out: {os.path.basename(path)}"] = held.rows(torch.arange(0, len(held), 5)) \
+                if quick else held
+    return sets
+
+
+# --------------------------------------------------------------------------------------
 # The table
 # --------------------------------------------------------------------------------------
 def _fmt(c: str, v) -> str:
@@ -408,7 +474,11 @@ def main(argv=None) -> int:
                     help="DMMFP (before TMO)")
     ap.add_argument("--mmp", default=os.path.join("checkpoints", "mmp.pt"))
     ap.add_argument("--mmfp", default=os.path.join("checkpoints", "mmfp.pt"))
-    ap.add_argument("--data", default=os.path.join("data", "throws.pt"), help="for Fig. 6")
+    ap.add_argument("--data", default=os.path.join("data", "throws.pt"),
+                    help="the training dataset (Fig. 6, reconstruction rows)")
+    ap.add_argument("--heldout", nargs="*", default=[os.path.join("data", "heldout_seen.pt"),
+                                                      os.path.join("data", "heldout_unseen.pt")],
+                    help="throw datasets no model trained on, for the reconstruction rows")
     ap.add_argument("--out-dir", default="results")
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
@@ -473,6 +543,11 @@ def main(argv=None) -> int:
         traj = f"{statistics.mean(kept):.1f} (min {min(kept)})" if rs else str(args.samples)
         measured[key] = (tt.summarise(parts), [x / 1e3 for x in ms], traj)
     lines, rows = build_table(measured, counts)
+    print("table1: reconstruction rows", flush=True)
+    recon = reconstruction_rows({"DMMP (before TMO)": models["DMMFP"], "DMMP + TMO": model,
+                                 "discrete (MMP / MMFP)": models["MMFP"]},
+                                reconstruction_data(args.data, args.heldout, args.quick))
+    lines += reconstruction_table(recon)
     adam_s = [r["seconds"] for r in to_results if r["solver"] == "Adam"]
     plan_s = [s for g in grids for s in measured[("DMMFP + TMO + RS", g)][1]]
     n_to = {s: sum(1 for r in to_results if r["solver"] == s) for s in counts}

@@ -33,6 +33,16 @@ def test_rerun_resumes_from_the_stage_checkpoints(quick_run, capsys):
 
 
 @pytest.mark.slow
+def test_a_stage_trained_with_other_settings_is_refused_not_reused(quick_run, capsys):
+    out, ck = quick_run
+    before = (out / "stages" / "fit.pt").stat().st_mtime
+    assert train.main(quick_args(out, ck) + ["--fit-steps", "301"]) == 2
+    err = capsys.readouterr().err
+    assert "fit.pt was trained with other settings (fit differ" in err and "--out-dir" in err
+    assert (out / "stages" / "fit.pt").stat().st_mtime == before  # nothing lost
+
+
+@pytest.mark.slow
 def test_plans_from_the_quick_checkpoint_never_fail_the_dense_check(quick_run):
     _, ck = quick_run
     model, _ = dmmp.load_checkpoint(ck)
@@ -121,6 +131,10 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     _, blob = dmmp.load_checkpoint(CHECKPOINT)
     default = train.presets()["default"]
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "tmo"
+    # Settings added after the shipped model was trained, with the value that leaves it unchanged
+    # (a default that moves off it makes this test fail until the model is retrained).
+    added = {"fit": {"release_weight": 0.0}}
     for stage in ("fit", "flow", "tmo"):
-        assert blob["extra"][stage] == dataclasses.asdict(getattr(default, stage)), stage
+        trained_with = {**added.get(stage, {}), **blob["extra"][stage]}
+        assert trained_with == dataclasses.asdict(getattr(default, stage)), stage
     assert blob["config"] == dataclasses.asdict(default.model)

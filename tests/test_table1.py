@@ -229,3 +229,36 @@ def test_quick_table_runs_end_to_end_and_is_well_formed(quick_run, quick_baselin
 def test_table_names_a_missing_checkpoint(tmp_path, capsys):
     assert _table1().main(["--mmp", str(tmp_path / "none.pt"), "--out-dir", str(tmp_path)]) == 2
     assert "--mmp" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_reconstruction_rows_come_from_the_model_and_grow_when_the_decoder_is_perturbed(quick_run,
+                                                                                       quick_baselines):
+    table1 = _table1()
+    out, ck = quick_run
+    data = trajopt.ThrowDataset.load(DATA)
+    sets = {"some": data.rows(torch.arange(0, len(data), 97))}
+    models = {"dmmp": dmmp.load_checkpoint(str(ck))[0],
+              "discrete": dmmp.load_checkpoint(str(quick_baselines / "mmfp.pt"), kinds=("mmfp",))[0]}
+    before = table1.reconstruction_rows(models, sets)
+    # independent of the table code: one throw autoencoded by hand, landing by the closed form
+    model, k = models["dmmp"], 3
+    one = sets["some"].rows(torch.tensor([k]))
+    t = torch.linspace(0, model.cfg.horizon, model.cfg.encoder_points)
+    st = trajopt.evaluate(one.params, t, one.curve)
+    with torch.no_grad():
+        z = model.encoder(st.q, one.eta)
+        rel = model.decoder.at_times(z, model.decoder.release_time(z)[:, None])
+    land = _landing_point(rel.q[0, 0].double(), rel.dq[0, 0].double(), float(one.tau[0, 2]))
+    by_hand = float(np.linalg.norm(land - one.tau[0].double().numpy()))
+    assert float(table1.autoencoded_landing(model, one)[0]) == pytest.approx(by_hand, rel=1e-3, abs=1e-4)
+    torch.manual_seed(0)
+    for name, m in models.items():
+        with torch.no_grad():
+            last = m.decoder.psi[-1] if name == "dmmp" else m.decoder.net[-1]
+            last.weight.add_(0.05 * torch.randn_like(last.weight))
+    after = table1.reconstruction_rows(models, sets)
+    for key in before:
+        assert before[key]["n"] == len(sets["some"])
+        assert after[key]["median [cm]"] > before[key]["median [cm]"] + 1.0, key
+        assert after[key]["< 4 cm"] <= before[key]["< 4 cm"]
