@@ -527,6 +527,13 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         p.requires_grad_(True)
 
 
+def _sizes(cfg) -> dict:
+    """A model config without the baselines' ``prior`` (MMP and MMFP share one autoencoder)."""
+    d = dataclasses.asdict(cfg)
+    d.pop("prior", None)
+    return d
+
+
 def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, extra: dict, log,
            same: tuple = ()) -> None:
     """Load stage ``name``'s checkpoint at ``path`` into ``model`` if it exists (it must belong to
@@ -540,7 +547,7 @@ def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, e
             raise ValueError(f"{path} belongs to preset {made.get('preset')!r}, not {preset_name!r}; "
                              "use another --out-dir")
         differ = [k for k in same if made.get(k) != extra.get(k)]
-        if loaded.cfg != model.cfg:
+        if _sizes(loaded.cfg) != _sizes(model.cfg):
             differ.insert(0, "model sizes")
         if differ:
             raise ValueError(f"{path} was trained with other settings ({', '.join(differ)} differ from this "
