@@ -124,11 +124,10 @@ def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
         def busy_worker():
             processing = watcher.processing()
             info = watcher.scheduler_info(n_workers=-1)["workers"]
-            return next(((addr, info[addr]["name"]) for addr, keys in processing.items()
+            return next(((info[addr]["name"], keys) for addr, keys in processing.items()
                          if keys and addr in info), None)
 
-        victim, name = _wait_for(busy_worker, 30, "a worker with a unit in hand")
-        held = watcher.processing()[victim]
+        name, held = _wait_for(busy_worker, 30, "a worker with a unit in hand")
         workers[name].send_signal(signal.SIGKILL)
         client.join(timeout=300)
         assert not client.is_alive() and not errors, errors
