@@ -1,6 +1,10 @@
 """The paper's Table I on this machine, with the figures of its Sec. IV (Fig. 6, 7, 8).
 
 Rows: TO (Adam), TO (SLSQP), TO (COBYLA), MMP, MMFP, DMMFP, DMMFP + TMO, DMMFP + TMO + RS.
+A second group, reconstruction, runs dataset throws through each autoencoder alone (DMMP
+before and after TMO, the discrete one of MMP / MMFP): every 5th training throw and every
+throw of the held-out datasets (``--heldout``; ``data/heldout_{seen,unseen}.pt``, seed 1,
+which no model trained on), with the landing error's median and its shares under 4 cm and 1 cm.
 Columns: SR, Error and the per-category satisfaction (JL .. COL, + FLR, + All: every category)
 on the seen and the unseen grid, # Traj and Time. The paper's row is printed under each measured row.
 
@@ -24,8 +28,8 @@ Run:
     python bench/table1.py --figures     # only the figures (a minute)
     python bench/table1.py --quick --dmmp ... --out-dir /tmp/t1   # tiny budgets (the tests)
 
-Writes ``<out-dir>/table1.md``, ``table1.csv``, ``fig6_dataset.png``, ``fig7_profile.png``,
-``fig8_throws.png`` (out-dir: results/).
+Writes ``<out-dir>/table1.md`` (with the reconstruction group), ``table1.csv``,
+``fig6_dataset.png``, ``fig7_profile.png``, ``fig8_throws.png`` (out-dir: results/).
 """
 
 from __future__ import annotations
@@ -259,7 +263,10 @@ def reconstruction_data(train_path: str, heldout: list[str], quick: bool) -> dic
     rows = torch.arange(0, len(data), 50 if quick else 5)
     sets = {f"training (every {50 if quick else 5}th)": data.rows(rows)}
     for path in heldout:
-        if os.path.exists(path):
+        if not os.path.exists(path):
+            print(f"table1: no held-out dataset at {path}, its reconstruction rows are left out; make it "
+                  "with `python train.py collect --seed 1 --runs-per-task 8 --no-compile --out PATH`", flush=True)
+        else:
             held = trajopt.ThrowDataset.load(path)
             sets[f"held out: {os.path.basename(path)}"] = held.rows(torch.arange(0, len(held), 5)) \
                 if quick else held

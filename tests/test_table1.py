@@ -214,6 +214,12 @@ def test_quick_table_runs_end_to_end_and_is_well_formed(quick_run, quick_baselin
         assert [ln.split("|")[1].strip() for ln in body[::2]] == list(table1.ROWS)
         assert all(ln.split("|")[2].strip() == "*paper*" for ln in body[1::2])
         assert all(ln.count("|") == n_cols + 1 for ln in body)
+    start = lines.index("### Reconstruction: dataset throws through each autoencoder")
+    recon = [ln for ln in lines[start + 4:start + 4 + 9] if ln.startswith("|")]
+    assert len(recon) == 9  # 3 autoencoders x (training, 2 held-out files)
+    sets = {"training (every 50th)", "held out: heldout_seen.pt", "held out: heldout_unseen.pt"}
+    assert {ln.split("|")[2].strip() for ln in recon} == sets
+    assert all(0 <= float(ln.split("|")[5].strip(" %")) <= 100 for ln in recon)
     with open(res / "table1.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * len(table1.ROWS)
