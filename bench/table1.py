@@ -265,7 +265,8 @@ def reconstruction_data(train_path: str, heldout: list[str], quick: bool) -> dic
     for path in heldout:
         if not os.path.exists(path):
             print(f"table1: no held-out dataset at {path}, its reconstruction rows are left out; make it "
-                  "with `python train.py collect --seed 1 --runs-per-task 8 --no-compile --out PATH`", flush=True)
+                  "with `python train.py collect --seed 1 --runs-per-task 8 --no-compile --out PATH`",
+                  flush=True)
         else:
             held = trajopt.ThrowDataset.load(path)
             sets[f"held out: {os.path.basename(path)}"] = held.rows(torch.arange(0, len(held), 5)) \
