@@ -725,6 +725,9 @@ def main(argv=None) -> int:
                     help="dmmp (steps 2-4), or a Table I baseline: mmp (mixture prior) / mmfp (flow)")
     for stage in ("fit", "flow", "tmo"):
         ap.add_argument(f"--{stage}-steps", type=int, default=None, help=f"override the {stage} steps")
+    ap.add_argument("--release-weight", type=float, default=None,
+                    help="override FitConfig.release_weight: the weight of the reconstructed throws' "
+                         "landing error^2 [m^2] in the fit")
     sub = ap.add_subparsers(dest="command")
     p_collect = sub.add_parser("collect", help="step 1: trajectory optimisation for every task")
     _add_collect_args(p_collect)
@@ -765,6 +768,11 @@ def _train(args) -> int:
                 raise ValueError(f"--{stage}-steps must be >= 1, got {steps}")
             stage_cfg = dataclasses.replace(getattr(preset, stage), steps=steps)
             preset = dataclasses.replace(preset, **{stage: stage_cfg})
+    if args.release_weight is not None:
+        if args.release_weight < 0:
+            raise ValueError(f"--release-weight must be >= 0, got {args.release_weight}")
+        fit = dataclasses.replace(preset.fit, release_weight=args.release_weight)
+        preset = dataclasses.replace(preset, fit=fit)
     prefix = "dmmp" if args.model == "dmmp" else args.model
     out_dir = args.out_dir or os.path.join("runs", f"{'dmmp' if prefix == 'dmmp' else 'baselines'}_{name}")
     default_name = f"{prefix}.pt" if name == "default" else f"{prefix}_{name}.pt"

@@ -1,6 +1,8 @@
 """`python train.py --quick` end to end, and what its checkpoint plans."""
 
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -138,3 +140,33 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
         trained_with = {**added.get(stage, {}), **blob["extra"][stage]}
         assert trained_with == dataclasses.asdict(getattr(default, stage)), stage
     assert blob["config"] == dataclasses.asdict(default.model)
+
+
+@pytest.mark.slow
+def test_the_release_loss_brings_autoencoded_landings_closer(dataset, tmp_path):
+    """FitConfig.release_weight: the same short fit, with and without the landing loss."""
+    import importlib.util
+    import os
+
+    from conftest import ROOT
+
+    spec = importlib.util.spec_from_file_location("table1", os.path.join(ROOT, "bench", "table1.py"))
+    table1 = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table1)
+    data = dataset.rows(torch.nonzero(dataset.task_index < 4).flatten())
+    quick = train.presets()["quick"]
+    medians = {}
+    for weight in (0.0, 100.0):
+        torch.manual_seed(0)
+        model = dmmp.DMMP(quick.model)
+        cfg = dataclasses.replace(quick.fit, steps=400, release_weight=weight)
+        out = tmp_path / f"w{weight:g}"
+        out.mkdir()
+        train.fit_manifold(model, data, cfg, str(out), log=lambda *a, **k: None)
+        medians[weight] = float(table1.autoencoded_landing(model.eval(), data).median())
+    assert medians[100.0] < 0.5 * medians[0.0], medians
+
+
+def test_a_negative_release_weight_is_refused(capsys):
+    assert train.main(["--quick", "--release-weight", "-1", "--data", DATA]) == 2
+    assert "--release-weight must be >= 0" in capsys.readouterr().err
