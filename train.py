@@ -601,12 +601,18 @@ def fit_discrete_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, 
                           device="cpu") -> None:
     """The baselines' autoencoder on the same loss as DMMP's step 2 (eq. (3) with the same floor
     and derivative terms, and the same task coordinates in the latent), its dq and ddq from
-    finite differences on the L-point grid."""
+    finite differences on the L-point grid. ``cfg.release_weight`` adds the landing loss, with
+    q(eta), dq(eta) interpolated on the grid as the baselines release."""
     def recon(z, idx, ds):
         d = model.decoder(z)
-        return dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
+        loss = dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
                                         time_scale=cfg.recon_time_scale,
                                         **_recon_terms(d, ds, idx, cfg.recon_derivatives))
+        if cfg.release_weight > 0:
+            q_eta, dq_eta = model.decoder.release(d)
+            err, _ = tt.task_error(q_eta, dq_eta, ds.tau[idx], task_space=None)
+            loss = loss + cfg.release_weight * (err ** 2).mean()
+        return loss
 
     _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
 

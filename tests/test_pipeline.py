@@ -143,8 +143,11 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
 
 
 @pytest.mark.slow
-def test_the_release_loss_brings_autoencoded_landings_closer(dataset, tmp_path):
-    """FitConfig.release_weight: the same short fit, with and without the landing loss."""
+@pytest.mark.parametrize("kind", ["dmmp", "discrete"])
+def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_path):
+    """FitConfig.release_weight: the same short fit, with and without the landing loss, for DMMP's
+    autoencoder and the baselines' discrete one."""
+    import baselines
     import importlib.util
     import os
 
@@ -158,11 +161,15 @@ def test_the_release_loss_brings_autoencoded_landings_closer(dataset, tmp_path):
     medians = {}
     for weight in (0.0, 100.0):
         torch.manual_seed(0)
-        model = dmmp.DMMP(quick.model)
         cfg = dataclasses.replace(quick.fit, steps=400, release_weight=weight)
         out = tmp_path / f"w{weight:g}"
         out.mkdir()
-        train.fit_manifold(model, data, cfg, str(out), log=lambda *a, **k: None)
+        if kind == "dmmp":
+            model = dmmp.DMMP(quick.model)
+            train.fit_manifold(model, data, cfg, str(out), log=lambda *a, **k: None)
+        else:
+            model = baselines.DiscreteMMP(train.baseline_config(quick, "mmfp"))
+            train.fit_discrete_manifold(model, data, cfg, str(out), log=lambda *a, **k: None)
         medians[weight] = float(table1.autoencoded_landing(model.eval(), data).median())
     assert medians[100.0] < 0.5 * medians[0.0], medians
 
