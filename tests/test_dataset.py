@@ -1,10 +1,13 @@
-"""The shipped dataset (data/throws.pt): every task covered, and its throws valid by independent checks."""
+"""The shipped datasets (data/throws.pt, and data/heldout_*.pt that no model trains on): every
+task covered, throws valid by independent checks, nothing shared between them."""
 
+
+import os
 
 import numpy as np
 import pytest
 import torch
-from conftest import independent_landing_error
+from conftest import ROOT, independent_landing_error
 
 import robot
 import throw_task as tt
@@ -36,3 +39,14 @@ def test_shipped_throws_pass_a_denser_check_and_land_within_1_cm(dataset):
     nominal = trajopt.dense_check(params, tau, robot.PandaLimits(), n_points=1001)
     assert float(nominal.worst.max()) < 0
     assert np.all(dataset.eta.numpy() > 0) and np.all(dataset.eta.numpy() < 5)
+
+
+@pytest.mark.parametrize("name, grid", [("heldout_seen.pt", "seen"), ("heldout_unseen.pt", "unseen")])
+def test_held_out_datasets_share_no_throw_with_the_training_data(dataset, name, grid):
+    held = trajopt.ThrowDataset.load(os.path.join(ROOT, "data", name))
+    assert held.config["collect"]["seed"] != dataset.config["collect"]["seed"]
+    assert held.config["collect"]["tasks"] == grid and len(held) >= 200
+    # no held-out throw is (to 1e-4 rad) one of the training throws
+    d = torch.cdist(held.q0.double(), dataset.q0.double()).min(1).values
+    assert float(d.min()) > 1e-4
+    assert float(held.error.max()) < 0.01  # valid throws, as the training ones
