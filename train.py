@@ -110,7 +110,7 @@ def _load_unit(path: str, cfg: CollectConfig) -> trajopt.ThrowDataset:
     return unit
 
 
-def pending(cfg: CollectConfig, workdir: str, log=print) -> tuple[list[int], list[int]]:
+def pending(cfg: CollectConfig, workdir: str) -> tuple[list[int], list[int]]:
     """(finished, to do) task indices of a collection in ``workdir``; refuses units made with
     other settings. Creates ``<workdir>/units``."""
     tasks = _tasks(cfg)
