@@ -12,8 +12,10 @@ eq. (3) away from the release (``recon_floor``), and a loss on the landing error
 reconstruction (``FitConfig.release_weight``).
 
 Run:
-    python bench/recon_levers.py                      # every variant at 15,000 fit steps, ~40 min
-    python bench/recon_levers.py --steps 3000 --variants base release100
+    python bench/recon_levers.py                      # every variant at 15,000 fit steps, ~2 h here
+    OMP_NUM_THREADS=1 python bench/recon_levers.py --variants base release100 --out results/recon_levers_a &
+    OMP_NUM_THREADS=1 python bench/recon_levers.py --variants wide512 latent16 --out results/recon_levers_b
+    # (two 1-thread processes use 2 cores better than one 2-thread process: 12-20 steps/s each)
 Resumable: finished variants are read back from the CSV; a variant in progress resumes from
 its partial checkpoint. Writes results/recon_levers.{csv,md} (and prints the table).
 """
