@@ -198,6 +198,10 @@ class FitConfig:
     # eta (dmmp.Decoder.landing_error): the release state is what success depends on, and eq. (3)
     # weighs it no more than the rest of the motion. 0 leaves eq. (3) alone.
     release_weight: float = 0.0
+    # Global gradient-norm clip (0: off). The landing loss has rare huge gradients (a ball that
+    # barely reaches the target height): at release_weight 100 over 30,000 steps the fit blew up
+    # three times without a clip, and the task coordinates of the latent were lost each time.
+    grad_clip: float = 0.0
 
 
 def task_coordinates(tau: torch.Tensor, space: tt.TaskSpace = tt.TaskSpace()) -> torch.Tensor:
@@ -443,7 +447,7 @@ def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, 
         return {"loss": loss}
 
     params = list(model.encoder.parameters()) + list(model.decoder.parameters())
-    _loop("fit", cfg.steps, model, params, cfg.lr, step, out_dir, log, seed)
+    _loop("fit", cfg.steps, model, params, cfg.lr, step, out_dir, log, seed, grad_clip=cfg.grad_clip)
 
 
 def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
@@ -734,6 +738,8 @@ def main(argv=None) -> int:
     ap.add_argument("--release-weight", type=float, default=None,
                     help="override FitConfig.release_weight: the weight of the reconstructed throws' "
                          "landing error^2 [m^2] in the fit")
+    ap.add_argument("--fit-grad-clip", type=float, default=None,
+                    help="override FitConfig.grad_clip: the fit's global gradient-norm clip (0: off)")
     sub = ap.add_subparsers(dest="command")
     p_collect = sub.add_parser("collect", help="step 1: trajectory optimisation for every task")
     _add_collect_args(p_collect)
@@ -774,11 +780,12 @@ def _train(args) -> int:
                 raise ValueError(f"--{stage}-steps must be >= 1, got {steps}")
             stage_cfg = dataclasses.replace(getattr(preset, stage), steps=steps)
             preset = dataclasses.replace(preset, **{stage: stage_cfg})
-    if args.release_weight is not None:
-        if args.release_weight < 0:
-            raise ValueError(f"--release-weight must be >= 0, got {args.release_weight}")
-        fit = dataclasses.replace(preset.fit, release_weight=args.release_weight)
-        preset = dataclasses.replace(preset, fit=fit)
+    for flag, field in (("release_weight", "release_weight"), ("fit_grad_clip", "grad_clip")):
+        value = getattr(args, flag)
+        if value is not None:
+            if value < 0:
+                raise ValueError(f"--{flag.replace('_', '-')} must be >= 0, got {value}")
+            preset = dataclasses.replace(preset, fit=dataclasses.replace(preset.fit, **{field: value}))
     prefix = "dmmp" if args.model == "dmmp" else args.model
     out_dir = args.out_dir or os.path.join("runs", f"{'dmmp' if prefix == 'dmmp' else 'baselines'}_{name}")
     default_name = f"{prefix}.pt" if name == "default" else f"{prefix}_{name}.pt"

@@ -135,7 +135,7 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "tmo"
     # Settings added after the shipped model was trained, with the value that leaves it unchanged
     # (a default that moves off it makes this test fail until the model is retrained).
-    added = {"fit": {"release_weight": 0.0}}
+    added = {"fit": {"release_weight": 0.0, "grad_clip": 0.0}}
     for stage in ("fit", "flow", "tmo"):
         trained_with = {**added.get(stage, {}), **blob["extra"][stage]}
         assert trained_with == dataclasses.asdict(getattr(default, stage)), stage
@@ -174,6 +174,7 @@ def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_
     assert medians[100.0] < 0.5 * medians[0.0], medians
 
 
-def test_a_negative_release_weight_is_refused(capsys):
-    assert train.main(["--quick", "--release-weight", "-1", "--data", DATA]) == 2
-    assert "--release-weight must be >= 0" in capsys.readouterr().err
+@pytest.mark.parametrize("flag", ["--release-weight", "--fit-grad-clip"])
+def test_a_negative_fit_override_is_refused(flag, capsys):
+    assert train.main(["--quick", flag, "-1", "--data", DATA]) == 2
+    assert f"{flag} must be >= 0" in capsys.readouterr().err
