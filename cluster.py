@@ -8,10 +8,12 @@ The unit of work is the sequential path's: one task, all of its runs in one Adam
 (``train.collect_task``), deterministic given the settings and the task's index. Units go to
 Dask's distributed scheduler; the client writes each result to ``<workdir>/units`` as it
 arrives (atomically), so a crash of the client, the scheduler or a worker loses only the units
-in flight, and the next run skips every finished one. A worker that dies mid-unit is replaced
-by the scheduler, which runs the unit again elsewhere; since a unit is a pure function of
-(settings, task), the dataset is the same, bit for bit (``trajopt.ThrowDataset.digest``),
-whatever the placement, the order of completion or the retries.
+in flight, and the next run skips every finished one. When a worker dies mid-unit, the
+scheduler runs the unit again on another worker (a nanny, if any, restarts the dead one).
+Since a unit is a pure function of (settings, task), the dataset is the same, bit for bit
+(``trajopt.ThrowDataset.digest``), whatever the placement, the order of completion or the
+retries, as long as every worker has the same hardware and software (another CPU may round
+differently).
 
 Workers on other machines must import this project: start them from the same checkout (or
 image), e.g. ``PYTHONPATH=/path/to/dmmp-throw dask worker tcp://HOST:8786 --nthreads 1``.
@@ -85,12 +87,26 @@ class _Connection:
                                             dashboard_address=None, silence_logs=logging.ERROR)
             self.client = Client(self.cluster, timeout=timeout)
             return
-        try:
-            self.client = Client(address.url, timeout=timeout)
-        except (OSError, TimeoutError) as exc:
+        # Client's own timeout covers a closed port, not a listener that is not a scheduler (its
+        # handshake waits for ever): our own deadline covers both.
+        result: dict = {}
+
+        def connect():
+            try:
+                result["client"] = Client(address.url, timeout=timeout)
+            except Exception as exc:  # reported below, with the address
+                result["error"] = exc
+
+        worker = threading.Thread(target=connect, daemon=True)
+        worker.start()
+        worker.join(timeout + 2.0)
+        if "client" not in result:
+            exc = result.get("error")
+            why = f"{type(exc).__name__}: {exc}" if exc is not None else "no Dask handshake"
             raise ClusterError(f"cannot reach a Dask scheduler at {address.url} within {timeout:g} s "
-                               f"({type(exc).__name__}: {exc}). Start one with `dask scheduler` and "
-                               f"pass its address; accepted: {ACCEPTED}") from None
+                               f"({why}). Start one with `dask scheduler` and pass its address; "
+                               f"accepted: {ACCEPTED}")
+        self.client = result["client"]
 
     def workers(self) -> int:
         return len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
@@ -146,6 +162,9 @@ def collect(cfg: train.CollectConfig, workdir: str, address: ClusterAddress, log
     from distributed import as_completed
 
     done, todo = train.pending(cfg, workdir)
+    if not todo:
+        log(f"collect: all {len(done)} tasks already done in {workdir}", flush=True)
+        return
     conn = _Connection(address, timeout)
     try:
         log(f"collect: {len(done) + len(todo)} tasks, {len(done)} already done, {cfg.runs_per_task} runs "

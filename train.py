@@ -550,7 +550,19 @@ def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, e
         if made.get("preset") != preset_name:
             raise ValueError(f"{path} belongs to preset {made.get('preset')!r}, not {preset_name!r}; "
                              "use another --out-dir")
-        differ = [k for k in same if made.get(k) != extra.get(k)]
+        # A checkpoint older than a setting has no record of it: a missing key is not compared,
+        # a missing field of a stage config is taken at its default (what the code did then).
+        defaults = {"fit": FitConfig(), "flow": FlowConfig(), "tmo": TMOConfig()}
+        differ = []
+        for k in same:
+            if k not in made:
+                log(f"stage {name}: {path} predates the record of {k!r}; not compared")
+                continue
+            old = made[k]
+            if k in defaults and isinstance(old, dict):
+                old = {**dataclasses.asdict(defaults[k]), **old}
+            if old != extra.get(k):
+                differ.append(k)
         if _sizes(loaded.cfg) != _sizes(model.cfg):
             differ.insert(0, "model sizes")
         if differ:

@@ -19,7 +19,6 @@ from conftest import ROOT
 TINY = train.CollectConfig(runs_per_task=8, max_iters=300, first_tasks=4, compiled=False)
 CLI = ["--first-tasks", "4", "--runs-per-task", "8", "--max-iters", "300", "--no-compile"]
 
-pytestmark = pytest.mark.slow  # every test here runs trajectory optimisation on worker processes
 
 
 def _quiet(*_args, **_kwargs):
@@ -51,6 +50,7 @@ def sequential(tmp_path_factory):
     return data
 
 
+@pytest.mark.slow  # trajectory optimisation on worker processes
 def test_local_cluster_of_two_workers_gives_the_sequential_dataset_bit_for_bit(sequential, tmp_path):
     lines = []
     cluster.collect(TINY, str(tmp_path), cluster.parse_address("local:2"),
@@ -62,6 +62,7 @@ def test_local_cluster_of_two_workers_gives_the_sequential_dataset_bit_for_bit(s
     assert "4/4 tasks" in lines[-1] and "min left" in lines[-1]
 
 
+@pytest.mark.slow  # trajectory optimisation on worker processes
 def test_collection_killed_and_resumed_on_a_cluster_skips_finished_units(sequential, tmp_path):
     work = str(tmp_path)
     cmd = [sys.executable, "train.py", "collect", "--cluster", "local:2", *CLI, "--workdir", work,
@@ -86,6 +87,7 @@ def test_collection_killed_and_resumed_on_a_cluster_skips_finished_units(sequent
     assert data.digest() == sequential.digest()
 
 
+@pytest.mark.slow  # trajectory optimisation on worker processes
 def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
     """Scheduler and workers as separate processes (the `dask` command line) on 127.0.0.1."""
     from distributed import Client
@@ -117,7 +119,7 @@ def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
             except Exception as exc:  # reported below
                 errors.append(exc)
 
-        client = threading.Thread(target=run)
+        client = threading.Thread(target=run, daemon=True)
         client.start()
         _wait_for(lambda: _units(work), 120, "the first unit")  # the workers are warm and busy
 
@@ -144,6 +146,22 @@ def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
             p.wait()
 
 
+def test_a_listener_that_is_not_a_scheduler_fails_within_the_timeout(tmp_path):
+    import socket
+
+    silent = socket.socket()
+    silent.bind(("127.0.0.1", 0))
+    silent.listen()  # accepts connections, never answers: Dask's handshake alone would wait for ever
+    try:
+        url = f"tcp://127.0.0.1:{silent.getsockname()[1]}"
+        t0 = time.monotonic()
+        with pytest.raises(cluster.ClusterError, match=f"{url} within 1 s"):
+            cluster.collect(TINY, str(tmp_path), cluster.parse_address(url), log=_quiet, timeout=1.0)
+        assert time.monotonic() - t0 < 10
+    finally:
+        silent.close()
+
+
 def test_unreachable_scheduler_fails_within_the_timeout_and_names_the_address(tmp_path):
     t0 = time.monotonic()
     with pytest.raises(cluster.ClusterError, match=r"tcp://127\.0\.0\.1:9 within 2 s"):
@@ -165,6 +183,7 @@ def test_cluster_addresses_parse():
     assert str(cluster.parse_address("local:2")) == "local:2"
 
 
+@pytest.mark.slow  # trajectory optimisation on worker processes
 def test_the_unit_is_a_pure_function_of_settings_and_task():
     assert cluster.unit_token({"a": 1, "b": 2}) == cluster.unit_token({"b": 2, "a": 1})
     assert cluster.unit_token({"a": 1}) != cluster.unit_token({"a": 2})
