@@ -26,6 +26,7 @@ in-process path does not need it. Units: s.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 
 import train
@@ -118,9 +119,9 @@ class _Connection:
 
 
 _ONE_AT_A_TIME = threading.Lock()  # a worker with several threads still runs one unit at a time
-_TUNED: list = []
 
 
+@functools.cache  # once per worker process
 def _tune_worker() -> None:
     """Undo what slows a unit down in a Dask worker process (measured: 1.8x on one unit).
 
@@ -128,9 +129,6 @@ def _tune_worker() -> None:
     dynamic mmap threshold, so every tensor above 128 KiB is mapped and unmapped again on each
     allocation. Put large thresholds back (glibc only; elsewhere nothing to undo).
     """
-    if _TUNED:
-        return
-    _TUNED.append(True)
     try:
         import ctypes
 
@@ -167,9 +165,10 @@ def collect(cfg: train.CollectConfig, workdir: str, address: ClusterAddress, log
         return
     conn = _Connection(address, timeout)
     try:
+        workers = conn.workers()
         log(f"collect: {len(done) + len(todo)} tasks, {len(done)} already done, {cfg.runs_per_task} runs "
-            f"each, on the Dask cluster {address} ({conn.workers()} workers now), into {workdir}", flush=True)
-        if todo and conn.workers() == 0:
+            f"each, on the Dask cluster {address} ({workers} workers now), into {workdir}", flush=True)
+        if workers == 0:
             log("collect: the scheduler has no workers yet; the units wait until one joins", flush=True)
         settings = dataclasses.asdict(cfg)
         token = unit_token(settings)

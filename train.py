@@ -129,7 +129,7 @@ class Progress:
         self.n_done, self.n_todo, self.finished, self.valid = n_done, n_todo, 0, 0
         self.start = time.perf_counter()
 
-    def unit(self, i: int, unit: trajopt.ThrowDataset, where: str = "") -> None:
+    def unit(self, i: int, unit: trajopt.ThrowDataset) -> None:
         self.finished += 1
         self.valid += len(unit)
         elapsed = time.perf_counter() - self.start
@@ -137,7 +137,7 @@ class Progress:
         left = (self.n_todo - self.finished) / rate
         r, h = float(torch.linalg.vector_norm(self.tasks[i, :2])), float(self.tasks[i, 2])
         self.log(f"  task {i:2d} (r={r:.2f}, h={h:.2f}): {len(unit):3d}/{self.cfg.runs_per_task} valid in "
-                 f"{float(unit.task_seconds[0]):6.1f} s{where} | {self.n_done + self.finished}/"
+                 f"{float(unit.task_seconds[0]):6.1f} s | {self.n_done + self.finished}/"
                  f"{self.n_done + self.n_todo} tasks, {self.valid} valid this run, "
                  f"{60 * rate:.2f} tasks/min, ~{left / 60:.1f} min left", flush=True)
 

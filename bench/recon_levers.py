@@ -36,8 +36,7 @@ sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
 from bench.common import publish  # noqa: E402
-import throw_task as tt  # noqa: E402
-from bench.table1 import autoencoded_landing  # noqa: E402
+from bench.table1 import autoencoded_landing, landing_summary  # noqa: E402
 import train  # noqa: E402
 import trajopt  # noqa: E402
 
@@ -64,12 +63,6 @@ def split(data: trajopt.ThrowDataset, every: int = 10) -> tuple[torch.Tensor, to
     return torch.nonzero(~held).flatten(), torch.nonzero(held).flatten()
 
 
-def summary(err: torch.Tensor) -> tuple[float, float, float]:
-    """(median [m], share within 4 cm, share within 1 cm)."""
-    return (float(err.median()), float((err < tt.SUCCESS_TOLERANCE).float().mean()),
-            float((err < 0.01).float().mean()))
-
-
 def run_variant(name: str, steps: int, data, train_rows, held_rows, work: str, log) -> dict:
     model_over, fit_over, mult = VARIANTS[name]
     torch.manual_seed(0)
@@ -81,8 +74,8 @@ def run_variant(name: str, steps: int, data, train_rows, held_rows, work: str, l
     train.fit_manifold(model, data.rows(train_rows), cfg, out, log=log, seed=0)
     seconds = time.perf_counter() - t0
     model.eval()
-    tr = summary(autoencoded_landing(model, data.rows(train_rows[::5])))
-    he = summary(autoencoded_landing(model, data.rows(held_rows)))
+    tr = landing_summary(autoencoded_landing(model, data.rows(train_rows[::5])))
+    he = landing_summary(autoencoded_landing(model, data.rows(held_rows)))
     return dict(zip(FIELDS, [name, cfg.steps, round(seconds), *tr, *he]))
 
 

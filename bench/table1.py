@@ -233,15 +233,20 @@ def autoencoded_landing(model, data: trajopt.ThrowDataset, batch: int = 512) -> 
     return torch.cat(out)
 
 
+def landing_summary(err: torch.Tensor) -> tuple[float, float, float]:
+    """Landing errors ``err: (N,)`` [m] -> (median [m], share within 4 cm, share within 1 cm)."""
+    return (float(err.median()), float((err < tt.SUCCESS_TOLERANCE).float().mean()),
+            float((err < 0.01).float().mean()))
+
+
 def reconstruction_rows(autoencoders: dict, datasets: dict) -> dict:
     """{(model, data): {n, median [cm], < 4 cm, < 1 cm}} of :func:`autoencoded_landing`."""
     out = {}
     for data_name, data in datasets.items():
         for name, model in autoencoders.items():
-            err = autoencoded_landing(model, data)
-            out[(name, data_name)] = {"n": len(data), "median [cm]": 100 * float(err.median()),
-                                      "< 4 cm": 100 * float((err < tt.SUCCESS_TOLERANCE).float().mean()),
-                                      "< 1 cm": 100 * float((err < 0.01).float().mean())}
+            median, within4, within1 = landing_summary(autoencoded_landing(model, data))
+            out[(name, data_name)] = {"n": len(data), "median [cm]": 100 * median, "< 4 cm": 100 * within4,
+                                      "< 1 cm": 100 * within1}
     return out
 
 
