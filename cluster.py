@@ -175,17 +175,24 @@ def collect(cfg: train.CollectConfig, workdir: str, address: ClusterAddress, log
         futures = {conn.client.submit(run_unit, i, settings, key=f"dmmp-collect-{token}-task{i:03d}",
                                       retries=1): i for i in todo}
         progress = train.Progress(cfg, len(done), len(todo), log)
+        failed = {}
         for future in as_completed(futures):
             i = futures.pop(future)
             try:
                 unit = future.result()
-            except Exception as exc:
-                raise ClusterError(f"task {i} failed on the cluster {address} ({type(exc).__name__}: "
-                                   f"{exc}); the {progress.finished} units finished so far are kept in "
-                                   f"{workdir}/units, and a rerun skips them") from exc
+            except Exception as exc:  # keep collecting: every unit that finishes is kept
+                failed[i] = f"{type(exc).__name__}: {exc}"
+                log(f"collect: task {i} failed on the cluster ({failed[i]}); the others go on", flush=True)
+                continue
             unit.save(train._unit_path(workdir, i))
             future.release()
             progress.unit(i, unit)
+        if failed:
+            first = next(iter(failed.items()))
+            raise ClusterError(f"{len(failed)} task(s) failed on the cluster {address}: "
+                               f"{sorted(failed)} (task {first[0]}: {first[1]}); the "
+                               f"{progress.finished} units that finished are kept in {workdir}/units, "
+                               "and a rerun runs only the missing ones")
     finally:
         conn.close()
 

@@ -500,7 +500,10 @@ class ThrowDataset:
         blob = {"format": DATASET_FORMAT, "format_version": DATASET_VERSION, "config": self.config}
         blob.update({k: getattr(self, k) for k in _PER_THROW + _PER_TASK})
         tmp = f"{path}.{os.getpid()}.tmp"  # one per writer: two processes never share a half-written file
-        torch.save(blob, tmp)
+        with open(tmp, "wb") as f:
+            torch.save(blob, f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename, so a power cut never leaves an empty file
         os.replace(tmp, path)
 
     @staticmethod

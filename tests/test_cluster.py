@@ -40,6 +40,14 @@ def _units(workdir) -> list[str]:
     return sorted(f for f in os.listdir(folder) if f.endswith(".pt")) if os.path.isdir(folder) else []
 
 
+def _flaky_unit(task_index: int, settings: dict) -> trajopt.ThrowDataset:
+    """``cluster.run_unit``, except that task 1 fails."""
+    if task_index == 1:
+        raise RuntimeError("injected failure")
+    cfg = train.CollectConfig(**settings)
+    return train.collect_task(task_index, train._tasks(cfg)[task_index], cfg, log=_quiet)
+
+
 @pytest.fixture(scope="module")
 def sequential(tmp_path_factory):
     """The reference: the same setting collected in this process."""
@@ -84,6 +92,29 @@ def test_collection_killed_and_resumed_on_a_cluster_skips_finished_units(sequent
     assert sum("valid in" in line for line in lines) == 4 - len(finished)
     assert {f: os.path.getmtime(os.path.join(work, "units", f)) for f in finished} == stamps
     data = train.merge(TINY, work, os.path.join(work, "throws.pt"), log=_quiet)
+    assert data.digest() == sequential.digest()
+
+
+@pytest.mark.slow  # trajectory optimisation on in-process workers
+def test_a_failed_unit_keeps_every_other_unit_and_a_rerun_runs_only_it(sequential, tmp_path, monkeypatch):
+    from distributed import LocalCluster
+
+    real = cluster.run_unit
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                      protocol="tcp", scheduler_port=0) as lc:
+        address = cluster.parse_address(lc.scheduler_address)
+        monkeypatch.setattr(cluster, "run_unit", _flaky_unit)
+        lines = []
+        with pytest.raises(cluster.ClusterError, match=r"1 task\(s\) failed .*\[1\].*injected failure"):
+            cluster.collect(TINY, str(tmp_path), address, log=lambda *a, **k: lines.append(a[0]))
+        assert _units(tmp_path) == ["task_00.pt", "task_02.pt", "task_03.pt"]
+        assert any("task 1 failed" in line for line in lines)
+        monkeypatch.setattr(cluster, "run_unit", real)
+        kept = {f: os.stat(os.path.join(tmp_path, "units", f)).st_mtime_ns for f in _units(tmp_path)}
+        cluster.collect(TINY, str(tmp_path), address, log=lambda *a, **k: lines.append(a[0]))
+    assert {f: os.stat(os.path.join(tmp_path, "units", f)).st_mtime_ns for f in kept} == kept
+    assert "3 already done" in " ".join(lines)
+    data = train.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
     assert data.digest() == sequential.digest()
 
 
