@@ -453,14 +453,37 @@ def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, 
 def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
     """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2) (with the floor and
     derivative terms of ``cfg``), plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
-    def recon(z, idx, ds):
-        loss = _recon(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives, cfg.recon_time_scale)
+    _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, reconstruction_objective(model, cfg))
+
+
+def reconstruction_objective(model, cfg: FitConfig):
+    """The fit's loss on latents, as a function ``(z: (B, m), idx: (B,), states) -> scalar``:
+    eq. (3) of the decoded ``z`` against dataset rows ``idx`` of ``states`` (a
+    :class:`DatasetStates`), plus ``cfg.release_weight`` x the mean landing error^2 [m^2] of the
+    decoded throws released at their decoded eta. ``model``: a :class:`dmmp.DMMP`, or a
+    ``baselines.DiscreteMMP`` (its dq, ddq finite differences on the L-point grid, q(eta),
+    dq(eta) interpolated on it, as the baselines release). Each throw's term depends on its own
+    latent only, so minimising it over ``z`` projects every throw onto the manifold at once."""
+    if isinstance(model, dmmp.DMMP):
+        def objective(z, idx, ds):
+            loss = _recon(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives, cfg.recon_time_scale)
+            if cfg.release_weight > 0:
+                err, _ = model.decoder.landing_error(z, model.decoder.release_time(z), ds.tau[idx])
+                loss = loss + cfg.release_weight * (err ** 2).mean()
+            return loss
+        return objective
+
+    def discrete(z, idx, ds):
+        d = model.decoder(z)
+        loss = dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
+                                        time_scale=cfg.recon_time_scale,
+                                        **_recon_terms(d, ds, idx, cfg.recon_derivatives))
         if cfg.release_weight > 0:
-            err, _ = model.decoder.landing_error(z, model.decoder.release_time(z), ds.tau[idx])
+            q_eta, dq_eta = model.decoder.release(d)
+            err, _ = tt.task_error(q_eta, dq_eta, ds.tau[idx], task_space=None)
             loss = loss + cfg.release_weight * (err ** 2).mean()
         return loss
-
-    _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
+    return discrete
 
 
 def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
@@ -603,6 +626,9 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, log=print, seed: 
 # The baselines of Table I: MMP and MMFP on a discrete-time autoencoder
 # --------------------------------------------------------------------------------------
 GMM_COMPONENTS = (1, 2, 3, 4, 6, 8)  # candidates for the MMP mixtures, chosen on held-out latents
+# ... with the covariance regularisation (added to each diagonal of the standardised latents'
+# covariances): ~100 latents per task in 32 dimensions leave a full covariance poorly estimated.
+GMM_REGS = (1e-3, 1e-2, 1e-1, 3e-1)
 
 
 def baseline_config(preset: Preset, kind: str):
@@ -616,31 +642,24 @@ def baseline_config(preset: Preset, kind: str):
 def fit_discrete_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0,
                           device="cpu") -> None:
     """The baselines' autoencoder on the same loss as DMMP's step 2 (eq. (3) with the same floor
-    and derivative terms, and the same task coordinates in the latent), its dq and ddq from
-    finite differences on the L-point grid. ``cfg.release_weight`` adds the landing loss, with
-    q(eta), dq(eta) interpolated on the grid as the baselines release."""
-    def recon(z, idx, ds):
-        d = model.decoder(z)
-        loss = dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
-                                        time_scale=cfg.recon_time_scale,
-                                        **_recon_terms(d, ds, idx, cfg.recon_derivatives))
-        if cfg.release_weight > 0:
-            q_eta, dq_eta = model.decoder.release(d)
-            err, _ = tt.task_error(q_eta, dq_eta, ds.tau[idx], task_space=None)
-            loss = loss + cfg.release_weight * (err ** 2).mean()
-        return loss
+    and derivative terms, the same landing loss and the same task coordinates in the latent),
+    its dq and ddq from finite differences on the L-point grid (:func:`reconstruction_objective`)."""
+    _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, reconstruction_objective(model, cfg))
 
-    _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, recon)
+
+def gmm_key(k: int, reg: float) -> str:
+    """The key of one (components, regularisation) candidate in a checkpoint's ``gmm_selection``."""
+    return f"k={k} reg={reg:g}"
 
 
 def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cpu",
-                 candidates: tuple = GMM_COMPONENTS, held_out: float = 0.2) -> dict:
+                 candidates: tuple = GMM_COMPONENTS, regs: tuple = GMM_REGS, held_out: float = 0.2) -> dict:
     """MMP's prior: one full-covariance Gaussian mixture per seen task over its standardised latents.
 
-    The number of components k is the candidate with the largest held-out log-likelihood
-    summed over tasks (a random ``held_out`` share of each task's latents); the mixtures are
-    then refitted on all latents with that k. Writes ``gmm_selection.csv``; returns
-    ``{k: held-out log-likelihood per latent}``.
+    The number of components k and the covariance regularisation are the pair of candidates
+    with the largest held-out log-likelihood summed over tasks (a random ``held_out`` share of
+    each task's latents); the mixtures are then refitted on all latents with that pair. Writes
+    ``gmm_selection.csv``; returns ``{(k, reg): held-out log-likelihood per latent}``.
     """
     import csv
 
@@ -661,19 +680,22 @@ def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cp
     smallest = min(train.shape[0] for train, _ in splits)
     scores = {}
     for k in [k for k in candidates if k <= smallest]:
-        ll = [baselines.gmm_log_prob(test, *baselines.fit_gmm(train, k, g)) for train, test in splits]
-        scores[k] = float(torch.cat(ll).mean())
-        log(f"  mmp: k = {k}: held-out log-likelihood {scores[k]:.2f} per latent", flush=True)
+        for reg in regs:
+            ll = [baselines.gmm_log_prob(test, *baselines.fit_gmm(fit, k, g, reg=reg))
+                  for fit, test in splits]
+            scores[(k, reg)] = float(torch.cat(ll).mean())
+            log(f"  mmp: k = {k}, reg = {reg:g}: held-out log-likelihood {scores[(k, reg)]:.2f} per latent",
+                flush=True)
     best = max(scores, key=scores.get)
-    fits = [baselines.fit_gmm(xs, best, g) for xs in groups]
+    fits = [baselines.fit_gmm(xs, best[0], g, reg=best[1]) for xs in groups]
     cond_t = torch.stack([cond[(data.task_index == i).to(cond.device)][0] for i in tasks])
     model.set_mixtures(cond_t, *(torch.stack([f[j] for f in fits]).float() for j in range(3)))
-    log(f"  mmp: {best} component(s) per task, {len(tasks)} tasks")
+    log(f"  mmp: {best[0]} component(s) per task, regularisation {best[1]:g}, {len(tasks)} tasks")
     with open(os.path.join(out_dir, "gmm_selection.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["components", "held_out_log_likelihood_per_latent", "chosen"])
-        for k, v in scores.items():
-            w.writerow([k, f"{v:.4f}", int(k == best)])
+        w.writerow(["components", "regularisation", "held_out_log_likelihood_per_latent", "chosen"])
+        for (k, reg), v in scores.items():
+            w.writerow([k, reg, f"{v:.4f}", int((k, reg) == best)])
     return scores
 
 
@@ -698,7 +720,7 @@ def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, log=pr
     def prior():
         if kind == "mmp":
             scores = fit_mixtures(model, data, out_dir, log, seed + 1, device)
-            return {"gmm_selection": {str(k): v for k, v in scores.items()}}
+            return {"gmm_selection": {gmm_key(k, reg): v for (k, reg), v in scores.items()}}
         fit_flow(model, data, preset.flow, out_dir, log, seed + 1, device)
         return None
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 import os
 import statistics
@@ -210,27 +211,59 @@ def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, lo
 RECON_COLS = ("n", "median [cm]", "< 4 cm", "< 1 cm")
 
 
+def _landing(model, z: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    """Landing error (B,) [m] of latents ``z: (B, m)`` against ``tau: (B, 3)``, inf where the ball
+    never comes down through the target height. DMMP: the decoder's exact q(eta), dq(eta). MMP /
+    MMFP: their grid, linearly interpolated (``baselines.DiscreteDecoder.release``), as their
+    rows of the table are judged."""
+    if isinstance(model, dmmp.DMMP):
+        err, crosses = model.decoder.landing_error(z, model.decoder.release_time(z), tau)
+    else:
+        q_eta, dq_eta = model.decoder.release(model.decoder(z))
+        err, crosses = tt.task_error(q_eta, dq_eta, tau, task_space=None)
+    return torch.where(crosses, err, torch.full_like(err, math.inf))
+
+
 def autoencoded_landing(model, data: trajopt.ThrowDataset, batch: int = 512) -> torch.Tensor:
     """Landing error (N,) [m] of every throw of ``data``, encoded, decoded and released at its
-    decoded release time (inf where the ball never comes down through the target height).
-
-    DMMP: the decoder's exact q(eta), dq(eta). MMP / MMFP: their grid, linearly interpolated
-    (``baselines.DiscreteDecoder.release``), as their rows of the table are judged.
-    """
+    decoded release time (inf where the ball never comes down through the target height)."""
     import train
 
     ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
     out = []
     with torch.no_grad():
         for rows in torch.arange(len(data)).split(batch):
-            z = model.encoder(ds.q[rows], ds.eta[rows])
-            if isinstance(model, dmmp.DMMP):
-                err, crosses = model.decoder.landing_error(z, model.decoder.release_time(z), data.tau[rows])
-            else:
-                q_eta, dq_eta = model.decoder.release(model.decoder(z))
-                err, crosses = tt.task_error(q_eta, dq_eta, data.tau[rows], task_space=None)
-            out.append(torch.where(crosses, err, torch.full_like(err, math.inf)))
+            out.append(_landing(model, model.encoder(ds.q[rows], ds.eta[rows]), data.tau[rows]))
     return torch.cat(out)
+
+
+REFINE_STEPS = 300  # Adam steps on the latents of :func:`refined_landing`
+REFINE_LR = 1e-2
+
+
+def refined_landing(model, data: trajopt.ThrowDataset, steps: int = REFINE_STEPS, lr: float = REFINE_LR,
+                    release_weight: float = 100.0) -> torch.Tensor:
+    """Landing error (N,) [m] of every throw of ``data`` projected onto the decoder's manifold:
+    from its encoded latent, ``steps`` Adam steps on the latents alone (the networks frozen)
+    minimise the fit's own loss against the throw (``train.reconstruction_objective``: eq. (3)
+    plus ``release_weight`` x its landing error^2), then the decoded throw is released. Against
+    :func:`autoencoded_landing` it separates what the manifold can represent from what the
+    encoder finds."""
+    import train
+
+    cfg = dataclasses.replace(train.FitConfig(), release_weight=release_weight)
+    objective = train.reconstruction_objective(model, cfg)
+    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    idx = torch.arange(len(data))
+    with torch.no_grad():
+        z0 = model.encoder(ds.q, ds.eta)
+    z = z0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=lr)
+    for _ in range(steps):
+        (z.grad,) = torch.autograd.grad(objective(z, idx, ds), [z])
+        opt.step()
+    with torch.no_grad():
+        return _landing(model, z.detach(), data.tau)
 
 
 def landing_summary(err: torch.Tensor) -> tuple[float, float, float]:
@@ -239,18 +272,27 @@ def landing_summary(err: torch.Tensor) -> tuple[float, float, float]:
             float((err < 0.01).float().mean()))
 
 
-def reconstruction_rows(autoencoders: dict, datasets: dict) -> dict:
-    """{(model, data): {n, median [cm], < 4 cm, < 1 cm}} of :func:`autoencoded_landing`."""
+def reconstruction_rows(autoencoders: dict, datasets: dict, refine: tuple = (),
+                        refine_steps: int = REFINE_STEPS) -> dict:
+    """{(model, data): {n, median [cm], < 4 cm, < 1 cm}} of :func:`autoencoded_landing`; and for
+    each model named in ``refine``, on each held-out dataset (a name starting "held out"), a row
+    ``(model + ", latent refined", data)`` of :func:`refined_landing`."""
     out = {}
+
+    def row(err, n):
+        median, within4, within1 = landing_summary(err)
+        return {"n": n, "median [cm]": 100 * median, "< 4 cm": 100 * within4, "< 1 cm": 100 * within1}
+
     for data_name, data in datasets.items():
         for name, model in autoencoders.items():
-            median, within4, within1 = landing_summary(autoencoded_landing(model, data))
-            out[(name, data_name)] = {"n": len(data), "median [cm]": 100 * median, "< 4 cm": 100 * within4,
-                                      "< 1 cm": 100 * within1}
+            out[(name, data_name)] = row(autoencoded_landing(model, data), len(data))
+            if name in refine and data_name.startswith("held out"):
+                out[(f"{name}, latent refined", data_name)] = row(refined_landing(model, data, refine_steps),
+                                                                  len(data))
     return out
 
 
-def reconstruction_table(rows: dict) -> list[str]:
+def reconstruction_table(rows: dict, refine_steps: int = REFINE_STEPS) -> list[str]:
     lines = ["### Reconstruction: dataset throws through each autoencoder", "",
              "| autoencoder | throws | " + " | ".join(RECON_COLS) + " |",
              "|---|---|" + "---|" * len(RECON_COLS)]
@@ -259,7 +301,10 @@ def reconstruction_table(rows: dict) -> list[str]:
                      f"{r['< 1 cm']:.1f} % |")
     return lines + ["", "Each throw is encoded, decoded and released at its decoded release time; the "
                     "error is where the ball comes down against the throw's own target (the dataset's throws "
-                    "land within 1 cm of it). Success needs < 4 cm.", ""]
+                    "land within 1 cm of it). Success needs < 4 cm. *Latent refined*: the encoded latent "
+                    f"then {refine_steps} Adam steps on the latent alone (the networks frozen) on the fit's "
+                    "own loss against the throw (eq. (3) + 100 x landing error^2): what the manifold can "
+                    "represent, against what the encoder finds.", ""]
 
 
 def reconstruction_data(train_path: str, heldout: list[str], quick: bool) -> dict:
@@ -557,10 +602,13 @@ def main(argv=None) -> int:
         measured[key] = (tt.summarise(parts), [x / 1e3 for x in ms], traj)
     lines, rows = build_table(measured, counts)
     print("table1: reconstruction rows", flush=True)
+    refine_steps = 20 if args.quick else REFINE_STEPS
     recon = reconstruction_rows({"DMMP (before TMO)": models["DMMFP"], "DMMP + TMO": model,
                                  "discrete (MMP / MMFP)": models["MMFP"]},
-                                reconstruction_data(args.data, args.heldout, args.quick))
-    lines += reconstruction_table(recon)
+                                reconstruction_data(args.data, args.heldout, args.quick),
+                                refine=("DMMP (before TMO)", "discrete (MMP / MMFP)"),
+                                refine_steps=refine_steps)
+    lines += reconstruction_table(recon, refine_steps)
     adam_s = [r["seconds"] for r in to_results if r["solver"] == "Adam"]
     plan_s = [s for g in grids for s in measured[("DMMFP + TMO + RS", g)][1]]
     n_to = {s: sum(1 for r in to_results if r["solver"] == s) for s in counts}

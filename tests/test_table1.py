@@ -163,7 +163,8 @@ def test_baselines_share_one_autoencoder_and_sample_near_their_latents(quick_bas
     mmp, blob = dmmp.load_checkpoint(out / "mmp.pt", kinds=("mmp",))
     mmfp, _ = dmmp.load_checkpoint(out / "mmfp.pt", kinds=("mmfp",))
     assert blob["stage"] == "prior" and mmp.cfg.n_tasks == 40 and mmp.cfg.components in train.GMM_COMPONENTS
-    assert set(blob["extra"]["gmm_selection"]) == {str(k) for k in train.GMM_COMPONENTS}
+    assert set(blob["extra"]["gmm_selection"]) == {train.gmm_key(k, reg) for k in train.GMM_COMPONENTS
+                                                   for reg in train.GMM_REGS}
     for name, x in mmp.encoder.state_dict().items():  # MMFP reused the autoencoder MMP trained
         assert torch.equal(x, mmfp.encoder.state_dict()[name])
     # MMP samples for a seen task lie where that task's latents lie.
@@ -235,6 +236,28 @@ def test_quick_table_runs_end_to_end_and_is_well_formed(quick_run, quick_baselin
 def test_table_names_a_missing_checkpoint(tmp_path, capsys):
     assert _table1().main(["--mmp", str(tmp_path / "none.pt"), "--out-dir", str(tmp_path)]) == 2
     assert "--mmp" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_refined_latent_lands_closer_than_the_encoded_one_and_leaves_the_networks_alone(quick_run,
+                                                                                       quick_baselines):
+    table1 = _table1()
+    _, ck = quick_run
+    data = trajopt.ThrowDataset.load(DATA)
+    sets = {"training": data.rows(torch.arange(0, len(data), 97)),
+            "held out: some": data.rows(torch.arange(5, len(data), 97))}
+    models = {"dmmp": dmmp.load_checkpoint(str(ck))[0],
+              "discrete": dmmp.load_checkpoint(str(quick_baselines / "mmfp.pt"), kinds=("mmfp",))[0]}
+    weights = {name: {k: v.clone() for k, v in m.state_dict().items()} for name, m in models.items()}
+    rows = table1.reconstruction_rows(models, sets, refine=("dmmp", "discrete"), refine_steps=100)
+    assert set(rows) == {(m, d) for m in models for d in sets} | {
+        (f"{m}, latent refined", "held out: some") for m in models}  # refined on held-out sets only
+    for name, m in models.items():
+        for k, v in m.state_dict().items():
+            assert torch.equal(v, weights[name][k]), (name, k)
+        encoded, refined = rows[(name, "held out: some")], rows[(f"{name}, latent refined", "held out: some")]
+        assert refined["median [cm]"] < 0.8 * encoded["median [cm]"], name
+        assert refined["< 4 cm"] >= encoded["< 4 cm"], name
 
 
 @pytest.mark.slow
