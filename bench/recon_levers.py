@@ -40,18 +40,21 @@ from bench.table1 import autoencoded_landing, landing_summary  # noqa: E402
 import train  # noqa: E402
 import trajopt  # noqa: E402
 
-# name -> (DMMPConfig overrides, FitConfig overrides, fit-steps multiplier)
+# name -> (DMMPConfig overrides, FitConfig overrides, fit-steps multiplier). Every variant names
+# its landing loss and clip, so that a row means the same whatever FitConfig's defaults are:
+# eq. (3) alone (``EQ3``) for the levers measured against it, and the default preset's fit.
+EQ3 = {"release_weight": 0.0, "grad_clip": 0.0}
 VARIANTS = {
-    "base": ({}, {}, 1),
-    "steps2x": ({}, {}, 2),
-    "release100": ({}, {"release_weight": 100.0}, 1),
-    "release1000": ({}, {"release_weight": 1000.0}, 1),
-    "release1000_steps2x": ({}, {"release_weight": 1000.0}, 2),
-    "floor0.02": ({}, {"recon_floor": 0.02}, 1),
-    "wide512": ({"width": 512}, {}, 1),
-    "deep6": ({"depth": 6}, {}, 1),
-    "latent16": ({"latent_dim": 16}, {}, 1),
-    "latent64": ({"latent_dim": 64}, {}, 1),
+    "base": ({}, EQ3, 1),
+    "steps2x": ({}, EQ3, 2),
+    "release100": ({}, {**EQ3, "release_weight": 100.0}, 1),
+    "release1000": ({}, {**EQ3, "release_weight": 1000.0}, 1),
+    "release100_clip": ({}, {"release_weight": 100.0, "grad_clip": 1.0}, 1),
+    "floor0.02": ({}, {**EQ3, "recon_floor": 0.02}, 1),
+    "wide512": ({"width": 512}, EQ3, 1),
+    "deep6": ({"depth": 6}, EQ3, 1),
+    "latent16": ({"latent_dim": 16}, EQ3, 1),
+    "latent64": ({"latent_dim": 64}, EQ3, 1),
 }
 FIELDS = ["variant", "fit_steps", "seconds", "train_median_m", "train_within_4cm", "train_within_1cm",
           "held_median_m", "held_within_4cm", "held_within_1cm"]
