@@ -196,12 +196,14 @@ class FitConfig:
     task_latent_weight: float = 1.0
     # Weight of the landing error^2 [m^2] of each reconstructed throw, released at its decoded
     # eta (dmmp.Decoder.landing_error): the release state is what success depends on, and eq. (3)
-    # weighs it no more than the rest of the motion. 0 leaves eq. (3) alone.
-    release_weight: float = 0.0
+    # weighs it no more than the rest of the motion (this project's extension; 0 is the paper's
+    # eq. (3) alone). At 100, autoencoded training throws land 0.4 cm from their targets instead of
+    # 3.2 cm, and flow samples before TMO 1.1 cm instead of 17 cm (docs/NOTES.md, section 11).
+    release_weight: float = 100.0
     # Global gradient-norm clip (0: off). The landing loss has rare huge gradients (a ball that
     # barely reaches the target height): at release_weight 100 over 30,000 steps the fit blew up
     # three times without a clip, and the task coordinates of the latent were lost each time.
-    grad_clip: float = 0.0
+    grad_clip: float = 1.0
 
 
 def task_coordinates(tau: torch.Tensor, space: tt.TaskSpace = tt.TaskSpace()) -> torch.Tensor:
