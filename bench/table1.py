@@ -630,8 +630,8 @@ def main(argv=None) -> int:
         "jerks (and the torques and Cartesian speeds that use them) are finite differences on that grid, "
         "q(eta) and dq(eta) interpolated linearly; they are judged at those L times. DMMFP rows are judged "
         "at 1,001 times with exact derivatives.",
-        "- MMP: one Gaussian mixture per seen task (components chosen on held-out latents); an unseen "
-        "task takes the mixture of its nearest seen task.",
+        "- MMP: one Gaussian mixture per seen task (components and covariance regularisation chosen on "
+        "held-out latents); an unseen task takes the mixture of its nearest seen task.",
         "- FLR (floor clearance) is this project's extra category, All the share of throws that satisfy "
         "every category at once; the paper has neither column.",
         "- Italic rows: the paper's Table I (RTX 3090 for the learned rows; its # Traj for RS is the "
