@@ -182,7 +182,7 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.Thro
 class FitConfig:
     """Step 2: the autoencoder on eq. (3)."""
 
-    steps: int = 30000  # about 7 min alone here (70 steps/s, with the dq, ddq terms); 14 min sharing the CPU
+    steps: int = 30000  # 29 min alone on a 2-core CPU (17 steps/s; 32 steps/s without the landing loss)
     batch: int = 128
     lr: float = 1e-3  # cosine-decayed to zero
     recon_floor: float = 0.1  # added to c(t) of eq. (3); 0 is the paper's weight
@@ -227,7 +227,7 @@ class FlowConfig:
 class TMOConfig:
     """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
 
-    steps: int = 19000  # about 43 min here (7.4 steps/s)
+    steps: int = 19000  # 65 min alone on a 2-core CPU (4.9 steps/s); 43 min on a faster one (7.4 steps/s)
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
     lr: float = 3e-4  # after a linear warm-up; 1e-3 without one wrecked the manifold in its first steps
