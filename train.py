@@ -197,8 +197,8 @@ class FitConfig:
     # Weight of the landing error^2 [m^2] of each reconstructed throw, released at its decoded
     # eta (dmmp.Decoder.landing_error): the release state is what success depends on, and eq. (3)
     # weighs it no more than the rest of the motion (this project's extension; 0 is the paper's
-    # eq. (3) alone). At 100, autoencoded training throws land 0.4 cm from their targets instead of
-    # 3.2 cm, and flow samples before TMO 1.1 cm instead of 17 cm (docs/NOTES.md, section 11).
+    # eq. (3) alone). At 100, autoencoded training throws land 0.23 cm from their targets instead
+    # of 3.2 cm, and flow samples before TMO 1.1 cm instead of 17 cm (docs/NOTES.md, section 11).
     release_weight: float = 100.0
     # Global gradient-norm clip (0: off). The landing loss has rare huge gradients (a ball that
     # barely reaches the target height): at release_weight 100 over 30,000 steps the fit blew up
@@ -454,7 +454,9 @@ def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, 
 
 def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
     """Step 2: encoder and decoder on eq. (3), c(t) = exp(-4 (t - eta)^2) (with the floor and
-    derivative terms of ``cfg``), plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
+    derivative terms of ``cfg``), plus ``cfg.release_weight`` x the reconstructed throws' landing
+    error^2 (:func:`reconstruction_objective`), plus ``cfg.task_latent_weight`` |z[:, :2] - task
+    coordinates|^2."""
     _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, reconstruction_objective(model, cfg))
 
 
