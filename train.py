@@ -460,34 +460,42 @@ def fit_manifold(model, data, cfg: FitConfig, out_dir: str, log=print, seed: int
     _fit_autoencoder(model, data, cfg, out_dir, log, seed, device, reconstruction_objective(model, cfg))
 
 
+def landing_error(model, z: torch.Tensor, tau: torch.Tensor,
+                  decoded=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(error [m], crosses) (B,) each: where the ball released by the decoded ``z: (B, m)`` comes
+    down against ``tau: (B, 3)``, and whether it comes down through the target height at all.
+    DMMP: the decoder's exact q(eta), dq(eta). MMP / MMFP: their grid, linearly interpolated
+    (``baselines.DiscreteDecoder.release``; ``decoded``, if given, is ``model.decoder(z)``)."""
+    if isinstance(model, dmmp.DMMP):
+        return model.decoder.landing_error(z, model.decoder.release_time(z), tau)
+    q_eta, dq_eta = model.decoder.release(model.decoder(z) if decoded is None else decoded)
+    return tt.task_error(q_eta, dq_eta, tau, task_space=None)
+
+
 def reconstruction_objective(model, cfg: FitConfig):
     """The fit's loss on latents, as a function ``(z: (B, m), idx: (B,), states) -> scalar``:
     eq. (3) of the decoded ``z`` against dataset rows ``idx`` of ``states`` (a
     :class:`DatasetStates`), plus ``cfg.release_weight`` x the mean landing error^2 [m^2] of the
-    decoded throws released at their decoded eta. ``model``: a :class:`dmmp.DMMP`, or a
-    ``baselines.DiscreteMMP`` (its dq, ddq finite differences on the L-point grid, q(eta),
-    dq(eta) interpolated on it, as the baselines release). Each throw's term depends on its own
-    latent only, so minimising it over ``z`` projects every throw onto the manifold at once."""
-    if isinstance(model, dmmp.DMMP):
-        def objective(z, idx, ds):
-            loss = _recon(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives, cfg.recon_time_scale)
-            if cfg.release_weight > 0:
-                err, _ = model.decoder.landing_error(z, model.decoder.release_time(z), ds.tau[idx])
-                loss = loss + cfg.release_weight * (err ** 2).mean()
-            return loss
-        return objective
+    decoded throws released at their decoded eta (:func:`landing_error`). ``model``: a
+    :class:`dmmp.DMMP`, or a ``baselines.DiscreteMMP`` (its dq, ddq finite differences on the
+    L-point grid). Each throw's term depends on its own latent only, so minimising it over ``z``
+    projects every throw onto the manifold at once."""
+    continuous = isinstance(model, dmmp.DMMP)
 
-    def discrete(z, idx, ds):
-        d = model.decoder(z)
-        loss = dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
-                                        time_scale=cfg.recon_time_scale,
-                                        **_recon_terms(d, ds, idx, cfg.recon_derivatives))
+    def objective(z, idx, ds):
+        d = None
+        if continuous:
+            loss = _recon(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives, cfg.recon_time_scale)
+        else:
+            d = model.decoder(z)
+            loss = dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
+                                            time_scale=cfg.recon_time_scale,
+                                            **_recon_terms(d, ds, idx, cfg.recon_derivatives))
         if cfg.release_weight > 0:
-            q_eta, dq_eta = model.decoder.release(d)
-            err, _ = tt.task_error(q_eta, dq_eta, ds.tau[idx], task_space=None)
+            err, _ = landing_error(model, z, ds.tau[idx], decoded=d)
             loss = loss + cfg.release_weight * (err ** 2).mean()
         return loss
-    return discrete
+    return objective
 
 
 def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:

@@ -212,15 +212,11 @@ RECON_COLS = ("n", "median [cm]", "< 4 cm", "< 1 cm")
 
 
 def _landing(model, z: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-    """Landing error (B,) [m] of latents ``z: (B, m)`` against ``tau: (B, 3)``, inf where the ball
-    never comes down through the target height. DMMP: the decoder's exact q(eta), dq(eta). MMP /
-    MMFP: their grid, linearly interpolated (``baselines.DiscreteDecoder.release``), as their
-    rows of the table are judged."""
-    if isinstance(model, dmmp.DMMP):
-        err, crosses = model.decoder.landing_error(z, model.decoder.release_time(z), tau)
-    else:
-        q_eta, dq_eta = model.decoder.release(model.decoder(z))
-        err, crosses = tt.task_error(q_eta, dq_eta, tau, task_space=None)
+    """Landing error (B,) [m] of latents ``z: (B, m)`` against ``tau: (B, 3)`` (``train.landing_error``,
+    as the table judges each model), inf where the ball never comes down through the target height."""
+    import train
+
+    err, crosses = train.landing_error(model, z, tau)
     return torch.where(crosses, err, torch.full_like(err, math.inf))
 
 

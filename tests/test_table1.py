@@ -238,6 +238,12 @@ def test_table_names_a_missing_checkpoint(tmp_path, capsys):
     assert "--mmp" in capsys.readouterr().err
 
 
+def _autoencoders(ck, baselines_dir) -> dict:
+    """The quick DMMP and the quick baselines' discrete autoencoder."""
+    return {"dmmp": dmmp.load_checkpoint(str(ck))[0],
+            "discrete": dmmp.load_checkpoint(str(baselines_dir / "mmfp.pt"), kinds=("mmfp",))[0]}
+
+
 @pytest.mark.slow
 def test_a_refined_latent_lands_closer_than_the_encoded_one_and_leaves_the_networks_alone(quick_run,
                                                                                        quick_baselines):
@@ -246,8 +252,7 @@ def test_a_refined_latent_lands_closer_than_the_encoded_one_and_leaves_the_netwo
     data = trajopt.ThrowDataset.load(DATA)
     sets = {"training": data.rows(torch.arange(0, len(data), 97)),
             "held out: some": data.rows(torch.arange(5, len(data), 97))}
-    models = {"dmmp": dmmp.load_checkpoint(str(ck))[0],
-              "discrete": dmmp.load_checkpoint(str(quick_baselines / "mmfp.pt"), kinds=("mmfp",))[0]}
+    models = _autoencoders(ck, quick_baselines)
     weights = {name: {k: v.clone() for k, v in m.state_dict().items()} for name, m in models.items()}
     rows = table1.reconstruction_rows(models, sets, refine=("dmmp", "discrete"), refine_steps=100)
     assert set(rows) == {(m, d) for m in models for d in sets} | {
@@ -267,8 +272,7 @@ def test_reconstruction_rows_come_from_the_model_and_grow_when_the_decoder_is_pe
     out, ck = quick_run
     data = trajopt.ThrowDataset.load(DATA)
     sets = {"some": data.rows(torch.arange(0, len(data), 97))}
-    models = {"dmmp": dmmp.load_checkpoint(str(ck))[0],
-              "discrete": dmmp.load_checkpoint(str(quick_baselines / "mmfp.pt"), kinds=("mmfp",))[0]}
+    models = _autoencoders(ck, quick_baselines)
     before = table1.reconstruction_rows(models, sets)
     # independent of the table code: one throw autoencoded by hand, landing by the closed form
     model, k = models["dmmp"], 3
