@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+import spec
 import throw_task as tt
-import trajopt
 from dmmp import DMMP, Decoded, Encoder, LatentFlow, joint_range, mlp
 
 
@@ -115,7 +115,7 @@ class DiscreteDecoder(nn.Module):
         out = self.net(z)
         L = self.cfg.encoder_points
         q = self.q_mid + self.q_half * torch.tanh(out[:, :-1].reshape(-1, L, 7))
-        lo, hi = trajopt.release_bounds(trajopt.CurveConfig(horizon=self.cfg.horizon))
+        lo, hi = spec.release_bounds(self.cfg.horizon)
         eta = lo + (hi - lo) * torch.sigmoid(out[:, -1])
         return Decoded(eta, q, *finite_differences(q, self.cfg.horizon / (L - 1)))
 

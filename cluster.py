@@ -5,7 +5,7 @@ Run:
     python train.py collect --cluster tcp://10.0.0.5:8786    # a running scheduler and its workers
 
 The unit of work is the sequential path's: one task, all of its runs in one Adam batch
-(``train.collect_task``), deterministic given the settings and the task's index. Units go to
+(``collect.collect_task``), deterministic given the settings and the task's index. Units go to
 Dask's distributed scheduler; the client writes each result to ``<workdir>/units`` as it
 arrives (atomically), so a crash of the client, the scheduler or a worker loses only the units
 in flight, and the next run skips every finished one. When a worker dies mid-unit, the
@@ -15,9 +15,11 @@ Since a unit is a pure function of (settings, task), the dataset is the same, bi
 retries, as long as every worker has the same hardware and software (another CPU may round
 differently).
 
-Workers on other machines must import this project: start them from the same checkout (or
-image), e.g. ``PYTHONPATH=/path/to/dmmp-throw dask worker tcp://HOST:8786 --nthreads 1``.
-One thread per worker: a unit already keeps a core busy, so use one worker process per core.
+Workers must import this project: start them from the same checkout (or image), e.g.
+``PYTHONPATH=/path/to/dmmp-throw dask worker tcp://HOST:8786 --nthreads 1``. The scheduler
+need not: a plain ``dask scheduler`` (Dask, Torch) will do, since what it unpickles names no
+module of this project (:func:`_on_worker`). One thread per worker: a unit already keeps a
+core busy, so use one worker process per core.
 
 Dask is imported only here, and only by ``train.py collect --cluster``; the default
 in-process path does not need it. Units: s.
@@ -29,8 +31,8 @@ import dataclasses
 import functools
 import threading
 
-import train
 import trajopt
+from collect import CollectConfig, Progress, collect_task, pending, task_grid, unit_path
 
 ACCEPTED = "local:N (N >= 1 worker processes on this machine) or tcp://HOST:PORT (a running scheduler)"
 
@@ -141,25 +143,43 @@ def _tune_worker() -> None:
 
 
 def run_unit(task_index: int, settings: dict) -> trajopt.ThrowDataset:
-    """On a worker: ``train.collect_task`` for task ``task_index`` of ``CollectConfig(**settings)``.
+    """On a worker: ``collect.collect_task`` for task ``task_index`` of ``CollectConfig(**settings)``.
 
-    The settings travel as a dict: the client may be ``python train.py``, whose classes live in
-    ``__main__``, which a worker cannot import.
+    The settings travel as a dict: the scheduler unpickles the task's arguments, and it cannot
+    import ``collect`` to rebuild a ``CollectConfig``.
     """
-    cfg = train.CollectConfig(**settings)
+    cfg = CollectConfig(**settings)
     _tune_worker()
     with _ONE_AT_A_TIME:
-        return train.collect_task(task_index, train._tasks(cfg)[task_index], cfg, log=lambda *a, **k: None)
+        return collect_task(task_index, task_grid(cfg)[task_index], cfg, log=lambda *a, **k: None)
 
 
-def collect(cfg: train.CollectConfig, workdir: str, address: ClusterAddress, log=print,
+def _on_worker():
+    """:func:`run_unit`, as a function that unpickles where this project cannot be imported.
+
+    Dask's scheduler unpickles the task graph (since distributed 2023.4, dask/distributed#7564),
+    and a module-level function pickles by reference: submitting ``run_unit`` itself would make
+    the scheduler import ``cluster``, and a plain ``dask scheduler`` fails ("Error during
+    deserialization of the task graph"). A local function cannot be pickled by reference, so
+    Dask pickles the graph with cloudpickle, which stores this one by value: its code names no
+    module, and it imports ``cluster`` only when it runs, on a worker.
+    """
+    def run(task_index: int, settings: dict):
+        import cluster
+
+        return cluster.run_unit(task_index, settings)
+
+    return run
+
+
+def collect(cfg: CollectConfig, workdir: str, address: ClusterAddress, log=print,
             timeout: float = 5.0) -> None:
     """Run every unit of ``cfg`` that has no file in ``workdir`` on the cluster at ``address``,
-    writing each as it arrives. Then ``train.merge`` gives the same dataset as the sequential
-    ``train.collect``."""
+    writing each as it arrives. Then ``collect.merge`` gives the same dataset as the sequential
+    ``collect.collect``."""
     from distributed import as_completed
 
-    done, todo = train.pending(cfg, workdir)
+    done, todo = pending(cfg, workdir)
     if not todo:
         log(f"collect: all {len(done)} tasks already done in {workdir}", flush=True)
         return
@@ -172,9 +192,10 @@ def collect(cfg: train.CollectConfig, workdir: str, address: ClusterAddress, log
             log("collect: the scheduler has no workers yet; the units wait until one joins", flush=True)
         settings = dataclasses.asdict(cfg)
         token = unit_token(settings)
-        futures = {conn.client.submit(run_unit, i, settings, key=f"dmmp-collect-{token}-task{i:03d}",
+        run = _on_worker()
+        futures = {conn.client.submit(run, i, settings, key=f"dmmp-collect-{token}-task{i:03d}",
                                       retries=1): i for i in todo}
-        progress = train.Progress(cfg, len(done), len(todo), log)
+        progress = Progress(cfg, len(done), len(todo), log)
         failed = {}
         for future in as_completed(futures):
             i = futures.pop(future)
@@ -184,7 +205,7 @@ def collect(cfg: train.CollectConfig, workdir: str, address: ClusterAddress, log
                 failed[i] = f"{type(exc).__name__}: {exc}"
                 log(f"collect: task {i} failed on the cluster ({failed[i]}); the others go on", flush=True)
                 continue
-            unit.save(train._unit_path(workdir, i))
+            unit.save(unit_path(workdir, i))
             future.release()
             progress.unit(i, unit)
         if failed:

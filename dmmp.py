@@ -2,20 +2,20 @@
 
 - :class:`Encoder` g((q_1..q_L), eta) -> z in R^m.
 - :class:`Decoder` f(z, t) = (q(z, t), eta(z)) with the linear-basis form of eq. (4),
-  u(z, t) = sum_b psi_b(z) theta_b(t), squashed into the joint range:
-  q = q_mid + q_half * tanh(u). Time derivatives up to the third are exact: theta(t) is an
-  MLP of the scalar t whose derivatives are carried through every layer in closed form
-  (:class:`TaylorMLP`), and the squash is differentiated by Faa di Bruno's formula. No
-  derivative of psi is ever needed.
-- :class:`BasisCache`: theta and its three derivatives evaluated once on a fixed time grid,
+  u(z, t) = sum_b psi_b(z) phi_b(t), squashed into the joint range:
+  q = q_mid + q_half * tanh(u). Time derivatives up to the third are exact: the time basis
+  phi(t) is an MLP of the scalar t whose derivatives are carried through every layer in
+  closed form (:class:`TaylorMLP`), and the squash is differentiated by Faa di Bruno's
+  formula. No derivative of psi is ever needed.
+- :class:`BasisCache`: phi and its three derivatives evaluated once on a fixed time grid,
   so that decoding a batch of z is one matrix product (plus the squash).
 - :class:`LatentFlow` v(nu, tau, z): a task-conditioned velocity field trained by flow
   matching on the straight (optimal-transport) path z_nu = (1 - nu) z0 + nu z1 and sampled
   by Euler steps of d nu = 0.1 (paper Sec. II-C, IV). Its flow time is called ``nu`` here
   (the paper's s), because ``s`` is the trajectory phase t / T everywhere else.
-- :func:`save_checkpoint`, :func:`load_checkpoint`: the checkpoint format (config, weights and
-  buffers; safe loading), for DMMP and for the baselines of ``baselines.py``.
-- :class:`Planner`: rejection sampling over a trained model (DMMFP + TMO + RS, Sec. IV-C).
+
+Saving and loading checkpoints is ``checkpoint_io.py``; planning with a trained model is
+``planner.py``.
 
 Conventions: rad, s, m; ``z: (B, m)`` latent, ``t: (L,)`` time [s], ``tau: (B, 3)`` target;
 ``q: (B, L, 7)``. Normalisation statistics are buffers, so they travel with a checkpoint.
@@ -24,17 +24,13 @@ Conventions: rad, s, m; ``z: (B, m)`` latent, ``t: (L,)`` time [s], ``tau: (B, 3
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+import spec
 import throw_task as tt
-import trajopt
-
-CHECKPOINT_FORMAT = "dmmp-throw-checkpoint"
-CHECKPOINT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -45,14 +41,14 @@ class DMMPConfig:
     n_bases: int = 100  # N_b of eq. (4)
     width: int = 256  # hidden units per layer
     depth: int = 4  # hidden layers per MLP
-    time_width: int = 128  # hidden units of theta(t)
-    time_freqs: int = 16  # Fourier features sin / cos(pi k s), k = 1..K, of the phase fed to theta(t)
+    time_width: int = 128  # hidden units of the time basis phi(t) (Decoder.basis_net)
+    time_freqs: int = 16  # Fourier features sin / cos(pi k s), k = 1..K, of the phase fed to phi(t)
     encoder_points: int = 100  # L time samples the encoder reads
     horizon: float = 5.0  # T [s]
     flow_width: int = 256
     flow_depth: int = 4
     # [s] width of the end windows of the at-rest construction (rest_correction): every
-    # theta_b has dq = ddq = 0 at t = 0 and t = T, so every decoded trajectory starts and ends
+    # phi_b has dq = ddq = 0 at t = 0 and t = T, so every decoded trajectory starts and ends
     # at rest, whatever z. It must lie in (0, T / 2); there is no way to switch it off.
     rest_window: float = 0.5
 
@@ -233,14 +229,21 @@ class Decoded:
 
 
 class Decoder(nn.Module):
-    """f(z, t): q(z, t) = q_mid + q_half tanh(sum_b psi_b(z) theta_b(t)), eta(z) = T sigmoid(.)."""
+    """f(z, t): q(z, t) = q_mid + q_half tanh(sum_b psi_b(z) phi_b(t)), eta(z) = T sigmoid(.).
+
+    The time basis phi_b(t) (``basis_net``, a :class:`TaylorMLP` of the phase) is the paper's
+    theta_b(t) of eq. (4), renamed because theta is the target's azimuth everywhere else.
+    Checkpoints saved before the rename hold it as ``theta.*``; they load unchanged
+    (:func:`_rename_basis_keys`).
+    """
 
     def __init__(self, cfg: DMMPConfig, q_min: torch.Tensor, q_max: torch.Tensor):
         super().__init__()
         self.cfg = cfg
         self.psi = mlp(cfg.latent_dim, cfg.n_bases, cfg.width, cfg.depth)
         self.eta_head = mlp(cfg.latent_dim, 1, cfg.width, max(1, cfg.depth // 2))
-        self.theta = TaylorMLP(cfg.n_bases * 7, cfg.time_width, 3, cfg.time_freqs)
+        self.basis_net = TaylorMLP(cfg.n_bases * 7, cfg.time_width, 3, cfg.time_freqs)
+        self.register_load_state_dict_pre_hook(_rename_basis_keys)
         # The squash keeps every decoded joint inside [q_min, q_max] by construction.
         self.register_buffer("q_mid", 0.5 * (q_max + q_min))
         self.register_buffer("q_half", 0.5 * (q_max - q_min))
@@ -248,33 +251,35 @@ class Decoder(nn.Module):
     def _end_derivatives(self, t: torch.Tensor) -> torch.Tensor:
         """E (4, N_b, 7): every basis function's (v_0, a_0, v_T, a_T) [1/s, 1/s^2], in ``t``'s dtype."""
         T = self.cfg.horizon
-        ends = self.theta(torch.tensor([-1.0, 1.0], dtype=t.dtype, device=t.device), 2)
+        ends = self.basis_net(torch.tensor([-1.0, 1.0], dtype=t.dtype, device=t.device), 2)
         v, a = ends[1] * (2 / T), ends[2] * (2 / T) ** 2  # (2, N_b 7) each: at t = 0 and t = T
         return torch.stack([v[0], a[0], v[1], a[1]]).reshape(4, self.cfg.n_bases, 7)
 
     def basis(self, t: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
-        """theta and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors (L, N_b, 7).
+        """The time basis phi and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors
+        (L, N_b, 7).
 
-        theta is the network's basis minus :func:`rest_correction`, so every theta_b has zero
+        phi is the network's basis minus :func:`rest_correction`, so every phi_b has zero
         velocity and acceleration at t = 0 and t = T. Then q = mid + half tanh(sum_b psi_b
-        theta_b) has dq = ddq = 0 at both ends for every z: each term of dq and ddq of the
+        phi_b) has dq = ddq = 0 at both ends for every z: each term of dq and ddq of the
         squash holds u' or u''.
         """
         T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
-        raw = self.theta(2 * t / T - 1, order)  # phase 2 t / T - 1: d/dt = 2 / T
+        raw = self.basis_net(2 * t / T - 1, order)  # phase 2 t / T - 1: d/dt = 2 / T
         E = self._end_derivatives(t)
         corr = rest_correction(t, E.reshape(4, -1), T, self.cfg.rest_window)
         return [x.reshape(L, N, 7) * (2 / T) ** k - corr[k].reshape(L, N, 7) for k, x in enumerate(raw)]
 
     def release_time(self, z: torch.Tensor) -> torch.Tensor:
-        """eta(z): (B,) [s], inside the solvers' release bounds (4 %-96 % of T) by construction."""
-        lo, hi = trajopt.release_bounds(trajopt.CurveConfig(horizon=self.cfg.horizon))
+        """eta(z): (B,) [s], inside the solvers' release bounds (``spec.release_bounds``, 4 %-96 % of
+        T) by construction."""
+        lo, hi = spec.release_bounds(self.cfg.horizon)
         return lo + (hi - lo) * torch.sigmoid(self.eta_head(z)[:, 0])
 
-    def decode_with_basis(self, z: torch.Tensor, theta: list[torch.Tensor]) -> Decoded:
-        """Decode with a precomputed basis (e.g. :meth:`basis`): one contraction per order."""
+    def decode_with_basis(self, z: torch.Tensor, phi: list[torch.Tensor]) -> Decoded:
+        """Decode with a precomputed time basis ``phi`` (e.g. :meth:`basis`): one contraction per order."""
         psi = self.psi(z)  # (B, N_b)
-        u = [torch.einsum("bn,lnj->blj", psi, th) for th in theta]
+        u = [torch.einsum("bn,lnj->blj", psi, p) for p in phi]
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
     def forward(self, z: torch.Tensor, t: torch.Tensor, order: int = 3) -> Decoded:
@@ -285,7 +290,7 @@ class Decoder(nn.Module):
         """
         T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
         psi = self.psi(z)  # (B, N_b)
-        raw = self.theta(2 * t / T - 1, order)
+        raw = self.basis_net(2 * t / T - 1, order)
         coef, E = rest_coefficients(t, T, self.cfg.rest_window), self._end_derivatives(t)
         pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
         u = [torch.einsum("bn,lnj->blj", psi, x.reshape(L, N, 7)) * (2 / T) ** k
@@ -297,7 +302,7 @@ class Decoder(nn.Module):
         B, K = t.shape
         T, N = self.cfg.horizon, self.cfg.n_bases
         flat = t.reshape(-1)
-        raw = self.theta(2 * flat / T - 1, 3)  # (B K, N_b 7) each
+        raw = self.basis_net(2 * flat / T - 1, 3)  # (B K, N_b 7) each
         coef, E = rest_coefficients(flat, T, self.cfg.rest_window), self._end_derivatives(flat)
         psi = self.psi(z)
         pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
@@ -314,8 +319,16 @@ class Decoder(nn.Module):
         return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
 
 
+def _rename_basis_keys(module: nn.Module, state_dict: dict, prefix: str, *_) -> None:
+    """Load-state-dict pre-hook of :class:`Decoder`: ``theta.*`` -> ``basis_net.*`` in place, so
+    that checkpoints saved before the time basis was renamed load unchanged."""
+    old = prefix + "theta."
+    for key in [k for k in state_dict if k.startswith(old)]:
+        state_dict[prefix + "basis_net." + key[len(old):]] = state_dict.pop(key)
+
+
 class BasisCache:
-    """theta(t) and its derivatives on a fixed grid, evaluated once after training.
+    """The time basis phi(t) and its derivatives on a fixed grid, evaluated once after training.
 
     Stored as matrices (N_b, L * 7), so decoding a batch of z is one matrix product per
     derivative order, psi(z) @ Theta_k, plus the squash.
@@ -434,7 +447,7 @@ class LatentFlow(nn.Module):
 
 
 # --------------------------------------------------------------------------------------
-# The model and its checkpoint
+# The model
 # --------------------------------------------------------------------------------------
 def joint_range(q_min, q_max) -> tuple[torch.Tensor, torch.Tensor]:
     """The decoders' squash range (7,) each, float32: the given one, or the margined joint range."""
@@ -460,235 +473,3 @@ class DMMP(nn.Module):
         """The flow's condition for targets ``tau: (B, 3)`` at theta = 0: (r, h), (B, 2)."""
         r = torch.linalg.vector_norm(tau[:, :2], dim=-1)
         return torch.stack([r, tau[:, 2]], -1)
-
-
-MODEL_KINDS = ("dmmp", "mmp", "mmfp")
-
-
-def _kind_of(model) -> str:
-    return getattr(model.cfg, "prior", "dmmp")  # the baselines' configs name their prior
-
-
-def save_checkpoint(path, model, stage: str, extra: dict | None = None) -> None:
-    """Write the model kind, config, weights and buffers (tensors and plain values only), atomically.
-
-    ``model`` is a :class:`DMMP` or a ``baselines.DiscreteMMP``.
-    """
-    import os
-
-    blob = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "stage": stage,
-            "model": _kind_of(model), "config": asdict(model.cfg), "state_dict": model.state_dict(),
-            "extra": extra or {}}
-    tmp = f"{path}.tmp"
-    torch.save(blob, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path, map_location: str = "cpu", kinds: tuple = ("dmmp",)):
-    """Rebuild a model from a checkpoint with ``torch.load(weights_only=True)``: ``(model, blob)``.
-
-    ``kinds`` lists the model kinds the caller accepts (``MODEL_KINDS``; the default: a
-    :class:`DMMP` only). A missing file raises ``FileNotFoundError`` naming ``python
-    train.py``; anything that is not a checkpoint of this format version, or of another
-    kind, raises ``ValueError``.
-    """
-    try:
-        blob = torch.load(path, map_location=map_location, weights_only=True)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"no DMMP checkpoint at {path}; train one with `python train.py`") from None
-    except Exception as exc:  # truncated, not a torch file, or holding more than tensors and plain values
-        cause = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        if "weights_only" in str(exc):  # torch's advice to load unsafely is the one thing not to do
-            cause = "it holds objects other than tensors and plain values, which a safe load refuses"
-        raise ValueError(f"{path}: not a readable DMMP checkpoint ({type(exc).__name__}: {cause}). "
-                         "Retrain it with `python train.py`, or restore the shipped file "
-                         f"(git checkout -- {path}).") from None
-    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a DMMP checkpoint (no '{CHECKPOINT_FORMAT}' header)")
-    if blob.get("format_version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: checkpoint format version {blob.get('format_version')}, this code reads "
-                         f"version {CHECKPOINT_VERSION}; retrain with `python train.py`")
-    kind = blob.get("model", "dmmp")
-    if kind not in kinds:
-        raise ValueError(f"{path}: holds a {kind!r} model, accepted here: {', '.join(kinds)}"
-                         + (" (the MMP / MMFP baselines cannot plan; use a DMMP checkpoint)"
-                            if kind in ("mmp", "mmfp") else ""))
-    try:
-        if kind == "dmmp":
-            model = DMMP(DMMPConfig(**blob["config"]))
-        else:
-            import baselines  # here, not at the top: baselines builds on this module
-
-            model = baselines.DiscreteMMP(baselines.MMPConfig(**blob["config"]))
-        model.load_state_dict(blob["state_dict"])
-    except (TypeError, RuntimeError, KeyError) as exc:
-        raise ValueError(f"{path}: checkpoint does not fit this code's {kind.upper()} ({exc})") from exc
-    return model, blob
-
-
-# --------------------------------------------------------------------------------------
-# Planning: sample, decode, reject, verify (paper Sec. IV-C)
-# --------------------------------------------------------------------------------------
-class OutOfTime(RuntimeError):
-    """A planning step was asked to start after its deadline (``time.perf_counter()`` seconds)."""
-
-
-def check_deadline(deadline: float | None, what: str) -> None:
-    if deadline is not None and time.perf_counter() > deadline:
-        raise OutOfTime(f"the time budget ran out before {what}")
-
-
-@dataclass
-class Candidates:
-    """The latents that passed rejection sampling for one target, in sampling order (K of them)."""
-
-    tau: torch.Tensor  # (3,) [m] target
-    theta: float  # [rad] azimuth served by turning joint 1
-    z: torch.Tensor  # (K, m)
-    eta: torch.Tensor  # (K,) [s] release times (plan time)
-    error: torch.Tensor  # (K,) [m] predicted landing errors
-    q: torch.Tensor  # (K, L, 7) [rad] on the planner's grid ``Planner.t``, joint 1 turned by theta
-    n_sampled: int
-    ms: dict  # wall time per phase [ms]: sample, decode, check
-
-    def __len__(self) -> int:
-        return int(self.z.shape[0])
-
-
-@dataclass
-class Plan:
-    """The outcome of one planning call. Only ``chosen`` has passed the dense check."""
-
-    tau: torch.Tensor  # (3,) [m] target
-    theta: float  # [rad] azimuth served by turning joint 1
-    z: torch.Tensor  # (K, m) latents of the K candidates that passed rejection sampling, best first
-    eta: torch.Tensor  # (K,) [s] their release times
-    error: torch.Tensor  # (K,) [m] their predicted landing errors
-    n_candidates: int  # n sampled
-    chosen: int | None  # row of z that passed the dense check; None: no feasible plan
-    ms: dict  # wall time per phase [ms]: sample, decode, check, verify, total
-
-    @property
-    def feasible(self) -> bool:
-        return self.chosen is not None
-
-    @property
-    def n_feasible(self) -> int:
-        return int(self.z.shape[0])
-
-
-class Planner:
-    """Rejection-sampling planner over a trained DMMP (the paper's DMMFP + TMO + RS).
-
-    ``candidates(tau, n)`` samples n latents from p(z | tau), decodes them on a cached grid of
-    ``check_points`` times and keeps those whose 46 rows hold at every point (safety-margined
-    limits) and whose landing error is below ``success_tol``. ``plan(tau, n)`` ranks them by
-    predicted error and verifies the best on a dense grid of at least 1 kHz; a candidate that
-    fails the dense check is dropped and the next one tried, so a plan is never returned as
-    feasible without passing it. Other rankings (the nearest rule of ``plan.py``) take the
-    candidates and call :meth:`verify` themselves.
-
-    The network runs in its own dtype (float32); :meth:`trajectory`, what a robot is sent,
-    runs a float64 copy of the decoder, so that the positions carry no float32 rounding.
-    """
-
-    def __init__(self, model: DMMP, check_points: int = 100, dense_hz: float = 1000.0,
-                 success_tol: float = tt.SUCCESS_TOLERANCE, compiled: bool = False, temperature: float = 1.0):
-        import copy
-
-        if not 0.0 < temperature <= 1.0:
-            raise ValueError(f"temperature must be in (0, 1], got {temperature}")
-        self.temperature = temperature  # of the flow's x0; 1 = the paper's sampler
-        self.model = model.eval()
-        self.decoder64 = copy.deepcopy(model.decoder).double().eval()
-        T = model.cfg.horizon
-        dtype, device = next(model.parameters()).dtype, next(model.parameters()).device
-        self.t = torch.linspace(0.0, T, check_points, dtype=dtype, device=device)
-        self.dense_hz = dense_hz
-        self.t_dense = torch.linspace(0.0, T, int(math.ceil(dense_hz * T)) + 1, dtype=dtype, device=device)
-        self.cache = BasisCache(model.decoder, self.t)
-        self.dense_cache = BasisCache(model.decoder, self.t_dense)
-        # What the robot is sent, in float64, on the same 1 kHz grid: (N_b, L 7) x 4, about 110 MB.
-        t64 = torch.linspace(0.0, T, self.t_dense.shape[0], dtype=torch.float64, device=device)
-        self.dense_cache64 = BasisCache(self.decoder64, t64)
-        self.limits = tt.solver_limits()
-        self.success_tol = success_tol
-        self.compiled = compiled
-
-    def _rows(self, d: Decoded, theta: float) -> torch.Tensor:
-        q = tt.rotate_joint1(d.q, theta) if theta else d.q
-        return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, compiled=self.compiled)
-
-    def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """n latents from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
-        cond = DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
-        return self.model.flow.sample(cond, generator=generator, temperature=self.temperature)
-
-    def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
-                   deadline: float | None = None) -> Candidates:
-        """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep the feasible ones.
-
-        ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
-        :class:`OutOfTime` is raised.
-        """
-        tt.TaskSpace().check(tau)
-        tau = tau.to(dtype=self.t.dtype, device=self.t.device)
-        _, theta_t, _ = tt.polar_from_task(tau)
-        theta = float(theta_t)
-        with torch.no_grad():
-            check_deadline(deadline, "sampling")
-            t0 = time.perf_counter()
-            z = self.sample(tau, n, generator)
-            check_deadline(deadline, "decoding")
-            t1 = time.perf_counter()
-            d = self.cache.decode(self.model.decoder, z)
-            check_deadline(deadline, "the rejection check")
-            t2 = time.perf_counter()
-            ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
-            err, crosses = self.model.decoder.landing_error(z, d.eta, tau, theta)
-            keep = ok_rows & crosses & (err < self.success_tol)
-            t3 = time.perf_counter()
-        q = d.q[keep]
-        return Candidates(tau=tau, theta=theta, z=z[keep], eta=d.eta[keep], error=err[keep],
-                          q=tt.rotate_joint1(q, theta) if theta else q, n_sampled=n,
-                          ms={"sample": 1e3 * (t1 - t0), "decode": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2)})
-
-    def plan(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None) -> Plan:
-        """Plan a throw at ``tau: (3,)`` [m]: the feasible candidate of smallest predicted error."""
-        t0 = time.perf_counter()
-        c = self.candidates(tau, n, generator)
-        order = torch.argsort(c.error)
-        z, err, eta = c.z[order], c.error[order], c.eta[order]
-        t1 = time.perf_counter()
-        chosen = next((i for i in range(z.shape[0]) if self.verify(z[i:i + 1], c.theta)), None)
-        t2 = time.perf_counter()
-        ms = {**c.ms, "verify": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
-        return Plan(tau=c.tau, theta=c.theta, z=z, eta=eta, error=err, n_candidates=n, chosen=chosen, ms=ms)
-
-    def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
-        """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits)."""
-        k = int(math.floor(t_from * self.dense_hz + 1e-9))
-        with torch.no_grad():
-            d = self.dense_cache.decode(self.model.decoder, z, rows=slice(k, None))
-            return bool(self._rows(d, theta).amax() <= 0)
-
-    def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float) -> Decoded:
-        """The throw of ``z: (1, m)`` at times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
-        float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7), eta (1,).
-
-        Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
-        """
-        t = t.to(dtype=torch.float64, device=self.t.device)
-        z = z.to(torch.float64)
-        k = torch.round(t * self.dense_hz)
-        on_grid = bool(((t * self.dense_hz - k).abs() < 1e-6).all()) and bool(
-            ((k >= 0) & (k < self.t_dense.shape[0])).all())
-        with torch.no_grad():
-            if on_grid:
-                k = k.long()
-                consecutive = k.numel() > 0 and bool((torch.diff(k) == 1).all())
-                rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
-                d = self.dense_cache64.decode(self.decoder64, z, rows=rows)
-            else:
-                d = self.decoder64(z, t)
-        return Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)

@@ -20,7 +20,8 @@ The file (SPEC section 6; JSON messages with ``jsonschema`` schemas, zstd chunks
   ``names`` (panda_joint1..7), ``position`` [rad], ``velocity`` [rad/s], ``acceleration``
   [rad/s^2], ``jerk`` [rad/s^3] and ``effort`` [N m] (rigid-body inverse dynamics of
   ``robot.inverse_dynamics``, no friction), 7 numbers each.
-- ``/plan`` (``dmmp.Plan``): one message per plan, at its stamp (0 for the first plan, the
+- ``/plan`` (``dmmp.PlanMessage``; logs written before the name changed say ``dmmp.Plan``, and
+  read the same): one message per plan, at its stamp (0 for the first plan, the
   switch time for a replan); 3-vectors as ``{x, y, z}`` objects, the release time as
   ``{sec, nsec}`` on the log's timeline. The last plan is the one executed.
 - ``/tf`` (``foxglove.FrameTransforms``) at 50 Hz: the pose of every frame of
@@ -59,7 +60,8 @@ TOPIC_PLAN = "/plan"
 TOPIC_TF = "/tf"
 TOPIC_SCENE = "/scene"
 SCHEMA_JOINTS = "dmmp.JointTrajectoryPoint"
-SCHEMA_PLAN = "dmmp.Plan"
+SCHEMA_PLAN = "dmmp.PlanMessage"
+OLD_SCHEMA_NAMES = {TOPIC_PLAN: ("dmmp.Plan",)}  # earlier names of a schema, still read
 SCHEMA_TF = "foxglove.FrameTransforms"
 SCHEMA_SCENE = "foxglove.SceneUpdate"
 TOPIC_SCHEMAS = {TOPIC_JOINTS: SCHEMA_JOINTS, TOPIC_PLAN: SCHEMA_PLAN, TOPIC_TF: SCHEMA_TF,
@@ -644,7 +646,8 @@ def _read(f, path: str) -> Log:
         found[channel.topic] = (schema.name if schema is not None else "", channel.message_encoding)
     for topic in (TOPIC_JOINTS, TOPIC_PLAN):
         want = (TOPIC_SCHEMAS[topic], "json")
-        if found.get(topic) != want:
+        names = (want[0], *OLD_SCHEMA_NAMES.get(topic, ()))
+        if found.get(topic) not in [(name, "json") for name in names]:
             have = ", ".join(f"{k} ({v[0] or 'no schema'})" for k, v in sorted(found.items())) or "none"
             raise LogError(f"{path}: not a DMMP plan log: needs topic {topic} with schema {want[0]} (JSON); "
                            f"the file has {have} (written by {header.library!r})")

@@ -14,7 +14,7 @@ Usage::
     python replay.py runs/plan.mcap --plot fig7.png      # the paper's Fig. 7: trajectories vs limits
     python replay.py runs/plan.mcap --gui                # watch it (PyBullet GUI, real time)
 
-Exit codes: 0 = the ball lands within ``throw_task.SUCCESS_TOLERANCE`` (0.04 m) and every check
+Exit codes: 0 = the ball lands within ``spec.SUCCESS_TOLERANCE`` (0.04 m) and every check
 holds; 1 = a check fails (the report says which, where and by how much); 2 = the file is
 missing, unreadable, truncated, not MCAP or not a plan log, or the arguments are bad.
 
@@ -41,7 +41,7 @@ capsules: a throw the capsules pass can touch here, see tests/test_robot.py); th
 derivatives against differences of the logged signal (a jerk that steps within the jerk
 limit, as Ruckig's does, is admitted: see :func:`_fd_check`, :func:`_bracket_check`); the
 plan's release state against PyBullet's TCP; and the landing error in the plane z = h against
-``throw_task.SUCCESS_TOLERANCE``.
+``spec.SUCCESS_TOLERANCE``.
 
 Robot-ready (:func:`robot_ready_checks`): what a 1 kHz joint-position controller (libfranka,
 franky, franka_ros) sees when it is sent the logged positions: the stream is at 1 kHz, the
@@ -64,7 +64,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import robot
-import throw_task as tt
+import spec
 from planlog import BALL_RADIUS, Log, LogError, read_log
 
 
@@ -560,7 +560,7 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
         _joint_check("joint velocity", log.dq, limits.dq_max, t, "rad/s", "logged, every sample"),
         _joint_check("joint acceleration", log.ddq, limits.ddq_max, t, "rad/s^2", "logged, every sample"),
         _joint_check("joint jerk", log.dddq, limits.dddq_max, t, "rad/s^3", "logged, every sample"),
-        _joint_check("joint torque", m.series.torque, limits.tau_max, t, "N m",
+        _joint_check("joint torque", m.series.torque, limits.torque_max, t, "N m",
                      "PyBullet calculateInverseDynamics, robot.urdf_text inertials, every sample"),
     ]
     agree = np.abs(m.series.torque - log.effort)
@@ -605,10 +605,10 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
     how = f"PyBullet ball at {config.physics_rate:g} Hz; distance to the target in the plane z = h"
     if m.landing is not None:
         error = float(np.linalg.norm(m.landing[:2] - np.array(plan.target[:2])))
-        checks.append(CheckResult("landing", error < tt.SUCCESS_TOLERANCE, error, tt.SUCCESS_TOLERANCE, "<=",
-                                  "m", m.landing_time, "ball", how))
+        tol = spec.SUCCESS_TOLERANCE
+        checks.append(CheckResult("landing", error < tol, error, tol, "<=", "m", m.landing_time, "ball", how))
     else:
-        checks.append(CheckResult("landing", False, math.inf, tt.SUCCESS_TOLERANCE, "<=", "m", None, "ball",
+        checks.append(CheckResult("landing", False, math.inf, spec.SUCCESS_TOLERANCE, "<=", "m", None, "ball",
                                   f"never came down through z = {plan.target[2]:.3f} m: {m.failure}"))
     return checks
 
@@ -653,7 +653,7 @@ def plot(log: Log, report: Report, path: str) -> None:
         ("position\n(q - mid) / half range", log.t, (log.q - 0.5 * (lo + hi)) / (0.5 * (hi - lo))),
         ("velocity / limit", log.t, log.dq / np.array(lim.dq_max)),
         ("acceleration / limit", log.t, log.ddq / np.array(lim.ddq_max)),
-        ("torque / limit", log.t, report.series.torque / np.array(lim.tau_max)),
+        ("torque / limit", log.t, report.series.torque / np.array(lim.torque_max)),
     ]
     fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
     for ax, (label, t, y) in zip(axes, panels):

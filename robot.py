@@ -7,7 +7,7 @@ implemented in PyTorch"). The numbers are those of ``../shared/SPEC.md`` section
 Conventions
 -----------
 - Units: rad, rad/s, rad/s^2, rad/s^3, m, m/s, N m, kg.
-- World frame = base frame (``link0``), z up, gravity 9.81 m/s^2 along -z.
+- World frame = base frame (``link0``), z up, gravity ``spec.GRAVITY`` = 9.81 m/s^2 along -z.
 - Craig (modified) DH: T(i-1 -> i) = Rx(alpha) Tx(a) Rz(q_i) Tz(d). Joint i turns about
   the z axis of frame i. The URDF link frames of pybullet_data's ``panda.urdf`` are exactly
   these frames, which is what the tests check.
@@ -23,7 +23,7 @@ Usage
 >>> q = torch.zeros(4, 7)
 >>> kin = robot.forward_kinematics(q)
 >>> kin.p_world_frame[:, robot.FRAMES.index("tcp")]      # (4, 3) [m]
->>> tau = robot.inverse_dynamics(q, q, q)                 # gravity torques (4, 7) [N m]
+>>> torque = robot.inverse_dynamics(q, q, q)              # gravity torques (4, 7) [N m]
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
+
+import spec
 
 FRAMES = ("link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7",
           "flange", "hand", "tcp")
@@ -67,7 +69,7 @@ class PandaLimits:
     dq_max: tuple = (2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100)  # [rad/s]
     ddq_max: tuple = (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0)  # [rad/s^2]
     dddq_max: tuple = (7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0)  # [rad/s^3]
-    tau_max: tuple = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [N m]
+    torque_max: tuple = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [N m]
     # Cartesian limits, doubled from the datasheet's 1.7 m/s and 2.5 rad/s as in the paper.
     v_max: float = 3.4  # [m/s] linear speed of `cartesian_point`
     w_max: float = 5.0  # [rad/s] angular speed of the hand
@@ -79,7 +81,7 @@ class PandaLimits:
     min_floor_clearance: float = 0.0  # [m] lowest capsule surface (link3..hand) above z = 0
 
     def __post_init__(self):
-        for name in ("q_min", "q_max", "dq_max", "ddq_max", "dddq_max", "tau_max"):
+        for name in ("q_min", "q_max", "dq_max", "ddq_max", "dddq_max", "torque_max"):
             value = getattr(self, name)
             if len(value) != N_JOINTS:
                 raise ValueError(f"PandaLimits.{name} needs {N_JOINTS} values, got {len(value)}")
@@ -100,7 +102,7 @@ class PandaLimits:
             dq_max=tuple(k * x for x in self.dq_max),
             ddq_max=tuple(k * x for x in self.ddq_max),
             dddq_max=tuple(k * x for x in self.dddq_max),
-            tau_max=tuple(k * x for x in self.tau_max),
+            torque_max=tuple(k * x for x in self.torque_max),
             v_max=k * self.v_max,
             w_max=k * self.w_max,
             min_self_distance=self.min_self_distance + m.distance,
@@ -170,7 +172,7 @@ class PandaModel:
     hand_mass: float = 0.73  # [kg] Franka Hand as a rigid load
     hand_com: tuple = (-0.01, 0.0, 0.03)  # [m] in the hand frame
     hand_inertia: tuple = (0.001, 0.0, 0.0, 0.0025, 0.0, 0.0017)  # [kg m^2] about its COM
-    gravity: float = 9.81  # [m/s^2] along -z of the world
+    gravity: float = spec.GRAVITY  # [m/s^2] along -z of the world
     capsules: tuple = _CAPSULES
     checked_link_pairs: tuple = _CHECKED_LINK_PAIRS
     floor_capsules: tuple = _FLOOR_CAPSULES
@@ -467,7 +469,7 @@ def wrist_velocity(q: torch.Tensor, dq: torch.Tensor, model: PandaModel = PANDA)
 # Dynamics
 # --------------------------------------------------------------------------------------
 def _rnea(kin: Kinematics, dqs: torch.Tensor, ddqs: torch.Tensor, model: PandaModel) -> torch.Tensor:
-    """Internal RNEA: ``dqs, ddqs: (7, N)`` -> tau (7, N) [N m].
+    """Internal RNEA: ``dqs, ddqs: (7, N)`` -> torques (7, N) [N m].
 
     Newton-Euler in world coordinates, vectorised over the links: the outward recursion
     is a cumulative sum of joint contributions, the inward one a reverse cumulative sum
@@ -508,9 +510,9 @@ def inverse_dynamics_from_kinematics(kin: Kinematics, dq: torch.Tensor, ddq: tor
 
 def inverse_dynamics(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor,
                      model: PandaModel = PANDA) -> torch.Tensor:
-    """Rigid-body torques tau = M(q) ddq + C(q, dq) dq + g(q) (no friction).
+    """Rigid-body torques M(q) ddq + C(q, dq) dq + g(q) (no friction).
 
-    ``q, dq, ddq: (..., 7) [rad, rad/s, rad/s^2] -> tau: (..., 7) [N m]``.
+    ``q, dq, ddq: (..., 7) [rad, rad/s, rad/s^2] -> torque: (..., 7) [N m]``.
     """
     check_same_shape(q, ("dq", dq), ("ddq", ddq))
     return inverse_dynamics_from_kinematics(forward_kinematics(q, model), dq, ddq, model)
@@ -625,7 +627,7 @@ def floor_clearance(kin: Kinematics, model: PandaModel = PANDA) -> torch.Tensor:
 class StateChecks:
     """Everything the constraint rows need beyond q, dq, ddq, dddq, for N states (internal layout)."""
 
-    tau: torch.Tensor  # (7, N) [N m]
+    torque: torch.Tensor  # (7, N) [N m] joint torques by RNEA
     v_point: torch.Tensor  # (3, N) [m/s] linear velocity of the Cartesian-limit point
     w_hand: torch.Tensor  # (3, N) [rad/s]
     self_distance: torch.Tensor  # (N,) [m]
@@ -642,7 +644,7 @@ def state_checks(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, point_
     kin = _forward_kinematics(qs, torch.Size([qs.shape[1]]), model)
     v, w = _velocity(kin, dqs, point_frame)
     d, A, B = _pair_distances(kin, model)
-    return StateChecks(tau=_rnea(kin, dqs, ddqs, model), v_point=v, w_hand=w,
+    return StateChecks(torque=_rnea(kin, dqs, ddqs, model), v_point=v, w_hand=w,
                        self_distance=d.amin(0), floor_clearance=_floor_clearance(A, B, model))
 
 

@@ -6,7 +6,7 @@ optimisation) and ``train.py`` (the learning loops).
 
 Conventions
 -----------
-- Units: m, s, rad. World frame = robot base, z up; gravity 9.81 m/s^2 along -z.
+- Units: m, s, rad. World frame = robot base, z up; gravity ``spec.GRAVITY`` = 9.81 m/s^2 along -z.
 - A task is the target box centre ``tau = (x, y, z) = (r cos theta, r sin theta, h)``.
   The model is trained at theta = 0; any theta is served by turning joint 1 by theta
   (:func:`rotate_joint1`), which must still respect joint 1's limits. Rotating about the
@@ -27,7 +27,7 @@ rows         cat.    value
 14-20        JVL     |dq| / dq_max - 1
 21-27        JAL     |ddq| / ddq_max - 1
 28-34        JJL     |dddq| / dddq_max - 1
-35-41        JTL     |tau| / tau_max - 1, tau from RNEA (no friction)
+35-41        JTL     |torque| / torque_max - 1, RNEA (no friction)
 42           CVL     |v_point| / v_max - 1, point = wrist by default (SPEC section 2)
 43           CVL     |w_hand| / w_max - 1
 44           COL     (d_min - min capsule self-distance) / 0.1 m
@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import torch
 
 import robot
+import spec
 
 N_CONSTRAINTS = 46
 CATEGORIES = ("JL", "JVL", "JAL", "JJL", "CVL", "JTL", "COL", "FLR")
@@ -55,7 +56,7 @@ CATEGORY_ROWS = {
     "JTL": slice(35, 42), "CVL": slice(42, 44), "COL": slice(44, 45), "FLR": slice(45, 46),
 }
 DISTANCE_SCALE = 0.1  # [m] one unit of the COL and FLR rows
-SUCCESS_TOLERANCE = 0.04  # [m] a throw succeeds when its task error is below this (paper Sec. IV-C)
+SUCCESS_TOLERANCE = spec.SUCCESS_TOLERANCE  # [m] 0.04: a throw succeeds below this error (paper Sec. IV-C)
 _POINT_FRAME = {"wrist": "link7", "flange": "flange", "tcp": "tcp"}
 
 
@@ -156,7 +157,7 @@ class Crossing:
 
 
 def ballistic_crossing(p: torch.Tensor, v: torch.Tensor, h: torch.Tensor | float,
-                       gravity: float = 9.81) -> Crossing:
+                       gravity: float = spec.GRAVITY) -> Crossing:
     """Drag-free flight from release position ``p`` and velocity ``v``, both (..., 3).
 
     The ball comes down through z = h at the larger root of p_z + v_z t - g t^2 / 2 = h,
@@ -193,7 +194,7 @@ def release_state(q_eta: torch.Tensor, dq_eta: torch.Tensor, model: robot.PandaM
 
 def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
                model: robot.PandaModel = robot.PANDA, task_space: TaskSpace | None = TaskSpace(),
-               gravity: float = 9.81) -> tuple[torch.Tensor, torch.Tensor]:
+               gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance (...,) [m] from the ball's crossing of z = h to the target, and ``crosses`` (...,).
 
     ``q_eta, dq_eta: (..., 7)`` release state, ``tau: (..., 3)`` target (broadcast). Where the
@@ -217,7 +218,7 @@ class ObjectiveConfig:
     # w1 of J: small enough that a 1 cm task error (1e-4 m^2) dominates the integrated
     # squared jerk of a typical throw (~1e4-1e5 rad^2/s^5). The paper gives no value.
     w_jerk: float = 1e-9
-    gravity: float = 9.81  # [m/s^2]
+    gravity: float = spec.GRAVITY  # [m/s^2]
 
 
 @dataclass
@@ -299,7 +300,7 @@ def _constraint_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dd
         dqs.abs() / lim("dq_max") - 1.0,
         ddqs.abs() / lim("ddq_max") - 1.0,
         dddqs.abs() / lim("dddq_max") - 1.0,
-        sc.tau.abs() / lim("tau_max") - 1.0,
+        sc.torque.abs() / lim("torque_max") - 1.0,
         torch.stack([_safe_norm(sc.v_point) / limits.v_max - 1.0,
                      _safe_norm(sc.w_hand) / limits.w_max - 1.0,
                      (limits.min_self_distance - sc.self_distance) / DISTANCE_SCALE,

@@ -11,16 +11,13 @@ Commands:
     python train.py collect --cluster local:2        # the same on Dask: 2 worker processes here
     python train.py collect --cluster tcp://HOST:8786  # ... or on a running scheduler (cluster.py)
 
-Collection works task by task: all runs of one task form one Adam batch (``trajopt.adam``),
-whose initialisations come from ``seed * 100003 + task`` only, so a task gives the same
-throws whichever process or machine runs it, and the dataset is the same bit for bit
-(``ThrowDataset.digest``) in this process or on a cluster. Each finished task is written to
-``<workdir>/units/task_XX.pt`` at once, atomically; a killed run resumes where it stopped.
-Only throws that pass the dense check (1,001 points over [0, T], safety-margined limits,
-error < 1 cm) are kept. The merged dataset is one file (``trajopt.ThrowDataset``, format
-version 1).
+Collection works task by task (``collect.py``; ``cluster.py`` with ``--cluster``): each task is
+one unit, written to ``<workdir>/units/task_XX.pt`` as it finishes, so a killed run resumes
+where it stopped, and the merged dataset (``trajopt.ThrowDataset``) is the same bit for bit
+(``ThrowDataset.digest``) in this process or on a cluster. This script only parses its
+command line.
 
-Steps 2-4 write ``<out-dir>/{fit,flow,tmo}.pt`` (``dmmp.save_checkpoint``) and a training
+Steps 2-4 write ``<out-dir>/{fit,flow,tmo}.pt`` (``checkpoint_io.save_checkpoint``) and a training
 curve per stage (``curve_<stage>.csv`` and ``.png``); a finished stage is loaded, not rerun,
 and a stage in progress resumes from its last partial checkpoint (every 500 steps). The
 final model is copied to ``checkpoints/dmmp.pt`` (``dmmp_<preset>.pt`` for other presets).
@@ -43,136 +40,14 @@ import time
 import torch
 
 import baselines
+import collect
+import checkpoint_io
 import dmmp
 import throw_task as tt
 import trajopt
 
 DEFAULT_DATASET = os.path.join("data", "throws.pt")
 DEFAULT_WORKDIR = os.path.join("runs", "collect")
-
-
-@dataclasses.dataclass(frozen=True)
-class CollectConfig:
-    """What a collection run does; stored in every unit and in the dataset."""
-
-    runs_per_task: int = 128  # N optimisations per task (the paper: 300); about 5 min for all 40 tasks
-    seed: int = 0  # base seed; task i uses seed * 100003 + i
-    max_iters: int = 1500  # Adam iterations before a run gives up
-    n_points: int = 40  # collocation points per Adam iteration
-    compiled: bool = True  # torch.compile the constraint vector: 2x faster after a ~1.5 min compile
-    tasks: str = "seen"  # which grid: "seen" (40 tasks) or "unseen" (27 tasks)
-    first_tasks: int = 0  # only the first k tasks of the grid (0: all); for smoke tests
-    curve: str = "eq2"  # trajopt.CurveConfig.form: "eq2" (the paper's) or "c2" (zero end acceleration)
-
-
-def _tasks(cfg: CollectConfig) -> torch.Tensor:
-    grids = {"seen": tt.seen_tasks, "unseen": tt.unseen_tasks}
-    if cfg.tasks not in grids:
-        raise ValueError(f"unknown task grid {cfg.tasks!r}; accepted: {', '.join(grids)}")
-    tasks = grids[cfg.tasks](torch.float32)
-    return tasks[:cfg.first_tasks] if cfg.first_tasks > 0 else tasks
-
-
-def collect_task(task_index: int, tau: torch.Tensor, cfg: CollectConfig, log=print) -> trajopt.ThrowDataset:
-    """Run ``cfg.runs_per_task`` optimisations of task ``task_index`` (``tau: (3,)`` [m]); keep the
-    valid ones. Deterministic: the same (cfg, task_index) gives the same throws anywhere."""
-    seed = cfg.seed * 100_003 + task_index
-    n = cfg.runs_per_task
-    adam_cfg = trajopt.AdamConfig(max_iters=cfg.max_iters, n_points=cfg.n_points, compiled=cfg.compiled,
-                                  seed=seed)
-    start = time.perf_counter()
-    curve = trajopt.CurveConfig(form=cfg.curve)
-    res = trajopt.adam(tau.expand(n, 3), trajopt.initial_params(n, seed=seed, config=curve), adam_cfg,
-                       curve=curve)
-    elapsed = time.perf_counter() - start
-    ok = res.converged
-    k = int(ok.sum())
-    return trajopt.ThrowDataset(
-        q0=res.params.q0[ok], qT=res.params.qT[ok], w=res.params.w[ok], eta=res.params.eta[ok],
-        tau=tau.expand(k, 3).clone(), task_index=torch.zeros(k, dtype=torch.long),
-        run_index=torch.nonzero(ok).flatten(), iterations=res.iterations[ok], seconds=res.seconds[ok],
-        error=res.error[ok], tasks=tau.reshape(1, 3).clone(), attempts=torch.tensor([n]),
-        valid=torch.tensor([k]), task_seconds=torch.tensor([elapsed], dtype=torch.float64),
-        config={"collect": dataclasses.asdict(cfg), "adam": dataclasses.asdict(adam_cfg),
-                "curve": dataclasses.asdict(curve), "task_index": task_index})
-
-
-def _unit_path(workdir: str, i: int) -> str:
-    return os.path.join(workdir, "units", f"task_{i:02d}.pt")
-
-
-def _load_unit(path: str, cfg: CollectConfig) -> trajopt.ThrowDataset:
-    unit = trajopt.ThrowDataset.load(path)
-    made_with = unit.config.get("collect")
-    if made_with != dataclasses.asdict(cfg):
-        raise ValueError(f"{path} was collected with {made_with}, not {dataclasses.asdict(cfg)}. "
-                         "Use the same settings to resume, or a fresh --workdir.")
-    return unit
-
-
-def pending(cfg: CollectConfig, workdir: str) -> tuple[list[int], list[int]]:
-    """(finished, to do) task indices of a collection in ``workdir``; refuses units made with
-    other settings. Creates ``<workdir>/units``."""
-    tasks = _tasks(cfg)
-    os.makedirs(os.path.join(workdir, "units"), exist_ok=True)
-    done = [i for i in range(tasks.shape[0]) if os.path.exists(_unit_path(workdir, i))]
-    for i in done:
-        _load_unit(_unit_path(workdir, i), cfg)  # refuse to mix settings
-    return done, [i for i in range(tasks.shape[0]) if i not in done]
-
-
-class Progress:
-    """One line per finished unit: its task, its valid throws, done / total, rate, time left."""
-
-    def __init__(self, cfg: CollectConfig, n_done: int, n_todo: int, log=print):
-        self.tasks, self.cfg, self.log = _tasks(cfg), cfg, log
-        self.n_done, self.n_todo, self.finished, self.valid = n_done, n_todo, 0, 0
-        self.start = time.perf_counter()
-
-    def unit(self, i: int, unit: trajopt.ThrowDataset) -> None:
-        self.finished += 1
-        self.valid += len(unit)
-        elapsed = time.perf_counter() - self.start
-        rate = self.finished / elapsed  # units per second, this run
-        left = (self.n_todo - self.finished) / rate
-        r, h = float(torch.linalg.vector_norm(self.tasks[i, :2])), float(self.tasks[i, 2])
-        self.log(f"  task {i:2d} (r={r:.2f}, h={h:.2f}): {len(unit):3d}/{self.cfg.runs_per_task} valid in "
-                 f"{float(unit.task_seconds[0]):6.1f} s | {self.n_done + self.finished}/"
-                 f"{self.n_done + self.n_todo} tasks, {self.valid} valid this run, "
-                 f"{60 * rate:.2f} tasks/min, ~{left / 60:.1f} min left", flush=True)
-
-
-def collect(cfg: CollectConfig, workdir: str, log=print) -> None:
-    """Collect, in this process, every task of ``cfg`` that has no unit in ``workdir`` yet."""
-    done, todo = pending(cfg, workdir)
-    log(f"collect: {len(done) + len(todo)} tasks, {len(done)} already done, {cfg.runs_per_task} runs each, "
-        f"in this process ({torch.get_num_threads()} torch threads), into {workdir}")
-    progress = Progress(cfg, len(done), len(todo), log)
-    tasks = _tasks(cfg)
-    for i in todo:
-        unit = collect_task(i, tasks[i], cfg, log)
-        unit.save(_unit_path(workdir, i))
-        progress.unit(i, unit)
-
-
-def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.ThrowDataset:
-    """Join the finished units of every task into one dataset at ``out``."""
-    tasks = _tasks(cfg)
-    missing = [i for i in range(tasks.shape[0]) if not os.path.exists(_unit_path(workdir, i))]
-    if missing:
-        raise ValueError(f"cannot merge: tasks {missing} have no unit in {workdir}/units; "
-                         "finish the collection first (python train.py collect, same settings)")
-    units = [_load_unit(_unit_path(workdir, i), cfg) for i in range(tasks.shape[0])]
-    data = trajopt.ThrowDataset.concatenate(units, {
-        "collect": dataclasses.asdict(cfg), "adam": units[0].config["adam"],
-        "curve": units[0].config["curve"], "command": " ".join(sys.argv),
-        "limits": "throw_task.solver_limits()", "dense_points": trajopt.AdamConfig().dense_points})
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    data.save(out)
-    log(f"merge: {len(data)} valid throws over {tasks.shape[0]} tasks "
-        f"(min {int(data.valid.min())}, max {int(data.valid.max())} per task) -> {out}, "
-        f"digest {data.digest()[:16]}")
-    return data
 
 
 # --------------------------------------------------------------------------------------
@@ -305,7 +180,7 @@ class DatasetStates:
     t: torch.Tensor  # (L,) [s]
 
 
-def _dataset_states(data: trajopt.ThrowDataset, points: int, device) -> DatasetStates:
+def dataset_states(data: trajopt.ThrowDataset, points: int, device) -> DatasetStates:
     """The dataset's trajectories on ``points`` uniform times (its own curve form)."""
     t = trajopt.dense_times(points, dtype=torch.float32)
     with torch.no_grad():
@@ -430,7 +305,7 @@ def _loop(stage: str, steps: int, model, params, lr: float, step_fn, out_dir: st
 def _fit_autoencoder(model, data, cfg: FitConfig, out_dir: str, log, seed: int, device, recon) -> None:
     """The fit loop shared by DMMP and the baselines: encoder input standardisation, then
     ``recon(z, idx, states)`` plus ``cfg.task_latent_weight`` |z[:, :2] - task coordinates|^2."""
-    ds = _dataset_states(data, model.cfg.encoder_points, device)
+    ds = dataset_states(data, model.cfg.encoder_points, device)
     q, eta = ds.q, ds.eta
     x = torch.cat([q.flatten(1), eta[:, None]], 1)
     model.encoder.in_mean.copy_(x.mean(0))
@@ -500,7 +375,7 @@ def reconstruction_objective(model, cfg: FitConfig):
 
 def fit_flow(model, data, cfg: FlowConfig, out_dir: str, log=print, seed: int = 0, device="cpu") -> None:
     """Step 3: p(z | tau) by flow matching on the frozen encoder's latents."""
-    ds = _dataset_states(data, model.cfg.encoder_points, device)
+    ds = dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z = model.encoder(ds.q, ds.eta)
     cond = dmmp.DMMP.condition(ds.tau)
@@ -525,7 +400,7 @@ def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.Ta
 def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, log=print, seed: int = 0,
                                      device="cpu") -> None:
     """Step 4 (TMO): only the decoder learns; encoder and flow stay frozen."""
-    ds = _dataset_states(data, model.cfg.encoder_points, device)
+    ds = dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z_data = model.encoder(ds.q, ds.eta)
     M, T = ds.q.shape[0], model.cfg.horizon
@@ -580,7 +455,7 @@ def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, e
     or run ``train() -> dict | None`` and save the model there with ``extra``, the stage's time
     and whatever ``train`` returned."""
     if os.path.exists(path):
-        loaded, blob = dmmp.load_checkpoint(path, kinds=kinds)
+        loaded, blob = checkpoint_io.load_checkpoint(path, kinds=kinds)
         made = blob.get("extra", {})
         if made.get("preset") != preset_name:
             raise ValueError(f"{path} belongs to preset {made.get('preset')!r}, not {preset_name!r}; "
@@ -611,7 +486,8 @@ def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, e
     model.train()
     more = train() or {}
     seconds = time.perf_counter() - t0
-    dmmp.save_checkpoint(path, model, stage=name, extra={**extra, **more, f"{name}_seconds": seconds})
+    extra = {**extra, **more, f"{name}_seconds": seconds}
+    checkpoint_io.save_checkpoint(path, model, stage=name, extra=extra)
     log(f"stage {name}: {seconds:.0f} s, checkpoint {path}")
 
 
@@ -675,7 +551,7 @@ def fit_mixtures(model, data, out_dir: str, log=print, seed: int = 0, device="cp
     """
     import csv
 
-    ds = _dataset_states(data, model.cfg.encoder_points, device)
+    ds = dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z = model.encoder(ds.q, ds.eta)
     cond = dmmp.DMMP.condition(ds.tau)
@@ -742,7 +618,7 @@ def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, log=pr
 
 
 def _add_collect_args(ap: argparse.ArgumentParser) -> None:
-    d = CollectConfig()
+    d = collect.CollectConfig()
     ap.add_argument("--runs-per-task", type=int, default=d.runs_per_task, help="N optimisations per task")
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--max-iters", type=int, default=d.max_iters)
@@ -756,12 +632,12 @@ def _add_collect_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default=DEFAULT_DATASET, help="the merged dataset file")
 
 
-def _collect_config(args) -> CollectConfig:
+def _collect_config(args) -> collect.CollectConfig:
     if args.runs_per_task < 1 or args.max_iters < 1 or args.points < 2:
         raise SystemExit("train.py: --runs-per-task and --max-iters must be >= 1, --points >= 2")
-    return CollectConfig(runs_per_task=args.runs_per_task, seed=args.seed, max_iters=args.max_iters,
-                         n_points=args.points, compiled=not args.no_compile, tasks=args.tasks,
-                         first_tasks=args.first_tasks, curve=args.curve)
+    return collect.CollectConfig(runs_per_task=args.runs_per_task, seed=args.seed, max_iters=args.max_iters,
+                                 n_points=args.points, compiled=not args.no_compile, tasks=args.tasks,
+                                 first_tasks=args.first_tasks, curve=args.curve)
 
 
 def main(argv=None) -> int:
@@ -800,13 +676,13 @@ def main(argv=None) -> int:
             return _train(args)
         cfg = _collect_config(args)
         if args.cluster is None:
-            collect(cfg, args.workdir)
+            collect.collect(cfg, args.workdir)
         else:
             import cluster  # Dask is needed only here
 
             cluster.collect(cfg, args.workdir, cluster.parse_address(args.cluster),
                             timeout=args.connect_timeout)
-        merge(cfg, args.workdir, args.out)
+        collect.merge(cfg, args.workdir, args.out)
     except (ValueError, FileNotFoundError) as exc:
         print(f"train.py: {exc}", file=sys.stderr)
         return 2

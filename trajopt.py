@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 import robot
+import spec
 import throw_task as tt
 
 
@@ -169,8 +170,9 @@ def initial_params(n: int, seed: int, limits: robot.PandaLimits | None = None,
 
 
 def release_bounds(curve: CurveConfig = CurveConfig()) -> tuple[float, float]:
-    """Bounds on eta [s] shared by every solver: 4 % of T from either end, inside (0, T)."""
-    return 0.04 * curve.horizon, 0.96 * curve.horizon
+    """Bounds on eta [s] shared by every solver: 4 % of T from either end, inside (0, T)
+    (``spec.release_bounds`` of the curve's horizon)."""
+    return spec.release_bounds(curve.horizon)
 
 
 # --------------------------------------------------------------------------------------

@@ -26,7 +26,8 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-import dmmp  # noqa: E402
+import checkpoint_io  # noqa: E402
+
 from bench.common import publish  # noqa: E402
 import throw_task as tt  # noqa: E402
 import train  # noqa: E402
@@ -66,8 +67,8 @@ def main(argv=None) -> int:
         med = statistics.median(iters) if iters else float("nan")
         lines.append(f"| {form} | {len(args.tasks)} | {found} / {len(args.tasks) * args.runs} | {med:.0f} | "
                      f"{statistics.median(secs):.1f} |")
-    model, _ = dmmp.load_checkpoint(args.checkpoint)
-    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
+    ds = train.dataset_states(data, model.cfg.encoder_points, "cpu")
     every = torch.arange(0, len(data), 5)
     t = torch.linspace(0.0, model.cfg.horizon, 1001)
     with torch.no_grad():

@@ -25,6 +25,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import checkpoint_io  # noqa: E402
+
+from planner import Planner, PlannerConfig  # noqa: E402
+
 import dmmp  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
@@ -62,15 +66,15 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join("results", "dmmp.md"))
     args = ap.parse_args(argv)
 
-    model, _ = dmmp.load_checkpoint(args.checkpoint)
+    model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     rows_of = {"DMMFP + TMO": model}
     if args.before_tmo and os.path.exists(args.before_tmo):
-        rows_of = {"DMMFP": dmmp.load_checkpoint(args.before_tmo)[0], **rows_of}
+        rows_of = {"DMMFP": checkpoint_io.load_checkpoint(args.before_tmo)[0], **rows_of}
     t_dense = torch.linspace(0, model.cfg.horizon, 1001)
     grids = {"seen": tt.seen_tasks(torch.float32), "unseen": tt.unseen_tasks(torch.float32)}
     table, kept_all, plan_ms, adam_s = {}, {}, [], []
-    planner = dmmp.Planner(model, compiled=args.compile, temperature=args.temperature)
-    planner.plan(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
+    planner = Planner(model, PlannerConfig(compiled=args.compile, temperature=args.temperature))
+    planner.select(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
     for grid, tasks in grids.items():
         for name, m in rows_of.items():
             parts = []
@@ -82,7 +86,7 @@ def main(argv=None) -> int:
             table[(name, grid)] = tt.summarise(parts)
         parts, kept = [], []
         for i, tau in enumerate(tasks):
-            plan = planner.plan(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i))
+            plan = planner.select(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i))
             plan_ms.append(plan.ms["total"])
             kept.append(plan.n_feasible)
             if plan.n_feasible:

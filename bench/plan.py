@@ -1,8 +1,10 @@
 """Planning and re-targeting times of plan.py, as bounds: p50, p99 and max over many trials.
 
-- planning: ``plan.plan_throw`` for n = 100 (sample, decode, 100-point rejection check, dense
-  1 kHz verification of the chosen plan). Target: <= 25 ms median, compiled.
-- re-targeting: ``plan.retarget`` with the default ``TransitionConfig`` (its hard time budget
+- planning: ``Planner.plan`` for n = 100 (sample, decode, 100-point rejection check, dense
+  1 kHz verification of the chosen plan), up to the chosen plan (``plan_ms``), and with the
+  float64 1 kHz check of the executed throw that every call ends with (``+ check``).
+  Target: <= 25 ms median, compiled.
+- re-targeting: ``Planner.retarget`` with the default ``PlannerConfig`` (its hard time budget
   included): the state at the switch, 100 candidates for the new target, the nearest rule, a
   dense check of the chosen candidate from t*, Ruckig transitions and their 1 kHz check.
   Targets: max <= 100 ms eager, p50 <= 25 ms compiled. A call that runs out of its budget
@@ -37,9 +39,11 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-import dmmp  # noqa: E402
+import checkpoint_io  # noqa: E402
+
+from planner import NoFeasiblePlan, Planner, PlannerConfig, on_grid  # noqa: E402
+
 from bench.common import pct, publish  # noqa: E402
-import plan  # noqa: E402
 import throw_task as tt  # noqa: E402
 
 
@@ -66,23 +70,26 @@ def row(name: str, xs: list, target: str, extra: str = "") -> str:
 
 def time_planner(planner, trials: int, n: int, seed: int) -> dict:
     g = torch.Generator().manual_seed(seed)
-    plan.warm_up(planner)
-    out = {"plan": [], "replan": [], "kept": 0, "reasons": {}, "no_plan": 0, "durations": []}
-    for _ in range(trials):
+    planner.warm_up()
+    out = {"plan": [], "checked": [], "replan": [], "kept": 0, "reasons": {}, "no_plan": 0, "durations": []}
+    for k in range(trials):
         tau1, tau2, u = random_pair(g)
         try:
-            throw = plan.plan_throw(planner, tau1, n, g)
-        except plan.NoFeasiblePlan:
+            throw = planner.plan(tau1, n, generator=g)
+        except NoFeasiblePlan:
             out["no_plan"] += 1
             continue
-        out["plan"].append(throw.plan_ms)
-        at = plan._on_grid((0.3 + 0.5 * u) * throw.release_time)
-        at = min(at, math.floor(plan.last_safe_switch(throw) * 1e3) / 1e3)
-        moved = plan.retarget(planner, throw, tau2, at, n, g)
+        out["plan"].append(throw.schedule.plan_ms)
+        out["checked"].append(throw.schedule.plan_ms + throw.check_ms)
+        at = on_grid((0.3 + 0.5 * u) * throw.release_time)
+        safe = throw.schedule.last_safe_switch(planner.config.safe_switch_margin)
+        at = min(at, math.floor(safe * 1e3) / 1e3)
+        moved = planner.retarget(throw, tau2, at, n, seed=seed * 100000 + k)  # its own generator
         rp = moved.replans[-1]
         out["replan"].append(rp.ms)
         if rp.ok:
-            out["durations"].append(moved.pieces[-2].t1 - moved.pieces[-2].t0)
+            pieces = moved.schedule.pieces
+            out["durations"].append(pieces[-2].t1 - pieces[-2].t0)
         else:
             out["kept"] += 1
             key = rp.reason.split(":")[0]
@@ -137,8 +144,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    model, _ = dmmp.load_checkpoint(args.checkpoint)
-    budget = plan.TransitionConfig().budget_ms
+    model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
+    budget = PlannerConfig().budget_ms
     lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
              f" ({args.trials} trials per mode, n = {args.n}, {torch.get_num_threads()} torch threads, "
              f"checkpoint {args.checkpoint}, re-targeting budget {budget:g} ms). Times in ms.", "",
@@ -147,7 +154,7 @@ def main(argv=None) -> int:
     for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
         if mode not in ("eager", "compiled"):
             raise SystemExit(f"bench/plan.py: unknown mode {mode!r}; accepted: eager, compiled")
-        planner = dmmp.Planner(model, compiled=mode == "compiled")
+        planner = Planner(model, PlannerConfig(compiled=mode == "compiled"))
         t0 = time.perf_counter()
         res = time_planner(planner, args.trials, args.n, args.seed)
         print(f"{mode}: {len(res['plan'])} trials in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -155,6 +162,8 @@ def main(argv=None) -> int:
             " (" + ", ".join(f"{k}: {v}" for k, v in res["reasons"].items()) + ")" if res["reasons"] else "")
         lines.append(row(f"planning, {mode}", res["plan"], "p50 <= 25 (compiled)",
                          f"no feasible plan: {res['no_plan']}"))
+        lines.append(row(f"planning + check, {mode}", res["checked"], "-",
+                         "the float64 1 kHz check of the executed throw included"))
         lines.append(row(f"re-targeting, {mode}", res["replan"],
                          "max <= 100" if mode == "eager" else "p50 <= 25", kept))
         if res["durations"]:

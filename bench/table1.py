@@ -19,7 +19,7 @@ comes down through z = h within 4 cm of the target):
   linearly interpolated (as their users would). Time = sample 100 + decode.
 - DMMFP (before TMO), DMMFP + TMO: 100 samples per task, judged at 1,001 points with the
   decoder's exact derivatives. Time = sample 100 + decode on the 100-point check grid.
-- DMMFP + TMO + RS: the samples rejection sampling kept (``dmmp.Planner``; 100 check points,
+- DMMFP + TMO + RS: the samples rejection sampling kept (``planner.Planner``; 100 check points,
   margined limits), judged as above. # Traj = kept per task (mean). Time = the whole planning
   call (sample, decode, check, dense 1 kHz verification of the chosen plan).
 
@@ -48,6 +48,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import baselines  # noqa: E402
+import checkpoint_io  # noqa: E402
+from planner import Planner, PlannerConfig  # noqa: E402
 import dmmp  # noqa: E402
 import robot  # noqa: E402
 import throw_task as tt  # noqa: E402
@@ -194,7 +196,7 @@ def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, lo
             log(f"  {name:12s} {grid:6s} SR {tt.summarise(parts)['SR']:5.1f} %", flush=True)
         parts, ms, kept = [], [], []
         for i, tau in enumerate(tasks):
-            plan = planner.plan(tau, samples, torch.Generator().manual_seed(seed * 1000 + i))
+            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i))
             ms.append(plan.ms["total"])
             kept.append(plan.n_feasible)
             if plan.n_feasible:
@@ -225,7 +227,7 @@ def autoencoded_landing(model, data: trajopt.ThrowDataset, batch: int = 512) -> 
     decoded release time (inf where the ball never comes down through the target height)."""
     import train
 
-    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    ds = train.dataset_states(data, model.cfg.encoder_points, "cpu")
     out = []
     with torch.no_grad():
         for rows in torch.arange(len(data)).split(batch):
@@ -249,7 +251,7 @@ def refined_landing(model, data: trajopt.ThrowDataset, steps: int = REFINE_STEPS
 
     cfg = dataclasses.replace(train.FitConfig(), release_weight=release_weight)
     objective = train.reconstruction_objective(model, cfg)
-    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    ds = train.dataset_states(data, model.cfg.encoder_points, "cpu")
     idx = torch.arange(len(data))
     with torch.no_grad():
         z0 = model.encoder(ds.q, ds.eta)
@@ -416,7 +418,7 @@ def figure_throws(planner, targets: list, path: str, seed: int = 0, per_target: 
         tau = torch.tensor(target, dtype=torch.float32)
         kept, drawn = [], 0
         for s in range(seed, seed + max_batches):  # batches of 100 until per_target throws are kept
-            plan = planner.plan(tau, 100, torch.Generator().manual_seed(s))
+            plan = planner.select(tau, 100, torch.Generator().manual_seed(s))
             drawn += 100
             kept += [(plan.z[k:k + 1], plan.eta[k:k + 1]) for k in range(plan.n_feasible)]
             if len(kept) >= per_target:
@@ -454,7 +456,7 @@ def figure_profile(planner, targets: list, path: str, seeds: int = 10) -> str:
     for target in targets:
         tau = torch.tensor(target, dtype=torch.float32)
         for s in range(seeds):
-            plan = planner.plan(tau, 100, torch.Generator().manual_seed(s))
+            plan = planner.select(tau, 100, torch.Generator().manual_seed(s))
             if plan.feasible:
                 z, theta = plan.z[plan.chosen:plan.chosen + 1], plan.theta
                 caption = f"a kept throw for tau = {tuple(target)} (seed {s})"
@@ -480,7 +482,7 @@ def figure_profile(planner, targets: list, path: str, seeds: int = 10) -> str:
         return [-x for x in b], list(b)
 
     panels = [("q [rad]", q, (lim.q_min, lim.q_max)), ("dq [rad/s]", dq, sym(lim.dq_max)),
-              ("ddq [rad/s^2]", ddq, sym(lim.ddq_max)), ("torque [N m]", sc.tau.T, sym(lim.tau_max))]
+              ("ddq [rad/s^2]", ddq, sym(lim.ddq_max)), ("torque [N m]", sc.torque.T, sym(lim.torque_max))]
     fig, axes = plt.subplots(7, 1, figsize=(8, 14), sharex=True)
     for ax, (label, y, (lo, hi)) in zip(axes, panels):
         for j in range(7):
@@ -557,15 +559,15 @@ def main(argv=None) -> int:
         return 2
     os.makedirs(args.out_dir, exist_ok=True)
     try:
-        model, _ = dmmp.load_checkpoint(args.dmmp)
-        models = {"MMP": dmmp.load_checkpoint(args.mmp, kinds=("mmp",))[0],
-                  "MMFP": dmmp.load_checkpoint(args.mmfp, kinds=("mmfp",))[0],
-                  "DMMFP": dmmp.load_checkpoint(args.dmmp_flow)[0], "DMMFP + TMO": model}
+        model, _ = checkpoint_io.load_checkpoint(args.dmmp)
+        models = {"MMP": checkpoint_io.load_checkpoint(args.mmp, kinds=("mmp",))[0],
+                  "MMFP": checkpoint_io.load_checkpoint(args.mmfp, kinds=("mmfp",))[0],
+                  "DMMFP": checkpoint_io.load_checkpoint(args.dmmp_flow)[0], "DMMFP + TMO": model}
     except ValueError as exc:
         print(f"table1.py: {exc}", file=sys.stderr)
         return 2
-    planner = dmmp.Planner(model, compiled=not args.no_compile and not args.quick)
-    planner.plan(tt.seen_tasks(torch.float32)[0], args.samples, torch.Generator().manual_seed(0))  # warm-up
+    planner = Planner(model, PlannerConfig(compiled=not args.no_compile and not args.quick))
+    planner.select(tt.seen_tasks(torch.float32)[0], args.samples, torch.Generator().manual_seed(0))  # warm-up
     if args.figures:
         figures(planner, args.data, args.out_dir, args.quick)
         return 0

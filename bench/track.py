@@ -3,7 +3,7 @@
 Each track: the box starts uniformly in the task space (r, h, theta in [-1, 1] rad) and slides
 in a straight line, in a random horizontal direction at 0.3-0.6 m/s, for 1 s, reported at
 10 Hz (t = 0, 0.1, ..., 1.0 s; h stays). Tracks that leave the task space are redrawn. The
-throw is planned for the first report and re-targeted by ``plan.track`` (the command line's
+throw is planned for the first report and re-targeted by ``planner.Planner.track`` (the command line's
 settings: one replan per report at most every 0.1 s, switch 0.1 s after it, each call bounded
 by 0.1 s), the log written as ``plan.py`` writes it and replayed by ``replay.replay``.
 
@@ -33,9 +33,12 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-import dmmp  # noqa: E402
+import checkpoint_io  # noqa: E402
+
+from planner import NoFeasiblePlan, Planner, PlannerConfig  # noqa: E402
 from bench.common import pct, publish, write_csv  # noqa: E402
 import plan  # noqa: E402
+import logwriter  # noqa: E402
 import planlog  # noqa: E402
 import replay  # noqa: E402
 import throw_task as tt  # noqa: E402
@@ -72,10 +75,10 @@ def main(argv=None) -> int:
     ap.add_argument("--compile", action="store_true", help="torch.compile the checks (slow first call)")
     ap.add_argument("--out", default=os.path.join("results", "track"))
     args = ap.parse_args(argv)
-    model, blob = dmmp.load_checkpoint(args.checkpoint)
-    planner = dmmp.Planner(model, compiled=args.compile)
-    identity = plan.checkpoint_identity(args.checkpoint, blob)
-    plan.warm_up(planner)
+    model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
+    planner = Planner(model, PlannerConfig(compiled=args.compile))
+    source = logwriter.LogSource.of_checkpoint(args.checkpoint, blob, ["bench/track.py"])
+    planner.warm_up()
     g = torch.Generator().manual_seed(args.seed)
     rows, all_ms = [], []
     start = time.perf_counter()
@@ -91,9 +94,9 @@ def main(argv=None) -> int:
             r1, _, _ = tt.polar_from_task(final)
             row.update(r0=round(float(r0), 3), r1=round(float(r1), 3))
             try:
-                throw, t, st, _ = plan.run_request(planner, req)
-            except plan.NoFeasiblePlan as exc:
-                row["failed_checks"] = f"no plan: {exc.args[0]}"
+                throw = plan.run_request(planner, req)
+            except NoFeasiblePlan as exc:
+                row["failed_checks"] = f"no plan: {exc}"
                 rows.append(row)
                 print(f"[{k + 1}/{args.tracks}] no feasible plan", flush=True)
                 continue
@@ -102,7 +105,7 @@ def main(argv=None) -> int:
             row.update(planned=True, replans=len(ms), kept=sum(not r.ok for r in throw.replans),
                        switches=len(throw.switch_times), max_replan_ms=round(max(ms), 1) if ms else 0.0)
             path = os.path.join(tmp, f"{k}.mcap")
-            plan.write_plan_log(path, planner, throw, t, st, identity, blob, ["bench/track.py"], req.seed)
+            logwriter.write_plan_log(path, throw, source)
             with contextlib.redirect_stdout(io.StringIO()):
                 report = replay.replay(planlog.read_log(path))
             landing = report.landing_point

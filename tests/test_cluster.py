@@ -2,7 +2,10 @@
 through resumes and a worker killed mid-unit; a bad address fails fast and says which."""
 
 import os
+import re
+import shlex
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -11,12 +14,12 @@ import time
 import pytest
 
 import cluster
-import train
+import collect
 import trajopt
 from conftest import ROOT
 
 # 4 tasks x 8 short runs, eager: a unit takes about a second, so a kill lands mid-run.
-TINY = train.CollectConfig(runs_per_task=8, max_iters=300, first_tasks=4, compiled=False)
+TINY = collect.CollectConfig(runs_per_task=8, max_iters=300, first_tasks=4, compiled=False)
 CLI = ["--first-tasks", "4", "--runs-per-task", "8", "--max-iters", "300", "--no-compile"]
 
 
@@ -44,16 +47,16 @@ def _flaky_unit(task_index: int, settings: dict) -> trajopt.ThrowDataset:
     """``cluster.run_unit``, except that task 1 fails."""
     if task_index == 1:
         raise RuntimeError("injected failure")
-    cfg = train.CollectConfig(**settings)
-    return train.collect_task(task_index, train._tasks(cfg)[task_index], cfg, log=_quiet)
+    cfg = collect.CollectConfig(**settings)
+    return collect.collect_task(task_index, collect.task_grid(cfg)[task_index], cfg, log=_quiet)
 
 
 @pytest.fixture(scope="module")
 def sequential(tmp_path_factory):
     """The reference: the same setting collected in this process."""
     work = tmp_path_factory.mktemp("sequential")
-    train.collect(TINY, str(work), log=_quiet)
-    data = train.merge(TINY, str(work), str(work / "throws.pt"), log=_quiet)
+    collect.collect(TINY, str(work), log=_quiet)
+    data = collect.merge(TINY, str(work), str(work / "throws.pt"), log=_quiet)
     assert len(data) > 0
     return data
 
@@ -63,7 +66,7 @@ def test_local_cluster_of_two_workers_gives_the_sequential_dataset_bit_for_bit(s
     lines = []
     cluster.collect(TINY, str(tmp_path), cluster.parse_address("local:2"),
                     log=lambda *a, **k: lines.append(a[0]))
-    data = train.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
+    data = collect.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
     assert data.digest() == sequential.digest()
     assert "2 workers now" in lines[0]
     assert sum("valid in" in line for line in lines) == 4  # one progress line per unit, as it finished
@@ -91,7 +94,7 @@ def test_collection_killed_and_resumed_on_a_cluster_skips_finished_units(sequent
     assert f"{len(finished)} already done" in lines[0]
     assert sum("valid in" in line for line in lines) == 4 - len(finished)
     assert {f: os.path.getmtime(os.path.join(work, "units", f)) for f in finished} == stamps
-    data = train.merge(TINY, work, os.path.join(work, "throws.pt"), log=_quiet)
+    data = collect.merge(TINY, work, os.path.join(work, "throws.pt"), log=_quiet)
     assert data.digest() == sequential.digest()
 
 
@@ -114,7 +117,7 @@ def test_a_failed_unit_keeps_every_other_unit_and_a_rerun_runs_only_it(sequentia
         cluster.collect(TINY, str(tmp_path), address, log=lambda *a, **k: lines.append(a[0]))
     assert {f: os.stat(os.path.join(tmp_path, "units", f)).st_mtime_ns for f in kept} == kept
     assert "3 already done" in " ".join(lines)
-    data = train.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
+    data = collect.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
     assert data.digest() == sequential.digest()
 
 
@@ -123,12 +126,13 @@ def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
     """Scheduler and workers as separate processes (the `dask` command line) on 127.0.0.1."""
     from distributed import Client
 
-    env = {**os.environ, "PYTHONPATH": ROOT, "OMP_NUM_THREADS": "1"}
+    plain = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the scheduler needs no project
+    env = {**plain, "PYTHONPATH": ROOT, "OMP_NUM_THREADS": "1"}
     scheduler_file = str(tmp_path / "scheduler.json")
     dask = [sys.executable, "-m", "dask"]
     watcher = None
     procs = [subprocess.Popen([*dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                               "--scheduler-file", scheduler_file], env=env, cwd=str(tmp_path),
+                               "--scheduler-file", scheduler_file], env=plain, cwd=str(tmp_path),
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
         _wait_for(lambda: os.path.exists(scheduler_file), 60, "the scheduler")
@@ -167,7 +171,7 @@ def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
         assert workers[name].wait(timeout=10) == -signal.SIGKILL
         assert held  # it was killed holding a unit, which another worker then ran
         assert len(_units(work)) == 4
-        data = train.merge(TINY, work, os.path.join(work, "throws.pt"), log=_quiet)
+        data = collect.merge(TINY, work, os.path.join(work, "throws.pt"), log=_quiet)
         assert data.digest() == sequential.digest()
     finally:
         if watcher is not None:
@@ -177,9 +181,96 @@ def test_a_worker_killed_mid_unit_costs_only_that_unit(sequential, tmp_path):
             p.wait()
 
 
-def test_a_listener_that_is_not_a_scheduler_fails_within_the_timeout(tmp_path):
-    import socket
+def _readme_recipe() -> list[str]:
+    """The lines of the fenced block that follows ``<!-- cluster-recipe -->`` in README.md."""
+    with open(os.path.join(ROOT, "README.md")) as f:
+        lines = f.read().splitlines()
+    assert "<!-- cluster-recipe -->" in lines, "README.md lost its <!-- cluster-recipe --> marker"
+    start = lines.index("<!-- cluster-recipe -->") + 1
+    assert lines[start] == "```bash", "the cluster recipe must be a ```bash block right after its marker"
+    end = lines.index("```", start + 1)
+    return [line for line in lines[start + 1:end] if line.strip()]
 
+
+def _substitute(line: str, pattern: str, replacement: str) -> str:
+    """``line`` with its one match of ``pattern`` replaced; fails if the README no longer has it."""
+    out, n = re.subn(pattern, lambda _: replacement, line)  # the replacement is literal text
+    assert n == 1, f"expected one {pattern!r} in the README recipe line {line!r}"
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _accepts(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+@pytest.mark.slow  # a scheduler, two workers and a client, each its own interpreter (~20 s)
+def test_the_readme_cluster_recipe_run_as_written_gives_the_sequential_dataset(sequential, tmp_path):
+    """README.md's three lines in a shell, with only the placeholders filled in: a plain
+    ``dask scheduler`` (no PYTHONPATH, not started from the checkout), workers, the client."""
+    scheduler_line, worker_line, client_line = _readme_recipe()
+    port, work = _free_port(), str(tmp_path / "work")
+    assert scheduler_line.startswith("dask scheduler") and "PYTHONPATH" not in scheduler_line
+    scheduler_line = _substitute(scheduler_line, r"\b8786\b", str(port))
+    for placeholder, value in ((r"\bHOST\b", "127.0.0.1"), (r"\b8786\b", str(port)),
+                               ("/path/to/checkout", shlex.quote(ROOT)), (r"--nworkers \d+", "--nworkers 2")):
+        worker_line = _substitute(worker_line, placeholder, value)
+    out = os.path.join(work, "throws.pt")
+    tiny = " ".join([*CLI, "--workdir", shlex.quote(work), "--out", shlex.quote(out)])  # 4 tasks x 8 runs
+    for placeholder, value in ((r"\bHOST\b", "127.0.0.1"), (r"\b8786\b", str(port)),
+                               (r"--runs-per-task \d+", tiny)):
+        client_line = _substitute(client_line, placeholder, value)
+    # A user's shell: this interpreter's `python` and `dask` first on PATH, no PYTHONPATH. TMPDIR
+    # keeps Dask's scratch space out of the shared /tmp; it changes nothing that is imported.
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(PATH=os.path.dirname(sys.executable) + os.pathsep + env.get("PATH", ""), TMPDIR=str(tmp_path))
+    elsewhere = str(tmp_path)  # the scheduler and the workers start outside the checkout
+    probe = subprocess.run([sys.executable, "-c", "import cluster"], cwd=elsewhere, env=env,
+                           capture_output=True)
+    assert probe.returncode != 0, "the project is importable outside the checkout: this test proves nothing"
+    logs = {name: open(tmp_path / f"{name}.log", "wb") for name in ("scheduler", "worker")}
+    procs = []
+    try:
+        for name, line in (("scheduler", scheduler_line), ("worker", worker_line)):
+            procs.append(subprocess.Popen(["bash", "-c", line], cwd=elsewhere, env=env, stdout=logs[name],
+                                          stderr=subprocess.STDOUT, start_new_session=True))
+            if name == "scheduler":
+                _wait_for(lambda: _accepts(port), 60, f"the scheduler on port {port}")
+        client = subprocess.run(["bash", "-c", client_line], cwd=ROOT, env=env, capture_output=True,
+                                text=True, timeout=180)
+        scheduler_log = (tmp_path / "scheduler.log").read_text(errors="replace")
+        assert client.returncode == 0, f"{client_line}\n{client.stdout}\n{client.stderr}\n{scheduler_log}"
+        assert "deserializ" not in scheduler_log, scheduler_log
+        assert "on the Dask cluster tcp://127.0.0.1:" in client.stdout
+        data = trajopt.ThrowDataset.load(out)
+        assert data.digest() == sequential.digest()
+        assert f"digest {sequential.digest()[:16]}" in client.stdout.splitlines()[-1]
+    finally:
+        for p in procs[::-1]:  # the workers (a nanny and its children: one process group), then the scheduler
+            os.killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                pass
+            try:
+                os.killpg(p.pid, signal.SIGKILL)  # whatever of the group is left
+            except ProcessLookupError:
+                pass
+            p.wait()
+        for f in logs.values():
+            f.close()
+
+
+def test_a_listener_that_is_not_a_scheduler_fails_within_the_timeout(tmp_path):
     silent = socket.socket()
     silent.bind(("127.0.0.1", 0))
     silent.listen()  # accepts connections, never answers: Dask's handshake alone would wait for ever
@@ -218,6 +309,6 @@ def test_cluster_addresses_parse():
 def test_the_unit_is_a_pure_function_of_settings_and_task():
     assert cluster.unit_token({"a": 1, "b": 2}) == cluster.unit_token({"b": 2, "a": 1})
     assert cluster.unit_token({"a": 1}) != cluster.unit_token({"a": 2})
-    unit = cluster.run_unit(1, {**train.CollectConfig().__dict__, "runs_per_task": 2, "max_iters": 5,
-                                "compiled": False})
+    unit = cluster.run_unit(1, {**collect.CollectConfig().__dict__, "runs_per_task": 2, "max_iters": 5,
+                                  "compiled": False})
     assert isinstance(unit, trajopt.ThrowDataset) and int(unit.attempts[0]) == 2

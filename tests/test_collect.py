@@ -6,10 +6,11 @@ import os
 import pytest
 import torch
 
+import collect
 import train
 import trajopt
 
-TINY = train.CollectConfig(runs_per_task=4, max_iters=60, first_tasks=3, compiled=False)
+TINY = collect.CollectConfig(runs_per_task=4, max_iters=60, first_tasks=3, compiled=False)
 
 
 def _quiet(*_args, **_kwargs):
@@ -28,14 +29,14 @@ pytestmark = pytest.mark.slow  # every test here runs trajectory optimisation
 @pytest.fixture(scope="module")
 def one_run(tmp_path_factory):
     work = tmp_path_factory.mktemp("one")
-    train.collect(TINY, str(work), log=_quiet)
-    return train.merge(TINY, str(work), str(work / "throws.pt"), log=_quiet), work
+    collect.collect(TINY, str(work), log=_quiet)
+    return collect.merge(TINY, str(work), str(work / "throws.pt"), log=_quiet), work
 
 
 def test_collection_is_deterministic_and_its_digest_ignores_only_timings(one_run, tmp_path):
     one, _ = one_run
-    train.collect(TINY, str(tmp_path), log=_quiet)
-    again = train.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
+    collect.collect(TINY, str(tmp_path), log=_quiet)
+    again = collect.merge(TINY, str(tmp_path), str(tmp_path / "throws.pt"), log=_quiet)
     _assert_same(one, again)
     assert len(one) > 0  # the comparison is about real throws
     assert one.tasks.shape == (3, 3) and int(one.attempts.sum()) == 12
@@ -61,7 +62,7 @@ def test_collect_resumes_without_redoing_finished_tasks(one_run, tmp_path):
     stamp = os.path.getmtime(units / "task_00.pt")
     os.remove(units / "task_02.pt")
     lines = []
-    train.collect(TINY, str(work), log=lambda *a, **k: lines.append(" ".join(map(str, a))))
+    collect.collect(TINY, str(work), log=lambda *a, **k: lines.append(" ".join(map(str, a))))
     assert "2 already done" in lines[0]
     assert os.path.getmtime(units / "task_00.pt") == stamp
     assert (units / "task_02.pt").exists()
@@ -70,8 +71,8 @@ def test_collect_resumes_without_redoing_finished_tasks(one_run, tmp_path):
 def test_resume_with_other_settings_is_refused(one_run):
     _, work = one_run
     with pytest.raises(ValueError, match="Use the same settings"):
-        other = train.CollectConfig(runs_per_task=5, max_iters=60, first_tasks=3, compiled=False)
-        train.collect(other, str(work), log=_quiet)
+        other = collect.CollectConfig(runs_per_task=5, max_iters=60, first_tasks=3, compiled=False)
+        collect.collect(other, str(work), log=_quiet)
 
 
 def test_merge_names_the_missing_tasks(one_run, tmp_path):
@@ -79,7 +80,7 @@ def test_merge_names_the_missing_tasks(one_run, tmp_path):
     os.makedirs(tmp_path / "units")
     (tmp_path / "units" / "task_00.pt").write_bytes((work / "units" / "task_00.pt").read_bytes())
     with pytest.raises(ValueError, match=r"tasks \[1, 2\]"):
-        train.merge(TINY, str(tmp_path), str(tmp_path / "x.pt"), log=_quiet)
+        collect.merge(TINY, str(tmp_path), str(tmp_path / "x.pt"), log=_quiet)
 
 
 def test_corrupt_or_wrong_version_dataset_gets_a_clear_error(one_run, tmp_path):

@@ -7,6 +7,8 @@ import math
 import pytest
 import torch
 
+import checkpoint_io
+
 import dmmp
 import throw_task as tt
 
@@ -78,7 +80,7 @@ def test_untrained_decoder_is_at_rest_at_both_ends_for_any_latent(model):
 def test_shipped_model_is_at_rest_at_both_ends_over_1000_random_latents():
     from conftest import CHECKPOINT
 
-    shipped, _ = dmmp.load_checkpoint(CHECKPOINT)
+    shipped, _ = checkpoint_io.load_checkpoint(CHECKPOINT)
     g = torch.Generator().manual_seed(0)
     flow = shipped.flow
     # latents spread twice as wide as the training latents, and the flow's own samples
@@ -113,7 +115,7 @@ def test_rest_correction_changes_nothing_outside_its_windows_nor_end_positions_o
     with torch.no_grad():
         corrected = dec.basis(t)
         raw = [x.reshape(t.shape[0], TINY.n_bases, 7) * (2 / T) ** k
-               for k, x in enumerate(dec.theta(2 * t / T - 1, 3))]
+               for k, x in enumerate(dec.basis_net(2 * t / T - 1, 3))]
     outside = (t >= win) & (t <= T - win)
     ends = torch.tensor([0, t.shape[0] - 1])
     for k in range(4):
@@ -186,25 +188,56 @@ def test_flow_matching_learns_a_two_mode_conditional_distribution():
 def test_checkpoint_round_trips_and_rejects_other_versions_and_corrupt_files(model, tmp_path):
     path = tmp_path / "model.pt"
     model = model.float()
-    dmmp.save_checkpoint(path, model, stage="fit")
-    again, blob = dmmp.load_checkpoint(path)
+    checkpoint_io.save_checkpoint(path, model, stage="fit")
+    again, blob = checkpoint_io.load_checkpoint(path)
     assert blob["stage"] == "fit" and again.cfg == TINY
     for (k, a), (_, b) in zip(model.state_dict().items(), again.state_dict().items()):
         torch.testing.assert_close(a, b, msg=k)
     blob["format_version"] = 0
     torch.save(blob, tmp_path / "old.pt")
     with pytest.raises(ValueError, match="format version 0"):
-        dmmp.load_checkpoint(tmp_path / "old.pt")
+        checkpoint_io.load_checkpoint(tmp_path / "old.pt")
     (tmp_path / "bad.pt").write_bytes(path.read_bytes()[:500])
     with pytest.raises(ValueError, match="not a readable DMMP checkpoint") as err:
-        dmmp.load_checkpoint(tmp_path / "bad.pt")
+        checkpoint_io.load_checkpoint(tmp_path / "bad.pt")
     assert "bad.pt" in str(err.value) and "python train.py" in str(err.value)
-    torch.save({"format": dmmp.CHECKPOINT_FORMAT, "config": dmmp.DMMPConfig()}, tmp_path / "pickled.pt")
+    pickled = {"format": checkpoint_io.CHECKPOINT_FORMAT, "config": dmmp.DMMPConfig()}
+    torch.save(pickled, tmp_path / "pickled.pt")
     with pytest.raises(ValueError, match="safe load refuses") as err:  # a dataclass needs unpickling
-        dmmp.load_checkpoint(tmp_path / "pickled.pt")
+        checkpoint_io.load_checkpoint(tmp_path / "pickled.pt")
     assert "weights_only" not in str(err.value)
     with pytest.raises(FileNotFoundError, match="python train.py"):
-        dmmp.load_checkpoint(tmp_path / "missing.pt")
+        checkpoint_io.load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_weights_saved_under_the_old_basis_name_load_into_basis_net(model):
+    # Checkpoints written before the time basis was renamed hold it as decoder.theta.*.
+    new = model.state_dict()
+    old = {k.replace("decoder.basis_net.", "decoder.theta."): v for k, v in new.items()}
+    assert any(k.startswith("decoder.theta.") for k in old) and not any("basis_net" in k for k in old)
+    again = dmmp.DMMP(TINY).double()
+    again.load_state_dict(old)  # strict: a missing or unexpected key fails
+    assert list(again.state_dict()) == list(new)
+    for k, v in again.state_dict().items():
+        assert torch.equal(v, new[k]), k
+    z, t = torch.randn(2, TINY.latent_dim, dtype=torch.float64), torch.linspace(0, 5, 11, dtype=torch.float64)
+    with torch.no_grad():
+        a, b = model.decoder(z, t), again.decoder(z, t)
+    for name in ("eta", "q", "dq", "ddq", "dddq"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_shipped_checkpoint_keeps_the_old_basis_keys_and_loads():
+    from conftest import CHECKPOINT
+
+    blob = torch.load(CHECKPOINT, map_location="cpu", weights_only=True)
+    old = [k for k in blob["state_dict"] if k.startswith("decoder.theta.")]
+    assert old, "the shipped checkpoint was re-saved; this test guards the old key names"
+    shipped = dmmp.DMMP(dmmp.DMMPConfig(**blob["config"]))
+    shipped.load_state_dict(blob["state_dict"])
+    for k in old:
+        assert torch.equal(shipped.state_dict()[k.replace("decoder.theta.", "decoder.basis_net.")],
+                           blob["state_dict"][k]), k
 
 
 def test_cached_basis_decodes_a_slice_or_chosen_rows_like_the_whole_grid(model):

@@ -6,6 +6,10 @@ import dataclasses
 import pytest
 import torch
 
+import checkpoint_io
+
+from planner import Planner
+
 import dmmp
 import throw_task as tt
 import train
@@ -16,7 +20,7 @@ from conftest import CHECKPOINT, DATA, quick_args
 @pytest.mark.slow
 def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
     out, ck = quick_run
-    model, blob = dmmp.load_checkpoint(ck)
+    model, blob = checkpoint_io.load_checkpoint(ck)
     assert blob["stage"] == "tmo" and blob["extra"]["preset"] == "quick"
     for stage in ("fit", "flow", "tmo"):
         assert (out / "stages" / f"{stage}.pt").exists()
@@ -47,12 +51,12 @@ def test_a_stage_trained_with_other_settings_is_refused_not_reused(quick_run, ca
 @pytest.mark.slow
 def test_plans_from_the_quick_checkpoint_never_fail_the_dense_check(quick_run):
     _, ck = quick_run
-    model, _ = dmmp.load_checkpoint(ck)
-    planner = dmmp.Planner(model)
+    model, _ = checkpoint_io.load_checkpoint(ck)
+    planner = Planner(model)
     lim = tt.solver_limits()
     t = torch.linspace(0, model.cfg.horizon, 5001)
     for tau in (torch.tensor([1.4, 0.0, 0.1]), torch.tensor([1.0, 1.0, 0.2])):
-        plan = planner.plan(tau, 100, torch.Generator().manual_seed(0))
+        plan = planner.select(tau, 100, torch.Generator().manual_seed(0))
         assert plan.n_candidates == 100 and plan.n_feasible <= 100
         if plan.feasible:
             d = planner.trajectory(plan.z[plan.chosen:plan.chosen + 1], t, plan.theta)
@@ -62,14 +66,14 @@ def test_plans_from_the_quick_checkpoint_never_fail_the_dense_check(quick_run):
         else:
             assert plan.chosen is None and plan.z.shape[0] == plan.n_feasible
     with pytest.raises(ValueError, match="outside the task space"):
-        planner.plan(torch.tensor([3.0, 0.0, 0.1]), 10)
+        planner.select(torch.tensor([3.0, 0.0, 0.1]), 10)
 
 
 def test_missing_dataset_or_checkpoint_names_the_command(tmp_path, capsys):
     assert train.main(["--quick", "--data", str(tmp_path / "none.pt"), "--out-dir", str(tmp_path)]) == 2
     assert "python train.py collect" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="python train.py"):
-        dmmp.load_checkpoint(tmp_path / "none.pt")
+        checkpoint_io.load_checkpoint(tmp_path / "none.pt")
 
 
 @pytest.mark.slow
@@ -78,10 +82,10 @@ def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check
     from conftest import independent_landing_error
 
     path = CHECKPOINT
-    model, _ = dmmp.load_checkpoint(path)
-    planner = dmmp.Planner(model)
+    model, _ = checkpoint_io.load_checkpoint(path)
+    planner = Planner(model)
     tau = torch.tensor([1.5, 0.0, 0.1])
-    plan = planner.plan(tau, 100, torch.Generator().manual_seed(0))
+    plan = planner.select(tau, 100, torch.Generator().manual_seed(0))
     assert plan.feasible, f"{plan.n_feasible} kept"
     z = plan.z[plan.chosen:plan.chosen + 1]
     d = planner.trajectory(z, torch.linspace(0, model.cfg.horizon, 5001), 0.0)
@@ -101,10 +105,10 @@ def test_task_coordinates_span_the_task_space_corners():
 
 
 def test_shipped_model_latents_carry_the_task_in_their_first_two_coordinates():
-    model, blob = dmmp.load_checkpoint(CHECKPOINT)
+    model, blob = checkpoint_io.load_checkpoint(CHECKPOINT)
     assert blob["extra"]["fit"]["task_latent_weight"] > 0
     data = trajopt.ThrowDataset.load(DATA)
-    ds = train._dataset_states(data, model.cfg.encoder_points, "cpu")
+    ds = train.dataset_states(data, model.cfg.encoder_points, "cpu")
     with torch.no_grad():
         z = model.encoder(ds.q, ds.eta)
         coords = train.task_coordinates(ds.tau)
@@ -134,7 +138,7 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     """The README's claim that `python train.py` reproduces the shipped model rests on this."""
     import dataclasses
 
-    _, blob = dmmp.load_checkpoint(CHECKPOINT)
+    _, blob = checkpoint_io.load_checkpoint(CHECKPOINT)
     default = train.presets()["default"]
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "tmo"
     # Settings added after the shipped model was trained go here, with the value that leaves it

@@ -1,6 +1,5 @@
-"""plan.py: transitions (closed form vs finite differences), the nearest rule, the CLI contract."""
+"""planner.py and plan.py: the nearest rule, re-targeting, tracking, the checked executed throw, the CLI."""
 
-import functools
 import json
 import math
 import os
@@ -10,72 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-import dmmp
+import checkpoint_io
+import logwriter
 import plan
+import planner as pl
 import robot
 import throw_task as tt
 import trajopt
-from conftest import CHECKPOINT, ROOT
-
-
-@functools.lru_cache(maxsize=1)
-def _dataset() -> trajopt.ThrowDataset:
-    return trajopt.ThrowDataset.load(os.path.join(ROOT, "data", "throws.pt"))
-
-
-def _dataset_states(i: int, t: float) -> plan.Boundary:
-    """(q, dq, ddq) of dataset throw ``i`` at time ``t`` [s], float64: each (1, 7)."""
-    data = _dataset()
-    params = trajopt.CurveParams(*(x[i:i + 1].double() for x in (data.q0, data.qT, data.w, data.eta)))
-    st = trajopt.evaluate(params, torch.tensor([t], dtype=torch.float64), data.curve)
-    return plan.Boundary(st.q[:, 0], st.dq[:, 0], st.ddq[:, 0])
-
-
-def test_ruckig_transition_meets_both_states_and_holds_the_rate_limits_at_1khz():
-    start, end = _dataset_states(0, 1.0), _dataset_states(200, 1.5)  # two throws, both moving
-    lim = tt.solver_limits()
-    tr = plan.ruckig_transition(start, end, lim)
-    assert tr is not None and tr.duration > 0
-    assert abs(tr.duration * 1000 - round(tr.duration * 1000)) < 1e-9  # on the 1 kHz grid
-    ends = tr.states(np.array([0.0, tr.duration]))
-    for got, want in ((ends.q, (start.q, end.q)), (ends.dq, (start.dq, end.dq)),
-                      (ends.ddq, (start.ddq, end.ddq))):
-        assert float((got[0, 0] - want[0][0]).abs().max()) < 1e-9
-        assert float((got[0, 1] - want[1][0]).abs().max()) < 1e-9
-    t = np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0
-    st = tr.states(t)
-    for x, limit in ((st.dq, lim.dq_max), (st.ddq, lim.ddq_max), (st.dddq, lim.dddq_max)):
-        assert bool((x[0].abs() <= torch.tensor(limit, dtype=torch.float64) * (1 + 1e-9)).all())
-    # the jerk read from Ruckig's profiles is the derivative of its acceleration
-    h = 1e-7
-    mid = t[1:-1] + 3e-4  # off the 1 ms grid
-    fd = (tr.states(mid + h).ddq - tr.states(mid - h).ddq) / (2 * h)
-    close = (fd - tr.states(mid).dddq).abs() <= 1e-6 * max(lim.dddq_max)
-    assert float(close.double().mean()) > 0.98  # all but the few samples within h of a phase switch
-
-
-def test_a_transition_that_breaks_the_torque_limit_is_caught_and_replaced_by_a_slower_one():
-    import dataclasses
-
-    start, end = _dataset_states(0, 1.0), _dataset_states(5, 1.0)
-    lim = tt.solver_limits()
-    fast, slow = plan.ruckig_transition(start, end, lim, 1.0), plan.ruckig_transition(start, end, lim, 0.35)
-
-    def peak_torque(tr):
-        t = np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0
-        st = tr.states(t)
-        return robot.inverse_dynamics(st.q[0], st.dq[0], st.ddq[0]).abs().amax(0)
-
-    p_fast, p_slow = peak_torque(fast), peak_torque(slow)
-    j = int(torch.argmax(p_fast / p_slow))
-    assert float(p_fast[j]) > 1.05 * float(p_slow[j])
-    tau_max = list(lim.tau_max)
-    tau_max[j] = float(p_fast[j] + p_slow[j]) / 2  # between the two: the fast one breaks it
-    tight = dataclasses.replace(lim, tau_max=tuple(tau_max))
-    assert not plan.transition_ok(fast, tight) and plan.transition_ok(fast, lim)
-    tr, tried = plan.transition_into(start, end, tight, plan.TransitionConfig(max_duration=10.0))
-    assert tr is not None and tried >= 2 and tr.scale < 1.0
-    assert plan.transition_ok(tr, tight)
+from conftest import CHECKPOINT
 
 
 def test_nearest_switch_only_considers_times_before_the_release():
@@ -84,17 +25,23 @@ def test_nearest_switch_only_considers_times_before_the_release():
     q[0, 4] = 1.0  # candidate 0 passes q_c = 1 at t = 4 s, after its release at 3 s
     q[1, 2] = 0.9  # candidate 1 comes within 0.1 rad (per joint) of it at t = 2 s
     q_c = torch.ones(7)
-    dist, j = plan.nearest_switch(q_c, q, t, torch.tensor([3.0, 3.0]))
+    dist, j = pl.nearest_switch(q_c, q, t, torch.tensor([3.0, 3.0]))
     assert int(torch.argmin(dist)) == 1 and int(j[1]) == 2
     assert float(dist[1]) == pytest.approx(0.1 * math.sqrt(7), rel=1e-5)
-    dist, _ = plan.nearest_switch(q_c, q, t, torch.tensor([0.0, 0.0]))
+    dist, _ = pl.nearest_switch(q_c, q, t, torch.tensor([0.0, 0.0]))
     assert torch.isinf(dist).all()
 
 
 @pytest.fixture(scope="module")
 def planner():
-    model, _ = dmmp.load_checkpoint(CHECKPOINT)
-    return dmmp.Planner(model)
+    model, _ = checkpoint_io.load_checkpoint(CHECKPOINT)
+    return pl.Planner(model)
+
+
+def _executed(throw: pl.ExecutedThrow) -> tuple:
+    """``(t (L,), States (L, 7 each))`` of a checked throw, as float64 tensors."""
+    return torch.from_numpy(throw.t.copy()), trajopt.States(
+        *(torch.from_numpy(x.copy()) for x in (throw.q, throw.dq, throw.ddq, throw.dddq)))
 
 
 def _jumps(st: trajopt.States, k: int) -> tuple:
@@ -106,12 +53,12 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
     g = torch.Generator().manual_seed(3)
     tau1 = tt.task_from_polar(torch.tensor(1.4), torch.tensor(0.2), torch.tensor(0.1)).float()
     tau2 = tt.task_from_polar(torch.tensor(1.8), torch.tensor(-0.3), torch.tensor(0.25)).float()
-    throw = plan.plan_throw(planner, tau1, 100, g)
+    throw = planner.plan(tau1, 100, generator=g)
     at = round(0.5 * throw.release_time, 3)
-    moved = plan.retarget(planner, throw, tau2, at, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    moved = planner.retarget(throw, tau2, at, 100, generator=g, budget_ms=1e4)
     assert moved.replans[-1].ok, moved.replans[-1].reason
     assert moved.switch_times[0] == pytest.approx(at) and len(moved.switch_times) == 2
-    t, st = plan.executed_trajectory(planner, moved)
+    t, st = _executed(moved)
     rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
     assert float(rows.amax()) <= 0
     lim = robot.PandaLimits()
@@ -174,13 +121,13 @@ def test_missing_checkpoint_names_the_training_command(capsys, tmp_path):
 
 
 def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tmp_path):
-    real = dmmp.Planner.candidates
+    real = pl.Planner.candidates
 
     def none_kept(self, tau, n=100, generator=None, deadline=None):
         c = real(self, tau, n, generator, deadline)
-        return dmmp.Candidates(c.tau, c.theta, c.z[:0], c.eta[:0], c.error[:0], c.q[:0], n, c.ms)
+        return pl.Candidates(c.tau, c.theta, c.z[:0], c.eta[:0], c.error[:0], c.q[:0], n, c.ms)
 
-    monkeypatch.setattr(dmmp.Planner, "candidates", none_kept)
+    monkeypatch.setattr(pl.Planner, "candidates", none_kept)
     out = tmp_path / "x.mcap"
     code = plan.main(["--target", "1.5", "0.1", "--out", str(out)])
     assert code == 3
@@ -267,29 +214,30 @@ def test_an_exhausted_time_budget_keeps_the_current_plan_and_returns_at_once(pla
     g = torch.Generator().manual_seed(5)
     tau1 = tt.task_from_polar(torch.tensor(1.3), torch.tensor(0.0), torch.tensor(0.0)).float()
     tau2 = tt.task_from_polar(torch.tensor(1.9), torch.tensor(1.5), torch.tensor(0.25)).float()
-    throw = plan.plan_throw(planner, tau1, 100, g)
+    throw = planner.plan(tau1, 100, generator=g)
     at = round(0.5 * throw.release_time, 3)
     for budget in (0.0, 5.0):
         t0 = time.perf_counter()
-        kept = plan.retarget(planner, throw, tau2, at, 100, g, plan.TransitionConfig(budget_ms=budget))
+        kept = planner.retarget(throw, tau2, at, 100, generator=g, budget_ms=budget)
         elapsed = 1e3 * (time.perf_counter() - t0)
         assert not kept.replans[-1].ok and "out of time" in kept.replans[-1].reason
-        assert kept.pieces == throw.pieces and kept.tau is throw.tau  # the current plan, unchanged
+        # the current plan, unchanged
+        assert kept.schedule.pieces is throw.schedule.pieces and kept.tau is throw.tau
         # the budget is checked before every step; the longest single step (the 100 x 100-point
         # rejection check) is the most it can overrun by
         assert elapsed < budget + 60.0, elapsed
-    ok = plan.retarget(planner, throw, tau2, at, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    ok = planner.retarget(throw, tau2, at, 100, generator=g, budget_ms=1e4)
     assert ok.replans[-1].ok and ok.replans[-1].ms < 1e4
 
 
 def test_no_switch_is_planned_after_the_last_safe_switch_point(planner):
     g = torch.Generator().manual_seed(6)
     tau = tt.task_from_polar(torch.tensor(1.5), torch.tensor(0.0), torch.tensor(0.1)).float()
-    throw = plan.plan_throw(planner, tau, 100, g)
-    late = round(throw.release_time - 0.5 * plan.SAFE_SWITCH_MARGIN, 3)
-    kept = plan.retarget(planner, throw, tau, late, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    throw = planner.plan(tau, 100, generator=g)
+    late = round(throw.release_time - 0.5 * planner.config.safe_switch_margin, 3)
+    kept = planner.retarget(throw, tau, late, 100, generator=g, budget_ms=1e4)
     assert not kept.replans[-1].ok and "last safe switch point" in kept.replans[-1].reason
-    assert kept.pieces == throw.pieces
+    assert kept.schedule.pieces is throw.schedule.pieces
 
 
 @pytest.mark.slow
@@ -303,10 +251,10 @@ def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_
     track.write_text(json.dumps(box))
     reports = plan.read_track(str(track))
     g = torch.Generator().manual_seed(0)
-    throw = plan.plan_throw(planner, reports[0][1], 100, g)
+    throw = planner.plan(reports[0][1], 100, generator=g)
     # the time bound is the command line's business (and bench/track.py's); here a loaded CI
     # machine must not turn a replan into a kept plan
-    throw = plan.track(planner, throw, reports, 100, g, plan.TransitionConfig(budget_ms=1e4))
+    throw = planner.track(throw, reports, 100, generator=g, budget_ms=1e4)
     replans = throw.replans
     assert [r.trigger for r in replans] == pytest.approx([0.3, 0.6])  # t = 0 equals the start: no replan
     assert [r.switch for r in replans] == pytest.approx([0.4, 0.7])  # SWITCH_DELAY after each report
@@ -317,10 +265,10 @@ def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_
     # the throw goes to the last report before the last safe switch point
     want = tt.task_from_polar(torch.tensor(1.6), torch.tensor(0.2), torch.tensor(0.12))
     torch.testing.assert_close(throw.tau.double(), want.double(), atol=1e-6, rtol=0)
-    t, st = plan.executed_trajectory(planner, throw)
-    model, blob = dmmp.load_checkpoint(CHECKPOINT)
+    t, st = _executed(throw)
+    _, blob = checkpoint_io.load_checkpoint(CHECKPOINT)
     out = str(tmp_path / "track.mcap")
-    plan.write_plan_log(out, planner, throw, t, st, plan.checkpoint_identity(CHECKPOINT, blob), blob, [], 0)
+    logwriter.write_plan_log(out, throw, logwriter.LogSource.of_checkpoint(CHECKPOINT, blob))
     log = planlog.read_log(out)
     assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *throw.switch_times])
     lim = robot.PandaLimits()
@@ -346,7 +294,7 @@ def test_track_on_the_command_line_reports_every_replan_within_the_switch_delay(
     assert len(summary["replans"]) == 1 and summary["replans"][0]["switch"] == pytest.approx(0.5)
     assert len(summary["replan_ms"]) == 1
     # capped at the switch delay whatever --budget-ms says: kept, or ready in time
-    assert summary["replan_ms"][0] <= 1e3 * plan.SWITCH_DELAY + 60.0
+    assert summary["replan_ms"][0] <= 1e3 * pl.PlannerConfig().switch_delay + 60.0
     assert out.exists()
 
 
@@ -413,22 +361,55 @@ def test_planner_trajectory_reads_the_float64_cache_on_the_1khz_grid_and_evaluat
     assert float((off.q - cached.q).abs().max()) > 0
 
 
-def test_ruckig_transition_states_in_closed_form_equal_ruckigs_own_evaluation():
-    rng = np.random.default_rng(3)
-    lim = tt.solver_limits()
-    checked = 0
-    for _ in range(20):
-        def state(scale):
-            return plan.Boundary(*(torch.tensor(rng.normal(size=(1, 7)) * s, dtype=torch.float64)
-                                   for s in (0.5, scale, 4 * scale)))
-        start, end = state(1.0), state(0.3)  # a start that may exceed the scaled limits: braking
-        tr = plan.ruckig_transition(start, end, lim, 0.35)
-        if tr is None:
-            continue
-        t = np.linspace(0.0, tr.duration, 777)
-        st = tr.states(t)
-        ref = np.array([[*tr.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
-        for k, x in enumerate((st.q, st.dq, st.ddq)):
-            np.testing.assert_allclose(x[0].numpy(), ref[:, k], atol=1e-9, rtol=0)
-        checked += 1
-    assert checked >= 10
+def test_only_the_planners_check_makes_an_executed_throw_and_only_that_can_be_logged(planner, tmp_path):
+    throw = planner.plan(pl.target(1.5, 0.1), seed=0)
+    assert isinstance(throw, pl.ExecutedThrow) and throw.worst_row <= 0
+    with pytest.raises(TypeError, match="1 kHz check"):
+        pl.ExecutedThrow(throw.schedule, throw.t, (throw.q, throw.dq, throw.ddq, throw.dddq),
+                         throw.predictions, throw.worst_row, 0.0, (0,))
+    with pytest.raises(ValueError):  # the checked arrays are read-only
+        throw.q[0, 0] = 1.0
+    source = logwriter.LogSource({"model": "test"}, {})
+    with pytest.raises(TypeError, match="ExecutedThrow"):
+        logwriter.write_plan_log(str(tmp_path / "x.mcap"), throw.schedule, source)  # unchecked
+    assert not (tmp_path / "x.mcap").exists()
+    # the float64 1 kHz check is real: the same rows, recomputed here, hold at every sample
+    _, st = _executed(throw)
+    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
+    assert float(rows.amax()) == pytest.approx(throw.worst_row, abs=1e-12)
+
+
+def test_the_summary_and_the_log_carry_the_same_float64_predicted_landing(planner, tmp_path):
+    import planlog
+
+    throw = planner.plan(pl.target(1.7, 0.2, theta=-0.4), seed=2)
+    out = str(tmp_path / "p.mcap")
+    logwriter.write_plan_log(out, throw, logwriter.LogSource({"model": "test"}, {}))
+    log = planlog.read_log(out)
+    assert log.plans[-1].predicted_error_m == throw.summary()["predicted_error_m"]
+    # and it is the landing of the float64 release state, by an independent flight
+    from conftest import independent_landing_error
+
+    active = throw.schedule.plans[-1]
+    d = planner.trajectory(active.z, torch.tensor([active.eta], dtype=torch.float64), active.theta)
+    err = independent_landing_error(d.q[0, 0].numpy(), d.dq[0, 0].numpy(), throw.tau.double().numpy())
+    assert err == pytest.approx(throw.predicted_error, abs=1e-9)
+
+
+def test_a_retargets_samples_do_not_depend_on_the_first_calls_draws(planner, monkeypatch):
+    drawn = []
+    real = pl.Planner.sample
+
+    def recording(self, tau, n, generator=None):
+        z = real(self, tau, n, generator)
+        drawn.append(z.clone())
+        return z
+
+    monkeypatch.setattr(pl.Planner, "sample", recording)
+    tau1, tau2 = pl.target(1.4, 0.1), pl.target(1.8, 0.2, theta=0.3)
+    for n in (100, 37):
+        throw = planner.plan(tau1, n, seed=0)
+        planner.retarget(throw, tau2, pl.on_grid(0.4 * throw.release_time), 50, seed=9, budget_ms=1e4)
+    first_a, retarget_a, first_b, retarget_b = drawn
+    assert first_a.shape[0] == 100 and first_b.shape[0] == 37
+    torch.testing.assert_close(retarget_a, retarget_b, rtol=0, atol=0)  # the same 50 latents

@@ -50,7 +50,7 @@ def test_file_is_zstd_mcap_with_our_topics_and_foxglove_schemas(far_throw_path):
         summary = reader.get_summary()
         assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
         schema_of = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert schema_of == {"/joint_states": "dmmp.JointTrajectoryPoint", "/plan": "dmmp.Plan",
+        assert schema_of == {"/joint_states": "dmmp.JointTrajectoryPoint", "/plan": "dmmp.PlanMessage",
                              "/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate"}
         assert {summary.schemas[c.schema_id].encoding for c in summary.channels.values()} == {"jsonschema"}
         counts = {c.topic: summary.statistics.channel_message_counts[cid]
@@ -208,3 +208,20 @@ def test_the_foxglove_check_rejects_a_misspelled_field():
     bad["transforms"][0]["translation"] = {"x": 0.0, "y": 0.0, "zz": 0.333}
     with pytest.raises(TypeError):
         _foxglove("FrameTransforms", bad)
+
+
+def test_a_log_written_under_the_plan_schemas_earlier_name_still_reads(dataset, tmp_path, monkeypatch):
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
+    old = str(tmp_path / "old.mcap")
+    with monkeypatch.context() as m:  # write as the earlier writer did
+        m.setattr(planlog, "SCHEMA_PLAN", "dmmp.Plan")
+        m.setattr(planlog, "TOPIC_SCHEMAS", {**planlog.TOPIC_SCHEMAS, planlog.TOPIC_PLAN: "dmmp.Plan"})
+        planlog.write_log(old, t, q, dq, ddq, dddq, [plan])
+    from mcap.reader import make_reader
+
+    with open(old, "rb") as f:
+        names = {s.name for s in make_reader(f).get_summary().schemas.values()}
+    assert "dmmp.Plan" in names and planlog.SCHEMA_PLAN not in names
+    log = planlog.read_log(old)
+    np.testing.assert_array_equal(log.q, q)
+    assert log.plans[0].release_time == pytest.approx(plan.release_time)

@@ -150,14 +150,14 @@ def test_controller_differences_of_a_rest_to_rest_bang_bang_motion_are_its_jerk(
     # Ruckig's rest-to-rest motion has piecewise-constant jerk: the third backward difference of
     # its samples is exactly the jerk of a phase wherever the stencil lies inside one, and a mean
     # of neighbouring phases where it does not, so its maximum is the largest phase jerk.
-    import plan
-
     import dataclasses
+
+    import transitions
 
     zero = torch.zeros(1, 7, dtype=torch.float64)
     gentle = dataclasses.replace(tt.solver_limits(), dddq_max=(200.0,) * 7)  # jerk phases of 10-100 ms
-    goal = plan.Boundary(torch.full((1, 7), 0.3, dtype=torch.float64), zero, zero)
-    tr = plan.ruckig_transition(plan.Boundary(zero, zero, zero), goal, gentle)
+    goal = transitions.Boundary(torch.full((1, 7), 0.3, dtype=torch.float64), zero, zero)
+    tr = transitions.ruckig_transition(transitions.Boundary(zero, zero, zero), goal, gentle)
     t = np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0
     st = tr.states(t)
     q, dq, ddq, dddq = (x[0].numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
@@ -175,19 +175,19 @@ def test_controller_differences_of_a_rest_to_rest_bang_bang_motion_are_its_jerk(
 def test_float32_positions_break_the_controllers_jerk_and_exit_1(tmp_path, capsys):
     # The planner's network runs in float32; positions evaluated in float32 carry 1e-7 rad of
     # rounding, which a 1 kHz controller's third difference turns into thousands of rad/s^3.
-    import dmmp
-    import plan
+    import checkpoint_io
+    from planner import Planner
 
-    model, _ = dmmp.load_checkpoint(os.path.join(ROOT, "checkpoints", "dmmp.pt"))
-    planner = dmmp.Planner(model)
+    model, _ = checkpoint_io.load_checkpoint(os.path.join(ROOT, "checkpoints", "dmmp.pt"))
+    planner = Planner(model)
     g = torch.Generator().manual_seed(0)
     lim = robot.PandaLimits()
     t = torch.arange(5001, dtype=torch.float64) / 1000.0
     found = None
     for r, h in ((1.8, 0.2), (1.65, 0.15), (2.0, 0.3), (1.5, 0.1)):
         tau = torch.tensor([r, 0.0, h])
-        throw = plan.plan_throw(planner, tau, 100, g)
-        z = throw.pieces[0].z
+        throw = planner.plan(tau, 100, generator=g)
+        z = throw.schedule.pieces[0].z
         with torch.no_grad():
             q32 = model.decoder(z, t.float(), order=0).q[0].double().numpy()
         rr = replay.robot_ready_checks(t.numpy(), q32, np.zeros_like(q32), np.zeros_like(q32), lim)
@@ -195,32 +195,31 @@ def test_float32_positions_break_the_controllers_jerk_and_exit_1(tmp_path, capsy
             found = throw
             break
     assert found is not None, "float32 positions of four plans all kept the jerk limit"
-    t_log, st = plan.executed_trajectory(planner, found)
-    exact = [x.numpy() for x in (st.q, st.dq, st.ddq, st.dddq)]
+    t_log = found.t
+    exact = [found.q, found.dq, found.ddq, found.dddq]
     msgs = [planlog.PlanMessage(stamp=0.0, target=tuple(float(x) for x in found.tau),
                                release_time=found.release_time,
                                release_position=(0.0, 0.0, 0.0), release_velocity=(0.0, 0.0, 0.0),
                                predicted_landing=tuple(float(x) for x in found.tau), predicted_error_m=0.0,
                                constraint_margins={}, model={})]
-    path = planlog.write_log(str(tmp_path / "f32.mcap"), t_log.numpy(), q32, *exact[1:], msgs)
+    path = planlog.write_log(str(tmp_path / "f32.mcap"), t_log, q32, *exact[1:], msgs)
     rc, out, _ = run_main([path, "--json"], capsys)
     assert rc == 1
     checks = checks_of(json.loads(out))
     assert not checks["controller jerk"]["ok"] and checks["joint jerk"]["ok"]  # the exact jerk is fine
-    path64 = planlog.write_log(str(tmp_path / "f64.mcap"), t_log.numpy(), *exact, msgs)
+    path64 = planlog.write_log(str(tmp_path / "f64.mcap"), t_log, *exact, msgs)
     rc, out, _ = run_main([path64, "--json"], capsys)
     assert checks_of(json.loads(out))["controller jerk"]["ok"]  # the same plan in float64
 
 
 def test_a_jerk_that_steps_between_samples_is_consistent_and_a_wrong_jerk_is_not():
-    import plan
+    import transitions
 
     lim = tt.solver_limits()
-    start = plan.Boundary(torch.zeros(1, 7, dtype=torch.float64), torch.zeros(1, 7, dtype=torch.float64),
-                          torch.zeros(1, 7, dtype=torch.float64))
-    end = plan.Boundary(torch.full((1, 7), 0.4, dtype=torch.float64), torch.zeros(1, 7, dtype=torch.float64),
-                        torch.zeros(1, 7, dtype=torch.float64))
-    tr = plan.ruckig_transition(start, end, lim)
+    zero = torch.zeros(1, 7, dtype=torch.float64)
+    start = transitions.Boundary(zero, zero, zero)
+    end = transitions.Boundary(torch.full((1, 7), 0.4, dtype=torch.float64), zero, zero)
+    tr = transitions.ruckig_transition(start, end, lim)
     n = int(round(tr.duration * 1000)) + 1
     t = np.arange(n) / 1000.0
     st = tr.states(t)

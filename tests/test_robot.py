@@ -131,12 +131,12 @@ def test_rnea_matches_pybullet_inverse_dynamics(bullet, generated_panda):
     lim = robot.PandaLimits()
     dq = rng.uniform(-1, 1, size=q.shape) * lim.dq_max
     ddq = rng.uniform(-1, 1, size=q.shape) * lim.ddq_max
-    tau = robot.inverse_dynamics(as_t(q), as_t(dq), as_t(ddq)).numpy()
+    torque = robot.inverse_dynamics(as_t(q), as_t(dq), as_t(ddq)).numpy()
     for body in generated_panda.values():
         for n in range(len(q)):
             ref = p.calculateInverseDynamics(body, q[n].tolist(), dq[n].tolist(), ddq[n].tolist(),
                                              physicsClientId=client)
-            np.testing.assert_allclose(tau[n], ref, atol=1e-4, rtol=0)
+            np.testing.assert_allclose(torque[n], ref, atol=1e-4, rtol=0)
 
 
 def test_mass_matrix_is_symmetric_positive_definite_and_matches_pybullet(bullet, generated_panda):
@@ -154,10 +154,10 @@ def test_torque_is_mass_matrix_times_acceleration_plus_bias():
     rng = np.random.default_rng(12)
     q = as_t(random_configurations(25, seed=13))
     dq, ddq = as_t(rng.normal(size=q.shape)), as_t(rng.normal(size=q.shape) * 5)
-    tau = robot.inverse_dynamics(q, dq, ddq)
+    torque = robot.inverse_dynamics(q, dq, ddq)
     bias = robot.inverse_dynamics(q, dq, torch.zeros_like(q))
     M = robot.mass_matrix(q)
-    torch.testing.assert_close(tau, (M @ ddq.unsqueeze(-1)).squeeze(-1) + bias, atol=1e-10, rtol=0)
+    torch.testing.assert_close(torque, (M @ ddq.unsqueeze(-1)).squeeze(-1) + bias, atol=1e-10, rtol=0)
 
 
 def test_gravity_torque_is_the_gradient_of_potential_energy():
@@ -329,7 +329,7 @@ def test_batched_results_equal_a_per_sample_loop():
     q = as_t(random_configurations(12, seed=21)).reshape(3, 4, 7)
     dq, ddq = as_t(rng.normal(size=q.shape)), as_t(rng.normal(size=q.shape))
     kin = robot.forward_kinematics(q)
-    tau = robot.inverse_dynamics(q, dq, ddq)
+    torque = robot.inverse_dynamics(q, dq, ddq)
     dist = robot.self_distance(kin)
     v, w = robot.tcp_velocity(q, dq)
     for i in range(3):
@@ -337,7 +337,7 @@ def test_batched_results_equal_a_per_sample_loop():
             k1 = robot.forward_kinematics(q[i, j])
             torch.testing.assert_close(kin.R_world_frame[i, j], k1.R_world_frame)
             torch.testing.assert_close(kin.p_world_frame[i, j], k1.p_world_frame)
-            torch.testing.assert_close(tau[i, j], robot.inverse_dynamics(q[i, j], dq[i, j], ddq[i, j]))
+            torch.testing.assert_close(torque[i, j], robot.inverse_dynamics(q[i, j], dq[i, j], ddq[i, j]))
             torch.testing.assert_close(dist[i, j], robot.self_distance(k1))
             v1, w1 = robot.tcp_velocity(q[i, j], dq[i, j])
             torch.testing.assert_close(v[i, j], v1)
@@ -378,7 +378,7 @@ def test_safety_margin_shrinks_every_limit_in_one_place():
     nominal, margined = robot.PandaLimits(), robot.PandaLimits().with_margin()
     m = robot.SafetyMargin()
     assert margined.dq_max[0] == pytest.approx(nominal.dq_max[0] * (1 - m.rate))
-    assert margined.tau_max[6] == pytest.approx(nominal.tau_max[6] * (1 - m.rate))
+    assert margined.torque_max[6] == pytest.approx(nominal.torque_max[6] * (1 - m.rate))
     assert margined.v_max == pytest.approx(3.4 * (1 - m.rate))
     assert margined.q_max[3] == pytest.approx(nominal.q_max[3] - m.position)
     assert margined.q_min[3] == pytest.approx(nominal.q_min[3] + m.position)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import baselines
+import checkpoint_io
 import dmmp
 import robot
 import throw_task as tt
@@ -160,8 +161,8 @@ def quick_baselines(tmp_path_factory):
 @pytest.mark.slow
 def test_baselines_share_one_autoencoder_and_sample_near_their_latents(quick_baselines, capsys):
     out = quick_baselines
-    mmp, blob = dmmp.load_checkpoint(out / "mmp.pt", kinds=("mmp",))
-    mmfp, _ = dmmp.load_checkpoint(out / "mmfp.pt", kinds=("mmfp",))
+    mmp, blob = checkpoint_io.load_checkpoint(out / "mmp.pt", kinds=("mmp",))
+    mmfp, _ = checkpoint_io.load_checkpoint(out / "mmfp.pt", kinds=("mmfp",))
     assert blob["stage"] == "prior" and mmp.cfg.n_tasks == 40 and mmp.cfg.components in train.GMM_COMPONENTS
     assert set(blob["extra"]["gmm_selection"]) == {train.gmm_key(k, reg) for k in train.GMM_COMPONENTS
                                                    for reg in train.GMM_REGS}
@@ -171,22 +172,38 @@ def test_baselines_share_one_autoencoder_and_sample_near_their_latents(quick_bas
     data = trajopt.ThrowDataset.load(DATA)
     tau = data.tasks[5].float()
     z = mmp.sample(tau, 500, torch.Generator().manual_seed(0))
-    ds = train._dataset_states(data, mmp.cfg.encoder_points, "cpu")
+    ds = train.dataset_states(data, mmp.cfg.encoder_points, "cpu")
     with torch.no_grad():
         z_task = mmp.encoder(ds.q[data.task_index == 5], ds.eta[data.task_index == 5])
     assert torch.allclose(z.mean(0), z_task.mean(0), atol=0.25 * float(z_task.std(0).mean()) + 1e-3)
     with pytest.raises(ValueError, match="accepted here: dmmp"):
-        dmmp.load_checkpoint(out / "mmp.pt")
+        checkpoint_io.load_checkpoint(out / "mmp.pt")
     assert train.main(["--quick", "--model", "mmfp", "--data", DATA, "--out-dir", str(out / "stages"),
                        "--checkpoint", str(out / "again.pt")]) == 0
     assert capsys.readouterr().out.count("done before, loaded") == 2
 
 
-def test_plan_cli_refuses_a_baseline_checkpoint(quick_baselines, capsys):
+@pytest.fixture(params=["mmp", "mmfp"])
+def untrained_baseline(request, tmp_path):
+    """A checkpoint of an untrained MMP or MMFP of tiny sizes: ``(kind, path)``. What plan.py
+    refuses is the model kind the checkpoint names, so nothing needs training."""
+    kind = request.param
+    cfg = baselines.MMPConfig(prior=kind, latent_dim=2, encoder_points=4, width=8, depth=1, flow_width=8,
+                              flow_depth=1)
+    path = tmp_path / f"{kind}.pt"
+    checkpoint_io.save_checkpoint(path, baselines.DiscreteMMP(cfg), stage="prior")
+    return kind, path
+
+
+def test_plan_cli_refuses_a_baseline_checkpoint(untrained_baseline, capsys):
     import plan
 
-    assert plan.main(["--target", "1.5", "0.1", "--checkpoint", str(quick_baselines / "mmp.pt")]) == 4
-    assert "cannot plan" in capsys.readouterr().err
+    kind, path = untrained_baseline
+    model, blob = checkpoint_io.load_checkpoint(path, kinds=(kind,))  # a well-formed checkpoint of that kind
+    assert blob["model"] == kind and isinstance(model, baselines.DiscreteMMP)
+    assert plan.main(["--target", "1.5", "0.1", "--checkpoint", str(path)]) == 4
+    err = capsys.readouterr().err
+    assert "cannot plan" in err and repr(kind) in err and str(path) in err
 
 
 # --------------------------------------------------------------------------------------
@@ -240,8 +257,8 @@ def test_table_names_a_missing_checkpoint(tmp_path, capsys):
 
 def _autoencoders(ck, baselines_dir) -> dict:
     """The quick DMMP and the quick baselines' discrete autoencoder."""
-    return {"dmmp": dmmp.load_checkpoint(str(ck))[0],
-            "discrete": dmmp.load_checkpoint(str(baselines_dir / "mmfp.pt"), kinds=("mmfp",))[0]}
+    return {"dmmp": checkpoint_io.load_checkpoint(str(ck))[0],
+            "discrete": checkpoint_io.load_checkpoint(str(baselines_dir / "mmfp.pt"), kinds=("mmfp",))[0]}
 
 
 @pytest.mark.slow

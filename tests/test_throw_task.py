@@ -1,5 +1,6 @@
 """throw_task.py against independent answers: a ball simulated in PyBullet, closed forms, gradcheck."""
 
+import inspect
 import math
 
 import numpy as np
@@ -8,9 +9,11 @@ import torch
 from conftest import GRASPTARGET, as_t, bullet_frame_velocity, random_configurations, set_joints
 
 import robot
+import spec
 import throw_task as tt
+import trajopt
 
-G = 9.81
+G = 9.81  # [m/s^2] SPEC section 3, written out: the tests' own answer
 
 
 def simulate_ball(p, client, p0, v0, h, dt=1e-4, t_max=5.0):
@@ -212,11 +215,11 @@ def test_torque_rows_use_pybullet_inverse_dynamics_ratios(bullet, tmp_path):
     q = np.array([0.2, 0.6, -0.3, -1.5, 0.4, 1.9, 0.3])
     dq = np.array([0.5, -0.4, 0.3, 0.6, -0.2, 0.4, 0.1])
     ddq = np.array([3.0, -2.0, 4.0, 5.0, -6.0, 7.0, 8.0])
-    tau_ref = np.array(p.calculateInverseDynamics(body, q.tolist(), dq.tolist(), ddq.tolist(),
-                                                  physicsClientId=client))
+    torque_ref = np.array(p.calculateInverseDynamics(body, q.tolist(), dq.tolist(), ddq.tolist(),
+                                                     physicsClientId=client))
     lim = robot.PandaLimits()
     C = tt.constraint_vector(as_t(q), as_t(dq), as_t(ddq), torch.zeros(7, dtype=torch.float64), lim)
-    expected = np.abs(tau_ref) / np.array(lim.tau_max) - 1
+    expected = np.abs(torque_ref) / np.array(lim.torque_max) - 1
     np.testing.assert_allclose(C[tt.CATEGORY_ROWS["JTL"]].numpy(), expected, atol=1e-5)
 
 
@@ -317,3 +320,18 @@ def test_bad_task_input_raises_a_clear_value_error():
                              tt.solver_limits())
     with pytest.raises(ValueError, match="46 rows"):
         tt.category_worst(torch.zeros(3, 45))
+
+
+def test_the_planner_and_the_judge_read_one_gravity_one_tolerance_and_one_release_window():
+    # spec.py holds them; every default of the planner's side is that one value.
+    assert spec.GRAVITY == G and spec.SUCCESS_TOLERANCE == 0.04
+    assert tt.SUCCESS_TOLERANCE == spec.SUCCESS_TOLERANCE  # the alias many modules use
+    defaults = [inspect.signature(f).parameters["gravity"].default
+                for f in (tt.ballistic_crossing, tt.task_error)]
+    assert defaults + [tt.ObjectiveConfig().gravity, robot.PandaModel().gravity] == [spec.GRAVITY] * 4
+    for T in (5.0, 2.0):
+        lo, hi = trajopt.release_bounds(trajopt.CurveConfig(horizon=T))
+        assert (lo, hi) == spec.release_bounds(T)
+        assert lo == pytest.approx(0.04 * T) and hi == pytest.approx(0.96 * T)
+    with pytest.raises(ValueError, match="positive"):
+        spec.release_bounds(0.0)

@@ -1,0 +1,160 @@
+"""Step 1 of DMMP (paper Sec. IV-A): the dataset of throws, by trajectory optimisation per task.
+
+Run it through the training script:
+    python train.py collect                          # all 40 seen tasks, default runs per task
+    python train.py collect --runs-per-task 300      # the paper's N
+    python train.py collect --cluster local:2        # the same units on Dask (cluster.py)
+
+Collection works task by task: all runs of one task form one Adam batch (``trajopt.adam``),
+whose initialisations come from ``seed * 100003 + task`` only, so a task gives the same
+throws whichever process or machine runs it, and the dataset is the same bit for bit
+(``ThrowDataset.digest``) in this process or on a cluster. Each finished task (a *unit*) is
+written to ``<workdir>/units/task_XX.pt`` at once, atomically; a killed run resumes where it
+stopped. Only throws that pass the dense check (1,001 points over [0, T], safety-margined
+limits, error < 1 cm) are kept. :func:`merge` joins the units into one file
+(``trajopt.ThrowDataset``, format version 1).
+
+Units: rad, s, m. A task ``tau: (3,)`` is the target box centre (r cos theta, r sin theta, h) [m]
+in the robot's base frame, z up. Tasks: ``throw_task.seen_tasks()`` (r in 1.1..2.0, h in
+0..0.3) or ``throw_task.unseen_tasks()``. This module needs no Dask; ``cluster.py`` runs the
+same units on a Dask cluster.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import torch
+
+import throw_task as tt
+import trajopt
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """What a collection run does; stored in every unit and in the dataset."""
+
+    runs_per_task: int = 128  # N optimisations per task (the paper: 300); about 5 min for all 40 tasks
+    seed: int = 0  # base seed; task i uses seed * 100003 + i
+    max_iters: int = 1500  # Adam iterations before a run gives up
+    n_points: int = 40  # collocation points per Adam iteration
+    compiled: bool = True  # torch.compile the constraint vector: 2x faster after a ~1.5 min compile
+    tasks: str = "seen"  # which grid: "seen" (40 tasks) or "unseen" (27 tasks)
+    first_tasks: int = 0  # only the first k tasks of the grid (0: all); for smoke tests
+    curve: str = "eq2"  # trajopt.CurveConfig.form: "eq2" (the paper's) or "c2" (zero end acceleration)
+
+
+def task_grid(cfg: CollectConfig) -> torch.Tensor:
+    """The tasks ``tau: (K, 3)`` [m] of ``cfg``: its grid, or the grid's first ``cfg.first_tasks``."""
+    grids = {"seen": tt.seen_tasks, "unseen": tt.unseen_tasks}
+    if cfg.tasks not in grids:
+        raise ValueError(f"unknown task grid {cfg.tasks!r}; accepted: {', '.join(grids)}")
+    tasks = grids[cfg.tasks](torch.float32)
+    return tasks[:cfg.first_tasks] if cfg.first_tasks > 0 else tasks
+
+
+def collect_task(task_index: int, tau: torch.Tensor, cfg: CollectConfig, log=print) -> trajopt.ThrowDataset:
+    """Run ``cfg.runs_per_task`` optimisations of task ``task_index`` (``tau: (3,)`` [m]); keep the
+    valid ones. Deterministic: the same (cfg, task_index) gives the same throws anywhere."""
+    seed = cfg.seed * 100_003 + task_index
+    n = cfg.runs_per_task
+    adam_cfg = trajopt.AdamConfig(max_iters=cfg.max_iters, n_points=cfg.n_points, compiled=cfg.compiled,
+                                  seed=seed)
+    start = time.perf_counter()
+    curve = trajopt.CurveConfig(form=cfg.curve)
+    res = trajopt.adam(tau.expand(n, 3), trajopt.initial_params(n, seed=seed, config=curve), adam_cfg,
+                       curve=curve)
+    elapsed = time.perf_counter() - start
+    ok = res.converged
+    k = int(ok.sum())
+    return trajopt.ThrowDataset(
+        q0=res.params.q0[ok], qT=res.params.qT[ok], w=res.params.w[ok], eta=res.params.eta[ok],
+        tau=tau.expand(k, 3).clone(), task_index=torch.zeros(k, dtype=torch.long),
+        run_index=torch.nonzero(ok).flatten(), iterations=res.iterations[ok], seconds=res.seconds[ok],
+        error=res.error[ok], tasks=tau.reshape(1, 3).clone(), attempts=torch.tensor([n]),
+        valid=torch.tensor([k]), task_seconds=torch.tensor([elapsed], dtype=torch.float64),
+        config={"collect": dataclasses.asdict(cfg), "adam": dataclasses.asdict(adam_cfg),
+                "curve": dataclasses.asdict(curve), "task_index": task_index})
+
+
+def unit_path(workdir: str, i: int) -> str:
+    """Where the unit of task ``i`` is kept: ``<workdir>/units/task_XX.pt``."""
+    return os.path.join(workdir, "units", f"task_{i:02d}.pt")
+
+
+def load_unit(path: str, cfg: CollectConfig) -> trajopt.ThrowDataset:
+    """The unit at ``path``; a ``ValueError`` if it was collected with other settings than ``cfg``."""
+    unit = trajopt.ThrowDataset.load(path)
+    made_with = unit.config.get("collect")
+    if made_with != dataclasses.asdict(cfg):
+        raise ValueError(f"{path} was collected with {made_with}, not {dataclasses.asdict(cfg)}. "
+                         "Use the same settings to resume, or a fresh --workdir.")
+    return unit
+
+
+def pending(cfg: CollectConfig, workdir: str) -> tuple[list[int], list[int]]:
+    """(finished, to do) task indices of a collection in ``workdir``; refuses units made with
+    other settings. Creates ``<workdir>/units``."""
+    tasks = task_grid(cfg)
+    os.makedirs(os.path.join(workdir, "units"), exist_ok=True)
+    done = [i for i in range(tasks.shape[0]) if os.path.exists(unit_path(workdir, i))]
+    for i in done:
+        load_unit(unit_path(workdir, i), cfg)  # refuse to mix settings
+    return done, [i for i in range(tasks.shape[0]) if i not in done]
+
+
+class Progress:
+    """One line per finished unit: its task, its valid throws, done / total, rate, time left."""
+
+    def __init__(self, cfg: CollectConfig, n_done: int, n_todo: int, log=print):
+        self.tasks, self.cfg, self.log = task_grid(cfg), cfg, log
+        self.n_done, self.n_todo, self.finished, self.valid = n_done, n_todo, 0, 0
+        self.start = time.perf_counter()
+
+    def unit(self, i: int, unit: trajopt.ThrowDataset) -> None:
+        self.finished += 1
+        self.valid += len(unit)
+        elapsed = time.perf_counter() - self.start
+        rate = self.finished / elapsed  # units per second, this run
+        left = (self.n_todo - self.finished) / rate
+        r, h = float(torch.linalg.vector_norm(self.tasks[i, :2])), float(self.tasks[i, 2])
+        self.log(f"  task {i:2d} (r={r:.2f}, h={h:.2f}): {len(unit):3d}/{self.cfg.runs_per_task} valid in "
+                 f"{float(unit.task_seconds[0]):6.1f} s | {self.n_done + self.finished}/"
+                 f"{self.n_done + self.n_todo} tasks, {self.valid} valid this run, "
+                 f"{60 * rate:.2f} tasks/min, ~{left / 60:.1f} min left", flush=True)
+
+
+def collect(cfg: CollectConfig, workdir: str, log=print) -> None:
+    """Collect, in this process, every task of ``cfg`` that has no unit in ``workdir`` yet."""
+    done, todo = pending(cfg, workdir)
+    log(f"collect: {len(done) + len(todo)} tasks, {len(done)} already done, {cfg.runs_per_task} runs each, "
+        f"in this process ({torch.get_num_threads()} torch threads), into {workdir}")
+    progress = Progress(cfg, len(done), len(todo), log)
+    tasks = task_grid(cfg)
+    for i in todo:
+        unit = collect_task(i, tasks[i], cfg, log)
+        unit.save(unit_path(workdir, i))
+        progress.unit(i, unit)
+
+
+def merge(cfg: CollectConfig, workdir: str, out: str, log=print) -> trajopt.ThrowDataset:
+    """Join the finished units of every task into one dataset at ``out``."""
+    tasks = task_grid(cfg)
+    missing = [i for i in range(tasks.shape[0]) if not os.path.exists(unit_path(workdir, i))]
+    if missing:
+        raise ValueError(f"cannot merge: tasks {missing} have no unit in {workdir}/units; "
+                         "finish the collection first (python train.py collect, same settings)")
+    units = [load_unit(unit_path(workdir, i), cfg) for i in range(tasks.shape[0])]
+    data = trajopt.ThrowDataset.concatenate(units, {
+        "collect": dataclasses.asdict(cfg), "adam": units[0].config["adam"],
+        "curve": units[0].config["curve"], "command": " ".join(sys.argv),
+        "limits": "throw_task.solver_limits()", "dense_points": trajopt.AdamConfig().dense_points})
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    data.save(out)
+    log(f"merge: {len(data)} valid throws over {tasks.shape[0]} tasks "
+        f"(min {int(data.valid.min())}, max {int(data.valid.max())} per task) -> {out}, "
+        f"digest {data.digest()[:16]}")
+    return data

@@ -1,0 +1,153 @@
+"""Write an executed throw to its MCAP log, here or in a background writer process.
+
+Usage::
+
+    import logwriter
+    source = logwriter.LogSource.of_checkpoint("checkpoints/dmmp.pt", blob)
+    logwriter.write_plan_log("plans/mine.mcap", throw, source)     # throw: a planner.ExecutedThrow
+
+Only a :class:`planner.ExecutedThrow` can be logged: it is what the planner's 1 kHz float64
+check returns, so every log holds a trajectory that passed that check (anything else is a
+``TypeError``). This module assembles what ``planlog.write_log`` writes (the arrays, one
+``/plan`` message per plan with its float64 predicted landing from the throw, the nominal
+constraint margins, metadata and the model config) and owns :class:`LogWriter`, the background
+process ``plan.py --serve`` hands its logs to. The file format itself is ``planlog.py``.
+
+Units rad, s, m, N m; log time in seconds from the executed trajectory's t = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import multiprocessing
+import os
+import sys
+
+import numpy as np
+import torch
+
+import checkpoint_io
+import planlog
+import robot
+import throw_task as tt
+from planner import ExecutedThrow
+
+
+@dataclasses.dataclass(frozen=True)
+class LogSource:
+    """Who made a throw, for its log's metadata and attachments."""
+
+    identity: dict  # str -> str: model name, checkpoint path and sha256, stage, preset, format
+    model_config: dict  # the checkpoint's "config" and "extra": attached as model_config.json
+    argv: tuple = ()  # the plan.py arguments (or a request's description), recorded as the command
+
+    @classmethod
+    def of_checkpoint(cls, path: str, blob: dict, argv=()) -> "LogSource":
+        """The source of a model loaded from ``path`` (``checkpoint_io.load_checkpoint``'s blob)."""
+        return cls(checkpoint_io.identity(path, blob),
+                   {"config": blob.get("config", {}), "extra": blob.get("extra", {})}, tuple(argv))
+
+
+def default_log_path() -> str:
+    """plans/plan-<local time to the microsecond>.mcap"""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    return os.path.join("plans", f"plan-{stamp}.mcap")
+
+
+def nominal_margins(q, dq, ddq, dddq) -> dict:
+    """Category -> the worst normalised row against the nominal limits over ``q .. dddq: (L, 7)``."""
+    arr = [torch.tensor(np.asarray(x), dtype=torch.float64) for x in (q, dq, ddq, dddq)]  # copies
+    worst = tt.category_worst(tt.constraint_vector(*arr, robot.PandaLimits())).amax(0)
+    return {c: float(worst[i]) for i, c in enumerate(tt.CATEGORIES)}
+
+
+def log_contents(throw: ExecutedThrow, source: LogSource, margins: bool = True) -> dict:
+    """The keyword arguments of :func:`planlog.write_log` for ``throw``: plain numpy and Python
+    values, cheap to send to a writer process. ``margins=False`` leaves the /plan messages'
+    constraint margins to :func:`complete_contents` (the writer process computes them, off the
+    planner's clock)."""
+    if not isinstance(throw, ExecutedThrow):
+        raise TypeError(f"only a planner.ExecutedThrow (a throw that passed the planner's 1 kHz check) "
+                        f"can be logged; got {type(throw).__name__}")
+    worst = nominal_margins(throw.q, throw.dq, throw.ddq, throw.dddq) if margins else {}
+    messages = []
+    for pl, pred in zip(throw.schedule.plans, throw.predictions):  # a superseded plan: its release had it run
+        messages.append(planlog.PlanMessage(
+            stamp=float(pl.stamp), target=tuple(float(x) for x in pl.tau),
+            release_time=float(pl.release_time),
+            release_position=pred.release_position, release_velocity=pred.release_velocity,
+            predicted_landing=pred.landing, predicted_error_m=pred.error, constraint_margins=worst,
+            model=source.identity))
+    s = throw.schedule
+    meta = {"command": {"argv": json.dumps(["plan.py", *source.argv])},
+            "run": {"seed": json.dumps(list(throw.seeds)), "switch_times": json.dumps(list(s.switch_times)),
+                    "plan_ms": f"{s.plan_ms:.3f}", "replans": json.dumps([r.to_json() for r in s.replans])}}
+    attachments = {"model_config.json": source.model_config}
+    return {"t": throw.t, "q": throw.q, "dq": throw.dq, "ddq": throw.ddq, "dddq": throw.dddq,
+            "plans": messages, "metadata": meta, "attachments": attachments}
+
+
+def complete_contents(contents: dict) -> dict:
+    """Fill the /plan messages' constraint margins that :func:`log_contents` left out."""
+    if all(pm.constraint_margins for pm in contents["plans"]):
+        return contents
+    worst = nominal_margins(contents["q"], contents["dq"], contents["ddq"], contents["dddq"])
+    plans = [dataclasses.replace(pm, constraint_margins=worst) for pm in contents["plans"]]
+    return {**contents, "plans": plans}
+
+
+def write_plan_log(path: str, throw: ExecutedThrow, source: LogSource) -> str:
+    """Write ``throw`` (a :class:`planner.ExecutedThrow`) to ``path`` atomically; returns the path."""
+    return planlog.write_log(path, **log_contents(throw, source))
+
+
+def _writer_process(jobs) -> None:
+    """The body of :class:`LogWriter`'s process: write each (path, contents) until None.
+
+    It runs at a lower priority (nice 10): it takes the CPU that the planner leaves, and the
+    answers, not the logs, are what a robot program waits for."""
+    try:
+        os.nice(10)
+    except (AttributeError, OSError):  # not on this platform, or not permitted: run as it is
+        pass
+    torch.set_num_threads(1)
+
+    while True:
+        job = jobs.get()
+        if job is None:
+            return
+        path, contents = job
+        try:
+            planlog.write_log(path, **complete_contents(contents))
+        except Exception as exc:  # keep serving; say which log was lost and why
+            print(f"plan.py: could not write {path}: {type(exc).__name__}: {exc}", file=sys.stderr,
+                  flush=True)
+
+
+class LogWriter:
+    """Writes logs in a separate process, one at a time, in submission order.
+
+    A log takes 0.2-0.4 s to encode (5,000 JSON messages and the frames), mostly pure Python:
+    on a thread it would hold the interpreter lock against the planner, so it runs in its own
+    process and the planner only hands it numpy arrays. ``submit`` returns at once; ``close``
+    waits for every pending log. Each log is written atomically (a temporary file, then a
+    rename), so none is ever left half-written.
+    """
+
+    def __init__(self):
+        ctx = multiprocessing.get_context("spawn")  # a clean interpreter: no forked torch threads
+        self._jobs = ctx.Queue()
+        self._proc = ctx.Process(target=_writer_process, args=(self._jobs,), name="plan-log-writer",
+                                 daemon=True)
+        self._proc.start()
+
+    def submit(self, path: str, throw: ExecutedThrow, source: LogSource) -> None:
+        """Queue ``throw``'s log for ``path``; its nominal margins are computed in the writer."""
+        self._jobs.put((path, log_contents(throw, source, margins=False)))
+
+    def close(self) -> None:
+        self._jobs.put(None)
+        self._proc.join()
+

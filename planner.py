@@ -1,0 +1,763 @@
+"""Online planning: one object that plans a throw, re-targets it and tracks a moving box (paper Sec. IV-C).
+
+Usage (``plan.py`` is the command line over this; ``logwriter.py`` writes what it returns)::
+
+    import checkpoint_io, planner
+    model, blob = checkpoint_io.load_checkpoint("checkpoints/dmmp.pt")
+    p = planner.Planner(model, planner.PlannerConfig())       # load once, ask many times
+    throw = p.plan(planner.target(1.6, 0.1, theta=0.3), seed=0)
+    throw = p.retarget(throw, planner.target(1.8, 0.2, theta=-0.2), at=0.8, seed=1)
+
+What it does, in the paper's terms (DMMFP + TMO + RS):
+
+- :meth:`Planner.candidates` samples n latents from the flow p(z | r, h), decodes them on a
+  cached grid of ``check_points`` times, and keeps those whose 46 constraint rows hold at every
+  point (safety-margined limits) and whose predicted landing is within the success tolerance.
+  An azimuth theta is served by turning joint 1 (the task is symmetric about the base axis).
+- :meth:`Planner.plan` picks, without ``q_current``, the kept candidate of smallest predicted
+  error that also passes a dense 1 kHz check; it starts at rest at that plan's first
+  configuration. With ``q_current`` (the robot at rest there) it applies the paper's nearest
+  rule, (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, and joins the candidate at t* by a
+  Ruckig transition (``transitions.py``).
+- :meth:`Planner.retarget` follows the current throw until a switch time and joins a plan for
+  the new target there, under a hard time budget; when it runs out, or nothing is feasible, the
+  current plan is kept and the result says why.
+- :meth:`Planner.track` follows a box that keeps moving: each report re-targets, at most one
+  per ``switch_delay``, switching ``switch_delay`` after it.
+
+Every public verb returns an :class:`ExecutedThrow`: the trajectory a robot is sent, evaluated in
+float64 on the 1 kHz control grid (plans and transitions spliced), checked against every
+margined constraint row at every sample, with the float64 predicted landing of each plan in it.
+Only that check constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
+This module does no file I/O, argument parsing or log writing.
+
+Random numbers: every call takes its own ``seed`` (or ``generator``), so a re-target's samples
+do not depend on what an earlier call drew.
+
+Units rad, s, m; targets tau = (x, y, z) in the robot base frame (z up, the floor at z = 0).
+Plan time runs from a plan's own t = 0; log time from the executed trajectory's t = 0.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+
+import dmmp
+import robot
+import spec
+import throw_task as tt
+import trajopt
+from transitions import (CONTROL_RATE_HZ, Boundary, OutOfTime, RuckigTransition, TransitionConfig,
+                         check_deadline, transition_into)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Everything the planner decides with, apart from the model."""
+
+    check_points: int = 100  # times per candidate of the rejection check (the paper's 100)
+    dense_hz: float = CONTROL_RATE_HZ  # rate of the dense check of a chosen candidate [Hz]
+    success_tol: float = spec.SUCCESS_TOLERANCE  # [m] kept candidates land at most this far off
+    temperature: float = 1.0  # of the flow's x0 ~ N(0, temperature^2 I); 1 = the paper's sampler
+    compiled: bool = False  # torch.compile the constraint rows (a slow first call, then faster)
+    max_candidates: int = 6  # (i*, t*) candidates tried per join, in the nearest rule's order
+    lead: float = 0.05  # [s] a plan is joined at t* < eta - lead (before its release)
+    budget_ms: float = 85.0  # [ms] hard bound on one re-targeting call, checked before every step
+    switch_delay: float = 0.1  # [s] tracking: a replan triggered at t switches at t + switch_delay
+    safe_switch_margin: float = 0.15  # [s] no switch later than this before the current release:
+    # the wind-up into a release is where the arm is fastest, and a transition would have to undo it
+    transitions: TransitionConfig = TransitionConfig()
+
+    def __post_init__(self):
+        if not 0.0 < self.temperature <= 1.0:
+            raise ValueError(f"PlannerConfig.temperature = {self.temperature}; accepted: (0, 1]")
+        if self.budget_ms < 0:
+            raise ValueError(f"PlannerConfig.budget_ms = {self.budget_ms}; accepted: >= 0")
+        if self.check_points < 2 or self.dense_hz < CONTROL_RATE_HZ:
+            raise ValueError(f"PlannerConfig: check_points = {self.check_points} (>= 2) and dense_hz = "
+                             f"{self.dense_hz} (>= {CONTROL_RATE_HZ:g}, the control rate)")
+
+
+class BadInput(ValueError):
+    """A request outside what the planner accepts; the message says what is accepted."""
+
+
+class NoFeasiblePlan(RuntimeError):
+    """No candidate (or no transition) passed every check. ``n_sampled``: how many were drawn."""
+
+    def __init__(self, message: str, n_sampled: int | None = None):
+        super().__init__(message)
+        self.n_sampled = n_sampled
+
+
+def on_grid(t: float) -> float:
+    """``t`` [s] rounded to the 1 kHz control grid."""
+    return round(t * CONTROL_RATE_HZ) / CONTROL_RATE_HZ
+
+
+def target(r: float, h: float, theta: float = 0.0, what: str = "target") -> torch.Tensor:
+    """The target tau: (3,) float32 [m] of a box at distance ``r`` [m], height ``h`` [m] and azimuth
+    ``theta`` [rad]; :class:`BadInput` (naming ``what``) outside the task space or theta in [-pi, pi]."""
+    values = [r, h, theta]
+    if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in values):
+        raise BadInput(f"{what}: r, h, theta = {values!r}; accepted: finite numbers")
+    if not -math.pi <= theta <= math.pi:
+        raise BadInput(f"{what}: theta = {theta} rad; accepted: [-pi, pi]")
+    r_, theta_, h_ = (torch.tensor(float(x)) for x in (r, theta, h))
+    tau = tt.task_from_polar(r_, theta_, h_).float()
+    try:
+        tt.TaskSpace().check(tau)
+    except ValueError as exc:
+        raise BadInput(f"{what}: {exc}") from None
+    return tau
+
+
+def check_q_current(q, what: str = "q_current") -> torch.Tensor:
+    """A start configuration ``q: (7,)`` [rad] -> (7,) float64, or :class:`BadInput` saying why not.
+
+    It must lie inside the margined joint range (0.02 rad inside each limit): the planner's plans
+    do, and a transition from outside it would break the check at its first sample."""
+    values = [float(x) for x in torch.as_tensor(q, dtype=torch.float64).reshape(-1)]
+    if len(values) != 7:
+        raise BadInput(f"{what}: {len(values)} numbers; accepted: 7 joint angles [rad]")
+    if not all(math.isfinite(x) for x in values):
+        raise BadInput(f"{what}: {values}; accepted: 7 finite joint angles [rad]")
+    lim, margin = robot.PandaLimits(), tt.solver_limits()
+    for j, x in enumerate(values):
+        if not lim.q_min[j] <= x <= lim.q_max[j]:
+            raise BadInput(f"{what}: joint {j + 1} = {x} rad is outside its limits "
+                           f"[{lim.q_min[j]}, {lim.q_max[j]}] rad")
+        if not margin.q_min[j] <= x <= margin.q_max[j]:
+            raise BadInput(f"{what}: joint {j + 1} = {x} rad is within 0.02 rad of its limit; the "
+                           f"planner needs it inside [{margin.q_min[j]:.4f}, {margin.q_max[j]:.4f}] rad")
+    return torch.tensor(values, dtype=torch.float64)
+
+
+# --------------------------------------------------------------------------------------
+# What one sampling call keeps, and how it is ranked
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Candidates:
+    """The latents that passed rejection sampling for one target, in sampling order (K of them)."""
+
+    tau: torch.Tensor  # (3,) [m] target
+    theta: float  # [rad] azimuth served by turning joint 1
+    z: torch.Tensor  # (K, m)
+    eta: torch.Tensor  # (K,) [s] release times (plan time)
+    error: torch.Tensor  # (K,) [m] predicted landing errors (the network's dtype)
+    q: torch.Tensor  # (K, L, 7) [rad] on the planner's check grid ``Planner.t``, joint 1 turned by theta
+    n_sampled: int
+    ms: dict  # wall time per phase [ms]: sample, decode, check
+
+    def __len__(self) -> int:
+        return int(self.z.shape[0])
+
+
+@dataclasses.dataclass
+class Selection:
+    """The outcome of rejection sampling ranked by predicted error. Only ``chosen`` has passed
+    the dense check."""
+
+    tau: torch.Tensor  # (3,) [m] target
+    theta: float  # [rad] azimuth served by turning joint 1
+    z: torch.Tensor  # (K, m) latents of the K candidates kept, best first
+    eta: torch.Tensor  # (K,) [s] their release times
+    error: torch.Tensor  # (K,) [m] their predicted landing errors
+    n_candidates: int  # n sampled
+    chosen: int | None  # row of z that passed the dense check; None: no feasible plan
+    ms: dict  # wall time per phase [ms]: sample, decode, check, verify, total
+
+    @property
+    def feasible(self) -> bool:
+        return self.chosen is not None
+
+    @property
+    def n_feasible(self) -> int:
+        return int(self.z.shape[0])
+
+
+def nearest_switch(q_c: torch.Tensor, q: torch.Tensor, t: torch.Tensor, eta: torch.Tensor,
+                   min_lead: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, for every candidate.
+
+    ``q_c: (7,)`` current configuration, ``q: (K, L, 7)`` candidates on the grid ``t: (L,)``,
+    ``eta: (K,)``. Only t < eta_i - ``min_lead`` counts. Returns the per-candidate distance
+    (K,) [rad] (inf if no admissible t) and the grid index of its t* (K,); the caller takes
+    the argmin over candidates (or tries them in order of distance).
+    """
+    dist = torch.linalg.vector_norm(q - q_c.to(q.dtype), dim=-1)  # (K, L)
+    dist = torch.where(t[None, :] < (eta[:, None] - min_lead), dist, torch.full_like(dist, math.inf))
+    d, j = dist.min(-1)
+    return d, j
+
+
+@dataclasses.dataclass
+class Ranking:
+    """Candidates in the nearest rule's order: rows of :class:`Candidates`, distance, t*."""
+
+    rows: torch.Tensor  # (K,) long
+    dist: torch.Tensor  # (K,) [rad], ascending (inf: no admissible t*)
+    t_star: torch.Tensor  # (K,) [s] plan time of the switch into each
+
+
+def nearest_rule(cands: Candidates, t: torch.Tensor, q_c: torch.Tensor, lead: float) -> Ranking:
+    """Rank ``cands`` (decoded on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``."""
+    dist, j = nearest_switch(q_c, cands.q, t, cands.eta, lead)
+    order = torch.argsort(dist)
+    # t* on the 1 kHz grid, so that the joined plan's samples are the ones its dense check saw
+    t_star = torch.round(t[j[order]].double() * CONTROL_RATE_HZ) / CONTROL_RATE_HZ
+    return Ranking(rows=order, dist=dist[order], t_star=t_star)
+
+
+# --------------------------------------------------------------------------------------
+# The executed trajectory: pieces, the plans in effect, replans
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Piece:
+    """One part of the executed trajectory, on the log's timeline [t0, t1] [s]."""
+
+    kind: str  # "plan" or "transition"
+    t0: float
+    t1: float
+    z: torch.Tensor | None = None  # plan: the latent (1, m)
+    theta: float = 0.0  # plan: azimuth [rad]
+    offset: float = 0.0  # plan: plan time = log time - t0 + offset
+    transition: RuckigTransition | None = None
+
+
+@dataclasses.dataclass
+class ActivePlan:
+    """The plan in effect from log time ``stamp``: what the log's /plan topic describes."""
+
+    stamp: float  # [s] log time from which it is in effect (0, or a switch)
+    tau: torch.Tensor  # (3,) [m] its target
+    z: torch.Tensor  # (1, m)
+    theta: float  # [rad]
+    release_time: float  # [s] log time of its release
+    eta: float  # [s] plan time of its release
+
+
+@dataclasses.dataclass
+class Replan:
+    """One re-targeting attempt."""
+
+    trigger: float  # [s] log time the replan started from (the box report it answers)
+    switch: float  # [s] log time of the switch it planned
+    target: list  # [m] (3,)
+    ms: float  # wall time of the call
+    ok: bool  # False: the current plan was kept
+    reason: str = ""  # why not, when not ok
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class Schedule:
+    """The pieces and plans of a throw, before its 1 kHz check (the planner's working record)."""
+
+    tau: torch.Tensor  # (3,) [m] the final target
+    pieces: list  # of Piece, back to back from t = 0
+    release_time: float  # [s] log time of the release
+    n_candidates: int
+    n_feasible: int
+    plan_ms: float  # the first planning call, up to its chosen plan
+    plans: list  # of ActivePlan, in time order; the last is executed
+    replans: list = dataclasses.field(default_factory=list)  # of Replan
+
+    @property
+    def switch_times(self) -> tuple:
+        """[s] log times where one piece hands over to the next (continuous in q, dq, ddq)."""
+        return tuple(float(p.t0) for p in self.pieces[1:])
+
+    @property
+    def end_time(self) -> float:
+        return float(self.pieces[-1].t1)
+
+    def last_safe_switch(self, margin: float) -> float:
+        """[s] the latest log time at which this throw may still switch to another plan."""
+        return self.release_time - margin
+
+
+@dataclasses.dataclass(frozen=True)
+class LandingPrediction:
+    """Where a plan's ball lands, from its float64 release state (drag-free flight)."""
+
+    release_position: tuple  # (3,) [m] TCP at the release
+    release_velocity: tuple  # (3,) [m/s]
+    landing: tuple  # (3,) [m] where the ball comes down through the target's height
+    error: float  # [m] from the landing to the target
+
+
+_CHECKED = object()  # only Planner._execute holds it: the one way to make an ExecutedThrow
+
+
+class ExecutedThrow:
+    """A throw as the robot executes it, checked at 1 kHz in float64. Made only by the planner's check.
+
+    - ``t: (L,) [s]`` the 1 kHz grid from 0 to the end (at rest at both ends);
+    - ``q, dq, ddq, dddq: (L, 7)`` [rad, rad/s, rad/s^2, rad/s^3] float64 numpy arrays, read-only;
+    - ``schedule``: its pieces, plans and replans; ``predictions``: one
+      :class:`LandingPrediction` per plan of ``schedule.plans``, float64;
+    - ``worst_row``: the largest of the 46 margined constraint rows over every sample (<= 0);
+    - ``check_ms``: the wall time of the float64 trajectory and its check; ``seeds``: the seed of
+      each call that made it, in order (None for a call given a generator).
+    """
+
+    __slots__ = ("schedule", "t", "q", "dq", "ddq", "dddq", "predictions", "worst_row", "check_ms", "seeds")
+
+    def __init__(self, schedule: Schedule, t: np.ndarray, states: tuple, predictions: tuple,
+                 worst_row: float, check_ms: float, seeds: tuple, *, key=None):
+        if key is not _CHECKED:
+            raise TypeError("an ExecutedThrow is made only by the planner's 1 kHz check "
+                            "(Planner.plan, .retarget or .track)")
+        self.schedule = schedule
+        arrays = [np.array(x, dtype=np.float64) for x in (t, *states)]
+        for a in arrays:
+            a.flags.writeable = False
+        self.t, self.q, self.dq, self.ddq, self.dddq = arrays
+        self.predictions = tuple(predictions)
+        self.worst_row = float(worst_row)
+        self.check_ms = float(check_ms)
+        self.seeds = tuple(seeds)
+
+    # the schedule's facts, read through
+    @property
+    def tau(self) -> torch.Tensor:
+        return self.schedule.tau
+
+    @property
+    def release_time(self) -> float:
+        return self.schedule.release_time
+
+    @property
+    def replans(self) -> list:
+        return self.schedule.replans
+
+    @property
+    def switch_times(self) -> tuple:
+        return self.schedule.switch_times
+
+    @property
+    def predicted_error(self) -> float:
+        """[m] the executed plan's float64 predicted landing error."""
+        return self.predictions[-1].error
+
+    def summary(self) -> dict:
+        """The JSON fields of ``plan.py --json`` and of a ``--serve`` answer (the log path aside)."""
+        s = self.schedule
+        out = {"target": [float(x) for x in s.tau], "release_time": s.release_time,
+               "predicted_error_m": self.predicted_error, "n_candidates": s.n_candidates,
+               "n_feasible": s.n_feasible, "plan_ms": s.plan_ms, "check_ms": self.check_ms,
+               "q_start": [float(x) for x in self.q[0]], "duration": float(self.t[-1])}
+        if s.replans:
+            out.update(switch_times=list(s.switch_times), replan_ms=[r.ms for r in s.replans],
+                       replans=[r.to_json() for r in s.replans])
+        return out
+
+
+@dataclasses.dataclass
+class _Join:
+    """The pieces from a given state into one candidate, and which one."""
+
+    pieces: list  # of Piece
+    release_time: float  # [s] log time of the candidate's release
+    row: int  # its row in the candidates
+    tries: int  # Ruckig transitions computed and checked
+
+
+def _generator(seed: int, generator: torch.Generator | None) -> torch.Generator:
+    if generator is not None:
+        return generator
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 63:
+        raise BadInput(f"seed = {seed!r}; accepted: an integer in [0, 2^63)")
+    return torch.Generator().manual_seed(seed)
+
+
+def _count(n) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 100000:
+        raise BadInput(f"n = {n!r}; accepted: an integer number of candidates in [1, 100000]")
+    return n
+
+
+# --------------------------------------------------------------------------------------
+# The planner
+# --------------------------------------------------------------------------------------
+class Planner:
+    """Rejection-sampling planner over a trained DMMP (the paper's DMMFP + TMO + RS).
+
+    ``model``: a trained :class:`dmmp.DMMP`; ``config``: a :class:`PlannerConfig`. The network
+    runs in its own dtype (float32) to sample and check candidates; what a robot is sent
+    (:meth:`trajectory`) runs a float64 copy of the decoder, so the positions carry no float32
+    rounding. Construction caches the time basis on the check grid and on the 1 kHz grid
+    (about 150 MB); keep one planner per process.
+    """
+
+    def __init__(self, model: dmmp.DMMP, config: PlannerConfig = PlannerConfig()):
+        self.config = config
+        self.model = model.eval()
+        self.decoder64 = copy.deepcopy(model.decoder).double().eval()
+        T = model.cfg.horizon
+        self.horizon = T
+        dtype, device = next(model.parameters()).dtype, next(model.parameters()).device
+        self.t = torch.linspace(0.0, T, config.check_points, dtype=dtype, device=device)
+        self.dense_hz = config.dense_hz
+        self.t_dense = torch.linspace(0.0, T, int(math.ceil(config.dense_hz * T)) + 1, dtype=dtype,
+                                      device=device)
+        self.cache = dmmp.BasisCache(model.decoder, self.t)
+        self.dense_cache = dmmp.BasisCache(model.decoder, self.t_dense)
+        # What the robot is sent, in float64, on the same 1 kHz grid: (N_b, L 7) x 4, about 110 MB.
+        t64 = torch.linspace(0.0, T, self.t_dense.shape[0], dtype=torch.float64, device=device)
+        self.dense_cache64 = dmmp.BasisCache(self.decoder64, t64)
+        self.limits = tt.solver_limits()
+
+    # ---- sampling, rejection, verification ------------------------------------------
+    def _rows(self, d: dmmp.Decoded, theta: float) -> torch.Tensor:
+        q = tt.rotate_joint1(d.q, theta) if theta else d.q
+        return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, compiled=self.config.compiled)
+
+    def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """n latents ``(n, m)`` from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
+        cond = dmmp.DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
+        return self.model.flow.sample(cond, generator=generator, temperature=self.config.temperature)
+
+    def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
+                   deadline: float | None = None) -> Candidates:
+        """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep the feasible ones.
+
+        ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
+        :class:`transitions.OutOfTime` is raised.
+        """
+        tt.TaskSpace().check(tau)
+        tau = tau.to(dtype=self.t.dtype, device=self.t.device)
+        _, theta_t, _ = tt.polar_from_task(tau)
+        theta = float(theta_t)
+        with torch.no_grad():
+            check_deadline(deadline, "sampling")
+            t0 = time.perf_counter()
+            z = self.sample(tau, n, generator)
+            check_deadline(deadline, "decoding")
+            t1 = time.perf_counter()
+            d = self.cache.decode(self.model.decoder, z)
+            check_deadline(deadline, "the rejection check")
+            t2 = time.perf_counter()
+            ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
+            err, crosses = self.model.decoder.landing_error(z, d.eta, tau, theta)
+            keep = ok_rows & crosses & (err < self.config.success_tol)
+            t3 = time.perf_counter()
+        q = d.q[keep]
+        return Candidates(tau=tau, theta=theta, z=z[keep], eta=d.eta[keep], error=err[keep],
+                          q=tt.rotate_joint1(q, theta) if theta else q, n_sampled=n,
+                          ms={"sample": 1e3 * (t1 - t0), "decode": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2)})
+
+    def select(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None) -> Selection:
+        """Rejection sampling for ``tau: (3,)`` [m], ranked by predicted error; the first kept
+        candidate that passes the dense check is ``chosen``."""
+        t0 = time.perf_counter()
+        c = self.candidates(tau, n, generator)
+        order = torch.argsort(c.error)
+        z, err, eta = c.z[order], c.error[order], c.eta[order]
+        t1 = time.perf_counter()
+        chosen = next((i for i in range(z.shape[0]) if self.verify(z[i:i + 1], c.theta)), None)
+        t2 = time.perf_counter()
+        ms = {**c.ms, "verify": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
+        return Selection(tau=c.tau, theta=c.theta, z=z, eta=eta, error=err, n_candidates=n, chosen=chosen,
+                         ms=ms)
+
+    def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
+        """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits)."""
+        k = int(math.floor(t_from * self.dense_hz + 1e-9))
+        with torch.no_grad():
+            d = self.dense_cache.decode(self.model.decoder, z, rows=slice(k, None))
+            return bool(self._rows(d, theta).amax() <= 0)
+
+    def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float) -> dmmp.Decoded:
+        """The throw of ``z: (1, m)`` at plan times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
+        float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7), eta (1,).
+
+        Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
+        """
+        t = t.to(dtype=torch.float64, device=self.t.device)
+        z = z.to(torch.float64)
+        k = torch.round(t * self.dense_hz)
+        on_grid_ = bool(((t * self.dense_hz - k).abs() < 1e-6).all()) and bool(
+            ((k >= 0) & (k < self.t_dense.shape[0])).all())
+        with torch.no_grad():
+            if on_grid_:
+                k = k.long()
+                consecutive = k.numel() > 0 and bool((torch.diff(k) == 1).all())
+                rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
+                d = self.dense_cache64.decode(self.decoder64, z, rows=rows)
+            else:
+                d = self.decoder64(z, t)
+        return dmmp.Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)
+
+    # ---- the executed trajectory ----------------------------------------------------
+    def _plan_state(self, z: torch.Tensor, t: float, theta: float) -> Boundary:
+        """(q, dq, ddq) of plan ``z: (1, m)`` at plan time ``t`` [s], joint 1 turned by theta: each (1, 7)."""
+        d = self.trajectory(z, torch.tensor([t], dtype=torch.float64), theta)
+        return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
+
+    def sample_pieces(self, pieces: list, t: torch.Tensor) -> trajopt.States:
+        """The trajectory of ``pieces`` at log times ``t: (L,) [s]``: each state (L, 7), float64."""
+        t = t.to(torch.float64)
+        eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
+        parts = []
+        for k, pc in enumerate(pieces):
+            last = k == len(pieces) - 1
+            m = (t >= pc.t0 - eps) & ((t <= pc.t1 + eps) if last else (t < pc.t1 - eps))
+            tk = t[m]
+            if tk.numel() == 0:
+                continue
+            if pc.kind == "plan":
+                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta)
+                parts.append(trajopt.States(d.q[0], d.dq[0], d.ddq[0], d.dddq[0]))
+            else:
+                st = pc.transition.states((tk - pc.t0).numpy())
+                parts.append(trajopt.States(st.q[0], st.dq[0], st.ddq[0], st.dddq[0]))
+        return trajopt.States(*[torch.cat([getattr(p, f) for p in parts])
+                                for f in ("q", "dq", "ddq", "dddq")])
+
+    def _state_at(self, schedule: Schedule, t: float) -> Boundary:
+        """The scheduled trajectory's (q, dq, ddq) at log time ``t`` [s]: each (1, 7)."""
+        st = self.sample_pieces(schedule.pieces, torch.tensor([t], dtype=torch.float64))
+        return Boundary(st.q[:1], st.dq[:1], st.ddq[:1])
+
+    def predict_landing(self, plan: ActivePlan) -> LandingPrediction:
+        """The float64 landing of ``plan`` released at its eta (drag-free flight to its target height)."""
+        rel = self._plan_state(plan.z, plan.eta, plan.theta)
+        p, v = tt.release_state(rel.q, rel.dq)
+        cross = tt.ballistic_crossing(p, v, float(plan.tau[2]))
+        err = float(torch.linalg.vector_norm(cross.point[0] - plan.tau.double()))
+        return LandingPrediction(tuple(float(x) for x in p[0]), tuple(float(x) for x in v[0]),
+                                 tuple(float(x) for x in cross.point[0]), err)
+
+    def _execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None
+                 ) -> ExecutedThrow:
+        """The 1 kHz float64 check of ``schedule``: an :class:`ExecutedThrow`, or
+        :class:`NoFeasiblePlan` when a sample breaks a margined row. A schedule whose pieces are
+        those of ``previous`` (a kept plan) reuses its checked arrays."""
+        t0 = time.perf_counter()
+        seeds = (*(previous.seeds if previous is not None else ()), seed)
+        if previous is not None and schedule.pieces is previous.schedule.pieces:
+            arrays = (previous.q, previous.dq, previous.ddq, previous.dddq)
+            return ExecutedThrow(schedule, previous.t, arrays, previous.predictions, previous.worst_row,
+                                 previous.check_ms, seeds, key=_CHECKED)
+        n = int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
+        t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
+        st = self.sample_pieces(schedule.pieces, t)
+        worst = float(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, self.limits).amax())
+        if not worst <= 0:  # never hand out an infeasible throw as feasible
+            raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
+        predictions = tuple(self.predict_landing(pl) for pl in schedule.plans)
+        ms = 1e3 * (time.perf_counter() - t0)
+        states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
+        return ExecutedThrow(schedule, t.numpy(), states, predictions, worst, ms, seeds, key=_CHECKED)
+
+    # ---- joining a candidate from a state -------------------------------------------
+    def _join(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
+              deadline: float | None = None) -> _Join | None:
+        """Pieces from state ``current`` (each (1, 7)) at log time ``t_now`` into the nearest
+        candidate that can be joined: in the ranking's order (at most ``max_candidates``), a dense
+        check of the candidate from t*, then a Ruckig transition per scale until one holds every
+        row at 1 kHz. None when nothing is feasible; :class:`OutOfTime` past ``deadline``."""
+        cfg = self.config
+        T = self.horizon
+        tries = 0
+        for k in range(min(len(ranking.rows), cfg.max_candidates)):
+            dist = float(ranking.dist[k])
+            if not math.isfinite(dist):
+                break  # ranked last: no time before its release to join it
+            i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
+            z = cands.z[i:i + 1]
+            if deadline is not None:  # the dense check of [t*, T] must end before the deadline
+                states = (T - t_star) * CONTROL_RATE_HZ
+                check_deadline(deadline - 1e-6 * cfg.transitions.check_us_per_state * states,
+                               "checking a candidate")
+            if not self.verify(z, cands.theta, t_from=t_star):
+                continue
+            release = float(cands.eta[i])
+            end = self._plan_state(z, t_star, cands.theta)
+            at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
+            if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
+                whole = Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)
+                return _Join([whole], t_now + release, i, tries)
+            tr, n_tried = transition_into(current, end, self.limits, cfg.transitions, deadline)
+            tries += n_tried
+            if tr is not None:
+                t1 = t_now + tr.duration
+                pieces = [Piece("transition", t_now, t1, transition=tr),
+                          Piece("plan", t1, t1 + (T - t_star), z=z, theta=cands.theta, offset=t_star)]
+                return _Join(pieces, t1 + (release - t_star), i, tries)
+        return None
+
+    # ---- the user's verbs -----------------------------------------------------------
+    def plan(self, tau: torch.Tensor, n: int = 100, seed: int = 0, q_current: torch.Tensor | None = None,
+             generator: torch.Generator | None = None) -> ExecutedThrow:
+        """Plan a throw at ``tau: (3,)`` [m] from n candidates (``seed`` or ``generator``).
+
+        Without ``q_current``: the kept candidate of smallest predicted error, from its t = 0 (the
+        robot must first be moved, at rest, to its first configuration, ``ExecutedThrow.q[0]``).
+        With ``q_current: (7,)`` [rad] (the robot at rest there): the nearest rule, joined by a
+        transition, so the throw starts exactly at q_current. Raises :class:`BadInput` and
+        :class:`NoFeasiblePlan`.
+        """
+        g = _generator(seed, generator)
+        n = _count(n)
+        self._check_target(tau)
+        schedule = self._plan(tau, n, g, None if q_current is None else check_q_current(q_current))
+        return self._execute(schedule, None if generator is not None else seed)
+
+    def _check_target(self, tau: torch.Tensor) -> None:
+        try:
+            tt.TaskSpace().check(tau)
+        except ValueError as exc:
+            raise BadInput(f"target: {exc}") from None
+
+    def _plan(self, tau: torch.Tensor, n: int, g: torch.Generator,
+              q_current: torch.Tensor | None) -> Schedule:
+        t0 = time.perf_counter()
+        T = self.horizon
+        if q_current is None:
+            sel = self.select(tau, n, g)
+            if sel.n_feasible == 0:
+                raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
+            if not sel.feasible:
+                raise NoFeasiblePlan(f"{sel.n_feasible} of {n} candidates passed the 100-point check, "
+                                     "none the dense one", n)
+            i = sel.chosen
+            z, release = sel.z[i:i + 1], float(sel.eta[i])
+            ms = 1e3 * (time.perf_counter() - t0)
+            whole = Piece("plan", 0.0, T, z=z, theta=sel.theta)
+            return Schedule(tau, [whole], release, n, sel.n_feasible, ms,
+                            plans=[ActivePlan(0.0, tau, z, sel.theta, release, release)])
+        cands = self.candidates(tau, n, g)
+        if len(cands) == 0:
+            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
+        q_c = q_current.to(torch.float64).reshape(1, 7)
+        rest = Boundary(q_c, torch.zeros_like(q_c), torch.zeros_like(q_c))
+        ranking = nearest_rule(cands, self.t, q_c[0], self.config.lead)
+        joined = self._join(cands, ranking, rest, 0.0)
+        if joined is None:
+            raise NoFeasiblePlan(f"{len(cands)} candidates passed rejection sampling, but no feasible "
+                                 f"transition from q_current into the nearest {self.config.max_candidates} "
+                                 "was found", n)
+        ms = 1e3 * (time.perf_counter() - t0)
+        i = joined.row
+        z, eta = cands.z[i:i + 1], float(cands.eta[i])
+        records = [ActivePlan(pc.t0, tau, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
+        return Schedule(tau, joined.pieces, joined.release_time, n, len(cands), ms, plans=records)
+
+    def retarget(self, throw: ExecutedThrow, tau2: torch.Tensor, at: float, n: int = 100, seed: int = 0,
+                 generator: torch.Generator | None = None, budget_ms: float | None = None) -> ExecutedThrow:
+        """Follow ``throw`` until log time ``at`` [s] (rounded to 1 ms), then switch to a plan for
+        ``tau2: (3,)`` [m], drawing n candidates from ``seed`` (or ``generator``).
+
+        The call is bounded by ``budget_ms`` (default ``PlannerConfig.budget_ms``). When the
+        budget runs out, when nothing is feasible, or when ``at`` is past the last safe switch
+        point, the returned throw executes ``throw``'s trajectory, with one more :class:`Replan`
+        saying why (``ok`` False). ``at`` outside (0, release) is :class:`BadInput`.
+        """
+        self._require_executed(throw)
+        g = _generator(seed, generator)
+        n = _count(n)
+        self._check_target(tau2)
+        if not (isinstance(at, (int, float)) and 0.0 < at < throw.release_time):
+            raise BadInput(f"at must lie in (0, {throw.release_time:.3f}) s, before the current plan's "
+                           f"release; got {at}")
+        budget = self.config.budget_ms if budget_ms is None else budget_ms
+        schedule = self._retarget(throw.schedule, tau2, on_grid(at), n, g, budget)
+        return self._execute(schedule, None if generator is not None else seed, previous=throw)
+
+    def _retarget(self, schedule: Schedule, tau2: torch.Tensor, at: float, n: int, g: torch.Generator,
+                  budget_ms: float, trigger: float | None = None) -> Schedule:
+        start = time.perf_counter()
+        deadline = start + budget_ms / 1e3
+        trigger = at if trigger is None else trigger
+        target_ = [float(x) for x in tau2]
+        safe = schedule.last_safe_switch(self.config.safe_switch_margin)
+
+        def kept(reason: str) -> Schedule:
+            ms = 1e3 * (time.perf_counter() - start)
+            failed = Replan(trigger, at, target_, ms, False, reason)
+            return dataclasses.replace(schedule, replans=[*schedule.replans, failed])
+
+        if at > safe + 1e-9:
+            return kept(f"the switch at {at:.3f} s would come after the last safe switch point "
+                        f"{safe:.3f} s ({self.config.safe_switch_margin} s before the release)")
+        current = self._state_at(schedule, at)
+        try:
+            cands = self.candidates(tau2, n, g, deadline)
+            if len(cands) == 0:
+                return kept(f"none of {n} candidates for the new target passed rejection sampling")
+            ranking = nearest_rule(cands, self.t, current.q[0], self.config.lead)
+            joined = self._join(cands, ranking, current, at, deadline)
+        except OutOfTime as exc:
+            return kept(f"out of time ({budget_ms:.0f} ms budget): {exc}")
+        if joined is None:
+            return kept(f"no feasible transition into the nearest {self.config.max_candidates} of "
+                        f"{len(cands)} candidates")
+        ms = 1e3 * (time.perf_counter() - start)
+        i = joined.row
+        z, eta = cands.z[i:i + 1], float(cands.eta[i])
+        before = [dataclasses.replace(pc, t1=min(pc.t1, at)) for pc in schedule.pieces if pc.t0 < at]
+        pieces = before + joined.pieces
+        records = [pl for pl in schedule.plans if pl.stamp < at] + [
+            ActivePlan(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
+        return Schedule(tau2, pieces, joined.release_time, n, len(cands), schedule.plan_ms, plans=records,
+                        replans=[*schedule.replans, Replan(trigger, at, target_, ms, True)])
+
+    def track(self, throw: ExecutedThrow, reports: list, n: int = 100, seed: int = 0,
+              generator: torch.Generator | None = None, budget_ms: float | None = None) -> ExecutedThrow:
+        """Follow a moving box: ``reports`` is a list of (t [s], tau (3,) [m]) in time order.
+
+        A report known at trigger time t_r (at most one trigger per ``switch_delay``; the latest
+        report known then wins) re-targets with a switch at t_r + ``switch_delay`` from the state
+        the executed trajectory has then. Each replan is bounded by ``budget_ms`` (default: the
+        smaller of ``PlannerConfig.budget_ms`` and ``switch_delay``, so a plan is ready by its
+        switch). Reports that leave the target unchanged trigger nothing. Once the next switch
+        would fall after the last safe switch point, later reports are ignored. The replans
+        draw from one generator, seeded by ``seed``.
+        """
+        self._require_executed(throw)
+        g = _generator(seed, generator)
+        n = _count(n)
+        cfg = self.config
+        budget = min(cfg.budget_ms, 1e3 * cfg.switch_delay) if budget_ms is None else budget_ms
+        schedule = throw.schedule
+        last_trigger, k = -math.inf, 0
+        while k < len(reports):
+            t_trig = on_grid(max(reports[k][0], last_trigger + cfg.switch_delay))
+            while k + 1 < len(reports) and reports[k + 1][0] <= t_trig + 1e-9:
+                k += 1  # the latest report known at the trigger
+            tau = reports[k][1]
+            k += 1
+            if float((tau - schedule.tau).abs().max()) < 1e-9:
+                continue
+            self._check_target(tau)
+            t_switch = on_grid(t_trig + cfg.switch_delay)
+            if t_switch > schedule.last_safe_switch(cfg.safe_switch_margin) + 1e-9:
+                break
+            schedule = self._retarget(schedule, tau, t_switch, n, g, budget, trigger=t_trig)
+            last_trigger = t_trig
+        return self._execute(schedule, None if generator is not None else seed, previous=throw)
+
+    def warm_up(self) -> None:
+        """One planning and one re-targeting call on a fixed target: the first answer is not the slowest."""
+        tau = target(1.5, 0.1)
+        try:
+            throw = self.plan(tau, 100, seed=12345)
+            self.retarget(throw, tau, on_grid(0.5 * throw.release_time), 100, seed=12346)
+        except NoFeasiblePlan:
+            pass
+
+    @staticmethod
+    def _require_executed(throw) -> None:
+        if not isinstance(throw, ExecutedThrow):
+            raise TypeError(f"expected the ExecutedThrow of an earlier plan, got {type(throw).__name__}")

@@ -1,0 +1,157 @@
+"""Transitions between joint states: jerk-limited, time-synchronised, by Ruckig (paper Sec. IV-C).
+
+A re-target, or a plan joined from where the robot stands, needs a motion from the current
+joint state (q, dq, ddq) into the new plan's state at its switch time t*. Ruckig computes it:
+time-optimal under the velocity, acceleration and jerk limits, all joints finishing together,
+its duration on the 1 kHz control grid. Its profiles are piecewise-constant jerk, so
+:class:`RuckigTransition` evaluates them in closed form, vectorised. The rows Ruckig does not
+model (torque, Cartesian speed, self-collision, floor) are checked at 1 kHz against all 46
+constraint rows; a transition that breaks one is replaced by a slower one
+(``TransitionConfig.scales``).
+
+Used by ``planner.py``; nothing here knows about the learned model. Time budgets: every step
+that may be long checks a ``time.perf_counter()`` deadline first and raises
+:class:`OutOfTime` past it.
+
+Units rad, rad/s, rad/s^2, rad/s^3, s. States are float64, (1, 7) per boundary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import torch
+from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, RuckigError, Trajectory
+
+import throw_task as tt
+import trajopt
+
+CONTROL_RATE_HZ = 1000.0  # the Panda's joint-position command rate: transitions end on its grid,
+# and every executed trajectory is checked and logged at it
+RUCKIG_HEADROOM = 1e-6  # Ruckig's limits sit this fraction inside the checked ones (it saturates them)
+
+
+class OutOfTime(RuntimeError):
+    """A step was asked to start after its deadline (``time.perf_counter()`` seconds)."""
+
+
+def check_deadline(deadline: float | None, what: str) -> None:
+    """Raise :class:`OutOfTime` naming ``what`` when ``deadline`` has passed (None: no deadline)."""
+    if deadline is not None and time.perf_counter() > deadline:
+        raise OutOfTime(f"the time budget ran out before {what}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TransitionConfig:
+    """How a transition into a new plan is searched."""
+
+    scales: tuple = (1.0, 0.7, 0.5, 0.35)  # fractions of the margined dq, ddq, dddq limits, tried in turn
+    max_duration: float = 2.0  # [s] longer transitions are not checked (slow to check, late to release)
+    check_us_per_state: float = 5.0  # [us] expected cost of checking one state: a step that would
+    # not finish before the deadline is not started
+
+
+@dataclasses.dataclass
+class Boundary:
+    """Joint state at one end of a transition: each (1, 7), float64."""
+
+    q: torch.Tensor  # [rad]
+    dq: torch.Tensor  # [rad/s]
+    ddq: torch.Tensor  # [rad/s^2]
+
+
+class RuckigTransition:
+    """A jerk-limited, time-synchronised transition computed by Ruckig, on local time [0, duration]."""
+
+    def __init__(self, trajectory, scale: float):
+        self.trajectory = trajectory
+        self.duration = float(trajectory.duration)  # [s], a multiple of 1 ms
+        self.scale = scale  # of the margined rate limits it was computed with
+        # Ruckig's profiles are piecewise-constant jerk. Per joint: each phase's end time, jerk and
+        # start state (q, dq, ddq); the brake phases (when the start state exceeds the limits) first.
+        self._phases = []
+        self._exact = True  # False: a profile this class does not unpack; then Ruckig evaluates
+        for p in trajectory.profiles[0]:
+            if p.accel.duration > 0:
+                self._exact = False
+            used = [k for k in range(2) if p.brake.t[k] > 0]
+            t = [p.brake.t[k] for k in used] + list(p.t)
+            start = [[p.brake.p[k], p.brake.v[k], p.brake.a[k]] for k in used] + [
+                [p.p[k], p.v[k], p.a[k]] for k in range(7)]
+            self._phases.append((np.cumsum(t), np.array([p.brake.j[k] for k in used] + list(p.j)),
+                                 np.array(start)))
+
+    def states(self, t: np.ndarray) -> trajopt.States:
+        """q, dq, ddq, dddq at local times ``t: (L,) [s]`` in [0, duration]: each (1, L, 7), float64.
+
+        Evaluated in closed form from the phases (vectorised; no Python object per sample)."""
+        t = np.clip(np.asarray(t, dtype=np.float64), 0.0, self.duration)
+        out = np.empty((4, t.shape[0], 7))
+        for i, (ends, jerk, start) in enumerate(self._phases):
+            k = np.minimum(np.searchsorted(ends, t, side="right"), len(jerk) - 1)
+            d = t - np.concatenate([[0.0], ends[:-1]])[k]
+            j, (q0, v0, a0) = jerk[k], start[k].T
+            out[0, :, i] = q0 + d * (v0 + d * (a0 / 2 + d * j / 6))
+            out[1, :, i] = v0 + d * (a0 + d * j / 2)
+            out[2, :, i] = a0 + d * j
+            out[3, :, i] = j
+        if not self._exact:
+            pva = np.array([[*self.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
+            out[:3] = pva.transpose(1, 0, 2)
+        return trajopt.States(*(torch.from_numpy(np.ascontiguousarray(out[k]))[None] for k in range(4)))
+
+
+def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0) -> RuckigTransition | None:
+    """The time-optimal transition from ``start`` to ``end`` (each (1, 7)) under ``scale`` x the
+    velocity, acceleration and jerk limits of ``limits`` (``robot.PandaLimits``), all joints
+    finishing together on the 1 kHz grid. None where Ruckig finds none (e.g. an end
+    acceleration above the scaled limit)."""
+    inp = InputParameter(7)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = (
+        x[0].tolist() for x in (start.q, start.dq, start.ddq))
+    inp.target_position, inp.target_velocity, inp.target_acceleration = (
+        x[0].tolist() for x in (end.q, end.dq, end.ddq))
+    scale = scale * (1.0 - RUCKIG_HEADROOM)  # Ruckig meets its limits exactly; the check wants <= 0
+    inp.max_velocity = [scale * v for v in limits.dq_max]
+    inp.max_acceleration = [scale * a for a in limits.ddq_max]
+    inp.max_jerk = [scale * j for j in limits.dddq_max]
+    inp.duration_discretization = DurationDiscretization.Discrete
+    traj = Trajectory(7)
+    try:
+        result = Ruckig(7, 1.0 / CONTROL_RATE_HZ).calculate(inp, traj)
+    except RuckigError:
+        return None
+    if result not in (Result.Working, Result.Finished):
+        return None
+    return RuckigTransition(traj, scale)
+
+
+def transition_into(start: Boundary, end: Boundary, limits, cfg: TransitionConfig = TransitionConfig(),
+                    deadline: float | None = None) -> tuple:
+    """The first of Ruckig's transitions at ``cfg.scales`` x the rate limits that holds every row
+    of ``limits`` at 1 kHz: ``(RuckigTransition or None, how many were tried)``. A transition that
+    breaks a limit outside Ruckig's model (torque, Cartesian speed, collision, floor) is replaced
+    by the next, slower one; one longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime`
+    when the check would end past ``deadline``. The check runs eagerly (float64, a few thousand
+    states: compiling it for each new length would cost more than it saves)."""
+    for k, scale in enumerate(cfg.scales):
+        check_deadline(deadline, "a transition")
+        tr = ruckig_transition(start, end, limits, scale)
+        if tr is None or tr.duration > cfg.max_duration:
+            continue
+        states = tr.duration * CONTROL_RATE_HZ + 1
+        if deadline is not None:
+            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
+        if transition_ok(tr, limits):
+            return tr, k + 1
+    return None, len(cfg.scales)
+
+
+def transition_ok(tr: RuckigTransition, limits, compiled: bool = False) -> bool:
+    """All 46 rows <= 0 against ``limits`` at every 1 kHz sample of the transition, both ends included."""
+    n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
+    st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
+    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=compiled)
+    return bool(rows.amax() <= 0)
