@@ -297,12 +297,13 @@ class Decoder(nn.Module):
              - torch.einsum("lc,bcj->blj", coef[k], pE) for k, x in enumerate(raw)]
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
-    def at_times(self, z: torch.Tensor, t: torch.Tensor) -> Decoded:
-        """Each trajectory at its own times ``t: (B, K)`` (e.g. its release): q etc. (B, K, 7)."""
+    def at_times(self, z: torch.Tensor, t: torch.Tensor, order: int = 3) -> Decoded:
+        """Each trajectory at its own times ``t: (B, K)`` (e.g. its release): q etc. (B, K, 7), the
+        time derivatives up to ``order`` (higher ones None)."""
         B, K = t.shape
         T, N = self.cfg.horizon, self.cfg.n_bases
         flat = t.reshape(-1)
-        raw = self.basis_net(2 * flat / T - 1, 3)  # (B K, N_b 7) each
+        raw = self.basis_net(2 * flat / T - 1, order)  # (B K, N_b 7) each
         coef, E = rest_coefficients(flat, T, self.cfg.rest_window), self._end_derivatives(flat)
         psi = self.psi(z)
         pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
@@ -314,7 +315,7 @@ class Decoder(nn.Module):
                       theta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """Landing error (B,) [m] and crossing flag (B,) of throws ``z: (B, m)`` released at
         ``eta: (B,)`` [s], joint 1 turned by ``theta``, for targets ``tau: (3,)`` or (B, 3)."""
-        d = self.at_times(z, eta[:, None])
+        d = self.at_times(z, eta[:, None], order=1)  # a ball's flight needs q and dq only
         q_eta = tt.rotate_joint1(d.q[:, 0], theta) if theta else d.q[:, 0]
         return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
 
@@ -359,6 +360,22 @@ class BasisCache:
             u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, 7).index_select(1, rows))
                  for M in self.matrices[:order + 1]]
         return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
+
+
+def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: torch.Tensor,
+                   order: int = 1, eta: torch.Tensor | None = None) -> Decoded:
+    """Each trajectory at its own rows of ``cache``'s grid: ``z: (B, m)``, ``rows: (B, K)`` long ->
+    q etc. (B, K, 7), derivatives up to ``order``; one gathered product per order, no basis
+    network. ``eta: (B,)`` when known (else decoded) is passed through as the result's eta."""
+    B, K = rows.shape
+    psi = decoder.psi(z)[:, None, :]  # (B, 1, N_b)
+    cols = (7 * rows[..., None] + torch.arange(7, device=rows.device)).reshape(-1)  # (B K 7,)
+    u = []
+    for M in cache.matrices[:order + 1]:  # (N_b, L 7)
+        picked = M.index_select(1, cols).reshape(M.shape[0], B, K * 7).transpose(0, 1)  # (B, N_b, K 7)
+        u.append(torch.bmm(psi, picked).reshape(B, K, 7))
+    eta = decoder.release_time(z) if eta is None else eta
+    return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
 
 
 def reconstruction_weight(t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:

@@ -72,6 +72,7 @@ def log_contents(throw: ExecutedThrow, source: LogSource, margins: bool = True) 
         raise TypeError(f"only a planner.ExecutedThrow (a throw that passed the planner's 1 kHz check) "
                         f"can be logged; got {type(throw).__name__}")
     worst = nominal_margins(throw.q, throw.dq, throw.ddq, throw.dddq) if margins else {}
+    margin = throw.window_margin
     messages = []
     for pl, pred in zip(throw.schedule.plans, throw.predictions):  # a superseded plan: its release had it run
         messages.append(planlog.PlanMessage(
@@ -79,7 +80,9 @@ def log_contents(throw: ExecutedThrow, source: LogSource, margins: bool = True) 
             release_time=float(pl.release_time),
             release_position=pred.release_position, release_velocity=pred.release_velocity,
             predicted_landing=pred.landing, predicted_error_m=pred.error, constraint_margins=worst,
-            model=source.identity))
+            model=source.identity, release_window_ms=tuple(1e3 * w for w in pred.window),
+            release_window_margin_m=margin,
+            open_command_time=max(0.0, float(pl.release_time) - throw.schedule.release_lead)))
     s = throw.schedule
     meta = {"command": {"argv": json.dumps(["plan.py", *source.argv])},
             "run": {"seed": json.dumps(list(throw.seeds)), "switch_times": json.dumps(list(s.switch_times)),

@@ -39,6 +39,7 @@ import torch
 import checkpoint_io
 import logwriter
 import planner as pl
+import spec
 
 DEFAULT_CHECKPOINT = os.path.join("checkpoints", "dmmp.pt")
 
@@ -72,6 +73,14 @@ def _target(values, theta, flag: str) -> torch.Tensor:
     r, h = _finite(flag, values)
     (th,) = _finite(f"{flag} theta", [theta])
     return pl.target(r, h, th, flag)
+
+
+def _lead(name: str, value) -> float:
+    """A gripper lead given in ms -> [s]."""
+    (ms,) = _finite(name, [value])
+    if ms < 0:
+        raise pl.BadInput(f"{name}: {value!r}; accepted: a number of milliseconds >= 0")
+    return ms / 1e3
 
 
 def _q_current(values, flag: str = "--q-current") -> torch.Tensor:
@@ -119,11 +128,13 @@ class Request:
     at: float | None = None  # [s]
     reports: list | None = None  # --track: [(t, tau)]
     out: str | None = None
+    release_lead: float = 0.0  # [s] the gripper's latency (--release-lead, "release_lead_ms")
 
 
 def run_request(planner: pl.Planner, req: Request) -> pl.ExecutedThrow:
     """Plan ``req``: the checked executed throw. Raises ``planner.NoFeasiblePlan`` and ``BadInput``."""
-    throw = planner.plan(req.tau, req.n, seed=req.seed, q_current=req.q_current)
+    throw = planner.plan(req.tau, req.n, seed=req.seed, q_current=req.q_current,
+                         release_lead=req.release_lead)
     if req.retarget is not None:
         throw = planner.retarget(throw, req.retarget, req.at, req.n, seed=req.seed + 1)
     if req.reports is not None:
@@ -137,6 +148,11 @@ def _print_summary(summary: dict, throw: pl.ExecutedThrow, from_q_current: bool 
     print(f"target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {s.release_time:.3f} s, predicted error "
           f"{1e3 * throw.predicted_error:.1f} mm, {s.n_feasible}/{s.n_candidates} feasible, planned in "
           f"{s.plan_ms:.1f} ms")
+    early, late = summary["release_window_ms"]
+    within = 1e2 * (spec.SUCCESS_TOLERANCE - summary["release_window_margin_m"])
+    print(f"release window -{early:.2f} / +{late:.2f} ms (lands within {within:.1f} cm throughout)"
+          + (f"; command the gripper open at {summary['open_command_time']:.3f} s "
+             f"({summary['release_lead_ms']:g} ms lead)" if summary["release_lead_ms"] > 0 else ""))
     print("start at rest at q_start = [" + ", ".join(f"{q:.6f}" for q in summary["q_start"]) + "] rad  "
           + ("(= --q-current)" if from_q_current else "(move the robot there first)"))
     for r in s.replans:
@@ -172,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--budget-ms", default=str(defaults.budget_ms),
                     help=f"hard time bound of one re-targeting call [ms] (default {defaults.budget_ms:g}; "
                          f"a track's replans are capped at {1e3 * defaults.switch_delay:g})")
+    ap.add_argument("--release-lead", default="0", metavar="MS",
+                    help="the gripper's latency [ms]: its open command goes out this long before the release "
+                         "(open_command_time in the summary and the log; default 0)")
     ap.add_argument("--serve", action="store_true",
                     help="load once, then answer one JSON request per stdin line with one JSON line")
     ap.add_argument("--temperature", default="1", help="flow sampling temperature in (0, 1] (default 1, the "
@@ -207,7 +226,8 @@ def _request_from_args(args) -> Request:
     if args.target is None:
         raise pl.BadInput("--target R H is required (or --serve)")
     req = Request(tau=_target(args.target, args.theta, "--target"), n=_count("--n", args.n, 1, 100000),
-                  seed=_count("--seed", args.seed, 0, 2 ** 62), out=args.out)
+                  seed=_count("--seed", args.seed, 0, 2 ** 62), out=args.out,
+                  release_lead=_lead("--release-lead", args.release_lead))
     if args.q_current is not None:
         req.q_current = _q_current(args.q_current)
     if args.retarget is not None and args.track is not None:
@@ -259,7 +279,7 @@ def _run(args, argv: list, stdin, stdout) -> int:
 # --------------------------------------------------------------------------------------
 # --serve: a planner that stays loaded
 # --------------------------------------------------------------------------------------
-SERVE_FIELDS = ("target", "theta", "q_current", "n", "seed", "out")
+SERVE_FIELDS = ("target", "theta", "q_current", "n", "seed", "out", "release_lead_ms")
 
 
 def parse_request(line: str) -> Request:
@@ -278,7 +298,8 @@ def parse_request(line: str) -> Request:
         raise pl.BadInput('"target" is required: [r, h] with r in [1.1, 2.0] m and h in [0, 0.3] m')
     req = Request(tau=_target(target, obj.get("theta", 0.0), "target"),
                   n=_count("n", obj.get("n", 100), 1, 100000),
-                  seed=_count("seed", obj.get("seed", 0), 0, 2 ** 62))
+                  seed=_count("seed", obj.get("seed", 0), 0, 2 ** 62),
+                  release_lead=_lead("release_lead_ms", obj.get("release_lead_ms", 0.0)))
     if obj.get("q_current") is not None:
         if not isinstance(obj["q_current"], list):
             raise pl.BadInput('"q_current" is a list of 7 joint angles [rad]')

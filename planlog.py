@@ -92,6 +92,11 @@ class PlanMessage:
     predicted_error_m: float  # [m] distance from predicted_landing to the target in that plane
     constraint_margins: dict  # category -> worst normalised constraint value (<= 0 satisfied)
     model: dict  # str -> str: model name, checkpoint path and sha256, stage, ...
+    # The release window: the ball lands within the tolerance minus release_window_margin_m for
+    # every release in [release_time - early, release_time + late]. None in logs written before it.
+    release_window_ms: tuple | None = None  # (early, late) [ms], both >= 0
+    release_window_margin_m: float | None = None  # [m]
+    open_command_time: float | None = None  # [s] log time to command the gripper open (release - lead)
 
 
 @dataclass
@@ -176,6 +181,14 @@ def _schemas() -> dict:
             "constraint_margins": {"type": "object", "additionalProperties": {"type": "number"},
                                    "description": "category -> worst normalised row (<= 0 satisfied)"},
             "model": {"type": "object", "additionalProperties": {"type": "string"}},
+            "release_window_ms": {"type": "array", "items": {"type": "number", "minimum": 0},
+                                  "minItems": 2, "maxItems": 2,
+                                  "description": "[early, late] [ms]: every release in [release_time - "
+                                                 "early, release_time + late] lands within the tolerance "
+                                                 "minus release_window_margin_m"},
+            "release_window_margin_m": {"type": "number"},
+            "open_command_time": dict(_TIME, description="when to command the gripper open, on the log's "
+                                                         "timeline (release_time - the gripper's lead)"),
         },
     }
     tf = {
@@ -297,13 +310,28 @@ def _check_plans(plans, t_end: float) -> list[PlanMessage]:
         model = dict(pm.model)
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in model.items()):
             raise ValueError(f"{name}.model must map str to str, got {model!r}")
+        window = None
+        if pm.release_window_ms is not None:
+            window = tuple(_finite(x, f"{name}.release_window_ms") for x in pm.release_window_ms)
+            if len(window) != 2 or min(window) < 0:
+                raise ValueError(f"{name}.release_window_ms = {pm.release_window_ms!r}; accepted: "
+                                 "[early, late], both >= 0 [ms]")
+        margin = None if pm.release_window_margin_m is None else _finite(
+            pm.release_window_margin_m, f"{name}.release_window_margin_m")
+        opens = None
+        if pm.open_command_time is not None:
+            opens = _finite(pm.open_command_time, f"{name}.open_command_time")
+            if not 0.0 <= opens <= pm.release_time:
+                raise ValueError(f"{name}.open_command_time = {opens} s; accepted: [0, release_time = "
+                                 f"{pm.release_time}] s")
         out.append(PlanMessage(
             stamp=float(pm.stamp), target=_vector(pm.target, f"{name}.target"),
             release_time=float(pm.release_time),
             release_position=_vector(pm.release_position, f"{name}.release_position"),
             release_velocity=_vector(pm.release_velocity, f"{name}.release_velocity"),
             predicted_landing=_vector(pm.predicted_landing, f"{name}.predicted_landing"),
-            predicted_error_m=float(pm.predicted_error_m), constraint_margins=margins, model=model))
+            predicted_error_m=float(pm.predicted_error_m), constraint_margins=margins, model=model,
+            release_window_ms=window, release_window_margin_m=margin, open_command_time=opens))
         last = pm.stamp
     return out
 
@@ -532,11 +560,18 @@ def _messages(t: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, ddd
 
     for pm in plans:
         n = _to_ns(pm.stamp)
-        yield TOPIC_PLAN, n, {
+        msg = {
             "timestamp": stamp(n), "target": _xyz(pm.target), "release_time": _time(pm.release_time),
             "release_position": _xyz(pm.release_position), "release_velocity": _xyz(pm.release_velocity),
             "predicted_landing": _xyz(pm.predicted_landing), "predicted_error_m": pm.predicted_error_m,
             "constraint_margins": pm.constraint_margins, "model": pm.model}
+        if pm.release_window_ms is not None:
+            msg["release_window_ms"] = list(pm.release_window_ms)
+        if pm.release_window_margin_m is not None:
+            msg["release_window_margin_m"] = pm.release_window_margin_m
+        if pm.open_command_time is not None:
+            msg["open_command_time"] = _time(pm.open_command_time)
+        yield TOPIC_PLAN, n, msg
         yield TOPIC_SCENE, n, _scene(pm, n)
     names = list(robot.JOINT_NAMES)
     for i in range(t.shape[0]):
@@ -676,7 +711,13 @@ def _read(f, path: str) -> Log:
                 predicted_landing=_from_xyz(msg["predicted_landing"]),
                 predicted_error_m=float(msg["predicted_error_m"]),
                 constraint_margins={str(k): float(v) for k, v in msg["constraint_margins"].items()},
-                model={str(k): str(v) for k, v in msg["model"].items()}))
+                model={str(k): str(v) for k, v in msg["model"].items()},
+                release_window_ms=(tuple(float(x) for x in msg["release_window_ms"])
+                                   if "release_window_ms" in msg else None),
+                release_window_margin_m=(float(msg["release_window_margin_m"])
+                                         if "release_window_margin_m" in msg else None),
+                open_command_time=(_ns_of(msg["open_command_time"]) / _NS
+                                   if "open_command_time" in msg else None)))
     if len(ns) < 3:
         raise LogError(f"{path}: {len(ns)} samples on {TOPIC_JOINTS}; a plan log needs a trajectory")
     if not plans:

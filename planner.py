@@ -73,6 +73,17 @@ class PlannerConfig:
     safe_switch_margin: float = 0.15  # [s] no switch later than this before the current release:
     # the wind-up into a release is where the arm is fastest, and a transition would have to undo it
     transitions: TransitionConfig = TransitionConfig()
+    # The release window (see release_window): the widest interval around the planned release
+    # over which the ball lands within success_tol - window_margin at every instant. The margin
+    # covers what an independent judge's flight may differ by (replay.py's is within 0.5 mm).
+    window_margin: float = 0.002  # [m]
+    window_cap: float = 0.05  # [s] a side is searched this far; a window reported at the cap is wider
+    window_step: float = 1e-3  # [s] coarse scan of the window, then refined to window_fine
+    window_fine: float = 5e-5  # [s]
+    window_probes: tuple = (0.005, 0.010)  # [s] release offsets at which candidates' windows are estimated
+    prefer_wide_windows: bool = True  # rank kept candidates by their estimated window, then by error
+    release_lead: float = 0.0  # [s] the gripper's latency: its open command goes out this long before
+    # the release (open_command_time); once it has, no replan may change the release
 
     def __post_init__(self):
         if not 0.0 < self.temperature <= 1.0:
@@ -154,6 +165,7 @@ class Candidates:
     q: torch.Tensor  # (K, L, 7) [rad] on the planner's check grid ``Planner.t``, joint 1 turned by theta
     n_sampled: int
     ms: dict  # wall time per phase [ms]: sample, decode, check
+    window_est: torch.Tensor | None = None  # (K,) [s] estimated min(early, late) of each release window
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
@@ -207,9 +219,13 @@ class Ranking:
 
 
 def nearest_rule(cands: Candidates, t: torch.Tensor, q_c: torch.Tensor, lead: float) -> Ranking:
-    """Rank ``cands`` (decoded on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``."""
+    """Rank ``cands`` (decoded on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``; equal
+    distances by the wider estimated release window."""
     dist, j = nearest_switch(q_c, cands.q, t, cands.eta, lead)
-    order = torch.argsort(dist)
+    order = torch.arange(len(dist))
+    if cands.window_est is not None:
+        order = torch.argsort(-cands.window_est, stable=True)
+    order = order[torch.argsort(dist[order], stable=True)]
     # t* on the 1 kHz grid, so that the joined plan's samples are the ones its dense check saw
     t_star = torch.round(t[j[order]].double() * CONTROL_RATE_HZ) / CONTROL_RATE_HZ
     return Ranking(rows=order, dist=dist[order], t_star=t_star)
@@ -270,6 +286,12 @@ class Schedule:
     plan_ms: float  # the first planning call, up to its chosen plan
     plans: list  # of ActivePlan, in time order; the last is executed
     replans: list = dataclasses.field(default_factory=list)  # of Replan
+    release_lead: float = 0.0  # [s] the gripper's open command goes out this long before the release
+
+    @property
+    def open_command_time(self) -> float:
+        """[s] log time at which the gripper is commanded to open, so that it opens at the release."""
+        return self.release_time - self.release_lead
 
     @property
     def switch_times(self) -> tuple:
@@ -293,6 +315,58 @@ class LandingPrediction:
     release_velocity: tuple  # (3,) [m/s]
     landing: tuple  # (3,) [m] where the ball comes down through the target's height
     error: float  # [m] from the landing to the target
+    window: tuple = (0.0, 0.0)  # [s] (early, late): the release window, see release_window()
+
+
+def release_window(lands, release_time: float, cap: float, step: float = 1e-3, fine: float = 5e-5,
+                   lands_at_release: bool | None = None) -> tuple[float, float]:
+    """The release window [release_time - early, release_time + late] of a throw: ``(early, late)`` [s].
+
+    ``lands(t: (N,) float64 numpy [s]) -> (N,) bool``: whether a ball released at each log time t
+    lands within the tolerance (the caller's, margin included). The window is the widest
+    interval around ``release_time`` whose every instant lands: each side is scanned outwards at
+    the multiples of ``step`` (the 1 kHz control grid, where an executed trajectory is already
+    evaluated) up to ``cap``, and the interval between the last instant that landed and the first
+    that missed is refined every ``fine``, so a side is exact to ``fine`` (given that no miss
+    hides between two fine samples). A side that lands all the way to ``cap`` is reported as
+    ``cap``. ``(0, 0)`` when the planned instant itself misses (``lands_at_release``, when the
+    caller knows it; else asked of ``lands``).
+    """
+    if lands_at_release is None:
+        lands_at_release = bool(lands(np.array([release_time]))[0])
+    if not lands_at_release:
+        return 0.0, 0.0
+    n = int(math.floor(cap / step + 1e-9)) + 1
+    k = np.arange(1, n + 1)
+    grid = [(math.ceil(release_time / step - 1e-9) - k) * step,
+            (math.floor(release_time / step + 1e-9) + k) * step]
+    grid = [g[np.abs(g - release_time) <= cap + 1e-12] for g in grid]  # (early, late) instants, outwards
+    ok = lands(np.concatenate(grid))
+    ok = (ok[:grid[0].size], ok[grid[0].size:])
+    sides, refine = [cap, cap], []
+    for side in (0, 1):
+        miss = np.flatnonzero(~ok[side])
+        if miss.size:
+            m = miss[0]
+            last = release_time if m == 0 else float(grid[side][m - 1])  # the last instant that landed
+            refine.append((side, last, float(grid[side][m])))
+    if refine:  # between the last instant that landed and the first that missed, every ``fine``
+        times, spans = [], []
+        for side, last, first_miss in refine:
+            j = np.arange(1, int(math.ceil(abs(first_miss - last) / fine - 1e-9)) + 1) * fine
+            spans.append(j)
+            times.append(last + np.sign(first_miss - last) * np.minimum(j, abs(first_miss - last)))
+        ok = lands(np.concatenate(times))
+        start = 0
+        for (side, last, first_miss), j in zip(refine, spans):
+            part = ok[start:start + j.size]
+            start += j.size
+            miss = np.flatnonzero(~part)
+            d = abs(last - release_time) + (j[miss[0] - 1] if miss.size and miss[0] > 0 else 0.0)
+            if not miss.size:  # the coarse miss landed when re-tested: count up to it
+                d = abs(first_miss - release_time)
+            sides[side] = min(d, cap)
+    return float(sides[0]), float(sides[1])
 
 
 _CHECKED = object()  # only Planner._execute holds it: the one way to make an ExecutedThrow
@@ -307,13 +381,16 @@ class ExecutedThrow:
       :class:`LandingPrediction` per plan of ``schedule.plans``, float64;
     - ``worst_row``: the largest of the 46 margined constraint rows over every sample (<= 0);
     - ``check_ms``: the wall time of the float64 trajectory and its check; ``seeds``: the seed of
-      each call that made it, in order (None for a call given a generator).
+      each call that made it, in order (None for a call given a generator); ``window_margin``:
+      the margin [m] of the release windows in ``predictions``.
     """
 
-    __slots__ = ("schedule", "t", "q", "dq", "ddq", "dddq", "predictions", "worst_row", "check_ms", "seeds")
+    __slots__ = ("schedule", "t", "q", "dq", "ddq", "dddq", "predictions", "worst_row", "check_ms", "seeds",
+                 "window_margin")
 
     def __init__(self, schedule: Schedule, t: np.ndarray, states: tuple, predictions: tuple,
-                 worst_row: float, check_ms: float, seeds: tuple, *, key=None):
+                 worst_row: float, check_ms: float, seeds: tuple, window_margin: float, *,
+                 key=None):
         if key is not _CHECKED:
             raise TypeError("an ExecutedThrow is made only by the planner's 1 kHz check "
                             "(Planner.plan, .retarget or .track)")
@@ -326,6 +403,7 @@ class ExecutedThrow:
         self.worst_row = float(worst_row)
         self.check_ms = float(check_ms)
         self.seeds = tuple(seeds)
+        self.window_margin = float(window_margin)  # [m] the release windows' margin
 
     # the schedule's facts, read through
     @property
@@ -349,12 +427,25 @@ class ExecutedThrow:
         """[m] the executed plan's float64 predicted landing error."""
         return self.predictions[-1].error
 
+    @property
+    def release_window(self) -> tuple:
+        """[s] (early, late) of the executed plan's release window (:func:`release_window`)."""
+        return self.predictions[-1].window
+
+    @property
+    def open_command_time(self) -> float:
+        """[s] log time to command the gripper open (``release_time`` - the release lead)."""
+        return self.schedule.open_command_time
+
     def summary(self) -> dict:
         """The JSON fields of ``plan.py --json`` and of a ``--serve`` answer (the log path aside)."""
         s = self.schedule
         out = {"target": [float(x) for x in s.tau], "release_time": s.release_time,
                "predicted_error_m": self.predicted_error, "n_candidates": s.n_candidates,
                "n_feasible": s.n_feasible, "plan_ms": s.plan_ms, "check_ms": self.check_ms,
+               "release_window_ms": [1e3 * w for w in self.release_window],
+               "release_window_margin_m": self.window_margin,
+               "open_command_time": s.open_command_time, "release_lead_ms": 1e3 * s.release_lead,
                "q_start": [float(x) for x in self.q[0]], "duration": float(self.t[-1])}
         if s.replans:
             out.update(switch_times=list(s.switch_times), replan_ms=[r.ms for r in s.replans],
@@ -451,17 +542,67 @@ class Planner:
             err, crosses = self.model.decoder.landing_error(z, d.eta, tau, theta)
             keep = ok_rows & crosses & (err < self.config.success_tol)
             t3 = time.perf_counter()
+            window = self.window_estimate(z[keep], d.eta[keep], err[keep], tau, theta)
+            t4 = time.perf_counter()
         q = d.q[keep]
         return Candidates(tau=tau, theta=theta, z=z[keep], eta=d.eta[keep], error=err[keep],
                           q=tt.rotate_joint1(q, theta) if theta else q, n_sampled=n,
-                          ms={"sample": 1e3 * (t1 - t0), "decode": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2)})
+                          ms={"sample": 1e3 * (t1 - t0), "decode": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2),
+                              "window": 1e3 * (t4 - t3)},
+                          window_est=window)
+
+    def window_estimate(self, z: torch.Tensor, eta: torch.Tensor, error: torch.Tensor, tau: torch.Tensor,
+                        theta: float) -> torch.Tensor:
+        """min(early, late) [s] of the release windows of ``z: (K, m)`` released at ``eta: (K,)``
+        with landing errors ``error: (K,)`` there, for ``tau: (3,)``: (K,).
+
+        From the landings at the 1 kHz grid instants nearest eta -+ each of
+        ``PlannerConfig.window_probes`` (the dense basis cache, network dtype), each side where
+        the error, linear between probes, first reaches ``success_tol - window_margin``; a side
+        that lands at every probe counts as the largest probe. A ranking device, cheap enough
+        for every candidate; the executed plan's window is measured exactly
+        (:func:`release_window`)."""
+        K = z.shape[0]
+        probes = torch.tensor(self.config.window_probes, dtype=eta.dtype, device=eta.device)
+        if K == 0 or probes.numel() == 0:
+            return torch.zeros(K, dtype=eta.dtype, device=eta.device)
+        offsets = torch.cat([-probes.flip(0), probes])  # (2P,) ascending
+        # each probe at the nearest instant of the 1 kHz grid, read from the dense basis cache
+        last = self.t_dense.shape[0] - 1
+        rows = torch.round((eta[:, None] + offsets) * self.dense_hz).long().clamp(0, last)  # (K, 2P)
+        d = dmmp.decode_at_rows(self.dense_cache, self.model.decoder, z, rows, order=1, eta=eta)  # (K, 2P, 7)
+        q = tt.rotate_joint1(d.q, theta) if theta else d.q
+        e, crosses = tt.task_error(q, d.dq, tau.expand(K, offsets.numel(), 3), task_space=None)
+        probes = (rows[:, offsets.numel() // 2:] / self.dense_hz - eta[:, None]).abs()  # (K, P) as read
+        probes_early = (eta[:, None] - rows[:, :offsets.numel() // 2].flip(1) / self.dense_hz).abs()
+        tol = self.config.success_tol - self.config.window_margin
+        e = torch.where(crosses, e, torch.full_like(e, math.inf))
+        P = probes.shape[1]
+        sides = []
+        for errs, at in ((e[:, :P].flip(1), probes_early), (e[:, P:], probes)):  # (K, P), outwards
+            x = torch.cat([torch.zeros(K, 1, dtype=eta.dtype, device=eta.device), at], 1)  # (K, P + 1)
+            ys = torch.cat([error[:, None], errs], 1)  # (K, P + 1)
+            side = at[:, -1].clone()
+            done = torch.zeros(K, dtype=torch.bool, device=eta.device)
+            for k in range(P):  # the first probe interval in which the error reaches tol
+                y0, y1 = ys[:, k], ys[:, k + 1]
+                hit = ~done & (y1 >= tol)
+                frac = ((tol - y0) / (y1 - y0).clamp_min(1e-12)).clamp(0.0, 1.0)
+                frac = torch.where(torch.isfinite(y1), frac, torch.zeros_like(frac))
+                side = torch.where(hit, x[:, k] + frac * (x[:, k + 1] - x[:, k]), side)
+                done = done | hit
+            sides.append(side)
+        return torch.minimum(*sides)
 
     def select(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None) -> Selection:
-        """Rejection sampling for ``tau: (3,)`` [m], ranked by predicted error; the first kept
+        """Rejection sampling for ``tau: (3,)`` [m], ranked by estimated release window (widest
+        first; ``PlannerConfig.prefer_wide_windows``), then by predicted error; the first kept
         candidate that passes the dense check is ``chosen``."""
         t0 = time.perf_counter()
         c = self.candidates(tau, n, generator)
         order = torch.argsort(c.error)
+        if self.config.prefer_wide_windows and c.window_est is not None:  # widest first, ties by error
+            order = order[torch.argsort(-c.window_est[order], stable=True)]
         z, err, eta = c.z[order], c.error[order], c.eta[order]
         t1 = time.perf_counter()
         chosen = next((i for i in range(z.shape[0]) if self.verify(z[i:i + 1], c.theta)), None)
@@ -470,6 +611,32 @@ class Planner:
         return Selection(tau=c.tau, theta=c.theta, z=z, eta=eta, error=err, n_candidates=n, chosen=chosen,
                          ms=ms)
 
+    def measure_windows(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor, theta: float,
+                        cap: float = 0.025, step: float = 5e-4, chunk: int = 16) -> torch.Tensor:
+        """Release windows of many plans on their own trajectories, float64, to ``step``: (K, 2) [s].
+
+        ``z: (K, m)`` released at ``eta: (K,)`` [s], for ``tau: (3,)`` at azimuth ``theta``. Each
+        side is the largest multiple of ``step`` up to ``cap`` whose every release instant from eta
+        lands within ``success_tol - window_margin`` (:func:`release_window`'s definition on a
+        grid; a side at ``cap`` may be wider). For statistics over candidates (benchmarks); the
+        executed plan's window is :func:`release_window`'s, exact to ``window_fine``."""
+        n = int(round(cap / step))
+        off = torch.arange(-n, n + 1, dtype=torch.float64) * step  # (2n + 1,), 0 at index n
+        tol = self.config.success_tol - self.config.window_margin
+        out = []
+        with torch.no_grad():
+            for k in range(0, z.shape[0], chunk):
+                zk, ek = z[k:k + chunk].double(), eta[k:k + chunk].double()
+                d = self.decoder64.at_times(zk, (ek[:, None] + off).clamp(0.0, self.horizon), order=1)
+                q = tt.rotate_joint1(d.q, theta) if theta else d.q
+                err, crosses = tt.task_error(q, d.dq, tau.double().expand(zk.shape[0], off.numel(), 3),
+                                             task_space=None)
+                ok = crosses & (err < tol)  # (k, 2n + 1)
+                late = torch.cumprod(ok[:, n:].long(), 1).sum(1) - 1  # steps after eta that all land
+                early = torch.cumprod(ok[:, :n + 1].flip(1).long(), 1).sum(1) - 1
+                out.append(torch.stack([early, late], 1).clamp_min(0).double() * step)
+        return torch.cat(out) if out else torch.zeros(0, 2, dtype=torch.float64)
+
     def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
         """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits)."""
         k = int(math.floor(t_from * self.dense_hz + 1e-9))
@@ -477,9 +644,10 @@ class Planner:
             d = self.dense_cache.decode(self.model.decoder, z, rows=slice(k, None))
             return bool(self._rows(d, theta).amax() <= 0)
 
-    def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float) -> dmmp.Decoded:
+    def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3) -> dmmp.Decoded:
         """The throw of ``z: (1, m)`` at plan times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
-        float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7), eta (1,).
+        float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7) up to ``order`` (higher
+        ones None), eta (1,).
 
         Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
         """
@@ -493,9 +661,9 @@ class Planner:
                 k = k.long()
                 consecutive = k.numel() > 0 and bool((torch.diff(k) == 1).all())
                 rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
-                d = self.dense_cache64.decode(self.decoder64, z, rows=rows)
+                d = self.dense_cache64.decode(self.decoder64, z, order=order, rows=rows)
             else:
-                d = self.decoder64(z, t)
+                d = self.decoder64(z, t, order=order)
         return dmmp.Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)
 
     # ---- the executed trajectory ----------------------------------------------------
@@ -504,8 +672,9 @@ class Planner:
         d = self.trajectory(z, torch.tensor([t], dtype=torch.float64), theta)
         return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
 
-    def sample_pieces(self, pieces: list, t: torch.Tensor) -> trajopt.States:
-        """The trajectory of ``pieces`` at log times ``t: (L,) [s]``: each state (L, 7), float64."""
+    def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3) -> trajopt.States:
+        """The trajectory of ``pieces`` at ascending log times ``t: (L,) [s]``: each state (L, 7),
+        float64, up to the derivative ``order`` (higher ones None)."""
         t = t.to(torch.float64)
         eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
         parts = []
@@ -516,27 +685,72 @@ class Planner:
             if tk.numel() == 0:
                 continue
             if pc.kind == "plan":
-                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta)
-                parts.append(trajopt.States(d.q[0], d.dq[0], d.ddq[0], d.dddq[0]))
+                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order)
+                parts.append([x[0] for x in (d.q, d.dq, d.ddq, d.dddq)[:order + 1]])
             else:
                 st = pc.transition.states((tk - pc.t0).numpy())
-                parts.append(trajopt.States(st.q[0], st.dq[0], st.ddq[0], st.dddq[0]))
-        return trajopt.States(*[torch.cat([getattr(p, f) for p in parts])
-                                for f in ("q", "dq", "ddq", "dddq")])
+                parts.append([x[0] for x in (st.q, st.dq, st.ddq, st.dddq)[:order + 1]])
+        cat = [torch.cat([p[k] for p in parts]) for k in range(order + 1)]
+        return trajopt.States(*cat, *[None] * (3 - order))
 
     def _state_at(self, schedule: Schedule, t: float) -> Boundary:
         """The scheduled trajectory's (q, dq, ddq) at log time ``t`` [s]: each (1, 7)."""
         st = self.sample_pieces(schedule.pieces, torch.tensor([t], dtype=torch.float64))
         return Boundary(st.q[:1], st.dq[:1], st.ddq[:1])
 
-    def predict_landing(self, plan: ActivePlan) -> LandingPrediction:
-        """The float64 landing of ``plan`` released at its eta (drag-free flight to its target height)."""
+    def predict_landing(self, plan: ActivePlan, pieces: list | None = None,
+                        grid: trajopt.States | None = None) -> LandingPrediction:
+        """The float64 landing of ``plan`` released at its eta (drag-free flight to its target
+        height), and its release window (:func:`release_window`, margined by
+        ``PlannerConfig.window_margin``): on the executed trajectory ``pieces`` when given (the
+        plan that is executed; ``grid``: its states on the 1 kHz grid from t = 0, read instead of
+        evaluated there), else on the plan's own trajectory (a superseded plan)."""
         rel = self._plan_state(plan.z, plan.eta, plan.theta)
         p, v = tt.release_state(rel.q, rel.dq)
         cross = tt.ballistic_crossing(p, v, float(plan.tau[2]))
         err = float(torch.linalg.vector_norm(cross.point[0] - plan.tau.double()))
+        cfg = self.config
+        at_release = bool(cross.crosses[0]) and err < cfg.success_tol - cfg.window_margin
+        window = release_window(self._lands(plan, pieces, grid), plan.release_time, cfg.window_cap,
+                                cfg.window_step, cfg.window_fine, lands_at_release=at_release)
         return LandingPrediction(tuple(float(x) for x in p[0]), tuple(float(x) for x in v[0]),
-                                 tuple(float(x) for x in cross.point[0]), err)
+                                 tuple(float(x) for x in cross.point[0]), err, window)
+
+    def _lands(self, plan: ActivePlan, pieces: list | None, grid: trajopt.States | None = None):
+        """``lands(t)`` for :func:`release_window`: a ball released at log times ``t: (N,)`` [s] lands
+        within ``success_tol - window_margin`` of ``plan``'s target (float64, drag-free)."""
+        tol = self.config.success_tol - self.config.window_margin
+        tau = plan.tau.double()
+        if pieces is not None:
+            lo, hi = float(pieces[0].t0), float(pieces[-1].t1)
+        else:
+            lo = plan.release_time - plan.eta
+            hi = lo + self.horizon
+
+        def lands(t: np.ndarray) -> np.ndarray:
+            out = np.zeros(t.shape, dtype=bool)
+            inside = (t >= lo) & (t <= hi)
+            if not inside.any():
+                return out
+            order = np.argsort(t[inside], kind="stable")  # sample_pieces returns its times in order
+            tk = torch.from_numpy(t[inside][order])
+            k = np.round(t[inside][order] * CONTROL_RATE_HZ)
+            if grid is not None and np.all(np.abs(t[inside][order] * CONTROL_RATE_HZ - k) < 1e-6):
+                idx = torch.from_numpy(k.astype(np.int64))  # on the 1 kHz grid: already evaluated
+                q, dq = grid.q[idx], grid.dq[idx]
+            elif pieces is not None:
+                st = self.sample_pieces(pieces, tk, order=1)
+                q, dq = st.q, st.dq
+            else:
+                d = self.trajectory(plan.z, tk - plan.release_time + plan.eta, plan.theta, order=1)
+                q, dq = d.q[0], d.dq[0]
+            err, crosses = tt.task_error(q, dq, tau.expand(q.shape[0], 3), task_space=None)
+            ok = np.empty(order.shape, dtype=bool)
+            ok[order] = (crosses & (err < tol)).numpy()
+            out[inside] = ok
+            return out
+
+        return lands
 
     def _execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None
                  ) -> ExecutedThrow:
@@ -548,17 +762,20 @@ class Planner:
         if previous is not None and schedule.pieces is previous.schedule.pieces:
             arrays = (previous.q, previous.dq, previous.ddq, previous.dddq)
             return ExecutedThrow(schedule, previous.t, arrays, previous.predictions, previous.worst_row,
-                                 previous.check_ms, seeds, key=_CHECKED)
+                                 previous.check_ms, seeds, previous.window_margin, key=_CHECKED)
         n = int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
         st = self.sample_pieces(schedule.pieces, t)
         worst = float(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, self.limits).amax())
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
-        predictions = tuple(self.predict_landing(pl) for pl in schedule.plans)
+        last = len(schedule.plans) - 1  # the executed plan: its window on the executed trajectory
+        predictions = tuple(self.predict_landing(pl, schedule.pieces, st) if i == last
+                            else self.predict_landing(pl) for i, pl in enumerate(schedule.plans))
         ms = 1e3 * (time.perf_counter() - t0)
         states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
-        return ExecutedThrow(schedule, t.numpy(), states, predictions, worst, ms, seeds, key=_CHECKED)
+        return ExecutedThrow(schedule, t.numpy(), states, predictions, worst, ms, seeds,
+                             self.config.window_margin, key=_CHECKED)
 
     # ---- joining a candidate from a state -------------------------------------------
     def _join(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
@@ -599,19 +816,29 @@ class Planner:
 
     # ---- the user's verbs -----------------------------------------------------------
     def plan(self, tau: torch.Tensor, n: int = 100, seed: int = 0, q_current: torch.Tensor | None = None,
-             generator: torch.Generator | None = None) -> ExecutedThrow:
+             generator: torch.Generator | None = None, release_lead: float | None = None) -> ExecutedThrow:
         """Plan a throw at ``tau: (3,)`` [m] from n candidates (``seed`` or ``generator``).
 
-        Without ``q_current``: the kept candidate of smallest predicted error, from its t = 0 (the
-        robot must first be moved, at rest, to its first configuration, ``ExecutedThrow.q[0]``).
-        With ``q_current: (7,)`` [rad] (the robot at rest there): the nearest rule, joined by a
-        transition, so the throw starts exactly at q_current. Raises :class:`BadInput` and
-        :class:`NoFeasiblePlan`.
+        Without ``q_current``: the kept candidate with the widest estimated release window (ties:
+        the smallest predicted error), from its t = 0 (the robot must first be moved, at rest, to
+        its first configuration, ``ExecutedThrow.q[0]``). With ``q_current: (7,)`` [rad] (the
+        robot at rest there): the nearest rule, joined by a transition, so the throw starts
+        exactly at q_current. ``release_lead`` [s] (default ``PlannerConfig.release_lead``): the
+        gripper's latency; the throw's ``open_command_time`` is its release time minus it.
+        Raises :class:`BadInput` and :class:`NoFeasiblePlan`.
         """
         g = _generator(seed, generator)
         n = _count(n)
         self._check_target(tau)
+        lead = self.config.release_lead if release_lead is None else release_lead
+        if isinstance(lead, bool) or not isinstance(lead, (int, float)) or not 0.0 <= lead < math.inf:
+            raise BadInput(f"release lead = {lead!r} s; accepted: a finite number >= 0")
         schedule = self._plan(tau, n, g, None if q_current is None else check_q_current(q_current))
+        schedule = dataclasses.replace(schedule, release_lead=float(lead))
+        if schedule.open_command_time < 0.0:
+            raise BadInput(f"release lead {1e3 * lead:g} ms is longer than the plan's release time "
+                           f"{schedule.release_time:.3f} s: the gripper would have to be commanded before "
+                           "the throw starts; accepted: a lead shorter than the release time")
         return self._execute(schedule, None if generator is not None else seed)
 
     def _check_target(self, tau: torch.Tensor) -> None:
@@ -688,6 +915,10 @@ class Planner:
             failed = Replan(trigger, at, target_, ms, False, reason)
             return dataclasses.replace(schedule, replans=[*schedule.replans, failed])
 
+        if schedule.release_lead > 0.0 and at > schedule.open_command_time - 1e-9:
+            return kept(f"the gripper's open command goes out at {schedule.open_command_time:.3f} s "
+                        f"({1e3 * schedule.release_lead:g} ms before the release), before the switch at "
+                        f"{at:.3f} s: the release can no longer change")
         if at > safe + 1e-9:
             return kept(f"the switch at {at:.3f} s would come after the last safe switch point "
                         f"{safe:.3f} s ({self.config.safe_switch_margin} s before the release)")
@@ -696,7 +927,8 @@ class Planner:
             cands = self.candidates(tau2, n, g, deadline)
             if len(cands) == 0:
                 return kept(f"none of {n} candidates for the new target passed rejection sampling")
-            ranking = nearest_rule(cands, self.t, current.q[0], self.config.lead)
+            # the new release must come later than the gripper's lead after the switch
+            ranking = nearest_rule(cands, self.t, current.q[0], max(self.config.lead, schedule.release_lead))
             joined = self._join(cands, ranking, current, at, deadline)
         except OutOfTime as exc:
             return kept(f"out of time ({budget_ms:.0f} ms budget): {exc}")
@@ -711,7 +943,8 @@ class Planner:
         records = [pl for pl in schedule.plans if pl.stamp < at] + [
             ActivePlan(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
         return Schedule(tau2, pieces, joined.release_time, n, len(cands), schedule.plan_ms, plans=records,
-                        replans=[*schedule.replans, Replan(trigger, at, target_, ms, True)])
+                        replans=[*schedule.replans, Replan(trigger, at, target_, ms, True)],
+                        release_lead=schedule.release_lead)
 
     def track(self, throw: ExecutedThrow, reports: list, n: int = 100, seed: int = 0,
               generator: torch.Generator | None = None, budget_ms: float | None = None) -> ExecutedThrow:
@@ -742,6 +975,9 @@ class Planner:
                 continue
             self._check_target(tau)
             t_switch = on_grid(t_trig + cfg.switch_delay)
+            if schedule.release_lead > 0.0 and t_switch > schedule.open_command_time - 1e-9:
+                schedule = self._retarget(schedule, tau, t_switch, n, g, budget, trigger=t_trig)  # kept: why
+                break
             if t_switch > schedule.last_safe_switch(cfg.safe_switch_margin) + 1e-9:
                 break
             schedule = self._retarget(schedule, tau, t_switch, n, g, budget, trigger=t_trig)

@@ -40,8 +40,9 @@ link velocities at every tick; self-collision as the stock meshes' distances on
 capsules: a throw the capsules pass can touch here, see tests/test_robot.py); the logged
 derivatives against differences of the logged signal (a jerk that steps within the jerk
 limit, as Ruckig's does, is admitted: see :func:`_fd_check`, :func:`_bracket_check`); the
-plan's release state against PyBullet's TCP; and the landing error in the plane z = h against
-``spec.SUCCESS_TOLERANCE``.
+plan's release state against PyBullet's TCP; the landing error in the plane z = h against
+``spec.SUCCESS_TOLERANCE``; and, where the last plan claims a release window, the landings of
+balls released across it, both ends included (:func:`_window_flights`).
 
 Robot-ready (:func:`robot_ready_checks`): what a 1 kHz joint-position controller (libfranka,
 franky, franka_ros) sees when it is sent the logged positions: the stream is at 1 kHz, the
@@ -112,6 +113,12 @@ class ReplayConfig:
     # 1e-8 m, 1e-7 m/s; the tolerances admit a float32 planner).
     release_position_tol: float = 1e-3  # [m]
     release_velocity_tol: float = 1e-2  # [m/s]
+    # The claimed release window: a ball released at each of window_instants instants across it
+    # (both ends included) must land within the tolerance. These balls fly in a world of their
+    # own at window_physics_rate: PyBullet's semi-implicit Euler lets a ball fall g dt t / 2 too
+    # far (4.9 mm after 1 s at 1 kHz, 1 mm at 5 kHz), which at an end of a window is the margin.
+    window_instants: int = 21
+    window_physics_rate: float = 5000.0  # [Hz]
 
 
 @dataclass
@@ -363,6 +370,7 @@ class _Measured:
     landing_time: float  # [s]
     failure: str  # why the ball did not come down through z = h, or ""
     stride: int  # collision checks every this many ticks
+    window: list = field(default_factory=list)  # [(release offset [s], landing error [m] or inf, why)]
 
 
 class _World:
@@ -508,6 +516,71 @@ class _Ball:
         self.prev, self.t, self.step = cur, self.t + self.step, self.dt
 
 
+def _window_flights(world: _World, log: Log, config: ReplayConfig) -> list[tuple[float, float, str]]:
+    """Balls released across the last plan's claimed release window: [(offset [s], error [m], why)].
+
+    The TCP state at each instant is PyBullet's, of the arm set to the log (cubic Hermite between
+    samples); the balls then fly drag-free in a world of their own at ``window_physics_rate``,
+    all at once (they collide with nothing), and each lands where it comes down through the
+    target height. An instant outside the log, or a ball that never comes down through the
+    height, is a miss (error inf, with why). Empty for a log that claims no window."""
+    plan = log.plans[-1]
+    if plan.release_window_ms is None:
+        return []
+    early, late = plan.release_window_ms
+    offsets = np.unique(np.concatenate([np.linspace(-early, late, config.window_instants),
+                                        [-early, 0.0, late]])) / 1e3  # [s] both ends included
+    times = plan.release_time + offsets
+    inside = (times >= log.t[0]) & (times <= log.t[-1])
+    q = _hermite(log.t, log.q, log.dq, np.clip(times, log.t[0], log.t[-1]))
+    dq = _hermite(log.t, log.dq, log.ddq, np.clip(times, log.t[0], log.t[-1]))
+    starts = []
+    for i in range(len(times)):
+        world.set_arm(q[i], dq[i])
+        p_tcp, v_tcp, _ = world.point_velocity(BULLET_HAND, robot.PANDA.tcp_d)
+        starts.append((p_tcp, v_tcp))
+    p = world.p
+    client = p.connect(p.DIRECT)
+    h, target = plan.target[2], np.array(plan.target[:2])
+    out = [(float(d), math.inf, "outside the log") for d in offsets]
+    try:
+        dt = 1.0 / config.window_physics_rate
+        p.setGravity(0, 0, -robot.PANDA.gravity, physicsClientId=client)
+        p.setTimeStep(dt, physicsClientId=client)
+        shape = p.createCollisionShape(p.GEOM_SPHERE, radius=config.ball_radius, physicsClientId=client)
+        flying = {}
+        for i, (p0, v0) in enumerate(starts):
+            if not inside[i]:
+                continue
+            body = p.createMultiBody(baseMass=config.ball_mass, baseCollisionShapeIndex=shape,
+                                     basePosition=p0.tolist(), physicsClientId=client)
+            p.setCollisionFilterGroupMask(body, -1, 0, 0, physicsClientId=client)
+            p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
+            p.resetBaseVelocity(body, linearVelocity=v0.tolist(), physicsClientId=client)
+            flying[body] = (i, p0)
+        for _ in range(int(config.max_flight_time / dt) + 2):
+            if not flying:
+                break
+            p.stepSimulation(physicsClientId=client)
+            for body, (i, prev) in list(flying.items()):
+                cur = np.array(p.getBasePositionAndOrientation(body, physicsClientId=client)[0])
+                if cur[2] < prev[2] and cur[2] < h:  # falling, and below the target height
+                    if prev[2] >= h:
+                        a = (prev[2] - h) / (prev[2] - cur[2])
+                        landing = prev + a * (cur - prev)
+                        out[i] = (out[i][0], float(np.linalg.norm(landing[:2] - target)), "")
+                    else:
+                        out[i] = (out[i][0], math.inf, "its apex stayed below the target height")
+                    del flying[body]
+                else:
+                    flying[body] = (i, cur)
+        for i, _ in flying.values():
+            out[i] = (out[i][0], math.inf, f"still in flight {config.max_flight_time:g} s after the release")
+    finally:
+        p.disconnect(client)
+    return out
+
+
 def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimits) -> _Measured:
     """Drive PyBullet along ``log`` and throw the ball of its last plan (module docstring).
 
@@ -543,12 +616,13 @@ def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimi
             if gui:
                 time.sleep(dt)
             k += 1
+        window = _window_flights(world, log, config)
     finally:
         world.close()
     series = Series(t=t_sim, point_speed=probe.speed, hand_angular_speed=probe.w_hand, torque=torque)
     return _Measured(series=series, pair_min=probe.pair_min, floor_min=probe.floor_min,
                      release_error=ball.release_error, landing=ball.landing, landing_time=ball.landing_time,
-                     failure=ball.failure, stride=stride)
+                     failure=ball.failure, stride=stride, window=window)
 
 
 def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimits) -> list[CheckResult]:
@@ -610,6 +684,17 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
     else:
         checks.append(CheckResult("landing", False, math.inf, spec.SUCCESS_TOLERANCE, "<=", "m", None, "ball",
                                   f"never came down through z = {plan.target[2]:.3f} m: {m.failure}"))
+    if m.window:
+        tol = spec.SUCCESS_TOLERANCE
+        misses = [w for w in m.window if not w[1] < tol]
+        offset, worst, why = misses[0] if misses else max(m.window, key=lambda w: w[1])
+        early, late = plan.release_window_ms
+        note = (f"PyBullet balls released at {len(m.window)} instants across the claimed window "
+                f"[-{early:.2f}, +{late:.2f}] ms, {config.window_physics_rate:g} Hz"
+                + (f"; {len(misses)} missed, the first at {1e3 * offset:+.2f} ms" if misses else "")
+                + (f" ({why})" if why else ""))
+        checks.append(CheckResult("release window", not misses, worst, tol, "<=", "m",
+                                  plan.release_time + offset, f"release {1e3 * offset:+.2f} ms", note))
     return checks
 
 

@@ -1,7 +1,7 @@
 """The offline pipeline of DMMP (paper Sec. II, IV): data, manifold, latent flow, TMO.
 
 Commands:
-    python train.py                                  # steps 2-4 from the shipped dataset (~53 min here)
+    python train.py                                  # steps 2-4 from the shipped dataset (~62 min, 2 cores)
     python train.py --quick                          # tiny models, seconds (what the tests run)
     python train.py --paper                          # the paper's 1024-wide networks (hours on a CPU)
     python train.py --model mmp                      # Table I baseline: discrete AE + mixture prior
@@ -57,7 +57,7 @@ DEFAULT_WORKDIR = os.path.join("runs", "collect")
 class FitConfig:
     """Step 2: the autoencoder on eq. (3)."""
 
-    steps: int = 30000  # 29 min alone on a 2-core CPU (17 steps/s; 32 steps/s without the landing loss)
+    steps: int = 30000  # 992 s in one whole default run on 2 idle cores (about 31 steps/s)
     batch: int = 128
     lr: float = 1e-3  # cosine-decayed to zero
     recon_floor: float = 0.1  # added to c(t) of eq. (3); 0 is the paper's weight
@@ -102,7 +102,7 @@ class FlowConfig:
 class TMOConfig:
     """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
 
-    steps: int = 19000  # 65 min alone on a 2-core CPU (4.9 steps/s); 43 min on a faster one (7.4 steps/s)
+    steps: int = 19000  # 2,614 s in one whole default run on 2 idle cores (about 7 steps/s)
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
     lr: float = 3e-4  # after a linear warm-up; 1e-3 without one wrecked the manifold in its first steps
@@ -126,6 +126,11 @@ class TMOConfig:
     # check each trajectory at eta + k * release_spread / release_points for |k| <= points // 2.
     release_points: int = 5
     release_spread: float = 0.1  # [s] total width of those extra times around eta
+    # Release tolerance: the landing errors of each throw released at eta -+ each of
+    # window_offsets also enter the task loss, weighted window_weight x the task weight, so that
+    # a gripper that opens a few ms early or late still lands (0: off). See docs/NOTES.md.
+    window_weight: float = 0.0
+    window_offsets: tuple = (0.005, 0.010)  # [s]
 
     def weights(self, step: int) -> tuple[float, float]:
         """(task weight, constraint weight W) at ``step`` of ``steps``."""
@@ -428,6 +433,12 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         err, _ = model.decoder.landing_error(z, d.eta, tau)
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
         task = (w_task * err ** 2).mean() + w1 * jerk
+        if cfg.window_weight > 0 and cfg.window_offsets:
+            off = torch.tensor(cfg.window_offsets, dtype=d.eta.dtype, device=device)
+            off = torch.cat([-off, off])  # (2P,)
+            w = model.decoder.at_times(z, (d.eta[:, None] + off).clamp(0.0, T))  # (B, 2P, 7)
+            err_w, _ = tt.task_error(w.q, w.dq, tau[:, None, :].expand(-1, off.numel(), 3), task_space=None)
+            task = task + cfg.window_weight * (w_task * err_w ** 2).mean()
         idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)
         recon = _recon(model, z_data[idx], idx, ds, cfg.recon_floor, cfg.recon_derivatives,
                        cfg.recon_time_scale)

@@ -240,6 +240,13 @@ class AdamConfig:
     dense_points: int = 1001  # validity grid of a candidate
     compiled: bool = False  # torch.compile the constraint vector (faster for long runs)
     seed: int = 0  # seed of the collocation jitter
+    # Release tolerance (bench/window_limit.py): add window_weight x the mean squared landing
+    # error of the throw released at eta -+ each of window_offsets [s] to J. With
+    # stop_when_valid False every problem runs max_iters and is checked at the end, so the
+    # window keeps improving after the throw first becomes valid.
+    window_offsets: tuple = ()
+    window_weight: float = 0.0
+    stop_when_valid: bool = True
 
 
 @dataclass
@@ -263,6 +270,12 @@ def penalised_loss(params: CurveParams, tau: torch.Tensor, t: torch.Tensor, limi
     J = tt.objective(q_eta, dq_eta, st.dddq, t if t.dim() == 1 else t[0], tau, task_space=None)
     viol = torch.relu(C).mean(1).sum(-1)
     loss = J.total + cfg.penalty * viol
+    if cfg.window_weight > 0 and cfg.window_offsets:
+        off = torch.tensor(cfg.window_offsets, dtype=params.eta.dtype)
+        off = torch.cat([-off, off])
+        w = evaluate(params, params.eta[:, None] + off, curve)  # (P, 2K, 7)
+        err_w, _ = tt.task_error(w.q, w.dq, tau[:, None, :].expand(-1, off.numel(), 3), task_space=None)
+        loss = loss + cfg.window_weight * (err_w ** 2).mean(1)
     return loss, C.amax((1, 2)), J.error
 
 
@@ -307,6 +320,8 @@ def adam(tau: torch.Tensor, init: CurveParams, cfg: AdamConfig = AdamConfig(),
             error[active] = err.detach()
             iters[active] = it + 1
             candidate = (cmax <= 0) & (err < cfg.error_tol)
+            if not cfg.stop_when_valid:  # check only after the last iteration
+                candidate = candidate & (it == cfg.max_iters - 1)
             if bool(candidate.any()):
                 idx = active[candidate]
                 ok = dense_check(CurveParams.unpack(x[idx], curve.n_bases), tau[idx], limits, curve,

@@ -30,6 +30,7 @@ import checkpoint_io  # noqa: E402
 from planner import Planner, PlannerConfig  # noqa: E402
 
 import dmmp  # noqa: E402
+from bench.common import write_csv  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
 
@@ -72,7 +73,7 @@ def main(argv=None) -> int:
         rows_of = {"DMMFP": checkpoint_io.load_checkpoint(args.before_tmo)[0], **rows_of}
     t_dense = torch.linspace(0, model.cfg.horizon, 1001)
     grids = {"seen": tt.seen_tasks(torch.float32), "unseen": tt.unseen_tasks(torch.float32)}
-    table, kept_all, plan_ms, adam_s = {}, {}, [], []
+    table, kept_all, plan_ms, adam_s, windows, per_task = {}, {}, [], [], {}, []
     planner = Planner(model, PlannerConfig(compiled=args.compile, temperature=args.temperature))
     planner.select(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
     for grid, tasks in grids.items():
@@ -84,13 +85,20 @@ def main(argv=None) -> int:
                     z = m.flow.sample(dmmp.DMMP.condition(tau[None]).expand(args.samples, 2), generator=g)
                 parts.append(judge(m, z, tau, t_dense))
             table[(name, grid)] = tt.summarise(parts)
-        parts, kept = [], []
+        parts, kept, widths = [], [], []
         for i, tau in enumerate(tasks):
             plan = planner.select(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i))
             plan_ms.append(plan.ms["total"])
             kept.append(plan.n_feasible)
             if plan.n_feasible:
                 parts.append(judge(model, plan.z, tau, t_dense))
+                w = planner.measure_windows(plan.z, plan.eta, tau, plan.theta).amin(1) * 1e3  # (K,) [ms]
+                widths += w.tolist()
+                r, _, h = (float(x) for x in tt.polar_from_task(tau))
+                per_task.append({"grid": grid, "r": round(r, 4), "h": round(h, 4), "kept": plan.n_feasible,
+                                 "window_p50_ms": round(float(w.median()), 2),
+                                 "share_10ms": round(float((w >= 10.0 - 1e-9).double().mean()), 4)})
+        windows[grid] = widths
         table[("DMMFP + TMO + RS", grid)] = tt.summarise(parts)
         kept_all[grid] = kept
         print(f"{grid}: kept per task min {min(kept)}, mean {statistics.mean(kept):.1f} of {args.samples}",
@@ -104,6 +112,15 @@ def main(argv=None) -> int:
         if r["n"]:
             lines.append(f"| {name} | {grid} | " + " | ".join(
                 f"{r[c]:.3f}" if c == "Error" else f"{r[c]:.1f}" for c in cols) + " |")
+    lines += ["", "Release windows of the kept throws (DMMFP + TMO + RS; min(early, late) of each, on its "
+              f"own trajectory, float64, 0.5 ms steps, margin {planner.config.window_margin * 100:.1f} cm, "
+              "searched to 25 ms):", "", "| grid | kept throws | covering +-10 ms | median window |",
+              "|---|---|---|---|"]
+    for grid, w in windows.items():
+        if w:
+            share = 100.0 * sum(x >= 10.0 - 1e-9 for x in w) / len(w)
+            lines.append(f"| {grid} | {len(w)} | {share:.1f} % | {statistics.median(w):.2f} ms |")
+    write_csv(per_task, os.path.splitext(args.out)[0] + "_windows.csv")
     med = statistics.median(plan_ms)
     kept_text = "; ".join(f"{g} min {min(k)} mean {statistics.mean(k):.1f}" for g, k in kept_all.items())
     summary = [

@@ -143,7 +143,7 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "tmo"
     # Settings added after the shipped model was trained go here, with the value that leaves it
     # unchanged (a default that moves off it makes this test fail until the model is retrained).
-    added: dict = {}
+    added: dict = {"tmo": {"window_weight": 0.0, "window_offsets": (0.005, 0.010)}}
     for stage in ("fit", "flow", "tmo"):
         trained_with = {**added.get(stage, {}), **blob["extra"][stage]}
         assert trained_with == dataclasses.asdict(getattr(default, stage)), stage

@@ -366,7 +366,7 @@ def test_only_the_planners_check_makes_an_executed_throw_and_only_that_can_be_lo
     assert isinstance(throw, pl.ExecutedThrow) and throw.worst_row <= 0
     with pytest.raises(TypeError, match="1 kHz check"):
         pl.ExecutedThrow(throw.schedule, throw.t, (throw.q, throw.dq, throw.ddq, throw.dddq),
-                         throw.predictions, throw.worst_row, 0.0, (0,))
+                         throw.predictions, throw.worst_row, 0.0, (0,), 0.002)
     with pytest.raises(ValueError):  # the checked arrays are read-only
         throw.q[0, 0] = 1.0
     source = logwriter.LogSource({"model": "test"}, {})

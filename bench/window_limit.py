@@ -1,0 +1,172 @@
+"""The physical limit of the release window, W*(r, h): the widest window trajectory optimisation reaches.
+
+For each of 12 tasks spanning the task space (r in {1.1, 1.4, 1.7, 2.0} m x h in {0, 0.15,
+0.3} m, the four corners included), batched Adam (``trajopt.adam``, eq. (2)'s curve, every
+margined constraint row) runs from ``--seeds`` initialisations per formulation:
+
+- ``plain``: the collection's own problem (stops at the first valid throw), the baseline;
+- ``w5-10``: J plus the squared landing errors at eta -+ 5 and 10 ms (weight 1), 1,500 iterations;
+- ``w5-20``: the same at -+ 5, 10, 15 and 20 ms (weight 3), 1,500 iterations;
+- ``w10-20-late``: -+ 10 and 20 ms (weight 10), with the initial release spread over 1.5-3.5 s.
+
+Every valid throw (the dense 1,001-point check of the collection) is measured: its window
+(``planner.release_window``'s definition with the planner's margin, on the float64 curve,
+0.25 ms steps, searched to 50 ms). W*(r, h) is the widest min(early, late) over all of them. The
+binding limit of the widest throw is the constraint category nearest its bound over the throw.
+
+Run:
+    python bench/window_limit.py                 # 12 tasks x 20 seeds x 4 formulations (~20 min on 2 cores)
+    python bench/window_limit.py --seeds 4 --iters 300   # a smoke run
+Writes results/window_limit.md, results/window_limit.csv and results/fig_window_limit.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from bench.common import publish, write_csv  # noqa: E402
+import planner as pl  # noqa: E402
+import spec  # noqa: E402
+import throw_task as tt  # noqa: E402
+import trajopt  # noqa: E402
+
+R_GRID = (1.1, 1.4, 1.7, 2.0)
+H_GRID = (0.0, 0.15, 0.3)
+FIELDS = ("q0", "qT", "w", "eta")  # of trajopt.CurveParams
+
+
+def formulations(iters: int) -> dict:
+    """name -> (AdamConfig, initial release time per seed: callable k -> eta [s])."""
+    base = trajopt.AdamConfig(compiled=False)
+    return {
+        "plain": (base, lambda k: 2.0),
+        "w5-10": (dataclasses.replace(base, max_iters=iters, window_offsets=(0.005, 0.010), window_weight=1.0,
+                                      stop_when_valid=False), lambda k: 2.0),
+        "w5-20": (dataclasses.replace(base, max_iters=iters, window_offsets=(0.005, 0.010, 0.015, 0.020),
+                                      window_weight=3.0, stop_when_valid=False), lambda k: 2.0),
+        "w10-20-late": (dataclasses.replace(base, max_iters=iters, window_offsets=(0.010, 0.020),
+                                            window_weight=10.0, stop_when_valid=False),
+                        lambda k: 1.5 + 2.0 * (k % 5) / 4),
+    }
+
+
+def curve_windows(params: trajopt.CurveParams, tau: torch.Tensor, margin: float, cap: float = 0.05,
+                  step: float = 2.5e-4) -> torch.Tensor:
+    """(P, 2) [s] early, late of curves ``params`` (P problems) for targets ``tau: (P, 3)``, float64."""
+    n = int(round(cap / step))
+    off = torch.arange(-n, n + 1, dtype=torch.float64) * step
+    p64 = trajopt.CurveParams(*(x.double() for x in (params.q0, params.qT, params.w, params.eta)))
+    st = trajopt.evaluate(p64, p64.eta[:, None] + off)
+    err, crosses = tt.task_error(st.q, st.dq, tau.double()[:, None, :].expand(-1, off.numel(), 3),
+                                 task_space=None)
+    ok = crosses & (err < spec.SUCCESS_TOLERANCE - margin)
+    late = torch.cumprod(ok[:, n:].long(), 1).sum(1) - 1
+    early = torch.cumprod(ok[:, :n + 1].flip(1).long(), 1).sum(1) - 1
+    return torch.stack([early, late], 1).clamp_min(0).double() * step
+
+
+def binding(params: trajopt.CurveParams, tau: torch.Tensor) -> str:
+    """The constraint category nearest its (margined) bound over one curve (P = 1), and its value."""
+    t = trajopt.dense_times(1001, dtype=torch.float64)
+    p64 = trajopt.CurveParams(*(x.double() for x in (params.q0, params.qT, params.w, params.eta)))
+    st = trajopt.evaluate(p64, t)
+    worst = tt.category_worst(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits()))
+    worst = worst.amax(1)[0]  # (categories,)
+    k = int(torch.argmax(worst))
+    return f"{tt.CATEGORIES[k]} ({float(worst[k]):+.3f})"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--iters", type=int, default=1500, help="iterations of the window formulations")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--out", default=os.path.join("results", "window_limit"))
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    margin = pl.PlannerConfig().window_margin
+    tasks = [(r, h) for r in R_GRID for h in H_GRID]
+    tau = torch.stack([tt.task_from_polar(torch.tensor(r), torch.tensor(0.0), torch.tensor(h))
+                       for r, h in tasks])
+    P = len(tasks) * args.seeds
+    tau_all = tau.repeat_interleave(args.seeds, 0).float()
+    # task -> (W*, (early, late), formulation, the curve)
+    best = {i: (0.0, None, "", None) for i in range(len(tasks))}
+    rows = []
+    for name, (cfg, eta0) in formulations(args.iters).items():
+        start = time.perf_counter()
+        init = [trajopt.initial_params(1, seed=1000 * i + k, eta=eta0(k)) for i in range(len(tasks))
+                for k in range(args.seeds)]
+        init = trajopt.CurveParams(*(torch.cat([getattr(x, f) for x in init]) for f in FIELDS))
+        res = trajopt.adam(tau_all, init, cfg)
+        w = curve_windows(res.params, tau_all, margin)  # (P, 2)
+        for i in range(len(tasks)):
+            sl = slice(i * args.seeds, (i + 1) * args.seeds)
+            ok = res.converged[sl]
+            widths = w[sl].amin(1)[ok]
+            top = float(widths.max()) if ok.any() else 0.0
+            rows.append({"formulation": name, "r": tasks[i][0], "h": tasks[i][1], "valid": int(ok.sum()),
+                         "seeds": args.seeds, "window_max_ms": round(1e3 * top, 2),
+                         "window_p50_ms": round(1e3 * float(widths.median()), 2) if ok.any() else ""})
+            if ok.any() and top > best[i][0]:
+                j = sl.start + int(torch.nonzero(ok)[int(torch.argmax(widths))])
+                one = trajopt.CurveParams(*(getattr(res.params, f)[j:j + 1] for f in FIELDS))
+                best[i] = (top, tuple(float(x) for x in w[j]), name, one)
+        seconds = time.perf_counter() - start
+        print(f"{name}: {int(res.converged.sum())}/{P} valid in {seconds:.0f} s", flush=True)
+    table = ["| r [m] | h [m] | W* [ms] | early / late [ms] | formulation | binding limit (worst row) |",
+             "|---|---|---|---|---|---|"]
+    summary = []
+    for i, (r, h) in enumerate(tasks):
+        W, sides, name, one = best[i]
+        bind = binding(one, tau[i:i + 1]) if one is not None else "-"
+        sides_text = f"{1e3 * sides[0]:.2f} / {1e3 * sides[1]:.2f}" if sides else "-"
+        table.append(f"| {r} | {h} | {1e3 * W:.2f} | {sides_text} | {name or '-'} | {bind} |")
+        summary.append({"r": r, "h": h, "w_star_ms": round(1e3 * W, 2), "formulation": name, "binding": bind})
+    write_csv(rows, args.out + ".csv")
+    write_csv(summary, args.out + "_map.csv")
+    cmd = " ".join(["python bench/window_limit.py"] + list(sys.argv[1:] if argv is None else argv))
+    text = (f"Measured by `{cmd}` ({args.seeds} seeds per task and formulation; windows with the planner's "
+            f"margin of {100 * margin:.1f} cm, 0.25 ms steps, searched to 50 ms).\n\n" + "\n".join(table))
+    publish(text, args.out + ".md")
+    figure(summary, args.out.replace("window_limit", "fig_window_limit") + ".png")
+    return 0
+
+
+def figure(summary: list, path: str) -> None:
+    """W*(r, h) as coloured squares over the task space, each labelled with its value [ms]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    r = [s["r"] for s in summary]
+    h = [s["h"] for s in summary]
+    w = [s["w_star_ms"] for s in summary]
+    sc = ax.scatter(r, h, c=w, s=900, marker="s", cmap="viridis", vmin=0, vmax=max(20.0, max(w)))
+    for x, y, v in zip(r, h, w):
+        ax.annotate(f"{v:.1f}", (x, y), ha="center", va="center", color="w" if v < 12 else "k", fontsize=9)
+    fig.colorbar(sc, ax=ax, label="W* = widest min(early, late) [ms]")
+    ax.set_xlabel("box distance r [m]")
+    ax.set_ylabel("box height h [m]")
+    ax.set_xlim(0.95, 2.15)
+    ax.set_ylim(-0.08, 0.38)
+    ax.set_title("Widest release window trajectory optimisation reaches")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
