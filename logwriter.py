@@ -23,7 +23,8 @@ import datetime
 import json
 import multiprocessing
 import os
-import sys
+import queue
+import time
 
 import numpy as np
 import torch
@@ -106,8 +107,25 @@ def write_plan_log(path: str, throw: ExecutedThrow, source: LogSource) -> str:
     return planlog.write_log(path, **log_contents(throw, source))
 
 
-def _writer_process(jobs) -> None:
-    """The body of :class:`LogWriter`'s process: write each (path, contents) until None.
+def check_writable(path: str) -> str:
+    """``path`` if a log can be written there (its folder exists or can be made, and is writable),
+    else ``ValueError`` naming the path and why. Nothing is written but the folder."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise ValueError(f"cannot write a log to {path}: it is a folder")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot write a log to {path}: its folder cannot be made "
+                         f"({exc.strerror})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write a log to {path}: its folder {folder} is not writable")
+    return path
+
+
+def _writer_process(jobs, done) -> None:
+    """The body of :class:`LogWriter`'s process: write each (path, contents) until None, and put
+    (path, None) or (path, why it failed) on ``done`` for each.
 
     It runs at a lower priority (nice 10): it takes the CPU that the planner leaves, and the
     answers, not the logs, are what a robot program waits for."""
@@ -124,33 +142,83 @@ def _writer_process(jobs) -> None:
         path, contents = job
         try:
             planlog.write_log(path, **complete_contents(contents))
-        except Exception as exc:  # keep serving; say which log was lost and why
-            print(f"plan.py: could not write {path}: {type(exc).__name__}: {exc}", file=sys.stderr,
-                  flush=True)
+            done.put((path, None))
+        except Exception as exc:  # keep serving; the server reports which log was lost and why
+            done.put((path, f"{type(exc).__name__}: {exc}"))
 
 
 class LogWriter:
-    """Writes logs in a separate process, one at a time, in submission order.
+    """Writes logs in a separate process, one at a time, in submission order, with a bounded queue.
 
     A log takes 0.2-0.4 s to encode (5,000 JSON messages and the frames), mostly pure Python:
     on a thread it would hold the interpreter lock against the planner, so it runs in its own
-    process and the planner only hands it numpy arrays. ``submit`` returns at once; ``close``
-    waits for every pending log. Each log is written atomically (a temporary file, then a
-    rename), so none is ever left half-written.
+    process and the planner only hands it numpy arrays. At most ``max_pending`` logs wait to be
+    written (each about 0.6 MB of arrays): when the queue is full, ``submit`` waits for room, so
+    memory stays bounded and no log is dropped; the time it waited is returned. ``failures()``
+    returns the logs that could not be written since the last call (path, why); ``close`` waits
+    for every pending log and returns the failures not yet reported. Each log is written
+    atomically (a temporary file, then a rename), so none is ever left half-written.
     """
 
-    def __init__(self):
+    def __init__(self, max_pending: int = 8, body=None):
+        """``body(jobs, done)``: the process's loop (default :func:`_writer_process`; a test's
+        slow or failing writer)."""
+        if max_pending < 1:
+            raise ValueError(f"LogWriter: max_pending = {max_pending}; accepted: >= 1")
         ctx = multiprocessing.get_context("spawn")  # a clean interpreter: no forked torch threads
-        self._jobs = ctx.Queue()
-        self._proc = ctx.Process(target=_writer_process, args=(self._jobs,), name="plan-log-writer",
-                                 daemon=True)
+        self._jobs = ctx.Queue(maxsize=max_pending)
+        self._done = ctx.Queue()
+        self._proc = ctx.Process(target=body or _writer_process, args=(self._jobs, self._done),
+                                 name="plan-log-writer", daemon=True)
         self._proc.start()
+        self.submitted = 0
+        self._finished = 0
 
-    def submit(self, path: str, throw: ExecutedThrow, source: LogSource) -> None:
-        """Queue ``throw``'s log for ``path``; its nominal margins are computed in the writer."""
-        self._jobs.put((path, log_contents(throw, source, margins=False)))
+    def submit(self, path: str, throw: ExecutedThrow, source: LogSource) -> float:
+        """Queue ``throw``'s log for ``path`` (its nominal margins are computed in the writer);
+        waits while ``max_pending`` logs are queued. Returns the wait [s]."""
+        contents = log_contents(throw, source, margins=False)
+        t0 = time.perf_counter()
+        while True:  # wait while the queue is full, but not for a writer that has died
+            try:
+                self._jobs.put((path, contents), timeout=1.0)
+                break
+            except queue.Full:
+                if not self._proc.is_alive():
+                    raise RuntimeError(f"the log writer process has died (exit {self._proc.exitcode}); "
+                                       f"{path} was not written") from None
+        self.submitted += 1
+        return time.perf_counter() - t0
 
-    def close(self) -> None:
-        self._jobs.put(None)
+    def failures(self) -> list[tuple[str, str]]:
+        """The logs that failed since the last call: [(path, why)] (non-blocking)."""
+        out = []
+        while True:
+            try:
+                path, why = self._done.get_nowait()
+            except queue.Empty:
+                return out
+            self._finished += 1
+            if why is not None:
+                out.append((path, why))
+
+    def close(self) -> list[tuple[str, str]]:
+        """Wait for every pending log; the failures not yet reported by :meth:`failures`."""
+        out = []
+        if self._proc.is_alive():
+            self._jobs.put(None)
+        while self._finished < self.submitted:
+            try:
+                path, why = self._done.get(timeout=1.0)
+            except queue.Empty:
+                if self._proc.is_alive():
+                    continue
+                lost = self.submitted - self._finished
+                why = f"the log writer process died (exit {self._proc.exitcode}) with {lost} log(s) unwritten"
+                out.append(("(pending)", why))
+                break
+            self._finished += 1
+            if why is not None:
+                out.append((path, why))
         self._proc.join()
-
+        return out

@@ -7,6 +7,7 @@ What a user runs:
     python plan.py --target 1.3 0.0 --retarget 1.9 0.3 --theta2 -0.3 --at 1.2
     python plan.py --target 1.5 0.1 --track box.json      # a box that keeps moving
     python plan.py --q-current 0.1 -0.4 0 -2.2 0 1.9 0.8 --target 1.6 0.1   # from where the robot stands
+    python plan.py --target 1.6 0.1 --release-lead 40      # the gripper opens 40 ms after its command
     python plan.py --serve < requests.jsonl               # load once, answer one JSON line per request
     python replay.py plans/<the printed log>.mcap         # check it in PyBullet
 
@@ -18,8 +19,10 @@ its candidates from ``--seed`` + 1. Tracking (``--track FILE``): FILE holds ``{"
 h, theta], ...]}``, the box as reported at log times t (from 0, increasing).
 
 Exit codes: 0 a feasible plan was found and logged; 2 bad input (the message says what is
-accepted); 3 no feasible candidate (nothing is logged); 4 no usable checkpoint (train one
-with ``python train.py``). ``--serve`` exits 0 at end of input.
+accepted; an ``--out`` that cannot be written is refused before planning); 3 no feasible
+candidate (nothing is logged); 4 no usable checkpoint (train one with ``python train.py``); 5
+a log could not be written after planning. ``--serve`` exits 0 at end of input, or 5 if any of
+its logs could not be written (each is named on stderr and in the next answer).
 
 Units and frames: rad, s, m; targets in the robot base frame (z up, the floor at z = 0).
 Log times are seconds from the executed trajectory's t = 0.
@@ -171,7 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = pl.PlannerConfig()
     ap = argparse.ArgumentParser(description="Plan a throw with DMMP and log it to MCAP.",
                                  epilog="exit codes: 0 planned and logged, 2 bad input, "
-                                        "3 no feasible candidate, 4 no usable checkpoint")
+                                        "3 no feasible candidate, 4 no usable checkpoint, 5 a log not "
+                                        "written")
     ap.add_argument("--target", nargs=2, metavar=("R", "H"), default=None,
                     help="box distance r in [1.1, 2.0] m and height h in [0, 0.3] m")
     ap.add_argument("--theta", default="0", help="box azimuth [rad], in [-pi, pi] (default 0)")
@@ -265,9 +269,13 @@ def _run(args, argv: list, stdin, stdout) -> int:
         planner.warm_up()
     if args.serve:
         return serve(planner, args.checkpoint, blob, stdin, stdout)
+    path = _writable(args.out or logwriter.default_log_path(), "--out")
     throw = run_request(planner, req)
-    path = args.out or logwriter.default_log_path()
-    logwriter.write_plan_log(path, throw, logwriter.LogSource.of_checkpoint(args.checkpoint, blob, argv))
+    try:
+        logwriter.write_plan_log(path, throw, logwriter.LogSource.of_checkpoint(args.checkpoint, blob, argv))
+    except (OSError, ValueError) as exc:
+        print(f"plan.py: planned, but could not write the log {path}: {exc}", file=sys.stderr)
+        return 5
     summary = {**throw.summary(), "log": path}
     if args.json:
         print(json.dumps(summary, allow_nan=False), file=stdout)
@@ -311,31 +319,53 @@ def parse_request(line: str) -> Request:
     return req
 
 
-def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout) -> int:
+def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_pending: int = 8,
+          writer_body=None) -> int:
     """Answer one JSON line per request line until end of input; logs are written in the background.
 
     Every answer holds ``"ok"``; a good one the fields of ``--json`` (its ``log`` may still be
-    being written; end of input waits for every pending log), a bad one ``"error"``.
+    being written; end of input waits for every pending log), a bad one ``"error"``. An ``out``
+    that cannot be written is refused before planning. At most ``max_pending`` logs wait for the
+    writer: when that many do, the answer waits for room (``log_wait_ms`` says how long), so no log
+    is dropped and memory stays bounded. A log that fails after its answer went out is reported
+    in the next answer (``log_failures``) and on stderr at end of input, and the exit code is then
+    5 instead of 0.
     """
-    writer = logwriter.LogWriter()
+    writer = logwriter.LogWriter(max_pending, writer_body)
     source = logwriter.LogSource.of_checkpoint(checkpoint, blob)
+    lost = []
     try:
         for k, line in enumerate(stdin):
             if not line.strip():
                 continue
             try:
                 req = parse_request(line)
+                path = _writable(req.out or logwriter.default_log_path(), "out")
                 throw = run_request(planner, req)
-                path = req.out or logwriter.default_log_path()
-                writer.submit(path, throw, dataclasses.replace(source, argv=("--serve", f"request {k + 1}")))
-                answer = {"ok": True, **throw.summary(), "log": path}
-            except (pl.BadInput, pl.NoFeasiblePlan) as exc:
+                named = dataclasses.replace(source, argv=("--serve", f"request {k + 1}"))
+                wait = writer.submit(path, throw, named)
+                answer = {"ok": True, **throw.summary(), "log": path, "log_wait_ms": 1e3 * wait}
+            except (pl.BadInput, pl.NoFeasiblePlan, RuntimeError) as exc:  # RuntimeError: the writer died
                 answer = {"ok": False, "error": str(exc) or type(exc).__name__}
+            failed = writer.failures()
+            if failed:
+                lost += failed
+                answer["log_failures"] = [{"log": lost_path, "error": why} for lost_path, why in failed]
             stdout.write(json.dumps(answer, allow_nan=False) + "\n")
             stdout.flush()
     finally:
-        writer.close()
-    return 0
+        failed = writer.close()
+        lost += failed
+        for path, why in lost:
+            print(f"plan.py: could not write {path}: {why}", file=sys.stderr, flush=True)
+    return 5 if lost else 0
+
+
+def _writable(path: str, what: str) -> str:
+    try:
+        return logwriter.check_writable(path)
+    except ValueError as exc:
+        raise pl.BadInput(f"{what}: {exc}") from None
 
 
 if __name__ == "__main__":

@@ -27,7 +27,13 @@ What it does, in the paper's terms (DMMFP + TMO + RS):
 
 Every public verb returns an :class:`ExecutedThrow`: the trajectory a robot is sent, evaluated in
 float64 on the 1 kHz control grid (plans and transitions spliced), checked against every
-margined constraint row at every sample, with the float64 predicted landing of each plan in it.
+margined constraint row at every sample, with the float64 predicted landing of each plan in it
+and its release window (:func:`release_window`): the widest interval around the planned release
+over which the ball still lands within the success tolerance minus ``window_margin``, so that a
+gripper opening a few ms early or late still scores. Kept candidates are ranked by an estimate
+of that window (widest first). ``release_lead`` is the gripper's latency: the throw's
+``open_command_time`` is its release minus the lead, and once that has passed no replan may
+change the release.
 Only that check constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
 This module does no file I/O, argument parsing or log writing.
 

@@ -28,3 +28,21 @@ def write_csv(rows: list[dict], path: str) -> None:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+
+def load_average() -> float:
+    """The machine's 1-minute load average (0 where the platform has none)."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return 0.0
+
+
+def load_note(before: float, after: float, busy: float = 0.5) -> str:
+    """A line for a timing's report: the load average before and after it, and a warning when the
+    machine was busy when it started (another job's load inflates every time on 2 cores)."""
+    text = f"load average {before:.2f} before, {after:.2f} after (1 min)"
+    if before >= busy:
+        text += (f"; WARNING: the machine was busy (>= {busy}) when the timing started: these are not "
+                 "idle times")
+    return text

@@ -30,7 +30,7 @@ import checkpoint_io  # noqa: E402
 from planner import Planner, PlannerConfig  # noqa: E402
 
 import dmmp  # noqa: E402
-from bench.common import write_csv  # noqa: E402
+from bench.common import load_average, load_note, write_csv  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
 
@@ -66,6 +66,8 @@ def main(argv=None) -> int:
                     help="flow sampling temperature of the RS planner (1: the paper's sampler)")
     ap.add_argument("--out", default=os.path.join("results", "dmmp.md"))
     args = ap.parse_args(argv)
+    load0 = load_average()
+    print(f"bench/dmmp.py: load average {load0:.2f} at the start", flush=True)
 
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     rows_of = {"DMMFP + TMO": model}
@@ -128,6 +130,7 @@ def main(argv=None) -> int:
         f"planning time (sample {args.samples}, decode, check, verify): median {med:.1f} ms over "
         f"{len(plan_ms)} calls; one Adam TO of the same tasks: {', '.join(f'{s:.2f} s' for s in adam_s)}; "
         f"ratio {statistics.mean(adam_s) * 1e3 / med:.0f}x",
+        load_note(load0, load_average()),
     ]
     text = "\n".join(lines + summary)
     print(text)

@@ -43,7 +43,7 @@ import checkpoint_io  # noqa: E402
 
 from planner import NoFeasiblePlan, Planner, PlannerConfig, on_grid  # noqa: E402
 
-from bench.common import pct, publish  # noqa: E402
+from bench.common import load_average, load_note, pct, publish  # noqa: E402
 import throw_task as tt  # noqa: E402
 
 
@@ -144,6 +144,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    load0 = load_average()
+    print(f"bench/plan.py: load average {load0:.2f} at the start", flush=True)
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     budget = PlannerConfig().budget_ms
     lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
@@ -175,7 +177,7 @@ def main(argv=None) -> int:
                          f"first answer {s['first'] / 1e3:.2f} s after start (target <= 10 s); "
                          f"{s['failed']} not ok; end of input waited {s['drain'] / 1e3:.2f} s for the "
                          f"pending logs; exit {s['exit']}"))
-    publish("\n".join(lines + [""] + notes), args.out)
+    publish("\n".join(lines + [""] + notes + [load_note(load0, load_average())]), args.out)
     return 0
 
 

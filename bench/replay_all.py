@@ -22,6 +22,7 @@ import contextlib
 import io
 import json
 import math
+import statistics
 import os
 import sys
 import tempfile
@@ -83,10 +84,13 @@ def main(argv=None) -> int:
                                      "--checkpoint", args.checkpoint, "--json", "--out", log, *extra])
             row = {"grid": grid, "r": round(r, 4), "h": round(h, 4), "theta": round(th, 4),
                    "plan_exit": rc_plan, "n_feasible": "", "predicted_error_m": "", "replay_exit": "",
-                   "landing_error_m": "", "failed_checks": "", "switched": ""}
+                   "landing_error_m": "", "failed_checks": "", "switched": "", "window_early_ms": "",
+                   "window_late_ms": ""}
             if rc_plan == 0:
                 s = json.loads(out.getvalue())
-                row.update(n_feasible=s["n_feasible"], predicted_error_m=round(s["predicted_error_m"], 4))
+                row.update(n_feasible=s["n_feasible"], predicted_error_m=round(s["predicted_error_m"], 4),
+                           window_early_ms=round(s["release_window_ms"][0], 2),
+                           window_late_ms=round(s["release_window_ms"][1], 2))
                 if "replans" in s:
                     row["switched"] = all(rp["ok"] for rp in s["replans"])
                 out2 = io.StringIO()
@@ -118,6 +122,11 @@ def main(argv=None) -> int:
     lines += ["", f"re-targeted cases that switched to the new target: {switched} "
               f"of {len(moved)} (the others kept the first plan: refused after the last safe switch point, "
               "or out of the time budget)"]
+    windows = [min(r["window_early_ms"], r["window_late_ms"]) for r in rows if r["window_early_ms"] != ""]
+    if windows:
+        lines += ["release windows of the planned throws (min(early, late), checked by replay.py's PyBullet "
+                  f"balls): {sum(w >= 10.0 - 1e-9 for w in windows)} of {len(windows)} cover +-10 ms; "
+                  f"narrowest {min(windows):.2f} ms, median {statistics.median(windows):.2f} ms"]
     publish("\n".join(lines), args.out + ".md")
     return 0
 

@@ -36,7 +36,7 @@ sys.path.insert(0, ROOT)
 import checkpoint_io  # noqa: E402
 
 from planner import NoFeasiblePlan, Planner, PlannerConfig  # noqa: E402
-from bench.common import pct, publish, write_csv  # noqa: E402
+from bench.common import load_average, load_note, pct, publish, write_csv  # noqa: E402
 import plan  # noqa: E402
 import logwriter  # noqa: E402
 import planlog  # noqa: E402
@@ -75,6 +75,7 @@ def main(argv=None) -> int:
     ap.add_argument("--compile", action="store_true", help="torch.compile the checks (slow first call)")
     ap.add_argument("--out", default=os.path.join("results", "track"))
     args = ap.parse_args(argv)
+    load0 = load_average()
     model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
     planner = Planner(model, PlannerConfig(compiled=args.compile))
     source = logwriter.LogSource.of_checkpoint(args.checkpoint, blob, ["bench/track.py"])
@@ -140,7 +141,7 @@ def main(argv=None) -> int:
                 else "- | ")
              + (f"{statistics.median(r['switches'] for r in planned):.0f}, "
                 f"{max(r['switches'] for r in planned)} |" if planned else "- |")]
-    publish("\n".join(lines), args.out + ".md")
+    publish("\n".join(lines + ["", load_note(load0, load_average())]), args.out + ".md")
     return 0
 
 

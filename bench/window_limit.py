@@ -14,10 +14,17 @@ Every valid throw (the dense 1,001-point check of the collection) is measured: i
 0.25 ms steps, searched to 50 ms). W*(r, h) is the widest min(early, late) over all of them. The
 binding limit of the widest throw is the constraint category nearest its bound over the throw.
 
+With ``--compare CKPT`` it runs no optimisation: it reads the map (``<out>_map.csv``) and
+measures a model against it on the same 12 tasks (100 samples each, the kept throws' windows by
+``Planner.measure_windows``): where W* >= 10 ms the target is >= 95 % of kept throws covering
+-+10 ms; elsewhere the median kept window within 1 ms of W*.
+
 Run:
     python bench/window_limit.py                 # 12 tasks x 20 seeds x 4 formulations (~20 min on 2 cores)
     python bench/window_limit.py --seeds 4 --iters 300   # a smoke run
-Writes results/window_limit.md, results/window_limit.csv and results/fig_window_limit.png.
+    python bench/window_limit.py --compare checkpoints/dmmp.pt   # a model against the map
+Writes results/window_limit.md, results/window_limit.csv and results/fig_window_limit.png
+(``--compare``: results/window_vs_limit.md).
 """
 
 from __future__ import annotations
@@ -90,10 +97,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--iters", type=int, default=1500, help="iterations of the window formulations")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--seed-model", type=int, default=0, help="sampling seed of --compare")
     ap.add_argument("--out", default=os.path.join("results", "window_limit"))
+    ap.add_argument("--compare", default=None, metavar="CKPT", help="measure this model against the map")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.compare:
+        return compare(args.compare, args.out, args.seed_model, argv)
     margin = pl.PlannerConfig().window_margin
     tasks = [(r, h) for r in R_GRID for h in H_GRID]
     tau = torch.stack([tt.task_from_polar(torch.tensor(r), torch.tensor(0.0), torch.tensor(h))
@@ -140,6 +151,45 @@ def main(argv=None) -> int:
             f"margin of {100 * margin:.1f} cm, 0.25 ms steps, searched to 50 ms).\n\n" + "\n".join(table))
     publish(text, args.out + ".md")
     figure(summary, args.out.replace("window_limit", "fig_window_limit") + ".png")
+    return 0
+
+
+def compare(checkpoint: str, out: str, seed: int, argv) -> int:
+    """A model's kept windows on the map's tasks against W* (module docstring)."""
+    import csv
+    import statistics
+
+    import checkpoint_io
+
+    with open(out + "_map.csv") as f:
+        limit = list(csv.DictReader(f))
+    model, _ = checkpoint_io.load_checkpoint(checkpoint)
+    planner = pl.Planner(model)
+    cmd = " ".join(["python bench/window_limit.py"] + list(sys.argv[1:] if argv is None else argv))
+    margin = 100 * planner.config.window_margin
+    lines = [f"Measured by `{cmd}` (100 samples per task, the kept throws' windows, margin {margin:.1f} cm, "
+             "0.5 ms steps, searched to 25 ms).", "",
+             "| r [m] | h [m] | W* [ms] | kept | covering +-10 ms | median kept window [ms] | target | met |",
+             "|---|---|---|---|---|---|---|---|"]
+    met = 0
+    for i, row in enumerate(limit):
+        r, h, w_star = float(row["r"]), float(row["h"]), float(row["w_star_ms"])
+        tau = tt.task_from_polar(torch.tensor(r), torch.tensor(0.0), torch.tensor(h)).float()
+        sel = planner.select(tau, 100, torch.Generator().manual_seed(seed * 1000 + i))
+        w = []
+        if sel.n_feasible:
+            w = (planner.measure_windows(sel.z, sel.eta, tau, sel.theta).amin(1) * 1e3).tolist()
+        share = 100.0 * sum(x >= 10.0 - 1e-9 for x in w) / max(1, len(w))
+        med = statistics.median(w) if w else 0.0
+        if w_star >= 10.0:
+            target, ok = ">= 95 % cover +-10 ms", share >= 95.0
+        else:
+            target, ok = f"median within 1 ms of {w_star:.2f}", abs(med - w_star) <= 1.0
+        met += ok
+        lines.append(f"| {r} | {h} | {w_star:.2f} | {len(w)} | {share:.1f} % | {med:.2f} | {target} | "
+                     f"{'yes' if ok else 'no'} |")
+    lines += ["", f"{met} of {len(limit)} tasks meet their target ({checkpoint})."]
+    publish("\n".join(lines), out.replace("window_limit", "window_vs_limit") + ".md")
     return 0
 
 

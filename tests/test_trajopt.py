@@ -181,3 +181,25 @@ def test_cobyla_baseline_stops_within_its_budget_and_reports_honestly():
     assert out.converged == (err < 0.01 and holds and 0 < float(out.params.eta[0]) < CURVE.horizon)
     with pytest.raises(ValueError, match="SLSQP, COBYLA"):
         trajopt.scipy_solve(tau, init, trajopt.ScipyConfig(method="BFGS"))
+
+
+def test_the_window_term_adds_the_landing_errors_at_the_offset_releases():
+    # J + penalty as before, plus window_weight x mean over eta -+ offsets of the squared landing
+    # error of a ball released there, each from the curve evaluated at that instant.
+    import dataclasses
+
+    init = trajopt.initial_params(3, seed=4)
+    tau = torch.tensor([[1.5, 0.0, 0.1], [1.2, 0.3, 0.0], [1.9, -0.2, 0.3]])
+    t = torch.linspace(0.1, 4.9, 40)
+    plain_cfg = trajopt.AdamConfig()
+    cfg = dataclasses.replace(plain_cfg, window_offsets=(0.005, 0.01), window_weight=2.0)
+    lim = tt.solver_limits()
+    curve = trajopt.CurveConfig()
+    plain, _, _ = trajopt.penalised_loss(init, tau, t, lim, plain_cfg, curve)
+    windowed, _, _ = trajopt.penalised_loss(init, tau, t, lim, cfg, curve)
+    errs = []
+    for d in (-0.01, -0.005, 0.005, 0.01):
+        st = trajopt.evaluate(init, init.eta[:, None] + d, curve)
+        e, _ = tt.task_error(st.q[:, 0], st.dq[:, 0], tau, task_space=None)
+        errs.append(e ** 2)
+    torch.testing.assert_close(windowed - plain, 2.0 * torch.stack(errs, 1).mean(1), rtol=1e-5, atol=1e-7)
