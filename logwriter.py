@@ -152,15 +152,16 @@ class LogWriter:
 
     A log takes 0.2-0.4 s to encode (5,000 JSON messages and the frames), mostly pure Python:
     on a thread it would hold the interpreter lock against the planner, so it runs in its own
-    process and the planner only hands it numpy arrays. At most ``max_pending`` logs wait to be
-    written (each about 0.6 MB of arrays): when the queue is full, ``submit`` waits for room, so
-    memory stays bounded and no log is dropped; the time it waited is returned. ``failures()``
-    returns the logs that could not be written since the last call (path, why); ``close`` waits
-    for every pending log and returns the failures not yet reported. Each log is written
-    atomically (a temporary file, then a rename), so none is ever left half-written.
+    process and the planner only hands it numpy arrays. At most ``max_pending`` logs (32 by
+    default, each about 1.2 MB of arrays) wait to be written: when the queue is full,
+    ``submit`` waits for room, so memory stays bounded and no log is dropped; it returns the
+    time it waited. ``failures()`` returns the logs that could not be written since the last
+    call (path, why); ``close`` waits for every pending log and returns the failures not yet
+    reported. Each log is written atomically (a temporary file, then a rename), so none is ever
+    left half-written.
     """
 
-    def __init__(self, max_pending: int = 8, body=None):
+    def __init__(self, max_pending: int = 32, body=None):
         """``body(jobs, done)``: the process's loop (default :func:`_writer_process`; a test's
         slow or failing writer)."""
         if max_pending < 1:

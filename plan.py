@@ -319,17 +319,17 @@ def parse_request(line: str) -> Request:
     return req
 
 
-def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_pending: int = 8,
+def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_pending: int = 32,
           writer_body=None) -> int:
     """Answer one JSON line per request line until end of input; logs are written in the background.
 
     Every answer holds ``"ok"``; a good one the fields of ``--json`` (its ``log`` may still be
     being written; end of input waits for every pending log), a bad one ``"error"``. An ``out``
-    that cannot be written is refused before planning. At most ``max_pending`` logs wait for the
-    writer: when that many do, the answer waits for room (``log_wait_ms`` says how long), so no log
-    is dropped and memory stays bounded. A log that fails after its answer went out is reported
-    in the next answer (``log_failures``) and on stderr at end of input, and the exit code is then
-    5 instead of 0.
+    that cannot be written is refused before planning. At most ``max_pending`` logs (about
+    1.2 MB each) wait for the writer: when that many do, the answer waits for room
+    (``log_wait_ms`` says how long), so no log is dropped and memory stays bounded. A log that
+    fails after its answer went out is reported in the next answer (``log_failures``) and on
+    stderr at end of input, and the exit code is then 5 instead of 0.
     """
     writer = logwriter.LogWriter(max_pending, writer_body)
     source = logwriter.LogSource.of_checkpoint(checkpoint, blob)

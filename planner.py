@@ -289,7 +289,7 @@ class Schedule:
     release_time: float  # [s] log time of the release
     n_candidates: int
     n_feasible: int
-    plan_ms: float  # the first planning call, up to its chosen plan
+    plan_ms: float  # the first planning call, up to its ranked candidates (their 1 kHz check: check_ms)
     plans: list  # of ActivePlan, in time order; the last is executed
     replans: list = dataclasses.field(default_factory=list)  # of Replan
     release_lead: float = 0.0  # [s] the gripper's open command goes out this long before the release
@@ -606,9 +606,7 @@ class Planner:
         candidate that passes the dense check is ``chosen``."""
         t0 = time.perf_counter()
         c = self.candidates(tau, n, generator)
-        order = torch.argsort(c.error)
-        if self.config.prefer_wide_windows and c.window_est is not None:  # widest first, ties by error
-            order = order[torch.argsort(-c.window_est[order], stable=True)]
+        order = self._ranking(c)
         z, err, eta = c.z[order], c.error[order], c.eta[order]
         t1 = time.perf_counter()
         chosen = next((i for i in range(z.shape[0]) if self.verify(z[i:i + 1], c.theta)), None)
@@ -839,13 +837,48 @@ class Planner:
         lead = self.config.release_lead if release_lead is None else release_lead
         if isinstance(lead, bool) or not isinstance(lead, (int, float)) or not 0.0 <= lead < math.inf:
             raise BadInput(f"release lead = {lead!r} s; accepted: a finite number >= 0")
-        schedule = self._plan(tau, n, g, None if q_current is None else check_q_current(q_current))
+        seed_ = None if generator is not None else seed
+        if q_current is not None:
+            schedule = self._plan(tau, n, g, check_q_current(q_current))
+            return self._execute(self._with_lead(schedule, lead), seed_)
+        # From rest at the plan's own start: the executed trajectory is the candidate itself, so its
+        # float64 1 kHz check is the dense check, one pass; a candidate that fails it gives way to
+        # the next in the ranking.
+        t0 = time.perf_counter()
+        c = self.candidates(tau, n, g)
+        if len(c) == 0:
+            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
+        order = self._ranking(c)
+        ms = 1e3 * (time.perf_counter() - t0)
+        for i in order.tolist():
+            z, release = c.z[i:i + 1], float(c.eta[i])
+            whole = Piece("plan", 0.0, self.horizon, z=z, theta=c.theta)
+            active = ActivePlan(0.0, tau, z, c.theta, release, release)
+            schedule = self._with_lead(Schedule(tau, [whole], release, n, len(c), ms, plans=[active]), lead)
+            try:
+                return self._execute(schedule, seed_)
+            except NoFeasiblePlan:
+                continue
+        raise NoFeasiblePlan(f"{len(c)} of {n} candidates passed the 100-point check, none the 1 kHz one", n)
+
+    @staticmethod
+    def _with_lead(schedule: Schedule, lead: float) -> Schedule:
+        """``schedule`` with the gripper's lead; :class:`BadInput` when its open command would come
+        before the throw starts."""
         schedule = dataclasses.replace(schedule, release_lead=float(lead))
         if schedule.open_command_time < 0.0:
             raise BadInput(f"release lead {1e3 * lead:g} ms is longer than the plan's release time "
                            f"{schedule.release_time:.3f} s: the gripper would have to be commanded before "
                            "the throw starts; accepted: a lead shorter than the release time")
-        return self._execute(schedule, None if generator is not None else seed)
+        return schedule
+
+    def _ranking(self, c: Candidates) -> torch.Tensor:
+        """Rows of ``c`` in the order they are tried: the widest estimated window first
+        (``prefer_wide_windows``), ties (and without it, all) by predicted error."""
+        order = torch.argsort(c.error)
+        if self.config.prefer_wide_windows and c.window_est is not None:
+            order = order[torch.argsort(-c.window_est[order], stable=True)]
+        return order
 
     def _check_target(self, tau: torch.Tensor) -> None:
         try:
@@ -853,23 +886,9 @@ class Planner:
         except ValueError as exc:
             raise BadInput(f"target: {exc}") from None
 
-    def _plan(self, tau: torch.Tensor, n: int, g: torch.Generator,
-              q_current: torch.Tensor | None) -> Schedule:
+    def _plan(self, tau: torch.Tensor, n: int, g: torch.Generator, q_current: torch.Tensor) -> Schedule:
+        """The schedule from ``q_current: (7,)`` at rest into the nearest candidate (the nearest rule)."""
         t0 = time.perf_counter()
-        T = self.horizon
-        if q_current is None:
-            sel = self.select(tau, n, g)
-            if sel.n_feasible == 0:
-                raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
-            if not sel.feasible:
-                raise NoFeasiblePlan(f"{sel.n_feasible} of {n} candidates passed the 100-point check, "
-                                     "none the dense one", n)
-            i = sel.chosen
-            z, release = sel.z[i:i + 1], float(sel.eta[i])
-            ms = 1e3 * (time.perf_counter() - t0)
-            whole = Piece("plan", 0.0, T, z=z, theta=sel.theta)
-            return Schedule(tau, [whole], release, n, sel.n_feasible, ms,
-                            plans=[ActivePlan(0.0, tau, z, sel.theta, release, release)])
         cands = self.candidates(tau, n, g)
         if len(cands) == 0:
             raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)

@@ -26,8 +26,10 @@ clock when the log has another rate) at every physics tick, the fingers stay clo
 physics steps run from the release on (before it nothing in the world moves by itself).
 At the release time of the last plan a ball is
 created at PyBullet's TCP (the hand frame moved 0.1034 m along its z, libfranka's F_T_EE, not
-``panda_grasptarget``) with PyBullet's TCP velocity, collides with nothing, and is stepped at
-1 kHz until it comes down through the target height. Shapes: L log samples, K physics ticks.
+``panda_grasptarget``) with PyBullet's TCP velocity; it collides with nothing and flies, in a
+world of its own at ``ReplayConfig.ball_physics_rate`` (5 kHz), until it comes down through the
+target height (the balls of a claimed release window fly with it). A ball also flies in the
+arm's world at 1 kHz, for ``--gui`` and the release-state checks. Shapes: L log samples, K physics ticks.
 
 Checks (all against the nominal limits; tolerances and their reasons in :class:`ReplayConfig`):
 joint position, velocity, acceleration and jerk from the logged values at every sample; the
@@ -113,12 +115,13 @@ class ReplayConfig:
     # 1e-8 m, 1e-7 m/s; the tolerances admit a float32 planner).
     release_position_tol: float = 1e-3  # [m]
     release_velocity_tol: float = 1e-2  # [m/s]
-    # The claimed release window: a ball released at each of window_instants instants across it
-    # (both ends included) must land within the tolerance. These balls fly in a world of their
-    # own at window_physics_rate: PyBullet's semi-implicit Euler lets a ball fall g dt t / 2 too
-    # far (4.9 mm after 1 s at 1 kHz, 1 mm at 5 kHz), which at an end of a window is the margin.
+    # The landing: balls fly in a world of their own at ball_physics_rate, because PyBullet's
+    # semi-implicit Euler lets a ball fall g dt t / 2 too far (4.9 mm after 1 s at 1 kHz, 1 mm at
+    # 5 kHz), which near the tolerance decides a landing. The claimed release window: a ball
+    # released at each of window_instants instants across it (both ends included) must land
+    # within the tolerance too.
     window_instants: int = 21
-    window_physics_rate: float = 5000.0  # [Hz]
+    ball_physics_rate: float = 5000.0  # [Hz] of every judged ball's flight, the planned release's too
 
 
 @dataclass
@@ -516,24 +519,39 @@ class _Ball:
         self.prev, self.t, self.step = cur, self.t + self.step, self.dt
 
 
-def _window_flights(world: _World, log: Log, config: ReplayConfig) -> list[tuple[float, float, str]]:
-    """Balls released across the last plan's claimed release window: [(offset [s], error [m], why)].
+@dataclass
+class _Flight:
+    """One ball released from the logged arm at ``release_time + offset``."""
 
-    The TCP state at each instant is PyBullet's, of the arm set to the log (cubic Hermite between
-    samples); the balls then fly drag-free in a world of their own at ``window_physics_rate``,
-    all at once (they collide with nothing), and each lands where it comes down through the
-    target height. An instant outside the log, or a ball that never comes down through the
-    height, is a miss (error inf, with why). Empty for a log that claims no window."""
+    offset: float  # [s] from the last plan's release time
+    landing: np.ndarray | None  # (3,) [m] where it comes down through the target height
+    time: float  # [s] log time of that crossing
+    why: str  # why it has no landing, or ""
+
+
+def _release_offsets(log: Log, config: ReplayConfig) -> np.ndarray:
+    """[s] the release instants judged: the planned one, and across a claimed window (both ends)."""
     plan = log.plans[-1]
     if plan.release_window_ms is None:
-        return []
+        return np.zeros(1)
     early, late = plan.release_window_ms
-    offsets = np.unique(np.concatenate([np.linspace(-early, late, config.window_instants),
-                                        [-early, 0.0, late]])) / 1e3  # [s] both ends included
+    return np.unique(np.concatenate([np.linspace(-early, late, config.window_instants),
+                                     [-early, 0.0, late]])) / 1e3
+
+
+def _flights(world: _World, log: Log, offsets: np.ndarray, config: ReplayConfig) -> list[_Flight]:
+    """Balls released from the logged arm at the last plan's release time + ``offsets`` [s].
+
+    The TCP state at each instant is PyBullet's, of the arm set to the log (cubic Hermite between
+    samples); the balls then fly drag-free in a world of their own at ``ball_physics_rate``, all
+    at once (they collide with nothing), and each lands where it comes down through the target
+    height. An instant outside the log, or a ball that never comes down through the height, has
+    no landing (and says why)."""
+    plan = log.plans[-1]
     times = plan.release_time + offsets
     inside = (times >= log.t[0]) & (times <= log.t[-1])
-    q = _hermite(log.t, log.q, log.dq, np.clip(times, log.t[0], log.t[-1]))
-    dq = _hermite(log.t, log.dq, log.ddq, np.clip(times, log.t[0], log.t[-1]))
+    clipped = np.clip(times, log.t[0], log.t[-1])
+    q, dq = _hermite(log.t, log.q, log.dq, clipped), _hermite(log.t, log.dq, log.ddq, clipped)
     starts = []
     for i in range(len(times)):
         world.set_arm(q[i], dq[i])
@@ -541,10 +559,10 @@ def _window_flights(world: _World, log: Log, config: ReplayConfig) -> list[tuple
         starts.append((p_tcp, v_tcp))
     p = world.p
     client = p.connect(p.DIRECT)
-    h, target = plan.target[2], np.array(plan.target[:2])
-    out = [(float(d), math.inf, "outside the log") for d in offsets]
+    h = plan.target[2]
+    out = [_Flight(float(d), None, math.nan, "outside the log") for d in offsets]
     try:
-        dt = 1.0 / config.window_physics_rate
+        dt = 1.0 / config.ball_physics_rate
         p.setGravity(0, 0, -robot.PANDA.gravity, physicsClientId=client)
         p.setTimeStep(dt, physicsClientId=client)
         shape = p.createCollisionShape(p.GEOM_SPHERE, radius=config.ball_radius, physicsClientId=client)
@@ -558,7 +576,7 @@ def _window_flights(world: _World, log: Log, config: ReplayConfig) -> list[tuple
             p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
             p.resetBaseVelocity(body, linearVelocity=v0.tolist(), physicsClientId=client)
             flying[body] = (i, p0)
-        for _ in range(int(config.max_flight_time / dt) + 2):
+        for step in range(int(config.max_flight_time / dt) + 2):
             if not flying:
                 break
             p.stepSimulation(physicsClientId=client)
@@ -567,15 +585,17 @@ def _window_flights(world: _World, log: Log, config: ReplayConfig) -> list[tuple
                 if cur[2] < prev[2] and cur[2] < h:  # falling, and below the target height
                     if prev[2] >= h:
                         a = (prev[2] - h) / (prev[2] - cur[2])
-                        landing = prev + a * (cur - prev)
-                        out[i] = (out[i][0], float(np.linalg.norm(landing[:2] - target)), "")
+                        when = float(times[i]) + (step + a) * dt
+                        out[i] = _Flight(out[i].offset, prev + a * (cur - prev), when, "")
                     else:
-                        out[i] = (out[i][0], math.inf, "its apex stayed below the target height")
+                        why = "its apex stayed below the target height"
+                        out[i] = _Flight(out[i].offset, None, math.nan, why)
                     del flying[body]
                 else:
                     flying[body] = (i, cur)
         for i, _ in flying.values():
-            out[i] = (out[i][0], math.inf, f"still in flight {config.max_flight_time:g} s after the release")
+            out[i] = _Flight(out[i].offset, None, math.nan,
+                             f"still in flight {config.max_flight_time:g} s after the release")
     finally:
         p.disconnect(client)
     return out
@@ -616,13 +636,18 @@ def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimi
             if gui:
                 time.sleep(dt)
             k += 1
-        window = _window_flights(world, log, config)
+        flights = _flights(world, log, _release_offsets(log, config), config)
     finally:
         world.close()
+    planned = next(f for f in flights if f.offset == 0.0)
+    target = np.array(plan.target[:2])
+    window = [] if plan.release_window_ms is None else [
+        (f.offset, math.inf if f.landing is None else float(np.linalg.norm(f.landing[:2] - target)), f.why)
+        for f in flights]
     series = Series(t=t_sim, point_speed=probe.speed, hand_angular_speed=probe.w_hand, torque=torque)
     return _Measured(series=series, pair_min=probe.pair_min, floor_min=probe.floor_min,
-                     release_error=ball.release_error, landing=ball.landing, landing_time=ball.landing_time,
-                     failure=ball.failure, stride=stride, window=window)
+                     release_error=ball.release_error, landing=planned.landing, landing_time=planned.time,
+                     failure=planned.why, stride=stride, window=window)
 
 
 def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimits) -> list[CheckResult]:
@@ -676,7 +701,7 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
                     "plan's release_velocity vs PyBullet's TCP velocity at the release time"),
     ]
     checks += robot_ready_checks(t, log.q, log.dq, log.ddq, limits)
-    how = f"PyBullet ball at {config.physics_rate:g} Hz; distance to the target in the plane z = h"
+    how = f"PyBullet ball at {config.ball_physics_rate:g} Hz; distance to the target in the plane z = h"
     if m.landing is not None:
         error = float(np.linalg.norm(m.landing[:2] - np.array(plan.target[:2])))
         tol = spec.SUCCESS_TOLERANCE
@@ -690,7 +715,7 @@ def _judge(log: Log, m: _Measured, config: ReplayConfig, limits: robot.PandaLimi
         offset, worst, why = misses[0] if misses else max(m.window, key=lambda w: w[1])
         early, late = plan.release_window_ms
         note = (f"PyBullet balls released at {len(m.window)} instants across the claimed window "
-                f"[-{early:.2f}, +{late:.2f}] ms, {config.window_physics_rate:g} Hz"
+                f"[-{early:.2f}, +{late:.2f}] ms, {config.ball_physics_rate:g} Hz"
                 + (f"; {len(misses)} missed, the first at {1e3 * offset:+.2f} ms" if misses else "")
                 + (f" ({why})" if why else ""))
         checks.append(CheckResult("release window", not misses, worst, tol, "<=", "m",

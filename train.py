@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import os
 import sys
@@ -131,6 +132,12 @@ class TMOConfig:
     # a gripper that opens a few ms early or late still lands (0: off). See docs/NOTES.md.
     window_weight: float = 0.0
     window_offsets: tuple = (0.005, 0.010)  # [s]
+    # The physical limit W*(r, h) [s] on a full (r, h) grid, as (r [m], h [m], W* [s]) triples
+    # (bench/window_limit.py): an offset enters the term only where it is at most window_reach x
+    # W* at the task, so that no throw is pulled towards a window the limits cannot give (at the
+    # far, high corner W* is 4.5 ms). Empty: every offset, everywhere.
+    window_limit: tuple = ()
+    window_reach: float = 0.9
 
     def weights(self, step: int) -> tuple[float, float]:
         """(task weight, constraint weight W) at ``step`` of ``steps``."""
@@ -147,6 +154,49 @@ class Preset:
     fit: FitConfig
     flow: FlowConfig
     tmo: TMOConfig
+    window: TMOConfig | None = None  # step 4b: TMO continued with the release-tolerance term (None: none)
+
+
+def window_limit_at(tau: torch.Tensor, table: tuple) -> torch.Tensor:
+    """W*(r, h) [s] at targets ``tau: (B, 3)`` [m], bilinear on the full grid of ``table`` ((r, h, W*)
+    triples), clamped to its edges: (B,)."""
+    rs = sorted({float(r) for r, _, _ in table})
+    hs = sorted({float(h) for _, h, _ in table})
+    grid = torch.zeros(len(rs), len(hs), dtype=tau.dtype, device=tau.device)
+    for r, h, w in table:
+        grid[rs.index(float(r)), hs.index(float(h))] = float(w)
+    r_t = torch.linalg.vector_norm(tau[:, :2], dim=-1)
+    out = []
+    for axis, (vals, x) in enumerate(((rs, r_t), (hs, tau[:, 2]))):
+        v = torch.tensor(vals, dtype=tau.dtype, device=tau.device)
+        x = x.clamp(v[0], v[-1])
+        i = torch.searchsorted(v, x.contiguous()).clamp(1, len(vals) - 1)
+        frac = (x - v[i - 1]) / (v[i] - v[i - 1])
+        out.append((i, frac))
+    (i, a), (j, b) = out
+    w00, w01 = grid[i - 1, j - 1], grid[i - 1, j]
+    w10, w11 = grid[i, j - 1], grid[i, j]
+    return (1 - a) * ((1 - b) * w00 + b * w01) + a * ((1 - b) * w10 + b * w11)
+
+
+def window_continuation(tmo: TMOConfig, steps: int, weight: float, limit: tuple = ()) -> TMOConfig:
+    """Step 4b: TMO continued from ``tmo``'s end for ``steps`` steps at its final weights (no further
+    growth), lr 1e-4 after 100 warm-up steps, with the release-tolerance term at ``weight``
+    (``TMOConfig.window_weight``). A short continuation, because the full TMO run already holds
+    the limits and lands; the term then widens the release windows (docs/NOTES.md section 13)."""
+    grow = tmo.weight_growth
+    return dataclasses.replace(tmo, steps=steps, task_weight=tmo.task_weight * grow,
+                               constraint_weight=tmo.constraint_weight * grow, weight_growth=1.0, lr=1e-4,
+                               warmup=min(100, max(1, steps // 10)), window_weight=weight, window_limit=limit)
+
+
+DEFAULT_WINDOW_STEPS = 1500  # step 4b of the default preset
+DEFAULT_WINDOW_WEIGHT = 1.0  # chosen on bench/window_levers.py (docs/NOTES.md section 13)
+DEFAULT_WINDOW_LIMIT = (  # (r [m], h [m], W* [s]): results/window_limit_map.csv of bench/window_limit.py
+    (1.1, 0.0, 0.05), (1.1, 0.15, 0.05), (1.1, 0.3, 0.05), (1.4, 0.0, 0.05),
+    (1.4, 0.15, 0.05), (1.4, 0.3, 0.04875), (1.7, 0.0, 0.0365), (1.7, 0.15, 0.02925),
+    (1.7, 0.3, 0.02725), (2.0, 0.0, 0.01), (2.0, 0.15, 0.00525), (2.0, 0.3, 0.0045),
+)
 
 
 def presets() -> dict:
@@ -155,8 +205,12 @@ def presets() -> dict:
                             encoder_points=50)
     return {
         "quick": Preset("quick", small, FitConfig(steps=300, batch=64), FlowConfig(steps=400, batch=128),
-                        TMOConfig(steps=60, batch=16, times=16, recon_batch=16, warmup=10)),
-        "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), TMOConfig()),
+                        TMOConfig(steps=60, batch=16, times=16, recon_batch=16, warmup=10),
+                        window_continuation(TMOConfig(steps=60, batch=16, times=16, recon_batch=16), 20,
+                                            DEFAULT_WINDOW_WEIGHT, DEFAULT_WINDOW_LIMIT)),
+        "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), TMOConfig(),
+                          window_continuation(TMOConfig(), DEFAULT_WINDOW_STEPS, DEFAULT_WINDOW_WEIGHT,
+                                              DEFAULT_WINDOW_LIMIT)),
         "paper": Preset("paper", dmmp.DMMPConfig(width=1024, depth=5, time_width=512, flow_width=1024,
                                                  flow_depth=5),
                         FitConfig(steps=20000), FlowConfig(steps=20000), TMOConfig(steps=10000)),
@@ -403,8 +457,9 @@ def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.Ta
 
 
 def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, log=print, seed: int = 0,
-                                     device="cpu") -> None:
-    """Step 4 (TMO): only the decoder learns; encoder and flow stay frozen."""
+                                     device="cpu", stage: str = "tmo") -> None:
+    """Step 4 (TMO): only the decoder learns; encoder and flow stay frozen. ``stage`` names its curve
+    and partial checkpoint (``window`` for step 4b, the continuation)."""
     ds = dataset_states(data, model.cfg.encoder_points, device)
     with torch.no_grad():
         z_data = model.encoder(ds.q, ds.eta)
@@ -438,6 +493,9 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
             off = torch.cat([-off, off])  # (2P,)
             w = model.decoder.at_times(z, (d.eta[:, None] + off).clamp(0.0, T))  # (B, 2P, 7)
             err_w, _ = tt.task_error(w.q, w.dq, tau[:, None, :].expand(-1, off.numel(), 3), task_space=None)
+            if cfg.window_limit:  # only the offsets the limits can give at each task
+                reach = cfg.window_reach * window_limit_at(tau, cfg.window_limit)  # (B,) [s]
+                err_w = err_w * (off.abs()[None, :] <= reach[:, None])
             task = task + cfg.window_weight * (w_task * err_w ** 2).mean()
         idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)
         recon = _recon(model, z_data[idx], idx, ds, cfg.recon_floor, cfg.recon_derivatives,
@@ -446,7 +504,7 @@ def trajectory_manifold_optimisation(model, data, cfg: TMOConfig, out_dir: str, 
         return {"loss": loss, "recon": recon.detach(), "error_m": err.detach().mean(),
                 "violation": penalty.detach()}
 
-    _loop("tmo", cfg.steps, model, list(model.decoder.parameters()), cfg.lr, step, out_dir, log, seed,
+    _loop(stage, cfg.steps, model, list(model.decoder.parameters()), cfg.lr, step, out_dir, log, seed,
           warmup=cfg.warmup, grad_clip=cfg.grad_clip)
     for p in model.parameters():
         p.requires_grad_(True)
@@ -473,7 +531,7 @@ def _stage(name: str, path: str, model, preset_name: str, kinds: tuple, train, e
                              "use another --out-dir")
         # A checkpoint older than a setting has no record of it: a missing key is not compared,
         # a missing field of a stage config is taken at its default (what the code did then).
-        defaults = {"fit": FitConfig(), "flow": FlowConfig(), "tmo": TMOConfig()}
+        defaults = {"fit": FitConfig(), "flow": FlowConfig(), "tmo": TMOConfig(), "window": TMOConfig()}
         differ = []
         for k in same:
             if k not in made:
@@ -511,9 +569,14 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, log=print, seed: 
     extra = {"preset": preset.name, "data": data_path, "n_throws": len(data), "data_digest": data.digest(),
              "seed": seed, "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow),
              "tmo": dataclasses.asdict(preset.tmo)}
+    if preset.window is not None:
+        extra["window"] = dataclasses.asdict(preset.window)
     log(f"train: preset {preset.name}, {len(data)} throws from {data_path}, into {out_dir}, device {device}")
     stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
               ("tmo", trajectory_manifold_optimisation, preset.tmo))
+    if preset.window is not None:
+        continued = functools.partial(trajectory_manifold_optimisation, stage="window")
+        stages += (("window", continued, preset.window),)
     for k, (name, run, cfg) in enumerate(stages):
         same = ("data_digest", "seed") + tuple(s[0] for s in stages[:k + 1])  # this stage and the earlier
         _stage(name, os.path.join(out_dir, f"{name}.pt"), model, preset.name, ("dmmp",),
@@ -666,7 +729,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     ap.add_argument("--model", choices=("dmmp", "mmp", "mmfp"), default="dmmp",
                     help="dmmp (steps 2-4), or a Table I baseline: mmp (mixture prior) / mmfp (flow)")
-    for stage in ("fit", "flow", "tmo"):
+    for stage in ("fit", "flow", "tmo", "window"):
         ap.add_argument(f"--{stage}-steps", type=int, default=None, help=f"override the {stage} steps")
     ap.add_argument("--release-weight", type=float, default=None,
                     help="override FitConfig.release_weight: the weight of the reconstructed throws' "
@@ -706,11 +769,13 @@ def _train(args) -> int:
 
     name = "quick" if args.quick else "paper" if args.paper else "default"
     preset = presets()[name]
-    for stage in ("fit", "flow", "tmo"):
+    for stage in ("fit", "flow", "tmo", "window"):
         steps = getattr(args, f"{stage}_steps")
         if steps is not None:
             if steps < 1:
                 raise ValueError(f"--{stage}-steps must be >= 1, got {steps}")
+            if getattr(preset, stage) is None:
+                raise ValueError(f"--{stage}-steps: the {name} preset has no {stage} stage")
             stage_cfg = dataclasses.replace(getattr(preset, stage), steps=steps)
             preset = dataclasses.replace(preset, **{stage: stage_cfg})
     for flag, field in (("release_weight", "release_weight"), ("fit_grad_clip", "grad_clip")):
@@ -727,7 +792,7 @@ def _train(args) -> int:
         raise FileNotFoundError(f"no dataset at {args.data}; make one with `python train.py collect`")
     if args.model == "dmmp":
         run_pipeline(preset, args.data, out_dir, seed=args.seed, device=args.device)
-        last = "tmo.pt"
+        last = "window.pt" if preset.window is not None else "tmo.pt"
     else:
         if args.tmo_steps is not None:
             raise ValueError(f"--tmo-steps: the {args.model.upper()} baseline has no TMO stage")

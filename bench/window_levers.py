@@ -1,17 +1,20 @@
 """The release-tolerance lever of TMO: its weight against the windows, success and kept throws.
 
-Each variant continues TMO from the same model (``--from``, the shipped ``checkpoints/dmmp.pt``) on
-the same data for ``--steps`` steps at the shipped run's final weights (task 100 x 300,
-constraints 1e4 x 300, no growth, lr 1e-4 after 100 warm-up steps), with
-``TMOConfig.window_weight`` set to the variant's value: the landing errors at eta -+ 5 and 10 ms
-enter the task loss at that fraction of the task weight. The weight 0 variant is the control:
-the same continuation without the term. Each model is then judged on the seen (and unseen)
-grid as ``bench/dmmp.py`` judges: 100 samples per task; success rate of the raw samples (DMMFP +
-TMO); rejection sampling's kept count; the release windows of the kept throws (share covering
--+10 ms, median of min(early, late)); their landing error at the planned instant.
+Each variant continues TMO from the same model (``--from``, ``checkpoints/dmmp_tmo.pt``, the
+shipped model before step 4b) on the same data for ``--steps`` steps, as the pipeline's step 4b
+does (``train.window_continuation``: the TMO run's final weights, task 100 x 300, constraints
+1e4 x 300, no growth, lr 1e-4 after 100 warm-up steps), with ``TMOConfig.window_weight`` set to
+the variant's value: the landing errors at eta -+ 5 and 10 ms enter the task loss at that
+fraction of the task weight (``--limit``: only the offsets within 0.9 x W*(r, h) of the map).
+The weight 0 variant is the control: the same continuation without the term. Each model is
+then judged on the seen (and unseen) grid as ``bench/dmmp.py`` judges: 100 samples per task;
+success rate of the raw samples (DMMFP + TMO); rejection sampling's kept count; the release
+windows of the kept throws (share covering -+10 ms, median of min(early, late)); their landing
+error at the planned instant.
 
 Run:
     python bench/window_levers.py                          # weights 0, 1, 3; 1,500 steps each
+    python bench/window_levers.py --weights 1 --limit results/window_limit_map.csv --no-baseline
     python bench/window_levers.py --weights 0 1 --steps 200 --grids seen   # a smoke run
 Writes results/window_levers.md and .csv; each variant's model stays in runs/window_levers/.
 """
@@ -40,15 +43,6 @@ import train  # noqa: E402
 import trajopt  # noqa: E402
 
 
-def continuation(steps: int, weight: float) -> train.TMOConfig:
-    """TMO continued at the shipped run's final weights, with the release-tolerance term at ``weight``."""
-    d = train.TMOConfig()
-    grow = d.weight_growth
-    return dataclasses.replace(d, steps=steps, task_weight=d.task_weight * grow,
-                               constraint_weight=d.constraint_weight * grow, weight_growth=1.0, lr=1e-4,
-                               warmup=100, window_weight=weight)
-
-
 def evaluate(model: dmmp.DMMP, grids: dict, samples: int, seed: int) -> dict:
     """SR of raw samples, RS kept, windows and errors of the kept throws, per grid."""
     planner = pl.Planner(model)
@@ -74,15 +68,27 @@ def evaluate(model: dmmp.DMMP, grids: dict, samples: int, seed: int) -> dict:
     return out
 
 
+def read_limit(path: str) -> tuple:
+    """The (r [m], h [m], W* [s]) triples of a W* map CSV (``w_star_ms`` in ms)."""
+    import csv
+
+    with open(path) as f:
+        return tuple((float(r["r"]), float(r["h"]), float(r["w_star_ms"]) / 1e3) for r in csv.DictReader(f))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--from", dest="start", default=os.path.join("checkpoints", "dmmp.pt"))
+    ap.add_argument("--from", dest="start", default=os.path.join("checkpoints", "dmmp_tmo.pt"),
+                    help="the model to continue (default: the shipped model before step 4b)")
     ap.add_argument("--data", default=os.path.join("data", "throws.pt"))
     ap.add_argument("--weights", type=float, nargs="+", default=[0.0, 1.0, 3.0])
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--grids", nargs="+", default=["seen", "unseen"], choices=["seen", "unseen"])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-baseline", action="store_true", help="skip the row of the model continued from")
+    ap.add_argument("--limit", default=None, metavar="CSV",
+                    help="W*(r, h) map (bench/window_limit.py's <out>_map.csv): the term only within reach")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--runs", default=os.path.join("runs", "window_levers"))
     ap.add_argument("--out", default=os.path.join("results", "window_levers"))
@@ -93,25 +99,30 @@ def main(argv=None) -> int:
     all_grids = {"seen": tt.seen_tasks(torch.float32), "unseen": tt.unseen_tasks(torch.float32)}
     grids = {k: all_grids[k] for k in args.grids}
     rows = []
-    variants = [("shipped (no continuation)", None)] + [(f"weight {w:g}", w) for w in args.weights]
+    variants = [] if args.no_baseline else [("shipped (no continuation)", None)]
+    limit = read_limit(args.limit) if args.limit else ()
+    tag = ", within W*" if limit else ""
+    variants += [(f"weight {w:g}{tag}", w) for w in args.weights]
     for name, weight in variants:
         model, blob = checkpoint_io.load_checkpoint(args.start)
         seconds = 0.0
         if weight is not None:
-            out_dir = os.path.join(args.runs, f"w{weight:g}_s{args.steps}")
+            out_dir = os.path.join(args.runs, f"w{weight:g}_s{args.steps}" + ("_limit" if limit else ""))
             final = os.path.join(out_dir, "final.pt")
             if os.path.exists(final):  # resumable: a finished variant is loaded, not rerun
                 model, _ = checkpoint_io.load_checkpoint(final)
             else:
                 os.makedirs(out_dir, exist_ok=True)
                 start = time.perf_counter()
-                cfg = continuation(args.steps, weight)
+                cfg = train.window_continuation(train.TMOConfig(), args.steps, weight, limit)
                 model.train()
-                train.trajectory_manifold_optimisation(model, data, cfg, out_dir, seed=args.seed + 7)
+                # step 4b of the pipeline, with its seed (train.run_pipeline seeds stage k with seed + k)
+                train.trajectory_manifold_optimisation(model, data, cfg, out_dir, seed=args.seed + 3,
+                                                       stage="window")
                 seconds = time.perf_counter() - start
-                extra = {**blob.get("extra", {}), "tmo_continuation": dataclasses.asdict(cfg),
-                         "continued_from": args.start}
-                checkpoint_io.save_checkpoint(final, model, stage="tmo", extra=extra)
+                extra = {**blob.get("extra", {}), "window": dataclasses.asdict(cfg),
+                         "window_seconds": seconds, "continued_from": args.start}
+                checkpoint_io.save_checkpoint(final, model, stage="window", extra=extra)
         model.eval()
         res = evaluate(model, grids, args.samples, args.seed)
         for grid, r in res.items():

@@ -21,8 +21,8 @@ from conftest import CHECKPOINT, DATA, quick_args
 def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
     out, ck = quick_run
     model, blob = checkpoint_io.load_checkpoint(ck)
-    assert blob["stage"] == "tmo" and blob["extra"]["preset"] == "quick"
-    for stage in ("fit", "flow", "tmo"):
+    assert blob["stage"] == "window" and blob["extra"]["preset"] == "quick"
+    for stage in ("fit", "flow", "tmo", "window"):
         assert (out / "stages" / f"{stage}.pt").exists()
         assert (out / "stages" / f"curve_{stage}.csv").exists()
     # The flow's normalisation travelled with the weights.
@@ -35,7 +35,7 @@ def test_rerun_resumes_from_the_stage_checkpoints(quick_run, capsys):
     out, ck = quick_run
     assert train.main(quick_args(out, ck)) == 0
     text = capsys.readouterr().out
-    assert text.count("done before, loaded") == 3
+    assert text.count("done before, loaded") == 4
 
 
 @pytest.mark.slow
@@ -140,11 +140,12 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
 
     _, blob = checkpoint_io.load_checkpoint(CHECKPOINT)
     default = train.presets()["default"]
-    assert blob["extra"]["preset"] == "default" and blob["stage"] == "tmo"
+    assert blob["extra"]["preset"] == "default" and blob["stage"] == "window"
     # Settings added after the shipped model was trained go here, with the value that leaves it
     # unchanged (a default that moves off it makes this test fail until the model is retrained).
-    added: dict = {"tmo": {"window_weight": 0.0, "window_offsets": (0.005, 0.010)}}
-    for stage in ("fit", "flow", "tmo"):
+    added: dict = {"tmo": {"window_weight": 0.0, "window_offsets": (0.005, 0.010), "window_limit": (),
+                           "window_reach": 0.9}}
+    for stage in ("fit", "flow", "tmo", "window"):
         trained_with = {**added.get(stage, {}), **blob["extra"][stage]}
         assert trained_with == dataclasses.asdict(getattr(default, stage)), stage
     assert blob["config"] == dataclasses.asdict(default.model)
