@@ -2,6 +2,7 @@
 flow matching on a known conditional distribution, and the checkpoint format."""
 
 import copy
+import os
 import math
 
 import pytest
@@ -227,10 +228,12 @@ def test_weights_saved_under_the_old_basis_name_load_into_basis_net(model):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
 
 
-def test_shipped_checkpoint_keeps_the_old_basis_keys_and_loads():
-    from conftest import CHECKPOINT
+def test_a_checkpoint_saved_before_the_basis_rename_loads():
+    from conftest import ROOT
 
-    blob = torch.load(CHECKPOINT, map_location="cpu", weights_only=True)
+    # the shipped pre-TMO model was saved under the old name of the time basis
+    path = os.path.join(ROOT, "checkpoints", "dmmp_flow.pt")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
     old = [k for k in blob["state_dict"] if k.startswith("decoder.theta.")]
     assert old, "the shipped checkpoint was re-saved; this test guards the old key names"
     shipped = dmmp.DMMP(dmmp.DMMPConfig(**blob["config"]))

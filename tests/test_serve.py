@@ -25,13 +25,18 @@ def slow_body(jobs, done):
 
 
 def failing_body(jobs, done):
-    """A writer that fails every log whose path holds "fail", after a short while."""
+    """A writer that fails every log whose path holds "fail", and then leaves a marker file."""
+    import pathlib
+
     while True:
         job = jobs.get()
         if job is None:
             return
-        time.sleep(0.05)
-        done.put((job[0], "OSError: simulated disk failure" if "fail" in job[0] else None))
+        failed = "fail" in job[0]
+        done.put((job[0], "OSError: simulated disk failure" if failed else None))
+        if failed:
+            time.sleep(0.2)  # the report is on its way to the server
+            pathlib.Path(job[0] + ".reported").touch()
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +79,13 @@ def test_serve_refuses_an_unwritable_out_before_planning_and_reports_a_lost_log(
     stdin.write(lines[0] + "\n" + lines[1] + "\n")
     stdin.seek(0)
 
+    marker = tmp_path / "fail.mcap.reported"
+
     def feed():  # the later lines come after the failed write has been reported
         yield from stdin
-        time.sleep(0.5)
+        deadline = time.monotonic() + 60.0
+        while not marker.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
         yield lines[2] + "\n"
         yield lines[3] + "\n"
 
