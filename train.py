@@ -1,7 +1,7 @@
 """The offline pipeline of DMMP (paper Sec. II, IV): data, manifold, latent flow, TMO.
 
 Commands:
-    python train.py                                  # steps 2-4 from the shipped dataset (~62 min, 2 cores)
+    python train.py                                  # steps 2-4b from the shipped dataset (~66 min, 2 cores)
     python train.py --quick                          # tiny models, seconds (what the tests run)
     python train.py --paper                          # the paper's 1024-wide networks (hours on a CPU)
     python train.py --model mmp                      # Table I baseline: discrete AE + mixture prior
@@ -17,7 +17,8 @@ where it stopped, and the merged dataset (``trajopt.ThrowDataset``) is the same 
 (``ThrowDataset.digest``) in this process or on a cluster. This script only parses its
 command line.
 
-Steps 2-4 write ``<out-dir>/{fit,flow,tmo}.pt`` (``checkpoint_io.save_checkpoint``) and a training
+Steps 2-4b write ``<out-dir>/{fit,flow,tmo,window}.pt`` (``checkpoint_io.save_checkpoint``; 4b is TMO
+continued with the release-window term, ``window_continuation``) and a training
 curve per stage (``curve_<stage>.csv`` and ``.png``); a finished stage is loaded, not rerun,
 and a stage in progress resumes from its last partial checkpoint (every 500 steps). The
 final model is copied to ``checkpoints/dmmp.pt`` (``dmmp_<preset>.pt`` for other presets).

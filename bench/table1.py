@@ -151,6 +151,25 @@ def run_to(jobs: list[dict], workers: int, log=print) -> list[dict]:
     return out
 
 
+def window_rows(planner, grids: dict, samples: int, seed: int) -> list[str]:
+    """The release windows of the DMMFP + TMO + RS throws, per grid: the share of kept throws whose
+    window (min(early, late), ``Planner.measure_windows``) covers -+10 ms, and its median."""
+    margin = 100 * planner.config.window_margin
+    lines = ["", "Release windows of the DMMFP + TMO + RS throws (each kept throw's min(early, late) on its "
+             f"own trajectory, margin {margin:.1f} cm, 0.5 ms steps, searched to 25 ms):",
+             "", "| grid | kept throws | covering -+10 ms | median window |", "|---|---|---|---|"]
+    for grid, tasks in grids.items():
+        widths = []
+        for i, tau in enumerate(tasks):
+            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i))
+            if plan.n_feasible:
+                widths += (planner.measure_windows(plan.z, plan.eta, tau, plan.theta).amin(1) * 1e3).tolist()
+        if widths:
+            share = 100.0 * sum(w >= 10.0 - 1e-9 for w in widths) / len(widths)
+            lines.append(f"| {grid} | {len(widths)} | {share:.1f} % | {statistics.median(widths):.2f} ms |")
+    return lines
+
+
 # --------------------------------------------------------------------------------------
 # Learned rows
 # --------------------------------------------------------------------------------------
@@ -607,6 +626,7 @@ def main(argv=None) -> int:
                                 refine=("DMMP (before TMO)", "discrete (MMP / MMFP)"),
                                 refine_steps=refine_steps)
     lines += reconstruction_table(recon, refine_steps)
+    lines += window_rows(planner, grids, args.samples, args.seed)
     adam_s = [r["seconds"] for r in to_results if r["solver"] == "Adam"]
     plan_s = [s for g in grids for s in measured[("DMMFP + TMO + RS", g)][1]]
     n_to = {s: sum(1 for r in to_results if r["solver"] == s) for s in counts}
