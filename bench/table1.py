@@ -167,7 +167,7 @@ def window_rows(planner, grids: dict, samples: int, seed: int) -> list[str]:
         if widths:
             share = 100.0 * sum(w >= 10.0 - 1e-9 for w in widths) / len(widths)
             lines.append(f"| {grid} | {len(widths)} | {share:.1f} % | {statistics.median(widths):.2f} ms |")
-    return lines
+    return lines + [""]
 
 
 # --------------------------------------------------------------------------------------
