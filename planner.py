@@ -293,6 +293,7 @@ class Schedule:
     plans: list  # of ActivePlan, in time order; the last is executed
     replans: list = dataclasses.field(default_factory=list)  # of Replan
     release_lead: float = 0.0  # [s] the gripper's open command goes out this long before the release
+    phases: dict = dataclasses.field(default_factory=dict)  # [ms] of the first planning call, by phase
 
     @property
     def open_command_time(self) -> float:
@@ -451,6 +452,7 @@ class ExecutedThrow:
                "n_feasible": s.n_feasible, "plan_ms": s.plan_ms, "check_ms": self.check_ms,
                "release_window_ms": [1e3 * w for w in self.release_window],
                "release_window_margin_m": self.window_margin,
+               "phases_ms": dict(s.phases),
                "open_command_time": s.open_command_time, "release_lead_ms": 1e3 * s.release_lead,
                "q_start": [float(x) for x in self.q[0]], "duration": float(self.t[-1])}
         if s.replans:
@@ -770,13 +772,19 @@ class Planner:
         n = int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
         st = self.sample_pieces(schedule.pieces, t)
+        t1 = time.perf_counter()
         worst = float(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, self.limits).amax())
+        t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
         last = len(schedule.plans) - 1  # the executed plan: its window on the executed trajectory
         predictions = tuple(self.predict_landing(pl, schedule.pieces, st) if i == last
                             else self.predict_landing(pl) for i, pl in enumerate(schedule.plans))
-        ms = 1e3 * (time.perf_counter() - t0)
+        t3 = time.perf_counter()
+        ms = 1e3 * (t3 - t0)
+        schedule = dataclasses.replace(schedule, phases={
+            **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows64": 1e3 * (t2 - t1),
+            "landing_window": 1e3 * (t3 - t2)})
         states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
         return ExecutedThrow(schedule, t.numpy(), states, predictions, worst, ms, seeds,
                              self.config.window_margin, key=_CHECKED)
@@ -854,7 +862,8 @@ class Planner:
             z, release = c.z[i:i + 1], float(c.eta[i])
             whole = Piece("plan", 0.0, self.horizon, z=z, theta=c.theta)
             active = ActivePlan(0.0, tau, z, c.theta, release, release)
-            schedule = self._with_lead(Schedule(tau, [whole], release, n, len(c), ms, plans=[active]), lead)
+            schedule = self._with_lead(Schedule(tau, [whole], release, n, len(c), ms, plans=[active],
+                                                phases={**c.ms, "rank": ms - sum(c.ms.values())}), lead)
             try:
                 return self._execute(schedule, seed_)
             except NoFeasiblePlan:

@@ -71,7 +71,8 @@ def row(name: str, xs: list, target: str, extra: str = "") -> str:
 def time_planner(planner, trials: int, n: int, seed: int) -> dict:
     g = torch.Generator().manual_seed(seed)
     planner.warm_up()
-    out = {"plan": [], "checked": [], "replan": [], "kept": 0, "reasons": {}, "no_plan": 0, "durations": []}
+    out = {"plan": [], "checked": [], "phases": {}, "replan": [], "kept": 0, "reasons": {}, "no_plan": 0,
+           "durations": []}
     for k in range(trials):
         tau1, tau2, u = random_pair(g)
         try:
@@ -81,6 +82,8 @@ def time_planner(planner, trials: int, n: int, seed: int) -> dict:
             continue
         out["plan"].append(throw.schedule.plan_ms)
         out["checked"].append(throw.schedule.plan_ms + throw.check_ms)
+        for name, ms in throw.schedule.phases.items():
+            out["phases"].setdefault(name, []).append(ms)
         at = on_grid((0.3 + 0.5 * u) * throw.release_time)
         safe = throw.schedule.last_safe_switch(planner.config.safe_switch_margin)
         at = min(at, math.floor(safe * 1e3) / 1e3)
@@ -168,6 +171,12 @@ def main(argv=None) -> int:
                          "the float64 1 kHz check of the executed throw included"))
         lines.append(row(f"re-targeting, {mode}", res["replan"],
                          "max <= 100" if mode == "eager" else "p50 <= 25", kept))
+        if res["phases"]:
+            med = {k: statistics.median(v) for k, v in res["phases"].items()}
+            notes.append(f"{mode}: the phases of a planning call to its checked throw (median ms): "
+                         + ", ".join(f"{k} {v:.1f}" for k, v in med.items())
+                         + f"; their sum {sum(med.values()):.1f}, the median whole "
+                         f"{statistics.median(res['checked']):.1f}")
         if res["durations"]:
             notes.append(f"{mode}: transition durations median {statistics.median(res['durations']):.3f} s, "
                          f"max {max(res['durations']):.3f} s")

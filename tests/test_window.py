@@ -120,7 +120,8 @@ def test_the_release_lead_moves_open_command_time_and_nothing_else(planner):
     assert plain.open_command_time == plain.release_time
     assert led.open_command_time == pytest.approx(led.release_time - 0.3, abs=1e-12)
     a, b = plain.summary(), led.summary()
-    assert {k for k in a if a[k] != b[k]} <= {"open_command_time", "release_lead_ms", "plan_ms", "check_ms"}
+    assert {k for k in a if a[k] != b[k]} <= {"open_command_time", "release_lead_ms", "plan_ms", "check_ms",
+                                             "phases_ms"}  # and the wall times
     with pytest.raises(pl.BadInput, match="longer than the plan's release time"):
         planner.plan(tau, seed=4, release_lead=led.release_time + 0.01)
 
