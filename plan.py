@@ -276,7 +276,7 @@ def _run(args, argv: list, stdin, stdout) -> int:
     except (OSError, ValueError) as exc:
         print(f"plan.py: planned, but could not write the log {path}: {exc}", file=sys.stderr)
         return 5
-    summary = {**throw.summary(), "log": path}
+    summary = {**throw.summary(), "kernels": kernels(planner), "log": path}
     if args.json:
         print(json.dumps(summary, allow_nan=False), file=stdout)
     else:
@@ -344,7 +344,8 @@ def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_p
                 throw = run_request(planner, req)
                 named = dataclasses.replace(source, argv=("--serve", f"request {k + 1}"))
                 wait = writer.submit(path, throw, named)
-                answer = {"ok": True, **throw.summary(), "log": path, "log_wait_ms": 1e3 * wait}
+                answer = {"ok": True, **throw.summary(), "kernels": kernels(planner), "log": path,
+                          "log_wait_ms": 1e3 * wait}
             except (pl.BadInput, pl.NoFeasiblePlan, RuntimeError) as exc:  # RuntimeError: the writer died
                 answer = {"ok": False, "error": str(exc) or type(exc).__name__}
             failed = writer.failures()
@@ -359,6 +360,12 @@ def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_p
         for path, why in lost:
             print(f"plan.py: could not write {path}: {why}", file=sys.stderr, flush=True)
     return 5 if lost else 0
+
+
+def kernels(planner: pl.Planner) -> dict:
+    """Which kernels an answer ran: the 100-point rejection check compiled or eager (``--compile``);
+    the float64 1 kHz check of the executed throw always eager."""
+    return {"rejection_check": "compiled" if planner.config.compiled else "eager", "executed_check": "eager"}
 
 
 def _writable(path: str, what: str) -> str:

@@ -86,8 +86,9 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     for key in ("target", "release_time", "predicted_error_m", "n_candidates", "n_feasible", "plan_ms",
-                "q_start", "log"):
+                "q_start", "log", "release_window_ms", "kernels"):
         assert key in summary
+    assert summary["kernels"] == {"rejection_check": "eager", "executed_check": "eager"}  # no --compile
     import planlog
 
     log = planlog.read_log(str(out))
