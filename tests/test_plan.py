@@ -262,7 +262,7 @@ def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_
     throw = planner.track(throw, reports, 100, generator=g, budget_ms=1e4)
     replans = throw.replans
     assert [r.trigger for r in replans] == pytest.approx([0.3, 0.6])  # t = 0 equals the start: no replan
-    assert [r.switch for r in replans] == pytest.approx([0.4, 0.7])  # SWITCH_DELAY after each report
+    assert [r.switch for r in replans] == pytest.approx([0.4, 0.7])  # switch_delay after each report
     assert all(r.ok for r in replans), replans
     # each replan switches into a transition and from it into its plan; a replan that comes while
     # the previous transition runs cuts it, so there are 3 or 4 switches
