@@ -88,9 +88,6 @@ def _lead(name: str, value) -> float:
 
 def _q_current(values, flag: str = "--q-current") -> torch.Tensor:
     """(7,) float64 [rad]: the commanded start must be the robot's configuration to the bit."""
-    values = list(values)
-    if len(values) != 7:
-        raise pl.BadInput(f"{flag}: {len(values)} numbers; accepted: 7 joint angles [rad]")
     return pl.check_q_current(_finite(flag, values), flag)
 
 

@@ -485,6 +485,16 @@ def _count(n) -> int:
     return n
 
 
+def grid_window(ok: torch.Tensor, step: float) -> torch.Tensor:
+    """(early, late) [s] of releases on a grid: ``ok: (K, 2n + 1)`` bool, whether a release at
+    eta + (k - n) step lands, k = 0..2n -> (K, 2): per side the largest multiple of ``step``
+    whose every instant from eta on lands (0 where eta itself misses)."""
+    n = (ok.shape[1] - 1) // 2
+    late = torch.cumprod(ok[:, n:].long(), 1).sum(1) - 1  # steps after eta that all land
+    early = torch.cumprod(ok[:, :n + 1].flip(1).long(), 1).sum(1) - 1
+    return torch.stack([early, late], 1).clamp_min(0).double() * step
+
+
 # --------------------------------------------------------------------------------------
 # The planner
 # --------------------------------------------------------------------------------------
@@ -637,10 +647,7 @@ class Planner:
                 q = tt.rotate_joint1(d.q, theta) if theta else d.q
                 err, crosses = tt.task_error(q, d.dq, tau.double().expand(zk.shape[0], off.numel(), 3),
                                              task_space=None)
-                ok = crosses & (err < tol)  # (k, 2n + 1)
-                late = torch.cumprod(ok[:, n:].long(), 1).sum(1) - 1  # steps after eta that all land
-                early = torch.cumprod(ok[:, :n + 1].flip(1).long(), 1).sum(1) - 1
-                out.append(torch.stack([early, late], 1).clamp_min(0).double() * step)
+                out.append(grid_window(crosses & (err < tol), step))
         return torch.cat(out) if out else torch.zeros(0, 2, dtype=torch.float64)
 
     def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:

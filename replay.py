@@ -28,8 +28,8 @@ At the release time of the last plan a ball is
 created at PyBullet's TCP (the hand frame moved 0.1034 m along its z, libfranka's F_T_EE, not
 ``panda_grasptarget``) with PyBullet's TCP velocity; it collides with nothing and flies, in a
 world of its own at ``ReplayConfig.ball_physics_rate`` (5 kHz), until it comes down through the
-target height (the balls of a claimed release window fly with it). A ball also flies in the
-arm's world at 1 kHz, for ``--gui`` and the release-state checks. Shapes: L log samples, K physics ticks.
+target height (the balls of a claimed release window fly with it). With ``--gui`` a ball also
+flies in the arm's world at 1 kHz, to be seen. Shapes: L log samples, K physics ticks.
 
 Checks (all against the nominal limits; tolerances and their reasons in :class:`ReplayConfig`):
 joint position, velocity, acceleration and jerk from the logged values at every sample; the
@@ -471,7 +471,8 @@ class _ArmProbe:
 
 
 class _Ball:
-    """The ball, from the TCP at the release until it comes down through the target height."""
+    """The ball shown in ``--gui``: in the arm's world, from the TCP at the release until it comes
+    down through the target height (what is judged is :func:`_flights`'s)."""
 
     def __init__(self, world: _World, log: Log, k: int, dt: float, config: ReplayConfig):
         plan = log.plans[-1]
@@ -482,8 +483,6 @@ class _Ball:
         eta = np.array([plan.release_time])
         world.set_arm(_hermite(log.t, log.q, log.dq, eta)[0], _hermite(log.t, log.dq, log.ddq, eta)[0])
         p_tcp, v_tcp, _ = world.point_velocity(BULLET_HAND, robot.PANDA.tcp_d)
-        self.release_error = (float(np.linalg.norm(p_tcp - plan.release_position)),
-                              float(np.linalg.norm(v_tcp - plan.release_velocity)))
         p = world.p
         shape = world.call(p.createCollisionShape, p.GEOM_SPHERE, radius=config.ball_radius)
         self.body = world.call(p.createMultiBody, baseMass=config.ball_mass, baseCollisionShapeIndex=shape,
@@ -527,6 +526,7 @@ class _Flight:
     landing: np.ndarray | None  # (3,) [m] where it comes down through the target height
     time: float  # [s] log time of that crossing
     why: str  # why it has no landing, or ""
+    start: tuple  # (position (3,) [m], velocity (3,) [m/s]) of PyBullet's TCP at the release
 
 
 def _release_offsets(log: Log, config: ReplayConfig) -> np.ndarray:
@@ -560,7 +560,7 @@ def _flights(world: _World, log: Log, offsets: np.ndarray, config: ReplayConfig)
     p = world.p
     client = p.connect(p.DIRECT)
     h = plan.target[2]
-    out = [_Flight(float(d), None, math.nan, "outside the log") for d in offsets]
+    out = [_Flight(float(d), None, math.nan, "outside the log", starts[i]) for i, d in enumerate(offsets)]
     try:
         dt = 1.0 / config.ball_physics_rate
         p.setGravity(0, 0, -robot.PANDA.gravity, physicsClientId=client)
@@ -586,27 +586,28 @@ def _flights(world: _World, log: Log, offsets: np.ndarray, config: ReplayConfig)
                     if prev[2] >= h:
                         a = (prev[2] - h) / (prev[2] - cur[2])
                         when = float(times[i]) + (step + a) * dt
-                        out[i] = _Flight(out[i].offset, prev + a * (cur - prev), when, "")
+                        out[i] = _Flight(out[i].offset, prev + a * (cur - prev), when, "", starts[i])
                     else:
                         why = "its apex stayed below the target height"
-                        out[i] = _Flight(out[i].offset, None, math.nan, why)
+                        out[i] = _Flight(out[i].offset, None, math.nan, why, starts[i])
                     del flying[body]
                 else:
                     flying[body] = (i, cur)
         for i, _ in flying.values():
             out[i] = _Flight(out[i].offset, None, math.nan,
-                             f"still in flight {config.max_flight_time:g} s after the release")
+                             f"still in flight {config.max_flight_time:g} s after the release", starts[i])
     finally:
         p.disconnect(client)
     return out
 
 
 def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimits) -> _Measured:
-    """Drive PyBullet along ``log`` and throw the ball of its last plan (module docstring).
+    """Drive PyBullet along ``log`` and throw the balls of its last plan (module docstring).
 
-    Every physics tick resets the arm to the log and measures it; from the release tick on, the
-    ball also takes one physics step per tick (it collides with nothing, so the arm, reset at
-    every tick, never disturbs it).
+    Every physics tick resets the arm to the log and measures it; with ``gui``, from the release
+    tick on, a ball also takes one physics step per tick to be seen (it collides with nothing,
+    so the arm, reset at every tick, never disturbs it). The judged balls fly in
+    :func:`_flights`.
     """
     model = robot.PANDA
     plan = log.plans[-1]
@@ -625,11 +626,11 @@ def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimi
         torque = world.torques(log.q, log.dq, log.ddq)
         probe = _ArmProbe(world, n_ticks, stride, point, config)
         ball, k = None, 0
-        while k < n_ticks or not ball.done:
+        while k < n_ticks or (ball is not None and not ball.done):
             if k < n_ticks:
                 world.set_arm(q_sim[k], dq_sim[k])
                 probe.measure(k, float(t_sim[k]), k == n_ticks - 1)
-            if ball is None and k == k_release:
+            if gui and ball is None and k == k_release:
                 ball = _Ball(world, log, k, dt, config)
             if ball is not None and not ball.done:
                 ball.advance()
@@ -640,13 +641,16 @@ def _simulate(log: Log, gui: bool, config: ReplayConfig, limits: robot.PandaLimi
     finally:
         world.close()
     planned = next(f for f in flights if f.offset == 0.0)
+    p_tcp, v_tcp = planned.start
+    release_error = (float(np.linalg.norm(p_tcp - plan.release_position)),
+                     float(np.linalg.norm(v_tcp - plan.release_velocity)))
     target = np.array(plan.target[:2])
     window = [] if plan.release_window_ms is None else [
         (f.offset, math.inf if f.landing is None else float(np.linalg.norm(f.landing[:2] - target)), f.why)
         for f in flights]
     series = Series(t=t_sim, point_speed=probe.speed, hand_angular_speed=probe.w_hand, torque=torque)
     return _Measured(series=series, pair_min=probe.pair_min, floor_min=probe.floor_min,
-                     release_error=ball.release_error, landing=planned.landing, landing_time=planned.time,
+                     release_error=release_error, landing=planned.landing, landing_time=planned.time,
                      failure=planned.why, stride=stride, window=window)
 
 

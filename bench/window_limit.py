@@ -75,10 +75,7 @@ def curve_windows(params: trajopt.CurveParams, tau: torch.Tensor, margin: float,
     st = trajopt.evaluate(p64, p64.eta[:, None] + off)
     err, crosses = tt.task_error(st.q, st.dq, tau.double()[:, None, :].expand(-1, off.numel(), 3),
                                  task_space=None)
-    ok = crosses & (err < spec.SUCCESS_TOLERANCE - margin)
-    late = torch.cumprod(ok[:, n:].long(), 1).sum(1) - 1
-    early = torch.cumprod(ok[:, :n + 1].flip(1).long(), 1).sum(1) - 1
-    return torch.stack([early, late], 1).clamp_min(0).double() * step
+    return pl.grid_window(crosses & (err < spec.SUCCESS_TOLERANCE - margin), step)
 
 
 def binding(params: trajopt.CurveParams, tau: torch.Tensor) -> str:
