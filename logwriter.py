@@ -8,10 +8,11 @@ Usage::
 
 Only a :class:`planner.ExecutedThrow` can be logged: it is what the planner's 1 kHz float64
 check returns, so every log holds a trajectory that passed that check (anything else is a
-``TypeError``). This module assembles what ``planlog.write_log`` writes (the arrays, one
-``/plan`` message per plan with its float64 predicted landing from the throw, the nominal
-constraint margins, metadata and the model config) and owns :class:`LogWriter`, the background
-process ``plan.py --serve`` hands its logs to. The file format itself is ``planlog.py``.
+``TypeError``). This module assembles what ``planlog.write_log`` writes (the arrays and the
+effort, one ``/plan`` message per plan with its float64 predicted landing and the nominal
+constraint margins, all from the throw's own check; metadata and the model config) and owns
+:class:`LogWriter`, the background process ``plan.py --serve`` hands its logs to. The file
+format itself is ``planlog.py``.
 
 Units rad, s, m, N m; log time in seconds from the executed trajectory's t = 0.
 """
@@ -26,13 +27,10 @@ import os
 import queue
 import time
 
-import numpy as np
 import torch
 
 import checkpoint_io
 import planlog
-import robot
-import throw_task as tt
 from planner import ExecutedThrow
 
 
@@ -57,22 +55,14 @@ def default_log_path() -> str:
     return os.path.join("plans", f"plan-{stamp}.mcap")
 
 
-def nominal_margins(q, dq, ddq, dddq) -> dict:
-    """Category -> the worst normalised row against the nominal limits over ``q .. dddq: (L, 7)``."""
-    arr = [torch.tensor(np.asarray(x), dtype=torch.float64) for x in (q, dq, ddq, dddq)]  # copies
-    worst = tt.category_worst(tt.constraint_vector(*arr, robot.PandaLimits())).amax(0)
-    return {c: float(worst[i]) for i, c in enumerate(tt.CATEGORIES)}
-
-
-def log_contents(throw: ExecutedThrow, source: LogSource, margins: bool = True) -> dict:
+def log_contents(throw: ExecutedThrow, source: LogSource) -> dict:
     """The keyword arguments of :func:`planlog.write_log` for ``throw``: plain numpy and Python
-    values, cheap to send to a writer process. ``margins=False`` leaves the /plan messages'
-    constraint margins to :func:`complete_contents` (the writer process computes them, off the
-    planner's clock)."""
+    values, cheap to send to a writer process. The effort and the nominal constraint margins are
+    the throw's own, from the planner's float64 1 kHz pass; nothing is recomputed here."""
     if not isinstance(throw, ExecutedThrow):
         raise TypeError(f"only a planner.ExecutedThrow (a throw that passed the planner's 1 kHz check) "
                         f"can be logged; got {type(throw).__name__}")
-    worst = nominal_margins(throw.q, throw.dq, throw.ddq, throw.dddq) if margins else {}
+    worst = dict(throw.margins)
     margin = throw.window_margin
     messages = []
     for pl, pred in zip(throw.schedule.plans, throw.predictions):  # a superseded plan: its release had it run
@@ -90,16 +80,7 @@ def log_contents(throw: ExecutedThrow, source: LogSource, margins: bool = True) 
                     "plan_ms": f"{s.plan_ms:.3f}", "replans": json.dumps([r.to_json() for r in s.replans])}}
     attachments = {"model_config.json": source.model_config}
     return {"t": throw.t, "q": throw.q, "dq": throw.dq, "ddq": throw.ddq, "dddq": throw.dddq,
-            "plans": messages, "metadata": meta, "attachments": attachments}
-
-
-def complete_contents(contents: dict) -> dict:
-    """Fill the /plan messages' constraint margins that :func:`log_contents` left out."""
-    if all(pm.constraint_margins for pm in contents["plans"]):
-        return contents
-    worst = nominal_margins(contents["q"], contents["dq"], contents["ddq"], contents["dddq"])
-    plans = [dataclasses.replace(pm, constraint_margins=worst) for pm in contents["plans"]]
-    return {**contents, "plans": plans}
+            "effort": throw.effort, "plans": messages, "metadata": meta, "attachments": attachments}
 
 
 def write_plan_log(path: str, throw: ExecutedThrow, source: LogSource) -> str:
@@ -141,7 +122,7 @@ def _writer_process(jobs, done) -> None:
             return
         path, contents = job
         try:
-            planlog.write_log(path, **complete_contents(contents))
+            planlog.write_log(path, **contents)
             done.put((path, None))
         except Exception as exc:  # keep serving; the server reports which log was lost and why
             done.put((path, f"{type(exc).__name__}: {exc}"))
@@ -176,9 +157,9 @@ class LogWriter:
         self._finished = 0
 
     def submit(self, path: str, throw: ExecutedThrow, source: LogSource) -> float:
-        """Queue ``throw``'s log for ``path`` (its nominal margins are computed in the writer);
-        waits while ``max_pending`` logs are queued. Returns the wait [s]."""
-        contents = log_contents(throw, source, margins=False)
+        """Queue ``throw``'s log for ``path``; waits while ``max_pending`` logs are queued.
+        Returns the wait [s]."""
+        contents = log_contents(throw, source)
         t0 = time.perf_counter()
         while True:  # wait while the queue is full, but not for a writer that has died
             try:

@@ -12,41 +12,48 @@ Usage::
     import planlog
     log = planlog.read_log("plans/plan.mcap")     # log.t (L,), log.q (L, 7), log.plans, ...
 
-The file (SPEC section 6; JSON messages with ``jsonschema`` schemas, zstd chunks)
+The file (format 2; SPEC section 6; zstd chunks; written by foxglove-sdk's MCAP writer)
 --------------------------------------------------------------------------------
 - Log time = integer nanoseconds from the trajectory's t = 0. Every message's own time stamp
-  is ``{sec, nsec}`` and equals its log time.
-- ``/joint_states`` (``dmmp.JointTrajectoryPoint``): one message per trajectory sample with
-  ``names`` (panda_joint1..7), ``position`` [rad], ``velocity`` [rad/s], ``acceleration``
-  [rad/s^2], ``jerk`` [rad/s^3] and ``effort`` [N m] (rigid-body inverse dynamics of
-  ``robot.inverse_dynamics``, no friction), 7 numbers each.
-- ``/plan`` (``dmmp.PlanMessage``; logs written before the name changed say ``dmmp.Plan``, and
-  read the same): one message per plan, at its stamp (0 for the first plan, the
+  equals its log time.
+- ``/joint_states`` (``dmmp.JointTrajectoryPoint``, protobuf; the .proto is in
+  :func:`joint_state_schema`): one message per trajectory sample, as a robot's joint-state
+  stream is, with ``names`` (panda_joint1..7), ``position`` [rad], ``velocity`` [rad/s],
+  ``acceleration`` [rad/s^2], ``jerk`` [rad/s^3] and ``effort`` [N m] (rigid-body inverse
+  dynamics of ``robot.inverse_dynamics``, no friction), 7 float64 each. Foxglove's plot panel
+  draws any of them over time (``/joint_states.position[0]``).
+- ``/plan`` (``dmmp.PlanMessage``, JSON with a ``jsonschema``; logs written before the name
+  changed say ``dmmp.Plan``, and read the same): one message per plan, at its stamp (0 for the first plan, the
   switch time for a replan); 3-vectors as ``{x, y, z}`` objects, the release time as
   ``{sec, nsec}`` on the log's timeline. The last plan is the one executed.
-- ``/tf`` (``foxglove.FrameTransforms``) at 50 Hz: the pose of every frame of
+- ``/tf`` (``foxglove.FrameTransforms``, protobuf, built with foxglove-sdk's own message
+  classes and schema) at 50 Hz: the pose of every frame of
   ``robot.FRAMES`` (link0..link7 = DH frames, flange, hand, tcp) and of the ball, each with
   parent ``world`` (= the robot base frame, z up), so any frame's pose is read directly.
   The ball sits at the TCP until the release and then follows the drag-free flight of the
   plan in effect down to the target height.
-- ``/scene`` (``foxglove.SceneUpdate``) at every plan stamp: the target box (0.2 x 0.2 x 0.1 m,
+- ``/scene`` (``foxglove.SceneUpdate``, likewise) at every plan stamp: the target box (0.2 x 0.2 x 0.1 m,
   its top at the target height), the ball (a sphere locked to the ``ball`` frame), the
   predicted flight (a line strip from the release down to the target height, g = 9.81), and
   the arm: SPEC's collision capsules (a cylinder and two spheres each), locked to their link
   frames, so Foxglove's 3D panel shows the arm swinging with no URDF.
 - Metadata records (the caller's, e.g. ``command``, ``run``, ``versions``; the writer adds
-  ``versions`` when the caller gives none) and JSON attachments (e.g. the model config).
+  ``versions`` when the caller gives none, and ``format``) and JSON attachments (e.g. the
+  model config).
+- Format 1 logs (every topic in JSON, written before format 2) are read the same.
 
 Units rad, m, s, N m; world frame = robot base, z up, gravity -z.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import json
 import math
 import os
 import platform
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +69,8 @@ TOPIC_SCENE = "/scene"
 SCHEMA_JOINTS = "dmmp.JointTrajectoryPoint"
 SCHEMA_PLAN = "dmmp.PlanMessage"
 OLD_SCHEMA_NAMES = {TOPIC_PLAN: ("dmmp.Plan",)}  # earlier names of a schema, still read
+FORMAT = "2"  # 2: /joint_states, /tf and /scene in protobuf; 1 (still read): every topic in JSON
+READ_ENCODINGS = {"/joint_states": ("protobuf", "json"), "/plan": ("json",)}  # message encodings read
 SCHEMA_TF = "foxglove.FrameTransforms"
 SCHEMA_SCENE = "foxglove.SceneUpdate"
 TOPIC_SCHEMAS = {TOPIC_JOINTS: SCHEMA_JOINTS, TOPIC_PLAN: SCHEMA_PLAN, TOPIC_TF: SCHEMA_TF,
@@ -146,28 +155,11 @@ def _from_xyz(d: dict) -> tuple:
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
                                           "nsec": {"type": "integer", "minimum": 0}}}
 _VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
-_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
-_JOINTS7 = {"type": "array", "items": {"type": "number"}, "minItems": 7, "maxItems": 7}
 
 
-def _schemas() -> dict:
-    """name -> JSON schema of every schema in the file (Foxglove's by their exact names)."""
-    joints = {
-        "title": SCHEMA_JOINTS, "type": "object",
-        "description": "One sample of the planned joint trajectory and its exact time derivatives.",
-        "properties": {
-            "timestamp": _TIME,
-            "names": {"type": "array", "items": {"type": "string"}},
-            "position": dict(_JOINTS7, description="[rad]"),
-            "velocity": dict(_JOINTS7, description="[rad/s]"),
-            "acceleration": dict(_JOINTS7, description="[rad/s^2]"),
-            "jerk": dict(_JOINTS7, description="[rad/s^3]"),
-            "effort": dict(_JOINTS7, description="[N m] rigid-body inverse dynamics, no friction"),
-        },
-    }
-    plan = {
+def _plan_schema() -> dict:
+    """The JSON schema of ``/plan`` messages."""
+    return {
         "title": SCHEMA_PLAN, "type": "object",
         "description": "A throw plan; 3-vectors as {x, y, z} in the robot base frame [m, m/s].",
         "properties": {
@@ -191,38 +183,6 @@ def _schemas() -> dict:
                                                          "timeline (release_time - the gripper's lead)"),
         },
     }
-    tf = {
-        "title": SCHEMA_TF, "type": "object",
-        "properties": {"transforms": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": _TIME, "parent_frame_id": {"type": "string"},
-            "child_frame_id": {"type": "string"}, "translation": _VEC3, "rotation": _QUAT}}}},
-    }
-    primitive = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR}}
-    cylinder = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR,
-                                                 "bottom_scale": {"type": "number"},
-                                                 "top_scale": {"type": "number"}}}
-    line = {"type": "object", "properties": {
-        "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
-        "pose": _POSE, "thickness": {"type": "number"}, "scale_invariant": {"type": "boolean"},
-        "points": {"type": "array", "items": _VEC3}, "color": _COLOR,
-        "colors": {"type": "array", "items": _COLOR},
-        "indices": {"type": "array", "items": {"type": "integer"}}}}
-    any_list = {"type": "array", "items": {"type": "object"}}
-    scene = {
-        "title": SCHEMA_SCENE, "type": "object",
-        "properties": {
-            "deletions": any_list,
-            "entities": {"type": "array", "items": {"type": "object", "properties": {
-                "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
-                "lifetime": _TIME, "frame_locked": {"type": "boolean"}, "metadata": any_list,
-                "arrows": any_list, "cubes": {"type": "array", "items": primitive},
-                "spheres": {"type": "array", "items": primitive},
-                "cylinders": {"type": "array", "items": cylinder},
-                "lines": {"type": "array", "items": line}, "triangles": any_list, "texts": any_list,
-                "models": any_list}}},
-        },
-    }
-    return {SCHEMA_JOINTS: joints, SCHEMA_PLAN: plan, SCHEMA_TF: tf, SCHEMA_SCENE: scene}
 
 
 def _dumps(obj) -> bytes:
@@ -355,7 +315,7 @@ def _check_metadata(metadata) -> dict[str, dict[str, str]]:
 def package_versions() -> dict[str, str]:
     """Versions of Python and the packages a log depends on (no imports of them needed)."""
     out = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
-    for name in ("mcap", "pybullet"):
+    for name in ("mcap", "foxglove-sdk", "protobuf", "pybullet"):
         try:
             out[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
@@ -367,23 +327,20 @@ def _quaternion(R: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` -> unit quaternions ``(..., 4)`` as (x, y, z, w), w >= 0."""
     m = R.reshape(-1, 3, 3)
     tr = np.trace(m, axis1=1, axis2=2)
-    # Shepperd: take the largest of 4w^2, 4x^2, 4y^2, 4z^2 for a well-conditioned square root.
+    # Shepperd: from the largest of 4w^2, 4x^2, 4y^2, 4z^2, for a well-conditioned square root.
     cand = np.stack([1 + tr, 1 + 2 * m[:, 0, 0] - tr, 1 + 2 * m[:, 1, 1] - tr, 1 + 2 * m[:, 2, 2] - tr], 1)
     k = cand.argmax(1)
-    out = np.empty((m.shape[0], 4))
-    for i in range(m.shape[0]):
-        a = m[i]
-        s = 2.0 * math.sqrt(max(cand[i, k[i]], 1e-300))
-        if k[i] == 0:
-            x, y, z, w = a[2, 1] - a[1, 2], a[0, 2] - a[2, 0], a[1, 0] - a[0, 1], s * s / 4
-        elif k[i] == 1:
-            x, y, z, w = s * s / 4, a[0, 1] + a[1, 0], a[0, 2] + a[2, 0], a[2, 1] - a[1, 2]
-        elif k[i] == 2:
-            x, y, z, w = a[0, 1] + a[1, 0], s * s / 4, a[1, 2] + a[2, 1], a[0, 2] - a[2, 0]
-        else:
-            x, y, z, w = a[0, 2] + a[2, 0], a[1, 2] + a[2, 1], s * s / 4, a[1, 0] - a[0, 1]
-        qv = np.array([x, y, z, w]) / s
-        out[i] = qv if qv[3] >= 0 else -qv
+    s = 2.0 * np.sqrt(np.maximum(np.take_along_axis(cand, k[:, None], 1)[:, 0], 1e-300))  # (N,)
+    big = s * s / 4
+    d21, d02, d10 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    s01, s02, s12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    options = np.stack([  # (4 cases, N, xyzw)
+        np.stack([d21, d02, d10, big], 1),
+        np.stack([big, s01, s02, d21], 1),
+        np.stack([s01, big, s12, d02], 1),
+        np.stack([s02, s12, big, d10], 1)])
+    out = options[k, np.arange(m.shape[0])] / s[:, None]
+    out *= np.where(out[:, 3:] >= 0, 1.0, -1.0)
     return out.reshape(*R.shape[:-2], 4)
 
 
@@ -421,41 +378,64 @@ def _ball_position(pm: PlanMessage, t: float, p_tcp: np.ndarray) -> np.ndarray:
     return _ball_point(pm.release_position, pm.release_velocity, s)
 
 
-def _scene(pm: PlanMessage, stamp_ns: int) -> dict:
-    """SceneUpdate of one plan: target box, ball (locked to the ``ball`` frame), predicted flight."""
-    stamp = {"sec": stamp_ns // _NS, "nsec": stamp_ns % _NS}
-    identity = {"position": _xyz((0, 0, 0)), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+def _fg():
+    """Foxglove's message classes (foxglove-sdk), imported when a log is written."""
+    import foxglove.messages as fm
 
-    def entity(eid: str, frame: str, locked: bool, **prims) -> dict:
-        e = {"timestamp": stamp, "frame_id": frame, "id": eid, "lifetime": {"sec": 0, "nsec": 0},
-             "frame_locked": locked, "metadata": [], "arrows": [], "cubes": [], "spheres": [],
-             "cylinders": [], "lines": [], "triangles": [], "texts": [], "models": []}
-        e.update(prims)
-        return e
+    return fm
+
+
+def _stamp(ns: int):
+    return _fg().Timestamp(sec=ns // _NS, nsec=ns % _NS)
+
+
+def _pose(position=(0.0, 0.0, 0.0), orientation=(0.0, 0.0, 0.0, 1.0)):
+    fm = _fg()
+    x, y, z = (float(c) for c in position)
+    qx, qy, qz, qw = (float(c) for c in orientation)
+    return fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw))
+
+
+def _vec(v):
+    return _fg().Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _color(r: float, g: float, b: float, a: float):
+    return _fg().Color(r=r, g=g, b=b, a=a)
+
+
+def _scene(pm: PlanMessage, stamp_ns: int):
+    """``foxglove.SceneUpdate`` of one plan: target box, ball (locked to the ``ball`` frame),
+    predicted flight and the arm's capsules (locked to their link frames)."""
+    fm = _fg()
+
+    def entity(eid: str, frame: str, locked: bool, **prims):
+        return fm.SceneEntity(timestamp=_stamp(stamp_ns), frame_id=frame, id=eid,
+                              lifetime=fm.Duration(sec=0, nsec=0), frame_locked=locked, **prims)
 
     x, y, z = pm.target
-    box = {"pose": {"position": _xyz((x, y, z - 0.5 * TARGET_BOX[2])),
-                    "orientation": identity["orientation"]},
-           "size": _xyz(TARGET_BOX), "color": {"r": 0.55, "g": 0.35, "b": 0.15, "a": 0.8}}
+    box = fm.CubePrimitive(pose=_pose((x, y, z - 0.5 * TARGET_BOX[2])), size=_vec(TARGET_BOX),
+                           color=_color(0.55, 0.35, 0.15, 0.8))
     d = 2 * BALL_RADIUS
-    ball = {"pose": identity, "size": _xyz((d, d, d)), "color": {"r": 1.0, "g": 0.4, "b": 0.0, "a": 1.0}}
+    ball = fm.SpherePrimitive(pose=_pose(), size=_vec((d, d, d)), color=_color(1.0, 0.4, 0.0, 1.0))
     t_f = _flight_time(pm.release_position, pm.release_velocity, z)
     s = np.linspace(0.0, 1.0 if t_f is None else t_f, 60)
-    points = [_xyz(_ball_point(pm.release_position, pm.release_velocity, si)) for si in s]
-    line = {"type": 0, "pose": identity, "thickness": 0.01, "scale_invariant": False, "points": points,
-            "color": {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0}, "colors": [], "indices": []}
-    landing = {"pose": {"position": _xyz(pm.predicted_landing), "orientation": identity["orientation"]},
-               "size": _xyz((0.03, 0.03, 0.03)), "color": {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0}}
+    points = [fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+              for p in (_ball_point(pm.release_position, pm.release_velocity, si) for si in s)]
+    blue = _color(0.1, 0.5, 1.0, 1.0)
+    line = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, pose=_pose(), thickness=0.01,
+                            scale_invariant=False, points=points, color=blue)
+    landing = fm.SpherePrimitive(pose=_pose(pm.predicted_landing), size=_vec((0.03, 0.03, 0.03)), color=blue)
     arm = [entity(f"arm/{name}", frame, True, **prims) for name, frame, prims in _arm_capsules()]
-    return {"deletions": [], "entities": [
+    return fm.SceneUpdate(entities=[
         entity("target", WORLD, False, cubes=[box]),
         entity("ball", BALL_FRAME, True, spheres=[ball]),
         entity("flight", WORLD, False, lines=[line], spheres=[landing]),
         *arm,
-    ]}
+    ])
 
 
-ARM_COLOR = {"r": 0.85, "g": 0.85, "b": 0.9, "a": 1.0}  # the Panda's light grey
+ARM_COLOR = (0.85, 0.85, 0.9, 1.0)  # (r, g, b, a): the Panda's light grey
 
 
 def _arm_capsules() -> list[tuple[str, str, dict]]:
@@ -465,6 +445,7 @@ def _arm_capsules() -> list[tuple[str, str, dict]]:
     Frame-locked to the ``/tf`` frames of the same names, they draw the arm swinging in
     Foxglove's 3D panel with no URDF and no set-up.
     """
+    fm = _fg()
     out = []
     for name, frame, r, a, b in robot.PANDA.capsules:
         a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
@@ -479,38 +460,144 @@ def _arm_capsules() -> list[tuple[str, str, dict]]:
             half = 0.5 * math.acos(max(-1.0, min(1.0, cos)))
             u = cross / np.linalg.norm(cross) * math.sin(half)
             quat = (float(u[0]), float(u[1]), float(u[2]), math.cos(half))
-        orientation = dict(zip("xyzw", quat))
-        cylinder = {"pose": {"position": _xyz(0.5 * (a + b)), "orientation": orientation},
-                    "size": _xyz((2 * r, 2 * r, length)), "bottom_scale": 1.0, "top_scale": 1.0,
-                    "color": ARM_COLOR}
-        ends = [{"pose": {"position": _xyz(p), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                 "size": _xyz((2 * r, 2 * r, 2 * r)), "color": ARM_COLOR} for p in (a, b)]
+        cylinder = fm.CylinderPrimitive(pose=_pose(0.5 * (a + b), quat), size=_vec((2 * r, 2 * r, length)),
+                                        bottom_scale=1.0, top_scale=1.0, color=_color(*ARM_COLOR))
+        ends = [fm.SpherePrimitive(pose=_pose(p), size=_vec((2 * r, 2 * r, 2 * r)), color=_color(*ARM_COLOR))
+                for p in (a, b)]
         out.append((name, frame, {"cylinders": [cylinder], "spheres": ends}))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# /joint_states in protobuf: the schema (a FileDescriptorSet) and a vectorised encoder
+# --------------------------------------------------------------------------------------
+JOINT_FIELDS = ("position", "velocity", "acceleration", "jerk", "effort")  # field numbers 3..7
+
+
+def joint_state_schema() -> bytes:
+    """The ``dmmp.JointTrajectoryPoint`` schema as MCAP stores a protobuf schema: a serialised
+    ``google.protobuf.FileDescriptorSet`` holding the message and its dependency. In .proto::
+
+        syntax = "proto3";
+        package dmmp;
+        import "google/protobuf/timestamp.proto";
+        message JointTrajectoryPoint {
+          google.protobuf.Timestamp timestamp = 1;  // = the message's log time
+          repeated string names = 2;                // panda_joint1 .. panda_joint7
+          repeated double position = 3;             // [rad]
+          repeated double velocity = 4;             // [rad/s]
+          repeated double acceleration = 5;         // [rad/s^2]
+          repeated double jerk = 6;                 // [rad/s^3]
+          repeated double effort = 7;               // [N m] rigid-body inverse dynamics, no friction
+        }
+    """
+    from google.protobuf import descriptor_pb2, timestamp_pb2
+
+    files = descriptor_pb2.FileDescriptorSet()
+    timestamp_pb2.DESCRIPTOR.CopyToProto(files.file.add())
+    f = files.file.add(name="dmmp/JointTrajectoryPoint.proto", package="dmmp", syntax="proto3",
+                       dependency=["google/protobuf/timestamp.proto"])
+    msg = f.message_type.add(name="JointTrajectoryPoint")
+    F = descriptor_pb2.FieldDescriptorProto
+    msg.field.add(name="timestamp", number=1, label=F.LABEL_OPTIONAL, type=F.TYPE_MESSAGE,
+                  type_name=".google.protobuf.Timestamp")
+    msg.field.add(name="names", number=2, label=F.LABEL_REPEATED, type=F.TYPE_STRING)
+    for number, name in enumerate(JOINT_FIELDS, start=3):
+        msg.field.add(name=name, number=number, label=F.LABEL_REPEATED, type=F.TYPE_DOUBLE)
+    return files.SerializeToString(deterministic=True)
+
+
+def _varints(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Protobuf base-128 varints of ``x: (N,)`` non-negative integers: bytes ``(N, 10)`` uint8 and
+    lengths ``(N,)``."""
+    x = np.asarray(x, dtype=np.uint64)
+    out = np.zeros((x.shape[0], 10), dtype=np.uint8)
+    n = np.ones(x.shape[0], dtype=np.int64)
+    for k in range(10):
+        rest = x >> np.uint64(7 * (k + 1))
+        more = rest != 0
+        low = ((x >> np.uint64(7 * k)) & np.uint64(0x7F)).astype(np.uint8)
+        out[:, k] = low | (more.astype(np.uint8) << 7)
+        n += more
+    return out, n
+
+
+def _encode_joint_states(ns: np.ndarray, columns: tuple) -> list[bytes]:
+    """Every ``/joint_states`` message, encoded at once: ``(L,)`` byte strings, in sample order.
+
+    ``ns: (L,)`` [ns] time stamps; ``columns``: the five ``(L, 7)`` float64 arrays of
+    ``JOINT_FIELDS``. The bytes are what protobuf's own serialiser writes for the same message
+    (fields in number order, packed doubles, zero timestamp fields omitted; the tests compare
+    the two), built with numpy a block at a time instead of one message object per sample.
+    """
+    L = ns.shape[0]
+    sec, nsec = ns // _NS, ns % _NS
+    # The timestamp field: 0x0A, its length, then 0x08 sec and 0x10 nsec, each only when non-zero.
+    sv, sn = _varints(sec)
+    nv, nn = _varints(nsec)
+    sn, nn = np.where(sec > 0, sn + 1, 0), np.where(nsec > 0, nn + 1, 0)
+    inner = sn + nn  # < 128: one length byte
+    head = np.zeros((L, 24), dtype=np.uint8)
+    head[:, 0], head[:, 1] = 0x0A, inner
+    for tag, start, v, n in ((0x08, np.full(L, 2), sv, sn), (0x10, 2 + sn, nv, nn)):
+        present = n > 0
+        head[np.flatnonzero(present), start[present]] = tag
+        for k in range(10):
+            rows = np.flatnonzero(present & (k < n - 1))
+            head[rows, start[rows] + 1 + k] = v[rows, k]
+    head_len = 2 + inner
+    # The body, the same length for every sample: the names, then five packed fields of 7 doubles.
+    names = b"".join(b"\x12" + bytes([len(s)]) + s.encode() for s in robot.JOINT_NAMES)
+    field = 2 + 8 * robot.N_JOINTS
+    width = len(names) + len(JOINT_FIELDS) * field
+    out = [b""] * L
+    for hl in np.unique(head_len).tolist():  # a few distinct head lengths: one block each
+        rows = np.flatnonzero(head_len == hl)
+        block = np.empty((rows.shape[0], hl + width), dtype=np.uint8)
+        block[:, :hl] = head[rows, :hl]
+        o = hl
+        block[:, o:o + len(names)] = np.frombuffer(names, dtype=np.uint8)
+        o += len(names)
+        for number, x in enumerate(columns, start=3):
+            block[:, o], block[:, o + 1] = (number << 3) | 2, 8 * robot.N_JOINTS
+            block[:, o + 2:o + field] = np.ascontiguousarray(x[rows], dtype="<f8").view(np.uint8)
+            o += field
+        data, size = block.tobytes(), hl + width
+        for k, i in enumerate(rows.tolist()):
+            out[i] = data[k * size:(k + 1) * size]
     return out
 
 
 def write_log(path, t, q, dq, ddq, dddq, plans: list[PlanMessage],
               metadata: dict[str, dict[str, str]] | None = None,
-              attachments: dict[str, dict] | None = None) -> str:
+              attachments: dict[str, dict] | None = None, effort=None) -> str:
     """Write a plan log (format in the module docstring) atomically; return ``path``.
 
     ``t: (L,) [s]`` uniform from 0 at >= 500 Hz; ``q, dq, ddq, dddq: (L, 7)`` [rad, rad/s,
     rad/s^2, rad/s^3], the exact derivatives; ``plans``: at least one, in time order, the
-    executed one last. The effort is computed here (``robot.inverse_dynamics``, float64) and
-    the frames with ``robot.forward_kinematics``. ``metadata``: name -> {str: str} (numbers
-    are turned into strings); ``versions`` is added when missing. ``attachments``: name ->
-    a JSON-serialisable dict, stored as ``application/json``. Raises ``ValueError`` naming
-    the bad input.
+    executed one last. ``effort: (L, 7)`` [N m]: the torques of every sample, as
+    ``robot.inverse_dynamics`` gives them in float64 (``planner.ExecutedThrow.effort`` is
+    exactly that); computed here when not given. The frames come from
+    ``robot.forward_kinematics``. ``metadata``: name -> {str: str} (numbers are turned into
+    strings); ``versions`` is added when missing. ``attachments``: name -> a JSON-serialisable
+    dict, stored as ``application/json``. Raises ``ValueError`` naming the bad input.
     """
-    from mcap.writer import CompressionType, Writer
+    import foxglove
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
     t, q, dq, ddq, dddq = _check_trajectory(t, q, dq, ddq, dddq)
+    if effort is None:
+        with torch.no_grad():
+            effort = robot.inverse_dynamics(*(torch.tensor(x) for x in (q, dq, ddq))).numpy()
+    effort = np.asarray(effort, dtype=np.float64)
+    if effort.shape != q.shape or not np.isfinite(effort).all():
+        raise ValueError(f"effort must be finite with shape (L, 7) = {q.shape} like q, got {effort.shape}")
     plans = _check_plans(plans, float(t[-1]))
     metadata = _check_metadata(metadata)
     metadata.setdefault("versions", package_versions())
-    attachments = dict(attachments or {})
+    metadata["format"] = {"planlog": FORMAT, "library": LIBRARY}
     blobs = {}
-    for name, obj in attachments.items():
+    for name, obj in dict(attachments or {}).items():
         try:
             blobs[name] = _dumps(obj)
         except (TypeError, ValueError) as exc:
@@ -520,82 +607,110 @@ def write_log(path, t, q, dq, ddq, dddq, plans: list[PlanMessage],
     if os.path.dirname(path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp"
-    try:
-        with open(tmp, "wb") as f:
-            writer = Writer(f, compression=CompressionType.ZSTD)
+    # One writer thread, level-1 zstd: float64 samples barely compress further, and a log is
+    # written beside the planner, not instead of it.
+    options = MCAPWriteOptions(compression=MCAPCompression.Zstd, compression_level=1, compression_threads=0,
+                               profile="")
+    with _SINK_LOCK:  # the channels are shared: one log at a time per process
+        channels = _sink()
+        try:
+            writer = foxglove.open_mcap(tmp, allow_overwrite=True, context=channels["context"],
+                                        writer_options=options)
             try:
-                writer.start(profile="", library=LIBRARY)
-                channels = {}
-                for topic, schema_name in TOPIC_SCHEMAS.items():
-                    sid = writer.register_schema(schema_name, "jsonschema", _dumps(_schemas()[schema_name]))
-                    channels[topic] = writer.register_channel(topic, "json", sid)
-                for name, record in metadata.items():
-                    writer.add_metadata(name, record)
-                for name, blob in blobs.items():
-                    writer.add_attachment(create_time=0, log_time=0, name=name, media_type="application/json",
-                                          data=blob)
-                for topic, ns, msg in _messages(t, q, dq, ddq, dddq, plans):
-                    writer.add_message(channels[topic], log_time=ns, publish_time=ns, data=_dumps(msg))
+                _write_messages(channels, writer, t, (q, dq, ddq, dddq, effort), plans, metadata, blobs)
             finally:
-                writer.finish()
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)  # never leave half a log behind
-        raise
+                writer.close()
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)  # never leave half a log behind
+            raise
     return path
 
 
-def _messages(t: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, dddq: np.ndarray,
-              plans: list[PlanMessage]):
-    """Every message of the log as ``(topic, log time [ns], JSON-able dict)``; inputs as :func:`write_log`."""
-    as_t = {"dtype": torch.float64}
-    with torch.no_grad():
-        effort = robot.inverse_dynamics(torch.tensor(q, **as_t), torch.tensor(dq, **as_t),
-                                        torch.tensor(ddq, **as_t)).numpy()  # (L, 7) [N m]
-    ns = [_to_ns(x) for x in t]
+_SINK_LOCK = threading.Lock()
 
-    def stamp(n: int) -> dict:
-        return {"sec": n // _NS, "nsec": n % _NS}
+
+@functools.cache
+def _sink() -> dict:
+    """The process's Foxglove context and its four channels (topic -> channel, and "context"),
+    made once and reused by every log: each ``open_mcap`` on the context records them afresh,
+    while channels made per log would stay registered in foxglove-sdk for the process's life."""
+    import foxglove
+
+    fm = _fg()
+    context = foxglove.Context()
+
+    def channel(topic: str, encoding: str, schema):
+        return foxglove.Channel(topic, message_encoding=encoding, context=context, schema=schema)
+
+    return {
+        "context": context,
+        TOPIC_JOINTS: channel(TOPIC_JOINTS, "protobuf", foxglove.Schema(
+            name=SCHEMA_JOINTS, encoding="protobuf", data=joint_state_schema())),
+        TOPIC_PLAN: channel(TOPIC_PLAN, "json", foxglove.Schema(
+            name=SCHEMA_PLAN, encoding="jsonschema", data=_dumps(_plan_schema()))),
+        TOPIC_TF: channel(TOPIC_TF, "protobuf", fm.FrameTransforms.get_schema()),
+        TOPIC_SCENE: channel(TOPIC_SCENE, "protobuf", fm.SceneUpdate.get_schema()),
+    }
+
+
+def _write_messages(channels: dict, writer, t: np.ndarray, columns: tuple, plans: list[PlanMessage],
+                    metadata: dict, blobs: dict) -> None:
+    """Every record of the log into ``writer`` (a ``foxglove.MCAPWriter`` on the channels' context)."""
+    fm = _fg()
+    for name, record in metadata.items():
+        writer.write_metadata(name, record)
+    for name, blob in blobs.items():
+        writer.attach(log_time=0, create_time=0, name=name, media_type="application/json", data=blob)
 
     for pm in plans:
         n = _to_ns(pm.stamp)
-        msg = {
-            "timestamp": stamp(n), "target": _xyz(pm.target), "release_time": _time(pm.release_time),
-            "release_position": _xyz(pm.release_position), "release_velocity": _xyz(pm.release_velocity),
-            "predicted_landing": _xyz(pm.predicted_landing), "predicted_error_m": pm.predicted_error_m,
-            "constraint_margins": pm.constraint_margins, "model": pm.model}
-        if pm.release_window_ms is not None:
-            msg["release_window_ms"] = list(pm.release_window_ms)
-        if pm.release_window_margin_m is not None:
-            msg["release_window_margin_m"] = pm.release_window_margin_m
-        if pm.open_command_time is not None:
-            msg["open_command_time"] = _time(pm.open_command_time)
-        yield TOPIC_PLAN, n, msg
-        yield TOPIC_SCENE, n, _scene(pm, n)
-    names = list(robot.JOINT_NAMES)
-    for i in range(t.shape[0]):
-        yield TOPIC_JOINTS, ns[i], {
-            "timestamp": stamp(ns[i]), "names": names, "position": q[i].tolist(), "velocity": dq[i].tolist(),
-            "acceleration": ddq[i].tolist(), "jerk": dddq[i].tolist(), "effort": effort[i].tolist()}
+        channels[TOPIC_PLAN].log(_dumps(_plan_json(pm, n)), log_time=n)
+        channels[TOPIC_SCENE].log(_scene(pm, n).encode(), log_time=n)
+    ns = np.rint(t * _NS).astype(np.int64)
+    log = channels[TOPIC_JOINTS].base.log  # the SDK's own call, without its per-message type dispatch
+    for data, n in zip(_encode_joint_states(ns, columns), ns.tolist()):
+        log(data, n, None)
     # /tf at TF_RATE: the samples nearest to multiples of 1 / TF_RATE.
+    q = columns[0]
     h = (t[-1] - t[0]) / (t.shape[0] - 1)
     tf_index = np.unique(np.round(np.arange(0.0, t[-1] + 1e-9, 1.0 / TF_RATE) / h).astype(int))
     tf_index = tf_index[tf_index < t.shape[0]]
     with torch.no_grad():
-        kin = robot.forward_kinematics(torch.tensor(q[tf_index], **as_t))
+        kin = robot.forward_kinematics(torch.from_numpy(q[tf_index]))
     p_world_frame = kin.p_world_frame.numpy()  # (N, F, 3) [m]
     quat_world_frame = _quaternion(kin.R_world_frame.numpy())  # (N, F, 4) as (x, y, z, w)
     tcp = robot.FRAMES.index("tcp")
-    for n, i in enumerate(tf_index):
-        transforms = [{"timestamp": stamp(ns[i]), "parent_frame_id": WORLD, "child_frame_id": frame,
-                       "translation": _xyz(p_world_frame[n, k]),
-                       "rotation": dict(zip("xyzw", quat_world_frame[n, k].tolist()))}
-                      for k, frame in enumerate(robot.FRAMES)]
-        ball = _ball_position(_plan_at(plans, ns[i]), float(t[i]), p_world_frame[n, tcp])
-        transforms.append({"timestamp": stamp(ns[i]), "parent_frame_id": WORLD, "child_frame_id": BALL_FRAME,
-                           "translation": _xyz(ball), "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})
-        yield TOPIC_TF, ns[i], {"transforms": transforms}
+    Vector3, Quaternion, Transform = fm.Vector3, fm.Quaternion, fm.FrameTransform
+    for k, i in enumerate(tf_index.tolist()):
+        n = int(ns[i])
+        stamp = _stamp(n)
+        ball = _ball_position(_plan_at(plans, n), float(t[i]), p_world_frame[k, tcp])
+        poses = [*zip(p_world_frame[k].tolist(), quat_world_frame[k].tolist()),
+                 (ball.tolist(), [0.0, 0.0, 0.0, 1.0])]
+        transforms = [Transform(timestamp=stamp, parent_frame_id=WORLD, child_frame_id=frame,
+                                translation=Vector3(x=p[0], y=p[1], z=p[2]),
+                                rotation=Quaternion(x=r[0], y=r[1], z=r[2], w=r[3]))
+                      for frame, (p, r) in zip((*robot.FRAMES, BALL_FRAME), poses)]
+        channels[TOPIC_TF].log(fm.FrameTransforms(transforms=transforms).encode(), log_time=n)
+
+
+def _plan_json(pm: PlanMessage, n: int) -> dict:
+    """The ``/plan`` message of ``pm`` stamped ``n`` [ns]."""
+    msg = {
+        "timestamp": {"sec": n // _NS, "nsec": n % _NS}, "target": _xyz(pm.target),
+        "release_time": _time(pm.release_time), "release_position": _xyz(pm.release_position),
+        "release_velocity": _xyz(pm.release_velocity), "predicted_landing": _xyz(pm.predicted_landing),
+        "predicted_error_m": pm.predicted_error_m, "constraint_margins": pm.constraint_margins,
+        "model": pm.model}
+    if pm.release_window_ms is not None:
+        msg["release_window_ms"] = list(pm.release_window_ms)
+    if pm.release_window_margin_m is not None:
+        msg["release_window_margin_m"] = pm.release_window_margin_m
+    if pm.open_command_time is not None:
+        msg["open_command_time"] = _time(pm.open_command_time)
+    return msg
 
 
 # --------------------------------------------------------------------------------------
@@ -615,6 +730,9 @@ def _read_errors() -> tuple:
         errors.append(zstandard.ZstdError)
     except ImportError:
         pass
+    from google.protobuf.message import DecodeError
+
+    errors.append(DecodeError)
     return tuple(errors)
 
 
@@ -661,9 +779,43 @@ def _describe(exc: Exception) -> str:
         return f"corrupt MCAP file: a data chunk fails its check ({detail})"
     if isinstance(exc, (json.JSONDecodeError, UnicodeDecodeError)):
         return f"a message is not valid JSON ({detail})"
+    if type(exc).__name__ == "DecodeError":
+        return f"a message does not decode with its protobuf schema ({detail})"
     if isinstance(exc, KeyError):
         return f"a message lacks the field {exc}; not a plan log of this format"
     return f"cannot be read as a plan log ({detail})"
+
+
+def _decoder(schema, encoding: str):
+    """``bytes -> dict`` for one channel: JSON, or protobuf through the schema stored in the file
+    (protobuf's own parser, so the reader shares no code with the writer's encoder)."""
+    if encoding == "json":
+        return json.loads
+    cls = _protobuf_class(schema.name, bytes(schema.data))
+
+    def decode(data: bytes) -> dict:
+        m = cls.FromString(data)
+        out = {"timestamp": {"sec": int(m.timestamp.seconds), "nsec": int(m.timestamp.nanos)},
+               "names": list(m.names)}
+        for key in JOINT_FIELDS:
+            out[key] = list(getattr(m, key))
+        return out
+
+    return decode
+
+
+def _protobuf_class(name: str, data: bytes):
+    """The message class ``name`` from a serialised ``FileDescriptorSet`` (an MCAP protobuf schema)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    files = descriptor_pb2.FileDescriptorSet.FromString(data)
+    pool = descriptor_pool.DescriptorPool()
+    for f in files.file:
+        pool.Add(f)
+    try:
+        return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+    except KeyError:
+        raise LogError(f"the protobuf schema does not define {name}") from None
 
 
 def _read(f, path: str) -> Log:
@@ -680,17 +832,23 @@ def _read(f, path: str) -> Log:
         schema = summary.schemas.get(channel.schema_id)
         found[channel.topic] = (schema.name if schema is not None else "", channel.message_encoding)
     for topic in (TOPIC_JOINTS, TOPIC_PLAN):
-        want = (TOPIC_SCHEMAS[topic], "json")
-        names = (want[0], *OLD_SCHEMA_NAMES.get(topic, ()))
-        if found.get(topic) not in [(name, "json") for name in names]:
-            have = ", ".join(f"{k} ({v[0] or 'no schema'})" for k, v in sorted(found.items())) or "none"
-            raise LogError(f"{path}: not a DMMP plan log: needs topic {topic} with schema {want[0]} (JSON); "
-                           f"the file has {have} (written by {header.library!r})")
+        names = (TOPIC_SCHEMAS[topic], *OLD_SCHEMA_NAMES.get(topic, ()))
+        accepted = [(name, enc) for name in names for enc in READ_ENCODINGS[topic]]
+        if found.get(topic) not in accepted:
+            have = ", ".join(f"{k} ({v[0] or 'no schema'}, {v[1] or 'no encoding'})"
+                             for k, v in sorted(found.items())) or "none"
+            want = " or ".join(READ_ENCODINGS[topic])
+            raise LogError(f"{path}: not a DMMP plan log: needs topic {topic} with schema "
+                           f"{TOPIC_SCHEMAS[topic]} ({want}); the file has {have} (written by "
+                           f"{header.library!r})")
 
     ns, rows = [], {k: [] for k in ("position", "velocity", "acceleration", "jerk", "effort")}
     plans = []
-    for _, channel, message in reader.iter_messages(topics=[TOPIC_JOINTS, TOPIC_PLAN]):
-        msg = json.loads(message.data)
+    decode = {}  # schema id -> the message decoder of its channel
+    for schema, channel, message in reader.iter_messages(topics=[TOPIC_JOINTS, TOPIC_PLAN]):
+        if channel.schema_id not in decode:
+            decode[channel.schema_id] = _decoder(schema, channel.message_encoding)
+        msg = decode[channel.schema_id](message.data)
         stamp = _ns_of(msg["timestamp"])
         if stamp != message.log_time:
             raise LogError(f"{path}: a {channel.topic} message is logged at {message.log_time} ns but "

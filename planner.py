@@ -50,6 +50,7 @@ import copy
 import dataclasses
 import math
 import time
+import types
 
 import numpy as np
 import torch
@@ -386,26 +387,30 @@ class ExecutedThrow:
     - ``q, dq, ddq, dddq: (L, 7)`` [rad, rad/s, rad/s^2, rad/s^3] float64 numpy arrays, read-only;
     - ``schedule``: its pieces, plans and replans; ``predictions``: one
       :class:`LandingPrediction` per plan of ``schedule.plans``, float64;
+    - ``effort: (L, 7)`` [N m] the rigid-body torques (RNEA, no friction) of every sample, and
+      ``margins``: category -> its worst row against the nominal limits, both from the same
+      float64 pass as the verdict (``throw_task.state_report``);
     - ``worst_row``: the largest of the 46 margined constraint rows over every sample (<= 0);
     - ``check_ms``: the wall time of the float64 trajectory and its check; ``seeds``: the seed of
       each call that made it, in order (None for a call given a generator); ``window_margin``:
       the margin [m] of the release windows in ``predictions``.
     """
 
-    __slots__ = ("schedule", "t", "q", "dq", "ddq", "dddq", "predictions", "worst_row", "check_ms", "seeds",
-                 "window_margin")
+    __slots__ = ("schedule", "t", "q", "dq", "ddq", "dddq", "effort", "margins", "predictions", "worst_row",
+                 "check_ms", "seeds", "window_margin")
 
-    def __init__(self, schedule: Schedule, t: np.ndarray, states: tuple, predictions: tuple,
-                 worst_row: float, check_ms: float, seeds: tuple, window_margin: float, *,
+    def __init__(self, schedule: Schedule, t: np.ndarray, states: tuple, effort: np.ndarray, margins: dict,
+                 predictions: tuple, worst_row: float, check_ms: float, seeds: tuple, window_margin: float, *,
                  key=None):
         if key is not _CHECKED:
             raise TypeError("an ExecutedThrow is made only by the planner's 1 kHz check "
                             "(Planner.plan, .retarget or .track)")
         self.schedule = schedule
-        arrays = [np.array(x, dtype=np.float64) for x in (t, *states)]
+        arrays = [np.array(x, dtype=np.float64) for x in (t, *states, effort)]
         for a in arrays:
             a.flags.writeable = False
-        self.t, self.q, self.dq, self.ddq, self.dddq = arrays
+        self.t, self.q, self.dq, self.ddq, self.dddq, self.effort = arrays
+        self.margins = types.MappingProxyType({str(k): float(v) for k, v in margins.items()})
         self.predictions = tuple(predictions)
         self.worst_row = float(worst_row)
         self.check_ms = float(check_ms)
@@ -525,6 +530,7 @@ class Planner:
         t64 = torch.linspace(0.0, T, self.t_dense.shape[0], dtype=torch.float64, device=device)
         self.dense_cache64 = dmmp.BasisCache(self.decoder64, t64)
         self.limits = tt.solver_limits()
+        self.nominal = robot.PandaLimits()
 
     # ---- sampling, rejection, verification ------------------------------------------
     def _rows(self, d: dmmp.Decoded, theta: float) -> torch.Tensor:
@@ -774,13 +780,16 @@ class Planner:
         seeds = (*(previous.seeds if previous is not None else ()), seed)
         if previous is not None and schedule.pieces is previous.schedule.pieces:
             arrays = (previous.q, previous.dq, previous.ddq, previous.dddq)
-            return ExecutedThrow(schedule, previous.t, arrays, previous.predictions, previous.worst_row,
-                                 previous.check_ms, seeds, previous.window_margin, key=_CHECKED)
+            return ExecutedThrow(schedule, previous.t, arrays, previous.effort, previous.margins,
+                                 previous.predictions, previous.worst_row, previous.check_ms, seeds,
+                                 previous.window_margin, key=_CHECKED)
         n = int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
         st = self.sample_pieces(schedule.pieces, t)
         t1 = time.perf_counter()
-        worst = float(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, self.limits).amax())
+        # One pass: the verdict (margined rows), the nominal margins and the effort for the log.
+        report = tt.state_report(st.q, st.dq, st.ddq, st.dddq, self.limits, self.nominal)
+        worst = float(report.rows.amax())
         t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
@@ -793,8 +802,9 @@ class Planner:
             **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows64": 1e3 * (t2 - t1),
             "landing_window": 1e3 * (t3 - t2)})
         states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
-        return ExecutedThrow(schedule, t.numpy(), states, predictions, worst, ms, seeds,
-                             self.config.window_margin, key=_CHECKED)
+        margins = dict(zip(tt.CATEGORIES, report.nominal_worst.tolist()))
+        return ExecutedThrow(schedule, t.numpy(), states, report.torque.detach().cpu().numpy(), margins,
+                             predictions, worst, ms, seeds, self.config.window_margin, key=_CHECKED)
 
     # ---- joining a candidate from a state -------------------------------------------
     def _join(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,

@@ -288,12 +288,18 @@ def constraint_vector(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq
 def _constraint_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
                      limits: robot.PandaLimits, model: robot.PandaModel) -> torch.Tensor:
     """Rows (46, N) for states in the internal layout, each (7, N)."""
+    sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model)
+    return _rows_of(qs, dqs, ddqs, dddqs, sc, limits)
+
+
+def _rows_of(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
+             sc: robot.StateChecks, limits: robot.PandaLimits) -> torch.Tensor:
+    """Rows (46, N) from the states (each (7, N)) and their FK/RNEA/capsule quantities ``sc``."""
     def lim(name: str) -> torch.Tensor:  # (7, 1), broadcasting over the N states
         return limits.tensor(name, qs)[:, None]
 
     q_lo, q_hi = lim("q_min"), lim("q_max")
     half = 0.5 * (q_hi - q_lo)
-    sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model)
     return torch.cat([
         (qs - q_hi) / half,
         (q_lo - qs) / half,
@@ -306,6 +312,40 @@ def _constraint_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dd
                      (limits.min_self_distance - sc.self_distance) / DISTANCE_SCALE,
                      (limits.min_floor_clearance - sc.floor_clearance) / DISTANCE_SCALE]),
     ], 0)
+
+
+@dataclass
+class StateReport:
+    """One pass over N states: the verdict rows, the nominal margins and the torques."""
+
+    rows: torch.Tensor  # (N, 46) normalised rows against the checked (margined) limits, <= 0 satisfied
+    nominal_worst: torch.Tensor  # (8,) each category's worst row (CATEGORIES order), nominal limits
+    torque: torch.Tensor  # (N, 7) [N m] rigid-body inverse dynamics (RNEA, no friction)
+
+
+def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
+                 limits: robot.PandaLimits, nominal: robot.PandaLimits | None = None,
+                 model: robot.PandaModel = robot.PANDA) -> StateReport:
+    """The constraint rows against ``limits``, the per-category worst against ``nominal``
+    (default ``robot.PandaLimits()``) and the torques, from one pass of FK, RNEA and capsules.
+
+    ``q, dq, ddq, dddq: (N, 7)`` [rad, rad/s, rad/s^2, rad/s^3] -> :class:`StateReport`. The
+    rows equal :func:`constraint_vector` with ``limits``; the torques equal
+    ``robot.inverse_dynamics``. This is the check of an executed throw: its verdict, the margins
+    its log reports and the effort it logs come from the same FK and RNEA.
+    """
+    robot.check_same_shape(q, ("dq", dq), ("ddq", ddq), ("dddq", dddq))
+    if q.ndim != 2 or q.shape[-1] != robot.N_JOINTS:
+        raise ValueError(f"q must have shape (N, 7), got {tuple(q.shape)}")
+    nominal = robot.PandaLimits() if nominal is None else nominal
+    if nominal.cartesian_point != limits.cartesian_point:
+        raise ValueError(f"limits and nominal must limit the same Cartesian point, got "
+                         f"{limits.cartesian_point!r} and {nominal.cartesian_point!r}")
+    states = [x.T.contiguous() for x in (q, dq, ddq, dddq)]
+    sc = robot.state_checks(*states[:3], _POINT_FRAME[limits.cartesian_point], model)
+    rows = _rows_of(*states, sc, limits).T
+    nominal_worst = category_worst(_rows_of(*states, sc, nominal).amax(1))
+    return StateReport(rows=rows, nominal_worst=nominal_worst, torque=sc.torque.T)
 
 
 @functools.cache

@@ -10,8 +10,12 @@
   Targets: max <= 100 ms eager, p50 <= 25 ms compiled. A call that runs out of its budget
   keeps the current plan; those are counted ("kept").
 - ``--serve``: a ``python plan.py --serve`` process, timed from this client: the first answer
-  after start-up, then each answer from writing the request line to reading the answer line.
-  Target: first answer within 10 s, median <= 40 ms.
+  after start-up, then each answer from writing the request line to reading the answer line,
+  300 requests back to back with one line in ten bad (each must be refused, the process goes
+  on); the wait for room in the log queue is inside each answer. Also the time from end of
+  input until the last log is on disk, and the memory of the process and its log writer.
+  Targets: first answer <= 5 s, p50 <= 25 ms, p99 <= 50 ms, drain <= 5 s; with
+  ``--memory-requests 1000``, memory growth <= 50 MB over the run.
 
 Trials: the first target uniform in the task space with theta in [-1, 1] rad; the second
 likewise with theta2 - theta uniform in [-2, 2] rad (clipped to [-pi, pi]); the switch uniform
@@ -100,30 +104,66 @@ def time_planner(planner, trials: int, n: int, seed: int) -> dict:
     return out
 
 
-def time_serve(requests: int, seed: int, checkpoint: str) -> dict:
-    """Client-side times of a ``plan.py --serve`` process [ms]."""
+def tree_rss_mb(pid: int) -> float:
+    """Resident memory [MB] of process ``pid`` and all its descendants (Linux /proc; 0 elsewhere)."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/status") as f:
+                total += next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    todo += [int(c) for c in f.read().split()]
+        except (OSError, StopIteration, ValueError):
+            continue
+    return total
+
+
+BAD_LINES = ('{"target": [5.0, 0.1]}', "not json", '{"target": [1.5]}', '{"target": [1.5, 0.1], "n": 0}',
+             '{"target": [1.5, 0.1], "out": "/proc/nope/x.mcap"}')
+
+
+def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10, extra: tuple = ()) -> dict:
+    """Client-side times of a ``plan.py --serve`` process [ms], one request line in ``bad_every``
+    bad (each must get ``"ok": false`` and the process must go on), and the memory of the
+    process and its children (the log writer) after the first answer and at the end."""
     g = torch.Generator().manual_seed(seed)
     start = time.perf_counter()
-    cmd = [sys.executable, os.path.join(ROOT, "plan.py"), "--serve", "--checkpoint", checkpoint]
+    cmd = [sys.executable, os.path.join(ROOT, "plan.py"), "--serve", "--checkpoint", checkpoint, *extra]
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True, cwd=ROOT, bufsize=1)
-    times, first, failed = [], None, 0
+    times, first, failed, bad_ok, bad, waits = [], None, 0, 0, 0, []
+    kernels, memory = set(), {}
     out_dir = os.path.join(ROOT, "plans", "bench_serve")
     try:
         for k in range(requests + 1):
-            tau, _, _ = random_pair(g)
-            r, theta, h = (float(x) for x in tt.polar_from_task(tau))
-            req = {"target": [r, h], "theta": theta, "seed": k, "out": os.path.join(out_dir, f"{k}.mcap")}
+            is_bad = k > 0 and bad_every > 0 and k % bad_every == 0
+            if is_bad:
+                line = BAD_LINES[(k // bad_every) % len(BAD_LINES)]
+            else:
+                tau, _, _ = random_pair(g)
+                r, theta, h = (float(x) for x in tt.polar_from_task(tau))
+                line = json.dumps({"target": [r, h], "theta": theta, "seed": k,
+                                   "out": os.path.join(out_dir, f"{k % 100}.mcap")})
             t0 = time.perf_counter()
-            proc.stdin.write(json.dumps(req) + "\n")
+            proc.stdin.write(line + "\n")
             proc.stdin.flush()
             answer = json.loads(proc.stdout.readline())
             t1 = time.perf_counter()
-            failed += not answer["ok"]
+            if is_bad:
+                bad += 1
+                bad_ok += answer["ok"] is False
+            else:
+                failed += not answer["ok"]
+                waits.append(answer.get("log_wait_ms", 0.0))
+                kernels.add(json.dumps(answer.get("kernels"), sort_keys=True))
             if first is None:
                 first = 1e3 * (t1 - start)  # start-up, model load, warm-up and the first answer
+                memory["first"] = tree_rss_mb(proc.pid)
             else:
                 times.append(1e3 * (t1 - t0))
+        memory["end"] = tree_rss_mb(proc.pid)
         proc.stdin.close()
         t_close = time.perf_counter()
         proc.wait(timeout=600)
@@ -131,7 +171,9 @@ def time_serve(requests: int, seed: int, checkpoint: str) -> dict:
     finally:
         if proc.poll() is None:
             proc.kill()
-    return {"first": first, "answers": times, "failed": failed, "drain": drain, "exit": proc.returncode}
+    return {"first": first, "answers": times, "failed": failed, "drain": drain, "exit": proc.returncode,
+            "bad": bad, "bad_refused": bad_ok, "log_wait": waits, "memory": memory,
+            "kernels": sorted(kernels)}
 
 
 def main(argv=None) -> int:
@@ -141,7 +183,9 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default="eager,compiled", help="comma-separated: eager, compiled")
-    ap.add_argument("--serve-requests", type=int, default=100, help="0: no --serve row")
+    ap.add_argument("--serve-requests", type=int, default=300, help="0: no --serve row")
+    ap.add_argument("--memory-requests", type=int, default=0,
+                    help="also a --serve run of this many requests for the memory row (e.g. 1000)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--out", default=os.path.join("results", "plan_timing.md"))
     args = ap.parse_args(argv)
@@ -180,12 +224,20 @@ def main(argv=None) -> int:
         if res["durations"]:
             notes.append(f"{mode}: transition durations median {statistics.median(res['durations']):.3f} s, "
                          f"max {max(res['durations']):.3f} s")
-    if args.serve_requests > 0:
-        s = time_serve(args.serve_requests, args.seed, args.checkpoint)
-        lines.append(row("--serve answer (client side)", s["answers"], "p50 <= 40",
-                         f"first answer {s['first'] / 1e3:.2f} s after start (target <= 10 s); "
-                         f"{s['failed']} not ok; end of input waited {s['drain'] / 1e3:.2f} s for the "
-                         f"pending logs; exit {s['exit']}"))
+    for label, count in (("--serve answer (client side)", args.serve_requests),
+                         ("--serve, memory run", args.memory_requests)):
+        if count <= 0:
+            continue
+        s = time_serve(count, args.seed, args.checkpoint)
+        mem, waits = s["memory"], s["log_wait"] or [0.0]
+        notes_ = [f"{count} requests", f"first answer {s['first'] / 1e3:.2f} s after start (target <= 5 s)",
+                  f"{s['bad_refused']} of {s['bad']} bad lines refused", f"{s['failed']} good ones not ok",
+                  f"log wait p50 {statistics.median(waits):.1f} / max {max(waits):.1f} ms",
+                  f"end of input waited {s['drain'] / 1e3:.2f} s for the pending logs (target <= 5 s)",
+                  f"memory with the writer {mem['first']:.0f} MB after the first answer, {mem['end']:.0f} MB "
+                  f"at the end (+{mem['end'] - mem['first']:.0f})", f"exit {s['exit']}",
+                  f"kernels {'; '.join(s['kernels'])}"]
+        lines.append(row(label, s["answers"], "p50 <= 25, p99 <= 50", "; ".join(notes_)))
     publish("\n".join(lines + [""] + notes + [load_note(load0, load_average())]), args.out)
     return 0
 

@@ -370,8 +370,8 @@ def test_only_the_planners_check_makes_an_executed_throw_and_only_that_can_be_lo
     throw = planner.plan(pl.target(1.5, 0.1), seed=0)
     assert isinstance(throw, pl.ExecutedThrow) and throw.worst_row <= 0
     with pytest.raises(TypeError, match="1 kHz check"):
-        pl.ExecutedThrow(throw.schedule, throw.t, (throw.q, throw.dq, throw.ddq, throw.dddq),
-                         throw.predictions, throw.worst_row, 0.0, (0,), 0.002)
+        pl.ExecutedThrow(throw.schedule, throw.t, (throw.q, throw.dq, throw.ddq, throw.dddq), throw.effort,
+                         dict(throw.margins), throw.predictions, throw.worst_row, 0.0, (0,), 0.002)
     with pytest.raises(ValueError):  # the checked arrays are read-only
         throw.q[0, 0] = 1.0
     source = logwriter.LogSource({"model": "test"}, {})
@@ -382,6 +382,23 @@ def test_only_the_planners_check_makes_an_executed_throw_and_only_that_can_be_lo
     _, st = _executed(throw)
     rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
     assert float(rows.amax()) == pytest.approx(throw.worst_row, abs=1e-12)
+
+
+def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(planner, tmp_path):
+    """What the log holds is the throw's own float64 pass, and that pass is right: the effort is
+    robot.inverse_dynamics of the logged states, the margins the nominal rows' worst."""
+    import planlog
+
+    throw = planner.plan(pl.target(1.3, 0.0), seed=1)
+    as64 = [torch.from_numpy(np.array(x)) for x in (throw.q, throw.dq, throw.ddq, throw.dddq)]
+    np.testing.assert_allclose(throw.effort, robot.inverse_dynamics(*as64[:3]).numpy(), rtol=0, atol=1e-10)
+    nominal = tt.category_worst(tt.constraint_vector(*as64, robot.PandaLimits())).amax(0)
+    assert dict(throw.margins) == pytest.approx(dict(zip(tt.CATEGORIES, nominal.tolist())), abs=1e-12)
+    out = str(tmp_path / "m.mcap")
+    logwriter.write_plan_log(out, throw, logwriter.LogSource({"model": "test"}, {}))
+    log = planlog.read_log(out)
+    np.testing.assert_array_equal(log.effort, throw.effort)
+    assert log.plans[-1].constraint_margins == dict(throw.margins)
 
 
 def test_the_summary_and_the_log_carry_the_same_float64_predicted_landing(planner, tmp_path):

@@ -25,7 +25,7 @@ def test_round_trip_preserves_arrays_plans_metadata_and_attachments(dataset, tmp
     log = planlog.read_log(path)
     np.testing.assert_allclose(log.t, t, atol=1e-9, rtol=0)  # integer nanoseconds
     for name, x in (("q", q), ("dq", dq), ("ddq", ddq), ("dddq", dddq)):
-        np.testing.assert_array_equal(getattr(log, name), x, err_msg=name)  # JSON floats round-trip exactly
+        np.testing.assert_array_equal(getattr(log, name), x, err_msg=name)  # float64 on the wire, exactly
     tau = robot.inverse_dynamics(*(torch.tensor(x) for x in (q, dq, ddq))).numpy()
     np.testing.assert_allclose(log.effort, tau, atol=1e-12, rtol=0)
     assert len(log.plans) == 2
@@ -37,8 +37,39 @@ def test_round_trip_preserves_arrays_plans_metadata_and_attachments(dataset, tmp
             assert getattr(got, name) == getattr(want, name), name
     assert log.metadata["command"] == metadata["command"]
     assert log.metadata["run"] == {"seed": "7"}  # MCAP metadata is str -> str
-    assert set(log.metadata["versions"]) == {"python", "torch", "numpy", "mcap", "pybullet"}  # added
+    assert set(log.metadata["versions"]) == {"python", "torch", "numpy", "mcap", "foxglove-sdk", "protobuf",
+                                             "pybullet"}  # added
+    assert log.metadata["format"] == {"planlog": planlog.FORMAT, "library": "dmmp-throw"}
     assert log.attachments == attachments
+
+
+def _protobuf_class(name: str, files: bytes):
+    """protobuf's own message class for ``name`` from a serialised FileDescriptorSet."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for f in descriptor_pb2.FileDescriptorSet.FromString(files).file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+def _foxglove_messages(path, topic: str):
+    """[(log time, message)] of ``topic``, decoded by protobuf with the schema foxglove-sdk ships
+    (not the file's copy, which must equal it)."""
+    import foxglove.messages as fm
+    from mcap.reader import make_reader
+
+    kind = {"/tf": fm.FrameTransforms, "/scene": fm.SceneUpdate}[topic]
+    schema = kind.get_schema()
+    cls = _protobuf_class(schema.name, schema.data)
+    out = []
+    with open(path, "rb") as f:
+        for file_schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(topics=[topic]):
+            assert (file_schema.name, file_schema.encoding, channel.message_encoding) == (
+                schema.name, "protobuf", "protobuf")
+            assert bytes(file_schema.data) == bytes(schema.data)  # Foxglove's own schema, byte for byte
+            out.append((message.log_time, cls.FromString(message.data)))
+    return out
 
 
 def test_file_is_zstd_mcap_with_our_topics_and_foxglove_schemas(far_throw_path):
@@ -46,48 +77,100 @@ def test_file_is_zstd_mcap_with_our_topics_and_foxglove_schemas(far_throw_path):
 
     with open(far_throw_path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
-        assert reader.get_header().library == "dmmp-throw"
+        assert reader.get_header().library.startswith("foxglove-sdk")
         summary = reader.get_summary()
         assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
         schema_of = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
         assert schema_of == {"/joint_states": "dmmp.JointTrajectoryPoint", "/plan": "dmmp.PlanMessage",
                              "/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate"}
-        assert {summary.schemas[c.schema_id].encoding for c in summary.channels.values()} == {"jsonschema"}
+        encoding_of = {c.topic: (summary.schemas[c.schema_id].encoding, c.message_encoding)
+                       for c in summary.channels.values()}
+        assert encoding_of == {"/joint_states": ("protobuf", "protobuf"), "/plan": ("jsonschema", "json"),
+                               "/tf": ("protobuf", "protobuf"), "/scene": ("protobuf", "protobuf")}
         counts = {c.topic: summary.statistics.channel_message_counts[cid]
                   for cid, c in summary.channels.items()}
         assert counts == {"/joint_states": 5001, "/plan": 1, "/tf": 251, "/scene": 1}  # 1 kHz, 50 Hz over 5 s
-        tf, scene = [], None
-        for _, channel, message in reader.iter_messages(topics=["/tf", "/scene"]):
-            msg = json.loads(message.data)
-            if channel.topic == "/tf":
-                tf.append((message.log_time, msg))
-            else:
-                scene = msg
+    tf = _foxglove_messages(far_throw_path, "/tf")
+    (_, scene), = _foxglove_messages(far_throw_path, "/scene")
     log = planlog.read_log(far_throw_path)
     # /tf: every frame's pose from world; the TCP's rotation and position match FK at that time.
     ns, msg = tf[100]  # t = 2.0 s
-    frames = {tr["child_frame_id"]: tr for tr in msg["transforms"]}
+    frames = {tr.child_frame_id: tr for tr in msg.transforms}
     assert set(frames) == set(robot.FRAMES) | {"ball"}
-    assert {tr["parent_frame_id"] for tr in frames.values()} == {"world"}
-    stamp = frames["tcp"]["timestamp"]
-    assert stamp["sec"] * 10**9 + stamp["nsec"] == ns == 2 * 10**9
+    assert {tr.parent_frame_id for tr in frames.values()} == {"world"}
+    stamp = frames["tcp"].timestamp
+    assert stamp.seconds * 10**9 + stamp.nanos == ns == 2 * 10**9
     kin = robot.forward_kinematics(torch.tensor(log.q[2000]))
     R, p = (x.numpy() for x in kin.frame("tcp"))
-    x, y, z, w = (frames["tcp"]["rotation"][k] for k in "xyzw")
+    r = frames["tcp"].rotation
+    x, y, z, w = r.x, r.y, r.z, r.w
     R_q = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
     np.testing.assert_allclose(R_q, R, atol=1e-12)
-    np.testing.assert_allclose([frames["tcp"]["translation"][k] for k in "xyz"], p, atol=1e-12)
+    tr = frames["tcp"].translation
+    np.testing.assert_allclose([tr.x, tr.y, tr.z], p, atol=1e-12)
     # /scene: the box's top at the target height, the flight ending there near the predicted landing.
     plan = log.plans[-1]
-    entities = {e["id"]: e for e in scene["entities"]}
-    cube = entities["target"]["cubes"][0]
-    assert cube["pose"]["position"]["z"] + cube["size"]["z"] / 2 == pytest.approx(plan.target[2])
-    points = entities["flight"]["lines"][0]["points"]
-    assert [points[0][k] for k in "xyz"] == pytest.approx(plan.release_position)
-    assert [points[-1][k] for k in "xyz"] == pytest.approx(plan.predicted_landing, abs=1e-9)
-    assert entities["ball"]["frame_id"] == "ball" and entities["ball"]["frame_locked"] is True
+    entities = {e.id: e for e in scene.entities}
+    cube = entities["target"].cubes[0]
+    assert cube.pose.position.z + cube.size.z / 2 == pytest.approx(plan.target[2])
+    points = entities["flight"].lines[0].points
+    assert [points[0].x, points[0].y, points[0].z] == pytest.approx(plan.release_position)
+    assert [points[-1].x, points[-1].y, points[-1].z] == pytest.approx(plan.predicted_landing, abs=1e-9)
+    assert entities["ball"].frame_id == "ball" and entities["ball"].frame_locked is True
+
+
+def test_joint_states_are_the_bytes_protobufs_own_serialiser_writes():
+    """The vectorised encoder against protobuf's message class for the schema in the file."""
+    cls = _protobuf_class(planlog.SCHEMA_JOINTS, planlog.joint_state_schema())
+    ns = np.array([0, 1_000_000, 2_097_152_000, 999_000_000, 10**9, 10**9 + 5, 3 * 10**9 + 268_435_456,
+                   127 * 10**9, 128 * 10**9 + 1])
+    rng = np.random.default_rng(0)
+    columns = tuple(rng.normal(size=(ns.shape[0], 7)) * 10.0 ** rng.integers(-300, 300, size=(1, 7))
+                    for _ in planlog.JOINT_FIELDS)
+    got = planlog._encode_joint_states(ns, columns)
+    for i, n in enumerate(ns.tolist()):
+        fields = {k: c[i].tolist() for k, c in zip(planlog.JOINT_FIELDS, columns)}
+        m = cls(names=list(robot.JOINT_NAMES), **fields)
+        m.timestamp.seconds, m.timestamp.nanos = n // 10**9, n % 10**9
+        assert got[i] == m.SerializeToString(), f"sample {i} at {n} ns"
+        back = cls.FromString(got[i])
+        assert back.timestamp.seconds * 10**9 + back.timestamp.nanos == n
+        for k, c in zip(planlog.JOINT_FIELDS, columns):
+            assert list(getattr(back, k)) == c[i].tolist(), k
+
+
+def test_a_format_1_json_log_still_reads():
+    """tests/data/format1_json.mcap: a log as the JSON writer wrote it (cut to 0.3 s)."""
+    log = planlog.read_log(os.path.join(os.path.dirname(__file__), "data", "format1_json.mcap"))
+    assert log.q.shape == (301, 7) and log.t[-1] == pytest.approx(0.3)
+    tau = robot.inverse_dynamics(*(torch.tensor(x) for x in (log.q, log.dq, log.ddq))).numpy()
+    np.testing.assert_allclose(log.effort, tau, atol=1e-9, rtol=0)
+    assert log.plans[0].release_time == pytest.approx(0.25)
+    assert "format" not in log.metadata and "versions" in log.metadata
+
+
+def test_a_corrupt_joint_state_message_is_refused_naming_the_problem(far_throw_path, tmp_path):
+    """Garbage in a /joint_states message fails protobuf's decode, reported as a LogError."""
+    import foxglove
+    from foxglove.mcap import MCAPWriteOptions
+
+    good = planlog.read_log(far_throw_path)
+    path = str(tmp_path / "garbage.mcap")
+    context = foxglove.Context()
+    writer = foxglove.open_mcap(path, context=context, writer_options=MCAPWriteOptions(compression_threads=0))
+    joints = foxglove.Channel("/joint_states", message_encoding="protobuf", context=context,
+                              schema=foxglove.Schema(name=planlog.SCHEMA_JOINTS, encoding="protobuf",
+                                                     data=planlog.joint_state_schema()))
+    plan_schema = foxglove.Schema(name=planlog.SCHEMA_PLAN, encoding="jsonschema", data=b"{}")
+    plans = foxglove.Channel("/plan", message_encoding="json", context=context, schema=plan_schema)
+    plans.log(json.dumps(planlog._plan_json(good.plans[0], 0)).encode(), log_time=0)
+    for i in range(3):
+        joints.log(b"\x1a\xff\xff\xff", log_time=i * 1_000_000)  # a packed field longer than the message
+    writer.close()
+    with pytest.raises(planlog.LogError, match="does not decode with its protobuf schema"):
+        planlog.read_log(path)
 
 
 def test_reader_rejects_log_times_that_disagree_with_the_stamps(tmp_path):
@@ -137,77 +220,46 @@ def test_writer_rejects_bad_inputs_with_errors_naming_them(dataset, tmp_path):
     assert not os.path.exists(path) and not os.path.exists(path + ".tmp")
 
 
-# Foxglove's own message classes (foxglove-sdk) reject unknown fields and wrong types, so building
-# one from every /tf and /scene message checks them against Foxglove's schema definitions.
-def _foxglove(cls_name: str, msg: dict):
-    import foxglove.messages as fm
-
-    nested = {"timestamp": fm.Timestamp, "lifetime": fm.Duration, "pose": fm.Pose, "position": fm.Vector3,
-              "orientation": fm.Quaternion, "rotation": fm.Quaternion, "translation": fm.Vector3,
-              "size": fm.Vector3, "color": fm.Color, "colors": fm.Color, "points": fm.Point3,
-              "cubes": fm.CubePrimitive, "spheres": fm.SpherePrimitive, "cylinders": fm.CylinderPrimitive,
-              "lines": fm.LinePrimitive, "arrows": fm.ArrowPrimitive,
-              "triangles": fm.TriangleListPrimitive,
-              "texts": fm.TextPrimitive, "models": fm.ModelPrimitive, "metadata": fm.KeyValuePair,
-              "entities": fm.SceneEntity, "deletions": fm.SceneEntityDeletion,
-              "transforms": fm.FrameTransform}
-
-    def build(cls, d: dict):
-        kwargs = {}
-        for k, v in d.items():
-            if cls is fm.LinePrimitive and k == "type":
-                line_type = fm.LinePrimitiveLineType
-                kinds = {x.value: x for x in (line_type.LineStrip, line_type.LineLoop, line_type.LineList)}
-                kwargs[k] = kinds[v]
-            elif isinstance(v, list) and k in nested:
-                kwargs[k] = [build(nested[k], x) for x in v]
-            elif isinstance(v, dict):
-                kwargs[k] = build(nested[k], v)
-            else:
-                kwargs[k] = v
-        return cls(**kwargs)
-
-    return build(getattr(fm, cls_name), msg)
-
-
-def test_every_tf_and_scene_message_is_a_valid_foxglove_message_and_draws_the_arm(far_throw_path):
-    pytest.importorskip("foxglove")
-    from mcap.reader import make_reader
-
-    n = {"/tf": 0, "/scene": 0}
-    with open(far_throw_path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=["/tf", "/scene"]):
-            msg = json.loads(message.data)
-            _foxglove("FrameTransforms" if channel.topic == "/tf" else "SceneUpdate", msg)
-            n[channel.topic] += 1
-            if channel.topic == "/scene":
-                arm = [e for e in msg["entities"] if e["id"].startswith("arm/")]
-    assert n == {"/tf": 251, "/scene": 1}
+def test_every_tf_and_scene_message_decodes_with_foxglove_schemas_and_draws_the_arm(far_throw_path):
+    tf = _foxglove_messages(far_throw_path, "/tf")
+    scene = _foxglove_messages(far_throw_path, "/scene")
+    assert (len(tf), len(scene)) == (251, 1)
+    for ns, msg in tf:  # 13 frames each, every one stamped with its log time, unit quaternions
+        assert len(msg.transforms) == len(robot.FRAMES) + 1
+        for tr in msg.transforms:
+            assert tr.timestamp.seconds * 10**9 + tr.timestamp.nanos == ns
+            r = tr.rotation
+            assert r.x * r.x + r.y * r.y + r.z * r.z + r.w * r.w == pytest.approx(1.0, abs=1e-12)
+    arm = [e for e in scene[0][1].entities if e.id.startswith("arm/")]
     # one entity per SPEC capsule, locked to its link's /tf frame, a cylinder and two end spheres
-    assert sorted(e["id"] for e in arm) == sorted(f"arm/{c[0]}" for c in robot.PANDA.capsules)
-    for e, (name, frame, r, a, b) in zip(sorted(arm, key=lambda e: e["id"]), sorted(robot.PANDA.capsules)):
-        assert e["frame_id"] == frame and e["frame_locked"] is True
-        cyl = e["cylinders"][0]
-        assert cyl["size"]["z"] == pytest.approx(np.linalg.norm(np.subtract(b, a)))
-        assert cyl["size"]["x"] == pytest.approx(2 * r)
+    assert sorted(e.id for e in arm) == sorted(f"arm/{c[0]}" for c in robot.PANDA.capsules)
+    for e, (name, frame, r, a, b) in zip(sorted(arm, key=lambda e: e.id), sorted(robot.PANDA.capsules)):
+        assert e.frame_id == frame and e.frame_locked is True
+        cyl = e.cylinders[0]
+        assert cyl.size.z == pytest.approx(np.linalg.norm(np.subtract(b, a)))
+        assert cyl.size.x == pytest.approx(2 * r)
         # the cylinder's z axis, rotated by its quaternion, points from A to B
-        x, y, z, w = (cyl["pose"]["orientation"][k] for k in "xyzw")
+        o = cyl.pose.orientation
+        x, y, z, w = o.x, o.y, o.z, o.w
         axis = np.array([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])
         np.testing.assert_allclose(axis, np.subtract(b, a) / np.linalg.norm(np.subtract(b, a)), atol=1e-12)
-        ends = [[s["pose"]["position"][k] for k in "xyz"] for s in e["spheres"]]
+        ends = [[s.pose.position.x, s.pose.position.y, s.pose.position.z] for s in e.spheres]
         np.testing.assert_allclose(ends, [a, b], atol=1e-12)
 
 
-def test_the_foxglove_check_rejects_a_misspelled_field():
-    pytest.importorskip("foxglove")
-    good = {"transforms": [{"parent_frame_id": "world", "child_frame_id": "link1",
-                            "translation": {"x": 0.0, "y": 0.0, "z": 0.333},
-                            "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}]}
-    _foxglove("FrameTransforms", good)
-    bad = json.loads(json.dumps(good))
-    bad["transforms"][0]["translation"] = {"x": 0.0, "y": 0.0, "zz": 0.333}
-    with pytest.raises(TypeError):
-        _foxglove("FrameTransforms", bad)
+def test_quaternions_match_rotation_matrices_in_every_shepperd_branch():
+    """The vectorised matrix -> quaternion against the closed-form rotation of its quaternion."""
+    rng = np.random.default_rng(1)
+    quats = rng.normal(size=(400, 4))
+    quats[:4] = np.eye(4)  # each of the four branches' exact case
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    x, y, z, w = quats.T
+    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                  np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                  np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+    got = planlog._quaternion(R)
+    want = quats * np.where(quats[:, 3:] >= 0, 1.0, -1.0)
+    np.testing.assert_allclose(got, want, atol=1e-12)
 
 
 def test_a_log_written_under_the_plan_schemas_earlier_name_still_reads(dataset, tmp_path, monkeypatch):
@@ -216,7 +268,11 @@ def test_a_log_written_under_the_plan_schemas_earlier_name_still_reads(dataset, 
     with monkeypatch.context() as m:  # write as the earlier writer did
         m.setattr(planlog, "SCHEMA_PLAN", "dmmp.Plan")
         m.setattr(planlog, "TOPIC_SCHEMAS", {**planlog.TOPIC_SCHEMAS, planlog.TOPIC_PLAN: "dmmp.Plan"})
-        planlog.write_log(old, t, q, dq, ddq, dddq, [plan])
+        planlog._sink.cache_clear()  # the channels are made once per process: remake them under the old name
+        try:
+            planlog.write_log(old, t, q, dq, ddq, dddq, [plan])
+        finally:
+            planlog._sink.cache_clear()
     from mcap.reader import make_reader
 
     with open(old, "rb") as f:

@@ -269,6 +269,26 @@ def test_self_collision_and_floor_rows_turn_positive_when_capsules_hit():
 
 
 @pytest.mark.slow
+def test_one_state_report_gives_the_rows_the_nominal_margins_and_the_torques():
+    """state_report's three outputs against the functions each replaces: the margined rows,
+    the rows against the nominal limits, and robot.inverse_dynamics, in float64."""
+    rng = np.random.default_rng(3)
+    q = torch.tensor(random_configurations(64, seed=3))
+    dq, ddq, dddq = (torch.tensor(rng.uniform(-1, 1, (64, 7)) * s) for s in (2.0, 10.0, 8000.0))
+    margined, nominal = tt.solver_limits(), robot.PandaLimits()
+    report = tt.state_report(q, dq, ddq, dddq, margined, nominal)
+    rows = tt.constraint_vector(q, dq, ddq, dddq, margined)
+    torch.testing.assert_close(report.rows, rows, rtol=0, atol=1e-12)
+    want = tt.category_worst(tt.constraint_vector(q, dq, ddq, dddq, nominal)).amax(0)
+    torch.testing.assert_close(report.nominal_worst, want, rtol=0, atol=1e-12)
+    torch.testing.assert_close(report.torque, robot.inverse_dynamics(q, dq, ddq), rtol=0, atol=1e-12)
+    margined_worst = tt.category_worst(report.rows).amax(0)
+    assert bool((report.nominal_worst <= margined_worst).all())  # the nominal limits are wider...
+    assert bool((report.nominal_worst < margined_worst).any())  # ...and it shows
+    with pytest.raises(ValueError, match="shape"):
+        tt.state_report(q[None], dq[None], ddq[None], dddq[None], margined)
+
+
 def test_compiled_constraint_vector_equals_eager():
     rng = np.random.default_rng(4)
     q = as_t(random_configurations(64, seed=5)).float()
