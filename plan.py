@@ -40,6 +40,7 @@ import sys
 import torch
 
 import checkpoint_io
+import kernels
 import logwriter
 import planner as pl
 import spec
@@ -199,7 +200,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
     ap.add_argument("--out", default=None, help="MCAP path (default: a timestamped file under plans/)")
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
-    ap.add_argument("--compile", action="store_true", help="torch.compile the checks (slow first call)")
+    ap.add_argument("--kernels", choices=("aot", "compile", "eager"), default="aot",
+                    help="the constraint kernels: aot (default) loads the AOTInductor packages built by "
+                    "--warm-up (eager, with one line on stderr, when they are missing or stale); compile: "
+                    "torch.compile in this process (seconds of compiling first); eager: plain PyTorch")
+    ap.add_argument("--eager", action="store_const", const="eager", dest="kernels",
+                    help="the same as --kernels eager, for a machine that cannot compile")
+    ap.add_argument("--compile", action="store_const", const="compile", dest="kernels",
+                    help="the same as --kernels compile")
+    ap.add_argument("--warm-up", action="store_true",
+                    help="build the compiled kernels once (about a minute) into --kernels-dir, then exit "
+                    "(or go on to --target / --serve)")
+    ap.add_argument("--kernels-dir", default=kernels.DEFAULT_DIR, help="where the compiled kernels are kept")
     ap.add_argument("--device", default="cpu", help="torch device (default cpu; only the CPU is tested)")
     return ap
 
@@ -253,7 +265,18 @@ def _run(args, argv: list, stdin, stdout) -> int:
     (budget,) = _finite("--budget-ms", [args.budget_ms])
     if budget < 0:
         raise pl.BadInput(f"--budget-ms: {args.budget_ms!r}; accepted: a number >= 0")
-    config = pl.PlannerConfig(budget_ms=budget, temperature=temperature, compiled=args.compile)
+    config = pl.PlannerConfig(budget_ms=budget, temperature=temperature, compiled=args.kernels == "compile")
+    if args.warm_up:
+        print(f"plan.py: building the compiled kernels into {args.kernels_dir} (about a minute)",
+              file=sys.stderr, flush=True)
+        try:
+            kernels.build(args.kernels_dir)
+        except RuntimeError as exc:
+            print(f"plan.py: {exc}", file=sys.stderr)
+            return 6
+        print(f"plan.py: compiled kernels ready in {args.kernels_dir}", file=sys.stderr, flush=True)
+        if args.target is None and not args.serve:
+            return 0
     req = None if args.serve else _request_from_args(args)
     try:
         model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
@@ -261,8 +284,17 @@ def _run(args, argv: list, stdin, stdout) -> int:
         print(f"plan.py: {exc}\n  (the shipped model is checkpoints/dmmp.pt; train one with "
               "`python train.py`)", file=sys.stderr)
         return 4
-    planner = pl.Planner(model.to(args.device), config)
-    if args.compile or args.serve:  # compile (or warm up) outside the timed calls
+    loaded = None
+    if args.kernels == "aot":
+        if torch.device(args.device).type != "cpu":
+            print(f"plan.py: the compiled kernels are built for the CPU; on {args.device} the checks run "
+                  "eager", file=sys.stderr, flush=True)
+        else:
+            loaded, why = kernels.load(args.kernels_dir)
+            if why:
+                print(f"plan.py: {why}", file=sys.stderr, flush=True)
+    planner = pl.Planner(model.to(args.device), config, kernels=loaded)
+    if args.kernels == "compile" or args.serve:  # compile (or warm up) outside the timed calls
         planner.warm_up()
     if args.serve:
         return serve(planner, args.checkpoint, blob, stdin, stdout)
@@ -273,7 +305,7 @@ def _run(args, argv: list, stdin, stdout) -> int:
     except (OSError, ValueError) as exc:
         print(f"plan.py: planned, but could not write the log {path}: {exc}", file=sys.stderr)
         return 5
-    summary = {**throw.summary(), "kernels": kernels(planner), "log": path}
+    summary = {**throw.summary(), "kernels": planner.kernel_names(), "log": path}
     if args.json:
         print(json.dumps(summary, allow_nan=False), file=stdout)
     else:
@@ -341,7 +373,7 @@ def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_p
                 throw = run_request(planner, req)
                 named = dataclasses.replace(source, argv=("--serve", f"request {k + 1}"))
                 wait = writer.submit(path, throw, named)
-                answer = {"ok": True, **throw.summary(), "kernels": kernels(planner), "log": path,
+                answer = {"ok": True, **throw.summary(), "kernels": planner.kernel_names(), "log": path,
                           "log_wait_ms": 1e3 * wait}
             except (pl.BadInput, pl.NoFeasiblePlan, RuntimeError) as exc:  # RuntimeError: the writer died
                 answer = {"ok": False, "error": str(exc) or type(exc).__name__}
@@ -357,12 +389,6 @@ def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_p
         for path, why in lost:
             print(f"plan.py: could not write {path}: {why}", file=sys.stderr, flush=True)
     return 5 if lost else 0
-
-
-def kernels(planner: pl.Planner) -> dict:
-    """Which kernels an answer ran: the 100-point rejection check compiled or eager (``--compile``);
-    the float64 1 kHz check of the executed throw always eager."""
-    return {"rejection_check": "compiled" if planner.config.compiled else "eager", "executed_check": "eager"}
 
 
 def _writable(path: str, what: str) -> str:

@@ -513,8 +513,12 @@ class Planner:
     (about 150 MB); keep one planner per process.
     """
 
-    def __init__(self, model: dmmp.DMMP, config: PlannerConfig = PlannerConfig()):
+    def __init__(self, model: dmmp.DMMP, config: PlannerConfig = PlannerConfig(), kernels=None):
+        """``kernels``: loaded AOTInductor kernels (``kernels.load()``) for the float32 rejection
+        rows and the float64 one-pass check; None runs them eager (or, with ``config.compiled``,
+        the rows through ``torch.compile``)."""
         self.config = config
+        self.kernels = kernels
         self.model = model.eval()
         self.decoder64 = copy.deepcopy(model.decoder).double().eval()
         T = model.cfg.horizon
@@ -535,7 +539,9 @@ class Planner:
     # ---- sampling, rejection, verification ------------------------------------------
     def _rows(self, d: dmmp.Decoded, theta: float) -> torch.Tensor:
         q = tt.rotate_joint1(d.q, theta) if theta else d.q
-        return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, compiled=self.config.compiled)
+        kernel = self.kernels.rows32 if self.kernels is not None and q.dtype == torch.float32 else None
+        return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, compiled=self.config.compiled,
+                                    kernel=kernel)
 
     def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n latents ``(n, m)`` from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
@@ -788,7 +794,8 @@ class Planner:
         st = self.sample_pieces(schedule.pieces, t)
         t1 = time.perf_counter()
         # One pass: the verdict (margined rows), the nominal margins and the effort for the log.
-        report = tt.state_report(st.q, st.dq, st.ddq, st.dddq, self.limits, self.nominal)
+        report = tt.state_report(st.q, st.dq, st.ddq, st.dddq, self.limits, self.nominal,
+                                 kernel=None if self.kernels is None else self.kernels.report64)
         worst = float(report.rows.amax())
         t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
@@ -1034,6 +1041,13 @@ class Planner:
             schedule = self._retarget(schedule, tau, t_switch, n, g, budget, trigger=t_trig)
             last_trigger = t_trig
         return self._execute(schedule, None if generator is not None else seed, previous=throw)
+
+    def kernel_names(self) -> dict:
+        """Which kernels this planner runs: ``{"rejection_check": "aot" | "compiled" | "eager",
+        "executed_check": "aot" | "eager"}`` (what every answer reports)."""
+        aot = self.kernels is not None
+        return {"rejection_check": "aot" if aot else "compiled" if self.config.compiled else "eager",
+                "executed_check": "aot" if aot else "eager"}
 
     def warm_up(self) -> None:
         """One planning and one re-targeting call on a fixed target: the first answer is not the slowest."""

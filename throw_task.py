@@ -267,27 +267,31 @@ def _safe_norm(x: torch.Tensor) -> torch.Tensor:
 
 def constraint_vector(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
                       limits: robot.PandaLimits, model: robot.PandaModel = robot.PANDA,
-                      compiled: bool = False) -> torch.Tensor:
+                      compiled: bool = False, kernel=None) -> torch.Tensor:
     """The 46 normalised constraint rows C(q, dq, ddq, dddq) <= 0 (rows in the module docstring).
 
     ``q, dq, ddq, dddq: (..., 7)`` -> ``(..., 46)``. FK runs once per state and is shared
     by the Cartesian, torque, collision and floor rows (``robot.state_checks``).
     ``compiled=True`` runs the same code through ``torch.compile`` (about 5x faster on a
     CPU; the first call in a process compiles for a few seconds, longer on a cold cache).
+    ``kernel``: a compiled :func:`constraint_rows` for these very limits and model (an
+    AOTInductor package, ``kernels.Kernels.rows32``), used instead of both.
     """
     robot.check_same_shape(q, ("dq", dq), ("ddq", ddq), ("dddq", dddq))
     states = [x.reshape(-1, robot.N_JOINTS).T.contiguous() for x in (q, dq, ddq, dddq)]
-    if compiled:
+    if kernel is not None:
+        rows = kernel(*states)
+    elif compiled:
         robot.build_constants(model, q.dtype, q.device)
         rows = _compiled_rows()(*states, limits, model)
     else:
-        rows = _constraint_rows(*states, limits, model)  # (46, N)
+        rows = constraint_rows(*states, limits, model)  # (46, N)
     return rows.T.reshape(*q.shape[:-1], N_CONSTRAINTS)
 
 
-def _constraint_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
-                     limits: robot.PandaLimits, model: robot.PandaModel) -> torch.Tensor:
-    """Rows (46, N) for states in the internal layout, each (7, N)."""
+def constraint_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
+                    limits: robot.PandaLimits, model: robot.PandaModel = robot.PANDA) -> torch.Tensor:
+    """Rows (46, N) for states in the internal layout, each (7, N) (what the kernels compile)."""
     sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model)
     return _rows_of(qs, dqs, ddqs, dddqs, sc, limits)
 
@@ -325,14 +329,15 @@ class StateReport:
 
 def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
                  limits: robot.PandaLimits, nominal: robot.PandaLimits | None = None,
-                 model: robot.PandaModel = robot.PANDA) -> StateReport:
+                 model: robot.PandaModel = robot.PANDA, kernel=None) -> StateReport:
     """The constraint rows against ``limits``, the per-category worst against ``nominal``
     (default ``robot.PandaLimits()``) and the torques, from one pass of FK, RNEA and capsules.
 
     ``q, dq, ddq, dddq: (N, 7)`` [rad, rad/s, rad/s^2, rad/s^3] -> :class:`StateReport`. The
     rows equal :func:`constraint_vector` with ``limits``; the torques equal
     ``robot.inverse_dynamics``. This is the check of an executed throw: its verdict, the margins
-    its log reports and the effort it logs come from the same FK and RNEA.
+    its log reports and the effort it logs come from the same FK and RNEA. ``kernel``: a
+    compiled :func:`state_report_rows` for these limits and model (``kernels.Kernels.report64``).
     """
     robot.check_same_shape(q, ("dq", dq), ("ddq", ddq), ("dddq", dddq))
     if q.ndim != 2 or q.shape[-1] != robot.N_JOINTS:
@@ -342,16 +347,28 @@ def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: tor
         raise ValueError(f"limits and nominal must limit the same Cartesian point, got "
                          f"{limits.cartesian_point!r} and {nominal.cartesian_point!r}")
     states = [x.T.contiguous() for x in (q, dq, ddq, dddq)]
-    sc = robot.state_checks(*states[:3], _POINT_FRAME[limits.cartesian_point], model)
-    rows = _rows_of(*states, sc, limits).T
-    nominal_worst = category_worst(_rows_of(*states, sc, nominal).amax(1))
-    return StateReport(rows=rows, nominal_worst=nominal_worst, torque=sc.torque.T)
+    if kernel is not None:
+        rows, nominal_worst, torque = kernel(*states)
+    else:
+        rows, nominal_worst, torque = state_report_rows(*states, limits, nominal, model)
+    return StateReport(rows=rows.T, nominal_worst=nominal_worst, torque=torque.T)
+
+
+def state_report_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
+                      limits: robot.PandaLimits, nominal: robot.PandaLimits,
+                      model: robot.PandaModel = robot.PANDA) -> tuple[torch.Tensor, ...]:
+    """:func:`state_report` in the internal layout (each state ``(7, N)``): rows ``(46, N)``,
+    nominal worst ``(8,)``, torques ``(7, N)`` (what the kernels compile)."""
+    sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model)
+    rows = _rows_of(qs, dqs, ddqs, dddqs, sc, limits)
+    nominal_worst = category_worst(_rows_of(qs, dqs, ddqs, dddqs, sc, nominal).amax(1))
+    return rows, nominal_worst, sc.torque
 
 
 @functools.cache
 def _compiled_rows():
     # Built on first use, never at import. dynamic=True: one compilation serves every N.
-    return torch.compile(_constraint_rows, dynamic=True)
+    return torch.compile(constraint_rows, dynamic=True)
 
 
 def category_worst(C: torch.Tensor) -> torch.Tensor:

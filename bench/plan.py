@@ -1,13 +1,13 @@
 """Planning and re-targeting times of plan.py, as bounds: p50, p99 and max over many trials.
 
-- planning: ``Planner.plan`` for n = 100 (sample, decode, 100-point rejection check, dense
-  1 kHz verification of the chosen plan), up to the chosen plan (``plan_ms``), and with the
-  float64 1 kHz check of the executed throw that every call ends with (``+ check``).
-  Target: <= 25 ms median, compiled.
+- planning: ``Planner.plan`` for n = 100 (sample, decode, 100-point rejection check, window
+  estimate, ranking), up to the chosen plan (``plan_ms``), and to the checked float64 executed
+  throw (``+ check``: its trajectory and the one 1 kHz pass, verdict, margins and effort).
+  Target (``+ check``, the default aot kernels): p50 <= 15 ms, p99 <= 25 ms.
 - re-targeting: ``Planner.retarget`` with the default ``PlannerConfig`` (its hard time budget
   included): the state at the switch, 100 candidates for the new target, the nearest rule, a
   dense check of the chosen candidate from t*, Ruckig transitions and their 1 kHz check.
-  Targets: max <= 100 ms eager, p50 <= 25 ms compiled. A call that runs out of its budget
+  Targets: p50 <= 15 ms, max <= 50 ms (aot). A call that runs out of its budget
   keeps the current plan; those are counted ("kept").
 - ``--serve``: a ``python plan.py --serve`` process, timed from this client: the first answer
   after start-up, then each answer from writing the request line to reading the answer line,
@@ -22,7 +22,8 @@ likewise with theta2 - theta uniform in [-2, 2] rad (clipped to [-pi, pi]); the 
 in [0.3, 0.8] x the first release time, and never after the last safe switch point.
 
 Run:
-    python bench/plan.py                           # eager and compiled, 200 trials each, and --serve
+    python plan.py --warm-up                       # once: the compiled kernels (mode aot, --serve)
+    python bench/plan.py                           # eager and aot, 200 trials each, and --serve
     python bench/plan.py --trials 40 --modes eager  # quicker
 Writes results/plan_timing.md (and prints it).
 """
@@ -44,6 +45,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import checkpoint_io  # noqa: E402
+import kernels  # noqa: E402
 
 from planner import NoFeasiblePlan, Planner, PlannerConfig, on_grid  # noqa: E402
 
@@ -182,7 +184,9 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--modes", default="eager,compiled", help="comma-separated: eager, compiled")
+    ap.add_argument("--modes", default="eager,aot",
+                    help="comma-separated: eager, aot (the packages of `plan.py --warm-up`), compiled "
+                    "(torch.compile in this process)")
     ap.add_argument("--serve-requests", type=int, default=300, help="0: no --serve row")
     ap.add_argument("--memory-requests", type=int, default=0,
                     help="also a --serve run of this many requests for the memory row (e.g. 1000)")
@@ -201,20 +205,29 @@ def main(argv=None) -> int:
              "| | p50 | p99 | max | target | calls | notes |", "|---|---|---|---|---|---|---|"]
     notes = []
     for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
-        if mode not in ("eager", "compiled"):
-            raise SystemExit(f"bench/plan.py: unknown mode {mode!r}; accepted: eager, compiled")
-        planner = Planner(model, PlannerConfig(compiled=mode == "compiled"))
+        if mode not in ("eager", "aot", "compiled"):
+            raise SystemExit(f"bench/plan.py: unknown mode {mode!r}; accepted: eager, aot, compiled")
+        loaded = None
+        if mode == "aot":
+            loaded, why = kernels.load()
+            if loaded is None:  # asked for compiled kernels: a run that falls back to eager is no answer
+                raise SystemExit(f"bench/plan.py: mode aot: {why}")
+        planner = Planner(model, PlannerConfig(compiled=mode == "compiled"), kernels=loaded)
+        want = {"eager": "eager", "aot": "aot", "compiled": "compiled"}[mode]
+        if planner.kernel_names()["rejection_check"] != want:
+            raise SystemExit(f"bench/plan.py: mode {mode} asked for, but the planner runs "
+                             f"{planner.kernel_names()}")
         t0 = time.perf_counter()
         res = time_planner(planner, args.trials, args.n, args.seed)
         print(f"{mode}: {len(res['plan'])} trials in {time.perf_counter() - t0:.0f} s", flush=True)
         kept = f"kept the current plan: {res['kept']}" + (
             " (" + ", ".join(f"{k}: {v}" for k, v in res["reasons"].items()) + ")" if res["reasons"] else "")
-        lines.append(row(f"planning, {mode}", res["plan"], "p50 <= 25 (compiled)",
+        lines.append(row(f"planning, {mode}", res["plan"], "-",
                          f"no feasible plan: {res['no_plan']}"))
-        lines.append(row(f"planning + check, {mode}", res["checked"], "-",
+        lines.append(row(f"planning + check, {mode}", res["checked"], "p50 <= 15, p99 <= 25",
                          "the float64 1 kHz check of the executed throw included"))
         lines.append(row(f"re-targeting, {mode}", res["replan"],
-                         "max <= 100" if mode == "eager" else "p50 <= 25", kept))
+                         "p50 <= 15, max <= 50", kept))
         if res["phases"]:
             med = {k: statistics.median(v) for k, v in res["phases"].items()}
             notes.append(f"{mode}: the phases of a planning call to its checked throw (median ms): "
@@ -229,6 +242,10 @@ def main(argv=None) -> int:
         if count <= 0:
             continue
         s = time_serve(count, args.seed, args.checkpoint)
+        aot = json.dumps({"executed_check": "aot", "rejection_check": "aot"}, sort_keys=True)
+        if s["kernels"] != [aot]:
+            raise SystemExit(f"bench/plan.py: --serve ran {s['kernels']}, not the compiled kernels; "
+                             "build them with `python plan.py --warm-up`")
         mem, waits = s["memory"], s["log_wait"] or [0.0]
         notes_ = [f"{count} requests", f"first answer {s['first'] / 1e3:.2f} s after start (target <= 5 s)",
                   f"{s['bad_refused']} of {s['bad']} bad lines refused", f"{s['failed']} good ones not ok",

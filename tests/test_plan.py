@@ -82,13 +82,17 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
 @pytest.mark.slow
 def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     out = tmp_path / "p.mcap"
-    code = plan.main(["--target", "1.5", "0.1", "--theta", "0.3", "--json", "--out", str(out)])
+    code = plan.main(["--target", "1.5", "0.1", "--theta", "0.3", "--json", "--out", str(out),
+                      "--kernels-dir", str(tmp_path / "no_kernels")])
     assert code == 0
-    summary = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    # no compiled kernels there: one line on stderr says so and how to build them, and it runs eager
+    assert "no compiled kernels" in captured.err and "--warm-up" in captured.err
     for key in ("target", "release_time", "predicted_error_m", "n_candidates", "n_feasible", "plan_ms",
                 "q_start", "log", "release_window_ms", "kernels"):
         assert key in summary
-    assert summary["kernels"] == {"rejection_check": "eager", "executed_check": "eager"}  # no --compile
+    assert summary["kernels"] == {"rejection_check": "eager", "executed_check": "eager"}
     import planlog
 
     log = planlog.read_log(str(out))
