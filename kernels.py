@@ -162,9 +162,28 @@ def load(folder: str = DEFAULT_DIR) -> tuple[Kernels | None, str | None]:
         return None, (f"the compiled kernels in {folder} are incomplete: {', '.join(missing)} missing "
                       f"({rebuild})")
     try:
-        from torch._inductor import aoti_load_package
-
-        loaded = {k: aoti_load_package(p) for k, p in paths.items()}
+        loaded = {k: _load_package(p) for k, p in paths.items()}
     except Exception as exc:  # a package that does not load on this machine: say so, run eager
         return None, f"the compiled kernels in {folder} do not load ({type(exc).__name__}: {exc}; {rebuild})"
     return Kernels(loaded["rows32"], loaded["report64"], folder), None
+
+
+class _Package:
+    """An AOTInductor package run through torch's own C++ loader: ``package(*tensors)`` -> one
+    tensor, or a tuple for several outputs. ``torch._inductor.aoti_load_package`` wraps the same
+    loader, but importing ``torch._inductor`` costs about 2.5 s of a process's start-up."""
+
+    def __init__(self, path: str):
+        self._loader = torch._C._aoti.AOTIModelPackageLoader(path, "model", False, 1, -1)
+
+    def __call__(self, *tensors: torch.Tensor):
+        out = self._loader.run(list(tensors))
+        return out[0] if len(out) == 1 else tuple(out)
+
+
+def _load_package(path: str):
+    if hasattr(torch._C, "_aoti") and hasattr(torch._C._aoti, "AOTIModelPackageLoader"):
+        return _Package(path)
+    from torch._inductor import aoti_load_package  # the public loader, slower to import
+
+    return aoti_load_package(path)

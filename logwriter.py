@@ -104,9 +104,10 @@ def check_writable(path: str) -> str:
     return path
 
 
-def _writer_process(jobs, done) -> None:
-    """The body of :class:`LogWriter`'s process: write each (path, contents) until None, and put
-    (path, None) or (path, why it failed) on ``done`` for each.
+def _writer_process(jobs, done, ready=None) -> None:
+    """The body of :class:`LogWriter`'s process: warm up (imports, channels, one tiny log), set
+    ``ready``, then write each (path, contents) until None, and put (path, None) or (path, why
+    it failed) on ``done`` for each.
 
     It runs at a lower priority (nice 10): it takes the CPU that the planner leaves, and the
     answers, not the logs, are what a robot program waits for."""
@@ -115,6 +116,9 @@ def _writer_process(jobs, done) -> None:
     except (AttributeError, OSError):  # not on this platform, or not permitted: run as it is
         pass
     torch.set_num_threads(1)
+    planlog.warm_up()
+    if ready is not None:
+        ready.set()
 
     while True:
         job = jobs.get()
@@ -150,11 +154,24 @@ class LogWriter:
         ctx = multiprocessing.get_context("spawn")  # a clean interpreter: no forked torch threads
         self._jobs = ctx.Queue(maxsize=max_pending)
         self._done = ctx.Queue()
-        self._proc = ctx.Process(target=body or _writer_process, args=(self._jobs, self._done),
-                                 name="plan-log-writer", daemon=True)
+        self._ready = ctx.Event() if body is None else None
+        args = (self._jobs, self._done) + ((self._ready,) if body is None else ())
+        self._proc = ctx.Process(target=body or _writer_process, args=args, name="plan-log-writer",
+                                 daemon=True)
         self._proc.start()
         self.submitted = 0
         self._finished = 0
+
+    def wait_ready(self, timeout: float = 120.0) -> float:
+        """Wait until the process has warmed up (imports, channels, a first tiny log: about 2 s,
+        beside the planner's own start-up); returns the wait [s]. ``RuntimeError`` if it died."""
+        t0 = time.perf_counter()
+        while self._ready is not None and not self._ready.wait(0.1):
+            if not self._proc.is_alive():
+                raise RuntimeError(f"the log writer process died while starting (exit {self._proc.exitcode})")
+            if time.perf_counter() - t0 > timeout:
+                raise RuntimeError(f"the log writer process did not start within {timeout:g} s")
+        return time.perf_counter() - t0
 
     def submit(self, path: str, throw: ExecutedThrow, source: LogSource) -> float:
         """Queue ``throw``'s log for ``path``; waits while ``max_pending`` logs are queued.

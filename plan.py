@@ -278,11 +278,14 @@ def _run(args, argv: list, stdin, stdout) -> int:
         if args.target is None and not args.serve:
             return 0
     req = None if args.serve else _request_from_args(args)
+    writer = logwriter.LogWriter() if args.serve else None  # it warms up while the model loads
     try:
         model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
     except (FileNotFoundError, ValueError) as exc:
         print(f"plan.py: {exc}\n  (the shipped model is checkpoints/dmmp.pt; train one with "
               "`python train.py`)", file=sys.stderr)
+        if writer is not None:
+            writer.close()
         return 4
     loaded = None
     if args.kernels == "aot":
@@ -297,7 +300,7 @@ def _run(args, argv: list, stdin, stdout) -> int:
     if args.kernels == "compile" or args.serve:  # compile (or warm up) outside the timed calls
         planner.warm_up()
     if args.serve:
-        return serve(planner, args.checkpoint, blob, stdin, stdout)
+        return serve(planner, args.checkpoint, blob, stdin, stdout, writer=writer)
     path = _writable(args.out or logwriter.default_log_path(), "--out")
     throw = run_request(planner, req)
     try:
@@ -349,7 +352,7 @@ def parse_request(line: str) -> Request:
 
 
 def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_pending: int = 32,
-          writer_body=None) -> int:
+          writer_body=None, writer: logwriter.LogWriter | None = None) -> int:
     """Answer one JSON line per request line until end of input; logs are written in the background.
 
     Every answer holds ``"ok"``; a good one the fields of ``--json`` (its ``log`` may still be
@@ -358,12 +361,15 @@ def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_p
     1.2 MB each) wait for the writer: when that many do, the answer waits for room
     (``log_wait_ms`` says how long), so no log is dropped and memory stays bounded. A log that
     fails after its answer went out is reported in the next answer (``log_failures``) and on
-    stderr at end of input, and the exit code is then 5 instead of 0.
+    stderr at end of input, and the exit code is then 5 instead of 0. ``writer``: a
+    :class:`logwriter.LogWriter` started earlier (its warm-up overlaps the model's loading);
+    the first request is read once it is ready.
     """
-    writer = logwriter.LogWriter(max_pending, writer_body)
+    writer = writer or logwriter.LogWriter(max_pending, writer_body)
     source = logwriter.LogSource.of_checkpoint(checkpoint, blob)
     lost = []
     try:
+        writer.wait_ready()
         for k, line in enumerate(stdin):
             if not line.strip():
                 continue

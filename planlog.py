@@ -713,6 +713,21 @@ def _plan_json(pm: PlanMessage, n: int) -> dict:
     return msg
 
 
+def warm_up() -> None:
+    """Import what writing needs and write (then delete) a tiny log, so that a long-lived writer
+    process's first real log costs what every later one does."""
+    import tempfile
+
+    t = np.arange(3) / 1000.0
+    z = np.zeros((3, robot.N_JOINTS))
+    pm = PlanMessage(stamp=0.0, target=(1.5, 0.0, 0.1), release_time=0.001,
+                     release_position=(0.5, 0.0, 0.5), release_velocity=(2.0, 0.0, 2.0),
+                     predicted_landing=(1.5, 0.0, 0.1), predicted_error_m=0.0,
+                     constraint_margins={}, model={})
+    with tempfile.TemporaryDirectory() as folder:
+        write_log(os.path.join(folder, "warm-up.mcap"), t, z, z, z, z, [pm], metadata={"versions": {}})
+
+
 # --------------------------------------------------------------------------------------
 # Reader
 # --------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import checkpoint_io  # noqa: E402
+import kernels  # noqa: E402
 
 from planner import NoFeasiblePlan, Planner, PlannerConfig  # noqa: E402
 from bench.common import load_average, load_note, pct, publish, write_csv  # noqa: E402
@@ -72,12 +73,18 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint", default=plan.DEFAULT_CHECKPOINT)
-    ap.add_argument("--compile", action="store_true", help="torch.compile the checks (slow first call)")
+    ap.add_argument("--kernels", choices=("aot", "compile", "eager"), default="aot",
+                    help="as plan.py; aot (default) needs `python plan.py --warm-up` first and fails without")
     ap.add_argument("--out", default=os.path.join("results", "track"))
     args = ap.parse_args(argv)
     load0 = load_average()
     model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
-    planner = Planner(model, PlannerConfig(compiled=args.compile))
+    loaded = None
+    if args.kernels == "aot":
+        loaded, why = kernels.load()
+        if loaded is None:  # asked for the compiled kernels: an eager run would answer another question
+            raise SystemExit(f"bench/track.py: {why}")
+    planner = Planner(model, PlannerConfig(compiled=args.kernels == "compile"), kernels=loaded)
     source = logwriter.LogSource.of_checkpoint(args.checkpoint, blob, ["bench/track.py"])
     planner.warm_up()
     g = torch.Generator().manual_seed(args.seed)
@@ -128,7 +135,7 @@ def main(argv=None) -> int:
     planned = [r for r in rows if r["planned"]]
     cmd = " ".join(argv if argv is not None else sys.argv[1:])
     lines = [f"Measured by `python bench/track.py {cmd}` ({args.tracks} tracks, n = {args.n}, "
-             f"{'compiled' if args.compile else 'eager'}, {torch.get_num_threads()} torch threads, "
+             f"{args.kernels} kernels, {torch.get_num_threads()} torch threads, "
              f"{(time.perf_counter() - start) / 60:.1f} min, checkpoint {args.checkpoint})", "",
              "| success | replay passed | landing within 4 cm of the final box | replans (kept the plan) | "
              "replan p50 / p99 / max [ms] | switches per track (median, max) |",
