@@ -378,6 +378,37 @@ def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows:
     return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
 
 
+def quintic_hermite(s: torch.Tensor, h: float, f0, df0, d2f0, f1, df1, d2f1) -> torch.Tensor:
+    """The quintic Hermite interpolant at ``s`` in [0, 1] of a step ``h`` [s] between two samples
+    with their first and second derivatives: ``s: (B, 1)`` (or broadcasting), the six values
+    ``(B, 7)``. Exact for quintics; its error is of order h^6 f^(6) / 46080."""
+    s2 = s * s
+    s3 = s2 * s
+    s4, s5 = s3 * s, s3 * s2
+    return ((1 - 10 * s3 + 15 * s4 - 6 * s5) * f0 + (s - 6 * s3 + 8 * s4 - 3 * s5) * h * df0
+            + (0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5) * h * h * d2f0
+            + (10 * s3 - 15 * s4 + 6 * s5) * f1 + (-4 * s3 + 7 * s4 - 3 * s5) * h * df1
+            + (0.5 * s3 - s4 + 0.5 * s5) * h * h * d2f1)
+
+
+def decode_between_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, t: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(q, dq)``, each ``(B, 7)``, of trajectories ``z: (B, m)`` at one time each, ``t: (B,)``
+    [s] inside ``cache``'s uniform grid: the quintic Hermite interpolant between the two cached
+    samples around t (q from q, dq, ddq; dq from dq, ddq, dddq), no basis network. At a 1 kHz
+    grid its error is far below float32's rounding."""
+    grid = cache.t
+    L = grid.shape[0]
+    h = float(grid[-1] - grid[0]) / (L - 1)
+    x = (t - grid[0]) / h
+    i0 = torch.floor(x).long().clamp(0, L - 2)
+    s = (x - i0.to(x.dtype)).clamp(0.0, 1.0)[:, None]
+    d = decode_at_rows(cache, decoder, z, torch.stack([i0, i0 + 1], 1), order=3, eta=t)  # (B, 2, 7)
+    q = quintic_hermite(s, h, d.q[:, 0], d.dq[:, 0], d.ddq[:, 0], d.q[:, 1], d.dq[:, 1], d.ddq[:, 1])
+    dq = quintic_hermite(s, h, d.dq[:, 0], d.ddq[:, 0], d.dddq[:, 0], d.dq[:, 1], d.ddq[:, 1], d.dddq[:, 1])
+    return q, dq
+
+
 def reconstruction_weight(t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
     """c(t) = exp(-4 (t - eta)^2) of the paper's Sec. IV: ``t: (L,)``, ``eta: (B,)`` -> (B, L)."""
     return torch.exp(-4.0 * (t[None, :] - eta[:, None]) ** 2)

@@ -213,6 +213,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "(or go on to --target / --serve)")
     ap.add_argument("--kernels-dir", default=kernels.DEFAULT_DIR, help="where the compiled kernels are kept")
     ap.add_argument("--device", default="cpu", help="torch device (default cpu; only the CPU is tested)")
+    ap.add_argument("--threads", default=None, metavar="N",
+                    help="torch threads of the planner (default: torch's; with --serve 1, since the log "
+                    "writer process takes another core, and two threads beside it make the slowest "
+                    "answers about 3x slower)")
     return ap
 
 
@@ -222,6 +226,7 @@ def main(argv=None, stdin=None, stdout=None) -> int:
         args = ap.parse_args(argv)
     except SystemExit as exc:  # argparse prints its own message
         return 2 if exc.code else 0
+    threads = torch.get_num_threads()
     try:
         return _run(args, argv if argv is not None else sys.argv[1:], stdin or sys.stdin,
                     stdout or sys.stdout)
@@ -233,6 +238,8 @@ def main(argv=None, stdin=None, stdout=None) -> int:
         print(f"plan.py: no feasible plan: {exc}. Try more samples (--n {more}) or a nearer target; "
               "nothing was logged.", file=sys.stderr)
         return 3
+    finally:
+        torch.set_num_threads(threads)  # main() may be called in a process that goes on
 
 
 def _request_from_args(args) -> Request:
@@ -278,6 +285,10 @@ def _run(args, argv: list, stdin, stdout) -> int:
         if args.target is None and not args.serve:
             return 0
     req = None if args.serve else _request_from_args(args)
+    if args.threads is not None:
+        torch.set_num_threads(_count("--threads", args.threads, 1, 1024))
+    elif args.serve:
+        torch.set_num_threads(1)
     writer = logwriter.LogWriter() if args.serve else None  # it warms up while the model loads
     try:
         model, blob = checkpoint_io.load_checkpoint(args.checkpoint)

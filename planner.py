@@ -377,6 +377,39 @@ def release_window(lands, release_time: float, cap: float, step: float = 1e-3, f
     return float(sides[0]), float(sides[1])
 
 
+def grid_hermite(pieces: list, grid: trajopt.States, t: np.ndarray, rate: float = CONTROL_RATE_HZ):
+    """``(q, dq)``, each ``(N, 7)`` float64, at log times ``t: (N,)`` [s] from the trajectory's
+    samples ``grid`` at ``rate`` (from t = 0): exact at a sample; between two samples, the quintic
+    Hermite interpolant of q (from q, dq, ddq at both) and of dq (from dq, ddq, dddq). None unless
+    every t lies on the grid or between two samples of one plan piece, where the trajectory is
+    smooth (a transition's jerk jumps, and is evaluated exactly by the caller). Its error is of
+    order h^6 q^(7) / 46080 with h = 1 ms: far below float64's rounding of q (the tests compare
+    it with the exact evaluation)."""
+    x = np.asarray(t, dtype=np.float64) * rate
+    i0 = np.floor(x + 1e-6).astype(np.int64)
+    s = x - i0
+    on = np.abs(s) < 1e-6
+    s = np.where(on, 0.0, s)
+    last = grid.q.shape[0] - 1
+    if (i0 < 0).any() or (i0 > last).any() or ((~on) & (i0 + 1 > last)).any():
+        return None
+    if not on.all():
+        smooth = np.zeros(x.shape, dtype=bool)
+        for pc in pieces:  # both samples inside one plan piece
+            if pc.kind == "plan":
+                smooth |= (i0 >= pc.t0 * rate - 1e-6) & (i0 + 1 <= pc.t1 * rate + 1e-6)
+        if not (smooth | on).all():
+            return None
+    i1 = np.minimum(i0 + 1, last)
+    s_t = torch.from_numpy(s)[:, None]
+    a, b = torch.from_numpy(i0), torch.from_numpy(i1)
+    h = 1.0 / rate
+    q = dmmp.quintic_hermite(s_t, h, grid.q[a], grid.dq[a], grid.ddq[a], grid.q[b], grid.dq[b], grid.ddq[b])
+    dq = dmmp.quintic_hermite(s_t, h, grid.dq[a], grid.ddq[a], grid.dddq[a], grid.dq[b], grid.ddq[b],
+                              grid.dddq[b])
+    return q, dq
+
+
 _CHECKED = object()  # only Planner._execute holds it: the one way to make an ExecutedThrow
 
 
@@ -569,7 +602,10 @@ class Planner:
             check_deadline(deadline, "the rejection check")
             t2 = time.perf_counter()
             ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
-            err, crosses = self.model.decoder.landing_error(z, d.eta, tau, theta)
+            # the release state between the dense cache's 1 kHz samples (no basis network)
+            q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, self.model.decoder, z, d.eta)
+            q_eta = tt.rotate_joint1(q_eta, theta) if theta else q_eta
+            err, crosses = tt.task_error(q_eta, dq_eta, tau.expand(z.shape[0], 3), task_space=None)
             keep = ok_rows & crosses & (err < self.config.success_tol)
             t3 = time.perf_counter()
             window = self.window_estimate(z[keep], d.eta[keep], err[keep], tau, theta)
@@ -730,8 +766,14 @@ class Planner:
         ``PlannerConfig.window_margin``): on the executed trajectory ``pieces`` when given (the
         plan that is executed; ``grid``: its states on the 1 kHz grid from t = 0, read instead of
         evaluated there), else on the plan's own trajectory (a superseded plan)."""
-        rel = self._plan_state(plan.z, plan.eta, plan.theta)
-        p, v = tt.release_state(rel.q, rel.dq)
+        at = None
+        if grid is not None and pieces is not None:
+            at = grid_hermite(pieces, grid, np.array([plan.release_time]))
+        if at is not None:  # the executed plan's release, from its 1 kHz samples
+            p, v = tt.release_state(*at)
+        else:
+            rel = self._plan_state(plan.z, plan.eta, plan.theta)
+            p, v = tt.release_state(rel.q, rel.dq)
         cross = tt.ballistic_crossing(p, v, float(plan.tau[2]))
         err = float(torch.linalg.vector_norm(cross.point[0] - plan.tau.double()))
         cfg = self.config
@@ -759,10 +801,9 @@ class Planner:
                 return out
             order = np.argsort(t[inside], kind="stable")  # sample_pieces returns its times in order
             tk = torch.from_numpy(t[inside][order])
-            k = np.round(t[inside][order] * CONTROL_RATE_HZ)
-            if grid is not None and np.all(np.abs(t[inside][order] * CONTROL_RATE_HZ - k) < 1e-6):
-                idx = torch.from_numpy(k.astype(np.int64))  # on the 1 kHz grid: already evaluated
-                q, dq = grid.q[idx], grid.dq[idx]
+            between = None if grid is None or pieces is None else grid_hermite(pieces, grid, t[inside][order])
+            if between is not None:  # on the 1 kHz grid, or between two of its samples in one plan piece
+                q, dq = between
             elif pieces is not None:
                 st = self.sample_pieces(pieces, tk, order=1)
                 q, dq = st.q, st.dq

@@ -255,3 +255,21 @@ def test_cached_basis_decodes_a_slice_or_chosen_rows_like_the_whole_grid(model):
     for name in ("q", "dq", "ddq", "dddq"):
         torch.testing.assert_close(getattr(tail, name), getattr(whole, name)[:, 40:])
         torch.testing.assert_close(getattr(some, name), getattr(whole, name)[:, rows])
+
+
+def test_decoding_between_cached_samples_matches_the_network_at_those_times(model):
+    """decode_between_rows (the rejection check's release state) against the decoder evaluated
+    at the very times, float64, on a 1 kHz grid; and the interpolant is exact for a quintic."""
+    cache = dmmp.BasisCache(model.decoder, torch.linspace(0, 5, 5001, dtype=torch.float64))
+    z = torch.randn(40, TINY.latent_dim, dtype=torch.float64)
+    t = torch.rand(40, dtype=torch.float64) * 4.0 + 0.5
+    with torch.no_grad():
+        q, dq = dmmp.decode_between_rows(cache, model.decoder, z, t)
+        exact = model.decoder.at_times(z, t[:, None], order=1)
+    torch.testing.assert_close(q, exact.q[:, 0], rtol=0, atol=1e-11)
+    torch.testing.assert_close(dq, exact.dq[:, 0], rtol=0, atol=1e-8)
+    c = torch.randn(6, dtype=torch.float64)
+    f = [lambda x, k=k: sum(c[i] * math.perm(i, k) * x ** (i - k) for i in range(k, 6)) for k in range(3)]
+    h, x0, s = 0.3, 0.7, torch.tensor([[0.0], [0.25], [0.8], [1.0]], dtype=torch.float64)
+    got = dmmp.quintic_hermite(s, h, f[0](x0), f[1](x0), f[2](x0), f[0](x0 + h), f[1](x0 + h), f[2](x0 + h))
+    torch.testing.assert_close(got, f[0](x0 + h * s), rtol=0, atol=1e-12)

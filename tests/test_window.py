@@ -81,6 +81,35 @@ def test_the_executed_throws_window_agrees_with_a_brute_force_scan_at_0p1_ms(pla
     assert min(summary["release_window_ms"]) >= 0
 
 
+def test_states_between_the_1khz_samples_match_the_exact_trajectory(planner):
+    """grid_hermite (what the window refinement and the release state read) against the
+    trajectory evaluated exactly at the same off-grid log times; and the executed plan's
+    prediction either way."""
+    throw = planner.plan(pl.target(1.7, 0.2, -0.3), seed=5)
+    pieces = throw.schedule.pieces
+    grid = planner.sample_pieces(pieces, torch.from_numpy(np.array(throw.t)))
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0.0, float(throw.t[-1]) - 1e-3, 400))
+    q, dq = pl.grid_hermite(pieces, grid, t)
+    exact = planner.sample_pieces(pieces, torch.from_numpy(t), order=1)
+    assert float((q - exact.q).abs().max()) < 1e-11  # [rad]
+    assert float((dq - exact.dq).abs().max()) < 1e-8  # [rad/s]
+    on = np.array(throw.t[10:20])  # on the grid: the samples themselves
+    q_on, _ = pl.grid_hermite(pieces, grid, on)
+    np.testing.assert_array_equal(q_on.numpy(), throw.q[10:20])
+    active = throw.schedule.plans[-1]
+    fast, slow = planner.predict_landing(active, pieces, grid), planner.predict_landing(active, pieces)
+    assert fast.error == pytest.approx(slow.error, abs=1e-10)
+    assert fast.window == pytest.approx(slow.window, abs=planner.config.window_fine + 1e-9)
+    # a transition's jerk jumps: between samples there the interpolant is not used
+    moved = planner.plan(pl.target(1.5, 0.1), seed=1, q_current=torch.tensor(
+        [0.1, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8], dtype=torch.float64))
+    tr = moved.schedule.pieces[0]
+    assert tr.kind == "transition"
+    grid2 = planner.sample_pieces(moved.schedule.pieces, torch.from_numpy(np.array(moved.t)))
+    assert pl.grid_hermite(moved.schedule.pieces, grid2, np.array([0.5 * tr.t1 + 3e-4])) is None
+
+
 def _write(throw, path):
     logwriter.write_plan_log(str(path), throw, logwriter.LogSource({"model": "test"}, {}))
     return planlog.read_log(str(path))
