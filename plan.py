@@ -2,6 +2,7 @@
 
 What a user runs:
 
+    python plan.py --warm-up                              # once: build the compiled kernels (a minute)
     python plan.py --target 1.5 0.1                       # r = 1.5 m, h = 0.1 m, theta = 0
     python plan.py --target 1.5 0.1 --theta 0.4 --json    # one JSON object on stdout
     python plan.py --target 1.3 0.0 --retarget 1.9 0.3 --theta2 -0.3 --at 1.2
@@ -21,8 +22,14 @@ h, theta], ...]}``, the box as reported at log times t (from 0, increasing).
 Exit codes: 0 a feasible plan was found and logged; 2 bad input (the message says what is
 accepted; an ``--out`` that cannot be written is refused before planning); 3 no feasible
 candidate (nothing is logged); 4 no usable checkpoint (train one with ``python train.py``); 5
-a log could not be written after planning. ``--serve`` exits 0 at end of input, or 5 if any of
-its logs could not be written (each is named on stderr and in the next answer).
+a log could not be written after planning; 6 ``--warm-up`` could not build the kernels.
+``--serve`` exits 0 at end of input, or 5 if any of its logs could not be written (each is
+named on stderr and in the next answer).
+
+Kernels: by default the constraint checks run the AOTInductor packages that ``--warm-up`` builds
+(``kernels.py``); without them, or when they are stale, one line on stderr says so and the
+checks run eager. ``--eager`` (``--kernels eager``) runs eager on purpose; every answer names
+what it ran (``kernels``).
 
 Units and frames: rad, s, m; targets in the robot base frame (z up, the floor at z = 0).
 Log times are seconds from the executed trajectory's t = 0.
