@@ -136,7 +136,7 @@ def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10, e
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True, cwd=ROOT, bufsize=1)
     times, first, failed, bad_ok, bad, waits = [], None, 0, 0, 0, []
-    kernels, memory = set(), {}
+    kernels, memory, phases = set(), {}, {}
     out_dir = os.path.join(ROOT, "plans", "bench_serve")
     try:
         for k in range(requests + 1):
@@ -159,6 +159,10 @@ def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10, e
             else:
                 failed += not answer["ok"]
                 waits.append(answer.get("log_wait_ms", 0.0))
+                if answer["ok"] and k > 0:
+                    for name, ms in answer.get("phases_ms", {}).items():
+                        phases.setdefault(name, []).append(ms)
+                    phases.setdefault("_client", []).append(1e3 * (t1 - t0))
                 kernels.add(json.dumps(answer.get("kernels"), sort_keys=True))
             if first is None:
                 first = 1e3 * (t1 - start)  # start-up, model load, warm-up and the first answer
@@ -175,7 +179,7 @@ def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10, e
             proc.kill()
     return {"first": first, "answers": times, "failed": failed, "drain": drain, "exit": proc.returncode,
             "bad": bad, "bad_refused": bad_ok, "log_wait": waits, "memory": memory,
-            "kernels": sorted(kernels)}
+            "kernels": sorted(kernels), "phases": phases}
 
 
 def main(argv=None) -> int:
@@ -255,6 +259,13 @@ def main(argv=None) -> int:
                   f"at the end (+{mem['end'] - mem['first']:.0f})", f"exit {s['exit']}",
                   f"kernels {'; '.join(s['kernels'])}"]
         lines.append(row(label, s["answers"], "p50 <= 25, p99 <= 50", "; ".join(notes_)))
+        if s["phases"]:
+            med = {k: statistics.median(v) for k, v in s["phases"].items()}
+            client = med.pop("_client")
+            notes.append(f"{label}: the phases of an answer (median ms): "
+                         + ", ".join(f"{k} {v:.1f}" for k, v in med.items())
+                         + f"; outside the planner (request, summary, log hand-off, pipes) "
+                         f"{client - sum(med.values()):.1f}; the median whole {client:.1f}")
     publish("\n".join(lines + [""] + notes + [load_note(load0, load_average())]), args.out)
     return 0
 
