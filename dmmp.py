@@ -395,8 +395,9 @@ def decode_between_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, 
                         ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(q, dq)``, each ``(B, 7)``, of trajectories ``z: (B, m)`` at one time each, ``t: (B,)``
     [s] inside ``cache``'s uniform grid: the quintic Hermite interpolant between the two cached
-    samples around t (q from q, dq, ddq; dq from dq, ddq, dddq), no basis network. At a 1 kHz
-    grid its error is far below float32's rounding."""
+    samples around t (q from q, dq, ddq; dq from dq, ddq, dddq), no basis network. On a 1 kHz
+    grid its interpolation error is far below float32's rounding (the grid's own float32 times
+    are within float32 rounding of i h)."""
     grid = cache.t
     L = grid.shape[0]
     h = float(grid[-1] - grid[0]) / (L - 1)

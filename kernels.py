@@ -5,7 +5,7 @@ per call) and the one float64 pass over the executed throw (5,001 states: verdic
 nominal margins and torques, ``throw_task.state_report``). ``torch.compile`` makes both about
 4x faster, but every new process pays seconds of compilation before its first fast call. An
 AOTInductor package is that compilation done once and saved: a later process loads it in
-about a second and runs compiled kernels from its first answer.
+milliseconds (torch's C++ package loader) and runs compiled kernels from its first answer.
 
 Build them once per machine (and again after a change to the robot model, the limits, the
 constraint code or torch; a stale package is refused, and the planner runs eager)::
@@ -75,7 +75,8 @@ class _Report(torch.nn.Module):
 
 def fingerprint(limits: robot.PandaLimits | None = None, nominal: robot.PandaLimits | None = None) -> str:
     """What a package is valid for: the sources it was compiled from, the model, both limits,
-    torch's version and the machine. Any change makes a package stale."""
+    torch's version, the machine's architecture and vector instruction set (the compiled code
+    uses it), and Python. Any change makes a package stale."""
     limits = tt.solver_limits() if limits is None else limits
     nominal = robot.PandaLimits() if nominal is None else nominal
     h = hashlib.sha256()
@@ -84,7 +85,7 @@ def fingerprint(limits: robot.PandaLimits | None = None, nominal: robot.PandaLim
         with open(os.path.join(here, name), "rb") as f:
             h.update(f.read())
     for part in (repr(robot.PANDA), repr(limits), repr(nominal), torch.__version__, platform.machine(),
-                 platform.python_version()):
+                 torch.backends.cpu.get_cpu_capability(), platform.python_version()):
         h.update(part.encode())
     return h.hexdigest()
 
@@ -98,6 +99,7 @@ def _build_here(folder: str) -> dict:
     """Export and compile both kernels in this process; returns the manifest."""
     os.makedirs(folder, exist_ok=True)
     limits, nominal = tt.solver_limits(), robot.PandaLimits()
+    stamp = fingerprint(limits, nominal)  # of the sources as the build starts
     n = torch.export.Dim("N", min=2, max=10_000_000)
     shapes = tuple({1: n} for _ in range(4))
     timings = {}
@@ -107,12 +109,16 @@ def _build_here(folder: str) -> dict:
         robot.build_constants(robot.PANDA, dtype, torch.device("cpu"))  # outside the trace
         exported = torch.export.export(module, _example(dtype), dynamic_shapes=shapes)
         tmp = os.path.join(folder, "tmp-" + FILES[key])  # aoti wants a .pt2 name
-        torch._inductor.aoti_compile_and_package(exported, package_path=tmp)
-        os.replace(tmp, os.path.join(folder, FILES[key]))
+        try:
+            torch._inductor.aoti_compile_and_package(exported, package_path=tmp)
+            os.replace(tmp, os.path.join(folder, FILES[key]))
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
         timings[key] = round(time.perf_counter() - t0, 1)
         print(f"kernels: {key} compiled in {timings[key]:.0f} s", flush=True)
-    manifest = {"fingerprint": fingerprint(limits, nominal), "torch": torch.__version__,
-                "machine": platform.machine(), "files": FILES, "build_s": timings}
+    manifest = {"fingerprint": stamp, "torch": torch.__version__, "machine": platform.machine(),
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(), "files": FILES, "build_s": timings}
     with open(os.path.join(folder, MANIFEST + ".tmp"), "w") as f:
         json.dump(manifest, f, indent=1)
     os.replace(os.path.join(folder, MANIFEST + ".tmp"), os.path.join(folder, MANIFEST))
@@ -120,6 +126,9 @@ def _build_here(folder: str) -> dict:
 
 
 def _build_child(folder: str) -> None:
+    import warnings
+
+    warnings.filterwarnings("ignore")  # torch.export's deprecation notes; errors still raise
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     _build_here(folder)
 

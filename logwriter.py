@@ -116,7 +116,7 @@ def _writer_process(jobs, done, ready=None) -> None:
     except (AttributeError, OSError):  # not on this platform, or not permitted: run as it is
         pass
     torch.set_num_threads(1)
-    planlog.warm_up()
+    planlog.warm_up()  # if this fails, the process dies and wait_ready says so
     if ready is not None:
         ready.set()
 
@@ -135,9 +135,10 @@ def _writer_process(jobs, done, ready=None) -> None:
 class LogWriter:
     """Writes logs in a separate process, one at a time, in submission order, with a bounded queue.
 
-    A log takes 0.2-0.4 s to encode (5,000 JSON messages and the frames), mostly pure Python:
-    on a thread it would hold the interpreter lock against the planner, so it runs in its own
-    process and the planner only hands it numpy arrays. At most ``max_pending`` logs (32 by
+    A log takes about 22 ms of CPU to write (5,001 protobuf messages and 251 frames), a third
+    of it Python: on a thread it would hold the interpreter lock against the planner, so it
+    runs in its own process (which warms itself up; :meth:`wait_ready` waits for that) and
+    the planner only hands it numpy arrays. At most ``max_pending`` logs (32 by
     default, each about 1.2 MB of arrays) wait to be written: when the queue is full,
     ``submit`` waits for room, so memory stays bounded and no log is dropped; it returns the
     time it waited. ``failures()`` returns the logs that could not be written since the last

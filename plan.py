@@ -139,6 +139,31 @@ class Request:
     release_lead: float = 0.0  # [s] the gripper's latency (--release-lead, "release_lead_ms")
 
 
+def _load_planner(args, config: pl.PlannerConfig):
+    """``(planner, checkpoint blob)``, or ``(None, None)`` after saying on stderr why the
+    checkpoint cannot be used (exit 4). The kernels as ``--kernels`` asks, one stderr line when
+    they cannot be loaded."""
+    try:
+        model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"plan.py: {exc}\n  (the shipped model is checkpoints/dmmp.pt; train one with "
+              "`python train.py`)", file=sys.stderr)
+        return None, None
+    loaded = None
+    if args.kernels == "aot":
+        if torch.device(args.device).type != "cpu":
+            print(f"plan.py: the compiled kernels are built for the CPU; on {args.device} the checks run "
+                  "eager", file=sys.stderr, flush=True)
+        else:
+            loaded, why = kernels.load(args.kernels_dir)
+            if why:
+                print(f"plan.py: {why}", file=sys.stderr, flush=True)
+    planner = pl.Planner(model.to(args.device), config, kernels=loaded)
+    if args.kernels == "compile" or args.serve:  # compile (or warm up) outside the timed calls
+        planner.warm_up()
+    return planner, blob
+
+
 def run_request(planner: pl.Planner, req: Request) -> pl.ExecutedThrow:
     """Plan ``req``: the checked executed throw. Raises ``planner.NoFeasiblePlan`` and ``BadInput``."""
     throw = planner.plan(req.tau, req.n, seed=req.seed, q_current=req.q_current,
@@ -280,6 +305,9 @@ def _run(args, argv: list, stdin, stdout) -> int:
     if budget < 0:
         raise pl.BadInput(f"--budget-ms: {args.budget_ms!r}; accepted: a number >= 0")
     config = pl.PlannerConfig(budget_ms=budget, temperature=temperature, compiled=args.kernels == "compile")
+    threads = None if args.threads is None else _count("--threads", args.threads, 1, 1024)
+    only_warm_up = args.warm_up and args.target is None and not args.serve
+    req = None if args.serve or only_warm_up else _request_from_args(args)  # bad input: before building
     if args.warm_up:
         print(f"plan.py: building the compiled kernels into {args.kernels_dir} (about a minute)",
               file=sys.stderr, flush=True)
@@ -289,36 +317,23 @@ def _run(args, argv: list, stdin, stdout) -> int:
             print(f"plan.py: {exc}", file=sys.stderr)
             return 6
         print(f"plan.py: compiled kernels ready in {args.kernels_dir}", file=sys.stderr, flush=True)
-        if args.target is None and not args.serve:
+        if only_warm_up:
             return 0
-    req = None if args.serve else _request_from_args(args)
-    if args.threads is not None:
-        torch.set_num_threads(_count("--threads", args.threads, 1, 1024))
+    if threads is not None:
+        torch.set_num_threads(threads)
     elif args.serve:
         torch.set_num_threads(1)
     writer = logwriter.LogWriter() if args.serve else None  # it warms up while the model loads
     try:
-        model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"plan.py: {exc}\n  (the shipped model is checkpoints/dmmp.pt; train one with "
-              "`python train.py`)", file=sys.stderr)
-        if writer is not None:
+        planner, blob = _load_planner(args, config)
+        if planner is None:
+            return 4
+        if args.serve:
+            served, writer = serve(planner, args.checkpoint, blob, stdin, stdout, writer=writer), None
+            return served
+    finally:
+        if writer is not None:  # not handed to serve(): an error on the way
             writer.close()
-        return 4
-    loaded = None
-    if args.kernels == "aot":
-        if torch.device(args.device).type != "cpu":
-            print(f"plan.py: the compiled kernels are built for the CPU; on {args.device} the checks run "
-                  "eager", file=sys.stderr, flush=True)
-        else:
-            loaded, why = kernels.load(args.kernels_dir)
-            if why:
-                print(f"plan.py: {why}", file=sys.stderr, flush=True)
-    planner = pl.Planner(model.to(args.device), config, kernels=loaded)
-    if args.kernels == "compile" or args.serve:  # compile (or warm up) outside the timed calls
-        planner.warm_up()
-    if args.serve:
-        return serve(planner, args.checkpoint, blob, stdin, stdout, writer=writer)
     path = _writable(args.out or logwriter.default_log_path(), "--out")
     throw = run_request(planner, req)
     try:
@@ -387,7 +402,11 @@ def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_p
     source = logwriter.LogSource.of_checkpoint(checkpoint, blob)
     lost = []
     try:
-        writer.wait_ready()
+        try:
+            writer.wait_ready()
+        except RuntimeError as exc:  # the log writer could not start: no log could be written
+            print(f"plan.py: {exc}; no request was answered", file=sys.stderr, flush=True)
+            return 5
         for k, line in enumerate(stdin):
             if not line.strip():
                 continue

@@ -579,8 +579,10 @@ def write_log(path, t, q, dq, ddq, dddq, plans: list[PlanMessage],
     ``robot.inverse_dynamics`` gives them in float64 (``planner.ExecutedThrow.effort`` is
     exactly that); computed here when not given. The frames come from
     ``robot.forward_kinematics``. ``metadata``: name -> {str: str} (numbers are turned into
-    strings); ``versions`` is added when missing. ``attachments``: name -> a JSON-serialisable
-    dict, stored as ``application/json``. Raises ``ValueError`` naming the bad input.
+    strings); ``versions`` is added when missing, and ``format`` (this writer's planlog format
+    and library) always, in place of any caller record of that name (so a log read back writes
+    again as it is). ``attachments``: name -> a JSON-serialisable dict, stored as
+    ``application/json``. Raises ``ValueError`` naming the bad input.
     """
     import foxglove
     from foxglove.mcap import MCAPCompression, MCAPWriteOptions
@@ -595,7 +597,7 @@ def write_log(path, t, q, dq, ddq, dddq, plans: list[PlanMessage],
     plans = _check_plans(plans, float(t[-1]))
     metadata = _check_metadata(metadata)
     metadata.setdefault("versions", package_versions())
-    metadata["format"] = {"planlog": FORMAT, "library": LIBRARY}
+    metadata["format"] = {"planlog": FORMAT, "library": LIBRARY}  # the writer's own: a read log re-writes
     blobs = {}
     for name, obj in dict(attachments or {}).items():
         try:
@@ -830,7 +832,7 @@ def _protobuf_class(name: str, data: bytes):
     try:
         return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
     except KeyError:
-        raise LogError(f"the protobuf schema does not define {name}") from None
+        raise ValueError(f"its protobuf schema does not define {name}") from None
 
 
 def _read(f, path: str) -> Log:

@@ -383,8 +383,8 @@ def grid_hermite(pieces: list, grid: trajopt.States, t: np.ndarray, rate: float 
     Hermite interpolant of q (from q, dq, ddq at both) and of dq (from dq, ddq, dddq). None unless
     every t lies on the grid or between two samples of one plan piece, where the trajectory is
     smooth (a transition's jerk jumps, and is evaluated exactly by the caller). Its error is of
-    order h^6 q^(7) / 46080 with h = 1 ms: far below float64's rounding of q (the tests compare
-    it with the exact evaluation)."""
+    order h^6 q^(6) / 46080 for q (h^6 q^(7) / 46080 for dq) with h = 1 ms: within 1e-11 rad and
+    1e-8 rad/s of the exact evaluation in the tests."""
     x = np.asarray(t, dtype=np.float64) * rate
     i0 = np.floor(x + 1e-6).astype(np.int64)
     s = x - i0
@@ -395,9 +395,12 @@ def grid_hermite(pieces: list, grid: trajopt.States, t: np.ndarray, rate: float 
         return None
     if not on.all():
         smooth = np.zeros(x.shape, dtype=bool)
-        for pc in pieces:  # both samples inside one plan piece
-            if pc.kind == "plan":
-                smooth |= (i0 >= pc.t0 * rate - 1e-6) & (i0 + 1 <= pc.t1 * rate + 1e-6)
+        for k, pc in enumerate(pieces):  # both samples owned by one plan piece, as sample_pieces
+            if pc.kind != "plan":        # owns them: a piece's end sample belongs to the next one
+                continue
+            last_piece = k == len(pieces) - 1
+            end_ok = (i0 + 1 <= pc.t1 * rate + 1e-6) if last_piece else (i0 + 1 < pc.t1 * rate - 1e-6)
+            smooth |= (i0 >= pc.t0 * rate - 1e-6) & end_ok
         if not (smooth | on).all():
             return None
     i1 = np.minimum(i0 + 1, last)

@@ -268,6 +268,16 @@ def test_decoding_between_cached_samples_matches_the_network_at_those_times(mode
         exact = model.decoder.at_times(z, t[:, None], order=1)
     torch.testing.assert_close(q, exact.q[:, 0], rtol=0, atol=1e-11)
     torch.testing.assert_close(dq, exact.dq[:, 0], rtol=0, atol=1e-8)
+    # the planner's own case: a float32 network and cache, releases near both ends of the grid too
+    m32 = copy.deepcopy(model).float()
+    cache32 = dmmp.BasisCache(m32.decoder, torch.linspace(0, 5, 5001))
+    t32 = torch.cat([t.float(), torch.tensor([0.0004, 4.9996])])
+    z32 = torch.cat([z.float(), z[:2].float()])
+    with torch.no_grad():
+        q32, dq32 = dmmp.decode_between_rows(cache32, m32.decoder, z32, t32)
+        exact32 = model.decoder.at_times(z32.double(), t32.double()[:, None], order=1)  # float64
+    torch.testing.assert_close(q32.double(), exact32.q[:, 0], rtol=0, atol=1e-5)
+    torch.testing.assert_close(dq32.double(), exact32.dq[:, 0], rtol=0, atol=1e-4)
     c = torch.randn(6, dtype=torch.float64)
     f = [lambda x, k=k: sum(c[i] * math.perm(i, k) * x ** (i - k) for i in range(k, 6)) for k in range(3)]
     h, x0, s = 0.3, 0.7, torch.tensor([[0.0], [0.25], [0.8], [1.0]], dtype=torch.float64)

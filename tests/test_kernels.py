@@ -1,6 +1,7 @@
 """kernels.py: the AOTInductor packages equal the eager functions they compile, are refused when
 stale or missing (the planner then runs eager and says so), and run a planner from its first call."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -68,6 +69,14 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     np.testing.assert_array_equal(a.q, b.q)  # the same candidate, decoded by the same float64 decoder
     np.testing.assert_allclose(a.effort, b.effort, rtol=0, atol=1e-9)
     assert a.margins == pytest.approx(dict(b.margins), abs=1e-10)
+
+
+def test_the_fingerprint_changes_with_the_limits_it_compiles_in():
+    base = kernels.fingerprint()
+    assert kernels.fingerprint() == base  # deterministic
+    wider = dataclasses.replace(tt.solver_limits(), v_max=tt.solver_limits().v_max + 0.1)
+    assert kernels.fingerprint(limits=wider) != base
+    assert kernels.fingerprint(nominal=dataclasses.replace(robot.PandaLimits(), w_max=3.0)) != base
 
 
 @pytest.mark.slow

@@ -82,9 +82,11 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
 @pytest.mark.slow
 def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     out = tmp_path / "p.mcap"
+    threads = torch.get_num_threads()
     code = plan.main(["--target", "1.5", "0.1", "--theta", "0.3", "--json", "--out", str(out),
-                      "--kernels-dir", str(tmp_path / "no_kernels")])
+                      "--kernels-dir", str(tmp_path / "no_kernels"), "--threads", "1"])
     assert code == 0
+    assert torch.get_num_threads() == threads  # main() leaves the caller's threads as they were
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
     # no compiled kernels there: one line on stderr says so and how to build them, and it runs eager

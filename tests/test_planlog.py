@@ -141,6 +141,20 @@ def test_joint_states_are_the_bytes_protobufs_own_serialiser_writes():
             assert list(getattr(back, k)) == c[i].tolist(), k
 
 
+def test_logs_written_one_after_another_each_hold_only_their_own_messages(dataset, tmp_path):
+    """The writer's channels are made once per process and reused: each file still gets its
+    own schemas, channels and messages, and nothing of the file before."""
+    t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 0))
+    t2, q2, dq2, ddq2, dddq2, plan2 = throw_log(dataset, first_throw_of_task(dataset, 3))
+    a = planlog.write_log(str(tmp_path / "a.mcap"), t, q, dq, ddq, dddq, [plan])
+    b = planlog.write_log(str(tmp_path / "b.mcap"), t2, q2, dq2, ddq2, dddq2, [plan2])
+    la, lb = planlog.read_log(a), planlog.read_log(b)
+    np.testing.assert_array_equal(la.q, q)
+    np.testing.assert_array_equal(lb.q, q2)
+    assert la.plans[0].target == plan.target and lb.plans[0].target == plan2.target
+    assert len(la.plans) == len(lb.plans) == 1
+
+
 def test_a_format_1_json_log_still_reads():
     """tests/data/format1_json.mcap: a log as the JSON writer wrote it (cut to 0.3 s)."""
     log = planlog.read_log(os.path.join(os.path.dirname(__file__), "data", "format1_json.mcap"))

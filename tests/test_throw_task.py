@@ -268,7 +268,6 @@ def test_self_collision_and_floor_rows_turn_positive_when_capsules_hit():
     assert float(C_low[0, 45]) > 0
 
 
-@pytest.mark.slow
 def test_one_state_report_gives_the_rows_the_nominal_margins_and_the_torques():
     """state_report's three outputs against the functions each replaces: the margined rows,
     the rows against the nominal limits, and robot.inverse_dynamics, in float64."""
@@ -289,6 +288,7 @@ def test_one_state_report_gives_the_rows_the_nominal_margins_and_the_torques():
         tt.state_report(q[None], dq[None], ddq[None], dddq[None], margined)
 
 
+@pytest.mark.slow
 def test_compiled_constraint_vector_equals_eager():
     rng = np.random.default_rng(4)
     q = as_t(random_configurations(64, seed=5)).float()

@@ -108,6 +108,11 @@ def test_states_between_the_1khz_samples_match_the_exact_trajectory(planner):
     assert tr.kind == "transition"
     grid2 = planner.sample_pieces(moved.schedule.pieces, torch.from_numpy(np.array(moved.t)))
     assert pl.grid_hermite(moved.schedule.pieces, grid2, np.array([0.5 * tr.t1 + 3e-4])) is None
+    # nor across a plan piece's end: its last sample belongs to the transition that follows
+    cut = [dataclasses.replace(pieces[0], t1=1.0), pl.Piece("transition", 1.0, float(throw.t[-1]))]
+    assert pl.grid_hermite(cut, grid, np.array([1.0 - 5e-4])) is None
+    assert pl.grid_hermite(cut, grid, np.array([1.0 - 1.5e-3])) is not None
+    assert pl.grid_hermite(cut, grid, np.array([1.0])) is not None  # a sample itself
 
 
 def _write(throw, path):
