@@ -342,12 +342,13 @@ class BasisCache:
                              for x in decoder.basis(t)]
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
-               rows: slice | torch.Tensor | None = None) -> Decoded:
+               rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None) -> Decoded:
         """``z: (B, m)`` -> trajectories on the cached grid, derivatives up to ``order``.
 
         ``rows`` (a step-1 slice, or an index tensor, into the grid) decodes only those times.
+        ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it.
         """
-        psi = decoder.psi(z)  # (B, N_b)
+        psi = decoder.psi(z) if psi is None else psi  # (B, N_b)
         B = z.shape[0]
         if rows is None:
             u = [(psi @ M).reshape(B, -1, 7) for M in self.matrices[:order + 1]]
@@ -363,12 +364,14 @@ class BasisCache:
 
 
 def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: torch.Tensor,
-                   order: int = 1, eta: torch.Tensor | None = None) -> Decoded:
+                   order: int = 1, eta: torch.Tensor | None = None, psi: torch.Tensor | None = None
+                   ) -> Decoded:
     """Each trajectory at its own rows of ``cache``'s grid: ``z: (B, m)``, ``rows: (B, K)`` long ->
     q etc. (B, K, 7), derivatives up to ``order``; one gathered product per order, no basis
-    network. ``eta: (B,)`` when known (else decoded) is passed through as the result's eta."""
+    network. ``eta: (B,)`` when known (else decoded) is passed through as the result's eta;
+    ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it."""
     B, K = rows.shape
-    psi = decoder.psi(z)[:, None, :]  # (B, 1, N_b)
+    psi = (decoder.psi(z) if psi is None else psi)[:, None, :]  # (B, 1, N_b)
     cols = (7 * rows[..., None] + torch.arange(7, device=rows.device)).reshape(-1)  # (B K 7,)
     u = []
     for M in cache.matrices[:order + 1]:  # (N_b, L 7)
@@ -391,20 +394,20 @@ def quintic_hermite(s: torch.Tensor, h: float, f0, df0, d2f0, f1, df1, d2f1) -> 
             + (0.5 * s3 - s4 + 0.5 * s5) * h * h * d2f1)
 
 
-def decode_between_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, t: torch.Tensor
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+def decode_between_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, t: torch.Tensor,
+                        psi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``(q, dq)``, each ``(B, 7)``, of trajectories ``z: (B, m)`` at one time each, ``t: (B,)``
     [s] inside ``cache``'s uniform grid: the quintic Hermite interpolant between the two cached
     samples around t (q from q, dq, ddq; dq from dq, ddq, dddq), no basis network. On a 1 kHz
     grid its interpolation error is far below float32's rounding (the grid's own float32 times
-    are within float32 rounding of i h)."""
+    are within float32 rounding of i h). ``psi``: as :func:`decode_at_rows`."""
     grid = cache.t
     L = grid.shape[0]
     h = float(grid[-1] - grid[0]) / (L - 1)
     x = (t - grid[0]) / h
     i0 = torch.floor(x).long().clamp(0, L - 2)
     s = (x - i0.to(x.dtype)).clamp(0.0, 1.0)[:, None]
-    d = decode_at_rows(cache, decoder, z, torch.stack([i0, i0 + 1], 1), order=3, eta=t)  # (B, 2, 7)
+    d = decode_at_rows(cache, decoder, z, torch.stack([i0, i0 + 1], 1), order=3, eta=t, psi=psi)  # (B, 2, 7)
     q = quintic_hermite(s, h, d.q[:, 0], d.dq[:, 0], d.ddq[:, 0], d.q[:, 1], d.dq[:, 1], d.ddq[:, 1])
     dq = quintic_hermite(s, h, d.dq[:, 0], d.ddq[:, 0], d.dddq[:, 0], d.dq[:, 1], d.ddq[:, 1], d.dddq[:, 1])
     return q, dq

@@ -329,8 +329,8 @@ def _run(args, argv: list, stdin, stdout) -> int:
         if planner is None:
             return 4
         if args.serve:
-            served, writer = serve(planner, args.checkpoint, blob, stdin, stdout, writer=writer), None
-            return served
+            handed, writer = writer, None  # serve() owns it now, and closes it
+            return serve(planner, args.checkpoint, blob, stdin, stdout, writer=handed)
     finally:
         if writer is not None:  # not handed to serve(): an error on the way
             writer.close()

@@ -601,17 +601,18 @@ class Planner:
             z = self.sample(tau, n, generator)
             check_deadline(deadline, "decoding")
             t1 = time.perf_counter()
-            d = self.cache.decode(self.model.decoder, z)
+            psi = self.model.decoder.psi(z)  # (n, N_b): shared by every decoding below
+            d = self.cache.decode(self.model.decoder, z, psi=psi)
             check_deadline(deadline, "the rejection check")
             t2 = time.perf_counter()
             ok_rows = self._rows(d, theta).amax((1, 2)) <= 0
             # the release state between the dense cache's 1 kHz samples (no basis network)
-            q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, self.model.decoder, z, d.eta)
+            q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, self.model.decoder, z, d.eta, psi)
             q_eta = tt.rotate_joint1(q_eta, theta) if theta else q_eta
             err, crosses = tt.task_error(q_eta, dq_eta, tau.expand(z.shape[0], 3), task_space=None)
             keep = ok_rows & crosses & (err < self.config.success_tol)
             t3 = time.perf_counter()
-            window = self.window_estimate(z[keep], d.eta[keep], err[keep], tau, theta)
+            window = self.window_estimate(z[keep], d.eta[keep], err[keep], tau, theta, psi=psi[keep])
             t4 = time.perf_counter()
         q = d.q[keep]
         return Candidates(tau=tau, theta=theta, z=z[keep], eta=d.eta[keep], error=err[keep],
@@ -621,7 +622,7 @@ class Planner:
                           window_est=window)
 
     def window_estimate(self, z: torch.Tensor, eta: torch.Tensor, error: torch.Tensor, tau: torch.Tensor,
-                        theta: float) -> torch.Tensor:
+                        theta: float, psi: torch.Tensor | None = None) -> torch.Tensor:
         """min(early, late) [s] of the release windows of ``z: (K, m)`` released at ``eta: (K,)``
         with landing errors ``error: (K,)`` there, for ``tau: (3,)``: (K,).
 
@@ -630,7 +631,7 @@ class Planner:
         the error, linear between probes, first reaches ``success_tol - window_margin``; a side
         that lands at every probe counts as the largest probe. A ranking device, cheap enough
         for every candidate; the executed plan's window is measured exactly
-        (:func:`release_window`)."""
+        (:func:`release_window`). ``psi: (K, N_b)``: ``decoder.psi(z)`` when already computed."""
         K = z.shape[0]
         probes = torch.tensor(self.config.window_probes, dtype=eta.dtype, device=eta.device)
         if K == 0 or probes.numel() == 0:
@@ -639,7 +640,8 @@ class Planner:
         # each probe at the nearest instant of the 1 kHz grid, read from the dense basis cache
         last = self.t_dense.shape[0] - 1
         rows = torch.round((eta[:, None] + offsets) * self.dense_hz).long().clamp(0, last)  # (K, 2P)
-        d = dmmp.decode_at_rows(self.dense_cache, self.model.decoder, z, rows, order=1, eta=eta)  # (K, 2P, 7)
+        d = dmmp.decode_at_rows(self.dense_cache, self.model.decoder, z, rows, order=1, eta=eta,
+                                psi=psi)  # (K, 2P, 7)
         q = tt.rotate_joint1(d.q, theta) if theta else d.q
         e, crosses = tt.task_error(q, d.dq, tau.expand(K, offsets.numel(), 3), task_space=None)
         probes = (rows[:, offsets.numel() // 2:] / self.dense_hz - eta[:, None]).abs()  # (K, P) as read

@@ -126,13 +126,13 @@ BAD_LINES = ('{"target": [5.0, 0.1]}', "not json", '{"target": [1.5]}', '{"targe
              '{"target": [1.5, 0.1], "out": "/proc/nope/x.mcap"}')
 
 
-def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10, extra: tuple = ()) -> dict:
+def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10) -> dict:
     """Client-side times of a ``plan.py --serve`` process [ms], one request line in ``bad_every``
     bad (each must get ``"ok": false`` and the process must go on), and the memory of the
     process and its children (the log writer) after the first answer and at the end."""
     g = torch.Generator().manual_seed(seed)
     start = time.perf_counter()
-    cmd = [sys.executable, os.path.join(ROOT, "plan.py"), "--serve", "--checkpoint", checkpoint, *extra]
+    cmd = [sys.executable, os.path.join(ROOT, "plan.py"), "--serve", "--checkpoint", checkpoint]
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True, cwd=ROOT, bufsize=1)
     times, first, failed, bad_ok, bad, waits = [], None, 0, 0, 0, []
@@ -217,8 +217,7 @@ def main(argv=None) -> int:
             if loaded is None:  # asked for compiled kernels: a run that falls back to eager is no answer
                 raise SystemExit(f"bench/plan.py: mode aot: {why}")
         planner = Planner(model, PlannerConfig(compiled=mode == "compiled"), kernels=loaded)
-        want = {"eager": "eager", "aot": "aot", "compiled": "compiled"}[mode]
-        if planner.kernel_names()["rejection_check"] != want:
+        if planner.kernel_names()["rejection_check"] != mode:
             raise SystemExit(f"bench/plan.py: mode {mode} asked for, but the planner runs "
                              f"{planner.kernel_names()}")
         t0 = time.perf_counter()
