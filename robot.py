@@ -1,8 +1,11 @@
-"""Analytic Franka Panda model: kinematics, Jacobians, inverse dynamics, capsules, limits.
+"""Analytic model of a 7-joint Franka arm: kinematics, Jacobians, inverse dynamics, capsules, limits.
 
 Every function here is pure, batched over any leading shape and differentiable in
 float32 and float64 (paper Sec. IV, "All kinematics, dynamics, and constraints are
-implemented in PyTorch"). The numbers are those of ``../shared/SPEC.md`` sections 1-4.
+implemented in PyTorch"). This module holds the physics and the types of a robot
+description (:class:`RobotDescription`: :class:`ArmModel`, :class:`Limits`); it holds no
+robot's numbers. The Panda's and the FR3's are in ``robots.py`` (``../shared/SPEC.md``
+sections 1-4 and 9), and every function takes the model it computes for.
 
 Conventions
 -----------
@@ -19,15 +22,17 @@ Conventions
 
 Usage
 -----
->>> import torch, robot
+>>> import torch, robot, robots
+>>> model = robots.PANDA.model
 >>> q = torch.zeros(4, 7)
->>> kin = robot.forward_kinematics(q)
+>>> kin = robot.forward_kinematics(q, model)
 >>> kin.p_world_frame[:, robot.FRAMES.index("tcp")]      # (4, 3) [m]
->>> torque = robot.inverse_dynamics(q, q, q)              # gravity torques (4, 7) [N m]
+>>> torque = robot.inverse_dynamics(q, q, q, model)       # gravity torques (4, 7) [N m]
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, replace
 
@@ -38,21 +43,19 @@ import spec
 
 FRAMES = ("link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7",
           "flange", "hand", "tcp")
-N_JOINTS = 7
-JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, N_JOINTS + 1))
 CARTESIAN_POINTS = ("wrist", "flange", "tcp")
 
 
 # --------------------------------------------------------------------------------------
-# Parameters
+# Parameters: the types of a robot description. The numbers live in ``robots.py``.
 # --------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SafetyMargin:
     """The one place where solver safety margins live (SPEC section 2).
 
     Trajectory optimisation, TMO and rejection sampling judge against
-    ``PandaLimits().with_margin(SafetyMargin())``; evaluation and replay against the
-    nominal ``PandaLimits()``.
+    ``description.limits.with_margin(SafetyMargin())`` (``throw_task.solver_limits``);
+    evaluation and replay against the nominal ``description.limits``.
     """
 
     rate: float = 0.03  # relative shrink of every velocity/acceleration/jerk/torque/Cartesian limit
@@ -61,50 +64,76 @@ class SafetyMargin:
 
 
 @dataclass(frozen=True)
-class PandaLimits:
-    """Panda limits (Franka datasheet, SPEC section 2). Nominal unless built by ``with_margin``."""
+class Limits:
+    """The limits a robot's controller enforces (nominal unless built by ``with_margin``).
 
-    q_min: tuple = (-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973)  # [rad]
-    q_max: tuple = (2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973)  # [rad]
-    dq_max: tuple = (2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100)  # [rad/s]
-    ddq_max: tuple = (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0)  # [rad/s^2]
-    dddq_max: tuple = (7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0)  # [rad/s^3]
-    torque_max: tuple = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [N m]
-    # Cartesian limits, doubled from the datasheet's 1.7 m/s and 2.5 rad/s as in the paper.
-    v_max: float = 3.4  # [m/s] linear speed of `cartesian_point`
-    w_max: float = 5.0  # [rad/s] angular speed of the hand
-    # Where the linear limit applies (project decision, SPEC section 2): the wrist, i.e. the
-    # origin of DH frame 7, the arm's own motion before any tool. On the TCP no release
-    # reaches (2.0, 0, 0.3); "flange" and "tcp" are kept for studies of that choice.
-    cartesian_point: str = "wrist"
+    Per-joint tuples hold one value per joint. ``None`` means that the robot has no such
+    limit and its constraint rows are absent (``throw_task.row_layout``).
+    """
+
+    q_min: tuple  # [rad]
+    q_max: tuple  # [rad]
+    dq_max: tuple  # [rad/s] constant velocity maxima
+    ddq_max: tuple  # [rad/s^2]
+    dddq_max: tuple  # [rad/s^3]
+    torque_max: tuple  # [N m]
+    v_max: float  # [m/s] linear speed of ``cartesian_point``
+    cartesian_point: str  # "wrist" (origin of DH frame 7), "flange" or "tcp"
+    w_max: float | None = None  # [rad/s] angular speed of the hand; None: not limited
+    # The position-based velocity rule of libfranka >= 0.10 (joint_velocity_limits.cpp):
+    # dq <= min(dq_max, max(0, -offset + sqrt(2 decel (q_max - q)))), mirrored at q_min.
+    dq_offset: tuple | None = None  # [rad/s]
+    dq_decel: tuple | None = None  # [rad/s^2]
+    torque_rate_max: tuple | None = None  # [N m/s] recorded; judged on the 1 kHz commands by replay
     min_self_distance: float = 0.0  # [m] minimum signed capsule distance over checked pairs
     min_floor_clearance: float = 0.0  # [m] lowest capsule surface (link3..hand) above z = 0
 
     def __post_init__(self):
-        for name in ("q_min", "q_max", "dq_max", "ddq_max", "dddq_max", "torque_max"):
+        dof = len(self.q_min)
+        for name in ("q_max", "dq_max", "ddq_max", "dddq_max", "torque_max", "dq_offset", "dq_decel",
+                     "torque_rate_max"):
             value = getattr(self, name)
-            if len(value) != N_JOINTS:
-                raise ValueError(f"PandaLimits.{name} needs {N_JOINTS} values, got {len(value)}")
+            if value is not None and len(value) != dof:
+                raise ValueError(f"Limits.{name} needs {dof} values (one per joint, like q_min), "
+                                 f"got {len(value)}")
         if any(lo >= hi for lo, hi in zip(self.q_min, self.q_max)):
-            raise ValueError("PandaLimits: every q_min must be below its q_max")
+            raise ValueError("Limits: every q_min must be below its q_max")
         if self.cartesian_point not in CARTESIAN_POINTS:
-            raise ValueError(f"PandaLimits.cartesian_point={self.cartesian_point!r}; "
+            raise ValueError(f"Limits.cartesian_point={self.cartesian_point!r}; "
                              f"accepted: {', '.join(CARTESIAN_POINTS)}")
+        if (self.dq_offset is None) != (self.dq_decel is None):
+            raise ValueError("Limits: the position-based velocity rule needs both dq_offset and dq_decel")
 
-    def with_margin(self, margin: SafetyMargin | None = None) -> PandaLimits:
+    @property
+    def dof(self) -> int:
+        """Number of joints."""
+        return len(self.q_min)
+
+    @property
+    def position_based_velocity(self) -> bool:
+        """Whether the velocity limit depends on the position (the FR3's rule)."""
+        return self.dq_offset is not None
+
+    def with_margin(self, margin: SafetyMargin | None = None) -> Limits:
         """Limits shrunk by ``margin`` (default ``SafetyMargin()``), for solvers."""
         m = SafetyMargin() if margin is None else margin
         k = 1.0 - m.rate
+
+        def scaled(x):
+            return None if x is None else tuple(k * v for v in x)
+
         return replace(
             self,
             q_min=tuple(x + m.position for x in self.q_min),
             q_max=tuple(x - m.position for x in self.q_max),
-            dq_max=tuple(k * x for x in self.dq_max),
-            ddq_max=tuple(k * x for x in self.ddq_max),
-            dddq_max=tuple(k * x for x in self.dddq_max),
-            torque_max=tuple(k * x for x in self.torque_max),
+            dq_max=scaled(self.dq_max),
+            ddq_max=scaled(self.ddq_max),
+            dddq_max=scaled(self.dddq_max),
+            torque_max=scaled(self.torque_max),
+            dq_decel=scaled(self.dq_decel),
+            torque_rate_max=scaled(self.torque_rate_max),
             v_max=k * self.v_max,
-            w_max=k * self.w_max,
+            w_max=None if self.w_max is None else k * self.w_max,
             min_self_distance=self.min_self_distance + m.distance,
             min_floor_clearance=self.min_floor_clearance + m.distance,
         )
@@ -113,69 +142,57 @@ class PandaLimits:
         """Field ``name`` as a tensor with the dtype and device of ``like``."""
         return torch.as_tensor(getattr(self, name), dtype=like.dtype, device=like.device)
 
+    def velocity_bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity limits at positions ``q: (..., dof) [rad]``: ``(lower, upper)`` [rad/s],
+        float64 numpy. Constant ``-+dq_max`` unless the position-based rule applies."""
+        q = np.asarray(q, dtype=np.float64)
+        dq_max = np.asarray(self.dq_max)
+        if not self.position_based_velocity:
+            return np.broadcast_to(-dq_max, q.shape), np.broadcast_to(dq_max, q.shape)
+        off, dec = np.asarray(self.dq_offset), np.asarray(self.dq_decel)
 
-# Gaz et al. (RA-L 2019) p-hat set, SPEC section 3: mass, COM (link frame), inertia about
-# the COM in link-frame axes (Ixx, Ixy, Ixz, Iyy, Iyz, Izz).
-_GAZ_MASS = (4.970684, 0.646926, 3.228604, 3.587895, 1.225946, 1.666555, 0.735522)
-_GAZ_COM = ((3.875e-03, 2.081e-03, -4.762e-02), (-3.141e-03, -2.872e-02, 3.495e-03),
-            (2.7518e-02, 3.9252e-02, -6.6502e-02), (-5.317e-02, 1.04419e-01, 2.7454e-02),
-            (-1.1953e-02, 4.1065e-02, -3.8437e-02), (6.0149e-02, -1.4117e-02, -1.0517e-02),
-            (1.0517e-02, -4.252e-03, 6.1597e-02))
-_GAZ_INERTIA = ((7.0337e-01, -1.3900e-04, 6.7720e-03, 7.0661e-01, 1.9169e-02, 9.1170e-03),
-                (7.9620e-03, -3.9250e-03, 1.0254e-02, 2.8110e-02, 7.0400e-04, 2.5995e-02),
-                (3.7242e-02, -4.7610e-03, -1.1396e-02, 3.6155e-02, -1.2805e-02, 1.0830e-02),
-                (2.5853e-02, 7.7960e-03, -1.3320e-03, 1.9552e-02, 8.6410e-03, 2.8323e-02),
-                (3.5549e-02, -2.1170e-03, -4.0370e-03, 2.9474e-02, 2.2900e-04, 8.6270e-03),
-                (1.9640e-03, 1.0900e-04, -1.1580e-03, 4.3540e-03, 3.4100e-04, 5.4330e-03),
-                (1.2516e-02, -4.2800e-04, -1.1960e-03, 1.0027e-02, -7.4100e-04, 4.8150e-03))
+        def envelope(room):
+            return np.minimum(dq_max, np.maximum(0.0, -off + np.sqrt(2.0 * dec * np.maximum(room, 0.0))))
 
-# Self-collision capsules (franka_ros xacros, SPEC section 4): name -> (frame, radius, A, B).
-_CAPSULES = (
-    ("link0", "link0", 0.06, (-0.09, 0.0, 0.06), (-0.06, 0.0, 0.06)),
-    ("link1", "link1", 0.06, (0.0, 0.0, -0.333), (0.0, 0.0, -0.05)),
-    ("link2", "link2", 0.06, (0.0, 0.0, -0.06), (0.0, 0.0, 0.06)),
-    ("link3", "link3", 0.06, (0.0, 0.0, -0.22), (0.0, 0.0, -0.07)),
-    ("link4", "link4", 0.06, (0.0, 0.0, -0.06), (0.0, 0.0, 0.06)),
-    ("link5a", "link5", 0.06, (0.0, 0.0, -0.31), (0.0, 0.0, -0.21)),
-    ("link5b", "link5", 0.025, (0.0, 0.08, -0.20), (0.0, 0.08, -0.06)),
-    ("link6", "link6", 0.05, (0.0, 0.0, -0.07), (0.0, 0.0, 0.01)),
-    ("link7a", "link7", 0.04, (0.0, 0.0, -0.06), (0.0, 0.0, 0.08)),
-    ("link7b", "link7", 0.03, (0.0389, 0.0389, 0.082), (0.0460, 0.0460, 0.082)),
-    ("hand_a", "hand", 0.04, (0.0, -0.05, 0.04), (0.0, 0.05, 0.04)),
-    ("hand_b", "hand", 0.02, (0.0, -0.05, 0.10), (0.0, 0.05, 0.10)),
-)
-# MoveIt's checked link pairs; every capsule of one link against every capsule of the other.
-_CHECKED_LINK_PAIRS = (("link0", "link5"), ("link0", "link6"), ("link0", "link7"),
-                       ("link1", "link5"), ("link1", "link6"), ("link1", "link7"),
-                       ("link2", "link5"), ("link2", "link6"), ("link2", "link7"),
-                       ("link3", "link7"), ("hand", "link0"), ("hand", "link1"),
-                       ("hand", "link2"), ("hand", "link3"))
-# Capsules that must stay above the floor z = 0 (SPEC section 5): link3 to the hand.
-_FLOOR_CAPSULES = ("link3", "link4", "link5a", "link5b", "link6", "link7a", "link7b",
-                   "hand_a", "hand_b")
+        return -envelope(q - np.asarray(self.q_min)), envelope(np.asarray(self.q_max) - q)
 
 
 @dataclass(frozen=True)
-class PandaModel:
-    """Kinematic and inertial parameters of the Panda with its hand (SPEC sections 1, 3, 4)."""
+class ArmModel:
+    """Kinematic and inertial parameters of a 7-joint Franka arm with its hand (SPEC sections 1, 3, 4).
 
-    dh_a: tuple = (0.0, 0.0, 0.0, 0.0825, -0.0825, 0.0, 0.088)  # [m]
-    dh_d: tuple = (0.333, 0.0, 0.316, 0.0, 0.384, 0.0, 0.0)  # [m]
-    dh_alpha: tuple = (0.0, -math.pi / 2, math.pi / 2, math.pi / 2, -math.pi / 2,
-                       math.pi / 2, math.pi / 2)  # [rad]
-    flange_d: float = 0.107  # [m] frame 7 -> flange along z
-    hand_yaw: float = -math.pi / 4  # [rad] flange -> hand about z
-    tcp_d: float = 0.1034  # [m] hand -> TCP along z (libfranka F_T_EE)
-    mass: tuple = _GAZ_MASS  # [kg] links 1-7
-    com: tuple = _GAZ_COM  # [m] in the link frame
-    inertia: tuple = _GAZ_INERTIA  # [kg m^2] about the COM, (Ixx, Ixy, Ixz, Iyy, Iyz, Izz)
-    hand_mass: float = 0.73  # [kg] Franka Hand as a rigid load
-    hand_com: tuple = (-0.01, 0.0, 0.03)  # [m] in the hand frame
-    hand_inertia: tuple = (0.001, 0.0, 0.0, 0.0025, 0.0, 0.0017)  # [kg m^2] about its COM
+    Modified DH per joint, then the flange, hand and TCP offsets; link inertials in the DH link
+    frames; the hand as a rigid load on the flange; the self-collision capsules.
+    """
+
+    dh_a: tuple  # [m]
+    dh_d: tuple  # [m]
+    dh_alpha: tuple  # [rad]
+    flange_d: float  # [m] frame 7 -> flange along z
+    hand_yaw: float  # [rad] flange -> hand about z
+    tcp_d: float  # [m] hand -> TCP along z (libfranka F_T_EE)
+    mass: tuple  # [kg] links 1-7
+    com: tuple  # [m] in the link frame
+    inertia: tuple  # [kg m^2] about the COM, (Ixx, Ixy, Ixz, Iyy, Iyz, Izz)
+    hand_mass: float  # [kg] Franka Hand as a rigid load
+    hand_com: tuple  # [m] in the hand frame
+    hand_inertia: tuple  # [kg m^2] about its COM
+    capsules: tuple  # (name, frame, radius [m], A (3,) [m], B (3,) [m]) in the frame
+    checked_link_pairs: tuple  # (link, link): every capsule of one against every capsule of the other
+    floor_capsules: tuple  # capsule names that must stay above z = 0
     gravity: float = spec.GRAVITY  # [m/s^2] along -z of the world
-    capsules: tuple = _CAPSULES
-    checked_link_pairs: tuple = _CHECKED_LINK_PAIRS
-    floor_capsules: tuple = _FLOOR_CAPSULES
+
+    def __post_init__(self):
+        if len(self.dh_a) != 7 or len(self.dh_d) != 7 or len(self.dh_alpha) != 7:
+            raise ValueError("ArmModel: robot.py models 7-joint arms; the DH table needs 7 rows")
+        for name in ("mass", "com", "inertia"):
+            if len(getattr(self, name)) != 7:
+                raise ValueError(f"ArmModel.{name} needs one entry per link 1-7")
+
+    @property
+    def dof(self) -> int:
+        """Number of joints (7)."""
+        return len(self.dh_a)
 
     def link7_with_hand(self) -> tuple[float, np.ndarray, np.ndarray]:
         """Composite inertial parameters of link 7 plus the rigid hand load.
@@ -203,7 +220,45 @@ def _inertia_matrix(six: tuple) -> np.ndarray:
     return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], dtype=np.float64)
 
 
-PANDA = PandaModel()
+@dataclass(frozen=True)
+class RobotDescription:
+    """One robot as data: its name, arm model, the limits its controller enforces, its ready pose.
+
+    Everything that plans, checks or judges takes one of these (``robots.PANDA``,
+    ``robots.FR3``); every artefact built for it records :attr:`name` and :meth:`fingerprint`.
+    """
+
+    name: str  # "panda", "fr3": what checkpoints, datasets, kernels and logs record
+    model: ArmModel
+    limits: Limits  # nominal: what the judge holds a throw to
+    ready: tuple  # [rad] the common start configuration
+    joint_names: tuple  # names in /joint_states
+    # The measured end-effector (TCP) speed above which the stock arm's safety controller
+    # aborts with cartesian_velocity_violation [m/s]; None where nothing is known.
+    stock_tcp_speed: float | None = None
+    stock_tcp_speed_source: str = ""  # where that number comes from, and how sure it is
+    notes: str = ""  # what a user should know about these limits
+
+    def __post_init__(self):
+        dof = self.model.dof
+        if self.limits.dof != dof or len(self.ready) != dof or len(self.joint_names) != dof:
+            raise ValueError(f"RobotDescription {self.name!r}: limits, ready pose and joint names need "
+                             f"{dof} joints like the arm model")
+
+    @property
+    def dof(self) -> int:
+        """Number of joints."""
+        return self.model.dof
+
+    def fingerprint(self) -> str:
+        """12 hex digits of SHA-256 over the name, arm model and limits (not the notes): two
+        descriptions with equal fingerprints plan and judge alike."""
+        text = repr((self.name, self.model, self.limits, self.ready, self.joint_names))
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+    def with_limits(self, **changes) -> RobotDescription:
+        """The same robot with some limit fields replaced (e.g. ``v_max=2.0``)."""
+        return replace(self, limits=replace(self.limits, **changes))
 
 
 # --------------------------------------------------------------------------------------
@@ -246,7 +301,7 @@ class _Inertials:
     inertia: torch.Tensor  # (7, 3, 3, 1) [kg m^2] about the COM, link axes
 
 
-def _cached(build, model: PandaModel, dtype: torch.dtype, device: torch.device):
+def _cached(build, model: ArmModel, dtype: torch.dtype, device: torch.device):
     """``build(model, dtype, device)``, computed once per key and kept in ``_CACHE``."""
     key = (build.__name__, model, dtype, device)
     if key not in _CACHE:
@@ -254,11 +309,11 @@ def _cached(build, model: PandaModel, dtype: torch.dtype, device: torch.device):
     return _CACHE[key]
 
 
-def _inertials(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _Inertials:
+def _inertials(model: ArmModel, dtype: torch.dtype, device: torch.device) -> _Inertials:
     return _cached(_make_inertials, model, dtype, device)
 
 
-def _make_inertials(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _Inertials:
+def _make_inertials(model: ArmModel, dtype: torch.dtype, device: torch.device) -> _Inertials:
     m7, c7, I7 = model.link7_with_hand()
     mass = np.array(model.mass[:6] + (m7,))
     com = np.array(model.com[:6] + (tuple(c7),))
@@ -280,11 +335,11 @@ class _CapsuleIndex:
     length2: torch.Tensor  # (C, 1) [m^2] squared segment length (capsules are rigid)
 
 
-def _capsule_index(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _CapsuleIndex:
+def _capsule_index(model: ArmModel, dtype: torch.dtype, device: torch.device) -> _CapsuleIndex:
     return _cached(_make_capsule_index, model, dtype, device)
 
 
-def _make_capsule_index(model: PandaModel, dtype: torch.dtype, device: torch.device) -> _CapsuleIndex:
+def _make_capsule_index(model: ArmModel, dtype: torch.dtype, device: torch.device) -> _CapsuleIndex:
     names = [cap[0] for cap in model.capsules]
     link_of = {cap[0]: cap[1] for cap in model.capsules}
     pairs = [(names.index(ci), names.index(cj))
@@ -301,13 +356,13 @@ def _make_capsule_index(model: PandaModel, dtype: torch.dtype, device: torch.dev
     )
 
 
-def build_constants(model: PandaModel, dtype: torch.dtype, device: torch.device) -> None:
+def build_constants(model: ArmModel, dtype: torch.dtype, device: torch.device) -> None:
     """Build the cached model tensors for one dtype/device now, outside any ``torch.compile`` trace."""
     _inertials(model, dtype, device)
     _capsule_index(model, dtype, device)
 
 
-def capsule_pairs(model: PandaModel = PANDA) -> list[tuple[str, str]]:
+def capsule_pairs(model: ArmModel) -> list[tuple[str, str]]:
     """Names of the checked capsule pairs, in the order of :func:`capsule_pair_distances`."""
     names = [cap[0] for cap in model.capsules]
     idx = _capsule_index(model, torch.float64, torch.device("cpu"))
@@ -317,12 +372,12 @@ def capsule_pairs(model: PandaModel = PANDA) -> list[tuple[str, str]]:
 # --------------------------------------------------------------------------------------
 # Input checks
 # --------------------------------------------------------------------------------------
-def check_joints(x: torch.Tensor, name: str = "q") -> torch.Tensor:
-    """Raise a clear ``ValueError`` unless ``x`` is a finite float tensor of shape (..., 7)."""
+def check_joints(x: torch.Tensor, name: str = "q", dof: int = 7) -> torch.Tensor:
+    """Raise a clear ``ValueError`` unless ``x`` is a finite float tensor of shape (..., dof)."""
     if not isinstance(x, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor of shape (..., 7), got {type(x).__name__}")
-    if x.dim() == 0 or x.shape[-1] != N_JOINTS:
-        raise ValueError(f"{name} must have shape (..., 7) (one value per Panda joint), "
+        raise ValueError(f"{name} must be a torch.Tensor of shape (..., {dof}), got {type(x).__name__}")
+    if x.dim() == 0 or x.shape[-1] != dof:
+        raise ValueError(f"{name} must have shape (..., {dof}) (one value per joint), "
                          f"got shape {tuple(x.shape)}")
     if not x.is_floating_point():
         raise ValueError(f"{name} must be a float32 or float64 tensor, got {x.dtype}")
@@ -332,9 +387,10 @@ def check_joints(x: torch.Tensor, name: str = "q") -> torch.Tensor:
 
 
 def check_same_shape(ref: torch.Tensor, *others: tuple[str, torch.Tensor]) -> None:
-    """Check each named tensor like :func:`check_joints` and that it matches ``ref``'s shape and dtype."""
+    """Check each named tensor like :func:`check_joints` (as many joints as ``ref``) and that it
+    matches ``ref``'s shape and dtype."""
     for name, x in others:
-        check_joints(x, name)
+        check_joints(x, name, ref.shape[-1] if ref.dim() else 0)
         if x.shape != ref.shape or x.dtype != ref.dtype:
             raise ValueError(f"{name} must match q: shape {tuple(ref.shape)} {ref.dtype}, "
                              f"got {tuple(x.shape)} {x.dtype}")
@@ -353,6 +409,11 @@ class Kinematics:
     axes: torch.Tensor  # (F, 3, 3, N): axes[f, k] = world coordinates of axis k (x, y, z) of frame f
     origin: torch.Tensor  # (F, 3, N) [m] world position of each frame's origin
     batch_shape: torch.Size  # the leading shape "..." of q
+
+    @property
+    def dof(self) -> int:
+        """Number of joints: every frame but link0, flange, hand and tcp."""
+        return self.axes.shape[0] - 4
 
     @property
     def R_world_frame(self) -> torch.Tensor:
@@ -377,13 +438,13 @@ class Kinematics:
         return x.T.reshape(*self.batch_shape, x.shape[0])
 
 
-def forward_kinematics(q: torch.Tensor, model: PandaModel = PANDA) -> Kinematics:
+def forward_kinematics(q: torch.Tensor, model: ArmModel) -> Kinematics:
     """Poses of all ``FRAMES`` for joint angles ``q: (..., 7) [rad]``."""
-    check_joints(q)
+    check_joints(q, "q", model.dof)
     return _forward_kinematics(_soa(q), q.shape[:-1], model)
 
 
-def _forward_kinematics(qs: torch.Tensor, batch_shape: torch.Size, model: PandaModel) -> Kinematics:
+def _forward_kinematics(qs: torch.Tensor, batch_shape: torch.Size, model: ArmModel) -> Kinematics:
     """Internal FK for ``qs: (7, N)``, without input checks.
 
     Per joint, R_i = R_{i-1} Rx(alpha_i) Rz(q_i) and p_i = p_{i-1} + a_i x_{i-1} + d_i z_i,
@@ -395,7 +456,7 @@ def _forward_kinematics(qs: torch.Tensor, batch_shape: torch.Size, model: PandaM
     Y, Z, p = X.clone(), X.clone(), X.clone()
     X[0], Y[1], Z[2] = 1.0, 1.0, 1.0
     axes, origin = [torch.stack([X, Y, Z])], [p]
-    for i in range(N_JOINTS):
+    for i in range(model.dof):
         ca, sa = math.cos(model.dh_alpha[i]), math.sin(model.dh_alpha[i])
         Ya = ca * Y + sa * Z  # axes of R_{i-1} Rx(alpha_i)
         Z = ca * Z - sa * Y
@@ -431,7 +492,7 @@ def frame_velocity(kin: Kinematics, dq: torch.Tensor, frame: str) -> tuple[torch
     ``(v (..., 3) [m/s], w (..., 3) [rad/s])``. Equals ``jacobian(q, frame) @ dq``,
     computed without forming J.
     """
-    check_joints(dq, "dq")
+    check_joints(dq, "dq", kin.dof)
     if dq.shape[:-1] != kin.batch_shape:
         raise ValueError(f"dq must have shape {(*kin.batch_shape, 7)} like q, got {tuple(dq.shape)}")
     if frame not in FRAMES:
@@ -440,7 +501,7 @@ def frame_velocity(kin: Kinematics, dq: torch.Tensor, frame: str) -> tuple[torch
     return kin.unflatten(v), kin.unflatten(w)
 
 
-def jacobian(q: torch.Tensor, frame: str = "tcp", model: PandaModel = PANDA) -> torch.Tensor:
+def jacobian(q: torch.Tensor, model: ArmModel, frame: str = "tcp") -> torch.Tensor:
     """Analytic geometric Jacobian of ``frame``'s origin, world axes.
 
     ``q: (..., 7) [rad] -> J: (..., 6, 7)``, rows (v_x, v_y, v_z, w_x, w_y, w_z):
@@ -450,16 +511,16 @@ def jacobian(q: torch.Tensor, frame: str = "tcp", model: PandaModel = PANDA) -> 
     z = kin.axes[1:8, 2]  # (7, 3, N)
     J_v = _cross(z, kin.origin[FRAMES.index(frame)] - kin.origin[1:8])
     J = torch.cat([J_v, z], 1)  # (7, 6, N)
-    return J.permute(2, 1, 0).reshape(*kin.batch_shape, 6, N_JOINTS)
+    return J.permute(2, 1, 0).reshape(*kin.batch_shape, 6, model.dof)
 
 
-def tcp_velocity(q: torch.Tensor, dq: torch.Tensor, model: PandaModel = PANDA):
+def tcp_velocity(q: torch.Tensor, dq: torch.Tensor, model: ArmModel):
     """TCP ``(v (..., 3) [m/s], w (..., 3) [rad/s])`` for ``q, dq: (..., 7)``."""
     check_same_shape(q, ("dq", dq))
     return frame_velocity(forward_kinematics(q, model), dq, "tcp")
 
 
-def wrist_velocity(q: torch.Tensor, dq: torch.Tensor, model: PandaModel = PANDA) -> torch.Tensor:
+def wrist_velocity(q: torch.Tensor, dq: torch.Tensor, model: ArmModel) -> torch.Tensor:
     """Linear velocity (..., 3) [m/s] of the wrist, the origin of DH frame 7."""
     check_same_shape(q, ("dq", dq))
     return frame_velocity(forward_kinematics(q, model), dq, "link7")[0]
@@ -468,7 +529,7 @@ def wrist_velocity(q: torch.Tensor, dq: torch.Tensor, model: PandaModel = PANDA)
 # --------------------------------------------------------------------------------------
 # Dynamics
 # --------------------------------------------------------------------------------------
-def _rnea(kin: Kinematics, dqs: torch.Tensor, ddqs: torch.Tensor, model: PandaModel) -> torch.Tensor:
+def _rnea(kin: Kinematics, dqs: torch.Tensor, ddqs: torch.Tensor, model: ArmModel) -> torch.Tensor:
     """Internal RNEA: ``dqs, ddqs: (7, N)`` -> torques (7, N) [N m].
 
     Newton-Euler in world coordinates, vectorised over the links: the outward recursion
@@ -503,13 +564,13 @@ def _rnea(kin: Kinematics, dqs: torch.Tensor, ddqs: torch.Tensor, model: PandaMo
 
 
 def inverse_dynamics_from_kinematics(kin: Kinematics, dq: torch.Tensor, ddq: torch.Tensor,
-                                     model: PandaModel = PANDA) -> torch.Tensor:
+                                     model: ArmModel) -> torch.Tensor:
     """RNEA torques (..., 7) [N m] given ``kin = forward_kinematics(q)`` and dq, ddq: (..., 7)."""
     return kin.unflatten(_rnea(kin, _soa(dq), _soa(ddq), model))
 
 
 def inverse_dynamics(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor,
-                     model: PandaModel = PANDA) -> torch.Tensor:
+                     model: ArmModel) -> torch.Tensor:
     """Rigid-body torques M(q) ddq + C(q, dq) dq + g(q) (no friction).
 
     ``q, dq, ddq: (..., 7) [rad, rad/s, rad/s^2] -> torque: (..., 7) [N m]``.
@@ -518,11 +579,12 @@ def inverse_dynamics(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor,
     return inverse_dynamics_from_kinematics(forward_kinematics(q, model), dq, ddq, model)
 
 
-def mass_matrix(q: torch.Tensor, model: PandaModel = PANDA) -> torch.Tensor:
+def mass_matrix(q: torch.Tensor, model: ArmModel) -> torch.Tensor:
     """Joint-space inertia M(q): ``q: (..., 7) -> (..., 7, 7)`` [kg m^2], by RNEA with unit ddq."""
-    check_joints(q)
-    eye = torch.eye(N_JOINTS, dtype=q.dtype, device=q.device)
-    qb = q.unsqueeze(-2).expand(*q.shape[:-1], N_JOINTS, N_JOINTS)
+    n = model.dof
+    check_joints(q, "q", n)
+    eye = torch.eye(n, dtype=q.dtype, device=q.device)
+    qb = q.unsqueeze(-2).expand(*q.shape[:-1], n, n)
     cols = inverse_dynamics(qb, torch.zeros_like(qb), eye.expand_as(qb).clone(),
                             replace(model, gravity=0.0))
     return cols.transpose(-1, -2)
@@ -564,7 +626,7 @@ def _segment_distance(r: torch.Tensor, d1: torch.Tensor, d2: torch.Tensor, a: to
     return torch.sqrt(dot(diff, diff).clamp_min(1e-18))
 
 
-def _capsule_points(kin: Kinematics, model: PandaModel) -> tuple[torch.Tensor, torch.Tensor]:
+def _capsule_points(kin: Kinematics, model: ArmModel) -> tuple[torch.Tensor, torch.Tensor]:
     """Internal: world end points A, B of every capsule, each (C, 3, N)."""
     ends = ([], [])
     for _, frame, _, *local in model.capsules:
@@ -578,7 +640,7 @@ def _capsule_points(kin: Kinematics, model: PandaModel) -> tuple[torch.Tensor, t
     return torch.stack(ends[0]), torch.stack(ends[1])
 
 
-def capsule_endpoints(kin: Kinematics, model: PandaModel = PANDA):
+def capsule_endpoints(kin: Kinematics, model: ArmModel):
     """World end points ``(A (..., C, 3), B (..., C, 3))`` [m] of the capsules (``model.capsules`` order)."""
     A, B = _capsule_points(kin, model)
     C = A.shape[0]
@@ -586,7 +648,7 @@ def capsule_endpoints(kin: Kinematics, model: PandaModel = PANDA):
             B.permute(2, 0, 1).reshape(*kin.batch_shape, C, 3))
 
 
-def _pair_distances(kin: Kinematics, model: PandaModel) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _pair_distances(kin: Kinematics, model: ArmModel) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Internal: (signed pair distances (P, N), capsule points A, B (C, 3, N))."""
     idx = _capsule_index(model, kin.origin.dtype, kin.origin.device)
     A, B = _capsule_points(kin, model)
@@ -596,7 +658,7 @@ def _pair_distances(kin: Kinematics, model: PandaModel) -> tuple[torch.Tensor, t
     return d - idx.radius[i] - idx.radius[j], A, B
 
 
-def capsule_pair_distances(kin: Kinematics, model: PandaModel = PANDA) -> torch.Tensor:
+def capsule_pair_distances(kin: Kinematics, model: ArmModel) -> torch.Tensor:
     """Signed distance (..., P) [m] of every checked capsule pair (negative = overlap).
 
     Pair names: :func:`capsule_pairs`.
@@ -604,18 +666,18 @@ def capsule_pair_distances(kin: Kinematics, model: PandaModel = PANDA) -> torch.
     return kin.unflatten(_pair_distances(kin, model)[0])
 
 
-def self_distance(kin: Kinematics, model: PandaModel = PANDA) -> torch.Tensor:
+def self_distance(kin: Kinematics, model: ArmModel) -> torch.Tensor:
     """Minimum signed capsule distance (...,) [m] over the checked pairs."""
     return kin.unflatten(_pair_distances(kin, model)[0].amin(0))
 
 
-def _floor_clearance(A: torch.Tensor, B: torch.Tensor, model: PandaModel) -> torch.Tensor:
+def _floor_clearance(A: torch.Tensor, B: torch.Tensor, model: ArmModel) -> torch.Tensor:
     idx = _capsule_index(model, A.dtype, A.device)
     z = torch.minimum(A[idx.floor, 2], B[idx.floor, 2]) - idx.radius[idx.floor]
     return z.amin(0)
 
 
-def floor_clearance(kin: Kinematics, model: PandaModel = PANDA) -> torch.Tensor:
+def floor_clearance(kin: Kinematics, model: ArmModel) -> torch.Tensor:
     """Height (...,) [m] of the lowest capsule surface from link3 to the hand above z = 0.
 
     A segment's lowest point is one of its end points, so this is exact.
@@ -635,7 +697,7 @@ class StateChecks:
 
 
 def state_checks(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, point_frame: str,
-                 model: PandaModel = PANDA) -> StateChecks:
+                 model: ArmModel) -> StateChecks:
     """One pass of FK, velocities, RNEA and capsules for ``qs, dqs, ddqs: (7, N)`` (internal layout).
 
     The hot path of constraint checking: FK and the capsule points are computed once and
@@ -651,11 +713,11 @@ def state_checks(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, point_
 # --------------------------------------------------------------------------------------
 # URDF export (for PyBullet as an independent oracle)
 # --------------------------------------------------------------------------------------
-def urdf_text(model: PandaModel = PANDA, hand_as_link: bool = True) -> str:
+def urdf_text(model: ArmModel, joint_names: tuple, hand_as_link: bool = True) -> str:
     """A URDF of this model's own kinematics and inertials, without meshes.
 
     ``hand_as_link``: the hand load as its own fixed link (True), or folded into link 7
-    with :meth:`PandaModel.link7_with_hand` (False); both must give the same torques.
+    with :meth:`ArmModel.link7_with_hand` (False); both must give the same torques.
 
     Used to check :func:`inverse_dynamics` against PyBullet's Featherstone solver.
     Joint origins come from the DH table: xyz = (a, -sin(alpha) d, cos(alpha) d),
@@ -669,7 +731,7 @@ def urdf_text(model: PandaModel = PANDA, hand_as_link: bool = True) -> str:
 
     zero = inertial(0.0, (0, 0, 0), np.zeros((3, 3)))
     lines = ['<?xml version="1.0"?>\n<robot name="panda_dmmp">', f'<link name="link0">{zero}</link>']
-    for i in range(N_JOINTS):
+    for i in range(model.dof):
         a, d, al = model.dh_a[i], model.dh_d[i], model.dh_alpha[i]
         if i == 6 and not hand_as_link:
             m, c, I = model.link7_with_hand()
@@ -677,7 +739,7 @@ def urdf_text(model: PandaModel = PANDA, hand_as_link: bool = True) -> str:
             m, c, I = model.mass[i], model.com[i], _inertia_matrix(model.inertia[i])
         lines.append(f'<link name="link{i + 1}">{inertial(m, c, I)}</link>')
         lines.append(
-            f'<joint name="{JOINT_NAMES[i]}" type="revolute"><parent link="link{i}"/>'
+            f'<joint name="{joint_names[i]}" type="revolute"><parent link="link{i}"/>'
             f'<child link="link{i + 1}"/><origin xyz="{a:.10g} {-math.sin(al) * d:.10g} '
             f'{math.cos(al) * d:.10g}" rpy="{al:.17g} 0 0"/><axis xyz="0 0 1"/>'
             '<limit lower="-6.3" upper="6.3" effort="1000" velocity="100"/></joint>')

@@ -1,8 +1,8 @@
-"""The throwing task: task space, ballistics, the objective J and the 46-row constraint vector.
+"""The throwing task: task space, the released ball, the objective J and the constraint rows.
 
-Paper Sec. II (J and C), Sec. IV (task set-up, objective, constraints); SPEC sections 2 and 5.
+Paper Sec. II (J and C), Sec. IV (task set-up, objective, constraints); SPEC sections 2, 5 and 9.
 Pure, batched, differentiable functions; the optimisers live in ``trajopt.py`` (trajectory
-optimisation) and ``train.py`` (the learning loops).
+optimisation) and ``train.py`` (the learning loops); the ball's flight in ``ballistics.py``.
 
 Conventions
 -----------
@@ -15,46 +15,44 @@ Conventions
 - The ball leaves the TCP at the release time ``eta`` with the TCP's linear velocity and
   flies without drag. The task error is the distance, in the plane z = h, between the
   point where the ball comes down through z = h and the target.
-- Shape legend: ``...`` any batch shape; L time samples; 7 joints; K = 46 constraint rows.
+- Shape legend: ``...`` any batch shape; L time samples; 7 joints; K constraint rows
+  (:func:`row_layout`: 46 for the Panda, 52 for the FR3).
 
-The constraint rows (``C <= 0`` is feasible), each normalised to be dimensionless:
+The constraint rows (``C <= 0`` is feasible), each normalised to be dimensionless, come from
+the categories of :data:`REGISTRY`, in this row order; a category whose limit a robot lacks
+has no rows:
 
-===========  ======  ==========================================================
-rows         cat.    value
-===========  ======  ==========================================================
-0-6          JL      (q - q_max) / half range
-7-13         JL      (q_min - q) / half range
-14-20        JVL     |dq| / dq_max - 1
-21-27        JAL     |ddq| / ddq_max - 1
-28-34        JJL     |dddq| / dddq_max - 1
-35-41        JTL     |torque| / torque_max - 1, RNEA (no friction)
-42           CVL     |v_point| / v_max - 1, point = wrist by default (SPEC section 2)
-43           CVL     |w_hand| / w_max - 1
-44           COL     (d_min - min capsule self-distance) / 0.1 m
-45           FLR     (c_min - lowest capsule above the floor) / 0.1 m
-===========  ======  ==========================================================
+======  ================================================================  =============
+cat.    value                                                             rows
+======  ================================================================  =============
+JL      (q - q_max) / half range, then (q_min - q) / half range            14
+JVL     |dq| / dq_max - 1                                                 7
+JAL     |ddq| / ddq_max - 1                                               7
+JJL     |dddq| / dddq_max - 1                                             7
+JTL     |torque| / torque_max - 1, RNEA (no friction)                     7
+CVL     |v_point| / v_max - 1 (Panda: wrist, SPEC 2; FR3: TCP, SPEC 9);   1 + (w_max set)
+        |w_hand| / w_max - 1 where the robot limits it
+COL     (d_min - min capsule self-distance) / 0.1 m                       1
+FLR     (c_min - lowest capsule above the floor) / 0.1 m                  1
+PVL     libfranka's position-based velocity limit (FR3)                   7 where set
+======  ================================================================  =============
 
 The limits passed in decide nominal vs. safety-margined: solvers pass
-``robot.PandaLimits().with_margin()`` (:func:`solver_limits`), evaluation the nominal
-``robot.PandaLimits()``.
+:func:`solver_limits` of the robot's description, evaluation its nominal ``limits``.
 """
 
 from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 
+import ballistics
 import robot
 import spec
 
-N_CONSTRAINTS = 46
-CATEGORIES = ("JL", "JVL", "JAL", "JJL", "CVL", "JTL", "COL", "FLR")
-CATEGORY_ROWS = {
-    "JL": slice(0, 14), "JVL": slice(14, 21), "JAL": slice(21, 28), "JJL": slice(28, 35),
-    "JTL": slice(35, 42), "CVL": slice(42, 44), "COL": slice(44, 45), "FLR": slice(45, 46),
-}
 DISTANCE_SCALE = 0.1  # [m] one unit of the COL and FLR rows
 SUCCESS_TOLERANCE = spec.SUCCESS_TOLERANCE  # [m] 0.04: a throw succeeds below this error (paper Sec. IV-C)
 _POINT_FRAME = {"wrist": "link7", "flange": "flange", "tcp": "tcp"}
@@ -137,7 +135,7 @@ def rotate_joint1(q: torch.Tensor, theta: torch.Tensor | float) -> torch.Tensor:
     ``q: (..., 7) [rad]``, ``theta``: float or broadcastable to ``q[..., 0]``. Returns a new
     tensor; joint 1's limits are checked by the constraint rows of the result.
     """
-    robot.check_joints(q)
+    robot.check_joints(q, "q", q.shape[-1] if q.dim() else 7)
     theta = torch.as_tensor(theta, dtype=q.dtype, device=q.device)
     offset = torch.zeros_like(q)
     offset[..., 0] = theta
@@ -145,46 +143,10 @@ def rotate_joint1(q: torch.Tensor, theta: torch.Tensor | float) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------------------
-# Ballistics and the objective
+# The released ball and the objective (the flight itself: ``ballistics.py``)
 # --------------------------------------------------------------------------------------
-@dataclass
-class Crossing:
-    """Where a ball comes down through z = h, or its continuous surrogate."""
-
-    point: torch.Tensor  # (..., 3) [m] crossing point; surrogate point where it never crosses
-    time: torch.Tensor  # (...,) [s] flight time to that point
-    crosses: torch.Tensor  # (...,) bool: the ball really comes down through z = h
-
-
-def ballistic_crossing(p: torch.Tensor, v: torch.Tensor, h: torch.Tensor | float,
-                       gravity: float = spec.GRAVITY) -> Crossing:
-    """Drag-free flight from release position ``p`` and velocity ``v``, both (..., 3).
-
-    The ball comes down through z = h at the larger root of p_z + v_z t - g t^2 / 2 = h,
-    t* = (v_z + sqrt(D)) / g with D = v_z^2 + 2 g (p_z - h), when D >= 0 and t* > 0.
-    Otherwise it never does; the surrogate then takes t* = max(0, v_z / g), the apex (or
-    the release point if the ball already falls below h). The surrogate point lies below
-    z = h, so the task error (:func:`task_error`) keeps the height deficit and the
-    optimiser is pushed to throw higher. At D = 0 both branches give the same point, so
-    the error is continuous across the boundary.
-    """
-    _check_vec3(p, "p")
-    _check_vec3(v, "v")
-    h = torch.as_tensor(h, dtype=p.dtype, device=p.device)
-    vz = v[..., 2]
-    D = vz * vz + 2.0 * gravity * (p[..., 2] - h)
-    # sqrt clamped away from 0 so that its gradient stays finite at the boundary.
-    root = torch.sqrt(D.clamp_min(1e-12))
-    t_cross = (vz + root) / gravity
-    crosses = (D >= 0) & (t_cross > 0)
-    t_star = torch.where(D >= 0, t_cross, vz / gravity).clamp_min(0.0)
-    drop = torch.zeros_like(p)
-    drop[..., 2] = 0.5 * gravity
-    point = p + v * t_star.unsqueeze(-1) - drop * (t_star * t_star).unsqueeze(-1)
-    return Crossing(point=point, time=t_star, crosses=crosses)
-
-
-def release_state(q_eta: torch.Tensor, dq_eta: torch.Tensor, model: robot.PandaModel = robot.PANDA):
+def release_state(q_eta: torch.Tensor, dq_eta: torch.Tensor,
+                  model: robot.ArmModel) -> tuple[torch.Tensor, torch.Tensor]:
     """TCP position (..., 3) [m] and linear velocity (..., 3) [m/s] at release, for (..., 7) inputs."""
     robot.check_same_shape(q_eta, ("dq_eta", dq_eta))
     kin = robot.forward_kinematics(q_eta, model)
@@ -192,23 +154,21 @@ def release_state(q_eta: torch.Tensor, dq_eta: torch.Tensor, model: robot.PandaM
     return kin.frame("tcp")[1], v
 
 
-def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
-               model: robot.PandaModel = robot.PANDA, task_space: TaskSpace | None = TaskSpace(),
+def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, model: robot.ArmModel,
+               task_space: TaskSpace | None = TaskSpace(),
                gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance (...,) [m] from the ball's crossing of z = h to the target, and ``crosses`` (...,).
 
     ``q_eta, dq_eta: (..., 7)`` release state, ``tau: (..., 3)`` target (broadcast). Where the
     ball never comes down through z = h the distance is the surrogate of
-    :func:`ballistic_crossing` and ``crosses`` is False. ``task_space=None`` skips the check
+    ``ballistics.crossing`` and ``crosses`` is False. ``task_space=None`` skips the check
     that tau is a served target.
     """
     _check_vec3(tau, "tau")
     if task_space is not None:
         task_space.check(tau)
     p, v = release_state(q_eta, dq_eta, model)
-    cross = ballistic_crossing(p, v, tau[..., 2], gravity)
-    err = cross.point - tau
-    return torch.sqrt((err * err).sum(-1).clamp_min(1e-18)), cross.crosses
+    return ballistics.landing_error(p, v, tau, gravity)
 
 
 @dataclass(frozen=True)
@@ -233,15 +193,14 @@ class Objective:
 
 
 def objective(q_eta: torch.Tensor, dq_eta: torch.Tensor, dddq: torch.Tensor, t: torch.Tensor,
-              tau: torch.Tensor, config: ObjectiveConfig = ObjectiveConfig(),
-              model: robot.PandaModel = robot.PANDA,
+              tau: torch.Tensor, model: robot.ArmModel, config: ObjectiveConfig = ObjectiveConfig(),
               task_space: TaskSpace | None = TaskSpace()) -> Objective:
     """The paper's J for a batch of throws.
 
     ``q_eta, dq_eta: (..., 7)`` release state; ``dddq: (..., L, 7) [rad/s^3]`` jerk on the
     time grid ``t: (L,) [s]`` (trapezoidal integral); ``tau: (..., 3)`` targets.
     """
-    robot.check_joints(dddq, "dddq")
+    robot.check_joints(dddq, "dddq", model.dof)
     if t.dim() != 1 or t.shape[0] != dddq.shape[-2] or t.shape[0] < 2:
         raise ValueError(f"t must be a 1-D time grid of the L = {dddq.shape[-2]} jerk samples "
                          f"(L >= 2), got shape {tuple(t.shape)}")
@@ -253,11 +212,13 @@ def objective(q_eta: torch.Tensor, dq_eta: torch.Tensor, dddq: torch.Tensor, t: 
 
 
 # --------------------------------------------------------------------------------------
-# Constraints
+# Constraints: a registry of row categories
 # --------------------------------------------------------------------------------------
-def solver_limits() -> robot.PandaLimits:
-    """The safety-margined limits that TO, TMO and rejection sampling use (SPEC section 2)."""
-    return robot.PandaLimits().with_margin(robot.SafetyMargin())
+def solver_limits(description: robot.RobotDescription,
+                  margin: robot.SafetyMargin | None = None) -> robot.Limits:
+    """The safety-margined limits that TO, TMO and rejection sampling use (SPEC section 2):
+    ``description.limits`` shrunk by ``margin`` (default ``robot.SafetyMargin()``)."""
+    return description.limits.with_margin(robot.SafetyMargin() if margin is None else margin)
 
 
 def _safe_norm(x: torch.Tensor) -> torch.Tensor:
@@ -265,73 +226,166 @@ def _safe_norm(x: torch.Tensor) -> torch.Tensor:
     return torch.sqrt((x * x).sum(0) + 1e-18)
 
 
-def constraint_vector(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
-                      limits: robot.PandaLimits, model: robot.PandaModel = robot.PANDA,
-                      compiled: bool = False, kernel=None) -> torch.Tensor:
-    """The 46 normalised constraint rows C(q, dq, ddq, dddq) <= 0 (rows in the module docstring).
+@dataclass
+class RowInputs:
+    """What a category's rows are computed from, for N states in the internal layout."""
 
-    ``q, dq, ddq, dddq: (..., 7)`` -> ``(..., 46)``. FK runs once per state and is shared
-    by the Cartesian, torque, collision and floor rows (``robot.state_checks``).
+    qs: torch.Tensor  # (7, N) [rad]
+    dqs: torch.Tensor  # (7, N) [rad/s]
+    ddqs: torch.Tensor  # (7, N) [rad/s^2]
+    dddqs: torch.Tensor  # (7, N) [rad/s^3]
+    sc: robot.StateChecks  # FK, RNEA and capsule quantities of the same states
+
+
+@dataclass(frozen=True)
+class RowCategory:
+    """One kind of constraint row: how many rows it has for some limits, and their values.
+
+    ``count(limits)`` is 0 where the robot has no such limit (the category is absent).
+    ``rows(x, limits) -> (count, N)``, normalised and dimensionless, <= 0 satisfied.
+    """
+
+    name: str  # the Table I column
+    meaning: str
+    count: Callable[[robot.Limits], int]
+    rows: Callable[[RowInputs, robot.Limits], torch.Tensor]
+
+
+def _lim(limits: robot.Limits, name: str, like: torch.Tensor) -> torch.Tensor:
+    """(dof, 1) limit column broadcasting over N states."""
+    return limits.tensor(name, like)[:, None]
+
+
+def _position_rows(x: RowInputs, limits: robot.Limits) -> torch.Tensor:
+    q_lo, q_hi = _lim(limits, "q_min", x.qs), _lim(limits, "q_max", x.qs)
+    half = 0.5 * (q_hi - q_lo)
+    return torch.cat([(x.qs - q_hi) / half, (q_lo - x.qs) / half], 0)
+
+
+def _position_based_velocity_rows(x: RowInputs, limits: robot.Limits) -> torch.Tensor:
+    """max(dq - v_up(q), v_lo(q) - dq) / dq_max with libfranka's envelope
+    v_up = min(dq_max, max(0, -offset + sqrt(2 decel (q_max - q)))), v_lo mirrored at q_min."""
+    dq_max, off, dec = (_lim(limits, n, x.qs) for n in ("dq_max", "dq_offset", "dq_decel"))
+
+    def envelope(room: torch.Tensor) -> torch.Tensor:
+        return torch.minimum(dq_max, torch.relu(-off + torch.sqrt((2.0 * dec * room).clamp_min(1e-9))))
+
+    v_up = envelope(_lim(limits, "q_max", x.qs) - x.qs)
+    v_lo = -envelope(x.qs - _lim(limits, "q_min", x.qs))
+    return torch.maximum(x.dqs - v_up, v_lo - x.dqs) / dq_max
+
+
+def _cartesian_rows(x: RowInputs, limits: robot.Limits) -> torch.Tensor:
+    rows = [_safe_norm(x.sc.v_point) / limits.v_max - 1.0]
+    if limits.w_max is not None:
+        rows.append(_safe_norm(x.sc.w_hand) / limits.w_max - 1.0)
+    return torch.stack(rows)
+
+
+# In row order. A new rule is one entry here: the kernels, the margins, the checks and the
+# tables follow from it.
+REGISTRY = (
+    RowCategory("JL", "(q - q_max) / half range, then (q_min - q) / half range",
+                lambda lim: 2 * lim.dof, _position_rows),
+    RowCategory("JVL", "|dq| / dq_max - 1", lambda lim: lim.dof,
+                lambda x, lim: x.dqs.abs() / _lim(lim, "dq_max", x.qs) - 1.0),
+    RowCategory("JAL", "|ddq| / ddq_max - 1", lambda lim: lim.dof,
+                lambda x, lim: x.ddqs.abs() / _lim(lim, "ddq_max", x.qs) - 1.0),
+    RowCategory("JJL", "|dddq| / dddq_max - 1", lambda lim: lim.dof,
+                lambda x, lim: x.dddqs.abs() / _lim(lim, "dddq_max", x.qs) - 1.0),
+    RowCategory("JTL", "|torque| / torque_max - 1, RNEA (no friction)", lambda lim: lim.dof,
+                lambda x, lim: x.sc.torque.abs() / _lim(lim, "torque_max", x.qs) - 1.0),
+    RowCategory("CVL", "|v_point| / v_max - 1, then |w_hand| / w_max - 1 where w_max is set",
+                lambda lim: 1 + (lim.w_max is not None), _cartesian_rows),
+    RowCategory("COL", "(d_min - min capsule self-distance) / 0.1 m", lambda lim: 1,
+                lambda x, lim: ((lim.min_self_distance - x.sc.self_distance) / DISTANCE_SCALE)[None]),
+    RowCategory("FLR", "(c_min - lowest capsule above the floor) / 0.1 m", lambda lim: 1,
+                lambda x, lim: ((lim.min_floor_clearance - x.sc.floor_clearance) / DISTANCE_SCALE)[None]),
+    RowCategory("PVL", "position-based velocity limit: max(dq - v_up(q), v_lo(q) - dq) / dq_max",
+                lambda lim: lim.dof if lim.position_based_velocity else 0, _position_based_velocity_rows),
+)
+# The order of Table I's columns (the paper's, with this project's PVL and FLR).
+TABLE_ORDER = ("JL", "JVL", "PVL", "JAL", "JJL", "CVL", "JTL", "COL", "FLR")
+
+
+@dataclass(frozen=True)
+class RowLayout:
+    """Where each present category's rows sit in the constraint vector of some limits."""
+
+    n: int  # K, the number of rows
+    rows: dict  # category -> slice of its rows
+    categories: tuple  # present categories, in TABLE_ORDER
+
+    def slice(self, category: str) -> slice:
+        """The rows of ``category``; ``KeyError`` naming the present ones when it is absent."""
+        if category not in self.rows:
+            raise KeyError(f"no {category!r} rows for these limits; present: {', '.join(self.categories)}")
+        return self.rows[category]
+
+
+@functools.cache
+def row_layout(limits: robot.Limits) -> RowLayout:
+    """The :class:`RowLayout` of ``limits``: which categories of :data:`REGISTRY` apply, in row order."""
+    rows, start = {}, 0
+    for cat in REGISTRY:
+        k = cat.count(limits)
+        if k:
+            rows[cat.name] = slice(start, start + k)
+            start += k
+    return RowLayout(n=start, rows=rows, categories=tuple(c for c in TABLE_ORDER if c in rows))
+
+
+def constraint_vector(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
+                      limits: robot.Limits, model: robot.ArmModel,
+                      compiled: bool = False, kernel: Callable | None = None) -> torch.Tensor:
+    """The K normalised constraint rows C(q, dq, ddq, dddq) <= 0 of ``limits`` (:func:`row_layout`).
+
+    ``q, dq, ddq, dddq: (..., 7)`` -> ``(..., K)`` (K = 46 for the Panda). FK runs once per state
+    and is shared by the Cartesian, torque, collision and floor rows (``robot.state_checks``).
     ``compiled=True`` runs the same code through ``torch.compile`` (about 5x faster on a
     CPU; the first call in a process compiles for a few seconds, longer on a cold cache).
     ``kernel``: a compiled :func:`constraint_rows` for these very limits and model (an
     AOTInductor package, ``kernels.Kernels.rows32``), used instead of both.
     """
     robot.check_same_shape(q, ("dq", dq), ("ddq", ddq), ("dddq", dddq))
-    states = [x.reshape(-1, robot.N_JOINTS).T.contiguous() for x in (q, dq, ddq, dddq)]
+    robot.check_joints(q, "q", model.dof)
+    states = [x.reshape(-1, model.dof).T.contiguous() for x in (q, dq, ddq, dddq)]
     if kernel is not None:
         rows = kernel(*states)
     elif compiled:
         robot.build_constants(model, q.dtype, q.device)
         rows = _compiled_rows()(*states, limits, model)
     else:
-        rows = constraint_rows(*states, limits, model)  # (46, N)
-    return rows.T.reshape(*q.shape[:-1], N_CONSTRAINTS)
+        rows = constraint_rows(*states, limits, model)  # (K, N)
+    return rows.T.reshape(*q.shape[:-1], row_layout(limits).n)
+
+
+def _rows_of(x: RowInputs, limits: robot.Limits) -> torch.Tensor:
+    """Rows (K, N) of every category that applies to ``limits``, in row order."""
+    return torch.cat([cat.rows(x, limits) for cat in REGISTRY if cat.count(limits)], 0)
 
 
 def constraint_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
-                    limits: robot.PandaLimits, model: robot.PandaModel = robot.PANDA) -> torch.Tensor:
-    """Rows (46, N) for states in the internal layout, each (7, N) (what the kernels compile)."""
+                    limits: robot.Limits, model: robot.ArmModel) -> torch.Tensor:
+    """Rows (K, N) for states in the internal layout, each (7, N) (what the kernels compile)."""
     sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model)
-    return _rows_of(qs, dqs, ddqs, dddqs, sc, limits)
-
-
-def _rows_of(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
-             sc: robot.StateChecks, limits: robot.PandaLimits) -> torch.Tensor:
-    """Rows (46, N) from the states (each (7, N)) and their FK/RNEA/capsule quantities ``sc``."""
-    def lim(name: str) -> torch.Tensor:  # (7, 1), broadcasting over the N states
-        return limits.tensor(name, qs)[:, None]
-
-    q_lo, q_hi = lim("q_min"), lim("q_max")
-    half = 0.5 * (q_hi - q_lo)
-    return torch.cat([
-        (qs - q_hi) / half,
-        (q_lo - qs) / half,
-        dqs.abs() / lim("dq_max") - 1.0,
-        ddqs.abs() / lim("ddq_max") - 1.0,
-        dddqs.abs() / lim("dddq_max") - 1.0,
-        sc.torque.abs() / lim("torque_max") - 1.0,
-        torch.stack([_safe_norm(sc.v_point) / limits.v_max - 1.0,
-                     _safe_norm(sc.w_hand) / limits.w_max - 1.0,
-                     (limits.min_self_distance - sc.self_distance) / DISTANCE_SCALE,
-                     (limits.min_floor_clearance - sc.floor_clearance) / DISTANCE_SCALE]),
-    ], 0)
+    return _rows_of(RowInputs(qs, dqs, ddqs, dddqs, sc), limits)
 
 
 @dataclass
 class StateReport:
     """One pass over N states: the verdict rows, the nominal margins and the torques."""
 
-    rows: torch.Tensor  # (N, 46) normalised rows against the checked (margined) limits, <= 0 satisfied
-    nominal_worst: torch.Tensor  # (8,) each category's worst row (CATEGORIES order), nominal limits
+    rows: torch.Tensor  # (N, K) normalised rows against the checked (margined) limits, <= 0 satisfied
+    nominal_worst: torch.Tensor  # (n_cat,) each category's worst row (layout order), nominal limits
     torque: torch.Tensor  # (N, 7) [N m] rigid-body inverse dynamics (RNEA, no friction)
 
 
 def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
-                 limits: robot.PandaLimits, nominal: robot.PandaLimits | None = None,
-                 model: robot.PandaModel = robot.PANDA, kernel=None) -> StateReport:
-    """The constraint rows against ``limits``, the per-category worst against ``nominal``
-    (default ``robot.PandaLimits()``) and the torques, from one pass of FK, RNEA and capsules.
+                 limits: robot.Limits, nominal: robot.Limits, model: robot.ArmModel,
+                 kernel: Callable | None = None) -> StateReport:
+    """The constraint rows against ``limits``, the per-category worst against ``nominal`` and the
+    torques, from one pass of FK, RNEA and capsules.
 
     ``q, dq, ddq, dddq: (N, 7)`` [rad, rad/s, rad/s^2, rad/s^3] -> :class:`StateReport`. The
     rows equal :func:`constraint_vector` with ``limits``; the torques equal
@@ -340,12 +394,14 @@ def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: tor
     compiled :func:`state_report_rows` for these limits and model (``kernels.Kernels.report64``).
     """
     robot.check_same_shape(q, ("dq", dq), ("ddq", ddq), ("dddq", dddq))
-    if q.ndim != 2 or q.shape[-1] != robot.N_JOINTS:
-        raise ValueError(f"q must have shape (N, 7), got {tuple(q.shape)}")
-    nominal = robot.PandaLimits() if nominal is None else nominal
+    if q.ndim != 2 or q.shape[-1] != model.dof:
+        raise ValueError(f"q must have shape (N, {model.dof}), got {tuple(q.shape)}")
     if nominal.cartesian_point != limits.cartesian_point:
         raise ValueError(f"limits and nominal must limit the same Cartesian point, got "
                          f"{limits.cartesian_point!r} and {nominal.cartesian_point!r}")
+    if row_layout(nominal).categories != row_layout(limits).categories:
+        raise ValueError("limits and nominal must have the same constraint categories, got "
+                         f"{row_layout(limits).categories} and {row_layout(nominal).categories}")
     states = [x.T.contiguous() for x in (q, dq, ddq, dddq)]
     if kernel is not None:
         rows, nominal_worst, torque = kernel(*states)
@@ -355,39 +411,45 @@ def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: tor
 
 
 def state_report_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
-                      limits: robot.PandaLimits, nominal: robot.PandaLimits,
-                      model: robot.PandaModel = robot.PANDA) -> tuple[torch.Tensor, ...]:
-    """:func:`state_report` in the internal layout (each state ``(7, N)``): rows ``(46, N)``,
-    nominal worst ``(8,)``, torques ``(7, N)`` (what the kernels compile)."""
+                      limits: robot.Limits, nominal: robot.Limits,
+                      model: robot.ArmModel) -> tuple[torch.Tensor, ...]:
+    """:func:`state_report` in the internal layout (each state ``(7, N)``): rows ``(K, N)``,
+    nominal worst ``(n_cat,)``, torques ``(7, N)`` (what the kernels compile)."""
     sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model)
-    rows = _rows_of(qs, dqs, ddqs, dddqs, sc, limits)
-    nominal_worst = category_worst(_rows_of(qs, dqs, ddqs, dddqs, sc, nominal).amax(1))
+    x = RowInputs(qs, dqs, ddqs, dddqs, sc)
+    rows = _rows_of(x, limits)
+    nominal_worst = category_worst(_rows_of(x, nominal).amax(1), nominal)
     return rows, nominal_worst, sc.torque
 
 
 @functools.cache
-def _compiled_rows():
+def _compiled_rows() -> Callable:
     # Built on first use, never at import. dynamic=True: one compilation serves every N.
     return torch.compile(constraint_rows, dynamic=True)
 
 
-def category_worst(C: torch.Tensor) -> torch.Tensor:
-    """Worst (largest) row of each category: ``C: (..., 46) -> (..., 8)`` in ``CATEGORIES`` order."""
-    if C.shape[-1] != N_CONSTRAINTS:
-        raise ValueError(f"C must have {N_CONSTRAINTS} rows in its last dimension, got {C.shape[-1]}")
-    return torch.stack([C[..., CATEGORY_ROWS[c]].amax(-1) for c in CATEGORIES], -1)
+def category_worst(C: torch.Tensor, limits: robot.Limits) -> torch.Tensor:
+    """Worst (largest) row of each category: ``C: (..., K) -> (..., n_cat)`` in the order of
+    ``row_layout(limits).categories``."""
+    layout = row_layout(limits)
+    if C.shape[-1] != layout.n:
+        raise ValueError(f"C must have {layout.n} rows in its last dimension, got {C.shape[-1]}")
+    return torch.stack([C[..., layout.rows[c]].amax(-1) for c in layout.categories], -1)
 
 
 @dataclass
 class Satisfaction:
     """Per-category satisfaction of whole trajectories (every time sample), paper Table I."""
 
-    ok: torch.Tensor  # (..., 8) bool, columns in CATEGORIES order
-    worst: torch.Tensor  # (..., 8) worst normalised row value over time (<= 0 is satisfied)
+    ok: torch.Tensor  # (..., n_cat) bool, columns in ``categories`` order
+    worst: torch.Tensor  # (..., n_cat) worst normalised row value over time (<= 0 is satisfied)
+    categories: tuple  # the present categories (``row_layout(limits).categories``)
 
     def __getitem__(self, category: str) -> torch.Tensor:
         """``sat["JVL"]``: (...,) bool."""
-        return self.ok[..., CATEGORIES.index(category)]
+        if category not in self.categories:
+            raise KeyError(f"no {category!r} category here; present: {', '.join(self.categories)}")
+        return self.ok[..., self.categories.index(category)]
 
     @property
     def all(self) -> torch.Tensor:
@@ -396,19 +458,17 @@ class Satisfaction:
 
 
 def satisfaction(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
-                 limits: robot.PandaLimits | None = None,
-                 model: robot.PandaModel = robot.PANDA) -> Satisfaction:
+                 limits: robot.Limits, model: robot.ArmModel) -> Satisfaction:
     """Check trajectories ``(..., L, 7)`` sampled at L times against ``limits``.
 
-    ``limits=None`` means the nominal ``robot.PandaLimits()``, as evaluation uses. A
-    category is satisfied when all its rows are <= 0 at every one of the L samples; the
-    caller chooses the time grid (evaluation uses a dense one).
+    Evaluation passes the robot's nominal ``description.limits``. A category is satisfied
+    when all its rows are <= 0 at every one of the L samples; the caller chooses the time grid
+    (evaluation uses a dense one).
     """
     if q.dim() < 2:
         raise ValueError(f"q must have shape (..., L, 7) (a trajectory of L samples), got {tuple(q.shape)}")
-    limits = robot.PandaLimits() if limits is None else limits
-    worst = category_worst(constraint_vector(q, dq, ddq, dddq, limits, model)).amax(-2)
-    return Satisfaction(ok=worst <= 0.0, worst=worst)
+    worst = category_worst(constraint_vector(q, dq, ddq, dddq, limits, model), limits).amax(-2)
+    return Satisfaction(ok=worst <= 0.0, worst=worst, categories=row_layout(limits).categories)
 
 
 # --------------------------------------------------------------------------------------
@@ -421,23 +481,25 @@ class ThrowMetrics:
     error: torch.Tensor  # (B,) [m] landing error (the surrogate where the ball never crosses z = h)
     crosses: torch.Tensor  # (B,) bool: the ball comes down through the target height
     success: torch.Tensor  # (B,) bool: crosses and error < tolerance
-    ok: torch.Tensor  # (B, 8) bool per category, CATEGORIES order, every time sample
+    ok: torch.Tensor  # (B, n_cat) bool per category, ``categories`` order, every time sample
+    categories: tuple = ()  # the category names of the columns of ``ok``
 
 
 def throw_metrics(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
                   q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
-                  limits: robot.PandaLimits | None = None, tolerance: float = SUCCESS_TOLERANCE,
-                  model: robot.PandaModel = robot.PANDA) -> ThrowMetrics:
+                  limits: robot.Limits, model: robot.ArmModel,
+                  tolerance: float = SUCCESS_TOLERANCE) -> ThrowMetrics:
     """Success, landing error and per-category satisfaction of throws (paper Sec. IV-C).
 
     ``q .. dddq: (B, L, 7)`` on the caller's time grid; ``q_eta, dq_eta: (B, 7)`` the
     release state; ``tau: (3,)`` or ``(B, 3)`` [m] the target. A throw succeeds when the
     ball comes down through z = h within ``tolerance`` of the target; the categories are
-    judged against ``limits`` (None: nominal) at every sample.
+    judged against ``limits`` (evaluation: the robot's nominal limits) at every sample.
     """
     sat = satisfaction(q, dq, ddq, dddq, limits, model)
     err, crosses = task_error(q_eta, dq_eta, tau.to(q_eta).expand(q_eta.shape[0], 3), model, task_space=None)
-    return ThrowMetrics(error=err, crosses=crosses, success=crosses & (err < tolerance), ok=sat.ok)
+    return ThrowMetrics(error=err, crosses=crosses, success=crosses & (err < tolerance), ok=sat.ok,
+                        categories=sat.categories)
 
 
 def summarise(parts: list[ThrowMetrics]) -> dict:
@@ -448,9 +510,12 @@ def summarise(parts: list[ThrowMetrics]) -> dict:
     if not parts:
         return {"n": 0}
     success = torch.cat([p.success for p in parts]).double()
-    ok = torch.cat([p.ok for p in parts])  # (N, 8) bool
+    ok = torch.cat([p.ok for p in parts])  # (N, n_cat) bool
     row = {"n": int(success.numel()), "SR": 100 * float(success.mean()),
            "Error": float(torch.cat([p.error for p in parts]).double().mean())}
-    row.update({c: 100 * float(ok[:, i].double().mean()) for i, c in enumerate(CATEGORIES)})
+    categories = parts[0].categories
+    if any(p.categories != categories for p in parts):
+        raise ValueError("summarise: the batches were judged against different constraint categories")
+    row.update({c: 100 * float(ok[:, i].double().mean()) for i, c in enumerate(categories)})
     row["All"] = 100 * float(ok.all(1).double().mean())  # every category at once
     return row

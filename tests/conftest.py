@@ -11,7 +11,9 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import planlog  # noqa: E402
+import ballistics  # noqa: E402
 import robot  # noqa: E402
+import robots  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
 
@@ -71,7 +73,7 @@ def stock_panda(bullet):
     return p.loadURDF(path, useFixedBase=True, physicsClientId=client)
 
 
-def random_configurations(n: int, seed: int, limits: robot.PandaLimits = robot.PandaLimits()) -> np.ndarray:
+def random_configurations(n: int, seed: int, limits: robot.Limits = robots.PANDA.limits) -> np.ndarray:
     """(n, 7) [rad] uniform within the nominal joint limits."""
     rng = np.random.default_rng(seed)
     return rng.uniform(limits.q_min, limits.q_max, size=(n, 7))
@@ -123,9 +125,9 @@ def throw_log(dataset, i: int, rate: float = 1000.0, speed: float = 1.0, shift=(
     st = trajopt.evaluate(params, t * speed)
     q, dq, ddq, dddq = (x[0].numpy() * speed ** k for k, x in enumerate((st.q, st.dq, st.ddq, st.dddq)))
     q_eta, dq_eta = trajopt.release(params)
-    p, v = tt.release_state(q_eta, dq_eta * speed)
+    p, v = tt.release_state(q_eta, dq_eta * speed, robots.PANDA.model)
     tau = dataset.tau[i].double()
-    landing = tt.ballistic_crossing(p, v, tau[2]).point[0]
+    landing = ballistics.crossing(p, v, tau[2]).point[0]
     plan = planlog.PlanMessage(
         stamp=0.0, target=tuple((tau.numpy() + np.array(shift)).tolist()),
         release_time=float(params.eta[0]) / speed, release_position=tuple(p[0].tolist()),
@@ -145,9 +147,10 @@ def far_throw_path(dataset, tmp_path_factory):
 def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.ndarray) -> float:
     """TCP from FK, its velocity from the Jacobian, then the closed-form ballistic descent through z = h."""
     q, dq = torch.tensor(q_eta, dtype=torch.float64), torch.tensor(dq_eta, dtype=torch.float64)
-    p = robot.forward_kinematics(q).frame("tcp")[1].numpy()
-    v = (robot.jacobian(q, "tcp")[:3] @ dq).numpy()
-    g, h = robot.PANDA.gravity, target[2]
+    model = robots.PANDA.model
+    p = robot.forward_kinematics(q, model).frame("tcp")[1].numpy()
+    v = (robot.jacobian(q, model, "tcp")[:3] @ dq).numpy()
+    g, h = 9.81, target[2]  # SPEC section 3, written out: an independent answer
     disc = v[2] ** 2 + 2 * g * (p[2] - h)
     assert disc >= 0, "the ball never reaches the target height"
     t = (v[2] + math.sqrt(disc)) / g
