@@ -15,8 +15,8 @@ Conventions
   the z axis of frame i. The URDF link frames of pybullet_data's ``panda.urdf`` are exactly
   these frames, which is what the tests check.
 - Frames returned by :func:`forward_kinematics`, in this order (see ``FRAMES``):
-  ``link0 .. link7`` (DH frames 0-7), ``flange`` (frame 7 * Tz(0.107)),
-  ``hand`` (flange * Rz(-pi/4)) and ``tcp`` (hand * Tz(0.1034), libfranka's F_T_EE).
+  ``link0 .. link7`` (DH frames 0-7), ``flange`` (frame 7 * Tz(flange_d)),
+  ``hand`` (flange * Rz(hand_yaw)) and ``tcp`` (hand * Tz(tcp_d), libfranka's F_T_EE).
 - Shape legend: ``...`` any leading batch shape; 7 joints; F = 11 frames; P = 25 capsule
   pairs. ``R_world_frame: (..., F, 3, 3)`` maps frame coordinates to world coordinates.
 

@@ -10,12 +10,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import planlog  # noqa: E402
 import ballistics  # noqa: E402
 import robot  # noqa: E402
 import robots  # noqa: E402
 import throw_task as tt  # noqa: E402
-import trajopt  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "data", "throws.pt")
@@ -108,6 +106,8 @@ def quick_run(tmp_path_factory):
 @pytest.fixture(scope="session")
 def dataset():
     """The shipped dataset, loaded once."""
+    import trajopt
+
     return trajopt.ThrowDataset.load(DATA)
 
 
@@ -118,6 +118,9 @@ def first_throw_of_task(dataset, task: int) -> int:
 def throw_log(dataset, i: int, rate: float = 1000.0, speed: float = 1.0, shift=(0.0, 0.0, 0.0)):
     """Throw ``i`` sampled at ``rate`` [Hz] on a clock ``speed`` times faster (q(t) -> q(speed t), each
     derivative scaled by speed^k), target moved by ``shift`` [m]. Returns (t, q, dq, ddq, dddq, plan)."""
+    import planlog
+    import trajopt
+
     params = trajopt.CurveParams(*(x[i:i + 1].double() for x in (dataset.q0, dataset.qT, dataset.w,
                                                                   dataset.eta)))
     horizon = trajopt.CurveConfig().horizon / speed
@@ -140,8 +143,17 @@ def throw_log(dataset, i: int, rate: float = 1000.0, speed: float = 1.0, shift=(
 @pytest.fixture(scope="session")
 def far_throw_path(dataset, tmp_path_factory):
     """The log of the first throw at (2.0, 0, 0.3)."""
+    import planlog
+
     t, q, dq, ddq, dddq, plan = throw_log(dataset, first_throw_of_task(dataset, 39))
-    return planlog.write_log(str(tmp_path_factory.mktemp("logs") / "far.mcap"), t, q, dq, ddq, dddq, [plan])
+    return planlog.write_log(str(tmp_path_factory.mktemp("logs") / "far.mcap"), t, q, dq, ddq, dddq, [plan],
+                             **panda_log_robot())
+
+
+def panda_log_robot() -> dict:
+    """The robot keywords of ``planlog.write_log`` for a Panda log."""
+    return {"robot_name": robots.PANDA.name, "robot_fingerprint": robots.PANDA.fingerprint(),
+            "joint_names": robots.PANDA.joint_names}
 
 
 def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.ndarray) -> float:

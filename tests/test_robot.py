@@ -1,5 +1,6 @@
 """robot.py against independent answers: PyBullet, finite differences, closed forms, gradcheck."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,14 +10,19 @@ from conftest import (BULLET_LINK, GRASPTARGET, as_t, bullet_frame_velocity, bul
                       random_configurations, set_joints)
 
 import robot
+import robots
+
+PANDA = robots.PANDA
+MODEL = PANDA.model
+
 
 # ------------------------------------------------------------------------------- kinematics
 def test_fk_matches_pybullet_for_every_frame_on_random_configurations(bullet, stock_panda):
     p, client = bullet
     q = random_configurations(120, seed=0)
-    kin = robot.forward_kinematics(as_t(q))
+    kin = robot.forward_kinematics(as_t(q), MODEL)
     R_all, p_all = kin.R_world_frame.numpy(), kin.p_world_frame.numpy()
-    tcp_offset = robot.PANDA.tcp_d - 0.105
+    tcp_offset = MODEL.tcp_d - 0.105
     worst_pos, worst_rot = 0.0, 0.0
     for n in range(len(q)):
         set_joints(p, client, stock_panda, q[n])
@@ -37,7 +43,7 @@ def test_fk_matches_pybullet_for_every_frame_on_random_configurations(bullet, st
 def test_fk_at_zero_configuration_matches_hand_computed_pose():
     # q = 0: frames 1-3 stack along z; frame 4 steps out by a4; frame 5 back by -a5 and up by d5;
     # frame 7 steps out by a7; the flange points down.
-    kin = robot.forward_kinematics(torch.zeros(7, dtype=torch.float64))
+    kin = robot.forward_kinematics(torch.zeros(7, dtype=torch.float64), MODEL)
     p7 = kin.frame("link7")[1]
     torch.testing.assert_close(p7, torch.tensor([0.088, 0.0, 0.333 + 0.316 + 0.384], dtype=torch.float64))
     R_f, p_f = kin.frame("flange")
@@ -47,8 +53,8 @@ def test_fk_at_zero_configuration_matches_hand_computed_pose():
 
 def test_float32_fk_agrees_with_float64():
     q = as_t(random_configurations(50, seed=1))
-    p64 = robot.forward_kinematics(q).p_world_frame
-    p32 = robot.forward_kinematics(q.float()).p_world_frame
+    p64 = robot.forward_kinematics(q, MODEL).p_world_frame
+    p32 = robot.forward_kinematics(q.float(), MODEL).p_world_frame
     assert p32.dtype == torch.float32
     assert (p32.double() - p64).abs().max() < 1e-5
 
@@ -57,9 +63,9 @@ def test_tcp_and_wrist_velocity_match_pybullet_link_velocity(bullet, stock_panda
     p, client = bullet
     q = random_configurations(60, seed=2)
     dq = np.random.default_rng(3).uniform(-2.0, 2.0, size=q.shape)
-    v_tcp, w_tcp = robot.tcp_velocity(as_t(q), as_t(dq))
-    v_wrist = robot.wrist_velocity(as_t(q), as_t(dq))
-    kin = robot.forward_kinematics(as_t(q))
+    v_tcp, w_tcp = robot.tcp_velocity(as_t(q), as_t(dq), MODEL)
+    v_wrist = robot.wrist_velocity(as_t(q), as_t(dq), MODEL)
+    kin = robot.forward_kinematics(as_t(q), MODEL)
     p_tcp = kin.frame("tcp")[1].numpy()
     for n in range(len(q)):
         set_joints(p, client, stock_panda, q[n], dq[n])
@@ -75,8 +81,8 @@ def test_frame_velocities_match_central_differences_of_fk():
     q = as_t(random_configurations(20, seed=4))
     dq = as_t(np.random.default_rng(5).normal(size=q.shape))
     h = 1e-6
-    kin_p, kin_m = robot.forward_kinematics(q + h * dq), robot.forward_kinematics(q - h * dq)
-    kin = robot.forward_kinematics(q)
+    kin_p, kin_m = robot.forward_kinematics(q + h * dq, MODEL), robot.forward_kinematics(q - h * dq, MODEL)
+    kin = robot.forward_kinematics(q, MODEL)
     for frame in ("link7", "flange", "tcp"):
         v, w = robot.frame_velocity(kin, dq, frame)
         (R_p, p_p), (R_m, p_m), (R, _) = kin_p.frame(frame), kin_m.frame(frame), kin.frame(frame)
@@ -89,11 +95,11 @@ def test_frame_velocities_match_central_differences_of_fk():
 def test_jacobian_times_dq_equals_frame_velocity_and_autograd_jacobian():
     q = as_t(random_configurations(5, seed=6))
     dq = as_t(np.random.default_rng(7).normal(size=q.shape))
-    J = robot.jacobian(q, "tcp")
-    v, w = robot.tcp_velocity(q, dq)
+    J = robot.jacobian(q, MODEL, "tcp")
+    v, w = robot.tcp_velocity(q, dq, MODEL)
     torch.testing.assert_close((J @ dq.unsqueeze(-1)).squeeze(-1), torch.cat([v, w], -1))
     J_auto = torch.autograd.functional.jacobian(
-        lambda x: robot.forward_kinematics(x).frame("tcp")[1], q[0])
+        lambda x: robot.forward_kinematics(x, MODEL).frame("tcp")[1], q[0])
     torch.testing.assert_close(J[0, :3], J_auto)
 
 
@@ -105,7 +111,7 @@ def generated_panda(bullet, tmp_path_factory):
     bodies = {}
     for hand_as_link in (True, False):
         path = tmp_path_factory.mktemp("urdf") / f"panda_hand{int(hand_as_link)}.urdf"
-        path.write_text(robot.urdf_text(hand_as_link=hand_as_link))
+        path.write_text(robot.urdf_text(MODEL, PANDA.joint_names, hand_as_link=hand_as_link))
         bodies[hand_as_link] = p.loadURDF(str(path), useFixedBase=True,
                                           flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
     return bodies
@@ -125,13 +131,13 @@ def test_generated_urdf_has_the_stock_urdf_kinematics(bullet, stock_panda, gener
 
 def test_rnea_matches_pybullet_inverse_dynamics(bullet, generated_panda):
     p, client = bullet
-    p.setGravity(0, 0, -robot.PANDA.gravity, physicsClientId=client)
+    p.setGravity(0, 0, -MODEL.gravity, physicsClientId=client)
     rng = np.random.default_rng(9)
     q = random_configurations(100, seed=10)
-    lim = robot.PandaLimits()
+    lim = PANDA.limits
     dq = rng.uniform(-1, 1, size=q.shape) * lim.dq_max
     ddq = rng.uniform(-1, 1, size=q.shape) * lim.ddq_max
-    torque = robot.inverse_dynamics(as_t(q), as_t(dq), as_t(ddq)).numpy()
+    torque = robot.inverse_dynamics(as_t(q), as_t(dq), as_t(ddq), MODEL).numpy()
     for body in generated_panda.values():
         for n in range(len(q)):
             ref = p.calculateInverseDynamics(body, q[n].tolist(), dq[n].tolist(), ddq[n].tolist(),
@@ -142,7 +148,7 @@ def test_rnea_matches_pybullet_inverse_dynamics(bullet, generated_panda):
 def test_mass_matrix_is_symmetric_positive_definite_and_matches_pybullet(bullet, generated_panda):
     p, client = bullet
     q = random_configurations(30, seed=11)
-    M = robot.mass_matrix(as_t(q))
+    M = robot.mass_matrix(as_t(q), MODEL)
     torch.testing.assert_close(M, M.transpose(-1, -2), atol=1e-12, rtol=0)
     assert bool((torch.linalg.eigvalsh(M) > 0).all())
     for n in range(len(q)):
@@ -154,42 +160,43 @@ def test_torque_is_mass_matrix_times_acceleration_plus_bias():
     rng = np.random.default_rng(12)
     q = as_t(random_configurations(25, seed=13))
     dq, ddq = as_t(rng.normal(size=q.shape)), as_t(rng.normal(size=q.shape) * 5)
-    torque = robot.inverse_dynamics(q, dq, ddq)
-    bias = robot.inverse_dynamics(q, dq, torch.zeros_like(q))
-    M = robot.mass_matrix(q)
+    torque = robot.inverse_dynamics(q, dq, ddq, MODEL)
+    bias = robot.inverse_dynamics(q, dq, torch.zeros_like(q), MODEL)
+    M = robot.mass_matrix(q, MODEL)
     torch.testing.assert_close(torque, (M @ ddq.unsqueeze(-1)).squeeze(-1) + bias, atol=1e-10, rtol=0)
 
 
 def test_gravity_torque_is_the_gradient_of_potential_energy():
     # g(q) = dV/dq with V = sum_i m_i g z_com,i: a closed form that does not use the RNEA.
     q = as_t(random_configurations(10, seed=14)).requires_grad_(True)
-    m7, c7, _ = robot.PANDA.link7_with_hand()
-    masses = torch.tensor(robot.PANDA.mass[:6] + (m7,), dtype=torch.float64)
-    coms = torch.tensor(robot.PANDA.com[:6] + (tuple(c7),), dtype=torch.float64)
-    kin = robot.forward_kinematics(q)
+    m7, c7, _ = MODEL.link7_with_hand()
+    masses = torch.tensor(MODEL.mass[:6] + (m7,), dtype=torch.float64)
+    coms = torch.tensor(MODEL.com[:6] + (tuple(c7),), dtype=torch.float64)
+    kin = robot.forward_kinematics(q, MODEL)
     R, p = kin.R_world_frame[:, 1:8], kin.p_world_frame[:, 1:8]
     z_com = (p + (R @ coms.unsqueeze(-1)).squeeze(-1))[..., 2]
-    V = (masses * robot.PANDA.gravity * z_com).sum()
+    V = (masses * MODEL.gravity * z_com).sum()
     (dV,) = torch.autograd.grad(V, q)
     zeros = torch.zeros_like(q)
-    torch.testing.assert_close(robot.inverse_dynamics(q.detach(), zeros, zeros), dV, atol=1e-10, rtol=0)
+    torch.testing.assert_close(robot.inverse_dynamics(q.detach(), zeros, zeros, MODEL), dV,
+                               atol=1e-10, rtol=0)
 
 
 def test_gravity_torque_is_zero_about_vertical_joint_axes():
     q = as_t(random_configurations(50, seed=15))
     zeros = torch.zeros_like(q)
-    g = robot.inverse_dynamics(q, zeros, zeros)
+    g = robot.inverse_dynamics(q, zeros, zeros, MODEL)
     assert g[:, 0].abs().max() < 1e-10  # joint 1 is always vertical
     q2 = q.clone()
     q2[:, 1] = 0.0  # with q2 = 0 the axis of joint 3 is vertical too
-    g2 = robot.inverse_dynamics(q2, zeros, zeros)
+    g2 = robot.inverse_dynamics(q2, zeros, zeros, MODEL)
     assert g2[:, 2].abs().max() < 1e-10
     assert g2[:, 1].abs().max() > 1.0  # while joint 2 still carries the arm
 
 
 def test_hand_load_folds_into_link7_by_the_parallel_axis_theorem():
-    m, c, I = robot.PANDA.link7_with_hand()
-    assert m == pytest.approx(robot.PANDA.mass[6] + robot.PANDA.hand_mass)
+    m, c, I = MODEL.link7_with_hand()
+    assert m == pytest.approx(MODEL.mass[6] + MODEL.hand_mass)
     np.testing.assert_allclose(I, I.T)
     assert np.all(np.linalg.eigvalsh(I) > 0)
 
@@ -224,9 +231,9 @@ def capsule_reference(p, client, body, q):
     set_joints(p, client, body, q)
     frames = {"link0": (np.eye(3), np.zeros(3))}
     frames.update({name: bullet_pose(p, client, body, link) for name, link in BULLET_LINK.items()})
-    caps = {c[0]: c for c in robot.PANDA.capsules}
+    caps = {c[0]: c for c in MODEL.capsules}
     out = []
-    for ci, cj in robot.capsule_pairs():
+    for ci, cj in robot.capsule_pairs(MODEL):
         ends = []
         for name in (ci, cj):
             R, o = frames[caps[name][1]]
@@ -239,8 +246,8 @@ def capsule_reference(p, client, body, q):
 def test_capsule_pair_distances_match_a_reference_built_from_pybullet_frames(bullet, stock_panda):
     p, client = bullet
     q = random_configurations(15, seed=17)
-    d = robot.capsule_pair_distances(robot.forward_kinematics(as_t(q))).numpy()
-    assert d.shape == (15, len(robot.capsule_pairs())) == (15, 25)
+    d = robot.capsule_pair_distances(robot.forward_kinematics(as_t(q), MODEL), MODEL).numpy()
+    assert d.shape == (15, len(robot.capsule_pairs(MODEL))) == (15, 25)
     for n in range(len(q)):
         ref = capsule_reference(p, client, stock_panda, q[n])
         assert np.all(d[n] <= ref + 1e-6)
@@ -252,10 +259,10 @@ def test_self_intersecting_configuration_reads_negative(bullet, stock_panda):
     q = np.array([0.0, -1.7, 0.0, -3.0, 0.0, 0.4, 0.0])
     p, client = bullet
     ref = capsule_reference(p, client, stock_panda, q)
-    kin = robot.forward_kinematics(as_t(q))
-    d = robot.capsule_pair_distances(kin).numpy()
+    kin = robot.forward_kinematics(as_t(q), MODEL)
+    d = robot.capsule_pair_distances(kin, MODEL).numpy()
     assert ref.min() < -0.02  # the independent reference agrees that capsules overlap
-    assert float(robot.self_distance(kin)) < -0.02
+    assert float(robot.self_distance(kin, MODEL)) < -0.02
     np.testing.assert_allclose(d, ref, atol=1.5e-3)
 
 
@@ -282,15 +289,15 @@ def test_capsules_cover_pybullet_meshes_on_random_configurations(bullet, stock_p
     """
     p, client = bullet
     q = random_configurations(300, seed=18)
-    kin = robot.forward_kinematics(as_t(q))
-    d = robot.capsule_pair_distances(kin).numpy()
-    link_of = {c[0]: c[1] for c in robot.PANDA.capsules}
-    pairs = robot.capsule_pairs()
+    kin = robot.forward_kinematics(as_t(q), MODEL)
+    d = robot.capsule_pair_distances(kin, MODEL).numpy()
+    link_of = {c[0]: c[1] for c in MODEL.capsules}
+    pairs = robot.capsule_pairs(MODEL)
     failures, clear_configs, failed_configs = [], 0, 0
     for n in range(len(q)):
         set_joints(p, client, stock_panda, q[n])
         config_failed = False
-        for la, lb in robot.PANDA.checked_link_pairs:
+        for la, lb in MODEL.checked_link_pairs:
             d_caps = min(d[n, k] for k, (ci, cj) in enumerate(pairs)
                          if link_of[ci] == la and link_of[cj] == lb)
             if d_caps > 0:
@@ -311,12 +318,12 @@ def test_capsules_cover_pybullet_meshes_on_random_configurations(bullet, stock_p
 def test_floor_clearance_matches_lowest_capsule_from_pybullet_frames(bullet, stock_panda):
     p, client = bullet
     q = random_configurations(40, seed=19)
-    fc = robot.floor_clearance(robot.forward_kinematics(as_t(q))).numpy()
-    caps = {c[0]: c for c in robot.PANDA.capsules}
+    fc = robot.floor_clearance(robot.forward_kinematics(as_t(q), MODEL), MODEL).numpy()
+    caps = {c[0]: c for c in MODEL.capsules}
     for n in range(len(q)):
         set_joints(p, client, stock_panda, q[n])
         ref = np.inf
-        for name in robot.PANDA.floor_capsules:
+        for name in MODEL.floor_capsules:
             R, o = bullet_pose(p, client, stock_panda, BULLET_LINK[caps[name][1]])
             for end in caps[name][3:5]:
                 ref = min(ref, (o + R @ np.array(end))[2] - caps[name][2])
@@ -328,18 +335,19 @@ def test_batched_results_equal_a_per_sample_loop():
     rng = np.random.default_rng(20)
     q = as_t(random_configurations(12, seed=21)).reshape(3, 4, 7)
     dq, ddq = as_t(rng.normal(size=q.shape)), as_t(rng.normal(size=q.shape))
-    kin = robot.forward_kinematics(q)
-    torque = robot.inverse_dynamics(q, dq, ddq)
-    dist = robot.self_distance(kin)
-    v, w = robot.tcp_velocity(q, dq)
+    kin = robot.forward_kinematics(q, MODEL)
+    torque = robot.inverse_dynamics(q, dq, ddq, MODEL)
+    dist = robot.self_distance(kin, MODEL)
+    v, w = robot.tcp_velocity(q, dq, MODEL)
     for i in range(3):
         for j in range(4):
-            k1 = robot.forward_kinematics(q[i, j])
+            k1 = robot.forward_kinematics(q[i, j], MODEL)
             torch.testing.assert_close(kin.R_world_frame[i, j], k1.R_world_frame)
             torch.testing.assert_close(kin.p_world_frame[i, j], k1.p_world_frame)
-            torch.testing.assert_close(torque[i, j], robot.inverse_dynamics(q[i, j], dq[i, j], ddq[i, j]))
-            torch.testing.assert_close(dist[i, j], robot.self_distance(k1))
-            v1, w1 = robot.tcp_velocity(q[i, j], dq[i, j])
+            torch.testing.assert_close(torque[i, j],
+                                       robot.inverse_dynamics(q[i, j], dq[i, j], ddq[i, j], MODEL))
+            torch.testing.assert_close(dist[i, j], robot.self_distance(k1, MODEL))
+            v1, w1 = robot.tcp_velocity(q[i, j], dq[i, j], MODEL)
             torch.testing.assert_close(v[i, j], v1)
             torch.testing.assert_close(w[i, j], w1)
 
@@ -351,31 +359,32 @@ def test_gradcheck_fk_and_rnea_in_float64():
     ddq = torch.randn(2, 7, dtype=torch.float64, requires_grad=True)
 
     def fk(x):
-        kin = robot.forward_kinematics(x)
+        kin = robot.forward_kinematics(x, MODEL)
         return kin.R_world_frame, kin.p_world_frame
 
     assert torch.autograd.gradcheck(fk, (q,))
-    assert torch.autograd.gradcheck(robot.inverse_dynamics, (q, dq, ddq))
-    assert torch.autograd.gradcheck(lambda x: robot.self_distance(robot.forward_kinematics(x)), (q,))
+    assert torch.autograd.gradcheck(lambda a, b, c: robot.inverse_dynamics(a, b, c, MODEL), (q, dq, ddq))
+    assert torch.autograd.gradcheck(lambda x: robot.self_distance(robot.forward_kinematics(x, MODEL), MODEL),
+                                    (q,))
 
 
 def test_bad_joint_input_raises_a_clear_value_error():
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 7\)"):
-        robot.forward_kinematics(torch.zeros(3, 6))
+        robot.forward_kinematics(torch.zeros(3, 6), MODEL)
     q = torch.zeros(2, 7)
     q[1, 3] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
-        robot.forward_kinematics(q)
+        robot.forward_kinematics(q, MODEL)
     with pytest.raises(ValueError, match="dq must match q"):
-        robot.inverse_dynamics(torch.zeros(2, 7), torch.zeros(3, 7), torch.zeros(2, 7))
+        robot.inverse_dynamics(torch.zeros(2, 7), torch.zeros(3, 7), torch.zeros(2, 7), MODEL)
     with pytest.raises(ValueError, match="float"):
-        robot.forward_kinematics(torch.zeros(2, 7, dtype=torch.long))
+        robot.forward_kinematics(torch.zeros(2, 7, dtype=torch.long), MODEL)
     with pytest.raises(ValueError, match="cartesian_point"):
-        robot.PandaLimits(cartesian_point="elbow")
+        dataclasses.replace(PANDA.limits, cartesian_point="elbow")
 
 
 def test_safety_margin_shrinks_every_limit_in_one_place():
-    nominal, margined = robot.PandaLimits(), robot.PandaLimits().with_margin()
+    nominal, margined = PANDA.limits, PANDA.limits.with_margin()
     m = robot.SafetyMargin()
     assert margined.dq_max[0] == pytest.approx(nominal.dq_max[0] * (1 - m.rate))
     assert margined.torque_max[6] == pytest.approx(nominal.torque_max[6] * (1 - m.rate))

@@ -1,5 +1,6 @@
 """throw_task.py against independent answers: a ball simulated in PyBullet, closed forms, gradcheck."""
 
+import dataclasses
 import inspect
 import math
 
@@ -8,12 +9,17 @@ import pytest
 import torch
 from conftest import GRASPTARGET, as_t, bullet_frame_velocity, random_configurations, set_joints
 
+import ballistics
 import robot
+import robots
 import spec
 import throw_task as tt
 import trajopt
 
 G = 9.81  # [m/s^2] SPEC section 3, written out: the tests' own answer
+PANDA = robots.PANDA
+MODEL, LIM = PANDA.model, PANDA.limits
+LAYOUT = tt.row_layout(LIM)
 
 
 def simulate_ball(p, client, p0, v0, h, dt=1e-4, t_max=5.0):
@@ -64,7 +70,7 @@ def test_ballistic_crossing_matches_a_ball_simulated_in_pybullet(ball_world):
         v0 = np.array([rng.uniform(1.0, 4.0), rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 3.0)])
         h = rng.uniform(0.0, 0.3)
         sim = simulate_ball(p, client, p0, v0, h)
-        cross = tt.ballistic_crossing(as_t(p0), as_t(v0), h)
+        cross = ballistics.crossing(as_t(p0), as_t(v0), h)
         assert sim is not None and bool(cross.crosses)
         assert np.linalg.norm(cross.point.numpy() - sim[0]) < 5e-3
         assert float(cross.time) == pytest.approx(sim[1], abs=2e-3)
@@ -72,7 +78,7 @@ def test_ballistic_crossing_matches_a_ball_simulated_in_pybullet(ball_world):
 
 def test_horizontal_throw_lands_where_the_closed_form_says():
     # From height 1 m at 3 m/s horizontally, to z = 0: t = sqrt(2 / g), x = 3 t.
-    cross = tt.ballistic_crossing(as_t([0.0, 0.0, 1.0]), as_t([3.0, 0.0, 0.0]), 0.0)
+    cross = ballistics.crossing(as_t([0.0, 0.0, 1.0]), as_t([3.0, 0.0, 0.0]), 0.0)
     t = math.sqrt(2.0 / G)
     assert float(cross.time) == pytest.approx(t, rel=1e-12)
     np.testing.assert_allclose(cross.point.numpy(), [3.0 * t, 0.0, 0.0], atol=1e-12)
@@ -85,19 +91,19 @@ def test_ball_that_never_reaches_the_height_gets_a_continuous_surrogate():
     vz_star = math.sqrt(2 * G * 0.1)
     gaps = []
     for eps in (1e-4, 1e-6, 1e-8, 1e-10):
-        below = tt.ballistic_crossing(p0, as_t([2.0, 0.0, vz_star - eps]), 0.3)
-        above = tt.ballistic_crossing(p0, as_t([2.0, 0.0, vz_star + eps]), 0.3)
+        below = ballistics.crossing(p0, as_t([2.0, 0.0, vz_star - eps]), 0.3)
+        above = ballistics.crossing(p0, as_t([2.0, 0.0, vz_star + eps]), 0.3)
         assert not bool(below.crosses) and bool(above.crosses)
         gaps.append(float(torch.linalg.vector_norm(below.point - above.point)))
     # The crossing time has a square-root branch point there: the gap closes like sqrt(eps).
     assert gaps == sorted(gaps, reverse=True) and gaps[-1] < 1e-5
     # Falling from below h never crosses it either; the surrogate is the release point.
-    falling = tt.ballistic_crossing(p0, as_t([2.0, 0.0, -1.0]), 0.3)
+    falling = ballistics.crossing(p0, as_t([2.0, 0.0, -1.0]), 0.3)
     assert not bool(falling.crosses)
     torch.testing.assert_close(falling.point, p0)
     # The surrogate error keeps the height deficit, so throwing higher lowers it.
     e_low = float(torch.linalg.vector_norm(below.point - target))
-    lower = tt.ballistic_crossing(p0, as_t([2.0, 0.0, 1.0]), 0.3)  # apex further below h
+    lower = ballistics.crossing(p0, as_t([2.0, 0.0, 1.0]), 0.3)  # apex further below h
     assert not bool(lower.crosses)
     assert float(torch.linalg.vector_norm(lower.point - target)) > e_low
 
@@ -110,14 +116,14 @@ def test_task_error_equals_landing_distance_from_fk_and_pybullet_tcp_velocity(bu
     v_gt, w_gt, p_gt = bullet_frame_velocity(p, client, stock_panda, GRASPTARGET)
     st = p.getLinkState(stock_panda, GRASPTARGET, computeForwardKinematics=1, physicsClientId=client)
     z_axis = np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)[:, 2]
-    p_tcp = p_gt + (robot.PANDA.tcp_d - 0.105) * z_axis
+    p_tcp = p_gt + (MODEL.tcp_d - 0.105) * z_axis
     v_tcp = v_gt + np.cross(w_gt, p_tcp - p_gt)
     h = 0.1
     # Closed-form landing from PyBullet's release state.
     t = (v_tcp[2] + math.sqrt(v_tcp[2] ** 2 + 2 * G * (p_tcp[2] - h))) / G
     landing = p_tcp + v_tcp * t - np.array([0, 0, 0.5 * G * t * t])
     target = np.array([landing[0] + 0.3, landing[1] - 0.4, h])
-    err, crosses = tt.task_error(as_t(q), as_t(dq), as_t(target), task_space=None)
+    err, crosses = tt.task_error(as_t(q), as_t(dq), as_t(target), MODEL, task_space=None)
     assert bool(crosses)
     assert float(err) == pytest.approx(0.5, abs=1e-6)
 
@@ -141,10 +147,10 @@ def test_joint1_rotation_serves_any_azimuth_with_the_same_error():
     q = torch.tensor([0.1, 0.4, -0.2, -1.7, 0.1, 2.0, 0.7], dtype=torch.float64)
     dq = torch.tensor([0.0, 1.6, 0.1, 1.3, 0.0, 0.9, 0.0], dtype=torch.float64)
     tau = tt.task_from_polar(*(torch.tensor(x, dtype=torch.float64) for x in (1.6, 0.0, 0.1)))
-    e0, _ = tt.task_error(q, dq, tau)
+    e0, _ = tt.task_error(q, dq, tau, MODEL)
     for theta in (0.7, -1.9, 2.5):
         tau_t = tt.task_from_polar(*(torch.tensor(x, dtype=torch.float64) for x in (1.6, theta, 0.1)))
-        e_t, _ = tt.task_error(tt.rotate_joint1(q, theta), dq, tau_t)
+        e_t, _ = tt.task_error(tt.rotate_joint1(q, theta), dq, tau_t, MODEL)
         assert float(e_t) == pytest.approx(float(e0), abs=1e-10)
         r, th, h = tt.polar_from_task(tau_t)
         assert (float(r), float(th), float(h)) == pytest.approx((1.6, theta, 0.1))
@@ -154,9 +160,9 @@ def test_rotation_beyond_joint1_limit_is_flagged_by_the_constraint_rows():
     q = torch.zeros(1, 7, dtype=torch.float64)
     q[0, 3], q[0, 5], q[0, 0] = -1.5, 1.5, 2.5
     z = torch.zeros_like(q)
-    lim = robot.PandaLimits()
-    ok = tt.constraint_vector(q, z, z, z, lim)[0, tt.CATEGORY_ROWS["JL"]]
-    bad = tt.constraint_vector(tt.rotate_joint1(q, 0.6), z, z, z, lim)[0, tt.CATEGORY_ROWS["JL"]]
+    lim = LIM
+    ok = tt.constraint_vector(q, z, z, z, lim, MODEL)[0, LAYOUT.slice("JL")]
+    bad = tt.constraint_vector(tt.rotate_joint1(q, 0.6), z, z, z, lim, MODEL)[0, LAYOUT.slice("JL")]
     assert float(ok.max()) <= 0 and float(bad[0]) > 0
 
 
@@ -167,7 +173,7 @@ def test_objective_integrates_squared_jerk_exactly_for_a_constant_jerk():
     t = torch.linspace(0, 5, 101, dtype=torch.float64)
     dddq = torch.full((101, 7), 2.0, dtype=torch.float64)
     J = tt.objective(q, dq, dddq, t, tt.task_from_polar(*(torch.tensor(x, dtype=torch.float64)
-                                                          for x in (1.5, 0.0, 0.1))))
+                                                          for x in (1.5, 0.0, 0.1))), MODEL)
     assert float(J.jerk) == pytest.approx(7 * 4.0 * 5.0)
     assert float(J.total) == pytest.approx(float(J.task) + tt.ObjectiveConfig().w_jerk * 140.0)
     assert float(J.task) == pytest.approx(float(J.error) ** 2)
@@ -181,10 +187,10 @@ def safe_state():
 
 
 def test_constraint_vector_has_46_rows_all_negative_at_a_safe_rest_state():
-    C = tt.constraint_vector(*safe_state(), tt.solver_limits())
-    assert C.shape == (1, 46) == (1, tt.N_CONSTRAINTS)
+    C = tt.constraint_vector(*safe_state(), tt.solver_limits(PANDA), MODEL)
+    assert C.shape == (1, 46) == (1, LAYOUT.n)
     assert float(C.max()) < 0
-    assert sum(s.stop - s.start for s in tt.CATEGORY_ROWS.values()) == 46
+    assert sum(s.stop - s.start for s in LAYOUT.rows.values()) == 46
 
 
 @pytest.mark.parametrize("category,joint,field,value", [
@@ -194,21 +200,21 @@ def test_one_violated_rate_limit_shows_in_exactly_one_row_with_its_ratio(categor
     q, dq, ddq, dddq = safe_state()
     states = {"dq": dq, "ddq": ddq, "dddq": dddq}
     states[field][0, joint] = value
-    C = tt.constraint_vector(q, states["dq"], states["ddq"], states["dddq"], robot.PandaLimits())
-    row = tt.CATEGORY_ROWS[category].start + joint
+    C = tt.constraint_vector(q, states["dq"], states["ddq"], states["dddq"], LIM, MODEL)
+    row = LAYOUT.slice(category).start + joint
     # The velocity rows see the motion through the Cartesian row too; rates of the others do not.
     violated = torch.nonzero(C[0] > 0).flatten().tolist()
     assert row in violated
     assert float(C[0, row]) == pytest.approx(0.1)
-    sat = tt.satisfaction(q[None], states["dq"][None], states["ddq"][None], states["dddq"][None])
+    sat = tt.satisfaction(q[None], states["dq"][None], states["ddq"][None], states["dddq"][None], LIM, MODEL)
     assert not bool(sat[category][0])
-    assert all(bool(sat[c][0]) for c in tt.CATEGORIES if c not in (category, "JTL", "CVL"))
+    assert all(bool(sat[c][0]) for c in LAYOUT.categories if c not in (category, "JTL", "CVL"))
 
 
 def test_torque_rows_use_pybullet_inverse_dynamics_ratios(bullet, tmp_path):
     p, client = bullet
     path = tmp_path / "panda.urdf"
-    path.write_text(robot.urdf_text())
+    path.write_text(robot.urdf_text(MODEL, PANDA.joint_names))
     body = p.loadURDF(str(path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                       physicsClientId=client)
     p.setGravity(0, 0, -G, physicsClientId=client)
@@ -217,10 +223,10 @@ def test_torque_rows_use_pybullet_inverse_dynamics_ratios(bullet, tmp_path):
     ddq = np.array([3.0, -2.0, 4.0, 5.0, -6.0, 7.0, 8.0])
     torque_ref = np.array(p.calculateInverseDynamics(body, q.tolist(), dq.tolist(), ddq.tolist(),
                                                      physicsClientId=client))
-    lim = robot.PandaLimits()
-    C = tt.constraint_vector(as_t(q), as_t(dq), as_t(ddq), torch.zeros(7, dtype=torch.float64), lim)
+    lim = LIM
+    C = tt.constraint_vector(as_t(q), as_t(dq), as_t(ddq), torch.zeros(7, dtype=torch.float64), lim, MODEL)
     expected = np.abs(torque_ref) / np.array(lim.torque_max) - 1
-    np.testing.assert_allclose(C[tt.CATEGORY_ROWS["JTL"]].numpy(), expected, atol=1e-5)
+    np.testing.assert_allclose(C[LAYOUT.slice("JTL")].numpy(), expected, atol=1e-5)
 
 
 def test_cartesian_row_applies_to_the_configured_point():
@@ -229,9 +235,9 @@ def test_cartesian_row_applies_to_the_configured_point():
     z = torch.zeros_like(q)
     speeds = {}
     for point, frame in (("wrist", "link7"), ("flange", "flange"), ("tcp", "tcp")):
-        lim = robot.PandaLimits(cartesian_point=point)
-        C = tt.constraint_vector(q, dq, z, z, lim)
-        v = robot.frame_velocity(robot.forward_kinematics(q), dq, frame)[0]
+        lim = dataclasses.replace(LIM, cartesian_point=point)
+        C = tt.constraint_vector(q, dq, z, z, lim, MODEL)
+        v = robot.frame_velocity(robot.forward_kinematics(q, MODEL), dq, frame)[0]
         speeds[point] = float(v.norm())
         assert float(C[0, 42]) == pytest.approx(speeds[point] / 3.4 - 1.0)
     assert speeds["wrist"] < speeds["tcp"]  # the wrist moves slower than the tool tip here
@@ -239,9 +245,9 @@ def test_cartesian_row_applies_to_the_configured_point():
 
 def test_margined_limits_reject_a_state_exactly_at_the_nominal_limit():
     q, dq, ddq, dddq = safe_state()
-    dq[0, 4] = robot.PandaLimits().dq_max[4]
-    nominal = tt.constraint_vector(q, dq, ddq, dddq, robot.PandaLimits())
-    margined = tt.constraint_vector(q, dq, ddq, dddq, tt.solver_limits())
+    dq[0, 4] = LIM.dq_max[4]
+    nominal = tt.constraint_vector(q, dq, ddq, dddq, LIM, MODEL)
+    margined = tt.constraint_vector(q, dq, ddq, dddq, tt.solver_limits(PANDA), MODEL)
     assert float(nominal[0, 14 + 4]) == pytest.approx(0.0, abs=1e-12)
     assert float(margined[0, 14 + 4]) == pytest.approx(1 / 0.97 - 1)
 
@@ -249,22 +255,22 @@ def test_margined_limits_reject_a_state_exactly_at_the_nominal_limit():
 def test_satisfaction_fails_a_trajectory_that_breaks_a_limit_at_one_sample_only():
     q, dq, ddq, dddq = (x.expand(50, 7).clone() for x in safe_state())
     ddq[31, 2] = -12.0  # 1.2 x the joint-3 acceleration limit at one instant
-    sat = tt.satisfaction(q[None], dq[None], ddq[None], dddq[None])
+    sat = tt.satisfaction(q[None], dq[None], ddq[None], dddq[None], LIM, MODEL)
     assert not bool(sat["JAL"][0])
-    assert bool(sat.ok[0, [i for i, c in enumerate(tt.CATEGORIES) if c not in ("JAL", "JTL")]].all())
-    assert float(sat.worst[0, tt.CATEGORIES.index("JAL")]) == pytest.approx(0.2)
+    assert bool(sat.ok[0, [i for i, c in enumerate(LAYOUT.categories) if c not in ("JAL", "JTL")]].all())
+    assert float(sat.worst[0, LAYOUT.categories.index("JAL")]) == pytest.approx(0.2)
 
 
 def test_self_collision_and_floor_rows_turn_positive_when_capsules_hit():
     q = torch.tensor([[0.0, -1.7, 0.0, -3.0, 0.0, 0.4, 0.0]], dtype=torch.float64)  # hand in the base
     z = torch.zeros_like(q)
-    C = tt.constraint_vector(q, z, z, z, robot.PandaLimits())
-    kin = robot.forward_kinematics(q)
-    assert float(C[0, 44]) == pytest.approx(-float(robot.self_distance(kin)) / tt.DISTANCE_SCALE)
+    C = tt.constraint_vector(q, z, z, z, LIM, MODEL)
+    kin = robot.forward_kinematics(q, MODEL)
+    assert float(C[0, 44]) == pytest.approx(-float(robot.self_distance(kin, MODEL)) / tt.DISTANCE_SCALE)
     assert float(C[0, 44]) > 0
     low = torch.tensor([[0.0, 1.7, 0.0, -0.3, 0.0, 2.0, 0.0]], dtype=torch.float64)  # reaching to the floor
-    C_low = tt.constraint_vector(low, z, z, z, robot.PandaLimits())
-    assert float(robot.floor_clearance(robot.forward_kinematics(low))) < 0
+    C_low = tt.constraint_vector(low, z, z, z, LIM, MODEL)
+    assert float(robot.floor_clearance(robot.forward_kinematics(low, MODEL), MODEL)) < 0
     assert float(C_low[0, 45]) > 0
 
 
@@ -274,18 +280,18 @@ def test_one_state_report_gives_the_rows_the_nominal_margins_and_the_torques():
     rng = np.random.default_rng(3)
     q = torch.tensor(random_configurations(64, seed=3))
     dq, ddq, dddq = (torch.tensor(rng.uniform(-1, 1, (64, 7)) * s) for s in (2.0, 10.0, 8000.0))
-    margined, nominal = tt.solver_limits(), robot.PandaLimits()
-    report = tt.state_report(q, dq, ddq, dddq, margined, nominal)
-    rows = tt.constraint_vector(q, dq, ddq, dddq, margined)
+    margined, nominal = tt.solver_limits(PANDA), LIM
+    report = tt.state_report(q, dq, ddq, dddq, margined, nominal, MODEL)
+    rows = tt.constraint_vector(q, dq, ddq, dddq, margined, MODEL)
     torch.testing.assert_close(report.rows, rows, rtol=0, atol=1e-12)
-    want = tt.category_worst(tt.constraint_vector(q, dq, ddq, dddq, nominal)).amax(0)
+    want = tt.category_worst(tt.constraint_vector(q, dq, ddq, dddq, nominal, MODEL), nominal).amax(0)
     torch.testing.assert_close(report.nominal_worst, want, rtol=0, atol=1e-12)
-    torch.testing.assert_close(report.torque, robot.inverse_dynamics(q, dq, ddq), rtol=0, atol=1e-12)
-    margined_worst = tt.category_worst(report.rows).amax(0)
+    torch.testing.assert_close(report.torque, robot.inverse_dynamics(q, dq, ddq, MODEL), rtol=0, atol=1e-12)
+    margined_worst = tt.category_worst(report.rows, margined).amax(0)
     assert bool((report.nominal_worst <= margined_worst).all())  # the nominal limits are wider...
     assert bool((report.nominal_worst < margined_worst).any())  # ...and it shows
     with pytest.raises(ValueError, match="shape"):
-        tt.state_report(q[None], dq[None], ddq[None], dddq[None], margined)
+        tt.state_report(q[None], dq[None], ddq[None], dddq[None], margined, nominal, MODEL)
 
 
 @pytest.mark.slow
@@ -293,9 +299,9 @@ def test_compiled_constraint_vector_equals_eager():
     rng = np.random.default_rng(4)
     q = as_t(random_configurations(64, seed=5)).float()
     dq, ddq, dddq = (torch.tensor(rng.normal(size=(64, 7)), dtype=torch.float32) for _ in range(3))
-    lim = tt.solver_limits()
-    eager = tt.constraint_vector(q, dq, ddq, dddq, lim)
-    compiled = tt.constraint_vector(q, dq, ddq, dddq, lim, compiled=True)
+    lim = tt.solver_limits(PANDA)
+    eager = tt.constraint_vector(q, dq, ddq, dddq, lim, MODEL)
+    compiled = tt.constraint_vector(q, dq, ddq, dddq, lim, MODEL, compiled=True)
     torch.testing.assert_close(compiled, eager, atol=1e-4, rtol=1e-4)
 
 
@@ -305,13 +311,13 @@ def test_batched_constraints_and_errors_equal_a_per_sample_loop():
     q = as_t(random_configurations(6, seed=7)).reshape(2, 3, 7)
     dq, ddq, dddq = (as_t(rng.normal(size=q.shape)) for _ in range(3))
     tau = as_t(np.stack([np.full((2, 3), 1.5), np.zeros((2, 3)), np.full((2, 3), 0.1)], -1))
-    C = tt.constraint_vector(q, dq, ddq, dddq, tt.solver_limits())
-    err, _ = tt.task_error(q, dq, tau)
+    C = tt.constraint_vector(q, dq, ddq, dddq, tt.solver_limits(PANDA), MODEL)
+    err, _ = tt.task_error(q, dq, tau, MODEL)
     for i in range(2):
         for j in range(3):
             torch.testing.assert_close(C[i, j], tt.constraint_vector(q[i, j], dq[i, j], ddq[i, j], dddq[i, j],
-                                                                     tt.solver_limits()))
-            torch.testing.assert_close(err[i, j], tt.task_error(q[i, j], dq[i, j], tau[i, j])[0])
+                                                                     tt.solver_limits(PANDA), MODEL))
+            torch.testing.assert_close(err[i, j], tt.task_error(q[i, j], dq[i, j], tau[i, j], MODEL)[0])
 
 
 @pytest.mark.slow
@@ -320,26 +326,27 @@ def test_gradcheck_throw_error_and_constraint_vector_in_float64():
     q = as_t(random_configurations(2, seed=9)).requires_grad_(True)
     dq, ddq, dddq = (as_t(rng.normal(size=(2, 7))).requires_grad_(True) for _ in range(3))
     tau = as_t([[1.5, 0.2, 0.1], [1.9, -0.3, 0.25]])
-    assert torch.autograd.gradcheck(lambda a, b: tt.task_error(a, b, tau)[0], (q, dq))
+    assert torch.autograd.gradcheck(lambda a, b: tt.task_error(a, b, tau, MODEL)[0], (q, dq))
     assert torch.autograd.gradcheck(
-        lambda a, b, c, d: tt.constraint_vector(a, b, c, d, tt.solver_limits()), (q, dq, ddq, dddq))
+        lambda a, b, c, d: tt.constraint_vector(a, b, c, d, tt.solver_limits(PANDA), MODEL),
+        (q, dq, ddq, dddq))
 
 
 def test_bad_task_input_raises_a_clear_value_error():
     q = torch.zeros(7, dtype=torch.float64)
     with pytest.raises(ValueError, match=r"outside the task space.*r in \[1.1, 2.0\]"):
-        tt.task_error(q, q, as_t([2.5, 0.0, 0.1]))
+        tt.task_error(q, q, as_t([2.5, 0.0, 0.1]), MODEL)
     with pytest.raises(ValueError, match=r"h = 0.5"):
         tt.TaskSpace().check(as_t([1.5, 0.0, 0.5]))
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 3\)"):
-        tt.task_error(q, q, as_t([1.5, 0.0]))
+        tt.task_error(q, q, as_t([1.5, 0.0]), MODEL)
     with pytest.raises(ValueError, match="NaN"):
         tt.TaskSpace().check(as_t([1.5, float("nan"), 0.1]))
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 7\)"):
         tt.constraint_vector(torch.zeros(3, 8), torch.zeros(3, 8), torch.zeros(3, 8), torch.zeros(3, 8),
-                             tt.solver_limits())
+                             tt.solver_limits(PANDA), MODEL)
     with pytest.raises(ValueError, match="46 rows"):
-        tt.category_worst(torch.zeros(3, 45))
+        tt.category_worst(torch.zeros(3, 45), LIM)
 
 
 def test_the_planner_and_the_judge_read_one_gravity_one_tolerance_and_one_release_window():
@@ -347,8 +354,9 @@ def test_the_planner_and_the_judge_read_one_gravity_one_tolerance_and_one_releas
     assert spec.GRAVITY == G and spec.SUCCESS_TOLERANCE == 0.04
     assert tt.SUCCESS_TOLERANCE == spec.SUCCESS_TOLERANCE  # the alias many modules use
     defaults = [inspect.signature(f).parameters["gravity"].default
-                for f in (tt.ballistic_crossing, tt.task_error)]
-    assert defaults + [tt.ObjectiveConfig().gravity, robot.PandaModel().gravity] == [spec.GRAVITY] * 4
+                for f in (ballistics.crossing, tt.task_error)]
+    models = [MODEL.gravity, robots.FR3.model.gravity]
+    assert defaults + [tt.ObjectiveConfig().gravity] + models == [spec.GRAVITY] * 5
     for T in (5.0, 2.0):
         lo, hi = trajopt.release_bounds(trajopt.CurveConfig(horizon=T))
         assert (lo, hi) == spec.release_bounds(T)
