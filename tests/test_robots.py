@@ -70,7 +70,8 @@ def test_the_fr3_urdf_joint_origins_compose_to_the_descriptions_dh_frames():
 
 def test_the_fr3_has_the_pandas_kinematics_and_its_own_limits_and_inertials():
     fr3, panda = robots.FR3.model, robots.PANDA.model
-    assert (fr3.dh_a, fr3.dh_d, fr3.dh_alpha, fr3.tcp_d) == (panda.dh_a, panda.dh_d, panda.dh_alpha, panda.tcp_d)
+    for field in ("dh_a", "dh_d", "dh_alpha", "flange_d", "tcp_d"):
+        assert getattr(fr3, field) == getattr(panda, field)
     assert robots.FR3.limits.ddq_max == (10.0,) * 7 and robots.PANDA.limits.ddq_max[0] == 15.0
     assert robots.FR3.model.mass[0] == pytest.approx(2.927, abs=1e-3)  # SPEC section 9
     assert robots.FR3.limits.cartesian_point == "tcp" and robots.FR3.limits.v_max == 3.0
@@ -126,8 +127,9 @@ def test_a_limit_changed_in_a_description_changes_what_the_rows_accept_for_both_
     q = list(robots.PANDA.ready)
     ddq = [12.0, 0, 0, 0, 0, 0, 0]
     slower = (11.0,) + robots.PANDA.limits.ddq_max[1:]
-    for desc, accepts in ((robots.PANDA, True), (robots.FR3, False), (robots.PANDA.with_limits(ddq_max=slower), False),
-                          (robots.FR3.with_limits(ddq_max=(13.0,) * 7), True)):
+    cases = ((robots.PANDA, True), (robots.FR3, False), (robots.PANDA.with_limits(ddq_max=slower), False),
+             (robots.FR3.with_limits(ddq_max=(13.0,) * 7), True))
+    for desc, accepts in cases:
         C = tt.constraint_vector(*_state(q, None, ddq), desc.limits, desc.model)
         assert bool((C <= 0).all()) == accepts, desc.name
         sat = tt.satisfaction(*(x[None] for x in _state(q, None, ddq)), desc.limits, desc.model)
