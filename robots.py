@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import sys
 
-from robot import ArmModel, Limits, RobotDescription
+from description import ArmModel, Limits, RobotDescription
 
 # --------------------------------------------------------------------------------------
 # What both arms share: modified DH (SPEC section 1), the Franka Hand (section 3), the
