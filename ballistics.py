@@ -126,7 +126,8 @@ def ball_point(p0: np.ndarray, v0: np.ndarray, s: float, gravity: float = spec.G
 # Release windows
 # --------------------------------------------------------------------------------------
 def release_window(lands: Callable[[np.ndarray], np.ndarray], release_time: float, cap: float,
-                   step: float = 1e-3, fine: float = 5e-5, lands_at_release: bool | None = None) -> tuple[float, float]:
+                   step: float = 1e-3, fine: float = 5e-5,
+                   lands_at_release: bool | None = None) -> tuple[float, float]:
     """The release window [release_time - early, release_time + late] of a throw: ``(early, late)`` [s].
 
     ``lands(t: (N,) float64 numpy [s]) -> (N,) bool``: whether a ball released at each log time t
@@ -216,4 +217,4 @@ def window_limit_map(path: str) -> tuple:
     if not rows or not {"r", "h", "w_star_ms"} <= set(rows[0]):
         raise ValueError(f"{path}: a W* map needs the columns r, h, w_star_ms "
                          "(bench/window_limit.py writes it)")
-    return tuple((float(row["r"]), float(row["h"]), 1e-3 * float(row["w_star_ms"])) for row in rows)
+    return tuple((float(row["r"]), float(row["h"]), float(row["w_star_ms"]) / 1000.0) for row in rows)

@@ -8,7 +8,8 @@
   widths and fit loss as DMMP); judged by ``bench/table1.py``. They cannot plan: ``plan.py``
   refuses their checkpoints.
 
-Conventions as ``dmmp.py``: rad, s, m; ``z: (B, m)``, ``q: (B, L, 7)``.
+Built for one robot like DMMP (``DiscreteMMP(cfg, robot)``; ``model.robot`` travels with it).
+Conventions as ``dmmp.py``: rad, s, m; ``z: (B, m)``, ``q: (B, L, D)``, D the robot's joints.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from torch import nn
 import spec
 import throw_task as tt
 from dmmp import DMMP, Decoded, Encoder, LatentFlow, joint_range, mlp
+from robot import RobotDescription
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,8 @@ class MMPConfig:
 
 
 def finite_differences(q: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """dq, ddq, dddq of ``q: (B, L, 7)`` sampled every ``dt`` [s]: repeated second-order
-    differences (central inside, one-sided at both ends; ``torch.gradient``), each (B, L, 7)."""
+    """dq, ddq, dddq of ``q: (B, L, D)`` sampled every ``dt`` [s]: repeated second-order
+    differences (central inside, one-sided at both ends; ``torch.gradient``), each (B, L, D)."""
     if q.shape[1] < 3:
         raise ValueError(f"finite differences need at least 3 time samples, got {q.shape[1]}")
     out, x = [], q
@@ -101,10 +103,12 @@ class DiscreteDecoder(nn.Module):
     derivatives; velocities and above come from finite differences on the grid.
     """
 
-    def __init__(self, cfg: MMPConfig, q_min: torch.Tensor, q_max: torch.Tensor):
+    def __init__(self, cfg: MMPConfig, q_min: torch.Tensor, q_max: torch.Tensor) -> None:
+        """``q_min, q_max: (D,)`` [rad]: the squash range, one entry per joint."""
         super().__init__()
         self.cfg = cfg
-        self.net = mlp(cfg.latent_dim, cfg.encoder_points * 7 + 1, cfg.width, cfg.depth)
+        self.dof = int(q_min.numel())  # D
+        self.net = mlp(cfg.latent_dim, cfg.encoder_points * self.dof + 1, cfg.width, cfg.depth)
         self.register_buffer("q_mid", 0.5 * (q_max + q_min))
         self.register_buffer("q_half", 0.5 * (q_max - q_min))
         self.register_buffer("t", torch.linspace(0.0, cfg.horizon, cfg.encoder_points))
@@ -114,20 +118,20 @@ class DiscreteDecoder(nn.Module):
         dq, ddq, dddq."""
         out = self.net(z)
         L = self.cfg.encoder_points
-        q = self.q_mid + self.q_half * torch.tanh(out[:, :-1].reshape(-1, L, 7))
+        q = self.q_mid + self.q_half * torch.tanh(out[:, :-1].reshape(-1, L, self.dof))
         lo, hi = spec.release_bounds(self.cfg.horizon)
         eta = lo + (hi - lo) * torch.sigmoid(out[:, -1])
         return Decoded(eta, q, *finite_differences(q, self.cfg.horizon / (L - 1)))
 
     def release(self, d: Decoded) -> tuple[torch.Tensor, torch.Tensor]:
-        """q(eta), dq(eta): (B, 7) each, linearly interpolated between the grid samples."""
+        """q(eta), dq(eta): (B, D) each, linearly interpolated between the grid samples of ``d``."""
         L = self.cfg.encoder_points
         s = (d.eta / self.cfg.horizon * (L - 1)).clamp(0, L - 1 - 1e-6)
         i = s.floor().long()
         a = (s - i)[:, None]
         rows = torch.arange(d.q.shape[0], device=d.q.device)
 
-        def at(x):
+        def at(x: torch.Tensor) -> torch.Tensor:
             return (1 - a) * x[rows, i] + a * x[rows, i + 1]
 
         return at(d.q), at(d.dq)
@@ -138,15 +142,17 @@ class DiscreteMMP(nn.Module):
 
     MMP: one Gaussian mixture per seen task (buffers ``gmm_*``); an unseen target takes the
     mixture of the nearest seen task in normalised (r, h). MMFP: the :class:`LatentFlow` of DMMP.
+    ``robot``: the description it is built for (``model.robot``, as :class:`dmmp.DMMP`).
     """
 
-    def __init__(self, cfg: MMPConfig = MMPConfig(), q_min=None, q_max=None):
+    def __init__(self, cfg: MMPConfig, robot: RobotDescription) -> None:
         super().__init__()
         if cfg.prior not in ("mmp", "mmfp"):
             raise ValueError(f"MMPConfig.prior={cfg.prior!r}; accepted: 'mmp', 'mmfp'")
-        q_min, q_max = joint_range(q_min, q_max)
+        q_min, q_max = joint_range(robot)
         self.cfg = cfg
-        self.encoder = Encoder(cfg)
+        self.robot = robot
+        self.encoder = Encoder(cfg, robot.dof)
         self.decoder = DiscreteDecoder(cfg, q_min, q_max)
         self.flow = LatentFlow(cfg.latent_dim, 2, cfg.flow_width, cfg.flow_depth)
         self._gmm_buffers(cfg.n_tasks, cfg.components)

@@ -3,9 +3,12 @@
 Run:
     python train.py collect --cluster local:2                # a LocalCluster: 2 worker processes here
     python train.py collect --cluster tcp://10.0.0.5:8786    # a running scheduler and its workers
+    python train.py collect --robot fr3 --cluster local:2    # the FR3's throws
 
 The unit of work is the sequential path's: one task, all of its runs in one Adam batch
-(``collect.collect_task``), deterministic given the settings and the task's index. Units go to
+(``collect.collect_task``), deterministic given the settings and the task's index. The robot
+travels in the settings by name (``CollectConfig.robot``); each worker takes its description
+from its own checkout's ``robots.py``. Units go to
 Dask's distributed scheduler; the client writes each result to ``<workdir>/units`` as it
 arrives (atomically), so a crash of the client, the scheduler or a worker loses only the units
 in flight, and the next run skips every finished one. When a worker dies mid-unit, the
@@ -30,9 +33,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import threading
+from typing import Callable
 
 import trajopt
-from collect import CollectConfig, Progress, collect_task, pending, task_grid, unit_path
+from collect import CollectConfig, Log, Progress, collect_task, pending, task_grid, unit_path
 
 ACCEPTED = "local:N (N >= 1 worker processes on this machine) or tcp://HOST:PORT (a running scheduler)"
 
@@ -73,7 +77,7 @@ def parse_address(text: str) -> ClusterAddress:
 class _Connection:
     """A Dask client on ``address`` (and the LocalCluster it started, for ``local:N``)."""
 
-    def __init__(self, address: ClusterAddress, timeout: float):
+    def __init__(self, address: ClusterAddress, timeout: float) -> None:
         import logging
 
         from distributed import Client, LocalCluster
@@ -112,9 +116,11 @@ class _Connection:
         self.client = result["client"]
 
     def workers(self) -> int:
+        """How many workers the scheduler has now."""
         return len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
 
     def close(self) -> None:
+        """Close the client (and the LocalCluster this connection started)."""
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
@@ -154,7 +160,7 @@ def run_unit(task_index: int, settings: dict) -> trajopt.ThrowDataset:
         return collect_task(task_index, task_grid(cfg)[task_index], cfg, log=lambda *a, **k: None)
 
 
-def _on_worker():
+def _on_worker() -> Callable[[int, dict], trajopt.ThrowDataset]:
     """:func:`run_unit`, as a function that unpickles where this project cannot be imported.
 
     Dask's scheduler unpickles the task graph (since distributed 2023.4, dask/distributed#7564),
@@ -172,7 +178,7 @@ def _on_worker():
     return run
 
 
-def collect(cfg: CollectConfig, workdir: str, address: ClusterAddress, log=print,
+def collect(cfg: CollectConfig, workdir: str, address: ClusterAddress, log: Log = print,
             timeout: float = 5.0) -> None:
     """Run every unit of ``cfg`` that has no file in ``workdir`` on the cluster at ``address``,
     writing each as it arrives. Then ``collect.merge`` gives the same dataset as the sequential
@@ -186,8 +192,9 @@ def collect(cfg: CollectConfig, workdir: str, address: ClusterAddress, log=print
     conn = _Connection(address, timeout)
     try:
         workers = conn.workers()
-        log(f"collect: {len(done) + len(todo)} tasks, {len(done)} already done, {cfg.runs_per_task} runs "
-            f"each, on the Dask cluster {address} ({workers} workers now), into {workdir}", flush=True)
+        log(f"collect: {len(done) + len(todo)} tasks of the {cfg.robot}, {len(done)} already done, "
+            f"{cfg.runs_per_task} runs each, on the Dask cluster {address} ({workers} workers now), "
+            f"into {workdir}", flush=True)
         if workers == 0:
             log("collect: the scheduler has no workers yet; the units wait until one joins", flush=True)
         settings = dataclasses.asdict(cfg)

@@ -15,10 +15,13 @@
   (the paper's s), because ``s`` is the trajectory phase t / T everywhere else.
 
 Saving and loading checkpoints is ``checkpoint_io.py``; planning with a trained model is
-``planner.py``.
+``planner.py``. A model is built for one robot (``DMMP(cfg, robot)``, a
+``robot.RobotDescription``): its joint count sizes the networks, its margined joint range is
+the decoder's squash range, and ``model.robot`` travels with it (checkpoints record its name).
 
 Conventions: rad, s, m; ``z: (B, m)`` latent, ``t: (L,)`` time [s], ``tau: (B, 3)`` target;
-``q: (B, L, 7)``. Normalisation statistics are buffers, so they travel with a checkpoint.
+``q: (B, L, D)``, D the robot's joints (7). Normalisation statistics are buffers, so they
+travel with a checkpoint.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from torch import nn
 
 import spec
 import throw_task as tt
+from robot import ArmModel, RobotDescription
 
 
 @dataclass(frozen=True)
@@ -91,7 +95,7 @@ class TaylorMLP(nn.Module):
     respect to the weights.
     """
 
-    def __init__(self, n_out: int, width: int, depth: int, n_freq: int = 0):
+    def __init__(self, n_out: int, width: int, depth: int, n_freq: int = 0) -> None:
         super().__init__()
         self.register_buffer("freq", math.pi * torch.arange(1, n_freq + 1, dtype=torch.float32))
         dims = [1 + 2 * n_freq] + [width] * depth + [n_out]
@@ -199,24 +203,27 @@ def _squash(u: list[torch.Tensor], mid: torch.Tensor, half: torch.Tensor) -> lis
 # Autoencoder
 # --------------------------------------------------------------------------------------
 class Encoder(nn.Module):
-    """g((q_1..q_L), eta) -> z. Inputs are standardised with buffers fitted to the data."""
+    """g((q_1..q_L), eta) -> z. Inputs are standardised with buffers fitted to the data.
 
-    def __init__(self, cfg: DMMPConfig):
+    ``cfg``: any config with ``encoder_points``, ``latent_dim``, ``width`` and ``depth`` (DMMP's or
+    the baselines'); ``dof``: joints per sample."""
+
+    def __init__(self, cfg: DMMPConfig, dof: int) -> None:
         super().__init__()
-        n_in = cfg.encoder_points * 7 + 1
+        n_in = cfg.encoder_points * dof + 1
         self.net = mlp(n_in, cfg.latent_dim, cfg.width, cfg.depth)
         self.register_buffer("in_mean", torch.zeros(n_in))
         self.register_buffer("in_std", torch.ones(n_in))
 
     def forward(self, q: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
-        """``q: (B, L, 7) [rad]``, ``eta: (B,) [s]`` -> ``z: (B, m)``."""
+        """``q: (B, L, D) [rad]``, ``eta: (B,) [s]`` -> ``z: (B, m)``."""
         x = torch.cat([q.flatten(1), eta[:, None]], 1)
         return self.net((x - self.in_mean) / self.in_std)
 
 
 @dataclass
 class Decoded:
-    """Decoded trajectories and their exact time derivatives, each (B, L, 7), and eta (B,).
+    """Decoded trajectories and their exact time derivatives, each (B, L, D), and eta (B,).
 
     Derivatives above the order asked for are None.
     """
@@ -237,38 +244,40 @@ class Decoder(nn.Module):
     (:func:`_rename_basis_keys`).
     """
 
-    def __init__(self, cfg: DMMPConfig, q_min: torch.Tensor, q_max: torch.Tensor):
+    def __init__(self, cfg: DMMPConfig, q_min: torch.Tensor, q_max: torch.Tensor) -> None:
+        """``q_min, q_max: (D,)`` [rad]: the squash range, one entry per joint."""
         super().__init__()
         self.cfg = cfg
+        self.dof = int(q_min.numel())  # D
         self.psi = mlp(cfg.latent_dim, cfg.n_bases, cfg.width, cfg.depth)
         self.eta_head = mlp(cfg.latent_dim, 1, cfg.width, max(1, cfg.depth // 2))
-        self.basis_net = TaylorMLP(cfg.n_bases * 7, cfg.time_width, 3, cfg.time_freqs)
+        self.basis_net = TaylorMLP(cfg.n_bases * self.dof, cfg.time_width, 3, cfg.time_freqs)
         self.register_load_state_dict_pre_hook(_rename_basis_keys)
         # The squash keeps every decoded joint inside [q_min, q_max] by construction.
         self.register_buffer("q_mid", 0.5 * (q_max + q_min))
         self.register_buffer("q_half", 0.5 * (q_max - q_min))
 
     def _end_derivatives(self, t: torch.Tensor) -> torch.Tensor:
-        """E (4, N_b, 7): every basis function's (v_0, a_0, v_T, a_T) [1/s, 1/s^2], in ``t``'s dtype."""
+        """E (4, N_b, D): every basis function's (v_0, a_0, v_T, a_T) [1/s, 1/s^2], in ``t``'s dtype."""
         T = self.cfg.horizon
         ends = self.basis_net(torch.tensor([-1.0, 1.0], dtype=t.dtype, device=t.device), 2)
-        v, a = ends[1] * (2 / T), ends[2] * (2 / T) ** 2  # (2, N_b 7) each: at t = 0 and t = T
-        return torch.stack([v[0], a[0], v[1], a[1]]).reshape(4, self.cfg.n_bases, 7)
+        v, a = ends[1] * (2 / T), ends[2] * (2 / T) ** 2  # (2, N_b D) each: at t = 0 and t = T
+        return torch.stack([v[0], a[0], v[1], a[1]]).reshape(4, self.cfg.n_bases, self.dof)
 
     def basis(self, t: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
         """The time basis phi and its time derivatives on ``t: (L,) [s]``: ``order + 1`` tensors
-        (L, N_b, 7).
+        (L, N_b, D).
 
         phi is the network's basis minus :func:`rest_correction`, so every phi_b has zero
         velocity and acceleration at t = 0 and t = T. Then q = mid + half tanh(sum_b psi_b
         phi_b) has dq = ddq = 0 at both ends for every z: each term of dq and ddq of the
         squash holds u' or u''.
         """
-        T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
+        T, L, N, D = self.cfg.horizon, t.shape[0], self.cfg.n_bases, self.dof
         raw = self.basis_net(2 * t / T - 1, order)  # phase 2 t / T - 1: d/dt = 2 / T
         E = self._end_derivatives(t)
         corr = rest_correction(t, E.reshape(4, -1), T, self.cfg.rest_window)
-        return [x.reshape(L, N, 7) * (2 / T) ** k - corr[k].reshape(L, N, 7) for k, x in enumerate(raw)]
+        return [x.reshape(L, N, D) * (2 / T) ** k - corr[k].reshape(L, N, D) for k, x in enumerate(raw)]
 
     def release_time(self, z: torch.Tensor) -> torch.Tensor:
         """eta(z): (B,) [s], inside the solvers' release bounds (``spec.release_bounds``, 4 %-96 % of
@@ -286,38 +295,40 @@ class Decoder(nn.Module):
         """``z: (B, m)``, ``t: (L,) [s]`` -> :class:`Decoded` with derivatives up to ``order``.
 
         Equal to ``decode_with_basis(z, basis(t))``; the time scale and the rest correction are
-        applied after the contraction with psi(z), where they cost (B, L, 7), not (L, N_b, 7).
+        applied after the contraction with psi(z), where they cost (B, L, D), not (L, N_b, D).
         """
-        T, L, N = self.cfg.horizon, t.shape[0], self.cfg.n_bases
+        T, L, N, D = self.cfg.horizon, t.shape[0], self.cfg.n_bases, self.dof
         psi = self.psi(z)  # (B, N_b)
         raw = self.basis_net(2 * t / T - 1, order)
         coef, E = rest_coefficients(t, T, self.cfg.rest_window), self._end_derivatives(t)
-        pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
-        u = [torch.einsum("bn,lnj->blj", psi, x.reshape(L, N, 7)) * (2 / T) ** k
+        pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, D)
+        u = [torch.einsum("bn,lnj->blj", psi, x.reshape(L, N, D)) * (2 / T) ** k
              - torch.einsum("lc,bcj->blj", coef[k], pE) for k, x in enumerate(raw)]
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
     def at_times(self, z: torch.Tensor, t: torch.Tensor, order: int = 3) -> Decoded:
-        """Each trajectory at its own times ``t: (B, K)`` (e.g. its release): q etc. (B, K, 7), the
+        """Each trajectory at its own times ``t: (B, K)`` (e.g. its release): q etc. (B, K, D), the
         time derivatives up to ``order`` (higher ones None)."""
         B, K = t.shape
-        T, N = self.cfg.horizon, self.cfg.n_bases
+        T, N, D = self.cfg.horizon, self.cfg.n_bases, self.dof
         flat = t.reshape(-1)
-        raw = self.basis_net(2 * flat / T - 1, order)  # (B K, N_b 7) each
+        raw = self.basis_net(2 * flat / T - 1, order)  # (B K, N_b D) each
         coef, E = rest_coefficients(flat, T, self.cfg.rest_window), self._end_derivatives(flat)
         psi = self.psi(z)
-        pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, 7)
-        u = [torch.einsum("bn,bknj->bkj", psi, x.reshape(B, K, N, 7)) * (2 / T) ** k
+        pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, D)
+        u = [torch.einsum("bn,bknj->bkj", psi, x.reshape(B, K, N, D)) * (2 / T) ** k
              - torch.einsum("bkc,bcj->bkj", coef[k].reshape(B, K, 4), pE) for k, x in enumerate(raw)]
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
-    def landing_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor,
+    def landing_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor, arm: ArmModel,
                       theta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """Landing error (B,) [m] and crossing flag (B,) of throws ``z: (B, m)`` released at
-        ``eta: (B,)`` [s], joint 1 turned by ``theta``, for targets ``tau: (3,)`` or (B, 3)."""
+        ``eta: (B,)`` [s] by the arm ``arm`` (the model's robot: ``model.robot.model``), joint 1
+        turned by ``theta``, for targets ``tau: (3,)`` or (B, 3); the flight is
+        ``ballistics.landing_error``'s (through ``throw_task.task_error``)."""
         d = self.at_times(z, eta[:, None], order=1)  # a ball's flight needs q and dq only
         q_eta = tt.rotate_joint1(d.q[:, 0], theta) if theta else d.q[:, 0]
-        return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), task_space=None)
+        return tt.task_error(q_eta, d.dq[:, 0], tau.expand(z.shape[0], 3), arm, task_space=None)
 
 
 def _rename_basis_keys(module: nn.Module, state_dict: dict, prefix: str, *_) -> None:
@@ -331,14 +342,15 @@ def _rename_basis_keys(module: nn.Module, state_dict: dict, prefix: str, *_) -> 
 class BasisCache:
     """The time basis phi(t) and its derivatives on a fixed grid, evaluated once after training.
 
-    Stored as matrices (N_b, L * 7), so decoding a batch of z is one matrix product per
+    Stored as matrices (N_b, L * D), so decoding a batch of z is one matrix product per
     derivative order, psi(z) @ Theta_k, plus the squash.
     """
 
-    def __init__(self, decoder: Decoder, t: torch.Tensor):
+    def __init__(self, decoder: Decoder, t: torch.Tensor) -> None:
+        """``t: (L,)`` [s] the grid."""
         with torch.no_grad():
             self.t = t
-            self.matrices = [x.permute(1, 0, 2).reshape(x.shape[1], -1).contiguous()  # from (L, N_b, 7)
+            self.matrices = [x.permute(1, 0, 2).reshape(x.shape[1], -1).contiguous()  # from (L, N_b, D)
                              for x in decoder.basis(t)]
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
@@ -349,16 +361,16 @@ class BasisCache:
         ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it.
         """
         psi = decoder.psi(z) if psi is None else psi  # (B, N_b)
-        B = z.shape[0]
+        B, D = z.shape[0], decoder.dof
         if rows is None:
-            u = [(psi @ M).reshape(B, -1, 7) for M in self.matrices[:order + 1]]
+            u = [(psi @ M).reshape(B, -1, D) for M in self.matrices[:order + 1]]
         elif isinstance(rows, slice):
             start, stop, step = rows.indices(self.t.shape[0])
             if step != 1:
                 raise ValueError(f"BasisCache.decode: rows must be a step-1 slice, got step {step}")
-            u = [(psi @ M[:, 7 * start:7 * stop]).reshape(B, -1, 7) for M in self.matrices[:order + 1]]
+            u = [(psi @ M[:, D * start:D * stop]).reshape(B, -1, D) for M in self.matrices[:order + 1]]
         else:
-            u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, 7).index_select(1, rows))
+            u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, D).index_select(1, rows))
                  for M in self.matrices[:order + 1]]
         return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
 
@@ -367,24 +379,27 @@ def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows:
                    order: int = 1, eta: torch.Tensor | None = None, psi: torch.Tensor | None = None
                    ) -> Decoded:
     """Each trajectory at its own rows of ``cache``'s grid: ``z: (B, m)``, ``rows: (B, K)`` long ->
-    q etc. (B, K, 7), derivatives up to ``order``; one gathered product per order, no basis
+    q etc. (B, K, D), derivatives up to ``order``; one gathered product per order, no basis
     network. ``eta: (B,)`` when known (else decoded) is passed through as the result's eta;
     ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it."""
     B, K = rows.shape
+    D = decoder.dof
     psi = (decoder.psi(z) if psi is None else psi)[:, None, :]  # (B, 1, N_b)
-    cols = (7 * rows[..., None] + torch.arange(7, device=rows.device)).reshape(-1)  # (B K 7,)
+    cols = (D * rows[..., None] + torch.arange(D, device=rows.device)).reshape(-1)  # (B K D,)
     u = []
-    for M in cache.matrices[:order + 1]:  # (N_b, L 7)
-        picked = M.index_select(1, cols).reshape(M.shape[0], B, K * 7).transpose(0, 1)  # (B, N_b, K 7)
-        u.append(torch.bmm(psi, picked).reshape(B, K, 7))
+    for M in cache.matrices[:order + 1]:  # (N_b, L D)
+        picked = M.index_select(1, cols).reshape(M.shape[0], B, K * D).transpose(0, 1)  # (B, N_b, K D)
+        u.append(torch.bmm(psi, picked).reshape(B, K, D))
     eta = decoder.release_time(z) if eta is None else eta
     return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
 
 
-def quintic_hermite(s: torch.Tensor, h: float, f0, df0, d2f0, f1, df1, d2f1) -> torch.Tensor:
+def quintic_hermite(s: torch.Tensor, h: float, f0: torch.Tensor, df0: torch.Tensor, d2f0: torch.Tensor,
+                    f1: torch.Tensor, df1: torch.Tensor, d2f1: torch.Tensor) -> torch.Tensor:
     """The quintic Hermite interpolant at ``s`` in [0, 1] of a step ``h`` [s] between two samples
     with their first and second derivatives: ``s: (B, 1)`` (or broadcasting), the six values
-    ``(B, 7)``. Exact for quintics; its error is of order h^6 f^(6) / 46080."""
+    ``(B, D)`` (or anything broadcasting with ``s``). Exact for quintics; its error is of order
+    h^6 f^(6) / 46080."""
     s2 = s * s
     s3 = s2 * s
     s4, s5 = s3 * s, s3 * s2
@@ -396,7 +411,7 @@ def quintic_hermite(s: torch.Tensor, h: float, f0, df0, d2f0, f1, df1, d2f1) -> 
 
 def decode_between_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, t: torch.Tensor,
                         psi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(q, dq)``, each ``(B, 7)``, of trajectories ``z: (B, m)`` at one time each, ``t: (B,)``
+    """``(q, dq)``, each ``(B, D)``, of trajectories ``z: (B, m)`` at one time each, ``t: (B,)``
     [s] inside ``cache``'s uniform grid: the quintic Hermite interpolant between the two cached
     samples around t (q from q, dq, ddq; dq from dq, ddq, dddq), no basis network. On a 1 kHz
     grid its interpolation error is far below float32's rounding (the grid's own float32 times
@@ -407,7 +422,7 @@ def decode_between_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, 
     x = (t - grid[0]) / h
     i0 = torch.floor(x).long().clamp(0, L - 2)
     s = (x - i0.to(x.dtype)).clamp(0.0, 1.0)[:, None]
-    d = decode_at_rows(cache, decoder, z, torch.stack([i0, i0 + 1], 1), order=3, eta=t, psi=psi)  # (B, 2, 7)
+    d = decode_at_rows(cache, decoder, z, torch.stack([i0, i0 + 1], 1), order=3, eta=t, psi=psi)  # (B, 2, D)
     q = quintic_hermite(s, h, d.q[:, 0], d.dq[:, 0], d.ddq[:, 0], d.q[:, 1], d.dq[:, 1], d.ddq[:, 1])
     dq = quintic_hermite(s, h, d.dq[:, 0], d.ddq[:, 0], d.dddq[:, 0], d.dq[:, 1], d.ddq[:, 1], d.dddq[:, 1])
     return q, dq
@@ -424,13 +439,13 @@ def reconstruction_loss(q_hat: torch.Tensor, eta_hat: torch.Tensor, q: torch.Ten
                         ddq: torch.Tensor | None = None, time_scale: float = 0.25) -> torch.Tensor:
     """Eq. (3): the c(t)-weighted integral of |q_hat - q|^2 over [0, T] plus (eta_hat - eta)^2.
 
-    ``q_hat, q: (B, L, 7)`` on the uniform grid ``t: (L,)``; ``eta_hat, eta: (B,)``. Returns
+    ``q_hat, q: (B, L, D)`` on the uniform grid ``t: (L,)``; ``eta_hat, eta: (B,)``. Returns
     the batch mean (trapezoidal rule in t). With the defaults it is exactly eq. (3).
 
     Two optional extensions (this project's, see README "Reconstruction"): ``floor`` adds a
     constant to c(t), so the motion far from the release is fitted too (eq. (3)'s weight is
     1e-7 there and the decoder is otherwise free to break every rate limit), and the
-    derivatives ``dq_hat, dq`` [rad/s] and ``ddq_hat, ddq`` [rad/s^2] (each (B, L, 7)) add
+    derivatives ``dq_hat, dq`` [rad/s] and ``ddq_hat, ddq`` [rad/s^2] (each (B, L, D)) add
     the same weighted integral of their errors, scaled by ``time_scale`` [s] and its square
     to radians (0.25 s: a 0.04 rad/s error counts as 0.01 rad). The release velocity sets
     the landing, so it must be fitted, not only the positions.
@@ -450,7 +465,7 @@ def reconstruction_loss(q_hat: torch.Tensor, eta_hat: torch.Tensor, q: torch.Ten
 class LatentFlow(nn.Module):
     """v(nu, tau, z): flow matching in a standardised latent space (buffers ``z_mean``, ``z_std``)."""
 
-    def __init__(self, latent_dim: int, cond_dim: int, width: int, depth: int):
+    def __init__(self, latent_dim: int, cond_dim: int, width: int, depth: int) -> None:
         super().__init__()
         self.net = mlp(latent_dim + cond_dim + 1, latent_dim, width, depth)
         self.register_buffer("z_mean", torch.zeros(latent_dim))
@@ -501,22 +516,27 @@ class LatentFlow(nn.Module):
 # --------------------------------------------------------------------------------------
 # The model
 # --------------------------------------------------------------------------------------
-def joint_range(q_min, q_max) -> tuple[torch.Tensor, torch.Tensor]:
-    """The decoders' squash range (7,) each, float32: the given one, or the margined joint range."""
-    lim = tt.solver_limits()
-    q_min = torch.tensor(lim.q_min) if q_min is None else torch.as_tensor(q_min)
-    q_max = torch.tensor(lim.q_max) if q_max is None else torch.as_tensor(q_max)
-    return q_min.float(), q_max.float()
+def joint_range(robot: RobotDescription) -> tuple[torch.Tensor, torch.Tensor]:
+    """The decoders' squash range of ``robot``: its safety-margined joint range
+    (``throw_task.solver_limits``), ``(q_min, q_max)``, each (D,) float32 [rad]."""
+    lim = tt.solver_limits(robot)
+    return torch.tensor(lim.q_min, dtype=torch.float32), torch.tensor(lim.q_max, dtype=torch.float32)
 
 
 class DMMP(nn.Module):
-    """Encoder, decoder and latent flow of one DMMP model (conditioned on tau = (r, h))."""
+    """Encoder, decoder and latent flow of one DMMP model (conditioned on tau = (r, h)) for ``robot``.
 
-    def __init__(self, cfg: DMMPConfig = DMMPConfig(), q_min=None, q_max=None):
+    ``model.robot`` is the :class:`robot.RobotDescription` it was built for (a plain attribute,
+    not a buffer): checkpoints record its name and fingerprint, and ``checkpoint_io`` sets it
+    from the record when loading.
+    """
+
+    def __init__(self, cfg: DMMPConfig, robot: RobotDescription) -> None:
         super().__init__()
-        q_min, q_max = joint_range(q_min, q_max)
+        q_min, q_max = joint_range(robot)
         self.cfg = cfg
-        self.encoder = Encoder(cfg)
+        self.robot = robot
+        self.encoder = Encoder(cfg, robot.dof)
         self.decoder = Decoder(cfg, q_min, q_max)
         self.flow = LatentFlow(cfg.latent_dim, 2, cfg.flow_width, cfg.flow_depth)
 

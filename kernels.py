@@ -7,17 +7,29 @@ nominal margins and torques, ``throw_task.state_report``). ``torch.compile`` mak
 AOTInductor package is that compilation done once and saved: a later process loads it in
 milliseconds (torch's C++ package loader) and runs compiled kernels from its first answer.
 
-Build them once per machine (and again after a change to the robot model, the limits, the
-constraint code or torch; a stale package is refused, and the planner runs eager)::
+A package is compiled for one robot: its arm model, its safety-margined limits
+(``throw_task.solver_limits``) and its nominal limits, with that robot's K constraint rows
+(``throw_task.row_layout``: 46 for the Panda, 52 for the FR3). Build them once per machine and
+robot (and again after a change to the robot's description, the constraint code or torch; a
+stale package is refused, and the planner runs eager)::
 
-    python plan.py --warm-up        # about a minute on 2 cores; writes kernels/
+    python plan.py --warm-up        # about a minute on 2 cores per robot; writes kernels/<robot>/
 
 then every ``python plan.py`` and ``--serve`` loads them (``--kernels eager`` to run without).
 Each package runs the same Python functions as the eager path (``throw_task``), exported with
 ``torch.export`` for any number of states, and the tests compare the two.
 
-Layout: ``kernels/manifest.json`` (the fingerprint it was built for, the torch version, the
-files), ``kernels/rows32.pt2``, ``kernels/report64.pt2``. Units as ``throw_task``.
+Layout: one folder per robot, ``kernels/<robot name>/``: ``manifest.json`` (the robot's name and
+fingerprint, the package fingerprint it was built for, the torch version, the files),
+``rows32.pt2``, ``report64.pt2``. Units as ``throw_task``; states in the internal layout (D, N),
+D the robot's joints.
+
+Usage::
+
+    import kernels, robots
+    kernels.build(robots.PANDA)                   # into kernels/panda/ (a child process)
+    k, why = kernels.load(robots.PANDA)           # (Kernels, None), or (None, one line for stderr)
+    k, why = kernels.load()                       # the one robot whose packages are in kernels/
 """
 
 from __future__ import annotations
@@ -29,125 +41,150 @@ import multiprocessing
 import os
 import platform
 import time
+from typing import Callable
 
 import torch
 
 import robot
+import robots
 import throw_task as tt
+from robot import RobotDescription
 
 DEFAULT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels")
 MANIFEST = "manifest.json"
 FILES = {"rows32": "rows32.pt2", "report64": "report64.pt2"}
 _SOURCES = ("robot.py", "throw_task.py", "kernels.py")  # what the kernels are compiled from
+_REBUILD = "build them with `python plan.py --warm-up`; running eager"
 
 
 @dataclasses.dataclass(frozen=True)
 class Kernels:
-    """Loaded kernels, in the internal layout (every state array ``(7, N)``).
+    """Loaded kernels of one robot, in the internal layout (every state array ``(D, N)``).
 
-    - ``rows32(qs, dqs, ddqs, dddqs)``: float32 -> ``(46, N)`` rows against the solver limits;
-    - ``report64(qs, dqs, ddqs, dddqs)``: float64 -> ``(rows (46, N), nominal_worst (8,),
-      torque (7, N))`` (``throw_task.state_report`` against the solver and nominal limits).
+    - ``rows32(qs, dqs, ddqs, dddqs)``: float32 -> ``(K, N)`` rows against the robot's solver limits;
+    - ``report64(qs, dqs, ddqs, dddqs)``: float64 -> ``(rows (K, N), nominal_worst (n_cat,),
+      torque (D, N))`` (``throw_task.state_report`` against the solver and nominal limits).
     """
 
-    rows32: object
-    report64: object
-    folder: str
+    rows32: Callable[..., torch.Tensor]
+    report64: Callable[..., tuple]
+    folder: str  # the robot's package folder, ``<folder>/<robot name>``
+    robot: str  # the name of the robot description they were compiled for
+    robot_fingerprint: str  # its ``fingerprint()``
 
 
 class _Rows(torch.nn.Module):
-    def __init__(self, limits: robot.PandaLimits):
+    def __init__(self, limits: robot.Limits, model: robot.ArmModel) -> None:
         super().__init__()
-        self.limits = limits
+        self.limits, self.model = limits, model
 
-    def forward(self, qs, dqs, ddqs, dddqs):
-        return tt.constraint_rows(qs, dqs, ddqs, dddqs, self.limits, robot.PANDA)
+    def forward(self, qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor,
+                dddqs: torch.Tensor) -> torch.Tensor:
+        return tt.constraint_rows(qs, dqs, ddqs, dddqs, self.limits, self.model)
 
 
 class _Report(torch.nn.Module):
-    def __init__(self, limits: robot.PandaLimits, nominal: robot.PandaLimits):
+    def __init__(self, limits: robot.Limits, nominal: robot.Limits, model: robot.ArmModel) -> None:
         super().__init__()
-        self.limits, self.nominal = limits, nominal
+        self.limits, self.nominal, self.model = limits, nominal, model
 
-    def forward(self, qs, dqs, ddqs, dddqs):
-        return tt.state_report_rows(qs, dqs, ddqs, dddqs, self.limits, self.nominal, robot.PANDA)
+    def forward(self, qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor,
+                dddqs: torch.Tensor) -> tuple:
+        return tt.state_report_rows(qs, dqs, ddqs, dddqs, self.limits, self.nominal, self.model)
 
 
-def fingerprint(limits: robot.PandaLimits | None = None, nominal: robot.PandaLimits | None = None) -> str:
-    """What a package is valid for: the sources it was compiled from, the model, both limits,
-    torch's version, the machine's architecture and vector instruction set (the compiled code
-    uses it), and Python. Any change makes a package stale."""
-    limits = tt.solver_limits() if limits is None else limits
-    nominal = robot.PandaLimits() if nominal is None else nominal
+def robot_folder(description: RobotDescription, folder: str = DEFAULT_DIR) -> str:
+    """Where the packages of ``description`` are kept: ``<folder>/<robot name>``."""
+    return os.path.join(folder, description.name)
+
+
+def fingerprint(description: RobotDescription) -> str:
+    """What a package of ``description`` is valid for: the sources it was compiled from, the whole
+    description (arm model, nominal limits, ready pose, names: ``repr``), the solver limits derived
+    from it, torch's version, the machine's architecture and vector instruction set (the compiled
+    code uses it), and Python. Any change makes a package stale."""
     h = hashlib.sha256()
     here = os.path.dirname(os.path.abspath(__file__))
     for name in _SOURCES:
         with open(os.path.join(here, name), "rb") as f:
             h.update(f.read())
-    for part in (repr(robot.PANDA), repr(limits), repr(nominal), torch.__version__, platform.machine(),
-                 torch.backends.cpu.get_cpu_capability(), platform.python_version()):
+    for part in (repr(description), repr(tt.solver_limits(description)), torch.__version__,
+                 platform.machine(), torch.backends.cpu.get_cpu_capability(), platform.python_version()):
         h.update(part.encode())
     return h.hexdigest()
 
 
-def _example(dtype: torch.dtype, n: int = 64) -> tuple:
+def _example(dtype: torch.dtype, dof: int, n: int = 64) -> tuple:
     g = torch.Generator().manual_seed(0)
-    return tuple(0.3 * torch.randn(robot.N_JOINTS, n, generator=g, dtype=dtype) for _ in range(4))
+    return tuple(0.3 * torch.randn(dof, n, generator=g, dtype=dtype) for _ in range(4))
 
 
-def _build_here(folder: str) -> dict:
-    """Export and compile both kernels in this process; returns the manifest."""
-    os.makedirs(folder, exist_ok=True)
-    limits, nominal = tt.solver_limits(), robot.PandaLimits()
-    stamp = fingerprint(limits, nominal)  # of the sources as the build starts
+def _build_here(description: RobotDescription, folder: str) -> dict:
+    """Export and compile both kernels of ``description`` into its folder under ``folder``, in this
+    process; returns the manifest."""
+    where = robot_folder(description, folder)
+    os.makedirs(where, exist_ok=True)
+    limits, nominal, model = tt.solver_limits(description), description.limits, description.model
+    stamp = fingerprint(description)  # of the sources as the build starts
     n = torch.export.Dim("N", min=2, max=10_000_000)
     shapes = tuple({1: n} for _ in range(4))
     timings = {}
-    for key, module, dtype in (("rows32", _Rows(limits), torch.float32),
-                               ("report64", _Report(limits, nominal), torch.float64)):
+    for key, module, dtype in (("rows32", _Rows(limits, model), torch.float32),
+                               ("report64", _Report(limits, nominal, model), torch.float64)):
         t0 = time.perf_counter()
-        robot.build_constants(robot.PANDA, dtype, torch.device("cpu"))  # outside the trace
-        exported = torch.export.export(module, _example(dtype), dynamic_shapes=shapes)
-        tmp = os.path.join(folder, "tmp-" + FILES[key])  # aoti wants a .pt2 name
+        robot.build_constants(model, dtype, torch.device("cpu"))  # outside the trace
+        exported = torch.export.export(module, _example(dtype, description.dof), dynamic_shapes=shapes)
+        tmp = os.path.join(where, "tmp-" + FILES[key])  # aoti wants a .pt2 name
         try:
             torch._inductor.aoti_compile_and_package(exported, package_path=tmp)
-            os.replace(tmp, os.path.join(folder, FILES[key]))
+            os.replace(tmp, os.path.join(where, FILES[key]))
         finally:
             if os.path.exists(tmp):
                 os.remove(tmp)
         timings[key] = round(time.perf_counter() - t0, 1)
-        print(f"kernels: {key} compiled in {timings[key]:.0f} s", flush=True)
-    manifest = {"fingerprint": stamp, "torch": torch.__version__, "machine": platform.machine(),
+        print(f"kernels: {description.name} {key} compiled in {timings[key]:.0f} s", flush=True)
+    layout = tt.row_layout(limits)
+    manifest = {"robot": description.name, "robot_fingerprint": description.fingerprint(),
+                "fingerprint": stamp, "rows": layout.n, "categories": list(layout.categories),
+                "torch": torch.__version__, "machine": platform.machine(),
                 "cpu_capability": torch.backends.cpu.get_cpu_capability(), "files": FILES, "build_s": timings}
-    with open(os.path.join(folder, MANIFEST + ".tmp"), "w") as f:
+    with open(os.path.join(where, MANIFEST + ".tmp"), "w") as f:
         json.dump(manifest, f, indent=1)
-    os.replace(os.path.join(folder, MANIFEST + ".tmp"), os.path.join(folder, MANIFEST))
+    os.replace(os.path.join(where, MANIFEST + ".tmp"), os.path.join(where, MANIFEST))
     return manifest
 
 
-def _build_child(folder: str) -> None:
+def _build_child(description: RobotDescription, folder: str) -> None:
     import warnings
 
     warnings.filterwarnings("ignore")  # torch.export's deprecation notes; errors still raise
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    _build_here(folder)
+    _build_here(description, folder)
 
 
-def build(folder: str = DEFAULT_DIR) -> dict:
-    """Build both packages into ``folder`` in a child process (tracing leaves nothing behind in
-    the caller's caches); returns the manifest. Raises ``RuntimeError`` when the build fails."""
+def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
+    """Build both packages of ``description`` into ``<folder>/<robot name>`` in a child process
+    (tracing leaves nothing behind in the caller's caches); returns the manifest. Raises
+    ``RuntimeError`` when the build fails."""
+    _check_description(description, "build")
     ctx = multiprocessing.get_context("spawn")
-    proc = ctx.Process(target=_build_child, args=(folder,), name="kernel-build")
+    proc = ctx.Process(target=_build_child, args=(description, folder), name="kernel-build")
     proc.start()
     proc.join()
     if proc.exitcode != 0:
-        raise RuntimeError(f"building the compiled kernels into {folder} failed (exit {proc.exitcode}); "
+        raise RuntimeError(f"building the compiled kernels of the {description.name} into "
+                           f"{robot_folder(description, folder)} failed (exit {proc.exitcode}); "
                            "the planner still runs eager (--kernels eager)")
-    return read_manifest(folder)
+    manifest = read_manifest(robot_folder(description, folder))
+    if manifest is None:
+        raise RuntimeError(f"building the compiled kernels of the {description.name} left no manifest in "
+                           f"{robot_folder(description, folder)}")
+    return manifest
 
 
-def read_manifest(folder: str = DEFAULT_DIR) -> dict | None:
-    """The manifest of ``folder``, or None when there is none (or it does not parse)."""
+def read_manifest(folder: str) -> dict | None:
+    """The manifest in ``folder`` (a robot's package folder), or None when there is none (or it does
+    not parse)."""
     try:
         with open(os.path.join(folder, MANIFEST)) as f:
             return json.load(f)
@@ -155,26 +192,69 @@ def read_manifest(folder: str = DEFAULT_DIR) -> dict | None:
         return None
 
 
-def load(folder: str = DEFAULT_DIR) -> tuple[Kernels | None, str | None]:
-    """``(kernels, None)`` when ``folder`` holds fresh packages, else ``(None, why)``: one line
-    saying what is missing or stale and how to rebuild, for stderr."""
-    rebuild = "build them with `python plan.py --warm-up`; running eager"
-    manifest = read_manifest(folder)
+def robots_in(folder: str = DEFAULT_DIR) -> list[str]:
+    """Names of the robots with a package folder (one holding a manifest) in ``folder``, sorted."""
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return []
+    return [n for n in names if os.path.isfile(os.path.join(folder, n, MANIFEST))]
+
+
+def _check_description(description: object, verb: str) -> None:
+    if description is not None and not isinstance(description, RobotDescription):
+        raise TypeError(f"kernels.{verb}(description, folder): description must be a robot.RobotDescription "
+                        f"(robots.get(name)), got {type(description).__name__} {description!r}")
+
+
+def load(description: RobotDescription | None = None,
+         folder: str = DEFAULT_DIR) -> tuple[Kernels | None, str | None]:
+    """``(kernels, None)`` when ``folder`` holds fresh packages of ``description``, else ``(None,
+    why)``: one line saying what is missing, stale or of another robot, and how to rebuild, for
+    stderr.
+
+    ``description=None`` loads the one robot whose packages are in ``folder`` (checked against
+    that robot's description in ``robots.py``); if there are several, none is loaded and the
+    message names them. A package folder whose manifest names another robot than its folder is
+    refused, naming both.
+    """
+    _check_description(description, "load")
+    if description is None:
+        present = robots_in(folder)
+        if not present:
+            return None, f"no compiled kernels in {folder} ({_REBUILD})"
+        if len(present) > 1:
+            return None, (f"compiled kernels of several robots in {folder} ({', '.join(present)}): name the "
+                          "robot to load; running eager")
+        try:
+            description = robots.get(present[0])
+        except ValueError as exc:
+            return None, f"compiled kernels in {folder} for an unknown robot ({exc}); running eager"
+    where = robot_folder(description, folder)
+    manifest = read_manifest(where)
     if manifest is None:
-        return None, f"no compiled kernels in {folder} ({rebuild})"
-    if manifest.get("fingerprint") != fingerprint():
-        return None, (f"the compiled kernels in {folder} are stale: built for torch {manifest.get('torch')} "
-                      "and another version of the robot model, limits or constraint code (re" + rebuild + ")")
-    paths = {k: os.path.join(folder, v) for k, v in FILES.items()}
+        others = [n for n in robots_in(folder) if n != description.name]
+        also = f"; there are for the {', '.join(others)}" if others else ""
+        return None, f"no compiled kernels for the {description.name} in {where}{also} ({_REBUILD})"
+    built_for = manifest.get("robot", "an unrecorded robot")
+    if built_for != description.name:
+        return None, (f"the compiled kernels in {where} were built for the {built_for}, not the "
+                      f"{description.name} (re{_REBUILD})")
+    if manifest.get("fingerprint") != fingerprint(description):
+        return None, (f"the compiled kernels of the {description.name} in {where} are stale: built for "
+                      f"torch {manifest.get('torch')} and another version of the robot's description or the "
+                      "constraint code (re" + _REBUILD + ")")
+    paths = {k: os.path.join(where, v) for k, v in FILES.items()}
     missing = [p for p in paths.values() if not os.path.exists(p)]
     if missing:
-        return None, (f"the compiled kernels in {folder} are incomplete: {', '.join(missing)} missing "
-                      f"({rebuild})")
+        return None, (f"the compiled kernels in {where} are incomplete: {', '.join(missing)} missing "
+                      f"({_REBUILD})")
     try:
         loaded = {k: _load_package(p) for k, p in paths.items()}
     except Exception as exc:  # a package that does not load on this machine: say so, run eager
-        return None, f"the compiled kernels in {folder} do not load ({type(exc).__name__}: {exc}; {rebuild})"
-    return Kernels(loaded["rows32"], loaded["report64"], folder), None
+        return None, f"the compiled kernels in {where} do not load ({type(exc).__name__}: {exc}; {_REBUILD})"
+    return Kernels(loaded["rows32"], loaded["report64"], where, description.name,
+                   description.fingerprint()), None
 
 
 class _Package:
@@ -182,15 +262,15 @@ class _Package:
     tensor, or a tuple for several outputs. ``torch._inductor.aoti_load_package`` wraps the same
     loader, but importing ``torch._inductor`` costs about 2.5 s of a process's start-up."""
 
-    def __init__(self, path: str):
+    def __init__(self, path: str) -> None:
         self._loader = torch._C._aoti.AOTIModelPackageLoader(path, "model", False, 1, -1)
 
-    def __call__(self, *tensors: torch.Tensor):
+    def __call__(self, *tensors: torch.Tensor) -> torch.Tensor | tuple:
         out = self._loader.run(list(tensors))
         return out[0] if len(out) == 1 else tuple(out)
 
 
-def _load_package(path: str):
+def _load_package(path: str) -> Callable[..., torch.Tensor | tuple]:
     if hasattr(torch._C, "_aoti") and hasattr(torch._C._aoti, "AOTIModelPackageLoader"):
         return _Package(path)
     from torch._inductor import aoti_load_package  # the public loader, slower to import

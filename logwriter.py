@@ -10,7 +10,8 @@ Only a :class:`planner.ExecutedThrow` can be logged: it is what the planner's 1 
 check returns, so every log holds a trajectory that passed that check (anything else is a
 ``TypeError``). This module assembles what ``planlog.write_log`` writes (the arrays and the
 effort, one ``/plan`` message per plan with its float64 predicted landing and the nominal
-constraint margins, all from the throw's own check; metadata and the model config) and owns
+constraint margins, all from the throw's own check; the robot it was planned for, by name,
+description fingerprint and joint names; metadata and the model config) and owns
 :class:`LogWriter`, the background process ``plan.py --serve`` hands its logs to. The file
 format itself is ``planlog.py``.
 
@@ -43,7 +44,7 @@ class LogSource:
     argv: tuple = ()  # the plan.py arguments (or a request's description), recorded as the command
 
     @classmethod
-    def of_checkpoint(cls, path: str, blob: dict, argv=()) -> "LogSource":
+    def of_checkpoint(cls, path: str, blob: dict, argv: tuple | list = ()) -> "LogSource":
         """The source of a model loaded from ``path`` (``checkpoint_io.load_checkpoint``'s blob)."""
         return cls(checkpoint_io.identity(path, blob),
                    {"config": blob.get("config", {}), "extra": blob.get("extra", {})}, tuple(argv))
@@ -80,7 +81,9 @@ def log_contents(throw: ExecutedThrow, source: LogSource) -> dict:
                     "plan_ms": f"{s.plan_ms:.3f}", "replans": json.dumps([r.to_json() for r in s.replans])}}
     attachments = {"model_config.json": source.model_config}
     return {"t": throw.t, "q": throw.q, "dq": throw.dq, "ddq": throw.ddq, "dddq": throw.dddq,
-            "effort": throw.effort, "plans": messages, "metadata": meta, "attachments": attachments}
+            "effort": throw.effort, "plans": messages, "metadata": meta, "attachments": attachments,
+            "robot_name": throw.robot.name, "robot_fingerprint": throw.robot.fingerprint(),
+            "joint_names": tuple(throw.robot.joint_names)}
 
 
 def write_plan_log(path: str, throw: ExecutedThrow, source: LogSource) -> str:
@@ -104,7 +107,7 @@ def check_writable(path: str) -> str:
     return path
 
 
-def _writer_process(jobs, done, ready=None) -> None:
+def _writer_process(jobs: object, done: object, ready: object | None = None) -> None:
     """The body of :class:`LogWriter`'s process: warm up (imports, channels, one tiny log), set
     ``ready``, then write each (path, contents) until None, and put (path, None) or (path, why
     it failed) on ``done`` for each.
@@ -147,7 +150,7 @@ class LogWriter:
     left half-written.
     """
 
-    def __init__(self, max_pending: int = 32, body=None):
+    def __init__(self, max_pending: int = 32, body: object | None = None):
         """``body(jobs, done)``: the process's loop (default :func:`_writer_process`; a test's
         slow or failing writer)."""
         if max_pending < 1:

@@ -10,6 +10,7 @@ What a user runs:
     python plan.py --q-current 0.1 -0.4 0 -2.2 0 1.9 0.8 --target 1.6 0.1   # from where the robot stands
     python plan.py --target 1.6 0.1 --release-lead 40      # the gripper opens 40 ms after its command
     python plan.py --serve < requests.jsonl               # load once, answer one JSON line per request
+    python plan.py --checkpoint fr3.pt --robot fr3 --target 1.5 0.1   # refused unless fr3.pt is the FR3's
     python replay.py plans/<the printed log>.mcap         # check it in PyBullet
 
 This module only translates between text and the calls of ``planner.Planner`` (``plan``,
@@ -19,17 +20,26 @@ hands the checked throw to ``logwriter.py``. Re-targeting (``--retarget R2 H2 [-
 its candidates from ``--seed`` + 1. Tracking (``--track FILE``): FILE holds ``{"box": [[t, r,
 h, theta], ...]}``, the box as reported at log times t (from 0, increasing).
 
+The robot: ``plan.py`` plans for the robot its checkpoint was trained for (``model.robot``; the
+shipped checkpoints/dmmp.pt is the Panda's), with that robot's limits, kernels and joint names.
+``--robot NAME`` states which robot the caller means: a checkpoint of another robot is refused
+(exit 4, naming both). Every summary and answer names the robot (``robot``,
+``robot_fingerprint``) and says whether the robot's stock arm would accept the throw
+(``stock_arm``: the peak TCP speed over the 1 kHz samples against the stock controller's bound;
+a stock Panda aborts above about 2 m/s, which most throws of the paper's limits exceed).
+
 Exit codes: 0 a feasible plan was found and logged; 2 bad input (the message says what is
 accepted; an ``--out`` that cannot be written is refused before planning); 3 no feasible
-candidate (nothing is logged); 4 no usable checkpoint (train one with ``python train.py``); 5
-a log could not be written after planning; 6 ``--warm-up`` could not build the kernels.
+candidate (nothing is logged); 4 no usable checkpoint (train one with ``python train.py``), or
+one trained for another robot than ``--robot``; 5 a log could not be written after planning; 6
+``--warm-up`` could not build the kernels.
 ``--serve`` exits 0 at end of input, or 5 if any of its logs could not be written (each is
 named on stderr and in the next answer).
 
 Kernels: by default the constraint checks run the AOTInductor packages that ``--warm-up`` builds
-(``kernels.py``); without them, or when they are stale, one line on stderr says so and the
-checks run eager. ``--eager`` (``--kernels eager``) runs eager on purpose; every answer names
-what it ran (``kernels``).
+for the checkpoint's robot (``kernels.py``, in ``<--kernels-dir>/<robot>/``); without them, or
+when they are stale, one line on stderr says so and the checks run eager. ``--eager``
+(``--kernels eager``) runs eager on purpose; every answer names what it ran (``kernels``).
 
 Units and frames: rad, s, m; targets in the robot base frame (z up, the floor at z = 0).
 Log times are seconds from the executed trajectory's t = 0.
@@ -50,6 +60,8 @@ import checkpoint_io
 import kernels
 import logwriter
 import planner as pl
+import robot
+import robots
 import spec
 
 DEFAULT_CHECKPOINT = os.path.join("checkpoints", "dmmp.pt")
@@ -58,7 +70,7 @@ DEFAULT_CHECKPOINT = os.path.join("checkpoints", "dmmp.pt")
 # --------------------------------------------------------------------------------------
 # Text -> numbers (the command line's and --serve's)
 # --------------------------------------------------------------------------------------
-def _finite(name: str, values) -> list[float]:
+def _finite(name: str, values: list) -> list[float]:
     out = []
     for v in values:
         if isinstance(v, bool):
@@ -73,20 +85,20 @@ def _finite(name: str, values) -> list[float]:
     return out
 
 
-def _count(name: str, value, lo: int, hi: int) -> int:
+def _count(name: str, value: object, lo: int, hi: int) -> int:
     (x,) = _finite(name, [value])
     if x != int(x) or not lo <= x <= hi:
         raise pl.BadInput(f"{name}: {value!r}; accepted: an integer in [{lo}, {hi}]")
     return int(x)
 
 
-def _target(values, theta, flag: str) -> torch.Tensor:
+def _target(values: list, theta: object, flag: str) -> torch.Tensor:
     r, h = _finite(flag, values)
     (th,) = _finite(f"{flag} theta", [theta])
     return pl.target(r, h, th, flag)
 
 
-def _lead(name: str, value) -> float:
+def _lead(name: str, value: object) -> float:
     """A gripper lead given in ms -> [s]."""
     (ms,) = _finite(name, [value])
     if ms < 0:
@@ -94,9 +106,9 @@ def _lead(name: str, value) -> float:
     return ms / 1e3
 
 
-def _q_current(values, flag: str = "--q-current") -> torch.Tensor:
+def _q_current(values: list, description: robot.RobotDescription, flag: str = "--q-current") -> torch.Tensor:
     """(7,) float64 [rad]: the commanded start must be the robot's configuration to the bit."""
-    return pl.check_q_current(_finite(flag, values), flag)
+    return pl.check_q_current(_finite(flag, values), description, flag)
 
 
 def read_track(path: str) -> list:
@@ -139,29 +151,43 @@ class Request:
     release_lead: float = 0.0  # [s] the gripper's latency (--release-lead, "release_lead_ms")
 
 
-def _load_planner(args, config: pl.PlannerConfig):
-    """``(planner, checkpoint blob)``, or ``(None, None)`` after saying on stderr why the
-    checkpoint cannot be used (exit 4). The kernels as ``--kernels`` asks, one stderr line when
-    they cannot be loaded."""
+def _load_model(args: argparse.Namespace) -> tuple:
+    """``(model, checkpoint blob)``, or ``(None, None)`` after saying on stderr why the checkpoint
+    cannot be used (exit 4): it is missing or unreadable, or trained for another robot than
+    ``--robot``. ``model.robot`` is the robot it plans for."""
     try:
         model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
     except (FileNotFoundError, ValueError) as exc:
         print(f"plan.py: {exc}\n  (the shipped model is checkpoints/dmmp.pt; train one with "
               "`python train.py`)", file=sys.stderr)
         return None, None
+    if args.robot is not None and args.robot != model.robot.name:
+        print(f"plan.py: {args.checkpoint} was trained for the {model.robot.name}; asked to plan for the "
+              f"{args.robot} (--robot {args.robot}).\n  Leave out --robot to plan for the "
+              f"{model.robot.name}, or train a model for the {args.robot}: "
+              f"`python train.py --robot {args.robot}`", file=sys.stderr)
+        return None, None
+    if blob.get("robot_note"):
+        print(f"plan.py: {blob['robot_note']}", file=sys.stderr, flush=True)
+    return model, blob
+
+
+def _build_planner(args: argparse.Namespace, config: pl.PlannerConfig, model: object) -> pl.Planner:
+    """The planner of ``model`` for its robot, with the kernels as ``--kernels`` asks (one stderr
+    line when they cannot be loaded)."""
     loaded = None
     if args.kernels == "aot":
         if torch.device(args.device).type != "cpu":
             print(f"plan.py: the compiled kernels are built for the CPU; on {args.device} the checks run "
                   "eager", file=sys.stderr, flush=True)
         else:
-            loaded, why = kernels.load(args.kernels_dir)
+            loaded, why = kernels.load(model.robot, args.kernels_dir)
             if why:
                 print(f"plan.py: {why}", file=sys.stderr, flush=True)
     planner = pl.Planner(model.to(args.device), config, kernels=loaded)
     if args.kernels == "compile" or args.serve:  # compile (or warm up) outside the timed calls
         planner.warm_up()
-    return planner, blob
+    return planner
 
 
 def run_request(planner: pl.Planner, req: Request) -> pl.ExecutedThrow:
@@ -178,9 +204,9 @@ def run_request(planner: pl.Planner, req: Request) -> pl.ExecutedThrow:
 def _print_summary(summary: dict, throw: pl.ExecutedThrow, from_q_current: bool = False) -> None:
     x, y, z = summary["target"]
     s = throw.schedule
-    print(f"target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {s.release_time:.3f} s, predicted error "
-          f"{1e3 * throw.predicted_error:.1f} mm, {s.n_feasible}/{s.n_candidates} feasible, planned in "
-          f"{s.plan_ms:.1f} ms")
+    print(f"{summary['robot']}: target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {s.release_time:.3f} s, "
+          f"predicted error {1e3 * throw.predicted_error:.1f} mm, {s.n_feasible}/{s.n_candidates} feasible, "
+          f"planned in {s.plan_ms:.1f} ms")
     early, late = summary["release_window_ms"]
     within = 1e2 * (spec.SUCCESS_TOLERANCE - summary["release_window_margin_m"])
     print(f"release window -{early:.2f} / +{late:.2f} ms (lands within {within:.1f} cm throughout)"
@@ -194,7 +220,19 @@ def _print_summary(summary: dict, throw: pl.ExecutedThrow, from_q_current: bool 
         print(f"replan at {r.trigger:.3f} s for ({tx:.3f}, {ty:.3f}, {tz:.3f}) m in {r.ms:.1f} ms: {what}")
     if "switch_times" in summary:
         print("switches at " + (", ".join(f"{t:.3f}" for t in summary["switch_times"]) or "none") + " s")
+    print(_stock_arm_line(summary))
     print(f"log: {summary['log']}  (check it: python replay.py {summary['log']})")
+
+
+def _stock_arm_line(summary: dict) -> str:
+    """Whether the robot's stock arm would accept the throw, in one line."""
+    stock = summary["stock_arm"]
+    name = summary["robot"]
+    if stock["accepts"] is None:
+        return f"stock {name}: no known bound on its TCP speed (peak {stock['peak_tcp_speed']:.2f} m/s)"
+    verdict = "would accept" if stock["accepts"] else "would refuse"
+    return (f"a stock {name} {verdict} this throw: peak TCP speed {stock['peak_tcp_speed']:.2f} m/s against "
+            f"its {stock['bound']:g} m/s ({stock['source']})")
 
 
 # --------------------------------------------------------------------------------------
@@ -204,15 +242,17 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = pl.PlannerConfig()
     ap = argparse.ArgumentParser(description="Plan a throw with DMMP and log it to MCAP.",
                                  epilog="exit codes: 0 planned and logged, 2 bad input, "
-                                        "3 no feasible candidate, 4 no usable checkpoint, 5 a log not "
-                                        "written")
+                                        "3 no feasible candidate, 4 no usable checkpoint (or one of another "
+                                        "robot than --robot), 5 a log not written, 6 --warm-up could not "
+                                        "build the kernels")
     ap.add_argument("--target", nargs=2, metavar=("R", "H"), default=None,
                     help="box distance r in [1.1, 2.0] m and height h in [0, 0.3] m")
     ap.add_argument("--theta", default="0", help="box azimuth [rad], in [-pi, pi] (default 0)")
     ap.add_argument("--n", default="100", help="candidates sampled (default 100)")
     ap.add_argument("--seed", default="0", help="sampling seed (default 0; a re-target uses seed + 1)")
-    ap.add_argument("--q-current", nargs=7, metavar="Q", default=None,
-                    help="current configuration at rest [rad]; joins the nearest plan by a transition")
+    ap.add_argument("--q-current", nargs="+", metavar="Q", default=None,
+                    help="current configuration at rest [rad], one angle per joint of the checkpoint's robot "
+                    "(7); joins the nearest plan by a transition")
     ap.add_argument("--retarget", nargs=2, metavar=("R2", "H2"), default=None,
                     help="the box moves to (R2, H2)")
     ap.add_argument("--theta2", default="0", help="the moved box's azimuth [rad] (default 0)")
@@ -229,7 +269,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="load once, then answer one JSON request per stdin line with one JSON line")
     ap.add_argument("--temperature", default="1", help="flow sampling temperature in (0, 1] (default 1, the "
                     "paper's sampler; 0.5 keeps about 1.6x as many candidates, less diverse)")
-    ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
+    ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT,
+                    help="the model; it plans for the robot it was trained for (default: the Panda's, "
+                    f"{DEFAULT_CHECKPOINT})")
+    ap.add_argument("--robot", choices=tuple(robots.DESCRIPTIONS), default=None,
+                    help="the robot meant: a checkpoint trained for another one is refused (exit 4); "
+                    "default: the checkpoint's robot")
     ap.add_argument("--out", default=None, help="MCAP path (default: a timestamped file under plans/)")
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     ap.add_argument("--kernels", choices=("aot", "compile", "eager"), default="aot",
@@ -241,8 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--compile", action="store_const", const="compile", dest="kernels",
                     help="the same as --kernels compile")
     ap.add_argument("--warm-up", action="store_true",
-                    help="build the compiled kernels once (about a minute) into --kernels-dir, then exit "
-                    "(or go on to --target / --serve)")
+                    help="build the compiled kernels of the checkpoint's robot once (about a minute) into "
+                    "--kernels-dir, then exit (or go on to --target / --serve)")
     ap.add_argument("--kernels-dir", default=kernels.DEFAULT_DIR, help="where the compiled kernels are kept")
     ap.add_argument("--device", default="cpu", help="torch device (default cpu; only the CPU is tested)")
     ap.add_argument("--threads", default=None, metavar="N",
@@ -252,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None, stdin=None, stdout=None) -> int:
+def main(argv: list | None = None, stdin: object | None = None, stdout: object | None = None) -> int:
+    """Run the command line on ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
@@ -274,14 +320,16 @@ def main(argv=None, stdin=None, stdout=None) -> int:
         torch.set_num_threads(threads)  # main() may be called in a process that goes on
 
 
-def _request_from_args(args) -> Request:
+def _request_from_args(args: argparse.Namespace, description: robot.RobotDescription) -> Request:
+    """The request of the command line's flags; ``description``: the robot (its joint range checks
+    ``--q-current``)."""
     if args.target is None:
         raise pl.BadInput("--target R H is required (or --serve)")
     req = Request(tau=_target(args.target, args.theta, "--target"), n=_count("--n", args.n, 1, 100000),
                   seed=_count("--seed", args.seed, 0, 2 ** 62), out=args.out,
                   release_lead=_lead("--release-lead", args.release_lead))
     if args.q_current is not None:
-        req.q_current = _q_current(args.q_current)
+        req.q_current = _q_current(args.q_current, description)
     if args.retarget is not None and args.track is not None:
         raise pl.BadInput("--retarget and --track exclude each other; a track can hold a single move")
     if args.retarget is not None:
@@ -297,7 +345,7 @@ def _request_from_args(args) -> Request:
     return req
 
 
-def _run(args, argv: list, stdin, stdout) -> int:
+def _run(args: argparse.Namespace, argv: list, stdin: object, stdout: object) -> int:
     (temperature,) = _finite("--temperature", [args.temperature])
     if not 0.0 < temperature <= 1.0:
         raise pl.BadInput(f"--temperature: {args.temperature!r}; accepted: a number in (0, 1]")
@@ -307,27 +355,32 @@ def _run(args, argv: list, stdin, stdout) -> int:
     config = pl.PlannerConfig(budget_ms=budget, temperature=temperature, compiled=args.kernels == "compile")
     threads = None if args.threads is None else _count("--threads", args.threads, 1, 1024)
     only_warm_up = args.warm_up and args.target is None and not args.serve
-    req = None if args.serve or only_warm_up else _request_from_args(args)  # bad input: before building
+    if not (args.serve or only_warm_up) and args.target is None:
+        raise pl.BadInput("--target R H is required (or --serve)")
+    model, blob = _load_model(args)  # the robot: its joint range checks --q-current, its kernels are built
+    if model is None:
+        return 4
+    req = None if args.serve or only_warm_up else _request_from_args(args, model.robot)  # before building
     if args.warm_up:
-        print(f"plan.py: building the compiled kernels into {args.kernels_dir} (about a minute)",
-              file=sys.stderr, flush=True)
+        print(f"plan.py: building the compiled kernels of the {model.robot.name} into "
+              f"{kernels.robot_folder(model.robot, args.kernels_dir)} (about a minute)", file=sys.stderr,
+              flush=True)
         try:
-            kernels.build(args.kernels_dir)
+            kernels.build(model.robot, args.kernels_dir)
         except RuntimeError as exc:
             print(f"plan.py: {exc}", file=sys.stderr)
             return 6
-        print(f"plan.py: compiled kernels ready in {args.kernels_dir}", file=sys.stderr, flush=True)
+        print(f"plan.py: compiled kernels ready in {kernels.robot_folder(model.robot, args.kernels_dir)}",
+              file=sys.stderr, flush=True)
         if only_warm_up:
             return 0
     if threads is not None:
         torch.set_num_threads(threads)
     elif args.serve:
         torch.set_num_threads(1)
-    writer = logwriter.LogWriter() if args.serve else None  # it warms up while the model loads
+    writer = logwriter.LogWriter() if args.serve else None  # it warms up while the planner is built
     try:
-        planner, blob = _load_planner(args, config)
-        if planner is None:
-            return 4
+        planner = _build_planner(args, config, model)
         if args.serve:
             handed, writer = writer, None  # serve() owns it now, and closes it
             return serve(planner, args.checkpoint, blob, stdin, stdout, writer=handed)
@@ -355,8 +408,9 @@ def _run(args, argv: list, stdin, stdout) -> int:
 SERVE_FIELDS = ("target", "theta", "q_current", "n", "seed", "out", "release_lead_ms")
 
 
-def parse_request(line: str) -> Request:
-    """One --serve request line -> :class:`Request`; ``planner.BadInput`` naming what is wrong."""
+def parse_request(line: str, description: robot.RobotDescription) -> Request:
+    """One --serve request line -> :class:`Request` for the robot ``description``; ``planner.BadInput``
+    naming what is wrong."""
     try:
         obj = json.loads(line)
     except json.JSONDecodeError as exc:
@@ -375,8 +429,8 @@ def parse_request(line: str) -> Request:
                   release_lead=_lead("release_lead_ms", obj.get("release_lead_ms", 0.0)))
     if obj.get("q_current") is not None:
         if not isinstance(obj["q_current"], list):
-            raise pl.BadInput('"q_current" is a list of 7 joint angles [rad]')
-        req.q_current = _q_current(obj["q_current"], "q_current")
+            raise pl.BadInput(f'"q_current" is a list of {description.dof} joint angles [rad]')
+        req.q_current = _q_current(obj["q_current"], description, "q_current")
     if obj.get("out") is not None:
         if not isinstance(obj["out"], str) or not obj["out"]:
             raise pl.BadInput('"out" is a file path (a non-empty string)')
@@ -384,11 +438,13 @@ def parse_request(line: str) -> Request:
     return req
 
 
-def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_pending: int = 32,
-          writer_body=None, writer: logwriter.LogWriter | None = None) -> int:
+def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin: object, stdout: object,
+          max_pending: int = 32, writer_body: object | None = None,
+          writer: logwriter.LogWriter | None = None) -> int:
     """Answer one JSON line per request line until end of input; logs are written in the background.
 
-    Every answer holds ``"ok"``; a good one the fields of ``--json`` (its ``log`` may still be
+    Every answer holds ``"ok"``; a good one the fields of ``--json`` (the robot, whether its stock
+    arm would accept the throw, ...; its ``log`` may still be
     being written; end of input waits for every pending log), a bad one ``"error"``. An ``out``
     that cannot be written is refused before planning. At most ``max_pending`` logs (about
     1.2 MB each) wait for the writer: when that many do, the answer waits for room
@@ -411,7 +467,7 @@ def serve(planner: pl.Planner, checkpoint: str, blob: dict, stdin, stdout, max_p
             if not line.strip():
                 continue
             try:
-                req = parse_request(line)
+                req = parse_request(line, planner.robot)
                 path = _writable(req.out or logwriter.default_log_path(), "out")
                 throw = run_request(planner, req)
                 named = dataclasses.replace(source, argv=("--serve", f"request {k + 1}"))

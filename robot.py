@@ -4,8 +4,8 @@ Every function here is pure, batched over any leading shape and differentiable i
 float32 and float64 (paper Sec. IV, "All kinematics, dynamics, and constraints are
 implemented in PyTorch"). This module holds the physics; the types of a robot description
 (:class:`RobotDescription`: :class:`ArmModel`, :class:`Limits`) are in ``description.py`` and
-re-exported here. It holds no robot's numbers. The Panda's and the FR3's are in ``robots.py`` (``../shared/SPEC.md``
-sections 1-4 and 9), and every function takes the model it computes for.
+re-exported here. It holds no robot's numbers: the Panda's and the FR3's are in ``robots.py``
+(``../shared/SPEC.md`` sections 1-4 and 9), and every function takes the model it computes for.
 
 Conventions
 -----------

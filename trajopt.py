@@ -1,33 +1,38 @@
-"""Trajectory optimisation of one throw: the eq. (2) curve, batched Adam, SLSQP and COBYLA.
+"""Trajectory optimisation of one throw: the eq. (2) curve, batched Adam, the dataset file.
 
 Step 1 of the paper's pipeline (Sec. II-A and IV-A). A throw is the curve
 
     q(t) = q0 + (qT - q0)(3 - 2s)s^2 + s^2 (s - 1)^2 Phi(s) w,   s = t / T,
 
-with B Gaussian bases phi_i(s) = exp(-B^2 (s - (i-1)/(B-1))^2), w: (B, 7), plus the
+with B Gaussian bases phi_i(s) = exp(-B^2 (s - (i-1)/(B-1))^2), w: (B, D), plus the
 release time eta in (0, T). It starts and ends with zero velocity by construction (its
 acceleration steps there). ``CurveConfig(form="c2")`` is the C2 variant, quintic blend
 10s^3 - 15s^4 + 6s^5 and residual s^3 (s - 1)^3 Phi(s) w, whose acceleration is zero at
-both ends too. Its time
-derivatives up to the third come from the closed form (:func:`curve_basis`).
+both ends too. Its time derivatives up to the third come from the closed form
+(:func:`curve_basis`).
 
-- :func:`adam` solves many problems at once with a ReLU penalty on the 46 constraint
-  rows. Each problem has its own Adam state and stops on its own; a converged problem
+- :func:`adam` solves many problems at once with a ReLU penalty on the K constraint
+  rows of the robot (``throw_task.row_layout``: 46 for the Panda, 52 for the FR3). Each
+  problem has its own Adam state and stops on its own; a converged problem
   leaves the batch. Collocation times are re-drawn (stratified) every iteration, so no
   instant of [0, T] goes unseen, and every candidate is confirmed on a dense grid.
-- :func:`scipy_solve` runs the paper's SLSQP and COBYLA baselines on one problem, with
-  gradients from torch where the method uses them.
+- ``trajopt_scipy.scipy_solve`` runs the paper's SLSQP and COBYLA baselines on one problem
+  (the same curve, objective, rows and dense check).
 - :func:`dense_check` is the validity filter of the dataset: at least 1,000 points over
   [0, T] against the safety-margined limits.
+- :class:`ThrowDataset` is the file of valid throws that step 1 writes (``collect.py``), with the
+  name and fingerprint of the robot it was collected for.
 
-Conventions: rad, s, m. ``P`` problems, ``L`` time samples, ``B`` bases, 7 joints.
-Solvers use ``throw_task.solver_limits()``; success is an error below 0.01 m with the ball
-coming down through the target height.
+Conventions: rad, s, m. ``P`` problems, ``L`` time samples, ``B`` bases, ``D`` joints (the
+robot's ``dof``, 7). Every solver takes the robot's description and judges against its
+``throw_task.solver_limits(description)``; success is an error below 0.01 m with the ball
+coming down through the target height. A dataset records the robot it was made for.
 
 Usage:
->>> import trajopt, throw_task, torch
+>>> import robots, trajopt, throw_task, torch
 >>> tau = torch.tensor([[1.5, 0.0, 0.1]]).expand(64, 3)
->>> res = trajopt.adam(tau, trajopt.initial_params(64, seed=0))
+>>> init = trajopt.initial_params(64, seed=0, limits=throw_task.solver_limits(robots.PANDA))
+>>> res = trajopt.adam(tau, init, robots.PANDA)
 >>> res.converged.float().mean()
 """
 
@@ -35,13 +40,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
-import numpy as np
 import torch
 
 import robot
 import spec
 import throw_task as tt
+from robot import RobotDescription
 
 
 # --------------------------------------------------------------------------------------
@@ -104,27 +110,33 @@ def curve_basis(s: torch.Tensor, n_bases: int, form: str = "eq2") -> tuple[torch
 class CurveParams:
     """A batch of eq. (2) throws."""
 
-    q0: torch.Tensor  # (P, 7) [rad] start configuration
-    qT: torch.Tensor  # (P, 7) [rad] end configuration
-    w: torch.Tensor  # (P, B, 7) [rad] residual weights
+    q0: torch.Tensor  # (P, D) [rad] start configuration
+    qT: torch.Tensor  # (P, D) [rad] end configuration
+    w: torch.Tensor  # (P, B, D) [rad] residual weights
     eta: torch.Tensor  # (P,) [s] release time
 
     def pack(self) -> torch.Tensor:
-        """(P, 14 + 7B + 1): the optimisation vector."""
+        """(P, 2D + BD + 1): the optimisation vector."""
         return torch.cat([self.q0, self.qT, self.w.flatten(1), self.eta[:, None]], 1)
 
     @staticmethod
     def unpack(x: torch.Tensor, n_bases: int) -> CurveParams:
-        P = x.shape[0]
-        return CurveParams(x[:, :7], x[:, 7:14], x[:, 14:14 + 7 * n_bases].reshape(P, n_bases, 7), x[:, -1])
+        """The inverse of :meth:`pack`: ``x: (P, 2D + BD + 1)`` -> params of D joints (D from the width)."""
+        P, width = x.shape
+        D, rest = divmod(width - 1, n_bases + 2)
+        if rest or D < 1:
+            raise ValueError(f"a packed curve of {n_bases} bases has (B + 2) D + 1 columns, got {width}")
+        return CurveParams(x[:, :D], x[:, D:2 * D], x[:, 2 * D:2 * D + D * n_bases].reshape(P, n_bases, D),
+                           x[:, -1])
 
-    def __getitem__(self, idx) -> CurveParams:
+    def __getitem__(self, idx: int | slice | torch.Tensor) -> CurveParams:
+        """The problems ``idx`` (an index, a slice, a long index or a bool mask over P)."""
         return CurveParams(self.q0[idx], self.qT[idx], self.w[idx], self.eta[idx])
 
 
 @dataclass
 class States:
-    """Joint trajectory samples and their exact time derivatives, each (P, L, 7)."""
+    """Joint trajectory samples and their exact time derivatives, each (P, L, D)."""
 
     q: torch.Tensor  # [rad]
     dq: torch.Tensor  # [rad/s]
@@ -133,14 +145,14 @@ class States:
 
 
 def evaluate(params: CurveParams, t: torch.Tensor, config: CurveConfig = CurveConfig()) -> States:
-    """Evaluate the curves at times ``t``: (L,) shared, or (P, L) per problem [s]."""
+    """Evaluate the curves at times ``t``: (L,) shared, or (P, L) per problem [s] -> (P, L, D) each."""
     T = config.horizon
     h, beta = curve_basis(t / T, config.n_bases, config.form)
-    delta = (params.qT - params.q0)[:, None, :]  # (P, 1, 7)
+    delta = (params.qT - params.q0)[:, None, :]  # (P, 1, D)
     out = []
     for k in range(4):
         hk = h[k].unsqueeze(-1) if t.dim() == 2 else h[k][None, :, None]  # (P or 1, L, 1)
-        x = delta * hk + beta[k] @ params.w  # (P, L, 7)
+        x = delta * hk + beta[k] @ params.w  # (P, L, D)
         if k == 0:
             x = x + params.q0[:, None, :]
         out.append(x / T ** k)
@@ -148,24 +160,23 @@ def evaluate(params: CurveParams, t: torch.Tensor, config: CurveConfig = CurveCo
 
 
 def release(params: CurveParams, config: CurveConfig = CurveConfig()) -> tuple[torch.Tensor, torch.Tensor]:
-    """q(eta), dq(eta): each (P, 7)."""
+    """q(eta), dq(eta): each (P, D)."""
     st = evaluate(params, params.eta[:, None], config)
     return st.q[:, 0], st.dq[:, 0]
 
 
-def initial_params(n: int, seed: int, limits: robot.PandaLimits | None = None,
-                   config: CurveConfig = CurveConfig(), eta: float = 2.0,
-                   dtype: torch.dtype = torch.float32) -> CurveParams:
-    """The paper's initialisation: w = 0, eta = 2, q0, qT = q_min + (q_max - q_min) sigmoid(v), v ~ N(0, I).
+def initial_params(n: int, seed: int, limits: robot.Limits, config: CurveConfig = CurveConfig(),
+                   eta: float = 2.0, dtype: torch.dtype = torch.float32) -> CurveParams:
+    """The paper's initialisation of n problems: w = 0, eta = 2, q0, qT = q_min + (q_max - q_min)
+    sigmoid(v), v ~ N(0, I) (D = ``limits.dof`` joints; solvers pass ``tt.solver_limits(description)``).
 
     Drawn from ``torch.Generator().manual_seed(seed)``, so a seed gives the same n problems.
     """
-    limits = tt.solver_limits() if limits is None else limits
     g = torch.Generator().manual_seed(seed)
     lo, hi = torch.tensor(limits.q_min, dtype=dtype), torch.tensor(limits.q_max, dtype=dtype)
-    v = torch.randn(2, n, 7, generator=g, dtype=dtype)
+    v = torch.randn(2, n, limits.dof, generator=g, dtype=dtype)
     q = lo + (hi - lo) * torch.sigmoid(v)
-    return CurveParams(q[0], q[1], torch.zeros(n, config.n_bases, 7, dtype=dtype),
+    return CurveParams(q[0], q[1], torch.zeros(n, config.n_bases, limits.dof, dtype=dtype),
                        torch.full((n,), eta, dtype=dtype))
 
 
@@ -178,7 +189,8 @@ def release_bounds(curve: CurveConfig = CurveConfig()) -> tuple[float, float]:
 # --------------------------------------------------------------------------------------
 # Objective, penalty, validity
 # --------------------------------------------------------------------------------------
-def dense_times(n_points: int, config: CurveConfig = CurveConfig(), dtype=torch.float32) -> torch.Tensor:
+def dense_times(n_points: int, config: CurveConfig = CurveConfig(),
+                dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(n_points,) uniform grid over [0, T], both ends included."""
     return torch.linspace(0.0, config.horizon, n_points, dtype=dtype)
 
@@ -190,30 +202,31 @@ class Check:
     valid: torch.Tensor  # (P,) bool: every row <= 0 everywhere, error < tolerance, ball crosses h
     error: torch.Tensor  # (P,) [m]
     crosses: torch.Tensor  # (P,) bool
-    worst: torch.Tensor  # (P, 8) worst normalised row value per category over the grid
+    worst: torch.Tensor  # (P, n_cat) worst row per category over the grid (``row_layout(limits).categories``)
 
 
-def dense_check(params: CurveParams, tau: torch.Tensor, limits: robot.PandaLimits | None = None,
+def dense_check(params: CurveParams, tau: torch.Tensor, limits: robot.Limits, model: robot.ArmModel,
                 config: CurveConfig = CurveConfig(), n_points: int = 1001, error_tol: float = 0.01,
                 chunk: int = 20_000, compiled: bool = False) -> Check:
-    """Judge throws on ``n_points`` (>= 1,000) times over [0, T] against ``limits``.
+    """Judge P throws ``params`` for targets ``tau: (P, 3)`` [m] on ``n_points`` (>= 1,000) times over
+    [0, T] against ``limits`` of the arm ``model``.
 
-    ``limits`` defaults to the safety-margined solver limits, as the dataset filter requires.
+    The dataset filter passes the safety-margined ``tt.solver_limits(description)``; a nominal
+    check passes ``description.limits``.
     """
     if n_points < 1000:
         raise ValueError(f"the dense check needs at least 1,000 points over [0, T], got {n_points}")
-    limits = tt.solver_limits() if limits is None else limits
     with torch.no_grad():
         t = dense_times(n_points, config, params.q0.dtype)
         worst = []
         per = max(1, chunk // n_points)
         for i in range(0, params.q0.shape[0], per):
             st = evaluate(params[i:i + per], t, config)
-            C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=compiled)
-            worst.append(tt.category_worst(C).amax(1))
+            C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled)
+            worst.append(tt.category_worst(C, limits).amax(1))
         worst = torch.cat(worst)
         q_eta, dq_eta = release(params, config)
-        err, crosses = tt.task_error(q_eta, dq_eta, tau, task_space=None)
+        err, crosses = tt.task_error(q_eta, dq_eta, tau, model, task_space=None)
         inside = (params.eta > 0) & (params.eta < config.horizon)
         valid = (worst <= 0).all(1) & (err < error_tol) & crosses & inside
     return Check(valid=valid, error=err, crosses=crosses, worst=worst)
@@ -261,35 +274,42 @@ class AdamResult:
     history: list = field(default_factory=list)  # (iteration, active, converged so far) every 100 iterations
 
 
-def penalised_loss(params: CurveParams, tau: torch.Tensor, t: torch.Tensor, limits: robot.PandaLimits,
-                   cfg: AdamConfig, curve: CurveConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-problem loss (P,), max constraint row over t (P,), and task error (P,)."""
+def penalised_loss(params: CurveParams, tau: torch.Tensor, t: torch.Tensor, limits: robot.Limits,
+                   model: robot.ArmModel, cfg: AdamConfig,
+                   curve: CurveConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-problem loss (P,), max constraint row over t (P,), and task error (P,) [m] of P throws
+    for ``tau: (P, 3)`` [m] at collocation times ``t: (L,)`` or ``(P, L)`` [s], against ``limits``
+    of the arm ``model``."""
     st = evaluate(params, t, curve)
-    C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=cfg.compiled)  # (P, L, 46)
+    C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=cfg.compiled)  # (P, L, K)
     q_eta, dq_eta = release(params, curve)
-    J = tt.objective(q_eta, dq_eta, st.dddq, t if t.dim() == 1 else t[0], tau, task_space=None)
+    J = tt.objective(q_eta, dq_eta, st.dddq, t if t.dim() == 1 else t[0], tau, model, task_space=None)
     viol = torch.relu(C).mean(1).sum(-1)
     loss = J.total + cfg.penalty * viol
     if cfg.window_weight > 0 and cfg.window_offsets:
         off = torch.tensor(cfg.window_offsets, dtype=params.eta.dtype)
         off = torch.cat([-off, off])
-        w = evaluate(params, params.eta[:, None] + off, curve)  # (P, 2K, 7)
-        err_w, _ = tt.task_error(w.q, w.dq, tau[:, None, :].expand(-1, off.numel(), 3), task_space=None)
+        w = evaluate(params, params.eta[:, None] + off, curve)  # (P, 2 n_off, D)
+        tau_w = tau[:, None, :].expand(-1, off.numel(), 3)
+        err_w, _ = tt.task_error(w.q, w.dq, tau_w, model, task_space=None)
         loss = loss + cfg.window_weight * (err_w ** 2).mean(1)
     return loss, C.amax((1, 2)), J.error
 
 
-def adam(tau: torch.Tensor, init: CurveParams, cfg: AdamConfig = AdamConfig(),
-         limits: robot.PandaLimits | None = None, curve: CurveConfig = CurveConfig(),
-         progress=None) -> AdamResult:
-    """Solve P throw problems ``tau: (P, 3)`` from ``init`` at once; each stops on its own.
+def adam(tau: torch.Tensor, init: CurveParams, description: RobotDescription, cfg: AdamConfig = AdamConfig(),
+         limits: robot.Limits | None = None, curve: CurveConfig = CurveConfig(),
+         progress: Callable[[int, int, int], None] | None = None) -> AdamResult:
+    """Solve P throw problems ``tau: (P, 3)`` [m] from ``init`` at once for the robot ``description``;
+    each stops on its own.
 
-    A problem is a candidate when every row is satisfied at this iteration's collocation
-    points and its error is below ``cfg.error_tol``; it converges when the candidate also
-    passes :func:`dense_check`, and then leaves the batch. ``progress(it, n_active,
-    n_converged)`` is called every 100 iterations when given.
+    The limits are ``limits``, or by default the robot's safety-margined
+    ``tt.solver_limits(description)``. A problem is a candidate when every row is satisfied at
+    this iteration's collocation points and its error is below ``cfg.error_tol``; it converges
+    when the candidate also passes :func:`dense_check`, and then leaves the batch.
+    ``progress(it, n_active, n_converged)`` is called every 100 iterations when given.
     """
-    limits = tt.solver_limits() if limits is None else limits
+    limits = tt.solver_limits(description) if limits is None else limits
+    model = description.model
     P = tau.shape[0]
     dtype = init.q0.dtype
     x = init.pack().detach().clone()
@@ -314,7 +334,7 @@ def adam(tau: torch.Tensor, init: CurveParams, cfg: AdamConfig = AdamConfig(),
         t = (torch.arange(L, dtype=dtype) + torch.rand(L, generator=gen, dtype=dtype)) * (T / L)
         xa = x[active].requires_grad_(True)
         pa = CurveParams.unpack(xa, curve.n_bases)
-        loss, cmax, err = penalised_loss(pa, tau[active], t, limits, cfg, curve)
+        loss, cmax, err = penalised_loss(pa, tau[active], t, limits, model, cfg, curve)
         (grad,) = torch.autograd.grad(loss.sum(), xa)
         with torch.no_grad():
             error[active] = err.detach()
@@ -324,7 +344,7 @@ def adam(tau: torch.Tensor, init: CurveParams, cfg: AdamConfig = AdamConfig(),
                 candidate = candidate & (it == cfg.max_iters - 1)
             if bool(candidate.any()):
                 idx = active[candidate]
-                ok = dense_check(CurveParams.unpack(x[idx], curve.n_bases), tau[idx], limits, curve,
+                ok = dense_check(CurveParams.unpack(x[idx], curve.n_bases), tau[idx], limits, model, curve,
                                  cfg.dense_points, cfg.error_tol, compiled=cfg.compiled).valid
                 done = idx[ok]
                 converged[done] = True
@@ -350,106 +370,6 @@ def adam(tau: torch.Tensor, init: CurveParams, cfg: AdamConfig = AdamConfig(),
 
 
 # --------------------------------------------------------------------------------------
-# SciPy baselines
-# --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ScipyConfig:
-    """The paper's SLSQP / COBYLA baselines on the same curve, objective and constraints."""
-
-    method: str = "SLSQP"  # "SLSQP" or "COBYLA"
-    n_points: int = 40  # fixed collocation grid for the constraints
-    max_iters: int = 300
-    error_tol: float = 0.01  # [m]
-    dense_points: int = 1001
-    time_limit: float = 120.0  # [s] wall-clock cap per problem
-
-
-@dataclass
-class ScipyResult:
-    params: CurveParams  # (1, ...)
-    converged: bool  # passed the dense check
-    seconds: float
-    iterations: int
-    error: float  # [m]
-    message: str
-
-
-def scipy_solve(tau: torch.Tensor, init: CurveParams, cfg: ScipyConfig = ScipyConfig(),
-                limits: robot.PandaLimits | None = None, curve: CurveConfig = CurveConfig()) -> ScipyResult:
-    """One problem ``tau: (3,)`` from ``init`` (batch of 1) with ``scipy.optimize.minimize``.
-
-    Objective: the paper's J. Constraints: the 46 rows at every collocation point as
-    inequalities (SciPy's convention c(x) >= 0, so -C), and the error bound as one more.
-    SLSQP gets exact Jacobians from torch; COBYLA is derivative-free.
-    """
-    from scipy.optimize import minimize
-
-    if cfg.method not in ("SLSQP", "COBYLA"):
-        raise ValueError(f"ScipyConfig.method={cfg.method!r}; accepted: SLSQP, COBYLA")
-    limits = tt.solver_limits() if limits is None else limits
-    t = torch.linspace(0.0, curve.horizon, cfg.n_points, dtype=torch.float64)
-    tau64 = tau.reshape(1, 3).to(torch.float64)
-    lo, hi = release_bounds(curve)
-
-    def values(x: torch.Tensor) -> torch.Tensor:
-        """x: (D,) -> [J, error, C rows...]: everything SciPy asks for, in one vector."""
-        p = CurveParams.unpack(x.reshape(1, -1), curve.n_bases)
-        st = evaluate(p, t, curve)
-        C = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits).reshape(-1)
-        q_eta, dq_eta = release(p, curve)
-        J = tt.objective(q_eta, dq_eta, st.dddq, t, tau64, task_space=None)
-        return torch.cat([J.total, J.error, C])
-
-    cache: dict = {}
-    grad = cfg.method == "SLSQP"
-
-    def at(xv: np.ndarray) -> dict:
-        """Values (and, for SLSQP, their Jacobian by forward-mode AD) at xv, cached for the last x."""
-        key = xv.tobytes()
-        if key not in cache:
-            x = torch.as_tensor(xv, dtype=torch.float64)
-            with torch.no_grad():
-                out = {"f": values(x).numpy()}
-            if grad:
-                out["df"] = torch.autograd.functional.jacobian(values, x, vectorize=True,
-                                                               strategy="forward-mode").numpy()
-            cache.clear()
-            cache[key] = out
-        return cache[key]
-
-    # SciPy's inequality convention is c(x) >= 0: -C for the rows, tol - error for the task.
-    sign = np.concatenate([[-1.0], -np.ones(tt.N_CONSTRAINTS * cfg.n_points)])
-    offset = np.concatenate([[cfg.error_tol], np.zeros(tt.N_CONSTRAINTS * cfg.n_points)])
-    cons = [{"type": "ineq", "fun": lambda xv: offset + sign * at(xv)["f"][1:]}]
-    kwargs = {}
-    if grad:
-        cons[0]["jac"] = lambda xv: sign[:, None] * at(xv)["df"][1:]
-        kwargs["jac"] = lambda xv: at(xv)["df"][0]
-    x0 = init.pack().detach().to(torch.float64).numpy().ravel()
-    deadline = time.perf_counter() + cfg.time_limit
-    iterations = [0]
-
-    def callback(*_):
-        iterations[0] += 1
-        if time.perf_counter() > deadline:
-            raise StopIteration  # SciPy >= 1.11 stops cleanly on StopIteration in callbacks
-
-    bounds = [(None, None)] * (x0.size - 1) + [(lo, hi)]
-    if cfg.method == "COBYLA":  # eta's bounds as constraints, the form COBYLA takes everywhere
-        cons.append({"type": "ineq", "fun": lambda xv: np.array([xv[-1] - lo, hi - xv[-1]])})
-        bounds = None
-    start = time.perf_counter()
-    res = minimize(lambda xv: at(xv)["f"][0], x0, method=cfg.method, constraints=cons, bounds=bounds,
-                   options={"maxiter": cfg.max_iters}, callback=callback, **kwargs)
-    seconds = time.perf_counter() - start
-    params = CurveParams.unpack(torch.as_tensor(res.x, dtype=torch.float64).reshape(1, -1), curve.n_bases)
-    check = dense_check(params, tau64, limits, curve, cfg.dense_points, cfg.error_tol)
-    return ScipyResult(params=params, converged=bool(check.valid[0]), seconds=seconds,
-                       iterations=int(getattr(res, "nit", iterations[0]) or iterations[0]),
-                       error=float(check.error[0]), message=str(res.message))
-
-
-# --------------------------------------------------------------------------------------
 # The throwing dataset
 # --------------------------------------------------------------------------------------
 DATASET_FORMAT = "dmmp-throw-dataset"
@@ -457,15 +377,18 @@ DATASET_VERSION = 1
 _PER_THROW = ("q0", "qT", "w", "eta", "tau", "task_index", "run_index", "iterations", "seconds", "error")
 _PER_TASK = ("tasks", "attempts", "valid", "task_seconds")
 _TIMINGS = ("seconds", "task_seconds")  # wall-clock, the only fields that differ between equal runs
+# A dataset file that records no robot was collected before robots were recorded: it holds the
+# Panda's throws (the compatibility rule for old files, not a default), its fingerprint unknown.
+_UNRECORDED_ROBOT = {"name": "panda", "fingerprint": ""}
 
 
 @dataclass
 class ThrowDataset:
-    """Valid throws (M of them) for K tasks, with solver statistics; one file on disk."""
+    """Valid throws (M of them) for K tasks of one robot, with solver statistics; one file on disk."""
 
-    q0: torch.Tensor  # (M, 7) [rad]
-    qT: torch.Tensor  # (M, 7) [rad]
-    w: torch.Tensor  # (M, B, 7)
+    q0: torch.Tensor  # (M, D) [rad]
+    qT: torch.Tensor  # (M, D) [rad]
+    w: torch.Tensor  # (M, B, D)
     eta: torch.Tensor  # (M,) [s]
     tau: torch.Tensor  # (M, 3) [m] target of each throw
     task_index: torch.Tensor  # (M,) long, row of `tasks`
@@ -478,9 +401,13 @@ class ThrowDataset:
     valid: torch.Tensor  # (K,) long, of which valid
     task_seconds: torch.Tensor  # (K,) float64, wall time per task [s]
     config: dict  # how it was made: curve, adam, seeds, command
+    robot: str  # the name of the robot description the throws were optimised for ("panda", "fr3")
+    robot_fingerprint: str  # its ``fingerprint()`` then ("" for files that predate the record)
+    robot_note: str = ""  # set by :meth:`load` when the description changed since the collection
 
     @property
     def params(self) -> CurveParams:
+        """The throws as curve parameters (M problems)."""
         return CurveParams(self.q0, self.qT, self.w, self.eta)
 
     @property
@@ -494,11 +421,14 @@ class ThrowDataset:
     def rows(self, idx: torch.Tensor) -> ThrowDataset:
         """The throws ``idx: (n,)`` (long indices) of this dataset; the per-task fields are kept whole."""
         per_throw = {k: getattr(self, k)[idx] for k in _PER_THROW}
-        return ThrowDataset(config=self.config, **per_throw, **{k: getattr(self, k) for k in _PER_TASK})
+        return ThrowDataset(config=self.config, **per_throw, **{k: getattr(self, k) for k in _PER_TASK},
+                            robot=self.robot, robot_fingerprint=self.robot_fingerprint,
+                            robot_note=self.robot_note)
 
     def digest(self) -> str:
         """SHA-256 (hex) of every array but the wall-clock timings (``seconds``, ``task_seconds``):
-        two collections with equal digests hold the same throws bit for bit."""
+        two collections with equal digests hold the same throws bit for bit. (The robot is
+        recorded beside the arrays, :attr:`robot`, and checked by name where it matters.)"""
         import hashlib
 
         h = hashlib.sha256()
@@ -510,11 +440,12 @@ class ThrowDataset:
             h.update(x.numpy().tobytes())
         return h.hexdigest()
 
-    def save(self, path) -> None:
+    def save(self, path: str) -> None:
         """Write atomically (a temporary file, then a rename), so a crash never leaves half a file."""
         import os
 
-        blob = {"format": DATASET_FORMAT, "format_version": DATASET_VERSION, "config": self.config}
+        blob = {"format": DATASET_FORMAT, "format_version": DATASET_VERSION, "config": self.config,
+                "robot": {"name": self.robot, "fingerprint": self.robot_fingerprint}}
         blob.update({k: getattr(self, k) for k in _PER_THROW + _PER_TASK})
         tmp = f"{path}.{os.getpid()}.tmp"  # one per writer: two processes never share a half-written file
         with open(tmp, "wb") as f:
@@ -524,8 +455,13 @@ class ThrowDataset:
         os.replace(tmp, path)
 
     @staticmethod
-    def load(path) -> ThrowDataset:
-        """Read a dataset written by :meth:`save`; a clear ``ValueError`` for anything else."""
+    def load(path: str, robot: RobotDescription | None = None) -> ThrowDataset:
+        """Read a dataset written by :meth:`save`; a clear ``ValueError`` for anything else.
+
+        With ``robot``: a dataset of another robot is refused naming both; one collected for an
+        earlier version of the same description (another fingerprint) loads with a
+        :attr:`robot_note` saying so.
+        """
         try:
             blob = torch.load(path, map_location="cpu", weights_only=True)
         except FileNotFoundError:
@@ -546,14 +482,32 @@ class ThrowDataset:
         bad = [k for k in _PER_THROW if blob[k].shape[0] != m]
         if bad:
             raise ValueError(f"{path}: fields {', '.join(bad)} do not have one row per throw ({m})")
-        return ThrowDataset(config=blob["config"], **{k: blob[k] for k in _PER_THROW + _PER_TASK})
+        recorded = blob.get("robot", _UNRECORDED_ROBOT)
+        note = ""
+        if robot is not None:
+            if recorded["name"] != robot.name:
+                raise ValueError(f"{path} holds throws of the {recorded['name']}; asked for the "
+                                 f"{robot.name}. Collect the {robot.name}'s with "
+                                 f"`python train.py collect --robot {robot.name}`.")
+            if recorded["fingerprint"] and recorded["fingerprint"] != robot.fingerprint():
+                note = (f"{path} was collected for another version of the {robot.name}'s description "
+                        f"(fingerprint {recorded['fingerprint']}, now {robot.fingerprint()}): its throws "
+                        "hold the limits of then")
+        return ThrowDataset(config=blob["config"], **{k: blob[k] for k in _PER_THROW + _PER_TASK},
+                            robot=recorded["name"], robot_fingerprint=recorded["fingerprint"],
+                            robot_note=note)
 
     @staticmethod
     def concatenate(parts: list[ThrowDataset], config: dict) -> ThrowDataset:
-        """Join per-task parts (each with its own `tasks` rows) into one dataset."""
+        """Join per-task parts (each with its own `tasks` rows, all of one robot) into one dataset."""
+        robots_seen = sorted({part.robot for part in parts})
+        if len(robots_seen) != 1:
+            named = " and ".join(robots_seen) or "no robot"
+            raise ValueError(f"cannot join throws of {named} into one dataset")
         offset, fields = 0, {k: [] for k in _PER_THROW + _PER_TASK}
         for part in parts:
             for k in _PER_THROW + _PER_TASK:
                 fields[k].append(part.task_index + offset if k == "task_index" else getattr(part, k))
             offset += part.tasks.shape[0]
-        return ThrowDataset(config=config, **{k: torch.cat(v) for k, v in fields.items()})
+        return ThrowDataset(config=config, **{k: torch.cat(v) for k, v in fields.items()},
+                            robot=parts[0].robot, robot_fingerprint=parts[0].robot_fingerprint)

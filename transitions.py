@@ -5,15 +5,18 @@ joint state (q, dq, ddq) into the new plan's state at its switch time t*. Ruckig
 time-optimal under the velocity, acceleration and jerk limits, all joints finishing together,
 its duration on the 1 kHz control grid. Its profiles are piecewise-constant jerk, so
 :class:`RuckigTransition` evaluates them in closed form, vectorised. The rows Ruckig does not
-model (torque, Cartesian speed, self-collision, floor) are checked at 1 kHz against all 46
-constraint rows; a transition that breaks one is replaced by a slower one
-(``TransitionConfig.scales``).
+model (torque, Cartesian speed, self-collision, floor, the FR3's position-based velocity
+envelope) are checked at 1 kHz against every constraint row of the limits passed in
+(``throw_task.row_layout``); a transition that breaks one is replaced by a slower one
+(``TransitionConfig.scales``). Ruckig is given the robot's constant velocity maxima; where the
+robot's velocity limit also depends on the position, that check catches what they miss.
 
 Used by ``planner.py``; nothing here knows about the learned model. Time budgets: every step
 that may be long checks a ``time.perf_counter()`` deadline first and raises
 :class:`OutOfTime` past it.
 
-Units rad, rad/s, rad/s^2, rad/s^3, s. States are float64, (1, 7) per boundary.
+Units rad, rad/s, rad/s^2, rad/s^3, s. States are float64, (1, D) per boundary, D the robot's
+joints (``limits.dof``, 7).
 """
 
 from __future__ import annotations
@@ -25,10 +28,11 @@ import numpy as np
 import torch
 from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, RuckigError, Trajectory
 
+import robot
 import throw_task as tt
 import trajopt
 
-CONTROL_RATE_HZ = 1000.0  # the Panda's joint-position command rate: transitions end on its grid,
+CONTROL_RATE_HZ = 1000.0  # the Franka arms' joint-position command rate: transitions end on its grid,
 # and every executed trajectory is checked and logged at it
 RUCKIG_HEADROOM = 1e-6  # Ruckig's limits sit this fraction inside the checked ones (it saturates them)
 
@@ -55,7 +59,7 @@ class TransitionConfig:
 
 @dataclasses.dataclass
 class Boundary:
-    """Joint state at one end of a transition: each (1, 7), float64."""
+    """Joint state at one end of a transition: each (1, D), float64."""
 
     q: torch.Tensor  # [rad]
     dq: torch.Tensor  # [rad/s]
@@ -65,7 +69,8 @@ class Boundary:
 class RuckigTransition:
     """A jerk-limited, time-synchronised transition computed by Ruckig, on local time [0, duration]."""
 
-    def __init__(self, trajectory, scale: float):
+    def __init__(self, trajectory: Trajectory, scale: float) -> None:
+        """``trajectory``: Ruckig's result; ``scale``: of the margined rate limits it was computed with."""
         self.trajectory = trajectory
         self.duration = float(trajectory.duration)  # [s], a multiple of 1 ms
         self.scale = scale  # of the margined rate limits it was computed with
@@ -73,22 +78,24 @@ class RuckigTransition:
         # start state (q, dq, ddq); the brake phases (when the start state exceeds the limits) first.
         self._phases = []
         self._exact = True  # False: a profile this class does not unpack; then Ruckig evaluates
+        dof = len(trajectory.profiles[0])
         for p in trajectory.profiles[0]:
             if p.accel.duration > 0:
                 self._exact = False
             used = [k for k in range(2) if p.brake.t[k] > 0]
             t = [p.brake.t[k] for k in used] + list(p.t)
             start = [[p.brake.p[k], p.brake.v[k], p.brake.a[k]] for k in used] + [
-                [p.p[k], p.v[k], p.a[k]] for k in range(7)]
+                [p.p[k], p.v[k], p.a[k]] for k in range(len(p.t))]  # a profile's 7 phases
             self._phases.append((np.cumsum(t), np.array([p.brake.j[k] for k in used] + list(p.j)),
                                  np.array(start)))
+        self.dof = dof  # D, one profile per joint
 
     def states(self, t: np.ndarray) -> trajopt.States:
-        """q, dq, ddq, dddq at local times ``t: (L,) [s]`` in [0, duration]: each (1, L, 7), float64.
+        """q, dq, ddq, dddq at local times ``t: (L,) [s]`` in [0, duration]: each (1, L, D), float64.
 
         Evaluated in closed form from the phases (vectorised; no Python object per sample)."""
         t = np.clip(np.asarray(t, dtype=np.float64), 0.0, self.duration)
-        out = np.empty((4, t.shape[0], 7))
+        out = np.empty((4, t.shape[0], self.dof))
         for i, (ends, jerk, start) in enumerate(self._phases):
             k = np.minimum(np.searchsorted(ends, t, side="right"), len(jerk) - 1)
             d = t - np.concatenate([[0.0], ends[:-1]])[k]
@@ -98,17 +105,19 @@ class RuckigTransition:
             out[2, :, i] = a0 + d * j
             out[3, :, i] = j
         if not self._exact:
-            pva = np.array([[*self.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
+            pva = np.array([[*self.trajectory.at_time(float(x))] for x in t])  # (L, 3, D)
             out[:3] = pva.transpose(1, 0, 2)
         return trajopt.States(*(torch.from_numpy(np.ascontiguousarray(out[k]))[None] for k in range(4)))
 
 
-def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0) -> RuckigTransition | None:
-    """The time-optimal transition from ``start`` to ``end`` (each (1, 7)) under ``scale`` x the
-    velocity, acceleration and jerk limits of ``limits`` (``robot.PandaLimits``), all joints
-    finishing together on the 1 kHz grid. None where Ruckig finds none (e.g. an end
+def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
+                      scale: float = 1.0) -> RuckigTransition | None:
+    """The time-optimal transition from ``start`` to ``end`` (each (1, D)) under ``scale`` x the
+    constant velocity, acceleration and jerk limits of ``limits`` (D = ``limits.dof`` joints),
+    all joints finishing together on the 1 kHz grid. None where Ruckig finds none (e.g. an end
     acceleration above the scaled limit)."""
-    inp = InputParameter(7)
+    dof = limits.dof
+    inp = InputParameter(dof)
     inp.current_position, inp.current_velocity, inp.current_acceleration = (
         x[0].tolist() for x in (start.q, start.dq, start.ddq))
     inp.target_position, inp.target_velocity, inp.target_acceleration = (
@@ -118,9 +127,9 @@ def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0
     inp.max_acceleration = [scale * a for a in limits.ddq_max]
     inp.max_jerk = [scale * j for j in limits.dddq_max]
     inp.duration_discretization = DurationDiscretization.Discrete
-    traj = Trajectory(7)
+    traj = Trajectory(dof)
     try:
-        result = Ruckig(7, 1.0 / CONTROL_RATE_HZ).calculate(inp, traj)
+        result = Ruckig(dof, 1.0 / CONTROL_RATE_HZ).calculate(inp, traj)
     except RuckigError:
         return None
     if result not in (Result.Working, Result.Finished):
@@ -128,14 +137,19 @@ def ruckig_transition(start: Boundary, end: Boundary, limits, scale: float = 1.0
     return RuckigTransition(traj, scale)
 
 
-def transition_into(start: Boundary, end: Boundary, limits, cfg: TransitionConfig = TransitionConfig(),
-                    deadline: float | None = None) -> tuple:
+def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model: robot.ArmModel,
+                    cfg: TransitionConfig = TransitionConfig(),
+                    deadline: float | None = None) -> tuple[RuckigTransition | None, int]:
     """The first of Ruckig's transitions at ``cfg.scales`` x the rate limits that holds every row
-    of ``limits`` at 1 kHz: ``(RuckigTransition or None, how many were tried)``. A transition that
-    breaks a limit outside Ruckig's model (torque, Cartesian speed, collision, floor) is replaced
-    by the next, slower one; one longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime`
-    when the check would end past ``deadline``. The check runs eagerly (float64, a few thousand
-    states: compiling it for each new length would cost more than it saves)."""
+    of ``limits`` of the arm ``model`` at 1 kHz: ``(RuckigTransition or None, how many were
+    tried)``. A transition that breaks a limit outside Ruckig's model (torque, Cartesian speed,
+    collision, floor, a position-based velocity envelope) is replaced by the next, slower one; one
+    longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime` when the check would end past
+    ``deadline``. The check runs eagerly (float64, a few thousand states: compiling it for each
+    new length would cost more than it saves)."""
+    if not isinstance(model, robot.ArmModel):
+        raise TypeError(f"transition_into(start, end, limits, model, cfg, deadline): model must be a "
+                        f"robot.ArmModel (the robot's description.model), got {type(model).__name__}")
     for k, scale in enumerate(cfg.scales):
         check_deadline(deadline, "a transition")
         tr = ruckig_transition(start, end, limits, scale)
@@ -144,14 +158,16 @@ def transition_into(start: Boundary, end: Boundary, limits, cfg: TransitionConfi
         states = tr.duration * CONTROL_RATE_HZ + 1
         if deadline is not None:
             check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
-        if transition_ok(tr, limits):
+        if transition_ok(tr, limits, model):
             return tr, k + 1
     return None, len(cfg.scales)
 
 
-def transition_ok(tr: RuckigTransition, limits, compiled: bool = False) -> bool:
-    """All 46 rows <= 0 against ``limits`` at every 1 kHz sample of the transition, both ends included."""
+def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmModel,
+                  compiled: bool = False) -> bool:
+    """Every row of ``limits`` (``throw_task.row_layout``) <= 0 for the arm ``model`` at every 1 kHz
+    sample of the transition, both ends included."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
-    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, compiled=compiled)
+    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled)
     return bool(rows.amax() <= 0)

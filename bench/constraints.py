@@ -1,4 +1,4 @@
-"""Time the full 46-row constraint vector on 100 trajectories x 100 time points (10,000 states).
+"""Time a robot's constraint vector (46 rows for the Panda, 52 for the FR3) on 100 x 100 states.
 
 This is the rejection-sampling check of the paper (Sec. IV-C: "about 0.2 s to verify 100
 trajectories across 100 time points" on an RTX 3090, decoding included). It times
@@ -9,6 +9,7 @@ Run:
     python bench/constraints.py                 # float32, 10,000 states, CPU
     python bench/constraints.py --profile       # plus the eager operator profile
     python bench/constraints.py --dtype float64 --repeats 50 --device cpu
+    python bench/constraints.py --robot fr3
 """
 
 from __future__ import annotations
@@ -18,19 +19,22 @@ import os
 import statistics
 import sys
 import time
+from typing import Callable
 
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import robot  # noqa: E402
+import robots  # noqa: E402
 import throw_task as tt  # noqa: E402
 
 
-def random_states(n: int, dtype: torch.dtype, device: str, seed: int):
-    """n states inside the joint limits with rates of the order of the limits."""
+def random_states(n: int, dtype: torch.dtype, device: str, seed: int,
+                  lim: robot.Limits) -> tuple[torch.Tensor, ...]:
+    """n states inside the joint limits ``lim`` with rates of the order of the limits: (q, dq, ddq,
+    dddq), each (n, 7)."""
     g = torch.Generator().manual_seed(seed)
-    lim = robot.PandaLimits()
 
     def uniform(lo, hi):
         lo, hi = torch.tensor(lo, dtype=dtype), torch.tensor(hi, dtype=dtype)
@@ -43,7 +47,8 @@ def random_states(n: int, dtype: torch.dtype, device: str, seed: int):
     return uniform(lim.q_min, lim.q_max), rate("dq_max"), rate("ddq_max"), rate("dddq_max")
 
 
-def median_ms(fn, repeats: int, warmup: int = 3) -> float:
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
+    """Median wall time [ms] of ``fn()`` over ``repeats`` calls after ``warmup``."""
     for _ in range(warmup):
         fn()
     times = []
@@ -54,7 +59,7 @@ def median_ms(fn, repeats: int, warmup: int = 3) -> float:
     return 1e3 * statistics.median(times)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trajectories", type=int, default=100)
     ap.add_argument("--points", type=int, default=100, help="time points per trajectory")
@@ -64,24 +69,26 @@ def main(argv=None) -> int:
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
     ap.add_argument("--profile", action="store_true", help="print the eager operator profile")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--robot", default="panda", choices=tuple(robots.DESCRIPTIONS))
     args = ap.parse_args(argv)
+    desc = robots.get(args.robot)
 
     dtype = getattr(torch, args.dtype)
     n = args.trajectories * args.points
     q, dq, ddq, dddq = (x.reshape(args.trajectories, args.points, 7)
-                        for x in random_states(n, dtype, args.device, args.seed))
-    lim = tt.solver_limits()
+                        for x in random_states(n, dtype, args.device, args.seed, desc.limits))
+    lim = tt.solver_limits(desc)
     print(f"constraint vector: {args.trajectories} x {args.points} = {n} states, {args.dtype}, "
           f"{args.device}, {torch.get_num_threads()} threads, median of {args.repeats}")
 
     def forward(compiled):
         with torch.no_grad():
-            return tt.constraint_vector(q, dq, ddq, dddq, lim, compiled=compiled)
+            return tt.constraint_vector(q, dq, ddq, dddq, lim, desc.model, compiled=compiled)
 
     qg, dqg, ddqg, dddqg = (x.clone().requires_grad_(True) for x in (q, dq, ddq, dddq))
 
     def forward_backward(compiled):
-        C = tt.constraint_vector(qg, dqg, ddqg, dddqg, lim, compiled=compiled)
+        C = tt.constraint_vector(qg, dqg, ddqg, dddqg, lim, desc.model, compiled=compiled)
         torch.relu(C).square().sum().backward()
 
     rows = [("eager", False)] + ([] if args.no_compile else [("torch.compile", True)])

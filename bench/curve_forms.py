@@ -29,6 +29,7 @@ sys.path.insert(0, ROOT)
 import checkpoint_io  # noqa: E402
 
 from bench.common import publish  # noqa: E402
+import robots  # noqa: E402
 import throw_task as tt  # noqa: E402
 import train  # noqa: E402
 import trajopt  # noqa: E402
@@ -58,8 +59,9 @@ def main(argv=None) -> int:
         for i in args.tasks:
             cfg = trajopt.AdamConfig(max_iters=1500, compiled=False, seed=i)
             t0 = time.perf_counter()
-            init = trajopt.initial_params(args.runs, seed=i, config=curve)
-            res = trajopt.adam(tasks[i].expand(args.runs, 3), init, cfg, curve=curve)
+            desc = robots.get(data.robot)
+            init = trajopt.initial_params(args.runs, i, tt.solver_limits(desc), config=curve)
+            res = trajopt.adam(tasks[i].expand(args.runs, 3), init, desc, cfg, curve=curve)
             secs.append(time.perf_counter() - t0)
             found += int(res.converged.sum())
             iters += res.iterations[res.converged].tolist()
@@ -75,7 +77,7 @@ def main(argv=None) -> int:
         z = model.encoder(ds.q[every], ds.eta[every])
         d = model.decoder(z, t, order=2)
         st = trajopt.evaluate(data.params[every], t, data.curve)
-        err, crosses = model.decoder.landing_error(z, d.eta, data.tau[every])
+        err, crosses = model.decoder.landing_error(z, d.eta, data.tau[every], model.robot.model)
     window = model.cfg.rest_window
     inside = (t < window) | (t > model.cfg.horizon - window)
     dd = (d.ddq - st.ddq).abs().amax(-1)  # (N, 1001)

@@ -30,6 +30,7 @@ import checkpoint_io  # noqa: E402
 from planner import Planner, PlannerConfig  # noqa: E402
 
 import dmmp  # noqa: E402
+import robot  # noqa: E402
 from bench.common import load_average, load_note, write_csv  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
@@ -40,21 +41,22 @@ def judge(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor, t_dense: torch.T
     with torch.no_grad():
         d = model.decoder(z, t_dense)
         rel = model.decoder.at_times(z, d.eta[:, None])
-        return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, rel.q[:, 0], rel.dq[:, 0], tau)
+        return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, rel.q[:, 0], rel.dq[:, 0], tau, model.robot.limits,
+                                model.robot.model)
 
 
-def adam_time(tau: torch.Tensor) -> float:
-    """Wall time [s] of one batched-Adam optimisation of ``tau`` until its first valid throw."""
+def adam_time(tau: torch.Tensor, desc: robot.RobotDescription) -> float:
+    """Wall time [s] of one batched-Adam optimisation of ``tau`` for ``desc`` until its first valid throw."""
     start = time.perf_counter()
     for seed in range(20):
-        res = trajopt.adam(tau.reshape(1, 3).float(), trajopt.initial_params(1, seed=seed),
-                           trajopt.AdamConfig(max_iters=3000))
+        res = trajopt.adam(tau.reshape(1, 3).float(), trajopt.initial_params(1, seed, tt.solver_limits(desc)),
+                           desc, trajopt.AdamConfig(max_iters=3000))
         if bool(res.converged[0]):
             break
     return time.perf_counter() - start
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=os.path.join("checkpoints", "dmmp.pt"))
     ap.add_argument("--before-tmo", default=os.path.join("checkpoints", "dmmp_flow.pt"),
@@ -106,9 +108,9 @@ def main(argv=None) -> int:
         print(f"{grid}: kept per task min {min(kept)}, mean {statistics.mean(kept):.1f} of {args.samples}",
               flush=True)
     for tau in (grids["seen"][0], grids["seen"][-1]):
-        adam_s.append(adam_time(tau))
+        adam_s.append(adam_time(tau, model.robot))
 
-    cols = ["SR", "Error"] + list(tt.CATEGORIES)
+    cols = ["SR", "Error"] + list(tt.row_layout(model.robot.limits).categories)
     lines = ["| method | grid | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for (name, grid), r in table.items():
         if r["n"]:

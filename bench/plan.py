@@ -213,7 +213,7 @@ def main(argv=None) -> int:
             raise SystemExit(f"bench/plan.py: unknown mode {mode!r}; accepted: eager, aot, compiled")
         loaded = None
         if mode == "aot":
-            loaded, why = kernels.load()
+            loaded, why = kernels.load(model.robot)
             if loaded is None:  # asked for compiled kernels: a run that falls back to eager is no answer
                 raise SystemExit(f"bench/plan.py: mode aot: {why}")
         planner = Planner(model, PlannerConfig(compiled=mode == "compiled"), kernels=loaded)

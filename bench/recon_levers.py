@@ -35,6 +35,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import dmmp  # noqa: E402
+import robots  # noqa: E402
 from bench.common import publish  # noqa: E402
 from bench.table1 import autoencoded_landing, landing_summary  # noqa: E402
 import train  # noqa: E402
@@ -69,7 +70,7 @@ def split(data: trajopt.ThrowDataset, every: int = 10) -> tuple[torch.Tensor, to
 def run_variant(name: str, steps: int, data, train_rows, held_rows, work: str, log) -> dict:
     model_over, fit_over, mult = VARIANTS[name]
     torch.manual_seed(0)
-    model = dmmp.DMMP(dataclasses.replace(dmmp.DMMPConfig(), **model_over))
+    model = dmmp.DMMP(dataclasses.replace(dmmp.DMMPConfig(), **model_over), robots.get(data.robot))
     cfg = dataclasses.replace(train.FitConfig(), steps=steps * mult, **fit_over)
     out = os.path.join(work, name)
     os.makedirs(out, exist_ok=True)

@@ -51,9 +51,12 @@ import baselines  # noqa: E402
 import checkpoint_io  # noqa: E402
 from planner import Planner, PlannerConfig  # noqa: E402
 import dmmp  # noqa: E402
+import ballistics  # noqa: E402
 import robot  # noqa: E402
+import robots  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
+import trajopt_scipy  # noqa: E402
 
 COLS = ("SR", "Error", "JL", "JVL", "JAL", "JJL", "CVL", "JTL", "COL", "FLR", "All")
 ROWS = ("TO (Adam)", "TO (SLSQP)", "TO (COBYLA)", "MMP", "MMFP", "DMMFP", "DMMFP + TMO", "DMMFP + TMO + RS")
@@ -83,39 +86,49 @@ def solve_problem(job: dict) -> dict:
     """
     torch.set_num_threads(1)
     tau = torch.tensor(job["tau"], dtype=torch.float64)
+    desc = robots.get(job["robot"])
+    limits = tt.solver_limits(desc)
     if job["solver"] == "Adam":
-        init = trajopt.initial_params(1, seed=job["seed"])
-        res = trajopt.adam(tau.reshape(1, 3).float(), init, trajopt.AdamConfig(max_iters=job["max_iters"]))
+        init = trajopt.initial_params(1, seed=job["seed"], limits=limits)
+        cfg = trajopt.AdamConfig(max_iters=job["max_iters"])
+        res = trajopt.adam(tau.reshape(1, 3).float(), init, desc, cfg)
         params, seconds = res.params, float(res.seconds[0])
     else:
-        init = trajopt.initial_params(1, seed=job["seed"], dtype=torch.float64)
-        cfg = trajopt.ScipyConfig(method=job["solver"], max_iters=job["max_iters"], time_limit=job["cap"])
-        out = trajopt.scipy_solve(tau, init, cfg)
+        init = trajopt.initial_params(1, seed=job["seed"], limits=limits, dtype=torch.float64)
+        cfg = trajopt_scipy.ScipyConfig(method=job["solver"], max_iters=job["max_iters"],
+                                        time_limit=job["cap"])
+        out = trajopt_scipy.scipy_solve(tau, init, desc, cfg)
         params, seconds = out.params, out.seconds
     params = trajopt.CurveParams(*(x.double() for x in (params.q0, params.qT, params.w, params.eta)))
     with torch.no_grad():
         st = trajopt.evaluate(params, trajopt.dense_times(1001, dtype=torch.float64))
         q_eta, dq_eta = trajopt.release(params)
-        m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, tau)
+        m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, tau, desc.limits, desc.model)
     return {**job, "seconds": seconds, "error": float(m.error[0]), "crosses": bool(m.crosses[0]),
             "success": bool(m.success[0]), "ok": m.ok[0].tolist()}
 
 
 def _as_metrics(results: list[dict]) -> tt.ThrowMetrics:
+    """The judged values of solved jobs (:func:`solve_problem`) as one batch of metrics."""
+    categories = tt.row_layout(robots.get(results[0]["robot"]).limits).categories
     return tt.ThrowMetrics(error=torch.tensor([r["error"] for r in results], dtype=torch.float64),
                            crosses=torch.tensor([r["crosses"] for r in results]),
                            success=torch.tensor([r["success"] for r in results]),
-                           ok=torch.tensor([r["ok"] for r in results], dtype=torch.bool).reshape(-1, 8))
+                           ok=torch.tensor([r["ok"] for r in results],
+                                           dtype=torch.bool).reshape(-1, len(categories)),
+                           categories=categories)
 
 
-def to_jobs(grids: dict, counts: dict, max_iters: dict, caps: dict) -> list[dict]:
-    """The TO problems: ``counts[solver] = (seen, unseen)`` tasks spread evenly over each grid."""
+def to_jobs(grids: dict, counts: dict, max_iters: dict, caps: dict, robot_name: str) -> list[dict]:
+    """The TO problems for the robot ``robot_name``: ``counts[solver] = (seen, unseen)`` tasks spread
+    evenly over each grid."""
     jobs = []
     for solver, per_grid in counts.items():
         for (grid, tasks), k in zip(grids.items(), per_grid):
             idx = torch.linspace(0, tasks.shape[0] - 1, k).round().long().unique() if k else []
             for i in idx:
-                jobs.append({"solver": solver, "grid": grid, "task": int(i), "tau": tasks[int(i)].tolist(),
+                jobs.append({"robot": robot_name, "solver": solver, "grid": grid, "task": int(i),
+                             "tau": tasks[int(i)].tolist(),
                              "seed": int(i), "max_iters": max_iters[solver], "cap": caps.get(solver, 0.0)})
     return jobs
 
@@ -178,7 +191,8 @@ def judge_discrete(model: baselines.DiscreteMMP, z: torch.Tensor, tau: torch.Ten
     with torch.no_grad():
         d = model.decoder(z)
         q_eta, dq_eta = model.decoder.release(d)
-        return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, q_eta, dq_eta, tau)
+        return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, q_eta, dq_eta, tau, model.robot.limits,
+                                model.robot.model)
 
 
 def judge_dmmp(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor,
@@ -187,7 +201,8 @@ def judge_dmmp(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor,
     with torch.no_grad():
         d = model.decoder(z, t_dense)
         rel = model.decoder.at_times(z, d.eta[:, None])
-        return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, rel.q[:, 0], rel.dq[:, 0], tau)
+        return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, rel.q[:, 0], rel.dq[:, 0], tau, model.robot.limits,
+                                model.robot.model)
 
 
 def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, log=print) -> dict:
@@ -419,8 +434,10 @@ def figure_dataset(data: trajopt.ThrowDataset, path: str) -> None:
     plt.close(fig)
 
 
-def _tcp(q: torch.Tensor, dq: torch.Tensor | None = None):
-    kin = robot.forward_kinematics(q)
+def _tcp(q: torch.Tensor, model: robot.ArmModel,
+         dq: torch.Tensor | None = None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """TCP position (..., 3) [m] of ``q: (..., 7)``, and its velocity when ``dq`` is given."""
+    kin = robot.forward_kinematics(q, model)
     p = kin.frame("tcp")[1]
     return p if dq is None else (p, robot.frame_velocity(kin, dq, "tcp")[0])
 
@@ -444,15 +461,14 @@ def figure_throws(planner, targets: list, path: str, seed: int = 0, per_target: 
                 break
         for z, eta in kept[:per_target]:
             d = planner.trajectory(z, t, plan.theta)
-            p = _tcp(d.q[0]).numpy()
+            p = _tcp(d.q[0], planner.robot.model).numpy()
             before = t.numpy() <= float(eta)
             ax.plot(p[before, 0], p[before, 2], color="0.55", lw=0.8)
             ax.plot(p[~before, 0], p[~before, 2], color="tab:red", alpha=0.25, lw=0.8)
             rel = planner.trajectory(z, eta, plan.theta)
-            pr, vr = _tcp(rel.q[0, 0], rel.dq[0, 0])
-            cross = tt.ballistic_crossing(pr, vr, float(tau[2]))
-            s = torch.linspace(0, float(cross.time), 50)[:, None]
-            ball = (pr + vr * s - torch.tensor([0, 0, 4.905]) * s * s).numpy()
+            pr, vr = _tcp(rel.q[0, 0], planner.robot.model, rel.dq[0, 0])
+            cross = ballistics.crossing(pr, vr, float(tau[2]))
+            ball = ballistics.path(pr, vr, torch.linspace(0, float(cross.time), 50)).numpy()
             ax.plot(ball[:, 0], ball[:, 2], "--", color="tab:blue", lw=0.7)
             ax.plot(float(pr[0]), float(pr[2]), "o", color="darkred", ms=4)
         ax.plot(float(tau[0]), float(tau[2]), "s", color="k", ms=9, mfc="none")
@@ -486,16 +502,18 @@ def figure_profile(planner, targets: list, path: str, seeds: int = 10) -> str:
         tau = torch.tensor(targets[0], dtype=torch.float32)
         zs = planner.sample(tau, 100, torch.Generator().manual_seed(0))
         d = planner.cache.decode(planner.model.decoder, zs)
-        err, _ = planner.model.decoder.landing_error(zs, d.eta, tau)
+        err, _ = planner.model.decoder.landing_error(zs, d.eta, tau, planner.robot.model)
         z = zs[int(err.argmin()):int(err.argmin()) + 1]
         caption = f"NOT feasible: no sample was kept for {tuple(targets[0])}; the smallest-error one"
     t = planner.t_dense
     d = planner.trajectory(z, t, theta)
     q, dq, ddq = d.q[0], d.dq[0], d.ddq[0]
     with torch.no_grad():
-        sc = robot.state_checks(q.T.contiguous(), dq.T.contiguous(), ddq.T.contiguous(), "link7")
-        _, v_tcp = _tcp(q, dq)
-    lim = robot.PandaLimits()
+        lim = planner.robot.limits
+        point = {"wrist": "link7", "flange": "flange", "tcp": "tcp"}[lim.cartesian_point]
+        sc = robot.state_checks(q.T.contiguous(), dq.T.contiguous(), ddq.T.contiguous(), point,
+                                planner.robot.model)
+        _, v_tcp = _tcp(q, planner.robot.model, dq)
     tn, eta = t.numpy(), float(d.eta[0])
     def sym(b):
         return [-x for x in b], list(b)
@@ -511,11 +529,14 @@ def figure_profile(planner, targets: list, path: str, seeds: int = 10) -> str:
         ax.set_ylabel(label)
     axes[0].legend(ncol=7, fontsize=6, loc="upper right")
     axes[4].plot(tn, torch.linalg.vector_norm(sc.w_hand, dim=0).numpy(), color="k", lw=0.9)
-    axes[4].axhline(lim.w_max, color="red", lw=0.5)
+    if lim.w_max is not None:
+        axes[4].axhline(lim.w_max, color="red", lw=0.5)
     axes[4].set_ylabel("hand |w| [rad/s]")
-    axes[5].plot(tn, torch.linalg.vector_norm(sc.v_point, dim=0).numpy(), color="k", lw=0.9, label="wrist")
-    axes[5].plot(tn, torch.linalg.vector_norm(v_tcp, dim=-1).numpy(), color="0.5", lw=0.9, ls="--",
-                 label="TCP (no limit)")
+    axes[5].plot(tn, torch.linalg.vector_norm(sc.v_point, dim=0).numpy(), color="k", lw=0.9,
+                 label=f"{lim.cartesian_point} (limited)")
+    if lim.cartesian_point != "tcp":
+        axes[5].plot(tn, torch.linalg.vector_norm(v_tcp, dim=-1).numpy(), color="0.5", lw=0.9, ls="--",
+                     label="TCP (no limit)")
     axes[5].axhline(lim.v_max, color="red", lw=0.5)
     axes[5].set_ylabel("|v| [m/s]")
     axes[5].legend(fontsize=7)
@@ -602,9 +623,9 @@ def main(argv=None) -> int:
         counts = {"Adam": tuple(args.adam), "SLSQP": tuple(args.slsqp), "COBYLA": tuple(args.cobyla)}
         max_iters = {"Adam": trajopt.AdamConfig().max_iters, "SLSQP": 1000, "COBYLA": 100000}
         caps = {"SLSQP": args.cap, "COBYLA": args.cap}
-    print(f"table1: TO rows ({sum(len(to_jobs(grids, {s: c}, max_iters, caps)) for s, c in counts.items())} "
-          f"problems, {args.workers} workers)", flush=True)
-    to_results = run_to(to_jobs(grids, counts, max_iters, caps), args.workers)
+    jobs = to_jobs(grids, counts, max_iters, caps, model.robot.name)
+    print(f"table1: TO rows ({len(jobs)} problems, {args.workers} workers)", flush=True)
+    to_results = run_to(jobs, args.workers)
     measured = {}
     for solver in counts:
         for grid in grids:

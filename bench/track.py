@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
     loaded = None
     if args.kernels == "aot":
-        loaded, why = kernels.load()
+        loaded, why = kernels.load(model.robot)
         if loaded is None:  # asked for the compiled kernels: an eager run would answer another question
             raise SystemExit(f"bench/track.py: {why}")
     planner = Planner(model, PlannerConfig(compiled=args.kernels == "compile"), kernels=loaded)

@@ -26,7 +26,11 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import robot  # noqa: E402
+import robots  # noqa: E402
+import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
+import trajopt_scipy  # noqa: E402
 
 
 def quartiles(xs: list[float]) -> tuple[float, float, float]:
@@ -36,11 +40,13 @@ def quartiles(xs: list[float]) -> tuple[float, float, float]:
     return float(q[0]), float(q[1]), float(q[2])
 
 
-def run_adam(r: float, h: float, attempts: int, max_iters: int, seed: int, compiled: bool) -> dict:
+def run_adam(r: float, h: float, attempts: int, max_iters: int, seed: int, compiled: bool,
+             desc: robot.RobotDescription) -> dict:
+    """Batched Adam on ``attempts`` copies of (r, 0, h) for ``desc``: converged count and times."""
     tau = torch.tensor([[r, 0.0, h]]).expand(attempts, 3)
     cfg = trajopt.AdamConfig(max_iters=max_iters, compiled=compiled, seed=seed)
     start = time.perf_counter()
-    res = trajopt.adam(tau, trajopt.initial_params(attempts, seed=seed), cfg)
+    res = trajopt.adam(tau, trajopt.initial_params(attempts, seed, tt.solver_limits(desc)), desc, cfg)
     wall = time.perf_counter() - start
     ok = res.converged
     n = int(ok.sum())
@@ -49,13 +55,14 @@ def run_adam(r: float, h: float, attempts: int, max_iters: int, seed: int, compi
 
 
 def run_scipy(method: str, r: float, h: float, attempts: int, time_limit: float, max_iters: int,
-              seed: int) -> dict:
+              seed: int, desc: robot.RobotDescription) -> dict:
+    """``attempts`` SLSQP / COBYLA problems at (r, 0, h) for ``desc``, one after the other."""
     tau = torch.tensor([r, 0.0, h], dtype=torch.float64)
     times, n, wall = [], 0, 0.0
     for k in range(attempts):
-        init = trajopt.initial_params(1, seed=seed + k, dtype=torch.float64)
-        out = trajopt.scipy_solve(tau, init, trajopt.ScipyConfig(method=method, max_iters=max_iters,
-                                                                time_limit=time_limit))
+        init = trajopt.initial_params(1, seed + k, tt.solver_limits(desc), dtype=torch.float64)
+        cfg = trajopt_scipy.ScipyConfig(method=method, max_iters=max_iters, time_limit=time_limit)
+        out = trajopt_scipy.scipy_solve(tau, init, desc, cfg)
         wall += out.seconds
         if out.converged:
             n += 1
@@ -90,7 +97,7 @@ def plot(rows: list[dict], path: str) -> None:
     fig.savefig(path, dpi=120)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a small setting for a smoke run")
     ap.add_argument("--adam-attempts", type=int, default=None)
@@ -99,7 +106,9 @@ def main(argv=None) -> int:
     ap.add_argument("--compile", action="store_true", help="torch.compile the constraint vector for Adam")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="results", help="directory for trajopt.csv and trajopt.png")
+    ap.add_argument("--robot", default="panda", choices=tuple(robots.DESCRIPTIONS))
     args = ap.parse_args(argv)
+    desc = robots.get(args.robot)
     quick = args.quick
     adam_attempts = args.adam_attempts or (8 if quick else 64)
     scipy_attempts = args.scipy_attempts or 1
@@ -112,17 +121,17 @@ def main(argv=None) -> int:
 
     if args.compile:  # compile every shape kind (full, shrinking, single) before anything is timed
         warm = torch.tensor([[1.1, 0.0, 0.0]]).expand(adam_attempts, 3)
-        trajopt.adam(warm, trajopt.initial_params(adam_attempts, seed=args.seed + 999),
-                     trajopt.AdamConfig(max_iters=400, compiled=True))
+        init = trajopt.initial_params(adam_attempts, args.seed + 999, tt.solver_limits(desc))
+        trajopt.adam(warm, init, desc, trajopt.AdamConfig(max_iters=400, compiled=True))
     rows = []
     tasks = [(r, 0.0) for r in r_all] + [(2.0, 0.3)]
     for r, h in tasks:
-        rows.append(run_adam(r, h, adam_attempts, 200 if quick else 3000, args.seed, args.compile))
+        rows.append(run_adam(r, h, adam_attempts, 200 if quick else 3000, args.seed, args.compile, desc))
         _print(rows[-1])
     for method in ("SLSQP", "COBYLA"):
         for r in r_scipy:
             max_iters = 100_000 if method == "COBYLA" else 10_000
-            rows.append(run_scipy(method, r, 0.0, scipy_attempts, time_limit, max_iters, args.seed))
+            rows.append(run_scipy(method, r, 0.0, scipy_attempts, time_limit, max_iters, args.seed, desc))
             _print(rows[-1])
 
     csv_path, png_path = os.path.join(args.out, "trajopt.csv"), os.path.join(args.out, "trajopt.png")

@@ -2,7 +2,7 @@
 
 Each variant continues TMO from the same model (``--from``, ``checkpoints/dmmp_tmo.pt``, the
 shipped model before step 4b) on the same data for ``--steps`` steps, as the pipeline's step 4b
-does (``train.window_continuation``: the TMO run's final weights, task 100 x 300, constraints
+does (``train_config.window_continuation``: the TMO run's final weights, task 100 x 300, constraints
 1e4 x 300, no growth, lr 1e-4 after 100 warm-up steps), with ``TMOConfig.window_weight`` set to
 the variant's value: the landing errors at eta -+ 5 and 10 ms enter the task loss at that
 fraction of the task weight (``--limit``: only the offsets within 0.9 x W*(r, h) of the map).
@@ -40,6 +40,7 @@ import dmmp  # noqa: E402
 import planner as pl  # noqa: E402
 import throw_task as tt  # noqa: E402
 import train  # noqa: E402
+import train_config  # noqa: E402
 import trajopt  # noqa: E402
 
 
@@ -114,7 +115,7 @@ def main(argv=None) -> int:
             else:
                 os.makedirs(out_dir, exist_ok=True)
                 start = time.perf_counter()
-                cfg = train.window_continuation(train.TMOConfig(), args.steps, weight, limit)
+                cfg = train_config.window_continuation(train.TMOConfig(), args.steps, weight, limit)
                 model.train()
                 # step 4b of the pipeline, with its seed (train.run_pipeline seeds stage k with seed + k)
                 train.trajectory_manifold_optimisation(model, data, cfg, out_dir, seed=args.seed + 3,

@@ -10,7 +10,7 @@ margined constraint row) runs from ``--seeds`` initialisations per formulation:
 - ``w10-20-late``: -+ 10 and 20 ms (weight 10), with the initial release spread over 1.5-3.5 s.
 
 Every valid throw (the dense 1,001-point check of the collection) is measured: its window
-(``planner.release_window``'s definition with the planner's margin, on the float64 curve,
+(``ballistics.release_window``'s definition with the planner's margin, on the float64 curve,
 0.25 ms steps, searched to 50 ms). W*(r, h) is the widest min(early, late) over all of them. The
 binding limit of the widest throw is the constraint category nearest its bound over the throw.
 
@@ -41,7 +41,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from bench.common import publish, write_csv  # noqa: E402
+import ballistics  # noqa: E402
 import planner as pl  # noqa: E402
+import robot  # noqa: E402
+import robots  # noqa: E402
 import spec  # noqa: E402
 import throw_task as tt  # noqa: E402
 import trajopt  # noqa: E402
@@ -66,36 +69,39 @@ def formulations(iters: int) -> dict:
     }
 
 
-def curve_windows(params: trajopt.CurveParams, tau: torch.Tensor, margin: float, cap: float = 0.05,
-                  step: float = 2.5e-4) -> torch.Tensor:
+def curve_windows(params: trajopt.CurveParams, tau: torch.Tensor, margin: float, model: robot.ArmModel,
+                  cap: float = 0.05, step: float = 2.5e-4) -> torch.Tensor:
     """(P, 2) [s] early, late of curves ``params`` (P problems) for targets ``tau: (P, 3)``, float64."""
     n = int(round(cap / step))
     off = torch.arange(-n, n + 1, dtype=torch.float64) * step
     p64 = trajopt.CurveParams(*(x.double() for x in (params.q0, params.qT, params.w, params.eta)))
     st = trajopt.evaluate(p64, p64.eta[:, None] + off)
-    err, crosses = tt.task_error(st.q, st.dq, tau.double()[:, None, :].expand(-1, off.numel(), 3),
+    err, crosses = tt.task_error(st.q, st.dq, tau.double()[:, None, :].expand(-1, off.numel(), 3), model,
                                  task_space=None)
-    return pl.grid_window(crosses & (err < spec.SUCCESS_TOLERANCE - margin), step)
+    return ballistics.grid_window(crosses & (err < spec.SUCCESS_TOLERANCE - margin), step)
 
 
-def binding(params: trajopt.CurveParams, tau: torch.Tensor) -> str:
+def binding(params: trajopt.CurveParams, tau: torch.Tensor, desc: robot.RobotDescription) -> str:
     """The constraint category nearest its (margined) bound over one curve (P = 1), and its value."""
     t = trajopt.dense_times(1001, dtype=torch.float64)
     p64 = trajopt.CurveParams(*(x.double() for x in (params.q0, params.qT, params.w, params.eta)))
     st = trajopt.evaluate(p64, t)
-    worst = tt.category_worst(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits()))
+    limits = tt.solver_limits(desc)
+    worst = tt.category_worst(tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, desc.model), limits)
     worst = worst.amax(1)[0]  # (categories,)
     k = int(torch.argmax(worst))
-    return f"{tt.CATEGORIES[k]} ({float(worst[k]):+.3f})"
+    return f"{tt.row_layout(limits).categories[k]} ({float(worst[k]):+.3f})"
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--iters", type=int, default=1500, help="iterations of the window formulations")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed-model", type=int, default=0, help="sampling seed of --compare")
     ap.add_argument("--out", default=os.path.join("results", "window_limit"))
+    ap.add_argument("--robot", default="panda", choices=tuple(robots.DESCRIPTIONS),
+                    help="whose limits (the map of the FR3: --robot fr3 --out results/window_limit_fr3)")
     ap.add_argument("--compare", default=None, metavar="CKPT", help="measure this model against the map")
     args = ap.parse_args(argv)
     if args.threads:
@@ -103,6 +109,7 @@ def main(argv=None) -> int:
     if args.compare:
         return compare(args.compare, args.out, args.seed_model, argv)
     margin = pl.PlannerConfig().window_margin
+    desc = robots.get(args.robot)
     tasks = [(r, h) for r in R_GRID for h in H_GRID]
     tau = torch.stack([tt.task_from_polar(torch.tensor(r), torch.tensor(0.0), torch.tensor(h))
                        for r, h in tasks])
@@ -113,11 +120,11 @@ def main(argv=None) -> int:
     rows = []
     for name, (cfg, eta0) in formulations(args.iters).items():
         start = time.perf_counter()
-        init = [trajopt.initial_params(1, seed=1000 * i + k, eta=eta0(k)) for i in range(len(tasks))
-                for k in range(args.seeds)]
+        init = [trajopt.initial_params(1, 1000 * i + k, tt.solver_limits(desc), eta=eta0(k))
+                for i in range(len(tasks)) for k in range(args.seeds)]
         init = trajopt.CurveParams(*(torch.cat([getattr(x, f) for x in init]) for f in FIELDS))
-        res = trajopt.adam(tau_all, init, cfg)
-        w = curve_windows(res.params, tau_all, margin)  # (P, 2)
+        res = trajopt.adam(tau_all, init, desc, cfg)
+        w = curve_windows(res.params, tau_all, margin, desc.model)  # (P, 2)
         for i in range(len(tasks)):
             sl = slice(i * args.seeds, (i + 1) * args.seeds)
             ok = res.converged[sl]
@@ -137,7 +144,7 @@ def main(argv=None) -> int:
     summary = []
     for i, (r, h) in enumerate(tasks):
         W, sides, name, one = best[i]
-        bind = binding(one, tau[i:i + 1]) if one is not None else "-"
+        bind = binding(one, tau[i:i + 1], desc) if one is not None else "-"
         sides_text = f"{1e3 * sides[0]:.2f} / {1e3 * sides[1]:.2f}" if sides else "-"
         table.append(f"| {r} | {h} | {1e3 * W:.2f} | {sides_text} | {name or '-'} | {bind} |")
         summary.append({"r": r, "h": h, "w_star_ms": round(1e3 * W, 2), "formulation": name, "binding": bind})

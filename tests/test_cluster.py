@@ -1,6 +1,7 @@
 """train.py collect --cluster: Dask's scheduler gives the sequential dataset, bit for bit,
 through resumes and a worker killed mid-unit; a bad address fails fast and says which."""
 
+import dataclasses
 import os
 import re
 import shlex
@@ -19,7 +20,7 @@ import trajopt
 from conftest import ROOT
 
 # 4 tasks x 8 short runs, eager: a unit takes about a second, so a kill lands mid-run.
-TINY = collect.CollectConfig(runs_per_task=8, max_iters=300, first_tasks=4, compiled=False)
+TINY = collect.CollectConfig(robot="panda", runs_per_task=8, max_iters=300, first_tasks=4, compiled=False)
 CLI = ["--first-tasks", "4", "--runs-per-task", "8", "--max-iters", "300", "--no-compile"]
 
 
@@ -309,6 +310,8 @@ def test_cluster_addresses_parse():
 def test_the_unit_is_a_pure_function_of_settings_and_task():
     assert cluster.unit_token({"a": 1, "b": 2}) == cluster.unit_token({"b": 2, "a": 1})
     assert cluster.unit_token({"a": 1}) != cluster.unit_token({"a": 2})
-    unit = cluster.run_unit(1, {**collect.CollectConfig().__dict__, "runs_per_task": 2, "max_iters": 5,
-                                  "compiled": False})
+    settings = {**dataclasses.asdict(collect.CollectConfig(robot="fr3")), "runs_per_task": 2, "max_iters": 5,
+                "compiled": False}
+    unit = cluster.run_unit(1, settings)
     assert isinstance(unit, trajopt.ThrowDataset) and int(unit.attempts[0]) == 2
+    assert unit.robot == "fr3"  # the robot travels by name in the settings

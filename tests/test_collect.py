@@ -1,4 +1,5 @@
-"""train.py collect in this process: resuming, merging, and the dataset file format."""
+"""train.py collect in this process: resuming, merging, the dataset file format, and the robot it
+records."""
 
 import dataclasses
 import os
@@ -7,10 +8,12 @@ import pytest
 import torch
 
 import collect
+import robots
+import throw_task as tt
 import train
 import trajopt
 
-TINY = collect.CollectConfig(runs_per_task=4, max_iters=60, first_tasks=3, compiled=False)
+TINY = collect.CollectConfig(robot="panda", runs_per_task=4, max_iters=60, first_tasks=3, compiled=False)
 
 
 def _quiet(*_args, **_kwargs):
@@ -54,6 +57,7 @@ def test_merged_file_round_trips_with_its_format_version(one_run):
     assert again.config["collect"]["runs_per_task"] == 4
     blob = torch.load(str(work / "throws.pt"), weights_only=True)
     assert blob["format_version"] == trajopt.DATASET_VERSION
+    assert blob["robot"] == {"name": "panda", "fingerprint": robots.PANDA.fingerprint()}
 
 
 def test_collect_resumes_without_redoing_finished_tasks(one_run, tmp_path):
@@ -71,7 +75,7 @@ def test_collect_resumes_without_redoing_finished_tasks(one_run, tmp_path):
 def test_resume_with_other_settings_is_refused(one_run):
     _, work = one_run
     with pytest.raises(ValueError, match="Use the same settings"):
-        other = collect.CollectConfig(runs_per_task=5, max_iters=60, first_tasks=3, compiled=False)
+        other = dataclasses.replace(TINY, runs_per_task=5)
         collect.collect(other, str(work), log=_quiet)
 
 
@@ -108,3 +112,23 @@ def test_command_line_rejects_a_bad_cluster_address(capsys):
     assert train.main(["collect", "--cluster", "local:zero"]) == 2
     err = capsys.readouterr().err
     assert "'local:zero'" in err and "tcp://HOST:PORT" in err
+
+
+def test_resuming_a_panda_collection_for_the_fr3_is_refused_naming_both(one_run):
+    _, work = one_run
+    with pytest.raises(ValueError, match="holds throws of the panda; this collection is for the fr3"):
+        collect.collect(dataclasses.replace(TINY, robot="fr3"), str(work), log=_quiet)
+
+
+def test_an_fr3_unit_is_optimised_against_the_fr3s_limits_and_records_the_fr3():
+    cfg = dataclasses.replace(TINY, robot="fr3", runs_per_task=6, max_iters=300)
+    unit = collect.collect_task(0, collect.task_grid(cfg)[0], cfg, log=_quiet)
+    assert unit.robot == "fr3" and unit.robot_fingerprint == robots.FR3.fingerprint()
+    assert len(unit) >= 1  # the near, low task is easy for the FR3 too
+    # every kept throw holds the FR3's margined limits, its position-based velocity rows included, on a
+    # grid of its own (4,001 points), and its joints stay inside the FR3's ranges (not the Panda's)
+    lim = tt.solver_limits(robots.FR3)
+    st = trajopt.evaluate(unit.params, torch.linspace(0.0, 5.0, 4001))
+    sat = tt.satisfaction(st.q, st.dq, st.ddq, st.dddq, lim, robots.FR3.model)
+    assert "PVL" in sat.categories and bool(sat.all.all())
+    assert bool((st.q[..., 5] > lim.q_min[5]).all())  # the FR3's joint 6 starts at 0.5409 + 0.02 rad

@@ -1,5 +1,6 @@
 """dmmp.py: decoder derivatives against autograd and finite differences, the basis cache,
-flow matching on a known conditional distribution, and the checkpoint format."""
+flow matching on a known conditional distribution, and the checkpoint format with the robot it
+records (old checkpoints are the Panda's; another robot's is refused, naming both)."""
 
 import copy
 import os
@@ -11,6 +12,7 @@ import torch
 import checkpoint_io
 
 import dmmp
+import robots
 import throw_task as tt
 
 TINY = dmmp.DMMPConfig(latent_dim=4, n_bases=8, width=32, depth=2, time_width=16, encoder_points=10,
@@ -20,7 +22,7 @@ TINY = dmmp.DMMPConfig(latent_dim=4, n_bases=8, width=32, depth=2, time_width=16
 @pytest.fixture()
 def model():
     torch.manual_seed(0)
-    return dmmp.DMMP(TINY).double()
+    return dmmp.DMMP(TINY, robots.PANDA).double()
 
 
 def test_decoder_time_derivatives_equal_autograd(model):
@@ -61,7 +63,7 @@ def test_decoder_stays_inside_joint_limits_and_horizon_by_construction(model):
     z = 50 * torch.randn(64, TINY.latent_dim, dtype=torch.float64)
     with torch.no_grad():
         d = model.decoder(z, torch.linspace(0, 5, 51, dtype=torch.float64), order=0)
-    lim = tt.solver_limits()
+    lim = tt.solver_limits(robots.PANDA)
     assert bool((d.q >= torch.tensor(lim.q_min, dtype=torch.float64) - 1e-6).all())  # float32 buffers
     assert bool((d.q <= torch.tensor(lim.q_max, dtype=torch.float64) + 1e-6).all())
     assert bool(((d.eta >= 0.2 - 1e-9) & (d.eta <= 4.8 + 1e-9)).all())
@@ -97,7 +99,7 @@ def test_shipped_model_is_at_rest_at_both_ends_over_1000_random_latents():
     for x in (cached, d):
         assert float(x.dq.abs().max()) < 1e-5 and float(x.ddq.abs().max()) < 1e-5
     assert float(moving.dq.abs().max()) > 0.1  # a real throw in between
-    lim = tt.solver_limits()
+    lim = tt.solver_limits(shipped.robot)
     assert bool((d.dddq.abs() <= torch.tensor(lim.dddq_max)).all())  # the end jerk stays within limits
 
 
@@ -191,7 +193,7 @@ def test_checkpoint_round_trips_and_rejects_other_versions_and_corrupt_files(mod
     model = model.float()
     checkpoint_io.save_checkpoint(path, model, stage="fit")
     again, blob = checkpoint_io.load_checkpoint(path)
-    assert blob["stage"] == "fit" and again.cfg == TINY
+    assert blob["stage"] == "fit" and again.cfg == TINY and again.robot == robots.PANDA
     for (k, a), (_, b) in zip(model.state_dict().items(), again.state_dict().items()):
         torch.testing.assert_close(a, b, msg=k)
     blob["format_version"] = 0
@@ -216,7 +218,7 @@ def test_weights_saved_under_the_old_basis_name_load_into_basis_net(model):
     new = model.state_dict()
     old = {k.replace("decoder.basis_net.", "decoder.theta."): v for k, v in new.items()}
     assert any(k.startswith("decoder.theta.") for k in old) and not any("basis_net" in k for k in old)
-    again = dmmp.DMMP(TINY).double()
+    again = dmmp.DMMP(TINY, robots.PANDA).double()
     again.load_state_dict(old)  # strict: a missing or unexpected key fails
     assert list(again.state_dict()) == list(new)
     for k, v in again.state_dict().items():
@@ -236,7 +238,7 @@ def test_a_checkpoint_saved_before_the_basis_rename_loads():
     blob = torch.load(path, map_location="cpu", weights_only=True)
     old = [k for k in blob["state_dict"] if k.startswith("decoder.theta.")]
     assert old, "the shipped checkpoint was re-saved; this test guards the old key names"
-    shipped = dmmp.DMMP(dmmp.DMMPConfig(**blob["config"]))
+    shipped = dmmp.DMMP(dmmp.DMMPConfig(**blob["config"]), robots.PANDA)
     shipped.load_state_dict(blob["state_dict"])
     for k in old:
         assert torch.equal(shipped.state_dict()[k.replace("decoder.theta.", "decoder.basis_net.")],
@@ -283,3 +285,82 @@ def test_decoding_between_cached_samples_matches_the_network_at_those_times(mode
     h, x0, s = 0.3, 0.7, torch.tensor([[0.0], [0.25], [0.8], [1.0]], dtype=torch.float64)
     got = dmmp.quintic_hermite(s, h, f[0](x0), f[1](x0), f[2](x0), f[0](x0 + h), f[1](x0 + h), f[2](x0 + h))
     torch.testing.assert_close(got, f[0](x0 + h * s), rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------- the robot of a model
+def test_a_model_is_sized_and_squashed_for_the_robot_it_is_built_for():
+    torch.manual_seed(0)
+    model = dmmp.DMMP(TINY, robots.FR3).double()
+    assert model.robot is robots.FR3
+    lim = tt.solver_limits(robots.FR3)  # the FR3's margined ranges, e.g. joint 6 in [0.5609, 4.5005] rad
+    lo, hi = torch.tensor(lim.q_min), torch.tensor(lim.q_max)  # float32, as the squash buffers
+    torch.testing.assert_close(model.decoder.q_mid, (0.5 * (hi + lo)).double())
+    torch.testing.assert_close(model.decoder.q_half, (0.5 * (hi - lo)).double())
+    z = 50 * torch.randn(64, TINY.latent_dim, dtype=torch.float64)
+    with torch.no_grad():
+        d = model.decoder(z, torch.linspace(0, 5, 51, dtype=torch.float64), order=0)
+    assert bool((d.q[..., 5] >= lim.q_min[5] - 1e-6).all())  # never below 0.5609 rad, where the Panda's goes
+
+
+def test_a_checkpoint_records_its_robot_and_is_refused_for_another_naming_both(tmp_path):
+    for description in (robots.PANDA, robots.FR3):
+        torch.manual_seed(0)
+        path = tmp_path / f"{description.name}.pt"
+        checkpoint_io.save_checkpoint(path, dmmp.DMMP(TINY, description), stage="fit")
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        assert blob["robot"] == {"name": description.name, "fingerprint": description.fingerprint()}
+        model, _ = checkpoint_io.load_checkpoint(path)  # the recorded robot, by name
+        assert model.robot == description
+        same, _ = checkpoint_io.load_checkpoint(path, description)
+        assert same.robot == description
+    with pytest.raises(ValueError, match=r"panda\.pt was trained for the panda; asked to plan for the fr3"):
+        checkpoint_io.load_checkpoint(tmp_path / "panda.pt", robots.FR3)
+    with pytest.raises(ValueError, match=r"fr3\.pt was trained for the fr3; asked to plan for the panda"):
+        checkpoint_io.load_checkpoint(tmp_path / "fr3.pt", robots.PANDA)
+
+
+def test_a_checkpoint_of_an_earlier_version_of_the_description_loads_with_a_note(tmp_path):
+    path = tmp_path / "model.pt"
+    checkpoint_io.save_checkpoint(path, dmmp.DMMP(TINY, robots.PANDA), stage="fit")
+    edited = robots.PANDA.with_limits(ddq_max=(10.0,) * 7)  # a limit changed since the training
+    model, blob = checkpoint_io.load_checkpoint(path, edited)
+    assert model.robot == edited  # the current description is used
+    assert robots.PANDA.fingerprint() in blob["robot_note"] and edited.fingerprint() in blob["robot_note"]
+    _, plain = checkpoint_io.load_checkpoint(path)
+    assert "robot_note" not in plain
+
+
+@pytest.mark.parametrize("name", ["dmmp.pt", "dmmp_flow.pt", "dmmp_tmo.pt"])
+def test_a_shipped_checkpoint_that_records_no_robot_loads_as_the_pandas(name):
+    from conftest import ROOT
+
+    path = os.path.join(ROOT, "checkpoints", name)
+    raw = torch.load(path, map_location="cpu", weights_only=True)
+    assert "robot" not in raw  # saved before checkpoints recorded their robot
+    model, blob = checkpoint_io.load_checkpoint(path)
+    assert model.robot is robots.PANDA and "robot_note" not in blob
+    for k, v in model.state_dict().items():  # its numbers, unchanged
+        saved = raw["state_dict"].get(k, raw["state_dict"].get(k.replace("basis_net.", "theta.")))
+        assert torch.equal(v, saved), k
+    with pytest.raises(ValueError, match=f"{name} was trained for the panda; asked to plan for the fr3"):
+        checkpoint_io.load_checkpoint(path, robots.FR3)
+
+
+def test_the_landing_error_is_the_ball_released_by_the_arm_it_is_given():
+    """Decoder.landing_error of the shipped model's flow samples against FK, the Jacobian and the
+    closed-form descent of conftest (which also asserts that each ball comes down through h)."""
+    from conftest import CHECKPOINT, independent_landing_error
+
+    shipped, _ = checkpoint_io.load_checkpoint(CHECKPOINT)
+    tau = torch.tensor([1.5, 0.0, 0.1])
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        z = shipped.flow.sample(dmmp.DMMP.condition(tau[None]).expand(8, 2), generator=g).double()
+        decoder = copy.deepcopy(shipped.decoder).double()
+        eta = decoder.release_time(z)
+        err, crosses = decoder.landing_error(z, eta, tau.double(), shipped.robot.model)
+        d = decoder.at_times(z, eta[:, None], order=1)
+    assert bool(crosses.all())
+    want = [independent_landing_error(d.q[i, 0].numpy(), d.dq[i, 0].numpy(), tau.double().numpy())
+            for i in range(8)]
+    torch.testing.assert_close(err, torch.tensor(want, dtype=torch.float64), rtol=0, atol=1e-9)

@@ -1,5 +1,6 @@
 """The project's import graph: no circles between top-level modules, the judge (replay.py) apart
-from the planner, and no module reaching into another module's private names.
+from the planner, the planner's parts below its one entry point, the shared floor (spec, robot,
+robots, ballistics) below both, and no module reaching into another module's private names.
 
 The graph is read from the source with ``ast``; nothing is imported. An edge is any
 ``import x`` or ``from x import y`` anywhere in a module (at module level, inside functions and
@@ -18,8 +19,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+# The parts of the online planner, below its one entry point ``planner.py``.
+PLANNER_PARTS = ("planner_types", "planner_sampling", "planner_windows", "planner_timeline", "planner_check",
+                 "planner_replan")
 # What the judge must not lean on: it replays a log without trusting the planner's code.
-PLANNER_SIDE = ("throw_task", "dmmp", "plan", "planner", "trajopt", "baselines", "train")
+PLANNER_SIDE = ("throw_task", "dmmp", "plan", "planner", "trajopt", "baselines", "train", "transitions",
+                "kernels", "logwriter", "checkpoint_io", *PLANNER_PARTS)
+# Below both the planner and the judge: the units, the robots and the ball. They reach neither side.
+SHARED = ("spec", "robot", "robots", "ballistics")
+# The judge's side: the replay and the log format it reads.
+JUDGE_PREFIXES = ("replay", "planlog")
 
 
 # --------------------------------------------------------------------------------------
@@ -302,3 +311,31 @@ def test_no_module_uses_another_modules_private_names():
     found = [use for name, text in {**top, **bench}.items() for use in private_uses(name, text, set(top))]
     assert not found, ("private names used across modules (make them public, or move the code):\n"
                        + "\n".join(found))
+
+
+def test_the_shared_floor_reaches_neither_the_planner_nor_the_judge():
+    _, _, graph, _ = _project_graph()
+    assert set(SHARED) <= set(graph), f"missing shared modules: {set(SHARED) - set(graph)}"
+    found = [describe(path) for m in SHARED for other, path in reachable(graph, m).items()
+             if other in PLANNER_SIDE or other.startswith(JUDGE_PREFIXES)]
+    assert not found, ("spec, robot, robots and ballistics sit below the planner and the judge; they "
+                       "reach:\n" + "\n".join(found))
+
+
+def test_the_planners_parts_sit_below_its_entry_point_and_know_nothing_of_logs_or_the_command_line():
+    top, _, graph, _ = _project_graph()
+    assert set(PLANNER_PARTS) <= set(top), f"missing planner parts: {set(PLANNER_PARTS) - set(top)}"
+    above = ("planner", "plan", "logwriter", "planlog", "replay")
+    found = [describe(path) for part in PLANNER_PARTS for m, path in reachable(graph, part).items()
+             if m in above]
+    assert not found, "a part of the planner reaches above it:\n" + "\n".join(found)
+    assert set(PLANNER_PARTS) <= {e.imported for e in graph["planner"]}  # the entry point holds them all
+
+
+def test_the_planners_modules_open_with_a_docstring_and_stay_under_600_lines():
+    top, _, _, _ = _project_graph()
+    for name in ("planner", "plan", "logwriter", *PLANNER_PARTS):
+        tree = ast.parse(top[name])
+        assert ast.get_docstring(tree), f"{name}.py opens without a docstring"
+        lines = top[name].count("\n")
+        assert lines <= 600, f"{name}.py has {lines} lines; split it (at most 600)"

@@ -1,5 +1,6 @@
-"""kernels.py: the AOTInductor packages equal the eager functions they compile, are refused when
-stale or missing (the planner then runs eager and says so), and run a planner from its first call."""
+"""kernels.py: the AOTInductor packages equal the eager functions they compile, for the Panda and the FR3
+(its 52 rows), are refused when stale, missing or built for another robot (the planner then runs eager
+and says so), and run a planner from its first call."""
 
 import dataclasses
 import json
@@ -12,54 +13,85 @@ import torch
 from conftest import random_configurations
 
 import kernels
-import plan
-import planner as pl
 import robot
+import robots
 import throw_task as tt
+
+PANDA, FR3 = robots.PANDA, robots.FR3
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """Both packages built once, in a child process, into a temporary folder (about a minute)."""
+    """Both packages of the Panda built once, in a child process, into a temporary folder (about a minute)."""
     folder = str(tmp_path_factory.mktemp("kernels"))
-    manifest = kernels.build(folder)
-    assert manifest["fingerprint"] == kernels.fingerprint()
+    manifest = kernels.build(PANDA, folder)
+    assert manifest["fingerprint"] == kernels.fingerprint(PANDA)
+    recorded = (manifest["robot"], manifest["robot_fingerprint"], manifest["rows"])
+    assert recorded == ("panda", PANDA.fingerprint(), 46)
+    assert os.path.isfile(os.path.join(folder, "panda", kernels.FILES["rows32"]))
     return folder
 
 
-def _states(n: int, dtype, seed: int):
+def _states(n: int, dtype, seed: int, limits: robot.Limits = PANDA.limits):
     rng = np.random.default_rng(seed)
-    q = random_configurations(n, seed=seed)
+    q = random_configurations(n, seed=seed, limits=limits)
     rest = [rng.uniform(-1, 1, (n, 7)) * s for s in (2.5, 12.0, 9000.0)]
     return [torch.tensor(x, dtype=dtype).T.contiguous() for x in (q, *rest)]
 
 
 @pytest.mark.slow
 def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(built):
-    k, why = kernels.load(built)
+    k, why = kernels.load(PANDA, built)
     assert why is None and k is not None
-    limits, nominal = tt.solver_limits(), robot.PandaLimits()
+    assert (k.robot, k.robot_fingerprint) == ("panda", PANDA.fingerprint())
+    limits, nominal, arm = tt.solver_limits(PANDA), PANDA.limits, PANDA.model
     for n in (2, 37, 5001, 10000):
         s32 = _states(n, torch.float32, n)
-        torch.testing.assert_close(k.rows32(*s32), tt.constraint_rows(*s32, limits), rtol=1e-5, atol=2e-5)
+        want32 = tt.constraint_rows(*s32, limits, arm)
+        torch.testing.assert_close(k.rows32(*s32), want32, rtol=1e-5, atol=2e-5)
         s64 = _states(n, torch.float64, n + 1)
         rows, worst, torque = k.report64(*s64)
-        want = tt.state_report_rows(*s64, limits, nominal)
+        want = tt.state_report_rows(*s64, limits, nominal, arm)
         torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
         torch.testing.assert_close(worst, want[1], rtol=0, atol=1e-10)
         torch.testing.assert_close(torque, want[2], rtol=0, atol=1e-9)
         # and the torques are the rigid-body inverse dynamics, not merely the eager code's
-        ref = robot.inverse_dynamics(*(x.T for x in s64[:3]))
+        ref = robot.inverse_dynamics(*(x.T for x in s64[:3]), arm)
         torch.testing.assert_close(torque.T, ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions(built, tmp_path):
+    manifest = kernels.build(FR3, built)  # beside the Panda's, in its own folder
+    lim = tt.solver_limits(FR3)
+    assert manifest["rows"] == tt.row_layout(lim).n == 52 and "PVL" in manifest["categories"]
+    k, why = kernels.load(FR3, built)
+    assert why is None and (k.robot, k.robot_fingerprint) == ("fr3", FR3.fingerprint())
+    for n in (2, 501):
+        s32 = _states(n, torch.float32, n, FR3.limits)
+        got = k.rows32(*s32)
+        assert got.shape == (52, n)
+        torch.testing.assert_close(got, tt.constraint_rows(*s32, lim, FR3.model), rtol=1e-5, atol=2e-5)
+        s64 = _states(n, torch.float64, n + 1, FR3.limits)
+        rows, worst, torque = k.report64(*s64)
+        want = tt.state_report_rows(*s64, lim, FR3.limits, FR3.model)
+        assert rows.shape == (52, n) and worst.shape == (9,)
+        torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
+        torch.testing.assert_close(worst, want[1], rtol=0, atol=1e-10)
+    # two robots' packages in one folder: each loads by name, and none without a name
+    k, why = kernels.load(None, built)
+    assert k is None and "several robots" in why and "fr3, panda" in why
+    assert kernels.load(PANDA, built)[0].robot == "panda"
 
 
 @pytest.mark.slow
 def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     import checkpoint_io
+    import planner as pl
     from conftest import CHECKPOINT
 
     model, _ = checkpoint_io.load_checkpoint(CHECKPOINT)
-    k, _ = kernels.load(built)
+    k, _ = kernels.load(model.robot, built)
     fast, slow = pl.Planner(model, kernels=k), pl.Planner(model)
     assert fast.kernel_names() == {"rejection_check": "aot", "executed_check": "aot"}
     assert slow.kernel_names() == {"rejection_check": "eager", "executed_check": "eager"}
@@ -71,37 +103,71 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     assert a.margins == pytest.approx(dict(b.margins), abs=1e-10)
 
 
-def test_the_fingerprint_changes_with_the_limits_it_compiles_in():
-    base = kernels.fingerprint()
-    assert kernels.fingerprint() == base  # deterministic
-    wider = dataclasses.replace(tt.solver_limits(), v_max=tt.solver_limits().v_max + 0.1)
-    assert kernels.fingerprint(limits=wider) != base
-    assert kernels.fingerprint(nominal=dataclasses.replace(robot.PandaLimits(), w_max=3.0)) != base
+def test_the_fingerprint_changes_with_anything_of_the_description_it_compiles_in():
+    base = kernels.fingerprint(PANDA)
+    assert kernels.fingerprint(PANDA) == base  # deterministic
+    assert kernels.fingerprint(PANDA.with_limits(v_max=PANDA.limits.v_max + 0.1)) != base
+    assert kernels.fingerprint(PANDA.with_limits(w_max=3.0)) != base
+    assert kernels.fingerprint(dataclasses.replace(PANDA, ready=(0.0,) * 7)) != base  # the whole description
+    assert kernels.fingerprint(FR3) != base
+
+
+def _fake_package(folder, name: str, robot_name: str, stamp: str = "0" * 64) -> None:
+    """A package folder holding only a manifest (no compiled files): what load checks first."""
+    os.makedirs(os.path.join(folder, name), exist_ok=True)
+    with open(os.path.join(folder, name, kernels.MANIFEST), "w") as f:
+        json.dump({"robot": robot_name, "robot_fingerprint": "x", "fingerprint": stamp, "torch": "0"}, f)
+
+
+def test_kernels_built_for_one_robot_are_refused_for_the_other_naming_both(tmp_path):
+    folder = str(tmp_path)
+    _fake_package(folder, "panda", "panda")
+    k, why = kernels.load(FR3, folder)
+    assert k is None and "no compiled kernels for the fr3" in why and "there are for the panda" in why
+    assert "\n" not in why and "--warm-up" in why
+    _fake_package(folder, "fr3", "panda")  # the Panda's packages filed under the FR3's name
+    k, why = kernels.load(FR3, folder)
+    assert k is None and "built for the panda, not the fr3" in why
+    k, why = kernels.load(None, folder)  # two robots, none named: neither is guessed
+    assert k is None and "fr3, panda" in why
+
+
+def test_without_a_robot_the_one_robot_in_the_folder_is_checked(tmp_path):
+    folder = str(tmp_path)
+    k, why = kernels.load(None, folder)
+    assert k is None and "no compiled kernels in" in why
+    _fake_package(folder, "fr3", "fr3")  # a stale FR3 package: found by its folder, judged as the FR3's
+    k, why = kernels.load(None, folder)
+    assert k is None and "compiled kernels of the fr3" in why and "stale" in why
+    with pytest.raises(TypeError, match="must be a robot.RobotDescription"):
+        kernels.load(folder)  # the folder where the description goes (the signature before robots)
 
 
 @pytest.mark.slow
 def test_stale_incomplete_or_missing_packages_are_refused_with_one_line(built, tmp_path):
-    k, why = kernels.load(str(tmp_path / "nothing"))
+    k, why = kernels.load(PANDA, str(tmp_path / "nothing"))
     assert k is None and "no compiled kernels" in why and "python plan.py --warm-up" in why
     stale = str(tmp_path / "stale")
     shutil.copytree(built, stale)
-    path = os.path.join(stale, kernels.MANIFEST)
+    path = os.path.join(stale, "panda", kernels.MANIFEST)
     with open(path) as f:
         manifest = json.load(f)
     manifest["fingerprint"] = "0" * 64  # as if built from other constraint code or limits
     with open(path, "w") as f:
         json.dump(manifest, f)
-    k, why = kernels.load(stale)
+    k, why = kernels.load(PANDA, stale)
     assert k is None and "stale" in why and "--warm-up" in why and "\n" not in why
     partial = str(tmp_path / "partial")
     shutil.copytree(built, partial)
-    os.remove(os.path.join(partial, kernels.FILES["report64"]))
-    k, why = kernels.load(partial)
+    os.remove(os.path.join(partial, "panda", kernels.FILES["report64"]))
+    k, why = kernels.load(PANDA, partial)
     assert k is None and "incomplete" in why and "report64.pt2" in why
 
 
 @pytest.mark.slow
 def test_the_cli_runs_the_packages_from_its_first_answer_and_eager_on_request(built, tmp_path, capsys):
+    import plan
+
     out = str(tmp_path / "a.mcap")
     assert plan.main(["--target", "1.4", "0.1", "--json", "--out", out, "--kernels-dir", built]) == 0
     captured = capsys.readouterr()

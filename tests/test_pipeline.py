@@ -1,20 +1,24 @@
-"""`python train.py --quick` end to end, and what its checkpoint plans."""
+"""`python train.py --quick` end to end (the Panda's, and the FR3's on a handful of throws), and what
+its checkpoint plans."""
 
 
 import dataclasses
+import os
 
 import pytest
 import torch
 
 import checkpoint_io
-
-from planner import Planner
-
+import collect
 import dmmp
+import robots
 import throw_task as tt
 import train
+import train_config
 import trajopt
 from conftest import CHECKPOINT, DATA, quick_args
+
+PANDA = robots.PANDA
 
 
 @pytest.mark.slow
@@ -22,6 +26,7 @@ def test_quick_pipeline_writes_a_loadable_checkpoint_per_stage(quick_run):
     out, ck = quick_run
     model, blob = checkpoint_io.load_checkpoint(ck)
     assert blob["stage"] == "window" and blob["extra"]["preset"] == "quick"
+    assert blob["robot"] == {"name": "panda", "fingerprint": PANDA.fingerprint()} and model.robot == PANDA
     for stage in ("fit", "flow", "tmo", "window"):
         assert (out / "stages" / f"{stage}.pt").exists()
         assert (out / "stages" / f"curve_{stage}.csv").exists()
@@ -48,23 +53,60 @@ def test_a_stage_trained_with_other_settings_is_refused_not_reused(quick_run, ca
     assert (out / "stages" / "fit.pt").stat().st_mtime == before  # nothing lost
 
 
+def _independent_keep(model, z: torch.Tensor, t: torch.Tensor, tau: torch.Tensor, tol: float) -> torch.Tensor:
+    """Whether each latent of ``z: (n, m)`` passes rejection sampling, recomputed apart from the planner:
+    the network itself (not the planner's basis caches) on the check grid ``t``, joint 1 turned by the
+    target's azimuth, every margined row of the model's robot; its release state from the network at
+    eta, FK and the Jacobian, and the ball's descent through h written out (SPEC section 8). (n,) bool."""
+    import math
+
+    import numpy as np
+
+    import robot
+
+    lim, arm = tt.solver_limits(model.robot), model.robot.model
+    theta = math.atan2(float(tau[1]), float(tau[0]))
+    with torch.no_grad():
+        d = model.decoder(z, t)
+        rows = tt.constraint_vector(tt.rotate_joint1(d.q, theta), d.dq, d.ddq, d.dddq, lim, arm)
+        rows_ok = rows.amax((1, 2)) <= 0
+        rel = model.decoder.at_times(z, d.eta[:, None], order=1)
+    q_eta = tt.rotate_joint1(rel.q[:, 0].double(), theta)
+    p = robot.forward_kinematics(q_eta, arm).frame("tcp")[1].numpy()
+    v = (robot.jacobian(q_eta, arm, "tcp")[:, :3] @ rel.dq[:, 0].double()[..., None])[..., 0].numpy()
+    g, target = 9.81, tau.double().numpy()
+    lands = []
+    for i in range(z.shape[0]):
+        D = v[i, 2] ** 2 + 2 * g * (p[i, 2] - target[2])
+        s = (v[i, 2] + math.sqrt(D)) / g if D >= 0 else -1.0
+        point = p[i] + v[i] * s - np.array([0.0, 0.0, 0.5 * g * s * s])
+        lands.append(D >= 0 and s > 0 and float(np.linalg.norm(point - target)) < tol)
+    return rows_ok & torch.tensor(lands)
+
+
 @pytest.mark.slow
-def test_plans_from_the_quick_checkpoint_never_fail_the_dense_check(quick_run):
+def test_the_planner_keeps_exactly_the_candidates_an_independent_check_keeps(quick_run):
+    """True of every outcome, whatever a model's quality: of the 100 latents sampled for each target,
+    the planner keeps exactly those that hold every margined row on its check grid and land within
+    the tolerance (:func:`_independent_keep`), in sampling order; so it never keeps one that breaks a
+    limit or misses. The quick model rarely keeps any; the shipped one keeps most."""
+    from planner import Planner
+
     _, ck = quick_run
-    model, _ = checkpoint_io.load_checkpoint(ck)
-    planner = Planner(model)
-    lim = tt.solver_limits()
-    t = torch.linspace(0, model.cfg.horizon, 5001)
-    for tau in (torch.tensor([1.4, 0.0, 0.1]), torch.tensor([1.0, 1.0, 0.2])):
-        plan = planner.select(tau, 100, torch.Generator().manual_seed(0))
-        assert plan.n_candidates == 100 and plan.n_feasible <= 100
-        if plan.feasible:
-            d = planner.trajectory(plan.z[plan.chosen:plan.chosen + 1], t, plan.theta)
-            C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, lim)
-            assert float(C.max()) <= 0
-            assert float(plan.error[plan.chosen]) < tt.SUCCESS_TOLERANCE
-        else:
-            assert plan.chosen is None and plan.z.shape[0] == plan.n_feasible
+    kept_by = {}
+    for name, path in (("quick", ck), ("shipped", CHECKPOINT)):
+        model, _ = checkpoint_io.load_checkpoint(path)
+        planner = Planner(model)
+        kept_by[name] = 0
+        for target in ((1.4, 0.0, 0.1), (1.0, 1.0, 0.2), (1.9, 0.0, 0.3)):
+            tau = torch.tensor(target)
+            z = planner.sample(tau, 100, torch.Generator().manual_seed(0))
+            kept = planner.candidates(tau, 100, torch.Generator().manual_seed(0))
+            assert kept.n_sampled == 100
+            want = _independent_keep(model, z, planner.t, tau, planner.config.success_tol)
+            assert torch.equal(kept.z, z[want]), (name, len(kept), int(want.sum()))
+            kept_by[name] += len(kept)
+    assert kept_by["shipped"] > 150  # the comparison was about real candidates too
     with pytest.raises(ValueError, match="outside the task space"):
         planner.select(torch.tensor([3.0, 0.0, 0.1]), 10)
 
@@ -74,6 +116,41 @@ def test_missing_dataset_or_checkpoint_names_the_command(tmp_path, capsys):
     assert "python train.py collect" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="python train.py"):
         checkpoint_io.load_checkpoint(tmp_path / "none.pt")
+    missing = ["--robot", "fr3", "--data", str(tmp_path / "none.pt"), "--out-dir", str(tmp_path)]
+    assert train.main(missing) == 2
+    assert "python train.py collect --robot fr3" in capsys.readouterr().err
+
+
+def test_training_the_fr3_on_the_pandas_dataset_is_refused_naming_both(tmp_path, capsys):
+    assert train.main(["--robot", "fr3", "--quick", "--data", DATA, "--out-dir", str(tmp_path)]) == 2
+    assert "throws.pt holds throws of the panda; asked for the fr3" in capsys.readouterr().err
+    assert not os.listdir(tmp_path)  # refused before any stage
+
+
+def test_an_unknown_robot_is_refused_by_the_command_line(capsys):
+    with pytest.raises(SystemExit):
+        train.main(["--robot", "ur5", "--quick"])
+    assert "invalid choice: 'ur5'" in capsys.readouterr().err
+
+
+def test_the_pandas_window_limit_is_the_measured_map_and_the_fr3_without_one_takes_every_offset(capsys):
+    """W* from results/window_limit_map.csv, read here with the csv module (milliseconds -> seconds)."""
+    import csv
+
+    from conftest import ROOT
+
+    with open(os.path.join(ROOT, "results", "window_limit_map.csv"), newline="") as f:
+        want = tuple((float(r["r"]), float(r["h"]), float(r["w_star_ms"]) / 1000) for r in csv.DictReader(f))
+    assert len(want) == 12 and want[-1] == (2.0, 0.3, 0.0045)
+    panda = train_config.presets(PANDA)
+    assert panda["default"].window.window_limit == want and panda["quick"].window.window_limit == want
+    assert panda["default"].tmo.window_offsets == (0.005, 0.010)  # ballistics.WINDOW_OFFSETS
+    capsys.readouterr()
+    fr3 = train_config.presets(robots.FR3)
+    assert fr3["default"].window.window_limit == () and fr3["quick"].window.window_limit == ()
+    assert "no W* map for the fr3" in capsys.readouterr().out
+    # everything else of a preset is the same for both robots
+    assert dataclasses.replace(fr3["default"].window, window_limit=want) == panda["default"].window
 
 
 @pytest.mark.slow
@@ -82,6 +159,8 @@ def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check
     from conftest import independent_landing_error
 
     path = CHECKPOINT
+    from planner import Planner
+
     model, _ = checkpoint_io.load_checkpoint(path)
     planner = Planner(model)
     tau = torch.tensor([1.5, 0.0, 0.1])
@@ -89,7 +168,8 @@ def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check
     assert plan.feasible, f"{plan.n_feasible} kept"
     z = plan.z[plan.chosen:plan.chosen + 1]
     d = planner.trajectory(z, torch.linspace(0, model.cfg.horizon, 5001), 0.0)
-    assert float(tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, tt.solver_limits()).max()) <= 0
+    lim, arm = tt.solver_limits(model.robot), model.robot.model
+    assert float(tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, lim, arm).max()) <= 0
     with torch.no_grad():
         rel = model.decoder.at_times(z, plan.eta[plan.chosen:plan.chosen + 1, None])
     q_eta, dq_eta = (x[0, 0].double().numpy() for x in (rel.q, rel.dq))
@@ -139,7 +219,7 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     import dataclasses
 
     _, blob = checkpoint_io.load_checkpoint(CHECKPOINT)
-    default = train.presets()["default"]
+    default = train.presets(PANDA)["default"]
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "window"
     # Settings added after the shipped model was trained go here, with the value that leaves it
     # unchanged (a default that moves off it makes this test fail until the model is retrained).
@@ -166,7 +246,7 @@ def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_
     table1 = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(table1)
     data = dataset.rows(torch.nonzero(dataset.task_index < 4).flatten())
-    quick = train.presets()["quick"]
+    quick = train.presets(PANDA)["quick"]
     medians = {}
     for weight in (0.0, 100.0):
         torch.manual_seed(0)
@@ -174,10 +254,10 @@ def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_
         out = tmp_path / f"w{weight:g}"
         out.mkdir()
         if kind == "dmmp":
-            model = dmmp.DMMP(quick.model)
+            model = dmmp.DMMP(quick.model, PANDA)
             train.fit_manifold(model, data, cfg, str(out), log=lambda *a, **k: None)
         else:
-            model = baselines.DiscreteMMP(train.baseline_config(quick, "mmfp"))
+            model = baselines.DiscreteMMP(train.baseline_config(quick, "mmfp"), PANDA)
             train.fit_discrete_manifold(model, data, cfg, str(out), log=lambda *a, **k: None)
         medians[weight] = float(table1.autoencoded_landing(model.eval(), data).median())
     assert medians[100.0] < 0.5 * medians[0.0], medians
@@ -187,3 +267,32 @@ def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_
 def test_a_negative_fit_override_is_refused(flag, capsys):
     assert train.main(["--quick", flag, "-1", "--data", DATA]) == 2
     assert f"{flag} must be >= 0" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_an_fr3_quick_run_on_a_handful_of_its_throws_writes_an_fr3_checkpoint(tmp_path, capsys):
+    """A few FR3 throws collected here, then `train.py --robot fr3 --quick` cut to a few steps per stage."""
+    cfg = collect.CollectConfig(robot="fr3", runs_per_task=4, max_iters=300, first_tasks=2, compiled=False)
+    collect.collect(cfg, str(tmp_path / "collect"), log=lambda *a, **k: None)
+    data = collect.merge(cfg, str(tmp_path / "collect"), str(tmp_path / "fr3.pt"), log=lambda *a, **k: None)
+    assert data.robot == "fr3" and len(data) >= 4
+    ck = tmp_path / "final.pt"
+    short = ["--fit-steps", "20", "--flow-steps", "20", "--tmo-steps", "5", "--window-steps", "5"]
+    stages = str(tmp_path / "stages")
+    args = ["--robot", "fr3", "--quick", "--data", str(tmp_path / "fr3.pt"), "--out-dir", stages,
+            "--checkpoint", str(ck), *short]
+    assert train.main(args) == 0
+    model, blob = checkpoint_io.load_checkpoint(ck)
+    assert blob["robot"] == {"name": "fr3", "fingerprint": robots.FR3.fingerprint()}
+    assert model.robot == robots.FR3 and blob["extra"]["window"]["window_limit"] == ()
+    lim = tt.solver_limits(robots.FR3)  # the decoder squashes into the FR3's margined joint range
+    torch.testing.assert_close(model.decoder.q_mid, 0.5 * (torch.tensor(lim.q_max) + torch.tensor(lim.q_min)))
+    with pytest.raises(ValueError, match="final.pt was trained for the fr3; asked to plan for the panda"):
+        checkpoint_io.load_checkpoint(ck, PANDA)
+    # its stages resume for the FR3, and are refused for the Panda (naming both)
+    capsys.readouterr()
+    assert train.main(args) == 0
+    assert capsys.readouterr().out.count("done before, loaded") == 4
+    panda = ["--quick", "--data", DATA, "--out-dir", stages, "--checkpoint", str(tmp_path / "p.pt"), *short]
+    assert train.main(panda) == 2
+    assert "fit.pt was trained for the fr3; asked to plan for the panda" in capsys.readouterr().err

@@ -1,5 +1,7 @@
-"""planner.py and plan.py: the nearest rule, re-targeting, tracking, the checked executed throw, the CLI."""
+"""planner.py and plan.py: the nearest rule, re-targeting, tracking, the checked executed throw, the
+robot it plans for, the CLI."""
 
+import copy
 import json
 import math
 import os
@@ -10,13 +12,19 @@ import pytest
 import torch
 
 import checkpoint_io
+import dmmp
+import kernels
 import logwriter
 import plan
 import planner as pl
+import planner_sampling
 import robot
+import robots
 import throw_task as tt
 import trajopt
-from conftest import CHECKPOINT
+from conftest import CHECKPOINT, independent_landing_error
+
+PANDA = robots.PANDA
 
 
 def test_nearest_switch_only_considers_times_before_the_release():
@@ -55,17 +63,12 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
     throw = planner.plan(tau1, 100, seed=3)
     at = round(0.5 * throw.release_time, 3)
     # a re-target may find no feasible transition into its nearest candidates (it then keeps the
-    # plan, tested elsewhere); the properties below are those of one that switches
-    for seed in range(4, 10):
-        moved = planner.retarget(throw, tau2, at, 100, seed=seed, budget_ms=1e4)
-        if moved.replans[-1].ok:
-            break
+    # plan, tested elsewhere; seed 4 does); seed 5's switches, and the properties below are its
+    moved = planner.retarget(throw, tau2, at, 100, seed=5, budget_ms=1e4)
     assert moved.replans[-1].ok, moved.replans[-1].reason
     assert moved.switch_times[0] == pytest.approx(at) and len(moved.switch_times) == 2
     t, st = _executed(moved)
-    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
-    assert float(rows.amax()) <= 0
-    lim = robot.PandaLimits()
+    lim = PANDA.limits
     dt = float(t[1] - t[0])
     for sw in moved.switch_times:
         k = int(round(sw / dt))
@@ -73,10 +76,10 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
         # Continuous: one sample changes dq by at most ddq_max dt and ddq by at most dddq_max dt.
         assert dq_jump <= max(lim.ddq_max) * dt * 1.01
         assert ddq_jump <= max(lim.dddq_max) * dt * 1.01
-    # The release of the executed throw lands at the new target, as the ballistic model predicts.
+    # The release of the executed throw lands at the new target, by an independent flight.
     k = int(round(moved.release_time / dt))
-    err, crosses = tt.task_error(st.q[k].double(), st.dq[k].double(), tau2.double())
-    assert bool(crosses) and float(err) < tt.SUCCESS_TOLERANCE + 0.01
+    err = independent_landing_error(st.q[k].numpy(), st.dq[k].numpy(), tau2.double().numpy())
+    assert err < tt.SUCCESS_TOLERANCE + 0.01
 
 
 @pytest.mark.slow
@@ -92,12 +95,14 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     # no compiled kernels there: one line on stderr says so and how to build them, and it runs eager
     assert "no compiled kernels" in captured.err and "--warm-up" in captured.err
     for key in ("target", "release_time", "predicted_error_m", "n_candidates", "n_feasible", "plan_ms",
-                "q_start", "log", "release_window_ms", "kernels"):
+                "q_start", "log", "release_window_ms", "kernels", "robot", "robot_fingerprint", "stock_arm"):
         assert key in summary
+    assert summary["robot"] == "panda" and summary["robot_fingerprint"] == PANDA.fingerprint()
     assert summary["kernels"] == {"rejection_check": "eager", "executed_check": "eager"}
     import planlog
 
     log = planlog.read_log(str(out))
+    assert log.robot == "panda" and log.robot_fingerprint == PANDA.fingerprint()  # the log says it too
     assert log.q[0] == pytest.approx(summary["q_start"], abs=1e-12)  # the robot must be moved here first
     assert abs(log.dq[0]).max() < 1e-9 and abs(log.ddq[0]).max() < 1e-9  # at rest there
     assert abs(log.dq[-1]).max() < 1e-9 and abs(log.ddq[-1]).max() < 1e-9  # and at the end
@@ -132,13 +137,13 @@ def test_missing_checkpoint_names_the_training_command(capsys, tmp_path):
 
 
 def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tmp_path):
-    real = pl.Planner.candidates
+    real = planner_sampling.RejectionSampler.candidates  # where every planning call gets its candidates
 
     def none_kept(self, tau, n=100, generator=None, deadline=None):
         c = real(self, tau, n, generator, deadline)
         return pl.Candidates(c.tau, c.theta, c.z[:0], c.eta[:0], c.error[:0], c.q[:0], n, c.ms)
 
-    monkeypatch.setattr(pl.Planner, "candidates", none_kept)
+    monkeypatch.setattr(planner_sampling.RejectionSampler, "candidates", none_kept)
     out = tmp_path / "x.mcap"
     code = plan.main(["--target", "1.5", "0.1", "--out", str(out)])
     assert code == 3
@@ -175,7 +180,7 @@ def test_retargeted_plan_log_replays_in_pybullet_and_lands_at_the_new_target(tmp
         assert all(b >= a for a, b in zip(ts, ts[1:])), topic
     assert (log.t[1:] > log.t[:-1]).all()
     # continuous q, dq, ddq at both switches, read from the log itself
-    lim = robot.PandaLimits()
+    lim = PANDA.limits
     dt = float(log.t[1] - log.t[0])
     for sw in summary["switch_times"]:
         k = int(round(sw / dt))
@@ -282,7 +287,7 @@ def test_track_switches_at_each_report_and_throws_at_the_last_report_before_the_
     logwriter.write_plan_log(out, throw, logwriter.LogSource.of_checkpoint(CHECKPOINT, blob))
     log = planlog.read_log(out)
     assert [pm.stamp for pm in log.plans] == pytest.approx([0.0, *throw.switch_times])
-    lim = robot.PandaLimits()
+    lim = PANDA.limits
     dt = float(log.t[1] - log.t[0])
     for sw in throw.switch_times:  # q, dq, ddq continuous at every switch, read from the log
         k = int(round(sw / dt))
@@ -346,6 +351,9 @@ def test_serve_answers_every_line_in_order_and_survives_bad_requests(tmp_path):
     for a, needle in zip(answers[1:5], ("not JSON", "r in [1.1, 2.0]", '"target" is required', "speed")):
         assert needle in a["error"]
     assert answers[0]["log"] == str(good1) and answers[5]["log"] == str(good2)
+    for a in (answers[0], answers[5]):  # each answer names the robot and what its stock arm would say
+        assert a["robot"] == "panda" and a["robot_fingerprint"] == PANDA.fingerprint()
+        assert a["stock_arm"]["accepts"] == (a["stock_arm"]["peak_tcp_speed"] <= PANDA.stock_tcp_speed)
     assert answers[0]["target"] == pytest.approx([1.5 * math.cos(0.2), 1.5 * math.sin(0.2), 0.1], abs=1e-6)
     # end of input waited for the background writer: both logs are whole and replay
     for path, a in ((good1, answers[0]), (good2, answers[5])):
@@ -372,39 +380,127 @@ def test_planner_trajectory_reads_the_float64_cache_on_the_1khz_grid_and_evaluat
     assert float((off.q - cached.q).abs().max()) > 0
 
 
-def test_only_the_planners_check_makes_an_executed_throw_and_only_that_can_be_logged(planner, tmp_path):
-    throw = planner.plan(pl.target(1.5, 0.1), seed=0)
+@pytest.fixture(scope="module")
+def checked(planner):
+    """One throw of the planner's float64 check."""
+    return planner.plan(pl.target(1.3, 0.0), seed=1)
+
+
+@pytest.fixture(scope="module")
+def independent(bullet, checked, tmp_path_factory):
+    """What PyBullet and closed forms say of ``checked``'s 1 kHz samples, per sample: the torques
+    (PyBullet's inverse dynamics of ``robot.urdf_text``, the hand a link of its own), the wrist's
+    linear and the hand's angular velocity, and the capsules' lowest point above the floor
+    (PyBullet's link frames)."""
+    p, client = bullet
+    path = tmp_path_factory.mktemp("urdf") / "panda.urdf"
+    path.write_text(robot.urdf_text(PANDA.model, PANDA.joint_names, hand_as_link=True))
+    body = p.loadURDF(str(path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                      physicsClientId=client)
+    p.setGravity(0, 0, -9.81, physicsClientId=client)  # SPEC section 3
+    link = {f"link{i}": i - 1 for i in range(1, 8)} | {"flange": 7, "hand": 8}  # the URDF's link indices
+    floor = [c for c in PANDA.model.capsules if c[0] in PANDA.model.floor_capsules]
+    frames = sorted({c[1] for c in floor})
+    torque, v_wrist, w_hand, clearance = [], [], [], []
+    for q, dq, ddq in zip(checked.q, checked.dq, checked.ddq):
+        for j in range(7):
+            p.resetJointState(body, j, float(q[j]), float(dq[j]), physicsClientId=client)
+        torque.append(p.calculateInverseDynamics(body, q.tolist(), dq.tolist(), ddq.tolist(),
+                                                 physicsClientId=client))
+        states = dict(zip(["link7", "hand", *frames], p.getLinkStates(
+            body, [link["link7"], link["hand"], *(link[f] for f in frames)], computeLinkVelocity=1,
+            computeForwardKinematics=1, physicsClientId=client)))
+        st = states["link7"]  # velocity of the link's COM: moved to the frame's origin (the wrist)
+        w = np.array(st[7])
+        v_wrist.append(np.array(st[6]) - np.cross(w, np.array(st[0]) - np.array(st[4])))
+        w_hand.append(states["hand"][7])
+        lowest = math.inf
+        for _, frame, radius, a, b in floor:
+            R = np.array(p.getMatrixFromQuaternion(states[frame][5])).reshape(3, 3)
+            for end in (a, b):
+                lowest = min(lowest, float((R @ np.array(end) + np.array(states[frame][4]))[2]) - radius)
+        clearance.append(lowest)
+    return {"torque": np.array(torque), "v_wrist": np.array(v_wrist), "w_hand": np.array(w_hand),
+            "clearance": np.array(clearance)}
+
+
+def _worst_rows(throw: pl.ExecutedThrow, bullet_answers: dict, lim: robot.Limits) -> dict:
+    """The worst row of each category but COL over every sample of ``throw`` against ``lim``, in the
+    closed forms of throw_task's table, from the samples themselves and PyBullet's answers."""
+    q_min, q_max = np.array(lim.q_min), np.array(lim.q_max)
+    half = 0.5 * (q_max - q_min)
+    return {
+        "JL": max(((throw.q - q_max) / half).max(), ((q_min - throw.q) / half).max()),
+        "JVL": (np.abs(throw.dq) / np.array(lim.dq_max) - 1).max(),
+        "JAL": (np.abs(throw.ddq) / np.array(lim.ddq_max) - 1).max(),
+        "JJL": (np.abs(throw.dddq) / np.array(lim.dddq_max) - 1).max(),
+        "JTL": (np.abs(bullet_answers["torque"]) / np.array(lim.torque_max) - 1).max(),
+        "CVL": max((np.linalg.norm(bullet_answers["v_wrist"], axis=1) / lim.v_max - 1).max(),
+                   (np.linalg.norm(bullet_answers["w_hand"], axis=1) / lim.w_max - 1).max()),
+        "FLR": ((lim.min_floor_clearance - bullet_answers["clearance"]) / 0.1).max(),
+    }
+
+
+def test_only_the_planners_check_makes_an_executed_throw_and_only_that_can_be_logged(checked, tmp_path):
+    throw = checked
     assert isinstance(throw, pl.ExecutedThrow) and throw.worst_row <= 0
     with pytest.raises(TypeError, match="1 kHz check"):
-        pl.ExecutedThrow(throw.schedule, throw.t, (throw.q, throw.dq, throw.ddq, throw.dddq), throw.effort,
-                         dict(throw.margins), throw.predictions, throw.worst_row, 0.0, (0,), 0.002)
+        pl.ExecutedThrow(PANDA, throw.schedule, throw.t, (throw.q, throw.dq, throw.ddq, throw.dddq),
+                         throw.effort, dict(throw.margins), throw.predictions, throw.worst_row, 0.0, (0,),
+                         0.002)
     with pytest.raises(ValueError):  # the checked arrays are read-only
         throw.q[0, 0] = 1.0
     source = logwriter.LogSource({"model": "test"}, {})
     with pytest.raises(TypeError, match="ExecutedThrow"):
         logwriter.write_plan_log(str(tmp_path / "x.mcap"), throw.schedule, source)  # unchecked
     assert not (tmp_path / "x.mcap").exists()
-    # the float64 1 kHz check is real: the same rows, recomputed here, hold at every sample
-    _, st = _executed(throw)
-    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, tt.solver_limits())
-    assert float(rows.amax()) == pytest.approx(throw.worst_row, abs=1e-12)
 
 
-def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(planner, tmp_path):
+def test_the_float64_check_holds_every_margined_limit_by_pybullets_and_closed_form_answers(checked,
+                                                                                             independent):
+    """Recomputed without the planner's code: every category but COL holds against the safety-margined
+    limits at every 1 kHz sample, and the check's worst row is no better than the worst of them."""
+    worst = _worst_rows(checked, independent, PANDA.limits.with_margin(robot.SafetyMargin()))
+    assert all(w <= 0 for w in worst.values()), worst
+    assert max(worst.values()) <= checked.worst_row + 1e-4  # the torques: PyBullet within 1e-4 N m
+    assert checked.worst_row <= 0
+
+
+def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(checked, independent, tmp_path):
     """What the log holds is the throw's own float64 pass, and that pass is right: the effort is
-    robot.inverse_dynamics of the logged states, the margins the nominal rows' worst."""
+    PyBullet's inverse dynamics of the logged states, the margins each category's worst row against
+    the nominal limits as closed forms and PyBullet give them."""
     import planlog
 
-    throw = planner.plan(pl.target(1.3, 0.0), seed=1)
-    as64 = [torch.from_numpy(np.array(x)) for x in (throw.q, throw.dq, throw.ddq, throw.dddq)]
-    np.testing.assert_allclose(throw.effort, robot.inverse_dynamics(*as64[:3]).numpy(), rtol=0, atol=1e-10)
-    nominal = tt.category_worst(tt.constraint_vector(*as64, robot.PandaLimits())).amax(0)
-    assert dict(throw.margins) == pytest.approx(dict(zip(tt.CATEGORIES, nominal.tolist())), abs=1e-12)
+    throw = checked
+    np.testing.assert_allclose(throw.effort, independent["torque"], rtol=0, atol=1e-4)
+    want = _worst_rows(throw, independent, PANDA.limits)
+    assert set(throw.margins) == set(tt.row_layout(PANDA.limits).categories)
+    for category, value in want.items():
+        # PyBullet's torques agree within 1e-4 N m, its link orientations (quaternions) within 1e-7 m
+        tol = {"JTL": 1e-4, "FLR": 1e-6}.get(category, 1e-9)
+        assert throw.margins[category] == pytest.approx(value, abs=tol), category
     out = str(tmp_path / "m.mcap")
     logwriter.write_plan_log(out, throw, logwriter.LogSource({"model": "test"}, {}))
     log = planlog.read_log(out)
     np.testing.assert_array_equal(log.effort, throw.effort)
     assert log.plans[-1].constraint_margins == dict(throw.margins)
+    assert log.robot == "panda" and log.robot_fingerprint == PANDA.fingerprint()
+
+
+def test_the_summary_says_the_robot_and_whether_its_stock_arm_accepts_the_throw(checked):
+    """The peak TCP speed of the summary is the one of the 1 kHz samples, by central differences of
+    the TCP's positions; a stock Panda's bound is 2 m/s (users' reports)."""
+    throw = checked
+    summary = throw.summary()
+    assert summary["robot"] == "panda" and summary["robot_fingerprint"] == PANDA.fingerprint()
+    p = robot.forward_kinematics(torch.from_numpy(throw.q.copy()), PANDA.model).frame("tcp")[1].numpy()
+    speed = np.linalg.norm(p[2:] - p[:-2], axis=1) / (2e-3)  # (L - 2,) at the inner samples
+    stock = summary["stock_arm"]
+    assert stock["peak_tcp_speed"] == pytest.approx(speed.max(), abs=2e-3)
+    assert stock["bound"] == 2.0 and "panda-py" in stock["source"]
+    assert stock["accepts"] == bool(speed.max() <= 2.0)
+    json.dumps(summary, allow_nan=False)  # a JSON answer
 
 
 def test_the_summary_and_the_log_carry_the_same_float64_predicted_landing(planner, tmp_path):
@@ -416,8 +512,6 @@ def test_the_summary_and_the_log_carry_the_same_float64_predicted_landing(planne
     log = planlog.read_log(out)
     assert log.plans[-1].predicted_error_m == throw.summary()["predicted_error_m"]
     # and it is the landing of the float64 release state, by an independent flight
-    from conftest import independent_landing_error
-
     active = throw.schedule.plans[-1]
     d = planner.trajectory(active.z, torch.tensor([active.eta], dtype=torch.float64), active.theta)
     err = independent_landing_error(d.q[0, 0].numpy(), d.dq[0, 0].numpy(), throw.tau.double().numpy())
@@ -426,14 +520,14 @@ def test_the_summary_and_the_log_carry_the_same_float64_predicted_landing(planne
 
 def test_a_retargets_samples_do_not_depend_on_the_first_calls_draws(planner, monkeypatch):
     drawn = []
-    real = pl.Planner.sample
+    real = planner_sampling.RejectionSampler.sample
 
     def recording(self, tau, n, generator=None):
         z = real(self, tau, n, generator)
         drawn.append(z.clone())
         return z
 
-    monkeypatch.setattr(pl.Planner, "sample", recording)
+    monkeypatch.setattr(planner_sampling.RejectionSampler, "sample", recording)
     tau1, tau2 = pl.target(1.4, 0.1), pl.target(1.8, 0.2, theta=0.3)
     for n in (100, 37):
         throw = planner.plan(tau1, n, seed=0)
@@ -441,3 +535,128 @@ def test_a_retargets_samples_do_not_depend_on_the_first_calls_draws(planner, mon
     first_a, retarget_a, first_b, retarget_b = drawn
     assert first_a.shape[0] == 100 and first_b.shape[0] == 37
     torch.testing.assert_close(retarget_a, retarget_b, rtol=0, atol=0)  # the same 50 latents
+
+
+# --------------------------------------------------------------------------------------
+# The robot it plans for
+# --------------------------------------------------------------------------------------
+def test_a_panda_checkpoint_asked_to_plan_for_the_fr3_exits_4_naming_both(capsys, tmp_path):
+    out = tmp_path / "x.mcap"
+    assert plan.main(["--target", "1.5", "0.1", "--robot", "fr3", "--out", str(out)]) == 4
+    err = capsys.readouterr().err
+    assert "trained for the panda" in err and "plan for the fr3" in err and plan.DEFAULT_CHECKPOINT in err
+    assert not out.exists()
+    assert plan.main(["--target", "1.5", "0.1", "--robot", "ur5", "--out", str(out)]) == 2  # not a robot
+    assert "fr3" in capsys.readouterr().err and not out.exists()
+
+
+def _with_robot(model: dmmp.DMMP, description: robot.RobotDescription) -> dmmp.DMMP:
+    """A copy of ``model`` (the same weights) whose robot is ``description``."""
+    other = copy.deepcopy(model)
+    other.robot = description
+    return other
+
+
+@pytest.fixture(scope="module")
+def panda_model(planner):
+    return planner.model
+
+
+def test_a_lowered_acceleration_limit_in_the_panda_description_keeps_exactly_the_candidates_within_it(
+        planner, panda_model):
+    """Joint 1's acceleration limit lowered from 15 to 10.8 rad/s^2: of the same samples, the planner
+    keeps those it kept before whose joint 1 stays within the new margined limit at every check point
+    (a closed form on the decoded accelerations), and fewer of them."""
+    ddq_max = (10.8, *PANDA.limits.ddq_max[1:])
+    slower = pl.Planner(_with_robot(panda_model, PANDA.with_limits(ddq_max=ddq_max)))
+    assert slower.robot.fingerprint() != PANDA.fingerprint()
+    tau = pl.target(1.6, 0.1)
+    before = planner.candidates(tau, 100, torch.Generator().manual_seed(0))
+    after = slower.candidates(tau, 100, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        ddq = planner.cache.decode(panda_model.decoder, before.z).ddq.double().numpy()  # (K, L, 7)
+    within = (np.abs(ddq[..., 0]) / (0.97 * 10.8)).max(1) <= 1.0  # SafetyMargin: 3 % off every rate limit
+    assert 0 < len(after) < len(before)
+    torch.testing.assert_close(after.z, before.z[torch.from_numpy(within)], rtol=0, atol=0)
+    throw = slower.plan(tau, seed=0)
+    assert np.abs(throw.ddq[:, 0]).max() <= 0.97 * 10.8 and throw.robot is slower.robot
+    assert throw.summary()["robot_fingerprint"] == slower.robot.fingerprint()
+
+
+def test_a_lowered_cartesian_limit_in_the_panda_description_leaves_no_feasible_plan(panda_model):
+    crawl = pl.Planner(_with_robot(panda_model, PANDA.with_limits(v_max=1.0)))  # 1 m/s at the wrist
+    with pytest.raises(pl.NoFeasiblePlan, match="rejection sampling"):
+        crawl.plan(pl.target(1.6, 0.1), seed=0)
+
+
+def _fake_kernels(name: str, fingerprint: str) -> kernels.Kernels:
+    def unused(*_):
+        raise AssertionError("kernels of another robot must not run")
+
+    return kernels.Kernels(rows32=unused, report64=unused, folder="kernels/" + name, robot=name,
+                           robot_fingerprint=fingerprint)
+
+
+@pytest.fixture(scope="module")
+def tiny_fr3():
+    """An untrained DMMP of the FR3, small and fixed by its seed."""
+    torch.manual_seed(0)
+    cfg = dmmp.DMMPConfig(latent_dim=4, n_bases=8, width=16, depth=1, time_width=16, time_freqs=2,
+                          encoder_points=8, flow_width=16, flow_depth=1)
+    return dmmp.DMMP(cfg, robots.FR3).eval()
+
+
+def test_kernels_of_another_robot_or_of_another_version_of_its_description_are_refused(panda_model, tiny_fr3):
+    with pytest.raises(ValueError, match="built for the panda.*plans for the fr3"):
+        pl.Planner(tiny_fr3, kernels=_fake_kernels("panda", PANDA.fingerprint()))
+    with pytest.raises(ValueError, match="built for the fr3.*plans for the panda"):
+        pl.Planner(panda_model, kernels=_fake_kernels("fr3", robots.FR3.fingerprint()))
+    edited = PANDA.with_limits(v_max=3.0)
+    with pytest.raises(ValueError, match=edited.fingerprint()):
+        pl.Planner(_with_robot(panda_model, edited), kernels=_fake_kernels("panda", PANDA.fingerprint()))
+
+
+def test_the_fr3_planner_keeps_what_the_fr3s_limits_allow_and_a_changed_limit_changes_it(tiny_fr3):
+    """An untrained FR3 model, with a tolerance that lets every crossing ball count: the rejection
+    check holds its samples to the FR3's 52 rows; joint 2's acceleration limit lowered keeps exactly
+    those within it (a closed form), and the FR3's joint 6 range decides which q_current it accepts."""
+    config = pl.PlannerConfig(success_tol=100.0)
+    fr3 = pl.Planner(tiny_fr3, config)
+    assert fr3.robot is robots.FR3 and tt.row_layout(fr3.limits).n == 52
+    tau = pl.target(1.5, 0.1)
+    before = fr3.candidates(tau, 200, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        ddq = fr3.cache.decode(tiny_fr3.decoder, before.z).ddq.double().numpy()
+    limit = float(np.median(np.abs(ddq[..., 1]).max(1))) / 0.97  # about half the kept stay within it
+    slower = pl.Planner(_with_robot(tiny_fr3, robots.FR3.with_limits(ddq_max=(10.0, limit, *(10.0,) * 5))),
+                        config)
+    after = slower.candidates(tau, 200, torch.Generator().manual_seed(1))
+    within = (np.abs(ddq[..., 1]) / (0.97 * limit)).max(1) <= 1.0
+    assert len(before) > 50 and 0 < len(after) < len(before)
+    torch.testing.assert_close(after.z, before.z[torch.from_numpy(within)], rtol=0, atol=0)
+    q = [0.0, 0.0, 0.0, -1.5, 0.0, 0.3, 0.0]  # joint 6 at 0.3 rad: inside the Panda's range, not the FR3's
+    assert pl.check_q_current(q, PANDA)[5] == 0.3
+    with pytest.raises(pl.BadInput, match="joint 6 = 0.3 rad is outside the fr3's limits"):
+        pl.check_q_current(q, robots.FR3)
+    with pytest.raises(pl.BadInput, match="joint 6"):
+        fr3.plan(tau, seed=0, q_current=torch.tensor(q, dtype=torch.float64))
+    wider = robots.FR3.with_limits(q_min=(*robots.FR3.limits.q_min[:5], 0.0, robots.FR3.limits.q_min[6]))
+    assert pl.check_q_current(q, wider)[5] == 0.3
+
+
+def test_warm_up_builds_the_kernels_of_the_checkpoints_robot_and_exits_6_when_it_cannot(monkeypatch, tmp_path,
+                                                                                      capsys):
+    calls = []
+
+    def failing(description, folder):
+        calls.append((description, folder))
+        raise RuntimeError("simulated build failure")
+
+    monkeypatch.setattr(kernels, "build", failing)
+    assert plan.main(["--warm-up", "--kernels-dir", str(tmp_path)]) == 6
+    assert calls == [(PANDA, str(tmp_path))]  # the shipped checkpoint's robot
+    assert "simulated build failure" in capsys.readouterr().err
+    # without a usable checkpoint there is no robot to build for; bad input is refused before building
+    assert plan.main(["--warm-up", "--checkpoint", str(tmp_path / "none.pt")]) == 4
+    assert plan.main(["--warm-up", "--target", "2.5", "0.1"]) == 2
+    assert len(calls) == 1

@@ -35,7 +35,7 @@ def failing_body(jobs, done):
         failed = "fail" in job[0]
         done.put((job[0], "OSError: simulated disk failure" if failed else None))
         if failed:
-            time.sleep(0.2)  # the report is on its way to the server
+            time.sleep(1.0)  # the report is on its way to the server (a loaded machine may take a while)
             pathlib.Path(job[0] + ".reported").touch()
 
 

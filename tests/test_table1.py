@@ -14,10 +14,14 @@ import baselines
 import checkpoint_io
 import dmmp
 import robot
+import robots
 import throw_task as tt
 import train
 import trajopt
 from conftest import DATA, ROOT
+
+MODEL, LIM = robots.PANDA.model, robots.PANDA.limits
+CATS = tt.row_layout(LIM).categories  # JL JVL JAL JJL CVL JTL COL FLR
 
 
 @pytest.fixture(scope="module")
@@ -33,16 +37,16 @@ def throw():
 
 def _landing_point(q_eta: torch.Tensor, dq_eta: torch.Tensor, h: float) -> np.ndarray:
     """Closed-form descent through z = h of a ball released at the TCP (velocity from the Jacobian)."""
-    p = robot.forward_kinematics(q_eta).frame("tcp")[1].numpy()
-    v = (robot.jacobian(q_eta, "tcp")[:3] @ dq_eta).numpy()
-    g = robot.PANDA.gravity
+    p = robot.forward_kinematics(q_eta, MODEL).frame("tcp")[1].numpy()
+    v = (robot.jacobian(q_eta, MODEL, "tcp")[:3] @ dq_eta).numpy()
+    g = 9.81  # SPEC section 3, written out
     t = (v[2] + math.sqrt(v[2] ** 2 + 2 * g * (p[2] - h))) / g
     return p + v * t - np.array([0.0, 0.0, 0.5 * g * t * t])
 
 
 def test_a_dataset_throw_passes_every_category_and_hits_its_target(throw):
     st, q_eta, dq_eta, tau = throw
-    m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, tau)
+    m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, tau, LIM, MODEL)
     assert bool(m.ok.all()) and bool(m.success[0]) and float(m.error[0]) < 0.01
 
 
@@ -55,14 +59,14 @@ def test_a_state_over_one_limit_breaks_exactly_that_category(category, field):
     L = 50
     q = data.q0[0].double().expand(1, L, 7).clone()
     states = {k: torch.zeros(1, L, 7, dtype=torch.float64) for k in ("dq", "ddq", "dddq")}
-    states[field][0, 10, 6] = 1.05 * getattr(robot.PandaLimits(), f"{field}_max")[6]
+    states[field][0, 10, 6] = 1.05 * getattr(LIM, f"{field}_max")[6]
     m = tt.throw_metrics(q, states["dq"], states["ddq"], states["dddq"], q[:, 0], states["dq"][:, 0],
-                         torch.tensor([1.5, 0.0, 0.1]))
-    broken = [c for c, ok in zip(tt.CATEGORIES, m.ok[0].tolist()) if not ok]
+                         torch.tensor([1.5, 0.0, 0.1]), LIM, MODEL)
+    broken = [c for c, ok in zip(m.categories, m.ok[0].tolist()) if not ok]
     assert broken == [category]
-    states[field][0, 10, 6] = 0.95 * getattr(robot.PandaLimits(), f"{field}_max")[6]
+    states[field][0, 10, 6] = 0.95 * getattr(LIM, f"{field}_max")[6]
     m = tt.throw_metrics(q, states["dq"], states["ddq"], states["dddq"], q[:, 0], states["dq"][:, 0],
-                         torch.tensor([1.5, 0.0, 0.1]))
+                         torch.tensor([1.5, 0.0, 0.1]), LIM, MODEL)
     assert bool(m.ok.all())
 
 
@@ -74,31 +78,32 @@ def test_a_throw_aimed_10_cm_past_its_landing_misses_by_10_cm(throw):
     for miss, hit in ((0.10, False), (0.03, True)):
         target = torch.tensor(land + miss * direction)
         target[2] = h
-        m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, target)
+        m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, target, LIM, MODEL)
         assert float(m.error[0]) == pytest.approx(miss, abs=1e-6)
         assert bool(m.crosses[0]) and bool(m.success[0]) is hit
 
 
 def test_a_ball_that_never_reaches_the_target_height_fails_however_close(throw):
     st, q_eta, dq_eta, _ = throw
-    p = robot.forward_kinematics(q_eta[0]).frame("tcp")[1].numpy()
-    v = (robot.jacobian(q_eta[0], "tcp")[:3] @ dq_eta[0]).numpy()
-    g = robot.PANDA.gravity
+    p = robot.forward_kinematics(q_eta[0], MODEL).frame("tcp")[1].numpy()
+    v = (robot.jacobian(q_eta[0], MODEL, "tcp")[:3] @ dq_eta[0]).numpy()
+    g = 9.81  # SPEC section 3, written out
     assert v[2] > 0
     apex = p + v * (v[2] / g) - np.array([0.0, 0.0, 0.5 * v[2] ** 2 / g])
     target = torch.tensor(apex + np.array([0.0, 0.0, 0.03]))  # 3 cm above the apex: never reached
-    m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, target)
+    m = tt.throw_metrics(st.q, st.dq, st.ddq, st.dddq, q_eta, dq_eta, target, LIM, MODEL)
     assert not bool(m.crosses[0]) and not bool(m.success[0])
     assert float(m.error[0]) == pytest.approx(0.03, abs=1e-6)  # the surrogate: the apex
 
 
 def test_summarise_pools_batches_into_percentages():
     a = tt.ThrowMetrics(error=torch.tensor([0.01, 0.2]), crosses=torch.tensor([True, True]),
-                        success=torch.tensor([True, False]), ok=torch.ones(2, 8, dtype=torch.bool))
+                        success=torch.tensor([True, False]), ok=torch.ones(2, 8, dtype=torch.bool),
+                        categories=CATS)
     ok = torch.ones(2, 8, dtype=torch.bool)
     ok[0, 1] = False
     b = tt.ThrowMetrics(error=torch.tensor([0.03, 0.06]), crosses=torch.tensor([True, False]),
-                        success=torch.tensor([True, False]), ok=ok)
+                        success=torch.tensor([True, False]), ok=ok, categories=CATS)
     row = tt.summarise([a, b])
     assert row["n"] == 4 and row["SR"] == pytest.approx(50.0) and row["Error"] == pytest.approx(0.075)
     assert row["JVL"] == pytest.approx(75.0) and row["JL"] == pytest.approx(100.0)
@@ -140,7 +145,7 @@ def test_em_recovers_two_separated_gaussians():
 
 
 def test_discrete_release_interpolates_between_grid_samples():
-    model = baselines.DiscreteMMP(baselines.MMPConfig(encoder_points=11, width=16, depth=1))
+    model = baselines.DiscreteMMP(baselines.MMPConfig(encoder_points=11, width=16, depth=1), robots.PANDA)
     t = model.decoder.t
     q = (t[None, :, None] * torch.arange(1, 8)).expand(1, 11, 7)  # q_j = (j + 1) t
     d = dmmp.Decoded(torch.tensor([1.25]), q, *baselines.finite_differences(q, float(t[1] - t[0])))
@@ -163,6 +168,7 @@ def test_baselines_share_one_autoencoder_and_sample_near_their_latents(quick_bas
     out = quick_baselines
     mmp, blob = checkpoint_io.load_checkpoint(out / "mmp.pt", kinds=("mmp",))
     mmfp, _ = checkpoint_io.load_checkpoint(out / "mmfp.pt", kinds=("mmfp",))
+    assert mmp.robot == robots.PANDA and blob["robot"]["name"] == "panda"  # the baselines record theirs too
     assert blob["stage"] == "prior" and mmp.cfg.n_tasks == 40 and mmp.cfg.components in train.GMM_COMPONENTS
     assert set(blob["extra"]["gmm_selection"]) == {train.gmm_key(k, reg) for k in train.GMM_COMPONENTS
                                                    for reg in train.GMM_REGS}
@@ -191,7 +197,7 @@ def untrained_baseline(request, tmp_path):
     cfg = baselines.MMPConfig(prior=kind, latent_dim=2, encoder_points=4, width=8, depth=1, flow_width=8,
                               flow_depth=1)
     path = tmp_path / f"{kind}.pt"
-    checkpoint_io.save_checkpoint(path, baselines.DiscreteMMP(cfg), stage="prior")
+    checkpoint_io.save_checkpoint(path, baselines.DiscreteMMP(cfg, robots.PANDA), stage="prior")
     return kind, path
 
 
@@ -244,7 +250,7 @@ def test_quick_table_runs_end_to_end_and_is_well_formed(quick_run, quick_baselin
     for r in rows:
         if int(r["n"]):
             assert 0 <= float(r["SR"]) <= 100 and float(r["Error"]) >= 0
-            assert all(0 <= float(r[c]) <= 100 for c in tt.CATEGORIES)
+            assert all(0 <= float(r[c]) <= 100 for c in CATS)
         assert float(r["paper_SR"]) >= 0
     for name in ("fig6_dataset.png", "fig7_profile.png", "fig8_throws.png"):
         assert (res / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -6,13 +6,18 @@ import functools
 import os
 
 import numpy as np
+import pytest
 import torch
 
 import robot
+import robots
 import throw_task as tt
 import trajopt
 import transitions
 from conftest import ROOT
+
+LIMITS = tt.solver_limits(robots.PANDA)
+ARM = robots.PANDA.model
 
 
 @functools.lru_cache(maxsize=1)
@@ -30,7 +35,7 @@ def _dataset_states(i: int, t: float) -> transitions.Boundary:
 
 def test_ruckig_transition_meets_both_states_and_holds_the_rate_limits_at_1khz():
     start, end = _dataset_states(0, 1.0), _dataset_states(200, 1.5)  # two throws, both moving
-    lim = tt.solver_limits()
+    lim = LIMITS
     tr = transitions.ruckig_transition(start, end, lim)
     assert tr is not None and tr.duration > 0
     assert abs(tr.duration * 1000 - round(tr.duration * 1000)) < 1e-9  # on the 1 kHz grid
@@ -53,14 +58,14 @@ def test_ruckig_transition_meets_both_states_and_holds_the_rate_limits_at_1khz()
 
 def test_a_transition_that_breaks_the_torque_limit_is_caught_and_replaced_by_a_slower_one():
     start, end = _dataset_states(0, 1.0), _dataset_states(5, 1.0)
-    lim = tt.solver_limits()
+    lim = LIMITS
     fast = transitions.ruckig_transition(start, end, lim, 1.0)
     slow = transitions.ruckig_transition(start, end, lim, 0.35)
 
     def peak_torque(tr):
         t = np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0
         st = tr.states(t)
-        return robot.inverse_dynamics(st.q[0], st.dq[0], st.ddq[0]).abs().amax(0)
+        return robot.inverse_dynamics(st.q[0], st.dq[0], st.ddq[0], ARM).abs().amax(0)
 
     p_fast, p_slow = peak_torque(fast), peak_torque(slow)
     j = int(torch.argmax(p_fast / p_slow))
@@ -68,29 +73,60 @@ def test_a_transition_that_breaks_the_torque_limit_is_caught_and_replaced_by_a_s
     torque_max = list(lim.torque_max)
     torque_max[j] = float(p_fast[j] + p_slow[j]) / 2  # between the two: the fast one breaks it
     tight = dataclasses.replace(lim, torque_max=tuple(torque_max))
-    assert not transitions.transition_ok(fast, tight) and transitions.transition_ok(fast, lim)
-    tr, tried = transitions.transition_into(start, end, tight,
+    assert not transitions.transition_ok(fast, tight, ARM) and transitions.transition_ok(fast, lim, ARM)
+    tr, tried = transitions.transition_into(start, end, tight, ARM,
                                             transitions.TransitionConfig(max_duration=10.0))
     assert tr is not None and tried >= 2 and tr.scale < 1.0
-    assert transitions.transition_ok(tr, tight)
+    assert transitions.transition_ok(tr, tight, ARM)
+    with pytest.raises(TypeError, match="model must be a robot.ArmModel"):  # the signature before the robot
+        transitions.transition_into(start, end, tight, transitions.TransitionConfig())
 
 
 def test_ruckig_transition_states_in_closed_form_equal_ruckigs_own_evaluation():
     rng = np.random.default_rng(3)
-    lim = tt.solver_limits()
-    checked = 0
-    for _ in range(20):
-        def state(scale):
-            return transitions.Boundary(*(torch.tensor(rng.normal(size=(1, 7)) * s, dtype=torch.float64)
-                                   for s in (0.5, scale, 4 * scale)))
-        start, end = state(1.0), state(0.3)  # a start that may exceed the scaled limits: braking
-        tr = transitions.ruckig_transition(start, end, lim, 0.35)
-        if tr is None:
-            continue
+    lim = LIMITS
+
+    def state(scale: float) -> transitions.Boundary:
+        return transitions.Boundary(*(torch.tensor(rng.normal(size=(1, 7)) * s, dtype=torch.float64)
+                                      for s in (0.5, scale, 4 * scale)))
+
+    pairs = [(state(1.0), state(0.3)) for _ in range(20)]  # starts that may exceed the scaled limits: braking
+    computed = [transitions.ruckig_transition(a, b, lim, 0.35) for a, b in pairs]
+    found = [tr for tr in computed if tr is not None]
+    assert len(found) >= 10
+    for tr in found:
         t = np.linspace(0.0, tr.duration, 777)
         st = tr.states(t)
         ref = np.array([[*tr.trajectory.at_time(float(x))] for x in t])  # (L, 3, 7)
         for k, x in enumerate((st.q, st.dq, st.ddq)):
             np.testing.assert_allclose(x[0].numpy(), ref[:, k], atol=1e-9, rtol=0)
-        checked += 1
-    assert checked >= 10
+
+
+def test_an_fr3_transition_is_checked_against_its_position_based_velocity_envelope():
+    """Ruckig knows the FR3's constant dq_max only: near a joint's end the position-based envelope
+    (SPEC section 9, written out here) is tighter, and transition_ok must see it."""
+    fr3 = robots.FR3
+    lim = tt.solver_limits(fr3)
+    q_end = np.array(fr3.ready, dtype=np.float64)
+    q_end[0] = lim.q_max[0] - 0.05  # joint 1 ends 5 cm of radians from its margined maximum
+    q_start = q_end.copy()
+    q_start[0] -= 1.0
+    zero = torch.zeros(1, 7, dtype=torch.float64)
+    start = transitions.Boundary(torch.tensor(q_start)[None], zero, zero)
+    end = transitions.Boundary(torch.tensor(q_end)[None], zero, zero)
+    tr = transitions.ruckig_transition(start, end, lim, 1.0)
+    assert tr is not None and tr.dof == 7
+    n = int(round(tr.duration * 1000)) + 1
+    st = tr.states(np.arange(n) / 1000.0)
+    q, dq = st.q[0, :, 0].numpy(), st.dq[0, :, 0].numpy()
+    # libfranka's rule at the margined limits: dq <= min(dq_max, max(0, -offset + sqrt(2 decel (q_max - q))))
+    room = np.maximum(lim.q_max[0] - q, 0.0)
+    envelope = -lim.dq_offset[0] + np.sqrt(2 * lim.dq_decel[0] * room)
+    upper = np.minimum(lim.dq_max[0], np.maximum(0.0, envelope))
+    breaks = bool((dq > upper + 1e-12).any())
+    assert breaks  # a time-optimal approach at full speed outruns the envelope near the end
+    assert transitions.transition_ok(tr, lim, fr3.model) is False
+    # the same motion judged with the Panda's rows (no position-based rule) passes the velocity rows
+    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, lim, fr3.model)[0]
+    pvl = rows[:, tt.row_layout(lim).slice("PVL")]
+    assert float(pvl.max()) > 0 and float(rows[:, tt.row_layout(lim).slice("JVL")].max()) <= 1e-9

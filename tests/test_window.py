@@ -9,15 +9,19 @@ import numpy as np
 import pytest
 import torch
 
+import ballistics
 import checkpoint_io
 import logwriter
 import plan
 import planlog
 import planner as pl
 import replay
+import robots
 import spec
 import throw_task as tt
 from conftest import CHECKPOINT
+
+ARM = robots.PANDA.model
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +40,8 @@ def test_the_window_of_a_spinning_base_throw_matches_its_closed_form():
     omega, t_r = 1.7, 1.0
     dq = torch.zeros(1, 7, dtype=torch.float64)
     dq[0, 0] = omega
-    p, v = tt.release_state(q0, dq)
-    landing = tt.ballistic_crossing(p, v, 0.0).point[0]
+    p, v = tt.release_state(q0, dq, ARM)
+    landing = ballistics.crossing(p, v, 0.0).point[0]
     rho = float(torch.linalg.vector_norm(landing[:2]))
     tol = spec.SUCCESS_TOLERANCE - pl.PlannerConfig().window_margin
 
@@ -45,16 +49,16 @@ def test_the_window_of_a_spinning_base_throw_matches_its_closed_form():
         t = torch.from_numpy(np.asarray(t, dtype=np.float64))
         q = q0.repeat(t.shape[0], 1)
         q[:, 0] = q0[0, 0] + omega * (t - t_r)
-        err, crosses = tt.task_error(q, dq.expand_as(q), landing.expand(t.shape[0], 3), task_space=None)
+        err, crosses = tt.task_error(q, dq.expand_as(q), landing.expand(t.shape[0], 3), ARM, task_space=None)
         return (crosses & (err < tol)).numpy()
 
     want = 2.0 / omega * math.asin(tol / (2.0 * rho))
-    early, late = pl.release_window(lands, t_r, cap=0.2)
+    early, late = ballistics.release_window(lands, t_r, cap=0.2)
     assert 0.005 < want < 0.2
     assert early == pytest.approx(want, abs=6e-5) and late == pytest.approx(want, abs=6e-5)
     # beyond the cap a side reads as the cap; a planned instant that misses has no window
-    assert pl.release_window(lands, t_r, cap=0.5 * want) == (0.5 * want, 0.5 * want)
-    assert pl.release_window(lambda t: np.zeros(np.shape(t), bool), t_r, cap=0.05) == (0.0, 0.0)
+    assert ballistics.release_window(lands, t_r, cap=0.5 * want) == (0.5 * want, 0.5 * want)
+    assert ballistics.release_window(lambda t: np.zeros(np.shape(t), bool), t_r, cap=0.05) == (0.0, 0.0)
 
 
 @pytest.mark.parametrize("r, h, theta", [(1.2, 0.0, 0.3), (1.6, 0.15, -0.5), (2.0, 0.3, 0.0)])
@@ -70,7 +74,7 @@ def test_the_executed_throws_window_agrees_with_a_brute_force_scan_at_0p1_ms(pla
         st = planner.sample_pieces(throw.schedule.pieces, t.sort().values)
         if sign < 0:
             st = type(st)(*(x.flip(0) for x in (st.q, st.dq, st.ddq, st.dddq)))
-        err, crosses = tt.task_error(st.q, st.dq, active.tau.double().expand(k.size, 3), task_space=None)
+        err, crosses = tt.task_error(st.q, st.dq, active.tau.double().expand(k.size, 3), ARM, task_space=None)
         miss = np.flatnonzero(~(crosses & (err < tol)).numpy())
         sides.append(1e-4 * (miss[0] if miss.size else k.size))
     cap = planner.config.window_cap
@@ -134,7 +138,9 @@ def test_replay_passes_a_logs_own_window_and_fails_a_wider_claim_naming_the_inst
     wider = (1e3 * early + 5.0, 1e3 * late + 5.0)
     claims = [dataclasses.replace(pm, release_window_ms=wider) for pm in log.plans]
     path = planlog.write_log(str(tmp_path / "tampered.mcap"), log.t, log.q, log.dq, log.ddq, log.dddq, claims,
-                             metadata=log.metadata)
+                             metadata=log.metadata, robot_name=log.robot,
+                             robot_fingerprint=log.robot_fingerprint,
+                             joint_names=robots.get(log.robot).joint_names)
     assert replay.main([path, "--json"]) == 1
     report = json.loads(capsys.readouterr().out)
     failed = {c["name"]: c for c in report["checks"] if not c["ok"]}
@@ -167,10 +173,13 @@ def test_once_the_open_command_has_gone_out_no_retarget_changes_the_release(plan
     kept = planner.retarget(throw, pl.target(1.8, 0.2), at, seed=6, budget_ms=1e4)
     assert not kept.replans[-1].ok and "open command" in kept.replans[-1].reason
     assert kept.schedule.pieces is throw.schedule.pieces and kept.release_time == throw.release_time
+    # a switch before the command keeps the lead: the new release's command comes after the switch
     early = pl.on_grid(0.5 * throw.open_command_time)
     moved = planner.retarget(throw, pl.target(1.8, 0.2), early, seed=6, budget_ms=1e4)
-    if moved.replans[-1].ok:  # a switch before the command keeps the lead: its new command is later
-        assert moved.open_command_time > early
+    assert moved.replans[-1].ok, moved.replans[-1].reason
+    assert moved.schedule.release_lead == 0.6 and moved.switch_times[0] == pytest.approx(early)
+    assert moved.open_command_time == pytest.approx(moved.release_time - 0.6, abs=1e-12)
+    assert moved.open_command_time > early and moved.release_time != throw.release_time
 
 
 def test_a_lead_longer_than_the_release_time_exits_2(capsys, tmp_path):

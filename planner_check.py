@@ -1,0 +1,204 @@
+"""The float64 check of a throw at 1 kHz, and :class:`ExecutedThrow`, which only that check makes.
+
+Part of the online planner (``planner.py`` is the one entry point; paper Sec. IV-C). Every verb
+of the planner ends here: the schedule's pieces (plans and transitions, ``planner_timeline.py``)
+are evaluated in float64 on the 1 kHz control grid and checked, in one pass of FK, RNEA and
+capsules (``throw_task.state_report``), against every margined constraint row of the robot at
+every sample. A schedule that breaks one is :class:`planner_types.NoFeasiblePlan`; one that
+holds becomes an :class:`ExecutedThrow` with the float64 predicted landing and release window of
+each of its plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key
+that constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
+
+The throw also says whether the robot's stock arm would accept it: the peak TCP speed over its
+float64 1 kHz samples against ``RobotDescription.stock_tcp_speed`` (the stock Panda's controller
+aborts above about 2 m/s, while the paper's limit is 3.4 m/s at the wrist).
+
+Units rad, rad/s, rad/s^2, rad/s^3, N m, m/s; log time from the executed trajectory's t = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import types
+
+import numpy as np
+import torch
+
+import robot
+import throw_task as tt
+from planner_timeline import PlanTrajectories, Schedule
+from planner_types import NoFeasiblePlan, PlannerConfig
+from planner_windows import Landings
+from transitions import CONTROL_RATE_HZ
+
+_CHECKED = object()  # only ThrowCheck.execute holds it: the one way to make an ExecutedThrow
+
+
+class ExecutedThrow:
+    """A throw as the robot executes it, checked at 1 kHz in float64. Made only by the planner's check.
+
+    - ``robot``: the :class:`robot.RobotDescription` it was planned and checked for;
+    - ``t: (L,) [s]`` the 1 kHz grid from 0 to the end (at rest at both ends);
+    - ``q, dq, ddq, dddq: (L, 7)`` [rad, rad/s, rad/s^2, rad/s^3] float64 numpy arrays, read-only;
+    - ``schedule``: its pieces, plans and replans; ``predictions``: one
+      :class:`planner_types.LandingPrediction` per plan of ``schedule.plans``, float64;
+    - ``effort: (L, 7)`` [N m] the rigid-body torques (RNEA, no friction) of every sample, and
+      ``margins``: category -> its worst row against the nominal limits, both from the same
+      float64 pass as the verdict (``throw_task.state_report``);
+    - ``worst_row``: the largest of the robot's margined constraint rows over every sample (<= 0);
+    - ``check_ms``: the wall time of the float64 trajectory and its check; ``seeds``: the seed of
+      each call that made it, in order (None for a call given a generator); ``window_margin``:
+      the margin [m] of the release windows in ``predictions``.
+    """
+
+    __slots__ = ("robot", "schedule", "t", "q", "dq", "ddq", "dddq", "effort", "margins", "predictions",
+                 "worst_row", "check_ms", "seeds", "window_margin", "_peak_tcp_speed")
+
+    def __init__(self, description: robot.RobotDescription, schedule: Schedule, t: np.ndarray, states: tuple,
+                 effort: np.ndarray, margins: dict, predictions: tuple, worst_row: float, check_ms: float,
+                 seeds: tuple, window_margin: float, *, key: object = None):
+        if key is not _CHECKED:
+            raise TypeError("an ExecutedThrow is made only by the planner's 1 kHz check "
+                            "(Planner.plan, .retarget or .track)")
+        self.robot = description
+        self.schedule = schedule
+        arrays = [np.array(x, dtype=np.float64) for x in (t, *states, effort)]
+        for a in arrays:
+            a.flags.writeable = False
+        self.t, self.q, self.dq, self.ddq, self.dddq, self.effort = arrays
+        self.margins = types.MappingProxyType({str(k): float(v) for k, v in margins.items()})
+        self.predictions = tuple(predictions)
+        self.worst_row = float(worst_row)
+        self.check_ms = float(check_ms)
+        self.seeds = tuple(seeds)
+        self.window_margin = float(window_margin)  # [m] the release windows' margin
+        self._peak_tcp_speed = None  # [m/s] computed when first asked for (it is not part of the verdict)
+
+    # the schedule's facts, read through
+    @property
+    def tau(self) -> torch.Tensor:
+        """(3,) [m] the target of the executed plan."""
+        return self.schedule.tau
+
+    @property
+    def release_time(self) -> float:
+        """[s] log time of the executed plan's release."""
+        return self.schedule.release_time
+
+    @property
+    def replans(self) -> list:
+        """The :class:`planner_types.Replan` records, in time order."""
+        return self.schedule.replans
+
+    @property
+    def switch_times(self) -> tuple:
+        """[s] log times where one piece hands over to the next."""
+        return self.schedule.switch_times
+
+    @property
+    def predicted_error(self) -> float:
+        """[m] the executed plan's float64 predicted landing error."""
+        return self.predictions[-1].error
+
+    @property
+    def release_window(self) -> tuple:
+        """[s] (early, late) of the executed plan's release window (``ballistics.release_window``)."""
+        return self.predictions[-1].window
+
+    @property
+    def open_command_time(self) -> float:
+        """[s] log time to command the gripper open (``release_time`` - the release lead)."""
+        return self.schedule.open_command_time
+
+    @property
+    def peak_tcp_speed(self) -> float:
+        """[m/s] the largest linear TCP speed over the float64 1 kHz samples (the robot's FK)."""
+        if self._peak_tcp_speed is None:
+            q, dq = torch.from_numpy(self.q.copy()), torch.from_numpy(self.dq.copy())
+            with torch.no_grad():
+                v, _ = robot.tcp_velocity(q, dq, self.robot.model)
+            self._peak_tcp_speed = float(torch.linalg.vector_norm(v, dim=-1).max())
+        return self._peak_tcp_speed
+
+    def stock_arm(self) -> dict:
+        """Whether the robot's stock arm would accept this throw: ``{"accepts": bool (None where the
+        stock bound is unknown), "peak_tcp_speed": m/s, "bound": m/s, "source": str}``."""
+        bound = self.robot.stock_tcp_speed
+        peak = self.peak_tcp_speed
+        return {"accepts": None if bound is None else bool(peak <= bound), "peak_tcp_speed": peak,
+                "bound": bound, "source": self.robot.stock_tcp_speed_source}
+
+    def summary(self) -> dict:
+        """The JSON fields of ``plan.py --json`` and of a ``--serve`` answer (the log path aside)."""
+        s = self.schedule
+        out = {"robot": self.robot.name, "robot_fingerprint": self.robot.fingerprint(),
+               "target": [float(x) for x in s.tau], "release_time": s.release_time,
+               "predicted_error_m": self.predicted_error, "n_candidates": s.n_candidates,
+               "n_feasible": s.n_feasible, "plan_ms": s.plan_ms, "check_ms": self.check_ms,
+               "release_window_ms": [1e3 * w for w in self.release_window],
+               "release_window_margin_m": self.window_margin,
+               "phases_ms": dict(s.phases),
+               "open_command_time": s.open_command_time, "release_lead_ms": 1e3 * s.release_lead,
+               "q_start": [float(x) for x in self.q[0]], "duration": float(self.t[-1]),
+               "stock_arm": self.stock_arm()}
+        if s.replans:
+            out.update(switch_times=list(s.switch_times), replan_ms=[r.ms for r in s.replans],
+                       replans=[r.to_json() for r in s.replans])
+        return out
+
+
+class ThrowCheck:
+    """The 1 kHz float64 check of a robot's schedules.
+
+    ``description``: the robot; ``limits``: the margined limits of the verdict; ``nominal``: the
+    limits the margins are reported against (``description.limits``); ``plans``: the float64
+    trajectories; ``kernels``: the robot's AOTInductor kernels (``report64``), or None (eager).
+    """
+
+    def __init__(self, description: robot.RobotDescription, limits: robot.Limits, nominal: robot.Limits,
+                 plans: PlanTrajectories, config: PlannerConfig, kernels: object | None = None):
+        self.robot = description
+        self.limits = limits
+        self.nominal = nominal
+        self.plans = plans
+        self.config = config
+        self.kernels = kernels
+        self.landings = Landings(plans, description.model, config)
+
+    def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None
+                ) -> ExecutedThrow:
+        """The 1 kHz float64 check of ``schedule``: an :class:`ExecutedThrow`, or
+        :class:`planner_types.NoFeasiblePlan` when a sample breaks a margined row. A schedule whose
+        pieces are those of ``previous`` (a kept plan) reuses its checked arrays."""
+        t0 = time.perf_counter()
+        seeds = (*(previous.seeds if previous is not None else ()), seed)
+        if previous is not None and schedule.pieces is previous.schedule.pieces:
+            arrays = (previous.q, previous.dq, previous.ddq, previous.dddq)
+            return ExecutedThrow(previous.robot, schedule, previous.t, arrays, previous.effort,
+                                 previous.margins, previous.predictions, previous.worst_row,
+                                 previous.check_ms, seeds, previous.window_margin, key=_CHECKED)
+        n = int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
+        t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
+        st = self.plans.sample_pieces(schedule.pieces, t)
+        t1 = time.perf_counter()
+        # One pass: the verdict (margined rows), the nominal margins and the effort for the log.
+        report = tt.state_report(st.q, st.dq, st.ddq, st.dddq, self.limits, self.nominal, self.robot.model,
+                                 kernel=None if self.kernels is None else self.kernels.report64)
+        worst = float(report.rows.amax())
+        t2 = time.perf_counter()
+        if not worst <= 0:  # never hand out an infeasible throw as feasible
+            raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
+        last = len(schedule.plans) - 1  # the executed plan: its window on the executed trajectory
+        predictions = tuple(self.landings.predict(pl, schedule.pieces, st) if i == last
+                            else self.landings.predict(pl) for i, pl in enumerate(schedule.plans))
+        t3 = time.perf_counter()
+        ms = 1e3 * (t3 - t0)
+        schedule = dataclasses.replace(schedule, phases={
+            **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows64": 1e3 * (t2 - t1),
+            "landing_window": 1e3 * (t3 - t2)})
+        states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
+        margins = dict(zip(tt.row_layout(self.nominal).categories, report.nominal_worst.tolist()))
+        return ExecutedThrow(self.robot, schedule, t.numpy(), states, report.torque.detach().cpu().numpy(),
+                             margins, predictions, worst, ms, seeds, self.config.window_margin, key=_CHECKED)

@@ -1,0 +1,235 @@
+"""Re-planning: the nearest rule, joining a candidate from a moving state by a Ruckig transition,
+re-targeting a throw under a time budget, and tracking a box that keeps moving.
+
+Part of the online planner (``planner.py`` is the one entry point; paper Sec. IV-C). Each step
+returns a :class:`planner_timeline.Schedule`; the planner hands it to the float64 check
+(``planner_check.py``), which alone makes the executed throw.
+
+- The nearest rule: (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)| over the kept candidates
+  (:func:`nearest_switch`, :func:`nearest_rule`).
+- Joining (:meth:`Replanner.join`): in that order, a dense check of the candidate from t*, then a
+  jerk-limited transition from the current state into it (``transitions.transition_into``:
+  Ruckig, slower in turn, until one holds every constraint row of the robot at 1 kHz).
+- Re-targeting (:meth:`Replanner.retarget`): follow the current throw until a switch time and join
+  a plan for the new target there, bounded by a deadline checked before every step; when it runs
+  out, or nothing is feasible, the current plan is kept and the replan record says why.
+- Tracking (:meth:`Replanner.track`): each box report re-targets, at most one per
+  ``switch_delay``, switching ``switch_delay`` after it.
+
+Units rad, s, m; states float64, (1, 7) per boundary; log time from the executed trajectory's t = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import torch
+
+import robot
+import transitions
+from planner_sampling import RejectionSampler
+from planner_timeline import Piece, PlanTrajectories, Schedule
+from planner_types import (ActivePlan, Candidates, NoFeasiblePlan, PlannerConfig, Replan, check_target,
+                           on_grid)
+from transitions import CONTROL_RATE_HZ, Boundary, OutOfTime, check_deadline
+
+
+def nearest_switch(q_c: torch.Tensor, q: torch.Tensor, t: torch.Tensor, eta: torch.Tensor,
+                   min_lead: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, for every candidate.
+
+    ``q_c: (7,)`` current configuration, ``q: (K, L, 7)`` candidates on the grid ``t: (L,)``,
+    ``eta: (K,)``. Only t < eta_i - ``min_lead`` counts. Returns the per-candidate distance
+    (K,) [rad] (inf if no admissible t) and the grid index of its t* (K,); the caller takes
+    the argmin over candidates (or tries them in order of distance).
+    """
+    dist = torch.linalg.vector_norm(q - q_c.to(q.dtype), dim=-1)  # (K, L)
+    dist = torch.where(t[None, :] < (eta[:, None] - min_lead), dist, torch.full_like(dist, math.inf))
+    d, j = dist.min(-1)
+    return d, j
+
+
+@dataclasses.dataclass
+class Ranking:
+    """Candidates in the nearest rule's order: rows of :class:`planner_types.Candidates`, distance, t*."""
+
+    rows: torch.Tensor  # (K,) long
+    dist: torch.Tensor  # (K,) [rad], ascending (inf: no admissible t*)
+    t_star: torch.Tensor  # (K,) [s] plan time of the switch into each
+
+
+def nearest_rule(cands: Candidates, t: torch.Tensor, q_c: torch.Tensor, lead: float) -> Ranking:
+    """Rank ``cands`` (decoded on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``; equal
+    distances by the wider estimated release window."""
+    dist, j = nearest_switch(q_c, cands.q, t, cands.eta, lead)
+    order = torch.arange(len(dist))
+    if cands.window_est is not None:
+        order = torch.argsort(-cands.window_est, stable=True)
+    order = order[torch.argsort(dist[order], stable=True)]
+    # t* on the 1 kHz grid, so that the joined plan's samples are the ones its dense check saw
+    t_star = torch.round(t[j[order]].double() * CONTROL_RATE_HZ) / CONTROL_RATE_HZ
+    return Ranking(rows=order, dist=dist[order], t_star=t_star)
+
+
+@dataclasses.dataclass
+class Join:
+    """The pieces from a given state into one candidate, and which one."""
+
+    pieces: list  # of planner_timeline.Piece
+    release_time: float  # [s] log time of the candidate's release
+    row: int  # its row in the candidates
+    tries: int  # Ruckig transitions computed and checked
+
+
+class Replanner:
+    """Joins, re-targets and tracks for one robot.
+
+    ``sampler``: the rejection sampler (candidates and their dense check); ``plans``: the float64
+    trajectories; ``limits``: the margined limits every transition holds at 1 kHz;
+    ``description``: the robot (its arm model for the rows Ruckig does not model).
+    """
+
+    def __init__(self, sampler: RejectionSampler, plans: PlanTrajectories, limits: robot.Limits,
+                 description: robot.RobotDescription, config: PlannerConfig):
+        self.sampler = sampler
+        self.plans = plans
+        self.limits = limits
+        self.robot = description
+        self.config = config
+
+    def join(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
+             deadline: float | None = None) -> Join | None:
+        """Pieces from state ``current`` (each (1, 7)) at log time ``t_now`` into the nearest
+        candidate that can be joined: in the ranking's order (at most ``max_candidates``), a dense
+        check of the candidate from t*, then a Ruckig transition per scale until one holds every
+        row at 1 kHz. None when nothing is feasible; :class:`transitions.OutOfTime` past ``deadline``."""
+        cfg = self.config
+        T = self.plans.horizon
+        tries = 0
+        for k in range(min(len(ranking.rows), cfg.max_candidates)):
+            dist = float(ranking.dist[k])
+            if not math.isfinite(dist):
+                break  # ranked last: no time before its release to join it
+            i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
+            z = cands.z[i:i + 1]
+            if deadline is not None:  # the dense check of [t*, T] must end before the deadline
+                states = (T - t_star) * CONTROL_RATE_HZ
+                check_deadline(deadline - 1e-6 * cfg.transitions.check_us_per_state * states,
+                               "checking a candidate")
+            if not self.sampler.verify(z, cands.theta, t_from=t_star):
+                continue
+            release = float(cands.eta[i])
+            end = self.plans.plan_state(z, t_star, cands.theta)
+            at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
+            if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
+                whole = Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)
+                return Join([whole], t_now + release, i, tries)
+            tr, n_tried = transitions.transition_into(current, end, self.limits, self.robot.model,
+                                                      cfg.transitions, deadline)
+            tries += n_tried
+            if tr is not None:
+                t1 = t_now + tr.duration
+                pieces = [Piece("transition", t_now, t1, transition=tr),
+                          Piece("plan", t1, t1 + (T - t_star), z=z, theta=cands.theta, offset=t_star)]
+                return Join(pieces, t1 + (release - t_star), i, tries)
+        return None
+
+    def from_rest(self, tau: torch.Tensor, n: int, g: torch.Generator, q_current: torch.Tensor) -> Schedule:
+        """The schedule from ``q_current: (7,)`` at rest into the nearest candidate (the nearest rule)."""
+        t0 = time.perf_counter()
+        cands = self.sampler.candidates(tau, n, g)
+        if len(cands) == 0:
+            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
+        q_c = q_current.to(torch.float64).reshape(1, self.robot.dof)
+        rest = Boundary(q_c, torch.zeros_like(q_c), torch.zeros_like(q_c))
+        ranking = nearest_rule(cands, self.sampler.t, q_c[0], self.config.lead)
+        joined = self.join(cands, ranking, rest, 0.0)
+        if joined is None:
+            raise NoFeasiblePlan(f"{len(cands)} candidates passed rejection sampling, but no feasible "
+                                 f"transition from q_current into the nearest {self.config.max_candidates} "
+                                 "was found", n)
+        ms = 1e3 * (time.perf_counter() - t0)
+        i = joined.row
+        z, eta = cands.z[i:i + 1], float(cands.eta[i])
+        records = [ActivePlan(pc.t0, tau, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
+        return Schedule(tau, joined.pieces, joined.release_time, n, len(cands), ms, plans=records)
+
+    def retarget(self, schedule: Schedule, tau2: torch.Tensor, at: float, n: int, g: torch.Generator,
+                 budget_ms: float, trigger: float | None = None) -> Schedule:
+        """``schedule`` followed until log time ``at`` [s] (on the 1 kHz grid), then joined into a plan
+        for ``tau2: (3,)`` [m] from n candidates, within ``budget_ms``; or ``schedule`` itself with one
+        more :class:`planner_types.Replan` saying why not. ``trigger``: the log time of the report
+        it answers (default ``at``)."""
+        start = time.perf_counter()
+        deadline = start + budget_ms / 1e3
+        trigger = at if trigger is None else trigger
+        target_ = [float(x) for x in tau2]
+        safe = schedule.last_safe_switch(self.config.safe_switch_margin)
+
+        def kept(reason: str) -> Schedule:
+            ms = 1e3 * (time.perf_counter() - start)
+            failed = Replan(trigger, at, target_, ms, False, reason)
+            return dataclasses.replace(schedule, replans=[*schedule.replans, failed])
+
+        if schedule.release_lead > 0.0 and at > schedule.open_command_time - 1e-9:
+            return kept(f"the gripper's open command goes out at {schedule.open_command_time:.3f} s "
+                        f"({1e3 * schedule.release_lead:g} ms before the release), before the switch at "
+                        f"{at:.3f} s: the release can no longer change")
+        if at > safe + 1e-9:
+            return kept(f"the switch at {at:.3f} s would come after the last safe switch point "
+                        f"{safe:.3f} s ({self.config.safe_switch_margin} s before the release)")
+        current = self.plans.state_at(schedule, at)
+        try:
+            cands = self.sampler.candidates(tau2, n, g, deadline)
+            if len(cands) == 0:
+                return kept(f"none of {n} candidates for the new target passed rejection sampling")
+            # the new release must come later than the gripper's lead after the switch
+            ranking = nearest_rule(cands, self.sampler.t, current.q[0],
+                                   max(self.config.lead, schedule.release_lead))
+            joined = self.join(cands, ranking, current, at, deadline)
+        except OutOfTime as exc:
+            return kept(f"out of time ({budget_ms:.0f} ms budget): {exc}")
+        if joined is None:
+            return kept(f"no feasible transition into the nearest {self.config.max_candidates} of "
+                        f"{len(cands)} candidates")
+        ms = 1e3 * (time.perf_counter() - start)
+        i = joined.row
+        z, eta = cands.z[i:i + 1], float(cands.eta[i])
+        before = [dataclasses.replace(pc, t1=min(pc.t1, at)) for pc in schedule.pieces if pc.t0 < at]
+        pieces = before + joined.pieces
+        records = [pl for pl in schedule.plans if pl.stamp < at] + [
+            ActivePlan(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
+        return Schedule(tau2, pieces, joined.release_time, n, len(cands), schedule.plan_ms, plans=records,
+                        replans=[*schedule.replans, Replan(trigger, at, target_, ms, True)],
+                        release_lead=schedule.release_lead)
+
+    def track(self, schedule: Schedule, reports: list, n: int, g: torch.Generator,
+              budget_ms: float) -> Schedule:
+        """``schedule`` re-targeted at the box ``reports`` (a list of (t [s], tau (3,) [m]) in time
+        order): a report known at trigger time t_r (at most one trigger per ``switch_delay``; the
+        latest report known then wins) re-targets with a switch at t_r + ``switch_delay``, each
+        within ``budget_ms``. Reports that leave the target unchanged trigger nothing; once the
+        next switch would fall after the last safe switch point, later reports are ignored."""
+        cfg = self.config
+        last_trigger, k = -math.inf, 0
+        while k < len(reports):
+            t_trig = on_grid(max(reports[k][0], last_trigger + cfg.switch_delay))
+            while k + 1 < len(reports) and reports[k + 1][0] <= t_trig + 1e-9:
+                k += 1  # the latest report known at the trigger
+            tau = reports[k][1]
+            k += 1
+            if float((tau - schedule.tau).abs().max()) < 1e-9:
+                continue
+            check_target(tau)
+            t_switch = on_grid(t_trig + cfg.switch_delay)
+            if schedule.release_lead > 0.0 and t_switch > schedule.open_command_time - 1e-9:
+                # kept, saying why
+                schedule = self.retarget(schedule, tau, t_switch, n, g, budget_ms, trigger=t_trig)
+                break
+            if t_switch > schedule.last_safe_switch(cfg.safe_switch_margin) + 1e-9:
+                break
+            schedule = self.retarget(schedule, tau, t_switch, n, g, budget_ms, trigger=t_trig)
+            last_trigger = t_trig
+        return schedule

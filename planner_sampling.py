@@ -1,0 +1,132 @@
+"""Sampling and rejection: n latents from the flow p(z | r, h), decoded on a cached grid, kept when
+every constraint row of the robot holds and the predicted landing is within the tolerance.
+
+Part of the online planner (``planner.py`` is the one entry point). This is the paper's RS step
+(Sec. IV-C, DMMFP + TMO + RS): the flow samples, the decoder decodes on ``check_points`` times
+(a cached basis), and a candidate is kept when its constraint rows (``throw_task.row_layout``
+of the robot's safety-margined limits: 46 for the Panda, 52 for the FR3) hold at every one of
+those times and the ball released at its eta lands within ``success_tol``. An azimuth theta is
+served by turning joint 1 (the task is symmetric about the base axis). Each kept candidate's
+release window is estimated (``planner_windows.estimate``) so that the planner can rank them.
+
+The network runs in its own dtype (float32). The rows run eager, through ``torch.compile``
+(``PlannerConfig.compiled``), or as the robot's AOTInductor package (``kernels.Kernels.rows32``).
+
+Units rad, s, m; ``q: (K, L, 7)`` on the check grid ``RejectionSampler.t``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+import dmmp
+import planner_windows
+import robot
+import throw_task as tt
+from planner_types import Candidates, PlannerConfig
+from transitions import check_deadline
+
+
+class RejectionSampler:
+    """Rejection sampling over a trained DMMP for one robot.
+
+    ``model``: a trained :class:`dmmp.DMMP`; ``description``: its robot; ``limits``: the margined
+    limits the rows hold to (``throw_task.solver_limits(description)``); ``kernels``: loaded
+    AOTInductor kernels of that robot, or None. Construction caches the time basis on the check
+    grid and on the 1 kHz grid (network dtype).
+    """
+
+    def __init__(self, model: dmmp.DMMP, description: robot.RobotDescription, limits: robot.Limits,
+                 config: PlannerConfig, kernels: object | None = None):
+        self.model = model
+        self.robot = description
+        self.limits = limits
+        self.config = config
+        self.kernels = kernels
+        T = model.cfg.horizon
+        dtype, device = next(model.parameters()).dtype, next(model.parameters()).device
+        self.t = torch.linspace(0.0, T, config.check_points, dtype=dtype, device=device)
+        self.dense_hz = config.dense_hz
+        self.t_dense = torch.linspace(0.0, T, int(math.ceil(config.dense_hz * T)) + 1, dtype=dtype,
+                                      device=device)
+        self.cache = dmmp.BasisCache(model.decoder, self.t)
+        self.dense_cache = dmmp.BasisCache(model.decoder, self.t_dense)
+
+    def rows(self, d: dmmp.Decoded, theta: float) -> torch.Tensor:
+        """The margined constraint rows ``(B, L, K)`` of decoded trajectories ``d`` (each (B, L, 7)),
+        joint 1 turned by ``theta``."""
+        q = tt.rotate_joint1(d.q, theta) if theta else d.q
+        kernel = self.kernels.rows32 if self.kernels is not None and q.dtype == torch.float32 else None
+        return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, self.robot.model,
+                                    compiled=self.config.compiled, kernel=kernel)
+
+    def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """n latents ``(n, m)`` from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
+        cond = dmmp.DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
+        return self.model.flow.sample(cond, generator=generator, temperature=self.config.temperature)
+
+    def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
+                   deadline: float | None = None) -> Candidates:
+        """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep the feasible ones.
+
+        ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
+        :class:`transitions.OutOfTime` is raised.
+        """
+        tt.TaskSpace().check(tau)
+        tau = tau.to(dtype=self.t.dtype, device=self.t.device)
+        _, theta_t, _ = tt.polar_from_task(tau)
+        theta = float(theta_t)
+        arm = self.robot.model
+        with torch.no_grad():
+            check_deadline(deadline, "sampling")
+            t0 = time.perf_counter()
+            z = self.sample(tau, n, generator)
+            check_deadline(deadline, "decoding")
+            t1 = time.perf_counter()
+            psi = self.model.decoder.psi(z)  # (n, N_b): shared by every decoding below
+            d = self.cache.decode(self.model.decoder, z, psi=psi)
+            check_deadline(deadline, "the rejection check")
+            t2 = time.perf_counter()
+            ok_rows = self.rows(d, theta).amax((1, 2)) <= 0
+            # the release state between the dense cache's 1 kHz samples (no basis network)
+            q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, self.model.decoder, z, d.eta, psi)
+            q_eta = tt.rotate_joint1(q_eta, theta) if theta else q_eta
+            err, crosses = tt.task_error(q_eta, dq_eta, tau.expand(z.shape[0], 3), arm, task_space=None)
+            keep = ok_rows & crosses & (err < self.config.success_tol)
+            t3 = time.perf_counter()
+            window = self.window_estimate(z[keep], d.eta[keep], err[keep], tau, theta, psi=psi[keep])
+            t4 = time.perf_counter()
+        q = d.q[keep]
+        return Candidates(tau=tau, theta=theta, z=z[keep], eta=d.eta[keep], error=err[keep],
+                          q=tt.rotate_joint1(q, theta) if theta else q, n_sampled=n,
+                          ms={"sample": 1e3 * (t1 - t0), "decode": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2),
+                              "window": 1e3 * (t4 - t3)},
+                          window_est=window)
+
+    def window_estimate(self, z: torch.Tensor, eta: torch.Tensor, error: torch.Tensor, tau: torch.Tensor,
+                        theta: float, psi: torch.Tensor | None = None) -> torch.Tensor:
+        """min(early, late) [s] of the release windows of ``z: (K, m)`` released at ``eta: (K,)``
+        (errors ``error: (K,)`` there) for ``tau: (3,)``: (K,); ``planner_windows.estimate`` on the
+        1 kHz basis cache."""
+        return planner_windows.estimate(self.dense_cache, self.model.decoder, z, eta, error, tau, theta,
+                                        self.robot.model, self.config, self.dense_hz, psi=psi)
+
+    def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
+        """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits,
+        network dtype): what a candidate must pass before a transition into it is computed."""
+        k = int(math.floor(t_from * self.dense_hz + 1e-9))
+        with torch.no_grad():
+            d = self.dense_cache.decode(self.model.decoder, z, rows=slice(k, None))
+            return bool(self.rows(d, theta).amax() <= 0)
+
+
+def ranking(c: Candidates, prefer_wide_windows: bool) -> torch.Tensor:
+    """Rows of ``c`` in the order they are tried: the widest estimated window first
+    (``prefer_wide_windows``), ties (and without it, all) by predicted error."""
+    order = torch.argsort(c.error)
+    if prefer_wide_windows and c.window_est is not None:
+        order = order[torch.argsort(-c.window_est[order], stable=True)]
+    return order
