@@ -119,21 +119,29 @@ def _example(dtype: torch.dtype, dof: int, n: int = 64) -> tuple:
     return tuple(0.3 * torch.randn(dof, n, generator=g, dtype=dtype) for _ in range(4))
 
 
+def export(description: RobotDescription, key: str) -> torch.export.ExportedProgram:
+    """The traced program of kernel ``key`` ("rows32" or "report64") of ``description``, for any
+    number of states: what a build compiles (its ``.module()`` runs it uncompiled)."""
+    limits, model = tt.solver_limits(description), description.model
+    module, dtype = {"rows32": (_Rows(limits, model), torch.float32),
+                     "report64": (_Report(limits, description.limits, model), torch.float64)}[key]
+    n = torch.export.Dim("N", min=2, max=10_000_000)
+    robot.build_constants(model, dtype, torch.device("cpu"))  # outside the trace
+    shapes = tuple({1: n} for _ in range(4))
+    return torch.export.export(module, _example(dtype, description.dof), dynamic_shapes=shapes)
+
+
 def _build_here(description: RobotDescription, folder: str) -> dict:
     """Export and compile both kernels of ``description`` into its folder under ``folder``, in this
     process; returns the manifest."""
     where = robot_folder(description, folder)
     os.makedirs(where, exist_ok=True)
-    limits, nominal, model = tt.solver_limits(description), description.limits, description.model
+    limits = tt.solver_limits(description)
     stamp = fingerprint(description)  # of the sources as the build starts
-    n = torch.export.Dim("N", min=2, max=10_000_000)
-    shapes = tuple({1: n} for _ in range(4))
     timings = {}
-    for key, module, dtype in (("rows32", _Rows(limits, model), torch.float32),
-                               ("report64", _Report(limits, nominal, model), torch.float64)):
+    for key in ("rows32", "report64"):
         t0 = time.perf_counter()
-        robot.build_constants(model, dtype, torch.device("cpu"))  # outside the trace
-        exported = torch.export.export(module, _example(dtype, description.dof), dynamic_shapes=shapes)
+        exported = export(description, key)
         tmp = os.path.join(where, "tmp-" + FILES[key])  # aoti wants a .pt2 name
         try:
             torch._inductor.aoti_compile_and_package(exported, package_path=tmp)

@@ -14,7 +14,7 @@ Units rad, m, s, N m; world frame = robot base, z up, gravity -z. The arm is kin
 joints are reset to the logged state (cubic Hermite interpolation onto the 1 kHz physics clock
 when the log has another rate) at every physics tick, the fingers stay closed, and nothing in
 the world moves by itself. At the release time of the last plan a ball leaves PyBullet's TCP
-(the hand frame moved ``tcp_d`` = 0.1034 m along its z, libfranka's F_T_EE, not
+(the hand frame moved ``tcp_d`` of the description along its z, libfranka's F_T_EE, not
 ``panda_grasptarget``) with PyBullet's TCP velocity; it collides with nothing and flies, in a
 world of its own at ``ReplayConfig.ball_physics_rate`` (5 kHz), until it comes down through the
 target height (the balls of a claimed release window fly with it). With ``--gui`` the arm's

@@ -60,28 +60,37 @@ def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(bui
         torch.testing.assert_close(torque.T, ref, rtol=0, atol=1e-9)
 
 
-@pytest.mark.slow
-def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions(built, tmp_path):
-    manifest = kernels.build(FR3, built)  # beside the Panda's, in its own folder
+def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
+    # The traced programs a build compiles (the compile itself is the Panda's test's: the same
+    # AOTInductor path, a minute per robot, is not run twice in the suite).
     lim = tt.solver_limits(FR3)
-    assert manifest["rows"] == tt.row_layout(lim).n == 52 and "PVL" in manifest["categories"]
-    k, why = kernels.load(FR3, built)
-    assert why is None and (k.robot, k.robot_fingerprint) == ("fr3", FR3.fingerprint())
+    assert tt.row_layout(lim).n == 52 and "PVL" in tt.row_layout(lim).categories
+    rows32, report64 = (kernels.export(FR3, key).module() for key in ("rows32", "report64"))
     for n in (2, 501):
         s32 = _states(n, torch.float32, n, FR3.limits)
-        got = k.rows32(*s32)
+        got = rows32(*s32)
         assert got.shape == (52, n)
         torch.testing.assert_close(got, tt.constraint_rows(*s32, lim, FR3.model), rtol=1e-5, atol=2e-5)
         s64 = _states(n, torch.float64, n + 1, FR3.limits)
-        rows, worst, torque = k.report64(*s64)
+        rows, worst, torque = report64(*s64)
         want = tt.state_report_rows(*s64, lim, FR3.limits, FR3.model)
         assert rows.shape == (52, n) and worst.shape == (9,)
         torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
         torch.testing.assert_close(worst, want[1], rtol=0, atol=1e-10)
-    # two robots' packages in one folder: each loads by name, and none without a name
-    k, why = kernels.load(None, built)
+
+
+def test_two_robots_packages_in_one_folder_load_by_name_and_none_is_guessed(built, tmp_path):
+    import shutil
+
+    folder = tmp_path / "kernels"
+    shutil.copytree(kernels.robot_folder(PANDA, built), kernels.robot_folder(PANDA, str(folder)))
+    # A second robot's package beside it (a copy of the Panda's files under the FR3's name).
+    shutil.copytree(kernels.robot_folder(PANDA, built), kernels.robot_folder(FR3, str(folder)))
+    k, why = kernels.load(None, str(folder))
     assert k is None and "several robots" in why and "fr3, panda" in why
-    assert kernels.load(PANDA, built)[0].robot == "panda"
+    assert kernels.load(PANDA, str(folder))[0].robot == "panda"
+    k, why = kernels.load(FR3, str(folder))  # the copied manifest names the Panda: refused
+    assert k is None and "panda" in why and "fr3" in why
 
 
 @pytest.mark.slow
