@@ -232,6 +232,6 @@ class RobotDescription:
         text = repr((self.name, self.model, self.limits, self.ready, self.joint_names))
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
-    def with_limits(self, **changes) -> RobotDescription:
+    def with_limits(self, **changes: object) -> RobotDescription:
         """The same robot with some limit fields replaced (e.g. ``v_max=2.0``)."""
         return replace(self, limits=replace(self.limits, **changes))

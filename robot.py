@@ -302,7 +302,7 @@ def jacobian(q: torch.Tensor, model: ArmModel, frame: str = "tcp") -> torch.Tens
     return J.permute(2, 1, 0).reshape(*kin.batch_shape, 6, model.dof)
 
 
-def tcp_velocity(q: torch.Tensor, dq: torch.Tensor, model: ArmModel):
+def tcp_velocity(q: torch.Tensor, dq: torch.Tensor, model: ArmModel) -> tuple[torch.Tensor, torch.Tensor]:
     """TCP ``(v (..., 3) [m/s], w (..., 3) [rad/s])`` for ``q, dq: (..., 7)``."""
     check_same_shape(q, ("dq", dq))
     return frame_velocity(forward_kinematics(q, model), dq, "tcp")
@@ -428,7 +428,7 @@ def _capsule_points(kin: Kinematics, model: ArmModel) -> tuple[torch.Tensor, tor
     return torch.stack(ends[0]), torch.stack(ends[1])
 
 
-def capsule_endpoints(kin: Kinematics, model: ArmModel):
+def capsule_endpoints(kin: Kinematics, model: ArmModel) -> tuple[torch.Tensor, torch.Tensor]:
     """World end points ``(A (..., C, 3), B (..., C, 3))`` [m] of the capsules (``model.capsules`` order)."""
     A, B = _capsule_points(kin, model)
     C = A.shape[0]
