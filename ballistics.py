@@ -36,7 +36,8 @@ import spec
 WINDOW_OFFSETS = (0.005, 0.010)
 
 
-def _check_vec3(x: torch.Tensor, name: str) -> torch.Tensor:
+def check_vec3(x: torch.Tensor, name: str) -> torch.Tensor:
+    """Raise a clear ``ValueError`` unless ``x`` is a finite float tensor of shape (..., 3) [m]."""
     if not isinstance(x, torch.Tensor) or not x.is_floating_point():
         raise ValueError(f"{name} must be a float tensor of shape (..., 3)")
     if x.dim() == 0 or x.shape[-1] != 3:
@@ -70,8 +71,8 @@ def crossing(p: torch.Tensor, v: torch.Tensor, h: torch.Tensor | float,
     optimiser is pushed to throw higher. At D = 0 both branches give the same point, so
     the error is continuous across the boundary.
     """
-    _check_vec3(p, "p")
-    _check_vec3(v, "v")
+    check_vec3(p, "p")
+    check_vec3(v, "v")
     h = torch.as_tensor(h, dtype=p.dtype, device=p.device)
     vz = v[..., 2]
     D = vz * vz + 2.0 * gravity * (p[..., 2] - h)
@@ -91,7 +92,7 @@ def landing_error(p: torch.Tensor, v: torch.Tensor, tau: torch.Tensor,
     """Distance (...,) [m] from where a ball released at ``p`` with ``v`` (both (..., 3)) comes
     down through the height of ``tau: (..., 3)`` to ``tau``, and ``crosses`` (...,) bool. Where
     it never comes down the distance is :func:`crossing`'s surrogate and ``crosses`` is False."""
-    _check_vec3(tau, "tau")
+    check_vec3(tau, "tau")
     cross = crossing(p, v, tau[..., 2], gravity)
     err = cross.point - tau
     return torch.sqrt((err * err).sum(-1).clamp_min(1e-18)), cross.crosses

@@ -73,7 +73,7 @@ class TaskSpace:
 
     def check(self, tau: torch.Tensor) -> torch.Tensor:
         """Raise ``ValueError`` unless every target ``tau: (..., 3) [m]`` lies in the task space."""
-        tau = _check_vec3(tau, "tau")
+        tau = ballistics.check_vec3(tau, "tau")
         r = torch.linalg.vector_norm(tau[..., :2], dim=-1)
         h = tau[..., 2]
         tol = self.tolerance
@@ -88,16 +88,6 @@ class TaskSpace:
         return tau
 
 
-def _check_vec3(x: torch.Tensor, name: str) -> torch.Tensor:
-    if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-        raise ValueError(f"{name} must be a float tensor of shape (..., 3)")
-    if x.dim() == 0 or x.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (..., 3) (x, y, z in metres), got {tuple(x.shape)}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return x
-
-
 def task_from_polar(r: torch.Tensor, theta: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """``(r, theta, h)``, each (...,) [m, rad, m] -> ``tau: (..., 3)`` = (r cos theta, r sin theta, h)."""
     return torch.stack([r * torch.cos(theta), r * torch.sin(theta), h], -1)
@@ -105,7 +95,7 @@ def task_from_polar(r: torch.Tensor, theta: torch.Tensor, h: torch.Tensor) -> to
 
 def polar_from_task(tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``tau: (..., 3)`` -> ``(r, theta, h)``, each (...,)."""
-    _check_vec3(tau, "tau")
+    ballistics.check_vec3(tau, "tau")
     return (torch.linalg.vector_norm(tau[..., :2], dim=-1),
             torch.atan2(tau[..., 1], tau[..., 0]), tau[..., 2])
 
@@ -164,7 +154,7 @@ def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, mod
     ``ballistics.crossing`` and ``crosses`` is False. ``task_space=None`` skips the check
     that tau is a served target.
     """
-    _check_vec3(tau, "tau")
+    ballistics.check_vec3(tau, "tau")
     if task_space is not None:
         task_space.check(tau)
     p, v = release_state(q_eta, dq_eta, model)
