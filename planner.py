@@ -4,7 +4,7 @@ Usage (``plan.py`` is the command line over this; ``logwriter.py`` writes what i
 
     import checkpoint_io, kernels, planner
     model, blob = checkpoint_io.load_checkpoint("checkpoints/dmmp.pt")   # model.robot: its robot
-    p = planner.Planner(model, planner.PlannerConfig(), kernels.load()[0])  # load once, ask many times
+    p = planner.Planner(model, planner.PlannerConfig(), kernels.load(model.robot)[0])  # once, ask many
     throw = p.plan(planner.target(1.6, 0.1, theta=0.3), seed=0)
     throw = p.retarget(throw, planner.target(1.8, 0.2, theta=-0.2), at=0.8, seed=1)
 
