@@ -97,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--misses", type=int, default=2,
                     help="consecutive distances with no throw that end a sweep")
     ap.add_argument("--out", default=None, help="default results/reach_<robot>")
+    ap.add_argument("--summarise", action="store_true",
+                    help="only write the .md from the .csv of an earlier (possibly interrupted) run")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.iters < 1 or args.step <= 0:
         print("reach.py: --seeds and --iters must be >= 1, --step > 0", file=sys.stderr)
@@ -104,9 +106,15 @@ def main(argv: list[str] | None = None) -> int:
     desc = robots.get(args.robot)
     out = args.out or os.path.join("results", f"reach_{desc.name}")
     load0 = load_average()
-    rows, edges = [], []
+    if args.summarise:
+        import csv
+
+        with open(out + ".csv", newline="") as f:
+            publish(summary(list(csv.DictReader(f)), desc, args, load0), out + ".md")
+        return 0
+    rows = []
     for h in args.heights:
-        edge, misses, r = None, 0, args.r_min
+        misses, r = 0, args.r_min
         while r <= args.r_max + 1e-9 and misses < args.misses:
             found = {}
             for kind in ("paper", "reach"):
@@ -116,25 +124,45 @@ def main(argv: list[str] | None = None) -> int:
                              "converged": n, "seconds": round(secs, 1)})
                 print(f"r = {r:.2f} h = {h:.2f} {kind}: {n}/{args.seeds} in {secs:.0f} s", flush=True)
             if sum(found.values()):
-                edge, misses = round(r, 3), 0
+                misses = 0
             else:
                 misses += 1
             r += args.step
             write_csv(rows, out + ".csv")  # resumable by reading: every finished (r, h) is on disk
-        bound = ballistic_bound(desc, h)
-        edges.append((h, edge, bound))
-    lines = [f"Measured by `python bench/reach.py {' '.join(sys.argv[1:] if argv is None else argv)}` "
-             f"({desc.name}, fingerprint {desc.fingerprint()}; {args.seeds} starts x 2 initialisations per "
-             f"(r, h), {args.iters} Adam iterations, margined limits, TCP cap "
-             f"{tt.solver_limits(desc).v_max:.2f} m/s at the {desc.limits.cartesian_point}).", "",
-             "| h [m] | farthest r with a throw [m] | ballistic bound [m] | gap [m] |", "|---|---|---|---|"]
-    for h, edge, bound in edges:
-        gap = f"{bound - edge:.2f}" if edge is not None else "-"
-        lines.append(f"| {h} | {edge if edge is not None else 'none'} | {bound:.2f} | {gap} |")
-    lines += ["", f"load average {load0:.2f} before, {load_average():.2f} after (1 min)"]
-    publish("\n".join(lines), out + ".md")
+    publish(summary(rows, desc, args, load0), out + ".md")
     return 0
 
+
+def edges_of(rows: list[dict]) -> dict[float, float | None]:
+    """Per height: the farthest r [m] where any start converged (None where none did)."""
+    out: dict[float, float | None] = {}
+    for row in rows:
+        h, r = float(row["h"]), float(row["r"])
+        out.setdefault(h, None)
+        if int(row["converged"]) and (out[h] is None or r > out[h]):
+            out[h] = r
+    return out
+
+
+def summary(rows: list[dict], desc: robot.RobotDescription, args: argparse.Namespace, load0: float) -> str:
+    """The markdown table of edges against the ballistic bound, with the converged counts per (r, h)."""
+    cmd = " ".join(sys.argv[1:])
+    lines = [f"Measured by `python bench/reach.py {cmd}` ({desc.name}, fingerprint {desc.fingerprint()}; "
+             f"{args.seeds} starts x 2 initialisations per (r, h), {args.iters} Adam iterations, margined "
+             f"limits, TCP cap {tt.solver_limits(desc).v_max:.2f} m/s at the {desc.limits.cartesian_point}).",
+             "", "| h [m] | farthest r with a throw [m] | ballistic bound [m] | gap [m] | converged per r "
+             "(paper + reach starts) |", "|---|---|---|---|---|"]
+    for h, edge in edges_of(rows).items():
+        bound = ballistic_bound(desc, h)
+        counts = {}
+        for row in rows:
+            if float(row["h"]) == h:
+                counts[float(row["r"])] = counts.get(float(row["r"]), 0) + int(row["converged"])
+        per_r = ", ".join(f"{r:g}: {n}" for r, n in sorted(counts.items()))
+        gap = f"{bound - edge:.2f}" if edge is not None else "-"
+        lines.append(f"| {h} | {edge if edge is not None else 'none'} | {bound:.2f} | {gap} | {per_r} |")
+    lines += ["", f"load average {load0:.2f} before, {load_average():.2f} after (1 min)"]
+    return "\n".join(lines)
 
 if __name__ == "__main__":
     raise SystemExit(main())
