@@ -73,6 +73,13 @@ def task_grid(cfg: CollectConfig) -> torch.Tensor:
     return tasks[:cfg.first_tasks] if cfg.first_tasks > 0 else tasks
 
 
+def task_indices(cfg: CollectConfig) -> list[int]:
+    """Indices into :func:`task_grid` of the tasks the robot's task space holds (the FR3's ends at its
+    reach edge, ``RobotDescription.task_space``). A task keeps its grid index, so its seed and its unit
+    do not depend on which others are served."""
+    return torch.nonzero(cfg.description.task_space.contains(task_grid(cfg))).flatten().tolist()
+
+
 def collect_task(task_index: int, tau: torch.Tensor, cfg: CollectConfig,
                  log: Log = print) -> trajopt.ThrowDataset:
     """Run ``cfg.runs_per_task`` optimisations of task ``task_index`` (``tau: (3,)`` [m]) for the robot
@@ -134,12 +141,12 @@ def _same_robot(path: str, data: trajopt.ThrowDataset, description: RobotDescrip
 def pending(cfg: CollectConfig, workdir: str) -> tuple[list[int], list[int]]:
     """(finished, to do) task indices of a collection in ``workdir``; refuses units made with
     other settings. Creates ``<workdir>/units``."""
-    tasks = task_grid(cfg)
+    served = task_indices(cfg)
     os.makedirs(os.path.join(workdir, "units"), exist_ok=True)
-    done = [i for i in range(tasks.shape[0]) if os.path.exists(unit_path(workdir, i))]
+    done = [i for i in served if os.path.exists(unit_path(workdir, i))]
     for i in done:
         load_unit(unit_path(workdir, i), cfg)  # refuse to mix settings
-    return done, [i for i in range(tasks.shape[0]) if i not in done]
+    return done, [i for i in served if i not in done]
 
 
 class Progress:
@@ -181,14 +188,14 @@ def collect(cfg: CollectConfig, workdir: str, log: Log = print) -> None:
 def merge(cfg: CollectConfig, workdir: str, out: str, log: Log = print) -> trajopt.ThrowDataset:
     """Join the finished units of every task into one dataset at ``out``. A file already at ``out``
     that holds another robot's throws is refused (naming both), not overwritten."""
-    tasks = task_grid(cfg)
-    missing = [i for i in range(tasks.shape[0]) if not os.path.exists(unit_path(workdir, i))]
+    served = task_indices(cfg)
+    missing = [i for i in served if not os.path.exists(unit_path(workdir, i))]
     if missing:
         raise ValueError(f"cannot merge: tasks {missing} have no unit in {workdir}/units; "
                          "finish the collection first (python train.py collect, same settings)")
     if os.path.exists(out):
         _same_robot(out, trajopt.ThrowDataset.load(out), cfg.description, "overwriting it")
-    units = [load_unit(unit_path(workdir, i), cfg) for i in range(tasks.shape[0])]
+    units = [load_unit(unit_path(workdir, i), cfg) for i in served]
     data = trajopt.ThrowDataset.concatenate(units, {
         "collect": dataclasses.asdict(cfg), "adam": units[0].config["adam"],
         "curve": units[0].config["curve"], "command": " ".join(sys.argv),
@@ -196,7 +203,7 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log: Log = print) -> trajo
         "dense_points": trajopt.AdamConfig().dense_points})
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     data.save(out)
-    log(f"merge: {len(data)} valid throws of the {data.robot} over {tasks.shape[0]} tasks "
+    log(f"merge: {len(data)} valid throws of the {data.robot} over {len(served)} tasks "
         f"(min {int(data.valid.min())}, max {int(data.valid.max())} per task) -> {out}, "
         f"digest {data.digest()[:16]}")
     return data

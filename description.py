@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+import ballistics
 import spec
 
 CARTESIAN_POINTS = ("wrist", "flange", "tcp")
@@ -35,6 +36,74 @@ class SafetyMargin:
     rate: float = 0.03  # relative shrink of every velocity/acceleration/jerk/torque/Cartesian limit
     position: float = 0.02  # [rad] pulled in from both ends of every joint range
     distance: float = 0.01  # [m] added to the self-distance and floor-clearance minima
+
+
+@dataclass(frozen=True)
+class TaskSpace:
+    """The targets a robot serves (paper Sec. IV): r in [r_min, r_max], h in [h_min, h_max], and r no
+    farther than :attr:`edge` where one was measured.
+
+    ``edge`` holds (h [m], r [m]) pairs, sorted by h: the farthest r at which trajectory optimisation
+    found a throw under every limit of the robot (``bench/reach.py``); between two heights the edge
+    is linear. ``binding`` names the limit that ends the space there, for the refusal message.
+    """
+
+    r_min: float = 1.1  # [m] horizontal distance of the box from the base axis
+    r_max: float = 2.0  # [m]
+    h_min: float = 0.0  # [m] box height
+    h_max: float = 0.3  # [m]
+    tolerance: float = 1e-6  # [m] slack on the bounds for rounding
+    edge: tuple = ()  # ((h, r_edge), ...) [m]: the measured edge of the robot's reach; () = none
+    binding: str = ""  # the limit that binds at the edge
+    source: str = ""  # how the edge was measured
+
+    def r_edge(self, h: torch.Tensor) -> torch.Tensor:
+        """The farthest served r [m] at heights ``h: (...,)`` [m]: ``r_max``, or the edge below it."""
+        h = torch.as_tensor(h, dtype=torch.float64)
+        if not self.edge:
+            return torch.full_like(h, self.r_max)
+        hs = torch.tensor([e[0] for e in self.edge], dtype=torch.float64)
+        rs = torch.tensor([e[1] for e in self.edge], dtype=torch.float64)
+        x = h.clamp(float(hs[0]), float(hs[-1]))
+        j = (torch.searchsorted(hs, x.contiguous(), right=True) - 1).clamp(0, max(len(hs) - 2, 0))
+        if len(hs) == 1:
+            return torch.full_like(h, float(rs[0])).clamp(max=self.r_max)
+        w = (x - hs[j]) / (hs[j + 1] - hs[j])
+        return (rs[j] + w * (rs[j + 1] - rs[j])).clamp(max=self.r_max)
+
+    def contains(self, tau: torch.Tensor) -> torch.Tensor:
+        """Which targets ``tau: (..., 3)`` [m] lie in the space: a bool tensor (...,)."""
+        r = torch.linalg.vector_norm(tau[..., :2], dim=-1).double()
+        h = tau[..., 2].double()
+        tol = self.tolerance
+        return ((r >= self.r_min - tol) & (r <= self.r_edge(h) + tol)
+                & (h >= self.h_min - tol) & (h <= self.h_max + tol))
+
+    def describe(self) -> str:
+        """The served space in words, e.g. for an error message."""
+        text = f"r in [{self.r_min}, {self.r_max}] m, h in [{self.h_min}, {self.h_max}] m, any theta"
+        if self.edge:
+            pts = ", ".join(f"{r:g} m at h = {h:g}" for h, r in self.edge)
+            text += f"; r at most the reach edge ({pts}; linear between)"
+            if self.binding:
+                text += f", where {self.binding} binds"
+        return text
+
+    def check(self, tau: torch.Tensor) -> torch.Tensor:
+        """Raise ``ValueError`` unless every target ``tau: (..., 3) [m]`` lies in the task space."""
+        tau = ballistics.check_vec3(tau, "tau")
+        ok = self.contains(tau)
+        if not bool(ok.all()):
+            i = int(torch.nonzero(~ok.reshape(-1))[0])
+            r = float(torch.linalg.vector_norm(tau[..., :2], dim=-1).reshape(-1)[i])
+            h = float(tau[..., 2].reshape(-1)[i])
+            beyond = ""
+            if self.edge and self.r_min <= r <= self.r_max and self.h_min <= h <= self.h_max:
+                beyond = (f" (beyond the reach edge: {float(self.r_edge(torch.tensor(h))):.3g} m at this "
+                          f"height{', where ' + self.binding + ' binds' if self.binding else ''})")
+            raise ValueError(f"target outside the task space: r = {r:.4g} m, h = {h:.4g} m{beyond}; "
+                             f"served: {self.describe()}")
+        return tau
 
 
 @dataclass(frozen=True)
@@ -214,6 +283,7 @@ class RobotDescription:
     stock_tcp_speed: float | None = None
     stock_tcp_speed_source: str = ""  # where that number comes from, and how sure it is
     notes: str = ""  # what a user should know about these limits
+    task_space: TaskSpace = TaskSpace()  # the targets it serves (a measurement, not in the fingerprint)
 
     def __post_init__(self):
         dof = self.model.dof

@@ -31,6 +31,11 @@ measured TCP speed against ``RobotDescription.stock_tcp_speed`` (informational f
 whose judged limit is the paper's doubled wrist limit; for the FR3 it is the ``tcp speed``
 check itself).
 
+An execution log (``execute.py``'s record of a run on the arm, ``execlog.py``) is also judged from
+what the robot measured (``replay_measured.py``): the run reached its end with no reflex, the
+tracking error, and the ball's landing from the measured TCP state at the instant the fingers
+parted (from the gripper's measured width; else at the planned release), beside the planned one.
+
 Exit codes: 0 = the ball lands within ``spec.SUCCESS_TOLERANCE`` (0.04 m) and every check
 holds; 1 = a check fails (the report says which, where and by how much: the joint, the limit
 and the time); 2 = the file is missing, unreadable, truncated, not MCAP or not a plan log, its
@@ -48,6 +53,8 @@ import sys
 
 import numpy as np
 
+import execlog
+import replay_measured
 import robot
 import robots
 import spec
@@ -97,7 +104,12 @@ def replay(log: Log, gui: bool = False, config: ReplayConfig = ReplayConfig(),
     plan = log.plans[-1]
     error = None if m.landing is None else float(np.linalg.norm(m.landing[:2] - np.array(plan.target[:2])))
     t = log.t
-    return Report(file=log.path, checks=judge(log, m, judged, config), landing_error_m=error,
+    checks, executed = judge(log, m, judged, config), None
+    ex = execlog.read_execution(log.path) if log.path and os.path.exists(log.path) else None
+    if ex is not None:  # an execution log (execute.py): judge what the robot measured too
+        executed = replay_measured.judge_execution(log, ex, judged)
+        checks += replay_measured.execution_checks(executed, judged)
+    return Report(file=log.path, checks=checks, landing_error_m=error, execution=executed,
                   landing_point=None if m.landing is None else tuple(float(x) for x in m.landing),
                   predicted_landing=tuple(plan.predicted_landing), release_time=plan.release_time,
                   duration=float(t[-1]), rate=(t.shape[0] - 1) / float(t[-1] - t[0]), pair_minima=m.pair_min,

@@ -160,6 +160,7 @@ class Report:
     log_robot: str = ""  # the robot the log was written for
     robot_notes: tuple = ()  # how the robot was decided: an old log, --robot, an edited description
     stock_arm: StockArm | None = None  # None where the stock arm's bound is not known
+    execution: object | None = None  # replay_measured.ExecutionReport of an execution log, else None
 
     @property
     def ok(self) -> bool:
@@ -184,7 +185,8 @@ class Report:
                 "landing_vs_predicted_m": self.landing_vs_predicted_m, "release_time": self.release_time,
                 "checks": [c.to_json() for c in self.checks],
                 "pair_minima": {k: {"distance": d, "time": t} for k, (d, t) in self.pair_minima.items()},
-                "stock_arm": None if self.stock_arm is None else self.stock_arm.to_json()}
+                "stock_arm": None if self.stock_arm is None else self.stock_arm.to_json(),
+                "execution": None if self.execution is None else self.execution.to_json()}
 
     def table(self) -> str:
         """A readable report."""
@@ -214,6 +216,10 @@ class Report:
             lines.append(f"landing: {self.landing_error_m:.4f} m from the target in PyBullet; "
                          f"{self.landing_vs_predicted_m:.4f} m from the plan's predicted landing")
         lines.append(self.stock_arm_line())
+        if self.execution is not None:
+            import replay_measured
+
+            lines.append(replay_measured.describe(self.execution))
         if self.ok:
             lines.append("RESULT: OK")
         else:

@@ -40,10 +40,10 @@ import torch
 
 # The description types live in description.py; every physics function here takes them, so they
 # are re-exported under this module's name (robot.ArmModel, robot.Limits, ...).
-from description import (CARTESIAN_POINTS, ArmModel, Limits, RobotDescription, SafetyMargin,
+from description import (CARTESIAN_POINTS, ArmModel, Limits, RobotDescription, SafetyMargin, TaskSpace,
                          inertia_matrix)
 
-__all__ = ["CARTESIAN_POINTS", "ArmModel", "Limits", "RobotDescription", "SafetyMargin"]
+__all__ = ["CARTESIAN_POINTS", "ArmModel", "Limits", "RobotDescription", "SafetyMargin", "TaskSpace"]
 
 FRAMES = ("link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7",
           "flange", "hand", "tcp")

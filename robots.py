@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import sys
 
-from description import ArmModel, Limits, RobotDescription
+from description import ArmModel, Limits, RobotDescription, TaskSpace
 
 # --------------------------------------------------------------------------------------
 # What both arms share: modified DH (SPEC section 1), the Franka Hand (section 3), the
@@ -166,6 +166,13 @@ FR3 = RobotDescription(
         "as franka-sim 1.1.7 reproduces it (MEASURED_CARTESIAN_VELOCITY_LIMIT)"),
     notes=("Every limit here is one the FR3's controller enforces; the cap on the measured TCP speed is "
            "planned as a constraint row."),
+    # Where trajectory optimisation finds FR3 throws under every limit above (results/reach_fr3.md,
+    # bench/reach.py: 20 starts x 2 initialisations per (r, h)). Under its joint limits alone the FR3
+    # throws the whole 2 m; the cap on the measured TCP speed ends its reach here.
+    task_space=TaskSpace(
+        edge=((0.0, 1.7), (0.15, 1.6), (0.3, 1.5)),
+        binding="the cap on the measured TCP speed (3.0 m/s, planned with a margin)",
+        source="results/reach_fr3.md (bench/reach.py --robot fr3)"),
 )
 
 DESCRIPTIONS = {d.name: d for d in (PANDA, FR3)}

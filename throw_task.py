@@ -61,31 +61,7 @@ _POINT_FRAME = {"wrist": "link7", "flange": "flange", "tcp": "tcp"}
 # --------------------------------------------------------------------------------------
 # Task space
 # --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class TaskSpace:
-    """The targets the model serves (paper Sec. IV): r in [r_min, r_max], h in [h_min, h_max]."""
-
-    r_min: float = 1.1  # [m] horizontal distance of the box from the base axis
-    r_max: float = 2.0  # [m]
-    h_min: float = 0.0  # [m] box height
-    h_max: float = 0.3  # [m]
-    tolerance: float = 1e-6  # [m] slack on the bounds for rounding
-
-    def check(self, tau: torch.Tensor) -> torch.Tensor:
-        """Raise ``ValueError`` unless every target ``tau: (..., 3) [m]`` lies in the task space."""
-        tau = ballistics.check_vec3(tau, "tau")
-        r = torch.linalg.vector_norm(tau[..., :2], dim=-1)
-        h = tau[..., 2]
-        tol = self.tolerance
-        bad_r = (r < self.r_min - tol) | (r > self.r_max + tol)
-        bad_h = (h < self.h_min - tol) | (h > self.h_max + tol)
-        if bool(bad_r.any()) or bool(bad_h.any()):
-            i = int(torch.nonzero((bad_r | bad_h).reshape(-1))[0])
-            raise ValueError(
-                f"target outside the task space: r = {float(r.reshape(-1)[i]):.4g} m, "
-                f"h = {float(h.reshape(-1)[i]):.4g} m; served: r in [{self.r_min}, {self.r_max}] m, "
-                f"h in [{self.h_min}, {self.h_max}] m, any theta")
-        return tau
+TaskSpace = robot.TaskSpace  # the targets a robot serves (description.py; each robot's in robots.py)
 
 
 def task_from_polar(r: torch.Tensor, theta: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
@@ -100,18 +76,24 @@ def polar_from_task(tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
             torch.atan2(tau[..., 1], tau[..., 0]), tau[..., 2])
 
 
-def seen_tasks(dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """The 40 training tasks T_s (SPEC section 5): r in 1.1..2.0 (0.1) x h in 0..0.3 (0.1). (40, 3)."""
+def seen_tasks(dtype: torch.dtype = torch.float64, space: TaskSpace | None = None) -> torch.Tensor:
+    """The 40 training tasks T_s (SPEC section 5): r in 1.1..2.0 (0.1) x h in 0..0.3 (0.1). (40, 3);
+    with ``space``, only those inside it (a robot's ``task_space``), in the same order."""
     r = torch.tensor([1.1 + 0.1 * i for i in range(10)], dtype=dtype)
     h = torch.tensor([0.1 * j for j in range(4)], dtype=dtype)
-    return _grid(r, h)
+    return _inside(_grid(r, h), space)
 
 
-def unseen_tasks(dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """The 27 test tasks: r in 1.15..1.95 (0.1) x h in {0.05, 0.15, 0.25}. (27, 3)."""
+def unseen_tasks(dtype: torch.dtype = torch.float64, space: TaskSpace | None = None) -> torch.Tensor:
+    """The 27 test tasks: r in 1.15..1.95 (0.1) x h in {0.05, 0.15, 0.25}. (27, 3); with ``space``, only
+    those inside it."""
     r = torch.tensor([1.15 + 0.1 * i for i in range(9)], dtype=dtype)
     h = torch.tensor([0.05, 0.15, 0.25], dtype=dtype)
-    return _grid(r, h)
+    return _inside(_grid(r, h), space)
+
+
+def _inside(tasks: torch.Tensor, space: TaskSpace | None) -> torch.Tensor:
+    return tasks if space is None else tasks[space.contains(tasks)]
 
 
 def _grid(r: torch.Tensor, h: torch.Tensor) -> torch.Tensor:

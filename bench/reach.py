@@ -19,6 +19,7 @@ ignores whether the arm can move that fast in that direction there, so it is an 
 Run:
     python bench/reach.py --robot fr3                      # 20 seeds x 2 initialisations per (r, h)
     python bench/reach.py --robot fr3 --seeds 4 --iters 500 --heights 0.0   # a smoke run
+    python bench/reach.py --robot fr3 --append --heights 0.0 --r-min 1.75 --r-max 1.75   # one more r
 Writes results/reach_<robot>.md and .csv. Units: m, s. Paper Sec. IV (the task space).
 """
 
@@ -97,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--misses", type=int, default=2,
                     help="consecutive distances with no throw that end a sweep")
     ap.add_argument("--out", default=None, help="default results/reach_<robot>")
+    ap.add_argument("--append", action="store_true",
+                    help="keep the rows of the .csv of an earlier run and compute only the (r, h) it lacks")
     ap.add_argument("--summarise", action="store_true",
                     help="only write the .md from the .csv of an earlier (possibly interrupted) run")
     args = ap.parse_args(argv)
@@ -113,11 +116,20 @@ def main(argv: list[str] | None = None) -> int:
             publish(summary(list(csv.DictReader(f)), desc, args, load0), out + ".md")
         return 0
     rows = []
+    if args.append and os.path.exists(out + ".csv"):
+        import csv
+
+        with open(out + ".csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+    done = {(round(float(row["r"]), 3), float(row["h"]), row["init"]): int(row["converged"]) for row in rows}
     for h in args.heights:
         misses, r = 0, args.r_min
         while r <= args.r_max + 1e-9 and misses < args.misses:
             found = {}
             for kind in ("paper", "reach"):
+                if (round(r, 3), h, kind) in done:
+                    found[kind] = done[(round(r, 3), h, kind)]
+                    continue
                 n, secs = solve(desc, round(r, 3), h, args.seeds, args.iters, kind)
                 found[kind] = n
                 rows.append({"robot": desc.name, "r": round(r, 3), "h": h, "init": kind, "seeds": args.seeds,

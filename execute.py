@@ -1,0 +1,737 @@
+"""Run a plan log on a Franka arm through libfranka: pre-check, approach, the 1 kHz throw, the record.
+
+The same command runs a log on a real FR3 and on the simulator (``python simenv.py serve``)::
+
+    python execute.py runs/plan.mcap --robot-ip 127.0.0.1        # franka-sim on this machine
+    python execute.py runs/plan.mcap --robot-ip 172.16.0.2       # a real FR3 (its FCI address)
+    python execute.py runs/plan.mcap --robot-ip 127.0.0.1 --no-precheck   # let the robot judge
+
+What it does (SPEC section 7, 8, 9):
+
+1. **Pre-check, before any motion.** The log is judged against the connected robot's nominal
+   limits as its controller will see the stream (``replay_checks.robot_ready_checks``: the rate,
+   rest at both ends, backward-differenced velocity with the FR3's position-based rule,
+   acceleration and jerk; plus the joint range, the logged torques and the analytic TCP speed
+   against the arm's cap on the measured TCP speed). A plan made for another robot is refused
+   (exit 4); a limit broken is refused naming the joint, the limit and the time (exit 1).
+2. **The approach.** From where the arm stands to the log's first configuration, rest to rest,
+   jerk-limited and time-synchronised by Ruckig within ``--approach-scale`` of the margined
+   limits; the sampled approach is held to the same controller checks before it is sent.
+3. **The throw.** The log's positions, one per 1 kHz cycle, through joint position control
+   (``start_joint_position_control``, joint impedance). The sample sent follows the robot's own
+   clock: a lost cycle advances it, as libfranka's examples do. The gripper's open command
+   (``Gripper.move``, which blocks) is sent from a thread of its own at the plan's
+   ``open_command_time``; another thread polls the gripper's width.
+4. **The record.** An execution log (``execlog.py``): the plan's records copied, plus
+   ``/measured_joint_states`` at every cycle and ``/measured_gripper``. The plan log is never
+   changed. Judge it with ``python replay.py OUT``: the measured trajectory's tracking error and
+   its landing from the measured release state.
+5. **A reflex** (libfranka's ``ControlException``) is reported with the robot's error name, the
+   cycle and the sample; nothing more is sent (exit 5). **Ctrl-C** brings the arm to rest along
+   a jerk-limited stop (Ruckig, velocity target 0) streamed through libfranka, then ends the
+   motion (exit 130); it never abandons the loop with the arm moving.
+
+The arm's EE frame is set to the Franka Hand's TCP (``set_EE``) when the robot reports a bare
+flange (franka-sim; a real arm whose Desk knows the hand already reports it), so that the speed
+its safety controller watches is the TCP's.
+
+Robots: the FR3 through ``pylibfranka`` (libfranka 0.21). The Panda needs libfranka 0.9.x, which
+PyPI ``panda-python`` bundles (``panda_py.libfranka``); where it is installed, the Panda is driven
+through the same streaming code. No public simulator speaks the Panda's protocol, so that path
+is untested here.
+
+Exit codes: 0 the throw ran to its end; 1 the pre-check refused the log; 2 bad input (file,
+arguments); 4 the log is for another robot; 5 the robot aborted the motion (a reflex; its name is
+printed); 7 no connection to the robot (or its gripper); 130 stopped by Ctrl-C.
+
+Units rad, rad/s, m, s, N m; the timeline is the plan log's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import importlib
+import math
+import os
+import re
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import execlog
+import robot
+import robots
+import throw_task as tt
+from planlog import Log, LogError, read_log
+from replay_checks import CheckResult, joint_check, position_check, robot_ready_checks
+
+RATE = 1000.0  # [Hz] the control rate
+BALL_WIDTH = 0.04  # [m] the fingers' width holding the ball (its diameter, planlog.BALL_RADIUS x 2)
+OPEN_WIDTH = 0.08  # [m] the Franka Hand fully open
+GRIPPER_SPEED = 0.1  # [m/s] the Franka Hand's fastest
+OPEN_NOTICE = 0.1  # [s] the gripper process learns the open command's host time this far ahead
+OPEN_QUIET = 0.04  # [s] ... and stops polling this long before it (a poll blocks up to ~17 ms)
+SETTLE = 0.5  # [s] standing at the first configuration before the throw, and at the end after it
+EXIT_OK, EXIT_PRECHECK, EXIT_INPUT, EXIT_ROBOT, EXIT_REFLEX, EXIT_CONNECT, EXIT_STOPPED = (
+    0,
+    1,
+    2,
+    4,
+    5,
+    7,
+    130,
+)
+
+
+# --------------------------------------------------------------------------------------
+# Before any motion
+# --------------------------------------------------------------------------------------
+def precheck(log: Log, description: robot.RobotDescription) -> list[CheckResult]:
+    """The checks of ``log`` against the nominal limits of ``description`` (the connected robot), as its
+    controller will see the stream. Each failed one names the joint, the limit and the time."""
+    import torch
+
+    limits, names = description.limits, description.joint_names
+    checks = [position_check(log.q, limits, log.t, names)]
+    checks += robot_ready_checks(log.t, log.q, log.dq, log.ddq, description)
+    checks.append(
+        joint_check(
+            "logged torque", log.effort, limits.torque_max, log.t, names, "N m", "the log's effort column"
+        )
+    )
+    if description.stock_tcp_speed is not None:
+        q = torch.tensor(log.q)
+        J = robot.jacobian(q, description.model, "tcp")[:, :3]
+        speed = torch.linalg.vector_norm(torch.einsum("lij,lj->li", J, torch.tensor(log.dq)), dim=-1).numpy()
+        k = int(np.argmax(speed))
+        checks.append(
+            CheckResult(
+                "tcp speed",
+                bool(speed[k] <= description.stock_tcp_speed),
+                float(speed[k]),
+                float(description.stock_tcp_speed),
+                "<=",
+                "m/s",
+                float(log.t[k]),
+                "tcp",
+                "the arm's cap on the measured TCP speed (a reflex above it)",
+            )
+        )
+    return checks
+
+
+def describe_failures(checks: list[CheckResult]) -> list[str]:
+    """One line per failed check: name, worst value, limit, where and when."""
+    out = []
+    for c in checks:
+        if not c.ok:
+            when = f" at {c.time:.3f} s" if c.time is not None else ""
+            out.append(
+                f"{c.name}: {c.worst:.4g} {c.unit} against {c.sense} {c.limit:.4g} {c.unit}{when}, {c.where}"
+            )
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# The approach and the command stream
+# --------------------------------------------------------------------------------------
+def approach(
+    q_from: np.ndarray, q_to: np.ndarray, description: robot.RobotDescription, scale: float = 0.3
+) -> np.ndarray:
+    """Rest-to-rest, jerk-limited positions ``(A, J)`` [rad] at 1 kHz from ``q_from: (J,)`` to ``q_to: (J,)``
+    (Ruckig, all joints synchronised) within ``scale`` x the robot's margined velocity, acceleration
+    and jerk limits; the first row is ``q_from``, the last ``q_to``."""
+    from ruckig import InputParameter, Result, Ruckig, Trajectory
+
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"the approach scale must be in (0, 1], got {scale}")
+    limits = tt.solver_limits(description)
+    dof = description.dof
+    otg, inp, traj = Ruckig(dof), InputParameter(dof), Trajectory(dof)
+    inp.current_position, inp.target_position = list(map(float, q_from)), list(map(float, q_to))
+    inp.current_velocity = inp.current_acceleration = [0.0] * dof
+    inp.target_velocity = inp.target_acceleration = [0.0] * dof
+    inp.max_velocity = list(scale * np.asarray(limits.dq_max))
+    inp.max_acceleration = list(scale * np.asarray(limits.ddq_max))
+    inp.max_jerk = list(scale * np.asarray(limits.dddq_max))
+    result = otg.calculate(inp, traj)
+    if result not in (Result.Working, Result.Finished):
+        raise ValueError(
+            f"Ruckig found no approach from {np.round(q_from, 4)} to {np.round(q_to, 4)}: {result}"
+        )
+    n = int(math.ceil(traj.duration * RATE))
+    q = np.array([traj.at_time(k / RATE)[0] for k in range(n)] + [list(q_to)], dtype=np.float64)
+    q[0], q[-1] = q_from, q_to
+    return q
+
+
+def stop_trajectory(
+    q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, description: robot.RobotDescription
+) -> np.ndarray:
+    """Positions ``(S, J)`` [rad] at 1 kHz that bring the commanded state (``q, dq, ddq: (J,)``) to rest
+    as fast as the margined velocity, acceleration and jerk limits allow (Ruckig, velocity control)."""
+    from ruckig import ControlInterface, InputParameter, Ruckig, Trajectory
+
+    limits = tt.solver_limits(description)
+    dof = description.dof
+    otg, inp, traj = Ruckig(dof), InputParameter(dof), Trajectory(dof)
+    inp.control_interface = ControlInterface.Velocity
+    inp.current_position, inp.current_velocity = list(map(float, q)), list(map(float, dq))
+    inp.current_acceleration = list(
+        map(float, np.clip(ddq, -np.asarray(limits.ddq_max), np.asarray(limits.ddq_max)))
+    )
+    inp.target_velocity = inp.target_acceleration = [0.0] * dof
+    inp.max_velocity = list(limits.dq_max)
+    inp.max_acceleration, inp.max_jerk = list(limits.ddq_max), list(limits.dddq_max)
+    otg.calculate(inp, traj)
+    n = int(math.ceil(traj.duration * RATE)) + 1
+    return np.array([traj.at_time(k / RATE)[0] for k in range(1, n + 1)], dtype=np.float64)
+
+
+@dataclass
+class Stream:
+    """The whole command of one run: ``q: (N, J)`` [rad], one row per 1 kHz cycle."""
+
+    q: np.ndarray
+    throw_start: int  # row of the log's first sample
+    throw_samples: int  # L, the log's samples
+    open_row: int | None  # row at which the gripper's open command goes out (None: no gripper command)
+
+    def phase(self, k: int) -> str:
+        """Where row ``k`` lies: approach, throw (with its plan sample and time) or settle."""
+        if k < self.throw_start:
+            return f"approach or settling, cycle row {k} of the stream, before the throw"
+        j = k - self.throw_start
+        if j < self.throw_samples:
+            return f"throw sample {j} (t = {j / RATE:.3f} s on the plan's timeline)"
+        return f"after the throw ({(j - self.throw_samples + 1) / RATE:.3f} s into the final stand)"
+
+
+def command_stream(
+    log: Log, q_start: np.ndarray, description: robot.RobotDescription, approach_scale: float = 0.3
+) -> Stream:
+    """Approach from ``q_start: (J,)``, stand :data:`SETTLE`, the log, stand :data:`SETTLE`."""
+    a = approach(q_start, log.q[0], description, approach_scale)
+    settle = int(SETTLE * RATE)
+    q = np.concatenate([a, np.repeat(log.q[:1], settle, 0), log.q, np.repeat(log.q[-1:], settle, 0)])
+    start = a.shape[0] + settle
+    pm = log.plans[-1]
+    open_time = pm.open_command_time if pm.open_command_time is not None else pm.release_time
+    return Stream(
+        q=q, throw_start=start, throw_samples=log.q.shape[0], open_row=start + int(round(open_time * RATE))
+    )
+
+
+# --------------------------------------------------------------------------------------
+# The robot
+# --------------------------------------------------------------------------------------
+class Backend:
+    """The libfranka binding of one robot: ``pylibfranka`` (FR3, libfranka 0.21) or ``panda_py.libfranka``
+    (Panda, libfranka 0.9.2). Its attributes are the binding's own classes."""
+
+    def __init__(self, description: robot.RobotDescription) -> None:
+        self.name = description.name
+        if description.name == "fr3":
+            import pylibfranka as lib
+
+            self.lib, self.version = lib, _version("pylibfranka")
+        elif description.name == "panda":
+            try:
+                from panda_py import libfranka as lib  # type: ignore[import-not-found]
+            except ImportError:
+                raise ImportError(
+                    "the Panda needs libfranka 0.9.x: pip install panda-python (it bundles "
+                    "panda_py.libfranka); pylibfranka speaks only to the FR3"
+                ) from None
+            self.lib, self.version = lib, _version("panda-python")
+        else:
+            raise ValueError(f"no libfranka binding known for the {description.name}")
+        self.ControlException = self.lib.ControlException
+
+    def connect(self, ip: str, realtime: bool) -> object:
+        """A connected ``Robot`` (``realtime``: demand a real-time kernel, as libfranka does by default)."""
+        cfg = self.lib.RealtimeConfig.kEnforce if realtime else self.lib.RealtimeConfig.kIgnore
+        return self.lib.Robot(ip, cfg)
+
+    def gripper(self, ip: str) -> object:
+        return self.lib.Gripper(ip)
+
+    def joint_positions(self, q: list, finished: bool = False) -> object:
+        cmd = self.lib.JointPositions(q)
+        if finished:
+            cmd.motion_finished = True
+        return cmd
+
+    def start(self, arm: object) -> object:
+        return arm.start_joint_position_control(self.lib.ControllerMode.JointImpedance)
+
+
+def _version(dist: str) -> str:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def tcp_transform(model: robot.ArmModel) -> list:
+    """The flange -> TCP transform of the Franka Hand as libfranka's ``F_T_EE``: 16 floats, column-major."""
+    c, s = math.cos(model.hand_yaw), math.sin(model.hand_yaw)
+    m = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, model.tcp_d], [0, 0, 0, 1.0]])
+    return m.T.reshape(-1).tolist()
+
+
+def error_names(exc: BaseException, state: object | None) -> list[str]:
+    """The robot's error names of a reflex: from libfranka's message (``[name, ...]``) and, where the
+    robot state could still be read, its ``last_motion_errors``."""
+    names = []
+    for group in re.findall(r"\[([^\]]*)\]", str(exc)):
+        names += [n.strip().strip("\"'") for n in group.split(",") if n.strip().strip("\"'")]
+    errors = getattr(state, "last_motion_errors", None)
+    if errors is not None:
+        for n in dir(errors):
+            if not n.startswith("_") and getattr(errors, n) is True and n not in names:
+                names.append(n)
+    return names
+
+
+# --------------------------------------------------------------------------------------
+# The gripper
+# --------------------------------------------------------------------------------------
+def _gripper_main(
+    binding: str, ip: str, open_at: object, go: object, done: object, ready: object, results: object
+) -> None:
+    """The gripper process: close on the ball, poll the width, open the hand when ``go`` is set.
+
+    It is a process, not a thread, because the libfranka bindings hold the GIL while a gripper call
+    blocks (measured: 32 ms pauses of a Python loop beside ``read_once``, which waits for the
+    gripper's next state at about 60 Hz), which would cost the 1 kHz loop its cycles. For the same
+    reason it stops polling :data:`OPEN_QUIET` before the open command is due and then waits for
+    ``go``, which the control loop sets in the cycle the robot's clock reaches the command's row:
+    ``open_at`` (shared, ``time.perf_counter``, a clock both processes share) is the loop's estimate
+    of when that is, set :data:`OPEN_NOTICE` ahead (a simulator slower than real time makes it early,
+    which only lengthens the quiet).
+    """
+    widths, error = [], ""
+    try:
+        lib = importlib.import_module(binding)
+        g = lib.Gripper(ip)
+        g.move(BALL_WIDTH, GRIPPER_SPEED)
+    except Exception as exc:  # noqa: BLE001 - reported to the parent
+        results.put(
+            {"widths": [], "opened_at": None, "error": f"{type(exc).__name__}: {exc}", "ready": False}
+        )
+        ready.set()
+        return
+    ready.set()
+    opened_at = None
+    while not done.is_set():
+        at = open_at.value
+        if opened_at is None and at > 0 and time.perf_counter() > at - OPEN_QUIET:
+            while not go.value and not done.is_set():
+                time.sleep(0.0002)
+            if done.is_set():
+                break
+            opened_at = time.perf_counter()
+            try:
+                g.move(OPEN_WIDTH, GRIPPER_SPEED)
+            except Exception as exc:  # noqa: BLE001
+                error = f"{type(exc).__name__}: {exc}"
+            continue
+        try:
+            widths.append((time.perf_counter(), float(g.read_once().width)))
+        except Exception as exc:  # noqa: BLE001
+            error = error or f"{type(exc).__name__}: {exc}"
+            break
+    results.put({"widths": widths, "opened_at": opened_at, "error": error, "ready": True})
+
+
+class GripperProcess:
+    """The Franka Hand in a process of its own (:func:`_gripper_main`): :meth:`start` closes it on the
+    ball, :meth:`open` (called from the control loop, returns at once) sends the open command,
+    :meth:`close` collects what it measured."""
+
+    def __init__(self, backend: Backend, ip: str) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._open_at, self._go = ctx.Value("d", 0.0, lock=False), ctx.Value("b", 0, lock=False)
+        self._done, self._ready, self._results = ctx.Event(), ctx.Event(), ctx.Queue()
+        self._proc = ctx.Process(
+            target=_gripper_main,
+            args=(backend.lib.__name__, ip, self._open_at, self._go, self._done, self._ready, self._results),
+            daemon=True,
+        )
+        self.widths: list = []  # (host clock [s], width [m])
+        self.opened_at: float | None = None  # host clock when the open command went out
+        self.error = ""
+
+    def start(self, timeout: float = 30.0) -> None:
+        """Connect and close on the ball; ``RuntimeError`` naming the problem when that fails."""
+        self._proc.start()
+        if not self._ready.wait(timeout):
+            self._proc.kill()
+            raise RuntimeError(f"the gripper did not answer within {timeout:.0f} s")
+        if not self._results.empty():
+            res = self._results.get()
+            if not res["ready"]:
+                raise RuntimeError(res["error"])
+
+    def expect(self, host_time: float) -> None:
+        """The open command is due near ``host_time`` [s] of ``time.perf_counter``: stop polling before it."""
+        if self._open_at.value == 0.0:
+            self._open_at.value = host_time
+
+    def open(self) -> None:
+        """Send the open command now (returns at once)."""
+        self._go.value = 1
+
+    def close(self) -> None:
+        self._done.set()
+        try:
+            res = self._results.get(timeout=10.0)
+            self.widths, self.opened_at, self.error = res["widths"], res["opened_at"], res["error"]
+        except Exception as exc:  # noqa: BLE001
+            self.error = f"no answer from the gripper process: {exc}"
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+
+
+# --------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------
+@dataclass
+class Run:
+    """What happened in one run of a :class:`Stream`."""
+
+    outcome: str = "completed"  # completed, reflex, stopped, failed
+    errors: list = field(default_factory=list)  # the robot's error names
+    message: str = ""
+    row: int = -1  # stream row of the last cycle
+    cycles: int = 0  # cycles received
+    rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (C,) stream row per cycle
+    host: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (C,) [s] host clock at each cycle
+    q: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (C, J) measured
+    dq: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    tau_J: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    q_d: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    q_c: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    success_rate: float = 1.0  # the lowest control_command_success_rate the robot reported in the throw
+
+
+class _Interrupt:
+    """Ctrl-C sets :attr:`requested`; the loop then stops the arm itself."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = None
+
+    def __enter__(self) -> _Interrupt:
+        def handler(signum, frame):  # noqa: ARG001
+            self.requested = True
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
+def stream(
+    backend: Backend,
+    arm: object,
+    s: Stream,
+    description: robot.RobotDescription,
+    gripper: GripperProcess | None = None,
+    interrupt: _Interrupt | None = None,
+) -> Run:
+    """Send ``s`` to ``arm`` one row per cycle, the row following the robot's clock; record every cycle."""
+    n = s.q.shape[0]
+    cap = n + 20_000
+    dof = description.dof
+    rows, host = np.zeros(cap, dtype=np.int64), np.zeros(cap)
+    rec = {k: np.zeros((cap, dof)) for k in ("q", "dq", "tau_J", "q_d", "q_c")}
+    run = Run()
+    cmd, k, c, finished, stop_rows = s.q, 0, 0, False, None
+    success = 1.0
+    gc_was = gc.isenabled()
+    gc.disable()  # a collection pause inside the loop is a lost cycle
+    try:
+        ctrl = backend.start(arm)
+        while not finished:
+            state, period = ctrl.readOnce()
+            k += int(round(period.to_sec() * RATE))
+            if interrupt is not None and interrupt.requested and stop_rows is None:
+                j = min(max(k - 1, 0), cmd.shape[0] - 1)
+                prev = cmd[max(j - 2, 0) : j + 1]
+                v = (prev[-1] - prev[-2]) * RATE if prev.shape[0] >= 2 else np.zeros(dof)
+                a = (prev[-1] - 2 * prev[-2] + prev[-3]) * RATE**2 if prev.shape[0] >= 3 else np.zeros(dof)
+                stop_rows = stop_trajectory(cmd[j], v, a, description)
+                cmd = np.concatenate([cmd[: j + 1], stop_rows])
+                run.outcome = "stopped"
+            row = min(k, cmd.shape[0] - 1)
+            finished = row == cmd.shape[0] - 1
+            q_c = cmd[row]
+            if c < cap:
+                rows[c], host[c] = row, time.perf_counter()
+                rec["q"][c], rec["dq"][c], rec["tau_J"][c], rec["q_d"][c] = (
+                    state.q,
+                    state.dq,
+                    state.tau_J,
+                    state.q_d,
+                )
+                rec["q_c"][c] = q_c
+                if s.throw_start <= row < s.throw_start + s.throw_samples:
+                    success = min(success, float(state.control_command_success_rate))
+            c += 1
+            if gripper is not None and s.open_row is not None and stop_rows is None:
+                if row >= s.open_row:
+                    gripper.open()
+                elif row >= s.open_row - int(OPEN_NOTICE * RATE):
+                    gripper.expect(host[min(c - 1, cap - 1)] + (s.open_row - row) / RATE)
+            ctrl.writeOnce(backend.joint_positions(q_c.tolist(), finished))
+            run.row = row
+    except backend.ControlException as exc:
+        state = None
+        try:
+            state = arm.read_once()
+        except Exception:  # noqa: BLE001 - the error is what matters
+            pass
+        run.outcome, run.errors, run.message = "reflex", error_names(exc, state), str(exc)
+    finally:
+        if gc_was:
+            gc.enable()
+    c = min(c, cap)
+    run.cycles, run.rows, run.host = c, rows[:c], host[:c]
+    run.q, run.dq, run.tau_J, run.q_d, run.q_c = (rec[x][:c] for x in ("q", "dq", "tau_J", "q_d", "q_c"))
+    run.success_rate = success
+    return run
+
+
+def execution_of(
+    run: Run, s: Stream, log: Log, gripper: GripperProcess | None, info: dict
+) -> execlog.Execution:
+    """The throw's cycles of ``run`` on the plan's timeline (robot time since the throw's first row)."""
+    sel = (run.rows >= s.throw_start) & (run.rows < s.throw_start + s.throw_samples)
+    sel &= np.concatenate([[True], np.diff(run.rows) > 0]) if run.rows.size else sel
+    t = (run.rows[sel] - s.throw_start) / RATE
+    gt, gw = np.zeros(0), np.zeros(0)
+    if gripper is not None and gripper.widths and sel.any():
+        hw = np.array(gripper.widths)
+        ht, rt = run.host[sel], t
+        keep = (hw[:, 0] >= ht[0]) & (hw[:, 0] <= ht[-1])
+        gt, gw = np.interp(hw[keep, 0], ht, rt), hw[keep, 1]
+        if gripper.opened_at is not None:
+            info["gripper_command_time"] = f"{float(np.interp(gripper.opened_at, ht, rt)):.4f}"
+    return execlog.Execution(
+        t=t,
+        q=run.q[sel],
+        dq=run.dq[sel],
+        tau_J=run.tau_J[sel],
+        q_d=run.q_d[sel],
+        q_c=run.q_c[sel],
+        joint_names=log.joint_names,
+        gripper_t=gt,
+        gripper_width=gw,
+        info=info,
+        host_t=run.host[sel],
+    )
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
+def _default_out(path: str) -> str:
+    root, ext = os.path.splitext(path)
+    return f"{root}.exec{ext or '.mcap'}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python execute.py LOG --robot-ip HOST``; returns the exit code (module docstring)."""
+    ap = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        epilog="exit codes: 0 ran to the end, 1 pre-check refused, 2 bad input, 4 another "
+        "robot's plan, 5 reflex (named), 7 no connection, 130 Ctrl-C",
+    )
+    ap.add_argument("log", help="a plan log (plan.py --out)")
+    ap.add_argument("--robot-ip", required=True, help="the arm's FCI address (127.0.0.1 for franka-sim)")
+    ap.add_argument(
+        "--robot",
+        default="fr3",
+        choices=tuple(robots.DESCRIPTIONS),
+        help="the connected robot (default fr3: libfranka >= 0.10 speaks only to the FR3)",
+    )
+    ap.add_argument("--out", default=None, help="the execution log (default LOG with .exec.mcap)")
+    ap.add_argument("--no-precheck", action="store_true", help="send the log even if it breaks a limit")
+    ap.add_argument("--no-gripper", action="store_true", help="do not command the gripper")
+    ap.add_argument(
+        "--approach-scale",
+        type=float,
+        default=0.3,
+        help="fraction of the margined limits for the approach (0, 1]",
+    )
+    ap.add_argument(
+        "--realtime",
+        choices=("auto", "enforce", "ignore"),
+        default="auto",
+        help="libfranka's real-time check; auto: ignore on a loopback address (the simulator)",
+    )
+    ap.add_argument("--json", action="store_true", help="one JSON summary on stdout")
+    args = ap.parse_args(argv)
+
+    def say(msg: str) -> None:
+        print(f"execute.py: {msg}", file=sys.stderr if args.json else sys.stdout, flush=True)
+
+    try:
+        log = read_log(args.log)
+    except (OSError, LogError) as exc:
+        print(f"execute.py: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    description = robots.get(args.robot)
+    if log.robot != description.name:
+        print(
+            f"execute.py: {args.log} is a plan for the {log.robot}; the connected robot is the "
+            f"{description.name}. Plan for it (plan.py --checkpoint of a {description.name} model).",
+            file=sys.stderr,
+        )
+        return EXIT_ROBOT
+    checks = precheck(log, description)
+    failed = describe_failures(checks)
+    if failed and not args.no_precheck:
+        print(
+            f"execute.py: refused before any motion: {args.log} breaks the {description.name}'s limits:\n  "
+            + "\n  ".join(failed),
+            file=sys.stderr,
+        )
+        return EXIT_PRECHECK
+    if failed:
+        say("pre-check overridden (--no-precheck); the robot will judge: " + "; ".join(failed))
+    out = args.out or _default_out(args.log)
+    realtime = args.realtime == "enforce" or (
+        args.realtime == "auto" and not args.robot_ip.startswith("127.")
+    )
+    try:
+        backend = Backend(description)
+        arm = backend.connect(args.robot_ip, realtime)
+        state0 = arm.read_once()
+    except Exception as exc:  # noqa: BLE001 - libfranka's NetworkException and others
+        print(
+            f"execute.py: no connection to the {description.name} at {args.robot_ip}: "
+            f"{type(exc).__name__}: {exc}",
+            file=sys.stderr,
+        )
+        return EXIT_CONNECT
+    info = {
+        "robot_ip": args.robot_ip,
+        "robot": description.name,
+        "binding": f"{backend.name}:{backend.version}",
+        "plan_log": os.path.abspath(args.log),
+        "precheck": "overridden" if failed else "passed",
+        "precheck_failures": "; ".join(failed),
+    }
+    if np.allclose(np.array(state0.F_T_EE).reshape(-1), np.eye(4).reshape(-1), atol=1e-9):
+        arm.set_EE(tcp_transform(description.model))
+        info["ee_frame"] = "set to the Franka Hand's TCP (set_EE)"
+    else:
+        info["ee_frame"] = "as the robot reports it (F_T_EE not identity: a hand is configured)"
+    q0 = np.array(state0.q, dtype=np.float64)
+    try:
+        s = command_stream(log, q0, description, args.approach_scale)
+    except ValueError as exc:
+        print(f"execute.py: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    a_checks = robot_ready_checks(
+        np.arange(s.throw_start) / RATE,
+        s.q[: s.throw_start],
+        np.gradient(s.q[: s.throw_start], 1 / RATE, axis=0),
+        np.zeros_like(s.q[: s.throw_start]),
+        description,
+    )
+    a_failed = [
+        f
+        for f in describe_failures(a_checks)
+        if not f.startswith("start at rest") and not f.startswith("end at rest")
+    ]
+    if a_failed:
+        print("execute.py: the approach breaks a limit (a bug): " + "; ".join(a_failed), file=sys.stderr)
+        return EXIT_PRECHECK
+    info["approach_s"] = f"{s.throw_start / RATE - SETTLE:.3f}"
+    say(
+        f"{description.name} at {args.robot_ip}: approach {s.throw_start / RATE - SETTLE:.2f} s from "
+        f"{np.round(q0, 3).tolist()}, then the throw ({log.t[-1]:.2f} s, release at "
+        f"{log.plans[-1].release_time:.3f} s)"
+    )
+    gripper = None if args.no_gripper else GripperProcess(backend, args.robot_ip)
+    if gripper is not None:
+        try:
+            gripper.start()
+        except RuntimeError as exc:
+            print(
+                f"execute.py: the gripper at {args.robot_ip} did not close on the ball: {exc}",
+                file=sys.stderr,
+            )
+            return EXIT_CONNECT
+    with _Interrupt() as interrupt:
+        run = stream(backend, arm, s, description, gripper, interrupt)
+    if gripper is not None:
+        gripper.close()
+        if gripper.error:
+            info["gripper_error"] = gripper.error
+    expected = run.row + 1
+    lost = max(expected - run.cycles, 0)
+    info.update(
+        {
+            "outcome": run.outcome,
+            "errors": ",".join(run.errors),
+            "message": run.message,
+            "cycles": str(run.cycles),
+            "stream_rows": str(s.q.shape[0]),
+            "last_row": str(run.row),
+            "lost_cycles": str(lost),
+            "where": s.phase(run.row) if run.row >= 0 else "before the first cycle",
+            "throw_start_row": str(s.throw_start),
+            "min_command_success_rate": f"{run.success_rate:.4f}",
+            "open_command_time": f"{log.plans[-1].open_command_time}",
+        }
+    )
+    ex = execution_of(run, s, log, gripper, info)
+    parted = ex.fingers_parted()
+    info["fingers_parted_time"] = "" if parted is None else f"{parted:.4f}"
+    ex.info = info
+    execlog.write_execution_log(args.log, out, ex)
+    if run.outcome == "reflex":
+        print(
+            f"execute.py: the robot aborted the motion: {', '.join(run.errors) or run.message} at cycle "
+            f"{run.cycles}, {s.phase(run.row)}; nothing more was sent. Record: {out}",
+            file=sys.stderr,
+        )
+        code = EXIT_REFLEX
+    elif run.outcome == "stopped":
+        say(f"stopped by Ctrl-C at {s.phase(run.row)}; the arm was brought to rest. Record: {out}")
+        code = EXIT_STOPPED
+    else:
+        err = np.abs(ex.q - ex.q_c).max() if ex.q.size else float("nan")
+        say(
+            f"ran to the end: {run.cycles} cycles, {lost} lost, tracking within {1e3 * err:.1f} mrad"
+            f"{'' if parted is None else f', fingers parted at {parted:.3f} s'}. Record: {out} "
+            f"(judge it: python replay.py {out})"
+        )
+        code = EXIT_OK
+    if args.json:
+        import json
+
+        print(json.dumps({"exit": code, "out": out, **info}))
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
