@@ -229,7 +229,7 @@ class Planner:
         """
         g = generator_of(seed, generator)
         n = check_count(n)
-        check_target(tau)
+        check_target(tau, space=self.robot.task_space)
         lead = check_lead(self.config.release_lead if release_lead is None else release_lead)
         seed_ = None if generator is not None else seed
         if q_current is not None:
@@ -264,7 +264,7 @@ class Planner:
         self._require_executed(throw)
         g = generator_of(seed, generator)
         n = check_count(n)
-        check_target(tau2)
+        check_target(tau2, space=self.robot.task_space)
         if not (isinstance(at, (int, float)) and 0.0 < at < throw.release_time):
             raise BadInput(f"at must lie in (0, {throw.release_time:.3f}) s, before the current plan's "
                            f"release; got {at}")

@@ -222,7 +222,7 @@ class Replanner:
             k += 1
             if float((tau - schedule.tau).abs().max()) < 1e-9:
                 continue
-            check_target(tau)
+            check_target(tau, space=self.robot.task_space)
             t_switch = on_grid(t_trig + cfg.switch_delay)
             if schedule.release_lead > 0.0 and t_switch > schedule.open_command_time - 1e-9:
                 # kept, saying why

@@ -75,7 +75,7 @@ class RejectionSampler:
         ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
         :class:`transitions.OutOfTime` is raised.
         """
-        tt.TaskSpace().check(tau)
+        self.robot.task_space.check(tau)
         tau = tau.to(dtype=self.t.dtype, device=self.t.device)
         _, theta_t, _ = tt.polar_from_task(tau)
         theta = float(theta_t)

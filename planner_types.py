@@ -103,10 +103,11 @@ def target(r: float, h: float, theta: float = 0.0, what: str = "target") -> torc
     return tau
 
 
-def check_target(tau: torch.Tensor, what: str = "target") -> None:
-    """:class:`BadInput` unless ``tau: (3,)`` [m] lies in the task space."""
+def check_target(tau: torch.Tensor, what: str = "target", space: tt.TaskSpace | None = None) -> None:
+    """:class:`BadInput` unless ``tau: (3,)`` [m] lies in the task space ``space`` (a robot's
+    ``task_space``, which may end at its reach edge; None: the paper's)."""
     try:
-        tt.TaskSpace().check(tau)
+        (tt.TaskSpace() if space is None else space).check(tau)
     except ValueError as exc:
         raise BadInput(f"{what}: {exc}") from None
 

@@ -217,9 +217,7 @@ class Report:
                          f"{self.landing_vs_predicted_m:.4f} m from the plan's predicted landing")
         lines.append(self.stock_arm_line())
         if self.execution is not None:
-            import replay_measured
-
-            lines.append(replay_measured.describe(self.execution))
+            lines.append(self.execution.describe())
         if self.ok:
             lines.append("RESULT: OK")
         else:

@@ -59,6 +59,29 @@ class ExecutionReport:
     planned_landing_error: float  # [m] the planned state at the planned release, the same way
     covered: bool  # the measured cycles reach past the release
 
+    def describe(self) -> str:
+        """A few lines for a person: the run, tracking, the release and the landings."""
+        why = f" ({self.errors})" if self.errors else ""
+        lines = [f"executed: {self.outcome}{why}, {self.cycles} cycles, {self.lost_cycles} lost; "
+                 f"ended {self.where}"]
+        if math.isfinite(self.tracking_max):
+            lines.append(
+                f"tracking: max {1e3 * self.tracking_max:.1f} mrad ({self.tracking_joint} at "
+                f"{self.tracking_time:.3f} s), {1e3 * self.tracking_release:.1f} mrad at the release"
+            )
+        speed = "-" if self.release_speed is None else f"{self.release_speed:.3f}"
+        lines.append(
+            f"release: {self.release_time:.4f} s ({self.release_source}; planned "
+            f"{self.planned_release_time:.4f} s), TCP speed {speed} m/s measured against "
+            f"{self.planned_release_speed:.3f} planned; peak measured {self.peak_tcp_speed:.3f} m/s"
+        )
+        err = "never came down" if not math.isfinite(self.landing_error) else f"{self.landing_error:.4f} m"
+        lines.append(
+            f"landing from the measured state: {err} from the target; "
+            f"planned: {self.planned_landing_error:.4f} m"
+        )
+        return "\n".join(lines)
+
     def to_json(self) -> dict:
         out = {k: getattr(self, k) for k in self.__dataclass_fields__}
         out["landing"] = None if self.landing is None else self.landing.tolist()
@@ -213,27 +236,3 @@ def execution_checks(r: ExecutionReport, description: robot.RobotDescription) ->
             )
         )
     return out
-
-
-def describe(r: ExecutionReport) -> str:
-    """A few lines for a person: the run, tracking, the release and the landings."""
-    lines = [
-        f"executed: {r.outcome}{' (' + r.errors + ')' if r.errors else ''}, {r.cycles} cycles, "
-        f"{r.lost_cycles} lost; ended {r.where}"
-    ]
-    if math.isfinite(r.tracking_max):
-        lines.append(
-            f"tracking: max {1e3 * r.tracking_max:.1f} mrad ({r.tracking_joint} at {r.tracking_time:.3f} s), "
-            f"{1e3 * r.tracking_release:.1f} mrad at the release"
-        )
-    speed = "-" if r.release_speed is None else f"{r.release_speed:.3f}"
-    lines.append(
-        f"release: {r.release_time:.4f} s ({r.release_source}; planned {r.planned_release_time:.4f} s), "
-        f"TCP speed {speed} m/s measured against {r.planned_release_speed:.3f} planned; peak measured "
-        f"{r.peak_tcp_speed:.3f} m/s"
-    )
-    err = "never came down" if not math.isfinite(r.landing_error) else f"{r.landing_error:.4f} m"
-    lines.append(
-        f"landing from the measured state: {err} from the target; planned: {r.planned_landing_error:.4f} m"
-    )
-    return "\n".join(lines)

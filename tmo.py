@@ -27,10 +27,12 @@ from train_loop import Log, dataset_states, reconstruction, run_loop
 
 
 def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.TaskSpace()) -> torch.Tensor:
-    """tau ~ U(T) at theta = 0: (n, 3) [m]."""
+    """tau ~ U(T) at theta = 0: (n, 3) [m]. Where ``space`` ends at a reach edge, r is uniform up to the
+    edge at each sampled h (the same draws as the paper's box where there is no edge)."""
     u = torch.rand(n, 2, generator=generator)
-    r = space.r_min + (space.r_max - space.r_min) * u[:, 0]
     h = space.h_min + (space.h_max - space.h_min) * u[:, 1]
+    r_max = space.r_edge(h).to(h) if space.edge else space.r_max
+    r = space.r_min + (r_max - space.r_min) * u[:, 0]
     return torch.stack([r, torch.zeros_like(r), h], 1)
 
 
@@ -51,7 +53,7 @@ def trajectory_manifold_optimisation(model: dmmp.DMMP, data: trajopt.ThrowDatase
 
     def step(g: torch.Generator, k: int) -> dict:
         w_task, w_constraint = cfg.weights(k)
-        tau = sample_tasks(cfg.batch, g).to(device)
+        tau = sample_tasks(cfg.batch, g, model.robot.task_space).to(device)
         with torch.no_grad():
             z = model.flow.sample(dmmp.DMMP.condition(tau), generator=g)
         k = cfg.times

@@ -13,6 +13,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ballistics  # noqa: E402
 import robot  # noqa: E402
 import robots  # noqa: E402
+import simenv  # noqa: E402
 import throw_task as tt  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -168,3 +169,25 @@ def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.
     t = (v[2] + math.sqrt(disc)) / g
     landing = p + v * t - np.array([0.0, 0.0, 0.5 * g * t * t])
     return float(np.linalg.norm(landing[:2] - target[:2]))
+
+
+@pytest.fixture(scope="session")
+def franka_sim():
+    """A franka-sim server (FR3, MuJoCo) on 127.0.0.1:1337, its gripper on 1338, motion limits enforced.
+
+    For libfranka clients, which always connect to those ports: one server per host, for the whole
+    session. Fails (not skips) when the simulator's env is not built (``python simenv.py build``) or
+    when something already listens on either port.
+    """
+    problem = simenv.check()
+    if problem is not None:
+        pytest.fail(problem)
+    sim = simenv.server(enforce_motion_limits=True)
+    try:
+        sim.start()
+    except RuntimeError as exc:
+        pytest.fail(str(exc))
+    try:
+        yield sim
+    finally:
+        sim.stop()
