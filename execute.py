@@ -571,7 +571,8 @@ def main(argv: list[str] | None = None) -> int:
         help="the connected robot (default fr3: libfranka >= 0.10 speaks only to the FR3)",
     )
     ap.add_argument("--out", default=None, help="the execution log (default LOG with .exec.mcap)")
-    ap.add_argument("--no-precheck", action="store_true", help="send the log even if it breaks a limit")
+    ap.add_argument("--no-precheck", action="store_true",
+                    help="send the log even if it is another robot's or breaks a limit (the robot judges)")
     ap.add_argument("--no-gripper", action="store_true", help="do not command the gripper")
     ap.add_argument(
         "--approach-scale",
@@ -598,12 +599,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INPUT
     description = robots.get(args.robot)
     if log.robot != description.name:
-        print(
-            f"execute.py: {args.log} is a plan for the {log.robot}; the connected robot is the "
-            f"{description.name}. Plan for it (plan.py --checkpoint of a {description.name} model).",
-            file=sys.stderr,
-        )
-        return EXIT_ROBOT
+        msg = (f"{args.log} is a plan for the {log.robot}; the connected robot is the {description.name}. "
+               f"Plan for it (plan.py --checkpoint of a {description.name} model).")
+        if not args.no_precheck:
+            print(f"execute.py: refused before any motion: {msg}", file=sys.stderr)
+            return EXIT_ROBOT
+        say(f"pre-check overridden (--no-precheck): {msg}")
     checks = precheck(log, description)
     failed = describe_failures(checks)
     if failed and not args.no_precheck:
@@ -644,6 +645,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         info["ee_frame"] = "as the robot reports it (F_T_EE not identity: a hand is configured)"
     q0 = np.array(state0.q, dtype=np.float64)
+    info["start_q"] = " ".join(f"{x:.6f}" for x in q0)  # where the arm stood before the approach
     try:
         s = command_stream(log, q0, description, args.approach_scale)
     except ValueError as exc:

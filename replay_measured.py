@@ -193,6 +193,23 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
     )
 
 
+def landing_at(log: Log, ex: Execution, description: robot.RobotDescription, t: float) -> float:
+    """[m] How far from the target of ``log``'s last plan the ball lands, released from the measured
+    state of ``ex`` at ``t`` [s] (plan timeline; q, dq interpolated between the two cycles around it),
+    the same way :func:`judge_execution` finds ``landing_error``; inf when ``t`` lies outside the
+    measured cycles or the ball never comes down to the box height. A gripper that opens ``dt``
+    off its command: ``landing_at(log, ex, d, report.release_time + dt)``."""
+    if ex.t.shape[0] == 0 or not ex.t[0] <= t <= ex.t[-1]:
+        return math.inf
+    model = description.model
+    world = World(gui=False, dt=1e-3, gravity=model.gravity)
+    try:
+        p, v = _tcp(world, model, _interp(ex.t, ex.q, t), _interp(ex.t, ex.dq, t))
+    finally:
+        world.close()
+    return _landing(p, v, np.array(log.plans[-1].target, dtype=np.float64), model.gravity)[1]
+
+
 def execution_checks(r: ExecutionReport, description: robot.RobotDescription) -> list[CheckResult]:
     """The checks an executed log adds to the replay: the run reached its end with no reflex, and the
     ball released from the measured state lands within the tolerance."""

@@ -170,7 +170,7 @@ FR3 = RobotDescription(
     # bench/reach.py: 20 starts x 2 initialisations per (r, h)). Under its joint limits alone the FR3
     # throws the whole 2 m; the cap on the measured TCP speed ends its reach here.
     task_space=TaskSpace(
-        edge=((0.0, 1.7), (0.15, 1.6), (0.3, 1.5)),
+        edge=((0.0, 1.75), (0.15, 1.6), (0.3, 1.5)),
         binding="the cap on the measured TCP speed (3.0 m/s, planned with a margin)",
         source="results/reach_fr3.md (bench/reach.py --robot fr3)"),
 )

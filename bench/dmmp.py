@@ -11,6 +11,11 @@ same task, in the same process.
 Run:
     python bench/dmmp.py                                   # checkpoints/dmmp.pt (+ the pre-TMO one)
     python bench/dmmp.py --checkpoint runs/dmmp_quick/tmo.pt --before-tmo runs/dmmp_quick/flow.pt
+    python bench/dmmp.py --robot fr3                       # checkpoints/dmmp_fr3.pt -> results/dmmp_fr3.md
+
+The grids are the paper's, cut to the robot's task space (``RobotDescription.task_space``: the
+FR3's ends at its reach edge); a task where rejection sampling keeps nothing counts in the kept
+minimum as 0.
 """
 
 from __future__ import annotations
@@ -58,16 +63,24 @@ def adam_time(tau: torch.Tensor, desc: robot.RobotDescription) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", default=os.path.join("checkpoints", "dmmp.pt"))
-    ap.add_argument("--before-tmo", default=os.path.join("checkpoints", "dmmp_flow.pt"),
-                    help="the checkpoint after the flow stage, for the DMMFP row ('' to skip)")
+    ap.add_argument("--robot", default="panda", choices=("panda", "fr3"),
+                    help="whose shipped model the defaults name (checkpoints/dmmp[_<robot>].pt)")
+    ap.add_argument("--checkpoint", default=None, help="default checkpoints/dmmp[_<robot>].pt")
+    ap.add_argument("--before-tmo", default=None,
+                    help="the checkpoint after the flow stage, for the DMMFP row ('' to skip; default "
+                         "checkpoints/dmmp[_<robot>]_flow.pt)")
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--compile", action="store_true", help="torch.compile the rejection check")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="flow sampling temperature of the RS planner (1: the paper's sampler)")
-    ap.add_argument("--out", default=os.path.join("results", "dmmp.md"))
+    ap.add_argument("--out", default=None, help="default results/dmmp[_<robot>].md")
     args = ap.parse_args(argv)
+    suffix = "" if args.robot == "panda" else f"_{args.robot}"
+    args.checkpoint = args.checkpoint or os.path.join("checkpoints", f"dmmp{suffix}.pt")
+    if args.before_tmo is None:
+        args.before_tmo = os.path.join("checkpoints", f"dmmp{suffix}_flow.pt")
+    args.out = args.out or os.path.join("results", f"dmmp{suffix}.md")
     load0 = load_average()
     print(f"bench/dmmp.py: load average {load0:.2f} at the start", flush=True)
 
@@ -76,7 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.before_tmo and os.path.exists(args.before_tmo):
         rows_of = {"DMMFP": checkpoint_io.load_checkpoint(args.before_tmo)[0], **rows_of}
     t_dense = torch.linspace(0, model.cfg.horizon, 1001)
-    grids = {"seen": tt.seen_tasks(torch.float32), "unseen": tt.unseen_tasks(torch.float32)}
+    space = model.robot.task_space
+    grids = {"seen": tt.seen_tasks(torch.float32, space), "unseen": tt.unseen_tasks(torch.float32, space)}
+    n_seen, n_unseen = len(grids["seen"]), len(grids["unseen"])
+    print(f"bench/dmmp.py: the {model.robot.name}'s model, {n_seen} seen and {n_unseen} unseen tasks inside "
+          "its task space", flush=True)
     table, kept_all, plan_ms, adam_s, windows, per_task = {}, {}, [], [], {}, []
     planner = Planner(model, PlannerConfig(compiled=args.compile, temperature=args.temperature))
     planner.select(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
@@ -126,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(f"| {grid} | {len(w)} | {share:.1f} % | {statistics.median(w):.2f} ms |")
     write_csv(per_task, os.path.splitext(args.out)[0] + "_windows.csv")
     med = statistics.median(plan_ms)
-    kept_text = "; ".join(f"{g} min {min(k)} mean {statistics.mean(k):.1f}" for g, k in kept_all.items())
+    kept_text = "; ".join(f"{g} min {min(k)} mean {statistics.mean(k):.1f}, {sum(x == 0 for x in k)} of "
+                          f"{len(k)} tasks with none kept" for g, k in kept_all.items())
     summary = [
         "", f"RS kept per task: {kept_text} (of {args.samples})",
         f"planning time (sample {args.samples}, decode, check, verify): median {med:.1f} ms over "

@@ -53,14 +53,17 @@ from bench.common import load_average, load_note, pct, publish  # noqa: E402
 import throw_task as tt  # noqa: E402
 
 
-def random_pair(g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """(tau1, tau2, u): two targets and a uniform number for the switch time."""
-    sp = tt.TaskSpace()
+def random_pair(g: torch.Generator,
+                sp: tt.TaskSpace = tt.TaskSpace()) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """(tau1, tau2, u): two targets in ``sp`` (r uniform up to its edge at each h) and a uniform number for
+    the switch time."""
     u = torch.rand(7, generator=g, dtype=torch.float64).tolist()
 
     def target(a, b, theta):
-        return tt.task_from_polar(torch.tensor(sp.r_min + (sp.r_max - sp.r_min) * a), torch.tensor(theta),
-                                  torch.tensor(sp.h_min + (sp.h_max - sp.h_min) * b)).float()
+        h = sp.h_min + (sp.h_max - sp.h_min) * b
+        r_max = float(sp.r_edge(torch.tensor(h))) if sp.edge else sp.r_max
+        return tt.task_from_polar(torch.tensor(sp.r_min + (r_max - sp.r_min) * a), torch.tensor(theta),
+                                  torch.tensor(h)).float()
 
     theta1 = -1.0 + 2.0 * u[2]
     theta2 = min(max(theta1 - 2.0 + 4.0 * u[5], -math.pi), math.pi)
@@ -80,7 +83,7 @@ def time_planner(planner, trials: int, n: int, seed: int) -> dict:
     out = {"plan": [], "checked": [], "phases": {}, "replan": [], "kept": 0, "reasons": {}, "no_plan": 0,
            "durations": []}
     for k in range(trials):
-        tau1, tau2, u = random_pair(g)
+        tau1, tau2, u = random_pair(g, planner.robot.task_space)
         try:
             throw = planner.plan(tau1, n, generator=g)
         except NoFeasiblePlan:
@@ -126,7 +129,8 @@ BAD_LINES = ('{"target": [5.0, 0.1]}', "not json", '{"target": [1.5]}', '{"targe
              '{"target": [1.5, 0.1], "out": "/proc/nope/x.mcap"}')
 
 
-def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10) -> dict:
+def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10,
+               space: tt.TaskSpace = tt.TaskSpace()) -> dict:
     """Client-side times of a ``plan.py --serve`` process [ms], one request line in ``bad_every``
     bad (each must get ``"ok": false`` and the process must go on), and the memory of the
     process and its children (the log writer) after the first answer and at the end."""
@@ -144,7 +148,7 @@ def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10) -
             if is_bad:
                 line = BAD_LINES[(k // bad_every) % len(BAD_LINES)]
             else:
-                tau, _, _ = random_pair(g)
+                tau, _, _ = random_pair(g, space)
                 r, theta, h = (float(x) for x in tt.polar_from_task(tau))
                 line = json.dumps({"target": [r, h], "theta": theta, "seed": k,
                                    "out": os.path.join(out_dir, f"{k % 100}.mcap")})
@@ -244,7 +248,7 @@ def main(argv=None) -> int:
                          ("--serve, memory run", args.memory_requests)):
         if count <= 0:
             continue
-        s = time_serve(count, args.seed, args.checkpoint)
+        s = time_serve(count, args.seed, args.checkpoint, space=model.robot.task_space)
         aot = json.dumps({"executed_check": "aot", "rejection_check": "aot"}, sort_keys=True)
         if s["kernels"] != [aot]:
             raise SystemExit(f"bench/plan.py: --serve ran {s['kernels']}, not the compiled kernels; "

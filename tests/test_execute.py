@@ -1,0 +1,203 @@
+"""execute.py: a plan log run through libfranka on franka-sim, judged from what the robot measured.
+
+The simulator tests use the ``franka_sim`` fixture (conftest.py: franka-sim 1.1.7 with the robot's
+motion limits enforced, built by ``python simenv.py build``); they fail, not skip, without it.
+Without a simulator: the pre-check, the approach and stop trajectories against the controller's
+own checks, the EE frame against the forward kinematics, and the execution log's round trip.
+"""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import execlog
+import execute
+import planlog
+import replay
+import robot
+import robots
+from conftest import ROOT
+from replay_checks import robot_ready_checks
+
+FR3_CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp_fr3.pt")
+
+
+def run_execute(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, os.path.join(ROOT, "execute.py"), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=180)
+
+
+@pytest.fixture(scope="module")
+def fr3_plan(tmp_path_factory):
+    """A plan log of the shipped FR3 model for a target inside its task space."""
+    out = str(tmp_path_factory.mktemp("fr3") / "plan.mcap")
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--checkpoint", FR3_CHECKPOINT,
+                          "--target", "1.4", "0.1", "--out", out], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def fr3_run(franka_sim, fr3_plan):
+    """The shipped FR3 plan run once on the simulator, from wherever the simulated arm stands."""
+    res = run_execute(fr3_plan, "--robot-ip", franka_sim.host)
+    return res, fr3_plan.replace(".mcap", ".exec.mcap")
+
+
+def test_the_approach_from_the_simulators_own_start_pose_is_accepted(fr3_run, fr3_plan):
+    res, out = fr3_run
+    assert res.returncode == 0, res.stdout + res.stderr
+    ex = execlog.read_execution(out)
+    start = np.array([float(x) for x in ex.info["start_q"].split()])
+    first = planlog.read_log(fr3_plan).q[0]
+    assert np.abs(start - first).max() > 0.1  # an approach was needed, and the robot accepted it
+    assert ex.info["outcome"] == "completed" and ex.info["errors"] == ""
+
+
+def test_a_shipped_fr3_plan_runs_to_the_end_and_lands_within_4_cm_from_its_measured_states(fr3_run, fr3_plan):
+    res, out = fr3_run
+    assert res.returncode == 0, res.stdout + res.stderr
+    log = planlog.read_log(out)
+    ex = execlog.read_execution(out)
+    plan = planlog.read_log(fr3_plan)
+    assert np.array_equal(log.q, plan.q) and log.plans[-1].release_time == plan.plans[-1].release_time
+    assert ex.t.shape[0] >= plan.t.shape[0] - int(ex.info["lost_cycles"])  # every throw cycle recorded
+    report = replay.replay(log)
+    assert report.execution is not None and report.execution.outcome == "completed"
+    assert report.execution.landing_error < 0.04, report.execution.describe()
+    assert report.ok, report.table()
+    # The landing from the measured state, computed independently: our FK and Jacobian, closed form.
+    t_r = report.execution.release_time
+    q = np.array([np.interp(t_r, ex.t, ex.q[:, j]) for j in range(7)])
+    dq = np.array([np.interp(t_r, ex.t, ex.dq[:, j]) for j in range(7)])
+    model = robots.FR3.model
+    p = robot.forward_kinematics(torch.tensor(q)[None], model).frame("tcp")[1][0].numpy()
+    v = (robot.jacobian(torch.tensor(q)[None], model, "tcp")[0, :3] @ torch.tensor(dq)).numpy()
+    target = np.array(log.plans[-1].target)
+    g = 9.81
+    tf = (v[2] + np.sqrt(v[2] ** 2 + 2 * g * (p[2] - target[2]))) / g
+    landing = p[:2] + v[:2] * tf
+    assert abs(np.linalg.norm(landing - target[:2]) - report.execution.landing_error) < 1e-3
+
+
+def _with_step(src: str, out: str, step: float, joint: int, at: int) -> str:
+    log = planlog.read_log(src)
+    q = log.q.copy()
+    q[at:, joint] += step
+    planlog.write_log(out, log.t, q, log.dq, log.ddq, log.dddq, log.plans, robot_name=log.robot,
+                      robot_fingerprint=log.robot_fingerprint, joint_names=log.joint_names)
+    return out
+
+
+def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the_robot(franka_sim, fr3_plan,
+                                                                                         tmp_path):
+    stepped = _with_step(fr3_plan, str(tmp_path / "step.mcap"), 0.010, 3, 1500)
+    res = run_execute(stepped, "--robot-ip", franka_sim.host)
+    assert res.returncode == execute.EXIT_PRECHECK, res.stdout + res.stderr
+    assert "controller velocity" in res.stderr and "fr3_joint4" in res.stderr and "1.50" in res.stderr
+    res = run_execute(stepped, "--robot-ip", franka_sim.host, "--no-precheck")
+    assert res.returncode == execute.EXIT_REFLEX, res.stdout + res.stderr
+    assert "joint_motion_generator_velocity_discontinuity" in res.stderr
+    ex = execlog.read_execution(str(tmp_path / "step.exec.mcap"))
+    assert ex.info["outcome"] == "reflex"
+    assert "joint_motion_generator_velocity_discontinuity" in ex.info["errors"].split(",")
+    assert "throw sample 15" in ex.info["where"]  # aborted at the step (sample 1500), not elsewhere
+
+
+def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_the_reflex(franka_sim,
+                                                                                          far_throw_path):
+    res = run_execute(far_throw_path, "--robot-ip", franka_sim.host)
+    assert res.returncode == execute.EXIT_ROBOT and "a plan for the panda" in res.stderr
+    res = run_execute(far_throw_path, "--robot-ip", franka_sim.host, "--no-precheck")
+    assert res.returncode == execute.EXIT_REFLEX, res.stdout + res.stderr
+    reflexes = ("joint_motion_generator_velocity_discontinuity", "cartesian_velocity_violation",
+                "joint_motion_generator_acceleration_discontinuity")
+    assert any(name in res.stderr for name in reflexes), res.stderr
+
+
+# --------------------------------------------------------------------------------------
+# Without a simulator
+# --------------------------------------------------------------------------------------
+def test_the_precheck_refuses_an_fr3_log_beyond_its_limits_naming_joint_limit_and_time(far_throw_path, tmp_path):
+    log = planlog.read_log(far_throw_path)  # a far Panda throw, relabelled as the FR3's
+    d = robots.FR3
+    out = planlog.write_log(str(tmp_path / "fr3.mcap"), log.t, log.q, log.dq, log.ddq, log.dddq, log.plans,
+                            robot_name=d.name, robot_fingerprint=d.fingerprint(), joint_names=d.joint_names)
+    failed = execute.describe_failures(execute.precheck(planlog.read_log(out), d))
+    # Independent: the TCP's speed from central differences of its forward-kinematics positions.
+    p = robot.forward_kinematics(torch.tensor(log.q), d.model).frame("tcp")[1].numpy()
+    speed = np.linalg.norm(p[2:] - p[:-2], axis=1) / 2e-3
+    k = int(np.argmax(speed)) + 1
+    assert speed.max() > 3.0
+    line = next(f for f in failed if f.startswith("tcp speed"))
+    assert abs(float(line.split()[2]) - speed.max()) < 1e-2 and "<= 3 m/s" in line
+    assert abs(float(line.split(" at ")[1].split(" s")[0]) - log.t[k]) <= 0.005
+    res = run_execute(out, "--robot-ip", "192.0.2.1")  # TEST-NET: the pre-check refuses before connecting
+    assert res.returncode == execute.EXIT_PRECHECK and "refused before any motion" in res.stderr
+    assert "tcp speed" in res.stderr
+
+
+def test_the_approach_is_rest_to_rest_within_the_controllers_limits():
+    d = robots.FR3
+    q0 = np.array(d.ready)
+    q1 = q0 + np.array([0.4, -0.3, 0.2, 0.5, -0.6, 0.3, 1.0])
+    a = execute.approach(q0, q1, d, 0.5)
+    assert np.array_equal(a[0], q0) and np.array_equal(a[-1], q1)
+    t = np.arange(a.shape[0]) / 1000.0
+    checks = robot_ready_checks(t, a, np.gradient(a, 1e-3, axis=0), np.zeros_like(a), d)
+    assert all(c.ok for c in checks if c.name.startswith("controller")), [c for c in checks if not c.ok]
+
+
+def test_the_stop_brings_a_moving_command_to_rest_within_the_limits():
+    d = robots.FR3
+    q, dq, ddq = np.array(d.ready), np.array([1.0, -0.8, 0.5, 1.2, -2.0, 1.5, 2.5]), np.full(7, 2.0)
+    s = execute.stop_trajectory(q, dq, ddq, d)
+    past = np.stack([q - 2e-3 * dq + 2e-6 * ddq, q - 1e-3 * dq + 0.5e-6 * ddq, q])  # the commanded history
+    full = np.concatenate([past, s])
+    v = np.diff(full, axis=0) * 1e3
+    assert np.abs(v[-1]).max() < 1e-3  # at rest
+    acc = np.diff(v, axis=0) * 1e3
+    assert np.all(np.abs(acc[2:]) <= np.array(d.limits.ddq_max) + 1e-6)
+    assert np.all(np.abs(np.diff(acc[2:], axis=0) * 1e3) <= np.array(d.limits.dddq_max) * 1.001)
+
+
+def test_the_ee_frame_sent_to_libfranka_is_the_tcp_of_the_forward_kinematics():
+    model = robots.FR3.model
+    F_T_EE = np.array(execute.tcp_transform(model)).reshape(4, 4).T  # column-major, as libfranka
+    fk = robot.forward_kinematics(torch.zeros(1, 7, dtype=torch.float64), model)
+    R_f, p_f = (x[0].numpy() for x in fk.frame("flange"))
+    R_t, p_t = (x[0].numpy() for x in fk.frame("tcp"))
+    assert np.allclose(R_f @ F_T_EE[:3, :3], R_t, atol=1e-12)
+    assert np.allclose(p_f + R_f @ F_T_EE[:3, 3], p_t, atol=1e-12)
+
+
+def test_the_execution_log_keeps_the_plan_and_reads_back_what_was_measured(far_throw_path, tmp_path):
+    rng = np.random.default_rng(0)
+    n = 40
+    ex = execlog.Execution(t=np.arange(n) / 1000.0, q=rng.normal(size=(n, 7)), dq=rng.normal(size=(n, 7)),
+                           tau_J=rng.normal(size=(n, 7)), q_d=rng.normal(size=(n, 7)), q_c=rng.normal(size=(n, 7)),
+                           joint_names=robots.PANDA.joint_names, gripper_t=np.array([0.01, 0.02, 0.03]),
+                           gripper_width=np.array([0.04, 0.04, 0.06]), info={"outcome": "completed", "cycles": "40"},
+                           host_t=100.0 + np.arange(n) / 1000.0)
+    before = open(far_throw_path, "rb").read()
+    out = execlog.write_execution_log(far_throw_path, str(tmp_path / "x.exec.mcap"), ex)
+    assert open(far_throw_path, "rb").read() == before  # the plan log is only read
+    back = execlog.read_execution(out)
+    for k in ("t", "q", "dq", "tau_J", "q_d", "q_c", "gripper_t", "gripper_width", "host_t"):
+        assert np.array_equal(getattr(back, k), getattr(ex, k)), k
+    assert back.info == ex.info and back.parting_interval() == (0.02, 0.03)
+    a, b = planlog.read_log(far_throw_path), planlog.read_log(out)
+    assert np.array_equal(a.q, b.q) and a.plans == b.plans
+    assert {k: v for k, v in b.metadata.items() if k != execlog.RECORD} == a.metadata
+    assert execlog.read_execution(far_throw_path) is None
+
+
+def test_a_reflex_is_named_from_libfrankas_message():
+    exc = RuntimeError('libfranka: Move command aborted: motion aborted by reflex! '
+                       '["joint_motion_generator_velocity_discontinuity"]')
+    assert execute.error_names(exc, None) == ["joint_motion_generator_velocity_discontinuity"]
