@@ -261,7 +261,8 @@ def read_execution(path: str | os.PathLike) -> Execution | None:
             ht.append(msg.host_time)
             for k in MEASURED_FIELDS:
                 rows[k].append(list(getattr(msg, k)))
-    arrays = {k: np.array(v, dtype=np.float64).reshape(len(t), -1) for k, v in rows.items()}
+    width = len(names) if t else 0
+    arrays = {k: np.array(v, dtype=np.float64).reshape(len(t), width) for k, v in rows.items()}
     if any(a.shape[1] != len(names) for a in arrays.values()):
         raise fmt.LogError(f"{path}: {TOPIC_MEASURED} messages must hold one value per joint in every field")
     return Execution(

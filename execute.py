@@ -60,6 +60,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -251,7 +252,8 @@ class Backend:
             self.lib, self.version = lib, _version("panda-python")
         else:
             raise ValueError(f"no libfranka binding known for the {description.name}")
-        self.ControlException = self.lib.ControlException
+        # panda_py.libfranka raises every libfranka error as a RuntimeError ("libfranka: ...").
+        self.ControlException = getattr(self.lib, "ControlException", RuntimeError)
 
     def connect(self, ip: str, realtime: bool) -> object:
         """A connected ``Robot`` (``realtime``: demand a real-time kernel, as libfranka does by default)."""
@@ -267,8 +269,26 @@ class Backend:
             cmd.motion_finished = True
         return cmd
 
-    def start(self, arm: object) -> object:
-        return arm.start_joint_position_control(self.lib.ControllerMode.JointImpedance)
+    def run(self, arm: object, step: Callable, finished: Callable[[], bool]) -> None:
+        """Joint position control (joint impedance) until ``finished()``: each cycle, ``step(state, period)``
+        gives the command. pylibfranka: ``readOnce`` / ``writeOnce``; panda_py.libfranka: its callback
+        loop, with libfranka's rate limiter and low-pass filter off (the stream is sent as it is, as
+        pylibfranka's ``writeOnce`` sends it)."""
+        if self.name == "fr3":
+            ctrl = arm.start_joint_position_control(self.lib.ControllerMode.JointImpedance)
+            while not finished():
+                ctrl.writeOnce(step(*ctrl.readOnce()))
+        else:
+            arm.control_joint_position(
+                step,
+                controller_mode=self.lib.ControllerMode.kJointImpedance,
+                limit_rate=False,
+                cutoff_frequency=1000.0,
+            )
+
+    def set_ee(self, arm: object, F_T_EE: list) -> None:
+        """Set the EE frame (pylibfranka ``set_EE``, panda_py ``set_ee``)."""
+        (arm.set_EE if hasattr(arm, "set_EE") else arm.set_ee)(F_T_EE)
 
 
 def _version(dist: str) -> str:
@@ -461,45 +481,47 @@ def stream(
     rows, host = np.zeros(cap, dtype=np.int64), np.zeros(cap)
     rec = {k: np.zeros((cap, dof)) for k in ("q", "dq", "tau_J", "q_d", "q_c")}
     run = Run()
-    cmd, k, c, finished, stop_rows = s.q, 0, 0, False, None
-    success = 1.0
+    st = {"cmd": s.q, "k": 0, "c": 0, "finished": False, "stop": None, "success": 1.0}
+
+    def step(state: object, period: object) -> object:
+        """One cycle: the row the robot's clock has reached, recorded, and its command."""
+        st["k"] += int(round(period.to_sec() * RATE))
+        k, c, cmd = st["k"], st["c"], st["cmd"]
+        if interrupt is not None and interrupt.requested and st["stop"] is None:
+            j = min(max(k - 1, 0), cmd.shape[0] - 1)
+            prev = cmd[max(j - 2, 0) : j + 1]
+            v = (prev[-1] - prev[-2]) * RATE if prev.shape[0] >= 2 else np.zeros(dof)
+            a = (prev[-1] - 2 * prev[-2] + prev[-3]) * RATE**2 if prev.shape[0] >= 3 else np.zeros(dof)
+            st["stop"] = stop_trajectory(cmd[j], v, a, description)
+            cmd = st["cmd"] = np.concatenate([cmd[: j + 1], st["stop"]])
+            run.outcome = "stopped"
+        row = min(k, cmd.shape[0] - 1)
+        st["finished"] = row == cmd.shape[0] - 1
+        q_c = cmd[row]
+        if c < cap:
+            rows[c], host[c] = row, time.perf_counter()
+            rec["q"][c], rec["dq"][c], rec["tau_J"][c], rec["q_d"][c] = (
+                state.q,
+                state.dq,
+                state.tau_J,
+                state.q_d,
+            )
+            rec["q_c"][c] = q_c
+            if s.throw_start <= row < s.throw_start + s.throw_samples:
+                st["success"] = min(st["success"], float(state.control_command_success_rate))
+        st["c"] = c + 1
+        if gripper is not None and s.open_row is not None and st["stop"] is None:
+            if row >= s.open_row:
+                gripper.open()
+            elif row >= s.open_row - int(OPEN_NOTICE * RATE):
+                gripper.expect(host[min(c, cap - 1)] + (s.open_row - row) / RATE)
+        run.row = row
+        return backend.joint_positions(q_c.tolist(), st["finished"])
+
     gc_was = gc.isenabled()
     gc.disable()  # a collection pause inside the loop is a lost cycle
     try:
-        ctrl = backend.start(arm)
-        while not finished:
-            state, period = ctrl.readOnce()
-            k += int(round(period.to_sec() * RATE))
-            if interrupt is not None and interrupt.requested and stop_rows is None:
-                j = min(max(k - 1, 0), cmd.shape[0] - 1)
-                prev = cmd[max(j - 2, 0) : j + 1]
-                v = (prev[-1] - prev[-2]) * RATE if prev.shape[0] >= 2 else np.zeros(dof)
-                a = (prev[-1] - 2 * prev[-2] + prev[-3]) * RATE**2 if prev.shape[0] >= 3 else np.zeros(dof)
-                stop_rows = stop_trajectory(cmd[j], v, a, description)
-                cmd = np.concatenate([cmd[: j + 1], stop_rows])
-                run.outcome = "stopped"
-            row = min(k, cmd.shape[0] - 1)
-            finished = row == cmd.shape[0] - 1
-            q_c = cmd[row]
-            if c < cap:
-                rows[c], host[c] = row, time.perf_counter()
-                rec["q"][c], rec["dq"][c], rec["tau_J"][c], rec["q_d"][c] = (
-                    state.q,
-                    state.dq,
-                    state.tau_J,
-                    state.q_d,
-                )
-                rec["q_c"][c] = q_c
-                if s.throw_start <= row < s.throw_start + s.throw_samples:
-                    success = min(success, float(state.control_command_success_rate))
-            c += 1
-            if gripper is not None and s.open_row is not None and stop_rows is None:
-                if row >= s.open_row:
-                    gripper.open()
-                elif row >= s.open_row - int(OPEN_NOTICE * RATE):
-                    gripper.expect(host[min(c - 1, cap - 1)] + (s.open_row - row) / RATE)
-            ctrl.writeOnce(backend.joint_positions(q_c.tolist(), finished))
-            run.row = row
+        backend.run(arm, step, lambda: st["finished"])
     except backend.ControlException as exc:
         state = None
         try:
@@ -510,6 +532,7 @@ def stream(
     finally:
         if gc_was:
             gc.enable()
+    c, success = st["c"], st["success"]
     c = min(c, cap)
     run.cycles, run.rows, run.host = c, rows[:c], host[:c]
     run.q, run.dq, run.tau_J, run.q_d, run.q_c = (rec[x][:c] for x in ("q", "dq", "tau_J", "q_d", "q_c"))
@@ -571,8 +594,11 @@ def main(argv: list[str] | None = None) -> int:
         help="the connected robot (default fr3: libfranka >= 0.10 speaks only to the FR3)",
     )
     ap.add_argument("--out", default=None, help="the execution log (default LOG with .exec.mcap)")
-    ap.add_argument("--no-precheck", action="store_true",
-                    help="send the log even if it is another robot's or breaks a limit (the robot judges)")
+    ap.add_argument(
+        "--no-precheck",
+        action="store_true",
+        help="send the log even if it is another robot's or breaks a limit (the robot judges)",
+    )
     ap.add_argument("--no-gripper", action="store_true", help="do not command the gripper")
     ap.add_argument(
         "--approach-scale",
@@ -599,8 +625,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INPUT
     description = robots.get(args.robot)
     if log.robot != description.name:
-        msg = (f"{args.log} is a plan for the {log.robot}; the connected robot is the {description.name}. "
-               f"Plan for it (plan.py --checkpoint of a {description.name} model).")
+        msg = (
+            f"{args.log} is a plan for the {log.robot}; the connected robot is the {description.name}. "
+            f"Plan for it (plan.py --checkpoint of a {description.name} model)."
+        )
         if not args.no_precheck:
             print(f"execute.py: refused before any motion: {msg}", file=sys.stderr)
             return EXIT_ROBOT
@@ -640,7 +668,7 @@ def main(argv: list[str] | None = None) -> int:
         "precheck_failures": "; ".join(failed),
     }
     if np.allclose(np.array(state0.F_T_EE).reshape(-1), np.eye(4).reshape(-1), atol=1e-9):
-        arm.set_EE(tcp_transform(description.model))
+        backend.set_ee(arm, tcp_transform(description.model))
         info["ee_frame"] = "set to the Franka Hand's TCP (set_EE)"
     else:
         info["ee_frame"] = "as the robot reports it (F_T_EE not identity: a hand is configured)"

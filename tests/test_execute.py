@@ -120,6 +120,25 @@ def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_t
     assert any(name in res.stderr for name in reflexes), res.stderr
 
 
+def test_ctrl_c_brings_the_arm_to_rest_through_libfranka_and_exits_130(franka_sim, fr3_plan, tmp_path):
+    import signal
+    import time
+
+    out = str(tmp_path / "stopped.exec.mcap")
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "execute.py"), fr3_plan, "--robot-ip",
+                             franka_sim.host, "--out", out], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    log = planlog.read_log(fr3_plan)
+    time.sleep(6.0 + 0.5 * log.plans[-1].release_time)  # start-up, approach (< 4 s here), into the throw
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == execute.EXIT_STOPPED, stdout + stderr
+    ex = execlog.read_execution(out)
+    assert ex.info["outcome"] == "stopped" and ex.info["errors"] == ""  # no reflex: the robot accepted the stop
+    if ex.t.shape[0]:
+        assert np.abs(ex.q_c[-1] - ex.q_c[-2]).max() < 1e-6  # the last commands stand still
+
+
 # --------------------------------------------------------------------------------------
 # Without a simulator
 # --------------------------------------------------------------------------------------
