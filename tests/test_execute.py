@@ -27,17 +27,36 @@ FR3_CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp_fr3.pt")
 
 
 def run_execute(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, os.path.join(ROOT, "execute.py"), *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=180)
+    return subprocess.run(
+        [sys.executable, os.path.join(ROOT, "execute.py"), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
 
 
 @pytest.fixture(scope="module")
 def fr3_plan(tmp_path_factory):
     """A plan log of the shipped FR3 model for a target inside its task space."""
     out = str(tmp_path_factory.mktemp("fr3") / "plan.mcap")
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--checkpoint", FR3_CHECKPOINT,
-                          "--target", "1.4", "0.1", "--out", out], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "plan.py"),
+            "--checkpoint",
+            FR3_CHECKPOINT,
+            "--target",
+            "1.4",
+            "0.1",
+            "--out",
+            out,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     return out
 
@@ -89,13 +108,24 @@ def _with_step(src: str, out: str, step: float, joint: int, at: int) -> str:
     log = planlog.read_log(src)
     q = log.q.copy()
     q[at:, joint] += step
-    planlog.write_log(out, log.t, q, log.dq, log.ddq, log.dddq, log.plans, robot_name=log.robot,
-                      robot_fingerprint=log.robot_fingerprint, joint_names=log.joint_names)
+    planlog.write_log(
+        out,
+        log.t,
+        q,
+        log.dq,
+        log.ddq,
+        log.dddq,
+        log.plans,
+        robot_name=log.robot,
+        robot_fingerprint=log.robot_fingerprint,
+        joint_names=log.joint_names,
+    )
     return out
 
 
-def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the_robot(franka_sim, fr3_plan,
-                                                                                         tmp_path):
+def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the_robot(
+    franka_sim, fr3_plan, tmp_path
+):
     stepped = _with_step(fr3_plan, str(tmp_path / "step.mcap"), 0.010, 3, 1500)
     res = run_execute(stepped, "--robot-ip", franka_sim.host)
     assert res.returncode == execute.EXIT_PRECHECK, res.stdout + res.stderr
@@ -109,14 +139,18 @@ def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the
     assert "throw sample 15" in ex.info["where"]  # aborted at the step (sample 1500), not elsewhere
 
 
-def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_the_reflex(franka_sim,
-                                                                                          far_throw_path):
+def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_the_reflex(
+    franka_sim, far_throw_path
+):
     res = run_execute(far_throw_path, "--robot-ip", franka_sim.host)
     assert res.returncode == execute.EXIT_ROBOT and "a plan for the panda" in res.stderr
     res = run_execute(far_throw_path, "--robot-ip", franka_sim.host, "--no-precheck")
     assert res.returncode == execute.EXIT_REFLEX, res.stdout + res.stderr
-    reflexes = ("joint_motion_generator_velocity_discontinuity", "cartesian_velocity_violation",
-                "joint_motion_generator_acceleration_discontinuity")
+    reflexes = (
+        "joint_motion_generator_velocity_discontinuity",
+        "cartesian_velocity_violation",
+        "joint_motion_generator_acceleration_discontinuity",
+    )
     assert any(name in res.stderr for name in reflexes), res.stderr
 
 
@@ -125,16 +159,30 @@ def test_ctrl_c_brings_the_arm_to_rest_through_libfranka_and_exits_130(franka_si
     import time
 
     out = str(tmp_path / "stopped.exec.mcap")
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "execute.py"), fr3_plan, "--robot-ip",
-                             franka_sim.host, "--out", out], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            os.path.join(ROOT, "execute.py"),
+            fr3_plan,
+            "--robot-ip",
+            franka_sim.host,
+            "--out",
+            out,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     log = planlog.read_log(fr3_plan)
     time.sleep(6.0 + 0.5 * log.plans[-1].release_time)  # start-up, approach (< 4 s here), into the throw
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == execute.EXIT_STOPPED, stdout + stderr
     ex = execlog.read_execution(out)
-    assert ex.info["outcome"] == "stopped" and ex.info["errors"] == ""  # no reflex: the robot accepted the stop
+    assert (
+        ex.info["outcome"] == "stopped" and ex.info["errors"] == ""
+    )  # no reflex: the robot accepted the stop
     if ex.t.shape[0]:
         assert np.abs(ex.q_c[-1] - ex.q_c[-2]).max() < 1e-6  # the last commands stand still
 
@@ -142,11 +190,23 @@ def test_ctrl_c_brings_the_arm_to_rest_through_libfranka_and_exits_130(franka_si
 # --------------------------------------------------------------------------------------
 # Without a simulator
 # --------------------------------------------------------------------------------------
-def test_the_precheck_refuses_an_fr3_log_beyond_its_limits_naming_joint_limit_and_time(far_throw_path, tmp_path):
+def test_the_precheck_refuses_an_fr3_log_beyond_its_limits_naming_joint_limit_and_time(
+    far_throw_path, tmp_path
+):
     log = planlog.read_log(far_throw_path)  # a far Panda throw, relabelled as the FR3's
     d = robots.FR3
-    out = planlog.write_log(str(tmp_path / "fr3.mcap"), log.t, log.q, log.dq, log.ddq, log.dddq, log.plans,
-                            robot_name=d.name, robot_fingerprint=d.fingerprint(), joint_names=d.joint_names)
+    out = planlog.write_log(
+        str(tmp_path / "fr3.mcap"),
+        log.t,
+        log.q,
+        log.dq,
+        log.ddq,
+        log.dddq,
+        log.plans,
+        robot_name=d.name,
+        robot_fingerprint=d.fingerprint(),
+        joint_names=d.joint_names,
+    )
     failed = execute.describe_failures(execute.precheck(planlog.read_log(out), d))
     # Independent: the TCP's speed from central differences of its forward-kinematics positions.
     p = robot.forward_kinematics(torch.tensor(log.q), d.model).frame("tcp")[1].numpy()
@@ -198,11 +258,19 @@ def test_the_ee_frame_sent_to_libfranka_is_the_tcp_of_the_forward_kinematics():
 def test_the_execution_log_keeps_the_plan_and_reads_back_what_was_measured(far_throw_path, tmp_path):
     rng = np.random.default_rng(0)
     n = 40
-    ex = execlog.Execution(t=np.arange(n) / 1000.0, q=rng.normal(size=(n, 7)), dq=rng.normal(size=(n, 7)),
-                           tau_J=rng.normal(size=(n, 7)), q_d=rng.normal(size=(n, 7)), q_c=rng.normal(size=(n, 7)),
-                           joint_names=robots.PANDA.joint_names, gripper_t=np.array([0.01, 0.02, 0.03]),
-                           gripper_width=np.array([0.04, 0.04, 0.06]), info={"outcome": "completed", "cycles": "40"},
-                           host_t=100.0 + np.arange(n) / 1000.0)
+    ex = execlog.Execution(
+        t=np.arange(n) / 1000.0,
+        q=rng.normal(size=(n, 7)),
+        dq=rng.normal(size=(n, 7)),
+        tau_J=rng.normal(size=(n, 7)),
+        q_d=rng.normal(size=(n, 7)),
+        q_c=rng.normal(size=(n, 7)),
+        joint_names=robots.PANDA.joint_names,
+        gripper_t=np.array([0.01, 0.02, 0.03]),
+        gripper_width=np.array([0.04, 0.04, 0.06]),
+        info={"outcome": "completed", "cycles": "40"},
+        host_t=100.0 + np.arange(n) / 1000.0,
+    )
     before = open(far_throw_path, "rb").read()
     out = execlog.write_execution_log(far_throw_path, str(tmp_path / "x.exec.mcap"), ex)
     assert open(far_throw_path, "rb").read() == before  # the plan log is only read
@@ -217,6 +285,8 @@ def test_the_execution_log_keeps_the_plan_and_reads_back_what_was_measured(far_t
 
 
 def test_a_reflex_is_named_from_libfrankas_message():
-    exc = RuntimeError('libfranka: Move command aborted: motion aborted by reflex! '
-                       '["joint_motion_generator_velocity_discontinuity"]')
+    exc = RuntimeError(
+        "libfranka: Move command aborted: motion aborted by reflex! "
+        '["joint_motion_generator_velocity_discontinuity"]'
+    )
     assert execute.error_names(exc, None) == ["joint_motion_generator_velocity_discontinuity"]
