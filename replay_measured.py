@@ -54,6 +54,7 @@ class ExecutionReport:
     release_speed: float | None  # [m/s] measured TCP speed at the release
     planned_release_speed: float  # [m/s] planned TCP speed at the planned release
     peak_tcp_speed: float  # [m/s] over the measured throw
+    planned_peak_tcp_speed: float  # [m/s] over the plan, the same way
     landing: np.ndarray | None  # (3,) [m] of the ball released from the measured state
     landing_error: float  # [m] distance to the target in the plane z = h (inf: never came down)
     planned_landing_error: float  # [m] the planned state at the planned release, the same way
@@ -142,6 +143,7 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
                 None,
                 float(np.linalg.norm(planned_v)),
                 math.nan,
+                math.nan,
                 None,
                 math.inf,
                 planned_err,
@@ -160,6 +162,8 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
         for k in range(0, ex.t.shape[0], 5):
             speeds.append(np.linalg.norm(_tcp(world, model, ex.q[k], ex.dq[k])[1]))
         peak = float(max(speeds)) if speeds else math.nan
+        planned_peak = max(float(np.linalg.norm(_tcp(world, model, log.q[k], log.dq[k])[1]))
+                           for k in range(0, log.t.shape[0], 5))
         if covered:
             q_r, dq_r = _interp(ex.t, ex.q, release), _interp(ex.t, ex.dq, release)
             p, v = _tcp(world, model, q_r, dq_r)
@@ -186,6 +190,7 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
         release_speed=speed,
         planned_release_speed=float(np.linalg.norm(planned_v)),
         peak_tcp_speed=peak,
+        planned_peak_tcp_speed=planned_peak,
         landing=landing,
         landing_error=err,
         planned_landing_error=planned_err,

@@ -71,12 +71,12 @@ OFFSETS_MS = (-10, -5, 0, 5, 10)  # the gripper opens this far off its command
 RUN_TIMEOUT = 600.0  # [s] for one execute.py run (approach, throw, settling: about 10 s)
 COLUMNS = ("target", "r", "h", "theta", "plan_ok", "exit", "outcome", "errors", "lost_cycles", "cycles",
            "tracking_max_mrad", "tracking_release_mrad", "release_speed_planned", "release_speed_measured",
-           "landing_planned_mm", "landing_measured_mm",
+           "landing_planned_mm", "landing_measured_mm", "tcp_peak_planned", "tcp_peak_measured",
            *(f"landed_{'m' if o < 0 else 'p' if o > 0 else ''}{abs(o)}ms" for o in OFFSETS_MS),
            "comm", "load", "note")
 FAILED = {1: "refused by the pre-check", 2: "bad input", 4: "another robot's plan", 7: "no connection",
           -1: "timed out"}  # execute.py's exit codes without a run (its docstring)
-LANDED_AT = COLUMNS[COLUMNS.index("landing_measured_mm") + 1: COLUMNS.index("comm")]
+LANDED_AT = COLUMNS[COLUMNS.index("tcp_peak_measured") + 1: COLUMNS.index("comm")]
 
 
 # --------------------------------------------------------------------------------------
@@ -214,7 +214,8 @@ def execute_target(name: str, target: tuple, log: str, exec_path: str, comm: boo
                release_speed_planned=_num(rep.planned_release_speed),
                release_speed_measured=_num(rep.release_speed),
                landing_planned_mm=_num(rep.planned_landing_error, 1e3, 1),
-               landing_measured_mm=_num(rep.landing_error, 1e3, 1))
+               landing_measured_mm=_num(rep.landing_error, 1e3, 1),
+               tcp_peak_planned=_num(rep.planned_peak_tcp_speed), tcp_peak_measured=_num(rep.peak_tcp_speed))
     for col, o in zip(LANDED_AT, OFFSETS_MS):
         row[col] = int(off[o] < tol)
     return row
@@ -270,6 +271,9 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
     speed_err = [abs(float(row["release_speed_measured"]) - float(row["release_speed_planned"]))
                  for row in accepted if str(row["release_speed_measured"]) != ""]
     lost, cycles = sum(_floats(planned, "lost_cycles")), sum(_floats(planned, "cycles"))
+    ratio = [float(row["tcp_peak_measured"]) / float(row["tcp_peak_planned"]) for row in accepted
+             if str(row["tcp_peak_measured"]) != "" and str(row["tcp_peak_planned"]) != ""]
+    peak = _floats(accepted, "tcp_peak_measured")
     at_offset = " / ".join(str(sum(int(row[c]) for row in accepted if str(row[c]) != "")) for c in LANDED_AT)
     offsets = " / ".join(f"{o:+d}" for o in OFFSETS_MS)
     table = [
@@ -286,6 +290,8 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
         ("tracking at the release [mrad], median / max",
          _med_max(_floats(accepted, "tracking_release_mrad"))),
         ("release speed error, abs(measured - planned) [m/s], median / max", _med_max(speed_err, 3)),
+        ("peak measured TCP speed [m/s], median / max (the FR3's cap: 3.0)", _med_max(peak, 3)),
+        ("peak measured / planned TCP speed, median / max (the planned margin: 3 %)", _med_max(ratio, 3)),
         ("lost cycles (sum lost / sum cycles)",
          f"{int(lost)} / {int(cycles)}" + (f" ({100.0 * lost / cycles:.3f} %)" if cycles else "")),
         (f"landed with the gripper off by {offsets} ms (of {len(accepted)} accepted)", at_offset),
