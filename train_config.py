@@ -33,7 +33,7 @@ ROOT = os.path.dirname(os.path.abspath(__file__))
 # bench/window_limit.py's W* map of each robot it has measured (the Panda's was measured before
 # robots were named, hence its plain name). A robot without a file here has no window limit.
 WINDOW_LIMIT_MAPS = {"panda": os.path.join("results", "window_limit_map.csv"),
-                     "fr3": os.path.join("results", "window_limit_map_fr3.csv")}
+                     "fr3": os.path.join("results", "window_limit_fr3_map.csv")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,7 +154,7 @@ def window_limit_table(description: RobotDescription, log: Log = print) -> tuple
     relative = WINDOW_LIMIT_MAPS.get(description.name)
     path = None if relative is None else os.path.join(ROOT, relative)
     if path is None or not os.path.exists(path):
-        where = relative or f"results/window_limit_map_{description.name}.csv"
+        where = relative or f"results/window_limit_{description.name}_map.csv"
         log(f"train: no W* map for the {description.name} ({where}; bench/window_limit.py measures one): "
             "the window term of step 4b takes every offset at every task")
         return ()

@@ -51,6 +51,18 @@ import trajopt  # noqa: E402
 
 R_GRID = (1.1, 1.4, 1.7, 2.0)
 H_GRID = (0.0, 0.15, 0.3)
+
+
+def r_grid(desc: robot.RobotDescription) -> tuple:
+    """The distances [m] of the map: :data:`R_GRID`, or for a robot whose task space ends at a reach edge,
+    (r_min, the middle, the edge's nearest point), so that every task of the full (r, h) grid is one
+    the robot can throw; farther targets read the map at its last r (``ballistics.window_limit_at``
+    clamps)."""
+    space = desc.task_space
+    if not space.edge:
+        return R_GRID
+    edge = min(r for _, r in space.edge)
+    return (space.r_min, round(0.5 * (space.r_min + edge), 3), edge)
 FIELDS = ("q0", "qT", "w", "eta")  # of trajopt.CurveParams
 
 
@@ -99,18 +111,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iters", type=int, default=1500, help="iterations of the window formulations")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed-model", type=int, default=0, help="sampling seed of --compare")
-    ap.add_argument("--out", default=os.path.join("results", "window_limit"))
+    ap.add_argument("--out", default=None, help="default results/window_limit[_<robot>]")
     ap.add_argument("--robot", default="panda", choices=tuple(robots.DESCRIPTIONS),
-                    help="whose limits (the map of the FR3: --robot fr3 --out results/window_limit_fr3)")
+                    help="whose limits (the FR3's map: --robot fr3, into results/window_limit_fr3*)")
     ap.add_argument("--compare", default=None, metavar="CKPT", help="measure this model against the map")
     args = ap.parse_args(argv)
+    suffix = "" if args.robot == "panda" else f"_{args.robot}"
+    args.out = args.out or os.path.join("results", "window_limit" + suffix)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.compare:
         return compare(args.compare, args.out, args.seed_model, argv)
     margin = pl.PlannerConfig().window_margin
     desc = robots.get(args.robot)
-    tasks = [(r, h) for r in R_GRID for h in H_GRID]
+    tasks = [(r, h) for r in r_grid(desc) for h in H_GRID]
     tau = torch.stack([tt.task_from_polar(torch.tensor(r), torch.tensor(0.0), torch.tensor(h))
                        for r, h in tasks])
     P = len(tasks) * args.seeds

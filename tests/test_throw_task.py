@@ -363,3 +363,34 @@ def test_the_planner_and_the_judge_read_one_gravity_one_tolerance_and_one_releas
         assert lo == pytest.approx(0.04 * T) and hi == pytest.approx(0.96 * T)
     with pytest.raises(ValueError, match="positive"):
         spec.release_bounds(0.0)
+
+
+# ------------------------------------------------------------------------------- a robot's task space
+def test_the_fr3s_task_space_ends_at_its_measured_reach_edge_and_the_pandas_does_not():
+    fr3, panda = robots.FR3.task_space, robots.PANDA.task_space
+    # The edge is linear between its measured heights (written out here, from robots.FR3's three points).
+    (h0, r0), (h1, r1), (h2, r2) = fr3.edge
+    for h in (0.0, 0.05, 0.1, 0.15, 0.2, 0.3):
+        want = r0 + (r1 - r0) * h / h1 if h <= h1 else r1 + (r2 - r1) * (h - h1) / (h2 - h1)
+        assert abs(float(fr3.r_edge(torch.tensor(h, dtype=torch.float64))) - want) < 1e-12
+    assert float(panda.r_edge(torch.tensor(0.1))) == panda.r_max == 2.0
+    seen = tt.seen_tasks(space=fr3)
+    r = torch.linalg.vector_norm(seen[:, :2], dim=-1)
+    assert len(seen) == 23 and len(tt.seen_tasks(space=panda)) == 40
+    assert bool((r <= fr3.r_edge(seen[:, 2]) + 1e-9).all())
+    with pytest.raises(ValueError, match=r"beyond the reach edge: 1.75 m at this height.*TCP speed"):
+        fr3.check(torch.tensor([1.8, 0.0, 0.0]))
+    fr3.check(torch.tensor([1.75, 0.0, 0.0]))
+    panda.check(torch.tensor([1.8, 0.0, 0.0]))
+
+
+def test_tmo_samples_tasks_inside_the_robots_space_and_the_pandas_draws_are_unchanged():
+    import tmo
+
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    panda = tmo.sample_tasks(500, g1, robots.PANDA.task_space)
+    u = torch.rand(500, 2, generator=g2)  # the paper's box: r = 1.1 + 0.9 u0, h = 0.3 u1
+    assert torch.equal(panda, torch.stack([1.1 + 0.9 * u[:, 0], torch.zeros(500), 0.3 * u[:, 1]], 1))
+    fr3 = tmo.sample_tasks(2000, torch.Generator().manual_seed(4), robots.FR3.task_space)
+    assert bool(robots.FR3.task_space.contains(fr3).all())
+    assert float(fr3[:, 0].max()) > 1.7  # and it reaches out to the edge
