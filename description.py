@@ -36,6 +36,11 @@ class SafetyMargin:
     rate: float = 0.03  # relative shrink of every velocity/acceleration/jerk/torque/Cartesian limit
     position: float = 0.02  # [rad] pulled in from both ends of every joint range
     distance: float = 0.01  # [m] added to the self-distance and floor-clearance minima
+    # Where tracking needs more room than ``rate`` (the measured joint velocity and TCP speed of an
+    # arm's own controller overshoot what it is sent): the relative shrink of the joint velocity
+    # limits (with the position-based envelope's deceleration) and of the Cartesian speed limit.
+    velocity: float | None = None  # None: ``rate``
+    cartesian: float | None = None  # None: ``rate``
 
 
 @dataclass(frozen=True)
@@ -163,21 +168,23 @@ class Limits:
         """Limits shrunk by ``margin`` (default ``SafetyMargin()``), for solvers."""
         m = SafetyMargin() if margin is None else margin
         k = 1.0 - m.rate
+        kv = 1.0 - (m.rate if m.velocity is None else m.velocity)
+        kc = 1.0 - (m.rate if m.cartesian is None else m.cartesian)
 
-        def scaled(x):
-            return None if x is None else tuple(k * v for v in x)
+        def scaled(x, f=k):
+            return None if x is None else tuple(f * v for v in x)
 
         return replace(
             self,
             q_min=tuple(x + m.position for x in self.q_min),
             q_max=tuple(x - m.position for x in self.q_max),
-            dq_max=scaled(self.dq_max),
+            dq_max=scaled(self.dq_max, kv),
             ddq_max=scaled(self.ddq_max),
             dddq_max=scaled(self.dddq_max),
             torque_max=scaled(self.torque_max),
-            dq_decel=scaled(self.dq_decel),
+            dq_decel=scaled(self.dq_decel, kv),
             torque_rate_max=scaled(self.torque_rate_max),
-            v_max=k * self.v_max,
+            v_max=kc * self.v_max,
             w_max=None if self.w_max is None else k * self.w_max,
             min_self_distance=self.min_self_distance + m.distance,
             min_floor_clearance=self.min_floor_clearance + m.distance,
@@ -284,6 +291,7 @@ class RobotDescription:
     stock_tcp_speed_source: str = ""  # where that number comes from, and how sure it is
     notes: str = ""  # what a user should know about these limits
     task_space: TaskSpace = TaskSpace()  # the targets it serves (a measurement, not in the fingerprint)
+    margin: SafetyMargin = SafetyMargin()  # what its solvers plan within (throw_task.solver_limits)
 
     def __post_init__(self):
         dof = self.model.dof

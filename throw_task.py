@@ -189,8 +189,8 @@ def objective(q_eta: torch.Tensor, dq_eta: torch.Tensor, dddq: torch.Tensor, t: 
 def solver_limits(description: robot.RobotDescription,
                   margin: robot.SafetyMargin | None = None) -> robot.Limits:
     """The safety-margined limits that TO, TMO and rejection sampling use (SPEC section 2):
-    ``description.limits`` shrunk by ``margin`` (default ``robot.SafetyMargin()``)."""
-    return description.limits.with_margin(robot.SafetyMargin() if margin is None else margin)
+    ``description.limits`` shrunk by ``margin`` (default the robot's own, ``description.margin``)."""
+    return description.limits.with_margin(description.margin if margin is None else margin)
 
 
 def _safe_norm(x: torch.Tensor) -> torch.Tensor:
