@@ -68,6 +68,7 @@ def fr3_run(franka_sim, fr3_plan):
     return res, fr3_plan.replace(".mcap", ".exec.mcap")
 
 
+@pytest.mark.slow
 def test_the_approach_from_the_simulators_own_start_pose_is_accepted(fr3_run, fr3_plan):
     res, out = fr3_run
     assert res.returncode == 0, res.stdout + res.stderr
@@ -78,6 +79,7 @@ def test_the_approach_from_the_simulators_own_start_pose_is_accepted(fr3_run, fr
     assert ex.info["outcome"] == "completed" and ex.info["errors"] == ""
 
 
+@pytest.mark.slow
 def test_a_shipped_fr3_plan_runs_to_the_end_and_lands_within_4_cm_from_its_measured_states(fr3_run, fr3_plan):
     res, out = fr3_run
     assert res.returncode == 0, res.stdout + res.stderr
@@ -123,6 +125,7 @@ def _with_step(src: str, out: str, step: float, joint: int, at: int) -> str:
     return out
 
 
+@pytest.mark.slow
 def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the_robot(
     franka_sim, fr3_plan, tmp_path
 ):
@@ -139,6 +142,7 @@ def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the
     assert "throw sample 15" in ex.info["where"]  # aborted at the step (sample 1500), not elsewhere
 
 
+@pytest.mark.slow
 def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_the_reflex(
     franka_sim, far_throw_path
 ):
@@ -154,6 +158,7 @@ def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_t
     assert any(name in res.stderr for name in reflexes), res.stderr
 
 
+@pytest.mark.slow
 def test_ctrl_c_brings_the_arm_to_rest_through_libfranka_and_exits_130(franka_sim, fr3_plan, tmp_path):
     import signal
     import time
