@@ -168,7 +168,9 @@ FR3 = RobotDescription(
            "planned as a constraint row."),
     # Where trajectory optimisation finds FR3 throws under every limit above (results/reach_fr3.md,
     # bench/reach.py: 20 starts x 2 initialisations per (r, h)). Under its joint limits alone the FR3
-    # throws the whole 2 m; the cap on the measured TCP speed ends its reach here.
+    # throws the whole 2 m; the cap on the measured TCP speed ends its reach here. Measured to 5 cm
+    # the edge is 1.75 / 1.65 / 1.55 m; it is served to 1.75 / 1.6 / 1.5, the space the shipped
+    # dataset and model cover (widening it adds the seen task (1.6, 0.2), not yet collected).
     task_space=TaskSpace(
         edge=((0.0, 1.75), (0.15, 1.6), (0.3, 1.5)),
         binding="the cap on the measured TCP speed (3.0 m/s, planned with a margin)",
