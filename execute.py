@@ -20,8 +20,9 @@ What it does (SPEC section 7, 8, 9):
 3. **The throw.** The log's positions, one per 1 kHz cycle, through joint position control
    (``start_joint_position_control``, joint impedance). The sample sent follows the robot's own
    clock: a lost cycle advances it, as libfranka's examples do. The gripper's open command
-   (``Gripper.move``, which blocks) is sent from a thread of its own at the plan's
-   ``open_command_time``; another thread polls the gripper's width.
+   (``Gripper.move``, which blocks) is sent at the plan's ``open_command_time`` by a process of
+   its own (:func:`_gripper_main`: the bindings hold the GIL while a gripper call blocks), which
+   also polls the gripper's width.
 4. **The record.** An execution log (``execlog.py``): the plan's records copied, plus
    ``/measured_joint_states`` at every cycle and ``/measured_gripper``. The plan log is never
    changed. Judge it with ``python replay.py OUT``: the measured trajectory's tracking error and
