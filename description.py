@@ -76,6 +76,13 @@ class TaskSpace:
         w = (x - hs[j]) / (hs[j + 1] - hs[j])
         return (rs[j] + w * (rs[j + 1] - rs[j])).clamp(max=self.r_max)
 
+    def from_unit(self, u_r: torch.Tensor, u_h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(r, h) [m] of unit-square draws ``u_r, u_h: (...,)``: h uniform in [h_min, h_max], then r uniform
+        in [r_min, the edge at that h] (without an edge: the paper's box, computed as ``r_max`` alone)."""
+        h = self.h_min + (self.h_max - self.h_min) * u_h
+        r_max = self.r_edge(h).to(h) if self.edge else self.r_max
+        return self.r_min + (r_max - self.r_min) * u_r, h
+
     def contains(self, tau: torch.Tensor) -> torch.Tensor:
         """Which targets ``tau: (..., 3)`` [m] lie in the space: a bool tensor (...,)."""
         r = torch.linalg.vector_norm(tau[..., :2], dim=-1).double()

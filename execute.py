@@ -687,11 +687,8 @@ def main(argv: list[str] | None = None) -> int:
         np.zeros_like(s.q[: s.throw_start]),
         description,
     )
-    a_failed = [
-        f
-        for f in describe_failures(a_checks)
-        if not f.startswith("start at rest") and not f.startswith("end at rest")
-    ]
+    # The controller's differences of the approach (its ends are the rest states it was built between).
+    a_failed = describe_failures([c for c in a_checks if c.name.startswith("controller")])
     if a_failed:
         print("execute.py: the approach breaks a limit (a bug): " + "; ".join(a_failed), file=sys.stderr)
         return EXIT_PRECHECK

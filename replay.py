@@ -107,7 +107,7 @@ def replay(log: Log, gui: bool = False, config: ReplayConfig = ReplayConfig(),
     checks, executed = judge(log, m, judged, config), None
     ex = execlog.read_execution(log.path) if log.path and os.path.exists(log.path) else None
     if ex is not None:  # an execution log (execute.py): judge what the robot measured too
-        executed = replay_measured.judge_execution(log, ex, judged)
+        executed = replay_measured.judge_execution(log, ex, judged, float(m.series.tcp_speed.max()))
         checks += replay_measured.execution_checks(executed, judged)
     return Report(file=log.path, checks=checks, landing_error_m=error, execution=executed,
                   landing_point=None if m.landing is None else tuple(float(x) for x in m.landing),

@@ -84,11 +84,10 @@ class ExecutionReport:
         return "\n".join(lines)
 
     def to_json(self) -> dict:
+        """The report as JSON values: the landing a list, every non-finite number None."""
         out = {k: getattr(self, k) for k in self.__dataclass_fields__}
         out["landing"] = None if self.landing is None else self.landing.tolist()
-        for k in ("landing_error", "planned_landing_error"):
-            out[k] = out[k] if math.isfinite(out[k]) else None
-        return out
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}
 
 
 def _interp(t: np.ndarray, x: np.ndarray, at: float) -> np.ndarray:
@@ -113,8 +112,10 @@ def _landing(
     return landing, float(np.linalg.norm(landing[:2] - target[:2]))
 
 
-def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription) -> ExecutionReport:
-    """The :class:`ExecutionReport` of ``ex`` (the measured run of ``log``) for the robot ``description``."""
+def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription,
+                    planned_peak_tcp_speed: float) -> ExecutionReport:
+    """The :class:`ExecutionReport` of ``ex`` (the measured run of ``log``) for the robot ``description``;
+    ``planned_peak_tcp_speed`` [m/s]: the plan's own peak as the replay measured it (``Series.tcp_speed``)."""
     plan = log.plans[-1]
     target = np.array(plan.target, dtype=np.float64)
     model = description.model
@@ -143,7 +144,7 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
                 None,
                 float(np.linalg.norm(planned_v)),
                 math.nan,
-                math.nan,
+                planned_peak_tcp_speed,
                 None,
                 math.inf,
                 planned_err,
@@ -162,8 +163,6 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
         for k in range(0, ex.t.shape[0], 5):
             speeds.append(np.linalg.norm(_tcp(world, model, ex.q[k], ex.dq[k])[1]))
         peak = float(max(speeds)) if speeds else math.nan
-        planned_peak = max(float(np.linalg.norm(_tcp(world, model, log.q[k], log.dq[k])[1]))
-                           for k in range(0, log.t.shape[0], 5))
         if covered:
             q_r, dq_r = _interp(ex.t, ex.q, release), _interp(ex.t, ex.dq, release)
             p, v = _tcp(world, model, q_r, dq_r)
@@ -190,7 +189,7 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
         release_speed=speed,
         planned_release_speed=float(np.linalg.norm(planned_v)),
         peak_tcp_speed=peak,
-        planned_peak_tcp_speed=planned_peak,
+        planned_peak_tcp_speed=planned_peak_tcp_speed,
         landing=landing,
         landing_error=err,
         planned_landing_error=planned_err,

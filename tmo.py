@@ -30,9 +30,7 @@ def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.Ta
     """tau ~ U(T) at theta = 0: (n, 3) [m]. Where ``space`` ends at a reach edge, r is uniform up to the
     edge at each sampled h (the same draws as the paper's box where there is no edge)."""
     u = torch.rand(n, 2, generator=generator)
-    h = space.h_min + (space.h_max - space.h_min) * u[:, 1]
-    r_max = space.r_edge(h).to(h) if space.edge else space.r_max
-    r = space.r_min + (r_max - space.r_min) * u[:, 0]
+    r, h = space.from_unit(u[:, 0], u[:, 1])
     return torch.stack([r, torch.zeros_like(r), h], 1)
 
 

@@ -302,8 +302,8 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
              f"--enforce-motion-limits, {comm_flag}; execute.py through pylibfranka, the Franka Hand's open "
              "command at the plan's open_command_time). Tracking and release speed: over the accepted runs.",
              "", "| | |", "|---|---|", *(f"| {k} | {v} |" for k, v in table), "",
-             "no run in this session (every row from the .csv)" if load0 is None
-             else load_note(load0, load1) + " (this session's runs)", "",
+             "no run in this invocation (every row from the .csv)" if load0 is None
+             else load_note(load0, load1) + " (this invocation's runs)", "",
              "| target | r [m] | h [m] | theta | exit | outcome | lost | tracking max / at release [mrad] | "
              "release speed planned / measured [m/s] | landing planned / measured [mm] | "
              f"landed at {offsets} ms | load |",

@@ -60,10 +60,8 @@ def random_pair(g: torch.Generator,
     u = torch.rand(7, generator=g, dtype=torch.float64).tolist()
 
     def target(a, b, theta):
-        h = sp.h_min + (sp.h_max - sp.h_min) * b
-        r_max = float(sp.r_edge(torch.tensor(h))) if sp.edge else sp.r_max
-        return tt.task_from_polar(torch.tensor(sp.r_min + (r_max - sp.r_min) * a), torch.tensor(theta),
-                                  torch.tensor(h)).float()
+        r, h = sp.from_unit(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
+        return tt.task_from_polar(r, torch.tensor(theta, dtype=torch.float64), h).float()
 
     theta1 = -1.0 + 2.0 * u[2]
     theta2 = min(max(theta1 - 2.0 + 4.0 * u[5], -math.pi), math.pi)

@@ -157,10 +157,10 @@ def panda_log_robot() -> dict:
             "joint_names": robots.PANDA.joint_names}
 
 
-def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.ndarray) -> float:
+def independent_landing_error(q_eta: np.ndarray, dq_eta: np.ndarray, target: np.ndarray,
+                              model: robot.ArmModel = robots.PANDA.model) -> float:
     """TCP from FK, its velocity from the Jacobian, then the closed-form ballistic descent through z = h."""
     q, dq = torch.tensor(q_eta, dtype=torch.float64), torch.tensor(dq_eta, dtype=torch.float64)
-    model = robots.PANDA.model
     p = robot.forward_kinematics(q, model).frame("tcp")[1].numpy()
     v = (robot.jacobian(q, model, "tcp")[:3] @ dq).numpy()
     g, h = 9.81, target[2]  # SPEC section 3, written out: an independent answer

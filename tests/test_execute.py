@@ -20,7 +20,7 @@ import planlog
 import replay
 import robot
 import robots
-from conftest import ROOT
+from conftest import ROOT, independent_landing_error
 from replay_checks import robot_ready_checks
 
 FR3_CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp_fr3.pt")
@@ -96,14 +96,9 @@ def test_a_shipped_fr3_plan_runs_to_the_end_and_lands_within_4_cm_from_its_measu
     t_r = report.execution.release_time
     q = np.array([np.interp(t_r, ex.t, ex.q[:, j]) for j in range(7)])
     dq = np.array([np.interp(t_r, ex.t, ex.dq[:, j]) for j in range(7)])
-    model = robots.FR3.model
-    p = robot.forward_kinematics(torch.tensor(q)[None], model).frame("tcp")[1][0].numpy()
-    v = (robot.jacobian(torch.tensor(q)[None], model, "tcp")[0, :3] @ torch.tensor(dq)).numpy()
     target = np.array(log.plans[-1].target)
-    g = 9.81
-    tf = (v[2] + np.sqrt(v[2] ** 2 + 2 * g * (p[2] - target[2]))) / g
-    landing = p[:2] + v[:2] * tf
-    assert abs(np.linalg.norm(landing - target[:2]) - report.execution.landing_error) < 1e-3
+    error = independent_landing_error(q, dq, target, robots.FR3.model)
+    assert abs(error - report.execution.landing_error) < 1e-3
 
 
 def _with_step(src: str, out: str, step: float, joint: int, at: int) -> str:
@@ -295,3 +290,25 @@ def test_a_reflex_is_named_from_libfrankas_message():
         '["joint_motion_generator_velocity_discontinuity"]'
     )
     assert execute.error_names(exc, None) == ["joint_motion_generator_velocity_discontinuity"]
+
+
+def test_a_run_stopped_before_the_throw_replays_to_one_json_object_and_fails(
+    far_throw_path, tmp_path, capsys
+):
+    import json
+
+    ex = execlog.Execution(
+        t=np.zeros(0),
+        q=np.zeros((0, 7)),
+        dq=np.zeros((0, 7)),
+        tau_J=np.zeros((0, 7)),
+        q_d=np.zeros((0, 7)),
+        q_c=np.zeros((0, 7)),
+        joint_names=robots.PANDA.joint_names,
+        info={"outcome": "stopped", "errors": "", "cycles": "1950"},
+    )
+    out = execlog.write_execution_log(far_throw_path, str(tmp_path / "stopped.exec.mcap"), ex)
+    assert replay.main([out, "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["execution"]["outcome"] == "stopped" and doc["execution"]["tracking_max"] is None
+    assert any(c["name"] == "executed: no reflex" and not c["ok"] for c in doc["checks"])
