@@ -19,10 +19,11 @@ What it does (SPEC section 7, 8, 9):
    limits; the sampled approach is held to the same controller checks before it is sent.
 3. **The throw.** The log's positions, one per 1 kHz cycle, through joint position control
    (``start_joint_position_control``, joint impedance). The sample sent follows the robot's own
-   clock: a lost cycle advances it, as libfranka's examples do. The gripper's open command
-   (``Gripper.move``, which blocks) is sent at the plan's ``open_command_time`` by a process of
-   its own (:func:`_gripper_main`: the bindings hold the GIL while a gripper call blocks), which
-   also polls the gripper's width.
+   clock: a lost cycle advances it, as libfranka's examples do. The loop runs under SCHED_FIFO
+   where the OS allows it (``--scheduling``), as libfranka's own loop does on a real-time kernel.
+   The gripper's open command (``Gripper.move``, which blocks) is sent at the plan's
+   ``open_command_time`` by a process of its own (:func:`_gripper_main`: the bindings hold the GIL
+   while a gripper call blocks), which also polls the gripper's width.
 4. **The record.** An execution log (``execlog.py``): the plan's records copied, plus
    ``/measured_joint_states`` at every cycle and ``/measured_gripper``. The plan log is never
    changed. Judge it with ``python replay.py OUT``: the measured trajectory's tracking error and
@@ -74,6 +75,10 @@ from replay_checks import CheckResult, joint_check, position_check, robot_ready_
 
 RATE = 1000.0  # [Hz] the control rate
 BALL_WIDTH = 0.04  # [m] the fingers' width holding the ball (its diameter, planlog.BALL_RADIUS x 2)
+# The SCHED_FIFO priority of the control loop's thread while it streams (``--scheduling fifo``), as
+# libfranka runs its own loop on a real-time kernel; below simenv.REALTIME_PRIORITY (80), so that a
+# simulator on the same host, which stands for the robot, is served first.
+CONTROL_PRIORITY = 70
 OPEN_WIDTH = 0.08  # [m] the Franka Hand fully open
 GRIPPER_SPEED = 0.1  # [m/s] the Franka Hand's fastest
 OPEN_NOTICE = 0.1  # [s] the gripper process learns the open command's host time this far ahead
@@ -445,6 +450,35 @@ class Run:
     q_d: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     q_c: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     success_rate: float = 1.0  # the lowest control_command_success_rate the robot reported in the throw
+    scheduling: str = "normal"  # how the control loop's thread was scheduled ("SCHED_FIFO 70", "normal: why")
+
+
+class _Fifo:
+    """``with _Fifo(priority) as f``: the calling thread under SCHED_FIFO at ``priority`` for the block,
+    where the OS allows it (root, CAP_SYS_NICE or an rtprio limit), and back to its policy after.
+    ``f.scheduling`` says which it got; ``priority`` None keeps the thread as it is."""
+
+    def __init__(self, priority: int | None) -> None:
+        self.priority, self.scheduling, self._old = priority, "normal: --scheduling normal", None
+
+    def __enter__(self) -> _Fifo:
+        if self.priority is None:
+            return self
+        if not hasattr(os, "sched_setscheduler"):
+            self.scheduling = "normal: this OS has no SCHED_FIFO through os.sched_setscheduler"
+            return self
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+        except PermissionError:
+            self.scheduling = "normal: SCHED_FIFO not permitted (needs root, CAP_SYS_NICE or an rtprio limit)"
+            return self
+        self._old, self.scheduling = old, f"SCHED_FIFO {self.priority}"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._old is not None:
+            os.sched_setscheduler(0, self._old[0], self._old[1])
 
 
 class _Interrupt:
@@ -474,8 +508,10 @@ def stream(
     description: robot.RobotDescription,
     gripper: GripperProcess | None = None,
     interrupt: _Interrupt | None = None,
+    priority: int | None = CONTROL_PRIORITY,
 ) -> Run:
-    """Send ``s`` to ``arm`` one row per cycle, the row following the robot's clock; record every cycle."""
+    """Send ``s`` to ``arm`` one row per cycle, the row following the robot's clock; record every cycle.
+    The loop's thread runs under SCHED_FIFO at ``priority`` where the OS allows (None: as it is)."""
     n = s.q.shape[0]
     cap = n + 20_000
     dof = description.dof
@@ -522,7 +558,9 @@ def stream(
     gc_was = gc.isenabled()
     gc.disable()  # a collection pause inside the loop is a lost cycle
     try:
-        backend.run(arm, step, lambda: st["finished"])
+        with _Fifo(priority) as fifo:
+            run.scheduling = fifo.scheduling
+            backend.run(arm, step, lambda: st["finished"])
     except backend.ControlException as exc:
         state = None
         try:
@@ -612,6 +650,13 @@ def main(argv: list[str] | None = None) -> int:
         choices=("auto", "enforce", "ignore"),
         default="auto",
         help="libfranka's real-time check; auto: ignore on a loopback address (the simulator)",
+    )
+    ap.add_argument(
+        "--scheduling",
+        choices=("fifo", "normal"),
+        default="fifo",
+        help=f"fifo: the control loop under SCHED_FIFO {CONTROL_PRIORITY} where the OS allows (else normal, "
+        "and the record says why)",
     )
     ap.add_argument("--json", action="store_true", help="one JSON summary on stdout")
     args = ap.parse_args(argv)
@@ -709,7 +754,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             return EXIT_CONNECT
     with _Interrupt() as interrupt:
-        run = stream(backend, arm, s, description, gripper, interrupt)
+        run = stream(backend, arm, s, description, gripper, interrupt,
+                     CONTROL_PRIORITY if args.scheduling == "fifo" else None)
     if gripper is not None:
         gripper.close()
         if gripper.error:
@@ -728,6 +774,7 @@ def main(argv: list[str] | None = None) -> int:
             "where": s.phase(run.row) if run.row >= 0 else "before the first cycle",
             "throw_start_row": str(s.throw_start),
             "min_command_success_rate": f"{run.success_rate:.4f}",
+            "scheduling": run.scheduling,
             "open_command_time": f"{log.plans[-1].open_command_time}",
         }
     )

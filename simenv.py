@@ -58,6 +58,15 @@ HOST = "127.0.0.1"
 COMMAND_PORT = 1337  # libfranka's FCI port, fixed in every client
 GRIPPER_PORT = 1338  # libfranka's gripper port, fixed too: franka-sim serves it whatever --port says
 READY_LINE = "Server ready for new client connection"  # franka-sim logs it when it can accept a client
+# The SCHED_FIFO priority given to every thread of a server (``Server(realtime=True)``, the default).
+# The FR3's controller runs on hardware of its own; the simulator that stands for it shares this host
+# with the client, its gripper process and whatever else runs. At normal priority a 2-core host starves
+# franka-sim's physics or UDP thread for a few milliseconds now and then: its position servo then
+# drops its velocity feed-forward (after 3 steps with no new target) and catches up with a kick, and
+# the measured joint velocity overshoots the command by up to 1.3 rad/s (measured over 46 throws; at
+# SCHED_FIFO the same throws stay within 0.12-0.36 rad/s). The client's control loop runs below it
+# (``execute.CONTROL_PRIORITY``), so that the robot's side is served first.
+REALTIME_PRIORITY = 80
 STOP_GRACE = 5.0  # [s] between SIGTERM and SIGKILL
 # The MJCF franky-sim ships (Menagerie's FR3), relative to site-packages.
 FRANKY_MJCF = Path("franky_sim", "assets", "fr3.xml")
@@ -228,6 +237,43 @@ def port_in_use(port: int) -> bool:
     return False
 
 
+def _group_threads(pgid: int) -> list[int]:
+    """The thread ids of every process in process group ``pgid`` (Linux ``/proc``)."""
+    tids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            if int(fields[2]) != pgid:  # state, ppid, pgrp, ...
+                continue
+            tids += [int(t) for t in os.listdir(f"/proc/{entry}/task")]
+        except (OSError, IndexError, ValueError):
+            continue  # gone meanwhile, or not ours to read
+    return tids
+
+
+def raise_to_realtime(pgid: int, priority: int = REALTIME_PRIORITY) -> str:
+    """Put every thread of process group ``pgid`` under SCHED_FIFO at ``priority``; threads they start
+    later inherit it. Returns how they are scheduled: ``"SCHED_FIFO <priority>"``, or ``"normal: <why>"``
+    when the OS refuses (it needs root, CAP_SYS_NICE or an ``rtprio`` limit) or has no such policy."""
+    if not hasattr(os, "sched_setscheduler") or not os.path.isdir("/proc"):
+        return "normal: this OS has no SCHED_FIFO through os.sched_setscheduler"
+    tids = _group_threads(pgid)
+    if not tids:
+        return "normal: no thread of the server was found"
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:
+            continue
+        except PermissionError:
+            return ("normal: SCHED_FIFO not permitted (needs root, CAP_SYS_NICE or an rtprio limit); the "
+                    "measured joint velocity then overshoots the command when the host is busy")
+    return f"SCHED_FIFO {priority}"
+
+
 def busy_message(port: int) -> str:
     """Why a server cannot start on ``port``, and how to find what holds it."""
     return (f"port {port} is already in use on this host: another franka-sim server (libfranka "
@@ -244,13 +290,19 @@ class Server:
     SIGTERM, then SIGKILL after ``STOP_GRACE`` seconds. The server runs in a session of its own,
     so a Ctrl-C meant for the caller reaches it only through that stop; if the caller is killed
     outright (SIGKILL) the server outlives it and keeps its port.
+
+    With ``realtime`` (the default) its threads run under SCHED_FIFO (:data:`REALTIME_PRIORITY`), as the
+    robot's controller would run on hardware of its own; :attr:`scheduling` says whether the OS allowed
+    it (``"SCHED_FIFO 80"``) or why not (``"normal: ..."``), and the server runs either way.
     """
 
     host = HOST
 
     def __init__(self, enforce_motion_limits: bool = True, enforce_comm_constraints: bool = False,
                  gripper: bool = True, env_dir: str | os.PathLike | None = None, port: int = COMMAND_PORT,
-                 timeout: float = 60.0, log_path: str | os.PathLike | None = None):
+                 timeout: float = 60.0, log_path: str | os.PathLike | None = None, realtime: bool = True):
+        self.realtime = realtime  # SCHED_FIFO for the server's threads, where the OS allows it
+        self.scheduling = "not started"  # how its threads are scheduled, once started
         self.enforce_motion_limits = enforce_motion_limits  # abort on the FCI's joint limits, as the FR3
         self.enforce_comm_constraints = enforce_comm_constraints  # abort after 20 lost command cycles
         self.gripper = gripper  # also serve the gripper protocol, on GRIPPER_PORT
@@ -302,6 +354,8 @@ class Server:
                                             start_new_session=True)
         try:
             self._wait_ready()
+            self.scheduling = (raise_to_realtime(self.process.pid) if self.realtime
+                               else "normal: realtime=False")
         except BaseException:
             self.stop()
             raise
@@ -364,23 +418,24 @@ def _signal_group(pgid: int, sig: int) -> bool:
 
 def server(enforce_motion_limits: bool = True, enforce_comm_constraints: bool = False, gripper: bool = True,
            env_dir: str | os.PathLike | None = None, port: int = COMMAND_PORT, timeout: float = 60.0,
-           log_path: str | os.PathLike | None = None) -> Server:
+           log_path: str | os.PathLike | None = None, realtime: bool = True) -> Server:
     """A franka-sim server for a ``with`` block: ``with simenv.server() as sim: ...`` (see ``Server``)."""
     return Server(enforce_motion_limits=enforce_motion_limits,
                   enforce_comm_constraints=enforce_comm_constraints, gripper=gripper, env_dir=env_dir,
-                  port=port, timeout=timeout, log_path=log_path)
+                  port=port, timeout=timeout, log_path=log_path, realtime=realtime)
 
 
 def _serve(args) -> int:
     """A server in the foreground, its log on stdout, until Ctrl-C (0) or until it exits by itself (1)."""
     sim = server(enforce_motion_limits=args.enforce_motion_limits,
                  enforce_comm_constraints=args.enforce_comm_constraints, gripper=not args.no_gripper,
-                 env_dir=args.dir, port=args.port, timeout=args.timeout, log_path=args.log)
+                 env_dir=args.dir, port=args.port, timeout=args.timeout, log_path=args.log,
+                 realtime=args.realtime)
     try:
         with sim:
             gripper = f", gripper on {GRIPPER_PORT}" if sim.gripper else ""
-            print(f"franka-sim ready on {sim.host}:{sim.port}{gripper}; log {sim.log_path}; Ctrl-C stops it",
-                  flush=True)
+            print(f"franka-sim ready on {sim.host}:{sim.port}{gripper}; scheduled {sim.scheduling}; log "
+                  f"{sim.log_path}; Ctrl-C stops it", flush=True)
             # An idle server logs a reset and the ready line every second: show them once per idle spell.
             idle_lines, quiet, pending = (READY_LINE, "Robot state initialized"), False, ""
             with open(sim.log_path, errors="replace") as f:
@@ -423,6 +478,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--enforce-comm-constraints", action=argparse.BooleanOptionalAction, default=False,
                    help="abort after 20 consecutively lost command cycles, as the FCI does (default off)")
     p.add_argument("--no-gripper", action="store_true", help=f"no gripper server (on {GRIPPER_PORT})")
+    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
+                   help=f"its threads under SCHED_FIFO {REALTIME_PRIORITY} where the OS allows (default on)")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the server to be ready")
     p.add_argument("--log", default=None, help="the server's log file (default a temp file)")
     args = ap.parse_args(argv)

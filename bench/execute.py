@@ -22,7 +22,10 @@ the measured state lands within 4 cm). Over the accepted runs: the tracking erro
 and the landing for each gripper offset; over every run, the share of lost cycles.
 
 The simulator runs on this machine's CPU beside the client: its tracking is worse when another
-job loads the cores. The load average before and after, and at each run, is in the report.
+job loads the cores. Its threads run under SCHED_FIFO (``simenv.REALTIME_PRIORITY``) and the client's
+control loop just below it (``execute.py --scheduling fifo``), where the OS allows, as the robot's
+controller has hardware of its own; the scheduling each got, and the load average before and after
+and at each run, are in the report.
 
 Run (franka-sim's own env first: ``python simenv.py build``; no other franka-sim server may run,
 since libfranka only connects to port 1337)::
@@ -73,7 +76,7 @@ COLUMNS = ("target", "r", "h", "theta", "plan_ok", "exit", "outcome", "errors", 
            "tracking_max_mrad", "tracking_release_mrad", "release_speed_planned", "release_speed_measured",
            "landing_planned_mm", "landing_measured_mm", "tcp_peak_planned", "tcp_peak_measured",
            *(f"landed_{'m' if o < 0 else 'p' if o > 0 else ''}{abs(o)}ms" for o in OFFSETS_MS),
-           "comm", "load", "note")
+           "comm", "load", "scheduling", "note")
 FAILED = {1: "refused by the pre-check", 2: "bad input", 4: "another robot's plan", 7: "no connection",
           -1: "timed out"}  # execute.py's exit codes without a run (its docstring)
 LANDED_AT = COLUMNS[COLUMNS.index("tcp_peak_measured") + 1: COLUMNS.index("comm")]
@@ -192,14 +195,16 @@ def _num(x: float | None, scale: float = 1.0, digits: int = 3) -> str:
     return "" if x is None or not math.isfinite(x) else f"{scale * x:.{digits}f}"
 
 
-def execute_target(name: str, target: tuple, log: str, exec_path: str, comm: bool) -> dict:
-    """The CSV row of one run of ``log`` on the simulator."""
+def execute_target(name: str, target: tuple, log: str, exec_path: str, comm: bool,
+                   sim_scheduling: str) -> dict:
+    """The CSV row of one run of ``log`` on the simulator (scheduled ``sim_scheduling``)."""
     r, h, theta = target
     row = dict.fromkeys(COLUMNS, "")
     row.update(target=name, r=r, h=h, theta=theta, plan_ok=1, comm=int(comm), load=f"{load_average():.2f}")
     code, doc, last = run_execute(log, exec_path)
     row.update({"exit": code, "outcome": doc.get("outcome", FAILED.get(code, "failed")),
-                "errors": doc.get("errors", ""), "note": "" if code == 0 else last})
+                "errors": doc.get("errors", ""), "note": "" if code == 0 else last,
+                "scheduling": f"sim {sim_scheduling}; client {doc.get('scheduling', 'unknown')}"})
     if not os.path.exists(exec_path) or code not in (0, 5, 130):
         return row  # refused before any motion (or no connection): no execution log
     try:
@@ -296,6 +301,9 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
          f"{int(lost)} / {int(cycles)}" + (f" ({100.0 * lost / cycles:.3f} %)" if cycles else "")),
         (f"landed with the gripper off by {offsets} ms (of {len(accepted)} accepted)", at_offset),
         ("load average at the runs (1 min), median / max", _med_max(_floats(planned, "load"))),
+        ("scheduling (the simulator's threads; the client's control loop)",
+         "; ".join(f"{k} ({v})" for k, v in collections.Counter(
+             row.get("scheduling") or "not recorded" for row in planned).most_common())),
     ]
     comm_flag = "--enforce-comm-constraints" if comm else "no --enforce-comm-constraints"
     lines = [f"Measured by `python bench/execute.py {' '.join(sys.argv[1:])}` ({source}; franka-sim "
@@ -418,13 +426,14 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         try:
             with simenv.server(enforce_motion_limits=True, enforce_comm_constraints=args.comm) as sim:
-                print(f"bench/execute.py: franka-sim ready (its log: {sim.log_path})", flush=True)
+                print(f"bench/execute.py: franka-sim ready, scheduled {sim.scheduling} (its log: "
+                      f"{sim.log_path})", flush=True)
                 load0 = load_average()
                 for k, (name, log, target) in enumerate(runs):
                     exec_path = os.path.join(args.workdir, f"{name}{tag}.exec.mcap")
                     if os.path.exists(exec_path):
                         os.remove(exec_path)  # never judge a record of an earlier run
-                    rows[name] = execute_target(name, target, log, exec_path, args.comm)
+                    rows[name] = execute_target(name, target, log, exec_path, args.comm, sim.scheduling)
                     print(f"[run {k + 1}/{len(runs)}] {describe_row(rows[name])}", flush=True)
                     save()
                 load1 = load_average()

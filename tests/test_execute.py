@@ -284,6 +284,22 @@ def test_the_execution_log_keeps_the_plan_and_reads_back_what_was_measured(far_t
     assert execlog.read_execution(far_throw_path) is None
 
 
+def test_the_control_loop_runs_under_sched_fifo_for_its_block_and_returns_to_its_policy_after():
+    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    with execute._Fifo(execute.CONTROL_PRIORITY) as fifo:
+        inside = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    after = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    assert after == before
+    if fifo.scheduling.startswith("normal"):  # an OS that refuses it: the loop runs as it was, and says why
+        assert "not permitted" in fifo.scheduling and inside == before
+    else:
+        assert fifo.scheduling == f"SCHED_FIFO {execute.CONTROL_PRIORITY}"
+        assert inside == (os.SCHED_FIFO, execute.CONTROL_PRIORITY)
+    with execute._Fifo(None) as plain:
+        assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    assert plain.scheduling == "normal: --scheduling normal"
+
+
 def test_a_reflex_is_named_from_libfrankas_message():
     exc = RuntimeError(
         "libfranka: Move command aborted: motion aborted by reflex! "

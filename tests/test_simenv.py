@@ -12,6 +12,7 @@ import os
 import re
 import socket
 import stat
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -228,6 +229,40 @@ def test_built_env_serves_a_port_inside_the_block_and_leaves_nothing_after():
     assert sim.process.poll() is not None and not group_alive(pid)
     assert not connects(TEST_PORT) and not simenv.port_in_use(TEST_PORT)
     assert Path(sim.log_path).is_file(), "the log stays for a post-mortem"
+
+
+def _fifo_permitted() -> bool:
+    """Whether this process may put a thread under SCHED_FIFO (tried on a short-lived child)."""
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(5)"])
+    try:
+        os.sched_setscheduler(child.pid, os.SCHED_FIFO, os.sched_param(1))
+        return True
+    except PermissionError:
+        return False
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_every_server_thread_runs_under_sched_fifo_where_the_os_allows_it():
+    built_env()
+    assert not simenv.port_in_use(TEST_PORT), f"something else listens on {TEST_PORT}; stop it first"
+    permitted = _fifo_permitted()
+    with simenv.server(port=TEST_PORT, gripper=False, timeout=90.0) as sim:
+        tids = [int(t) for t in os.listdir(f"/proc/{sim.process.pid}/task")]
+        # what the OS reports for each thread, not what the server object says
+        policies = {os.sched_getscheduler(t) for t in tids}
+        priorities = {os.sched_getparam(t).sched_priority for t in tids}
+        if permitted:
+            assert sim.scheduling == f"SCHED_FIFO {simenv.REALTIME_PRIORITY}"
+            assert policies == {os.SCHED_FIFO} and priorities == {simenv.REALTIME_PRIORITY}, (policies, priorities)
+        else:
+            assert sim.scheduling.startswith("normal: SCHED_FIFO not permitted")
+            assert os.SCHED_FIFO not in policies
+    with simenv.server(port=TEST_PORT, gripper=False, timeout=90.0, realtime=False) as sim:
+        tids = [int(t) for t in os.listdir(f"/proc/{sim.process.pid}/task")]
+        assert {os.sched_getscheduler(t) for t in tids} == {os.SCHED_OTHER}
+        assert sim.scheduling == "normal: realtime=False"
 
 
 def test_an_exception_inside_the_block_stops_the_server(tmp_path):
