@@ -5,7 +5,9 @@ Part of the online planner (``planner.py`` is the one entry point). This is the 
 (Sec. IV-C, DMMFP + TMO + RS): the flow samples, the decoder decodes on ``check_points`` times
 (a cached basis), and a candidate is kept when its constraint rows (``throw_task.row_layout``
 of the robot's safety-margined limits: 46 for the Panda, 52 for the FR3) hold at every one of
-those times and the ball released at its eta lands within ``success_tol``. An azimuth theta is
+those times, its Cartesian-speed rows hold at its own release instant (where the TCP is fastest;
+``throw_task.release_cartesian_rows``), and the ball released at its eta lands within
+``success_tol``. An azimuth theta is
 served by turning joint 1 (the task is symmetric about the base axis). Each kept candidate's
 release window is estimated (``planner_windows.estimate``) so that the planner can rank them.
 
@@ -95,7 +97,9 @@ class RejectionSampler:
             q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, self.model.decoder, z, d.eta, psi)
             q_eta = tt.rotate_joint1(q_eta, theta) if theta else q_eta
             err, crosses = tt.task_error(q_eta, dq_eta, tau.expand(z.shape[0], 3), arm, task_space=None)
-            keep = ok_rows & crosses & (err < self.config.success_tol)
+            # the Cartesian speed at the release instant, which the check grid falls between
+            ok_release = tt.release_cartesian_rows(q_eta, dq_eta, self.limits, arm).amax(-1) <= 0
+            keep = ok_rows & ok_release & crosses & (err < self.config.success_tol)
             t3 = time.perf_counter()
             window = self.window_estimate(z[keep], d.eta[keep], err[keep], tau, theta, psi=psi[keep])
             t4 = time.perf_counter()

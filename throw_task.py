@@ -126,6 +126,21 @@ def release_state(q_eta: torch.Tensor, dq_eta: torch.Tensor,
     return kin.frame("tcp")[1], v
 
 
+def release_cartesian_rows(q_eta: torch.Tensor, dq_eta: torch.Tensor, limits: robot.Limits,
+                           model: robot.ArmModel) -> torch.Tensor:
+    """The Cartesian-speed rows (CVL) at the release instant itself, for ``q_eta, dq_eta: (..., 7)``:
+    ``(..., C)``, <= 0 satisfied, the same rows as :data:`REGISTRY`'s CVL (|v_point| / v_max - 1, then
+    |w_hand| / w_max - 1 where w_max is set). A throw's TCP is fastest near its release, which a
+    coarse check grid falls between; rejection sampling adds these rows at each candidate's own eta."""
+    robot.check_same_shape(q_eta, ("dq_eta", dq_eta))
+    kin = robot.forward_kinematics(q_eta, model)
+    v, w = robot.frame_velocity(kin, dq_eta, _POINT_FRAME[limits.cartesian_point])
+    rows = [torch.linalg.vector_norm(v, dim=-1) / limits.v_max - 1.0]
+    if limits.w_max is not None:  # w: the angular velocity of link 7, the hand's
+        rows.append(torch.linalg.vector_norm(w, dim=-1) / limits.w_max - 1.0)
+    return torch.stack(rows, -1)
+
+
 def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, model: robot.ArmModel,
                task_space: TaskSpace | None = TaskSpace(),
                gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, torch.Tensor]:

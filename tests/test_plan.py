@@ -589,6 +589,35 @@ def test_a_lowered_cartesian_limit_in_the_panda_description_leaves_no_feasible_p
         crawl.plan(pl.target(1.6, 0.1), seed=0)
 
 
+def test_rejection_drops_exactly_the_candidates_over_the_cartesian_cap_at_their_own_release(panda_model,
+                                                                                          monkeypatch):
+    """The TCP is fastest near the release, between the check grid's points: a candidate is kept only
+    if the speed at its own eta holds too. With the wrist cap lowered to 3.2 m/s, the candidates the
+    grid alone keeps, less those kept, are exactly those whose wrist speed at eta (the float64
+    trajectory, FK differenced along dq) is over the margined cap."""
+    capped = pl.Planner(_with_robot(panda_model, PANDA.with_limits(v_max=3.2)))
+    tau = pl.target(1.9, 0.2)
+    kept = capped.candidates(tau, 100, torch.Generator().manual_seed(0))
+    monkeypatch.setattr(tt, "release_cartesian_rows",
+                        lambda q, dq, lim, model: torch.zeros((*q.shape[:-1], 1), dtype=q.dtype))
+    grid_only = capped.candidates(tau, 100, torch.Generator().manual_seed(0))
+    monkeypatch.undo()
+    assert len(kept) < len(grid_only)
+    cap = 0.97 * 3.2  # SafetyMargin: 3 % off the Cartesian limit
+    over = []
+    for i in range(len(grid_only)):
+        z, eta = grid_only.z[i:i + 1], float(grid_only.eta[i])
+        d = capped.trajectory(z, torch.tensor([eta], dtype=torch.float64), 0.0, order=1)
+        q, dq = d.q[0], d.dq[0]  # (1, 7)
+        h = 1e-6
+        p1 = robot.forward_kinematics(q + h * dq, panda_model.robot.model).frame("link7")[1]
+        p0 = robot.forward_kinematics(q - h * dq, panda_model.robot.model).frame("link7")[1]
+        over.append(float(torch.linalg.vector_norm((p1 - p0) / (2 * h))) > cap)
+    over = torch.tensor(over)
+    assert over.any() and not over.all()
+    torch.testing.assert_close(kept.z, grid_only.z[~over], rtol=0, atol=0)
+
+
 def _fake_kernels(name: str, fingerprint: str) -> kernels.Kernels:
     def unused(*_):
         raise AssertionError("kernels of another robot must not run")

@@ -243,6 +243,28 @@ def test_cartesian_row_applies_to_the_configured_point():
     assert speeds["wrist"] < speeds["tcp"]  # the wrist moves slower than the tool tip here
 
 
+@pytest.mark.parametrize("description", [robots.PANDA, robots.FR3], ids=lambda d: d.name)
+def test_the_release_instants_cartesian_rows_are_the_speed_of_the_limit_point_by_finite_differences(description):
+    lim = tt.solver_limits(description)
+    model = description.model
+    q = torch.from_numpy(random_configurations(16, 3, description.limits))
+    dq = torch.from_numpy(np.random.default_rng(4).uniform(-2.0, 2.0, size=(16, 7)))
+    rows = tt.release_cartesian_rows(q, dq, lim, model)  # (16, C)
+    assert rows.shape == (16, 1 if lim.w_max is None else 2)
+    # Independent: the limit point's position by FK, differenced along dq (central, h = 1e-6 s).
+    frame = {"wrist": "link7", "flange": "flange", "tcp": "tcp"}[lim.cartesian_point]
+    h = 1e-6
+    p1 = robot.forward_kinematics(q + h * dq, model).frame(frame)[1]
+    p0 = robot.forward_kinematics(q - h * dq, model).frame(frame)[1]
+    speed = torch.linalg.vector_norm((p1 - p0) / (2 * h), dim=-1)
+    torch.testing.assert_close(rows[:, 0], speed / lim.v_max - 1.0, atol=1e-7, rtol=0)
+    # ... and the same value as the CVL rows of the full check at that state
+    z = torch.zeros_like(q)
+    C = tt.constraint_vector(q, dq, z, z, lim, model)  # (16, K)
+    cvl = C[:, tt.row_layout(lim).slice("CVL")]
+    torch.testing.assert_close(rows, cvl, atol=1e-12, rtol=0)
+
+
 def test_margined_limits_reject_a_state_exactly_at_the_nominal_limit():
     q, dq, ddq, dddq = safe_state()
     dq[0, 4] = LIM.dq_max[4]
