@@ -24,9 +24,9 @@ built for another robot. What it does, in the paper's terms (DMMFP + TMO + RS), 
   release window of each of its plans; the only maker of an :class:`ExecutedThrow`;
 - re-planning (``planner_replan.py``): with ``q_current`` (the robot at rest there) the paper's
   nearest rule, (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, joined by a Ruckig transition;
-  :meth:`Planner.retarget` switches to a plan for a new target under a hard time budget (the
-  current plan is kept when it runs out, and the result says why); :meth:`Planner.track`
-  re-targets at each report of a moving box;
+  :meth:`Planner.retarget` switches to a plan for a new target under a time budget that covers
+  its float64 check (the current plan is kept when it runs out, and the result says why);
+  :meth:`Planner.track` re-targets at each report of a moving box;
 - the time line of pieces (``planner_timeline.py``), the request and result types
   (``planner_types.py``).
 
@@ -256,11 +256,14 @@ class Planner:
         """Follow ``throw`` until log time ``at`` [s] (rounded to 1 ms), then switch to a plan for
         ``tau2: (3,)`` [m], drawing n candidates from ``seed`` (or ``generator``).
 
-        The call is bounded by ``budget_ms`` (default ``PlannerConfig.budget_ms``). When the
-        budget runs out, when nothing is feasible, or when ``at`` is past the last safe switch
-        point, the returned throw executes ``throw``'s trajectory, with one more :class:`Replan`
-        saying why (``ok`` False). ``at`` outside (0, release) is :class:`BadInput`.
+        The whole call, the float64 1 kHz check of the new executed throw included, is bounded by
+        ``budget_ms`` (default ``PlannerConfig.budget_ms``): no step starts that would end past it,
+        and a joined candidate that fails the check gives way to the next. When the budget runs
+        out, when nothing is feasible, or when ``at`` is past the last safe switch point, the
+        returned throw executes ``throw``'s trajectory, with one more :class:`Replan` saying why
+        (``ok`` False). Its ``ms`` is the whole call. ``at`` outside (0, release) is :class:`BadInput`.
         """
+        start = time.perf_counter()
         self._require_executed(throw)
         g = generator_of(seed, generator)
         n = check_count(n)
@@ -269,8 +272,10 @@ class Planner:
             raise BadInput(f"at must lie in (0, {throw.release_time:.3f}) s, before the current plan's "
                            f"release; got {at}")
         budget = self.config.budget_ms if budget_ms is None else budget_ms
-        schedule = self.replanner.retarget(throw.schedule, tau2, on_grid(at), n, g, budget)
-        return self.check.execute(schedule, None if generator is not None else seed, previous=throw)
+        seed_ = None if generator is not None else seed
+        schedule, checked = self.replanner.retarget(throw.schedule, tau2, on_grid(at), n, g, budget,
+                                                    self._checker(seed_, throw), start=start)
+        return self.check.adopt(schedule, throw if checked is None else checked, (*throw.seeds, seed_))
 
     def track(self, throw: ExecutedThrow, reports: list, n: int = 100, seed: int = 0,
               generator: torch.Generator | None = None, budget_ms: float | None = None) -> ExecutedThrow:
@@ -278,9 +283,10 @@ class Planner:
 
         A report known at trigger time t_r (at most one trigger per ``switch_delay``; the latest
         report known then wins) re-targets with a switch at t_r + ``switch_delay`` from the state
-        the executed trajectory has then. Each replan is bounded by ``budget_ms`` (default: the
-        smaller of ``PlannerConfig.budget_ms`` and ``switch_delay``, so a plan is ready by its
-        switch). Reports that leave the target unchanged trigger nothing. Once the next switch
+        the executed trajectory has then. Each replan, the float64 check of what it would execute
+        included, is bounded by ``budget_ms`` (default: the smaller of ``PlannerConfig.budget_ms``
+        and ``switch_delay``, so a checked plan is ready by its switch). Reports that leave the
+        target unchanged trigger nothing. Once the next switch
         would fall after the last safe switch point, later reports are ignored. The replans
         draw from one generator, seeded by ``seed``.
         """
@@ -289,8 +295,16 @@ class Planner:
         n = check_count(n)
         cfg = self.config
         budget = min(cfg.budget_ms, 1e3 * cfg.switch_delay) if budget_ms is None else budget_ms
-        schedule = self.replanner.track(throw.schedule, reports, n, g, budget)
-        return self.check.execute(schedule, None if generator is not None else seed, previous=throw)
+        seed_ = None if generator is not None else seed
+        schedule, checked = self.replanner.track(throw.schedule, reports, n, g, budget,
+                                                 self._checker(seed_, throw))
+        return self.check.adopt(schedule, throw if checked is None else checked, (*throw.seeds, seed_))
+
+    def _checker(self, seed: int | None, previous: ExecutedThrow):
+        """The float64 check a replan runs on its new schedule before its deadline."""
+        def check(schedule: Schedule, deadline: float) -> ExecutedThrow:
+            return self.check.execute(schedule, seed, previous=previous, deadline=deadline)
+        return check
 
     def kernel_names(self) -> dict:
         """Which kernels this planner runs: ``{"rejection_check": "aot" | "compiled" | "eager",

@@ -18,6 +18,7 @@ Units rad, rad/s, rad/s^2, rad/s^3, N m, m/s; log time from the executed traject
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -31,9 +32,10 @@ import throw_task as tt
 from planner_timeline import PlanTrajectories, Schedule
 from planner_types import NoFeasiblePlan, PlannerConfig
 from planner_windows import Landings
-from transitions import CONTROL_RATE_HZ
+from transitions import CONTROL_RATE_HZ, check_deadline
 
 _CHECKED = object()  # only ThrowCheck.execute holds it: the one way to make an ExecutedThrow
+CHECK_HISTORY = 20  # checks whose cost per state bounds the next one's (ThrowCheck.expected_ms)
 
 
 class ExecutedThrow:
@@ -166,20 +168,43 @@ class ThrowCheck:
         self.config = config
         self.kernels = kernels
         self.landings = Landings(plans, description.model, config)
+        # [us] the cost per 1 kHz state of the last checks that ran to the end (the worst of them
+        # bounds the next one's start against a deadline)
+        self._us_per_state = collections.deque([config.check64_us_per_state], maxlen=CHECK_HISTORY)
 
-    def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None
-                ) -> ExecutedThrow:
+    def adopt(self, schedule: Schedule, checked: ExecutedThrow, seeds: tuple) -> ExecutedThrow:
+        """``checked``'s arrays, verdict and predictions under ``schedule``, whose pieces and plans must
+        be ``checked``'s own (a kept plan, or a replan's records updated after its check); no work."""
+        if schedule.pieces is not checked.schedule.pieces:
+            raise ValueError("adopt: the schedule's pieces are not the checked throw's")
+        arrays = (checked.q, checked.dq, checked.ddq, checked.dddq)
+        return ExecutedThrow(checked.robot, schedule, checked.t, arrays, checked.effort, checked.margins,
+                             checked.predictions, checked.worst_row, checked.check_ms, tuple(seeds),
+                             checked.window_margin, key=_CHECKED)
+
+    def expected_ms(self, schedule: Schedule) -> float:
+        """[ms] what the float64 check of ``schedule`` is expected to cost: its 1 kHz states at the
+        largest cost per state of the last checks (``PlannerConfig.check64_us_per_state`` before any)."""
+        return 1e-3 * self._states(schedule) * max(self._us_per_state)
+
+    @staticmethod
+    def _states(schedule: Schedule) -> int:
+        return int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
+
+    def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None,
+                deadline: float | None = None) -> ExecutedThrow:
         """The 1 kHz float64 check of ``schedule``: an :class:`ExecutedThrow`, or
         :class:`planner_types.NoFeasiblePlan` when a sample breaks a margined row. A schedule whose
-        pieces are those of ``previous`` (a kept plan) reuses its checked arrays."""
+        pieces are those of ``previous`` (a kept plan) reuses its checked arrays. With ``deadline``
+        (a ``time.perf_counter()`` time), a check expected to end past it (:meth:`expected_ms`) is not
+        started: :class:`transitions.OutOfTime`."""
         t0 = time.perf_counter()
         seeds = (*(previous.seeds if previous is not None else ()), seed)
         if previous is not None and schedule.pieces is previous.schedule.pieces:
-            arrays = (previous.q, previous.dq, previous.ddq, previous.dddq)
-            return ExecutedThrow(previous.robot, schedule, previous.t, arrays, previous.effort,
-                                 previous.margins, previous.predictions, previous.worst_row,
-                                 previous.check_ms, seeds, previous.window_margin, key=_CHECKED)
-        n = int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
+            return self.adopt(schedule, previous, seeds)
+        n = self._states(schedule)
+        if deadline is not None:
+            check_deadline(deadline - 1e-3 * self.expected_ms(schedule), "the float64 1 kHz check")
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
         st = self.plans.sample_pieces(schedule.pieces, t)
         t1 = time.perf_counter()
@@ -195,6 +220,7 @@ class ThrowCheck:
                             else self.landings.predict(pl) for i, pl in enumerate(schedule.plans))
         t3 = time.perf_counter()
         ms = 1e3 * (t3 - t0)
+        self._us_per_state.append(1e3 * ms / n)
         schedule = dataclasses.replace(schedule, phases={
             **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows64": 1e3 * (t2 - t1),
             "landing_window": 1e3 * (t3 - t2)})

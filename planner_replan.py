@@ -11,8 +11,10 @@ returns a :class:`planner_timeline.Schedule`; the planner hands it to the float6
   jerk-limited transition from the current state into it (``transitions.transition_into``:
   Ruckig, slower in turn, until one holds every constraint row of the robot at 1 kHz).
 - Re-targeting (:meth:`Replanner.retarget`): follow the current throw until a switch time and join
-  a plan for the new target there, bounded by a deadline checked before every step; when it runs
-  out, or nothing is feasible, the current plan is kept and the replan record says why.
+  a plan for the new target there, bounded by a deadline checked before every step, the float64
+  check of the new executed throw included (a joined candidate that fails it gives way to the
+  next); when the budget runs out, or nothing is feasible, the current plan is kept and the
+  replan record says why.
 - Tracking (:meth:`Replanner.track`): each box report re-targets, at most one per
   ``switch_delay``, switching ``switch_delay`` after it.
 
@@ -24,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -34,6 +37,10 @@ from planner_timeline import Piece, PlanTrajectories, Schedule
 from planner_types import (ActivePlan, Candidates, NoFeasiblePlan, PlannerConfig, Replan, check_target,
                            on_grid)
 from transitions import CONTROL_RATE_HZ, Boundary, OutOfTime, check_deadline
+
+# The float64 check of a re-targeted schedule: (schedule, deadline) -> its checked throw, or
+# NoFeasiblePlan when a sample breaks a row, or OutOfTime when it would end past the deadline.
+Check = Callable[[Schedule, float], object]
 
 
 def nearest_switch(q_c: torch.Tensor, q: torch.Tensor, t: torch.Tensor, eta: torch.Tensor,
@@ -99,19 +106,19 @@ class Replanner:
         self.robot = description
         self.config = config
 
-    def join(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
-             deadline: float | None = None) -> Join | None:
-        """Pieces from state ``current`` (each (1, 7)) at log time ``t_now`` into the nearest
-        candidate that can be joined: in the ranking's order (at most ``max_candidates``), a dense
-        check of the candidate from t*, then a Ruckig transition per scale until one holds every
-        row at 1 kHz. None when nothing is feasible; :class:`transitions.OutOfTime` past ``deadline``."""
+    def joins(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
+              deadline: float | None = None) -> Iterator[Join]:
+        """Pieces from state ``current`` (each (1, 7)) at log time ``t_now`` into each candidate that
+        can be joined, in the ranking's order (at most ``max_candidates`` tried): a dense check of
+        the candidate from t*, then a Ruckig transition per scale until one holds every row at
+        1 kHz. :class:`transitions.OutOfTime` past ``deadline``."""
         cfg = self.config
         T = self.plans.horizon
         tries = 0
         for k in range(min(len(ranking.rows), cfg.max_candidates)):
             dist = float(ranking.dist[k])
             if not math.isfinite(dist):
-                break  # ranked last: no time before its release to join it
+                return  # ranked last: no time before its release to join it
             i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
             z = cands.z[i:i + 1]
             if deadline is not None:  # the dense check of [t*, T] must end before the deadline
@@ -125,7 +132,8 @@ class Replanner:
             at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
             if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
                 whole = Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)
-                return Join([whole], t_now + release, i, tries)
+                yield Join([whole], t_now + release, i, tries)
+                continue
             tr, n_tried = transitions.transition_into(current, end, self.limits, self.robot.model,
                                                       cfg.transitions, deadline)
             tries += n_tried
@@ -133,8 +141,12 @@ class Replanner:
                 t1 = t_now + tr.duration
                 pieces = [Piece("transition", t_now, t1, transition=tr),
                           Piece("plan", t1, t1 + (T - t_star), z=z, theta=cands.theta, offset=t_star)]
-                return Join(pieces, t1 + (release - t_star), i, tries)
-        return None
+                yield Join(pieces, t1 + (release - t_star), i, tries)
+
+    def join(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
+             deadline: float | None = None) -> Join | None:
+        """The first of :meth:`joins`, or None when nothing can be joined."""
+        return next(self.joins(cands, ranking, current, t_now, deadline), None)
 
     def from_rest(self, tau: torch.Tensor, n: int, g: torch.Generator, q_current: torch.Tensor) -> Schedule:
         """The schedule from ``q_current: (7,)`` at rest into the nearest candidate (the nearest rule)."""
@@ -157,21 +169,27 @@ class Replanner:
         return Schedule(tau, joined.pieces, joined.release_time, n, len(cands), ms, plans=records)
 
     def retarget(self, schedule: Schedule, tau2: torch.Tensor, at: float, n: int, g: torch.Generator,
-                 budget_ms: float, trigger: float | None = None) -> Schedule:
+                 budget_ms: float, check: Check, trigger: float | None = None,
+                 start: float | None = None) -> tuple[Schedule, object | None]:
         """``schedule`` followed until log time ``at`` [s] (on the 1 kHz grid), then joined into a plan
-        for ``tau2: (3,)`` [m] from n candidates, within ``budget_ms``; or ``schedule`` itself with one
-        more :class:`planner_types.Replan` saying why not. ``trigger``: the log time of the report
-        it answers (default ``at``)."""
-        start = time.perf_counter()
+        for ``tau2: (3,)`` [m] from n candidates, the whole within ``budget_ms`` from ``start`` (a
+        ``time.perf_counter()`` time; default now): sampling, rejection, joining and ``check``, the
+        float64 check of the new executed throw (``check(schedule, deadline)``: the checked throw,
+        :class:`planner_types.NoFeasiblePlan`, or :class:`transitions.OutOfTime` when it would end
+        past the deadline). A joined candidate that fails it gives way to the next. Returns
+        ``(new schedule, its checked throw)``, its Replan's ``ms`` the whole call, or ``(schedule
+        with one more failed Replan saying why, None)``: the current plan is kept.
+        ``trigger``: the log time of the report it answers (default ``at``)."""
+        start = time.perf_counter() if start is None else start
         deadline = start + budget_ms / 1e3
         trigger = at if trigger is None else trigger
         target_ = [float(x) for x in tau2]
         safe = schedule.last_safe_switch(self.config.safe_switch_margin)
 
-        def kept(reason: str) -> Schedule:
+        def kept(reason: str) -> tuple[Schedule, None]:
             ms = 1e3 * (time.perf_counter() - start)
             failed = Replan(trigger, at, target_, ms, False, reason)
-            return dataclasses.replace(schedule, replans=[*schedule.replans, failed])
+            return dataclasses.replace(schedule, replans=[*schedule.replans, failed]), None
 
         if schedule.release_lead > 0.0 and at > schedule.open_command_time - 1e-9:
             return kept(f"the gripper's open command goes out at {schedule.open_command_time:.3f} s "
@@ -180,40 +198,51 @@ class Replanner:
         if at > safe + 1e-9:
             return kept(f"the switch at {at:.3f} s would come after the last safe switch point "
                         f"{safe:.3f} s ({self.config.safe_switch_margin} s before the release)")
-        current = self.plans.state_at(schedule, at)
+        failed_checks = 0
         try:
+            check_deadline(deadline, "sampling")
+            current = self.plans.state_at(schedule, at)
             cands = self.sampler.candidates(tau2, n, g, deadline)
             if len(cands) == 0:
                 return kept(f"none of {n} candidates for the new target passed rejection sampling")
             # the new release must come later than the gripper's lead after the switch
             ranking = nearest_rule(cands, self.sampler.t, current.q[0],
                                    max(self.config.lead, schedule.release_lead))
-            joined = self.join(cands, ranking, current, at, deadline)
+            before = [dataclasses.replace(pc, t1=min(pc.t1, at)) for pc in schedule.pieces if pc.t0 < at]
+            for joined in self.joins(cands, ranking, current, at, deadline):
+                i = joined.row
+                z, eta = cands.z[i:i + 1], float(cands.eta[i])
+                records = [pl for pl in schedule.plans if pl.stamp < at] + [
+                    ActivePlan(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
+                new = Schedule(tau2, before + joined.pieces, joined.release_time, n, len(cands),
+                               schedule.plan_ms, plans=records, replans=list(schedule.replans),
+                               release_lead=schedule.release_lead)
+                try:
+                    checked = check(new, deadline)
+                except NoFeasiblePlan:
+                    failed_checks += 1
+                    continue
+                ms = 1e3 * (time.perf_counter() - start)  # the whole call, its float64 check included
+                done = Replan(trigger, at, target_, ms, True)
+                return dataclasses.replace(new, replans=[*schedule.replans, done]), checked
         except OutOfTime as exc:
-            return kept(f"out of time ({budget_ms:.0f} ms budget): {exc}")
-        if joined is None:
-            return kept(f"no feasible transition into the nearest {self.config.max_candidates} of "
-                        f"{len(cands)} candidates")
-        ms = 1e3 * (time.perf_counter() - start)
-        i = joined.row
-        z, eta = cands.z[i:i + 1], float(cands.eta[i])
-        before = [dataclasses.replace(pc, t1=min(pc.t1, at)) for pc in schedule.pieces if pc.t0 < at]
-        pieces = before + joined.pieces
-        records = [pl for pl in schedule.plans if pl.stamp < at] + [
-            ActivePlan(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
-        return Schedule(tau2, pieces, joined.release_time, n, len(cands), schedule.plan_ms, plans=records,
-                        replans=[*schedule.replans, Replan(trigger, at, target_, ms, True)],
-                        release_lead=schedule.release_lead)
+            return kept(f"out of time ({budget_ms:.0f} ms budget, the float64 check included): {exc}")
+        failed = f" ({failed_checks} joined but failed the float64 1 kHz check)" if failed_checks else ""
+        return kept(f"no feasible transition into the nearest {self.config.max_candidates} of "
+                    f"{len(cands)} candidates{failed}")
 
     def track(self, schedule: Schedule, reports: list, n: int, g: torch.Generator,
-              budget_ms: float) -> Schedule:
+              budget_ms: float, check: Check) -> tuple[Schedule, object | None]:
         """``schedule`` re-targeted at the box ``reports`` (a list of (t [s], tau (3,) [m]) in time
         order): a report known at trigger time t_r (at most one trigger per ``switch_delay``; the
         latest report known then wins) re-targets with a switch at t_r + ``switch_delay``, each
-        within ``budget_ms``. Reports that leave the target unchanged trigger nothing; once the
-        next switch would fall after the last safe switch point, later reports are ignored."""
+        within ``budget_ms``, its float64 check included (:meth:`retarget`). Reports that leave the
+        target unchanged trigger nothing; once the next switch would fall after the last safe
+        switch point, later reports are ignored. Returns the final schedule and the checked throw
+        of its pieces (None: still those of the given ``schedule``)."""
         cfg = self.config
         last_trigger, k = -math.inf, 0
+        checked = None
         while k < len(reports):
             t_trig = on_grid(max(reports[k][0], last_trigger + cfg.switch_delay))
             while k + 1 < len(reports) and reports[k + 1][0] <= t_trig + 1e-9:
@@ -226,10 +255,11 @@ class Replanner:
             t_switch = on_grid(t_trig + cfg.switch_delay)
             if schedule.release_lead > 0.0 and t_switch > schedule.open_command_time - 1e-9:
                 # kept, saying why
-                schedule = self.retarget(schedule, tau, t_switch, n, g, budget_ms, trigger=t_trig)
+                schedule, _ = self.retarget(schedule, tau, t_switch, n, g, budget_ms, check, trigger=t_trig)
                 break
             if t_switch > schedule.last_safe_switch(cfg.safe_switch_margin) + 1e-9:
                 break
-            schedule = self.retarget(schedule, tau, t_switch, n, g, budget_ms, trigger=t_trig)
+            schedule, new = self.retarget(schedule, tau, t_switch, n, g, budget_ms, check, trigger=t_trig)
+            checked = new if new is not None else checked
             last_trigger = t_trig
-        return schedule
+        return schedule, checked

@@ -40,7 +40,10 @@ class PlannerConfig:
     compiled: bool = False  # torch.compile the constraint rows (a slow first call, then faster)
     max_candidates: int = 6  # (i*, t*) candidates tried per join, in the nearest rule's order
     lead: float = 0.05  # [s] a plan is joined at t* < eta - lead (before its release)
-    budget_ms: float = 85.0  # [ms] hard bound on one re-targeting call, checked before every step
+    budget_ms: float = 85.0  # [ms] bound on one re-targeting call, its float64 check included: no step
+    # starts that would end past it (the call returns within it plus the step it notices in)
+    check64_us_per_state: float = 4.0  # [us] the float64 check's cost per 1 kHz state before one is
+    # measured (then: the worst of the last checks, planner_check.ThrowCheck.expected_ms)
     switch_delay: float = 0.1  # [s] tracking: a replan triggered at t switches at t + switch_delay
     safe_switch_margin: float = 0.15  # [s] no switch later than this before the current release:
     # the wind-up into a release is where the arm is fastest, and a transition would have to undo it

@@ -246,6 +246,41 @@ def test_an_exhausted_time_budget_keeps_the_current_plan_and_returns_at_once(pla
     assert ok.replans[-1].ok and ok.replans[-1].ms < 1e4
 
 
+def test_a_retargets_budget_and_its_reported_time_cover_the_float64_check_of_the_new_throw(planner, monkeypatch):
+    g = torch.Generator().manual_seed(7)
+    tau1, tau2 = pl.target(1.3, 0.0), pl.target(1.7, 0.2, theta=-0.2)
+    throw = planner.plan(tau1, 100, generator=g)
+    at = round(0.4 * throw.release_time, 3)
+    t0 = time.perf_counter()
+    ok = planner.retarget(throw, tau2, at, 100, seed=3, budget_ms=1e5)
+    wall = 1e3 * (time.perf_counter() - t0)
+    assert ok.replans[-1].ok and ok.schedule.pieces is not throw.schedule.pieces
+    # measured outside >= reported >= the float64 check's own time (ThrowCheck's clock)
+    assert wall >= ok.replans[-1].ms >= ok.check_ms > 0.0, (wall, ok.replans[-1].ms, ok.check_ms)
+    # A check that would end past the deadline is not started: the current plan is kept, saying so.
+    monkeypatch.setattr(planner.check, "expected_ms", lambda schedule: 1e9)
+    kept = planner.retarget(throw, tau2, at, 100, seed=3, budget_ms=1e5)
+    assert not kept.replans[-1].ok and "float64 1 kHz check" in kept.replans[-1].reason
+    assert kept.schedule.pieces is throw.schedule.pieces
+    monkeypatch.undo()
+    # A joined candidate that fails the float64 check gives way to the next one in the ranking.
+    tried = []
+    execute = planner.check.execute
+
+    def first_fails(schedule, *args, **kwargs):
+        tried.append(schedule)
+        if len(tried) == 1:
+            raise pl.NoFeasiblePlan("a failure for the test", 100)
+        return execute(schedule, *args, **kwargs)
+
+    monkeypatch.setattr(planner.check, "execute", first_fails)
+    second = planner.retarget(throw, tau2, at, 100, seed=3, budget_ms=1e5)
+    assert len(tried) == 2 and second.replans[-1].ok
+    first_z, second_z = (s.plans[-1].z for s in tried)
+    assert torch.equal(first_z, ok.schedule.plans[-1].z)  # the same ranking as the first call's
+    assert not torch.equal(first_z, second_z) and torch.equal(second.schedule.plans[-1].z, second_z)
+
+
 def test_no_switch_is_planned_after_the_last_safe_switch_point(planner):
     g = torch.Generator().manual_seed(6)
     tau = tt.task_from_polar(torch.tensor(1.5), torch.tensor(0.0), torch.tensor(0.1)).float()
