@@ -15,7 +15,9 @@ Run:
 
 The grids are the paper's, cut to the robot's task space (``RobotDescription.task_space``: the
 FR3's ends at its reach edge); a task where rejection sampling keeps nothing counts in the kept
-minimum as 0.
+minimum as 0. The RS row judges what rejection sampling keeps (``Planner.select``); the shipped
+path is ``Planner.plan``, one throw per task after its float64 1 kHz check, judged the same way,
+and a task with no feasible plan counts as a failed task.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import checkpoint_io  # noqa: E402
 
-from planner import Planner, PlannerConfig  # noqa: E402
+from planner import NoFeasiblePlan, Planner, PlannerConfig  # noqa: E402
 
 import dmmp  # noqa: E402
 import robot  # noqa: E402
@@ -48,6 +50,11 @@ def judge(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor, t_dense: torch.T
         rel = model.decoder.at_times(z, d.eta[:, None])
         return tt.throw_metrics(d.q, d.dq, d.ddq, d.dddq, rel.q[:, 0], rel.dq[:, 0], tau, model.robot.limits,
                                 model.robot.model)
+
+
+def _where(tau: torch.Tensor) -> str:
+    r, _, h = (float(x) for x in tt.polar_from_task(tau))
+    return f"({r:.2f}, {h:.2f})"
 
 
 def adam_time(tau: torch.Tensor, desc: robot.RobotDescription) -> float:
@@ -94,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     n_seen, n_unseen = len(grids["seen"]), len(grids["unseen"])
     print(f"bench/dmmp.py: the {model.robot.name}'s model, {n_seen} seen and {n_unseen} unseen tasks inside "
           "its task space", flush=True)
-    table, kept_all, plan_ms, adam_s, windows, per_task = {}, {}, [], [], {}, []
+    table, kept_all, plan_ms, adam_s, windows, per_task, shipped = {}, {}, [], [], {}, [], {}
     planner = Planner(model, PlannerConfig(compiled=args.compile, temperature=args.temperature))
     planner.select(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
     for grid, tasks in grids.items():
@@ -122,6 +129,22 @@ def main(argv: list[str] | None = None) -> int:
         windows[grid] = widths
         table[("DMMFP + TMO + RS", grid)] = tt.summarise(parts)
         kept_all[grid] = kept
+        # The shipped path: what Planner.plan returns for the task (its float64 1 kHz check included),
+        # judged like the rows above; a task with no feasible plan is a failure.
+        ok, failures = 0, []
+        for i, tau in enumerate(tasks):
+            try:
+                g = torch.Generator().manual_seed(args.seed * 1000 + i)
+                throw = planner.plan(tau, args.samples, generator=g)
+            except NoFeasiblePlan as exc:
+                failures.append(f"{_where(tau)}: {exc}")
+                continue
+            m = judge(model, throw.schedule.plans[-1].z, tau, t_dense)
+            if bool(m.success[0]):
+                ok += 1
+            else:
+                failures.append(f"{_where(tau)}: its throw misses (error {float(m.error[0]):.3f} m)")
+        shipped[grid] = (ok, len(tasks), failures)
         print(f"{grid}: kept per task min {min(kept)}, mean {statistics.mean(kept):.1f} of {args.samples}",
               flush=True)
     for tau in (grids["seen"][0], grids["seen"][-1]):
@@ -145,7 +168,12 @@ def main(argv: list[str] | None = None) -> int:
     med = statistics.median(plan_ms)
     kept_text = "; ".join(f"{g} min {min(k)} mean {statistics.mean(k):.1f}, {sum(x == 0 for x in k)} of "
                           f"{len(k)} tasks with none kept" for g, k in kept_all.items())
+    shipped_text = "; ".join(
+        f"{g} {ok} of {n} tasks ({100.0 * ok / n:.1f} %)" + (f" (failed: {'; '.join(f)})" if f else "")
+        for g, (ok, n, f) in shipped.items())
     summary = [
+        "", f"RS on the shipped path (Planner.plan, one throw per task, a task without a feasible plan a "
+        f"failure): {shipped_text}",
         "", f"RS kept per task: {kept_text} (of {args.samples})",
         f"planning time (sample {args.samples}, decode, check, verify): median {med:.1f} ms over "
         f"{len(plan_ms)} calls; one Adam TO of the same tasks: {', '.join(f'{s:.2f} s' for s in adam_s)}; "

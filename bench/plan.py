@@ -1,14 +1,17 @@
 """Planning and re-targeting times of plan.py, as bounds: p50, p99 and max over many trials.
 
-- planning: ``Planner.plan`` for n = 100 (sample, decode, 100-point rejection check, window
-  estimate, ranking), up to the chosen plan (``plan_ms``), and to the checked float64 executed
-  throw (``+ check``: its trajectory and the one 1 kHz pass, verdict, margins and effort).
-  Target (``+ check``, the default aot kernels): p50 <= 15 ms, p99 <= 25 ms.
-- re-targeting: ``Planner.retarget`` with the default ``PlannerConfig`` (its hard time budget
-  included): the state at the switch, 100 candidates for the new target, the nearest rule, a
-  dense check of the chosen candidate from t*, Ruckig transitions and their 1 kHz check.
-  Targets: p50 <= 15 ms, max <= 50 ms (aot). A call that runs out of its budget
-  keeps the current plan; those are counted ("kept").
+- planning: ``Planner.plan`` for n = 100, timed from outside as its caller waits for it (sample,
+  decode, 100-point rejection check, window estimate, ranking, and the float64 1 kHz check of
+  every candidate tried until one holds), beside ``plan_ms`` (to the chosen candidate). A target
+  with no feasible plan is counted as a failure, and its call timed too.
+  Target (the checked throw, the default aot kernels): p50 <= 15 ms, p99 <= 25 ms.
+- re-targeting: ``Planner.retarget`` with the default ``PlannerConfig`` (its time budget, which
+  covers the float64 check), timed from outside: the state at the switch, 100 candidates for the
+  new target, the nearest rule, a dense check of the chosen candidate from t*, Ruckig transitions
+  and their 1 kHz check, the float64 check of the new executed throw; beside the ``Replan.ms`` it
+  reports. Targets: p50 <= 15 ms, max <= 50 ms (aot). A call that runs out of its budget keeps
+  the current plan; those are counted ("kept").
+- the slowest calls of each kind are listed with their trial and targets.
 - ``--serve``: a ``python plan.py --serve`` process, timed from this client: the first answer
   after start-up, then each answer from writing the request line to reading the answer line,
   300 requests back to back with one line in ten bad (each must be refused, the process goes
@@ -76,27 +79,42 @@ def row(name: str, xs: list, target: str, extra: str = "") -> str:
 
 
 def time_planner(planner, trials: int, n: int, seed: int) -> dict:
+    """Each trial's ``Planner.plan`` and ``Planner.retarget`` timed from outside, as a caller waits for
+    them (``perf_counter`` around the call), beside what the throw reports; a target with no feasible
+    plan is timed and counted too. ``calls``: (wall ms, what, trial, target) of every call."""
     g = torch.Generator().manual_seed(seed)
     planner.warm_up()
-    out = {"plan": [], "checked": [], "phases": {}, "replan": [], "kept": 0, "reasons": {}, "no_plan": 0,
-           "durations": []}
+    out = {"plan": [], "checked": [], "phases": {}, "replan": [], "replan_reported": [], "kept": 0,
+           "reasons": {}, "no_plan": 0, "no_plan_ms": [], "durations": [], "calls": []}
     for k in range(trials):
         tau1, tau2, u = random_pair(g, planner.robot.task_space)
+        where = "(" + ", ".join(f"{float(x):.3f}" for x in tau1) + ")"
+        t0 = time.perf_counter()
         try:
             throw = planner.plan(tau1, n, generator=g)
         except NoFeasiblePlan:
+            wall = 1e3 * (time.perf_counter() - t0)
             out["no_plan"] += 1
+            out["no_plan_ms"].append(wall)
+            out["calls"].append((wall, "plan (no feasible plan)", k, where))
             continue
+        wall = 1e3 * (time.perf_counter() - t0)
         out["plan"].append(throw.schedule.plan_ms)
-        out["checked"].append(throw.schedule.plan_ms + throw.check_ms)
+        out["checked"].append(wall)
+        out["calls"].append((wall, "plan", k, where))
         for name, ms in throw.schedule.phases.items():
             out["phases"].setdefault(name, []).append(ms)
         at = on_grid((0.3 + 0.5 * u) * throw.release_time)
         safe = throw.schedule.last_safe_switch(planner.config.safe_switch_margin)
         at = min(at, math.floor(safe * 1e3) / 1e3)
+        t0 = time.perf_counter()
         moved = planner.retarget(throw, tau2, at, n, seed=seed * 100000 + k)  # its own generator
+        wall = 1e3 * (time.perf_counter() - t0)
         rp = moved.replans[-1]
-        out["replan"].append(rp.ms)
+        out["replan"].append(wall)
+        out["replan_reported"].append(rp.ms)
+        to = "(" + ", ".join(f"{float(x):.3f}" for x in tau2) + f") at {at:.3f} s"
+        out["calls"].append((wall, "retarget" + ("" if rp.ok else " (kept)"), k, f"{where} -> {to}"))
         if rp.ok:
             pieces = moved.schedule.pieces
             out["durations"].append(pieces[-2].t1 - pieces[-2].t0)
@@ -105,6 +123,12 @@ def time_planner(planner, trials: int, n: int, seed: int) -> dict:
             key = rp.reason.split(":")[0]
             out["reasons"][key] = out["reasons"].get(key, 0) + 1
     return out
+
+
+def slowest(calls: list, what: str, k: int = 3) -> str:
+    """The ``k`` slowest calls whose kind starts with ``what``: wall ms, trial and target."""
+    mine = sorted((c for c in calls if c[1].startswith(what)), reverse=True)[:k]
+    return "; ".join(f"{ms:.1f} ms: {kind}, trial {i}, {where}" for ms, kind, i, where in mine)
 
 
 def tree_rss_mb(pid: int) -> float:
@@ -227,12 +251,18 @@ def main(argv=None) -> int:
         print(f"{mode}: {len(res['plan'])} trials in {time.perf_counter() - t0:.0f} s", flush=True)
         kept = f"kept the current plan: {res['kept']}" + (
             " (" + ", ".join(f"{k}: {v}" for k, v in res["reasons"].items()) + ")" if res["reasons"] else "")
-        lines.append(row(f"planning, {mode}", res["plan"], "-",
-                         f"no feasible plan: {res['no_plan']}"))
-        lines.append(row(f"planning + check, {mode}", res["checked"], "p50 <= 15, p99 <= 25",
-                         "the float64 1 kHz check of the executed throw included"))
-        lines.append(row(f"re-targeting, {mode}", res["replan"],
+        lines.append(row(f"planning to the chosen candidate (plan_ms), {mode}", res["plan"], "-",
+                         f"no feasible plan: {res['no_plan']} (failures)"))
+        lines.append(row(f"planning to a checked throw (the call, timed outside), {mode}", res["checked"],
+                         "p50 <= 15, p99 <= 25", "every float64 check tried included"))
+        lines.append(row(f"a planning call with no feasible plan, {mode}", res["no_plan_ms"], "-",
+                         "counted as failures"))
+        lines.append(row(f"re-targeting (the call, timed outside), {mode}", res["replan"],
                          "p50 <= 15, max <= 50", kept))
+        lines.append(row(f"re-targeting as its Replan.ms reports it, {mode}", res["replan_reported"], "-",
+                         "the whole call, the float64 check of the new throw included"))
+        notes.append(f"{mode}: the slowest planning calls: {slowest(res['calls'], 'plan')}")
+        notes.append(f"{mode}: the slowest re-targeting calls: {slowest(res['calls'], 'retarget')}")
         if res["phases"]:
             med = {k: statistics.median(v) for k, v in res["phases"].items()}
             notes.append(f"{mode}: the phases of a planning call to its checked throw (median ms): "

@@ -20,8 +20,9 @@ comes down through z = h within 4 cm of the target):
 - DMMFP (before TMO), DMMFP + TMO: 100 samples per task, judged at 1,001 points with the
   decoder's exact derivatives. Time = sample 100 + decode on the 100-point check grid.
 - DMMFP + TMO + RS: the samples rejection sampling kept (``planner.Planner``; 100 check points,
-  margined limits), judged as above. # Traj = kept per task (mean). Time = the whole planning
-  call (sample, decode, check, dense 1 kHz verification of the chosen plan).
+  margined limits), judged as above. # Traj = kept per task (mean). Time = ``Planner.plan``, the
+  user's call, timed from outside (sample, decode, check, the float64 1 kHz check of every
+  candidate tried); a task where it finds no feasible plan is counted as a failed task.
 
 Run:
     python bench/table1.py               # the full table + figures, ~35-45 min on 2 cores
@@ -49,7 +50,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import baselines  # noqa: E402
 import checkpoint_io  # noqa: E402
-from planner import Planner, PlannerConfig  # noqa: E402
+from planner import NoFeasiblePlan, Planner, PlannerConfig  # noqa: E402
 import dmmp  # noqa: E402
 import ballistics  # noqa: E402
 import robot  # noqa: E402
@@ -205,8 +206,10 @@ def judge_dmmp(model: dmmp.DMMP, z: torch.Tensor, tau: torch.Tensor,
                                 model.robot.model)
 
 
-def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, log=print) -> dict:
-    """{(row, grid): (metrics list, times [ms], # traj per task)} of the learned rows."""
+def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, log=print,
+                 failed_tasks: dict | None = None) -> dict:
+    """{(row, grid): (metrics list, times [ms], # traj per task)} of the learned rows; ``failed_tasks``
+    (grid -> task indices), when given, gets the tasks where ``Planner.plan`` found no feasible plan."""
     out = {}
     t_dense = torch.linspace(0, planner.model.cfg.horizon, 1001)
     for grid, tasks in grids.items():
@@ -228,16 +231,25 @@ def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, lo
                              else judge_discrete(model, z, tau))
             out[(name, grid)] = (parts, ms, [samples] * len(tasks))
             log(f"  {name:12s} {grid:6s} SR {tt.summarise(parts)['SR']:5.1f} %", flush=True)
-        parts, ms, kept = [], [], []
+        parts, ms, kept, failed = [], [], [], []
         for i, tau in enumerate(tasks):
             plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i))
-            ms.append(plan.ms["total"])
             kept.append(plan.n_feasible)
             if plan.n_feasible:
                 parts.append(judge_dmmp(planner.model, plan.z, tau, t_dense))
+            # the time is the user's call, Planner.plan (its float64 check included), timed from outside;
+            # a task with no feasible plan is a failed task, not one fewer in the denominator
+            t0 = time.perf_counter()
+            try:
+                planner.plan(tau, samples, generator=torch.Generator().manual_seed(seed * 1000 + i))
+            except NoFeasiblePlan:
+                failed.append(i)
+            ms.append(1e3 * (time.perf_counter() - t0))
         out[("DMMFP + TMO + RS", grid)] = (parts, ms, kept)
-        log(f"  DMMFP + TMO + RS {grid:6s} kept mean {statistics.mean(kept):.1f}, min {min(kept)}",
-            flush=True)
+        if failed_tasks is not None:
+            failed_tasks[grid] = failed
+        log(f"  DMMFP + TMO + RS {grid:6s} kept mean {statistics.mean(kept):.1f}, min {min(kept)}; "
+            f"Planner.plan failed on {len(failed)} of {len(tasks)} tasks", flush=True)
     return out
 
 
@@ -634,7 +646,9 @@ def main(argv=None) -> int:
                 measured[(f"TO ({solver})", grid)] = (tt.summarise([_as_metrics(sel)]),
                                                       [r["seconds"] for r in sel], "1")
     print("table1: learned rows", flush=True)
-    for key, (parts, ms, kept) in learned_rows(models, planner, grids, args.samples, args.seed).items():
+    failed_tasks = {}
+    for key, (parts, ms, kept) in learned_rows(models, planner, grids, args.samples, args.seed,
+                                               failed_tasks=failed_tasks).items():
         rs = key[0].endswith("RS")
         traj = f"{statistics.mean(kept):.1f} (min {min(kept)})" if rs else str(args.samples)
         measured[key] = (tt.summarise(parts), [x / 1e3 for x in ms], traj)
@@ -657,7 +671,11 @@ def main(argv=None) -> int:
         f"{args.samples} samples per task for the learned rows, "
         f"{len(grids['seen'])} seen and {len(grids['unseen'])} unseen tasks.",
         "",
-        f"Planning (DMMFP + TMO + RS, whole call) median {1e3 * statistics.median(plan_s):.1f} ms beside "
+        "Tasks where Planner.plan found no feasible plan (failures): " + "; ".join(
+            f"{g} {len(failed_tasks.get(g, []))} of {len(grids[g])}" for g in grids) + ".",
+        "",
+        f"Planning (DMMFP + TMO + RS, Planner.plan timed from outside) median "
+        f"{1e3 * statistics.median(plan_s):.1f} ms beside "
         f"one TO (Adam) in the same run, median {statistics.median(adam_s):.2f} s: "
         f"{statistics.median(adam_s) / statistics.median(plan_s):.0f}x.",
         "",

@@ -7,8 +7,9 @@ throw is planned for the first report and re-targeted by ``planner.Planner.track
 settings: one replan per report at most every 0.1 s, switch 0.1 s after it, each call bounded
 by 0.1 s), the log written as ``plan.py`` writes it and replayed by ``replay.replay``.
 
-Success = the ball lands in PyBullet within 4 cm of the box's final position, every replan
-took <= 100 ms, and every check of the replay (robot-ready included) holds.
+Success = the ball lands in PyBullet within 4 cm of the box's final position, every replan took
+<= ``REPLAN_TARGET_MS`` (50 ms; ``Replan.ms``, the whole replan with the float64 check of what it
+would execute), and every check of the replay (robot-ready included) holds.
 
 Run:
     python bench/track.py                  # 50 tracks
@@ -67,6 +68,9 @@ def random_track(g: torch.Generator, duration: float = 1.0, rate: float = 10.0) 
             return out
 
 
+REPLAN_TARGET_MS = 50.0  # [ms] every replan of a successful track, its float64 check included
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tracks", type=int, default=50)
@@ -121,7 +125,8 @@ def main(argv=None) -> int:
                     else math.hypot(landing[0] - float(final[0]), landing[1] - float(final[1])))
             row.update(replay_ok=report.ok, landing_vs_final_m=round(miss, 4),
                        failed_checks=";".join(c.name for c in report.failed))
-            row["success"] = bool(report.ok and miss < tt.SUCCESS_TOLERANCE and (not ms or max(ms) <= 100.0))
+            row["success"] = bool(report.ok and miss < tt.SUCCESS_TOLERANCE
+                                  and (not ms or max(ms) <= REPLAN_TARGET_MS))
             rows.append(row)
             print(f"[{k + 1}/{args.tracks}] replans {row['replans']} (kept {row['kept']}), switches "
                   f"{row['switches']}, max {row['max_replan_ms']} ms, landing {miss:.3f} m from the final "
