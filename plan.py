@@ -185,7 +185,10 @@ def _build_planner(args: argparse.Namespace, config: pl.PlannerConfig, model: ob
             if why:
                 print(f"plan.py: {why}", file=sys.stderr, flush=True)
     planner = pl.Planner(model.to(args.device), config, kernels=loaded)
-    if args.kernels == "compile" or args.serve:  # compile (or warm up) outside the timed calls
+    # compile (or warm up) outside the timed calls; a one-shot re-target or track reports its replans'
+    # times, so it runs them warm (one plan and one re-target of a fixed target first, about 0.2 s)
+    one_shot_replans = getattr(args, "retarget", None) is not None or getattr(args, "track", None) is not None
+    if args.kernels == "compile" or args.serve or one_shot_replans:
         planner.warm_up()
     return planner
 
