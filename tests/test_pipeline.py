@@ -133,24 +133,34 @@ def test_an_unknown_robot_is_refused_by_the_command_line(capsys):
     assert "invalid choice: 'ur5'" in capsys.readouterr().err
 
 
-def test_the_pandas_window_limit_is_the_measured_map_and_the_fr3_without_one_takes_every_offset(capsys):
-    """W* from results/window_limit_map.csv, read here with the csv module (milliseconds -> seconds)."""
+def test_each_robots_window_limit_is_its_measured_map(capsys, tmp_path, monkeypatch):
+    """W* from results/window_limit[_fr3]_map.csv, read here with the csv module (ms -> s)."""
     import csv
 
     from conftest import ROOT
 
-    with open(os.path.join(ROOT, "results", "window_limit_map.csv"), newline="") as f:
-        want = tuple((float(r["r"]), float(r["h"]), float(r["w_star_ms"]) / 1000) for r in csv.DictReader(f))
+    def read(name: str) -> tuple:
+        with open(os.path.join(ROOT, "results", name), newline="") as f:
+            rows = list(csv.DictReader(f))
+        return tuple((float(r["r"]), float(r["h"]), float(r["w_star_ms"]) / 1000) for r in rows)
+
+    want = read("window_limit_map.csv")
     assert len(want) == 12 and want[-1] == (2.0, 0.3, 0.0045)
     panda = train_config.presets(PANDA)
     assert panda["default"].window.window_limit == want and panda["quick"].window.window_limit == want
     assert panda["default"].tmo.window_offsets == (0.005, 0.010)  # ballistics.WINDOW_OFFSETS
-    capsys.readouterr()
+    # The FR3's map grids its space inside the reach edge (r_min, the middle, the edge's nearest r).
+    want_fr3 = read("window_limit_fr3_map.csv")
+    assert {r for r, _, _ in want_fr3} == {1.1, 1.3, 1.5} and len(want_fr3) == 9
     fr3 = train_config.presets(robots.FR3)
-    assert fr3["default"].window.window_limit == () and fr3["quick"].window.window_limit == ()
-    assert "no W* map for the fr3" in capsys.readouterr().out
+    assert fr3["default"].window.window_limit == want_fr3 and fr3["quick"].window.window_limit == want_fr3
     # everything else of a preset is the same for both robots
     assert dataclasses.replace(fr3["default"].window, window_limit=want) == panda["default"].window
+    # A robot without a map takes every offset, and says so.
+    monkeypatch.setitem(train_config.WINDOW_LIMIT_MAPS, "fr3", str(tmp_path / "none.csv"))
+    capsys.readouterr()
+    assert train_config.presets(robots.FR3)["default"].window.window_limit == ()
+    assert "no W* map for the fr3" in capsys.readouterr().out
 
 
 @pytest.mark.slow
@@ -284,7 +294,9 @@ def test_an_fr3_quick_run_on_a_handful_of_its_throws_writes_an_fr3_checkpoint(tm
     assert train.main(args) == 0
     model, blob = checkpoint_io.load_checkpoint(ck)
     assert blob["robot"] == {"name": "fr3", "fingerprint": robots.FR3.fingerprint()}
-    assert model.robot == robots.FR3 and blob["extra"]["window"]["window_limit"] == ()
+    assert model.robot == robots.FR3
+    limit = tuple(tuple(x) for x in blob["extra"]["window"]["window_limit"])
+    assert limit == train_config.window_limit_table(robots.FR3)
     lim = tt.solver_limits(robots.FR3)  # the decoder squashes into the FR3's margined joint range
     torch.testing.assert_close(model.decoder.q_mid, 0.5 * (torch.tensor(lim.q_max) + torch.tensor(lim.q_min)))
     with pytest.raises(ValueError, match="final.pt was trained for the fr3; asked to plan for the panda"):
