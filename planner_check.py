@@ -171,6 +171,7 @@ class ThrowCheck:
         # [us] the cost per 1 kHz state of the last checks that ran to the end (the worst of them
         # bounds the next one's start against a deadline)
         self._us_per_state = collections.deque([config.check64_us_per_state], maxlen=CHECK_HISTORY)
+        self._warm = False
 
     def adopt(self, schedule: Schedule, checked: ExecutedThrow, seeds: tuple) -> ExecutedThrow:
         """``checked``'s arrays, verdict and predictions under ``schedule``, whose pieces and plans must
@@ -184,7 +185,8 @@ class ThrowCheck:
 
     def expected_ms(self, schedule: Schedule) -> float:
         """[ms] what the float64 check of ``schedule`` is expected to cost: its 1 kHz states at the
-        largest cost per state of the last checks (``PlannerConfig.check64_us_per_state`` before any)."""
+        largest cost per state of the last checks (``PlannerConfig.check64_us_per_state`` until one
+        has been measured; a planner's first check, which warms its caches, is not counted)."""
         return 1e-3 * self._states(schedule) * max(self._us_per_state)
 
     @staticmethod
@@ -220,7 +222,9 @@ class ThrowCheck:
                             else self.landings.predict(pl) for i, pl in enumerate(schedule.plans))
         t3 = time.perf_counter()
         ms = 1e3 * (t3 - t0)
-        self._us_per_state.append(1e3 * ms / n)
+        if self._warm:  # the first check of a planner warms its caches: not a cost to plan by
+            self._us_per_state.append(1e3 * ms / n)
+        self._warm = True
         schedule = dataclasses.replace(schedule, phases={
             **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows64": 1e3 * (t2 - t1),
             "landing_window": 1e3 * (t3 - t2)})
