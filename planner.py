@@ -275,7 +275,7 @@ class Planner:
         seed_ = None if generator is not None else seed
         schedule, checked = self.replanner.retarget(throw.schedule, tau2, on_grid(at), n, g, budget,
                                                     self._checker(seed_, throw), start=start)
-        return self.check.adopt(schedule, throw if checked is None else checked, (*throw.seeds, seed_))
+        return self._finish(schedule, checked, throw, seed_)
 
     def track(self, throw: ExecutedThrow, reports: list, n: int = 100, seed: int = 0,
               generator: torch.Generator | None = None, budget_ms: float | None = None) -> ExecutedThrow:
@@ -298,7 +298,15 @@ class Planner:
         seed_ = None if generator is not None else seed
         schedule, checked = self.replanner.track(throw.schedule, reports, n, g, budget,
                                                  self._checker(seed_, throw))
-        return self.check.adopt(schedule, throw if checked is None else checked, (*throw.seeds, seed_))
+        return self._finish(schedule, checked, throw, seed_)
+
+    def _finish(self, schedule: Schedule, checked: ExecutedThrow | None, throw: ExecutedThrow,
+                seed: int | None) -> ExecutedThrow:
+        """The throw a replanning call returns: ``checked`` (the last checked new plan; None: ``throw``'s
+        own) under ``schedule``'s replan records, with the phases its check measured."""
+        base = throw if checked is None else checked
+        schedule = dataclasses.replace(schedule, phases=base.schedule.phases)
+        return self.check.adopt(schedule, base, (*throw.seeds, seed))
 
     def _checker(self, seed: int | None, previous: ExecutedThrow):
         """The float64 check a replan runs on its new schedule before its deadline."""
