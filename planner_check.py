@@ -173,6 +173,32 @@ class ThrowCheck:
         self._us_per_state = collections.deque([config.check64_us_per_state], maxlen=CHECK_HISTORY)
         self._warm = False
 
+    def _predictions(self, schedule: Schedule, st: object, previous: ExecutedThrow | None) -> tuple:
+        """One :class:`planner_types.LandingPrediction` per plan record of ``schedule``. The executed
+        plan's is on the executed trajectory ``st`` (its 1 kHz states); a record of the same plan
+        (the transition into it) shares it. A record ``previous`` already held keeps the prediction
+        it had there (a superseded plan: where its ball would have landed when it was executed);
+        any other superseded plan is predicted on its own trajectory."""
+        plans = schedule.plans
+        last = plans[-1]
+        executed = self.landings.predict(last, schedule.pieces, st)
+        held = {} if previous is None else {
+            id(pl): pr for pl, pr in zip(previous.schedule.plans, previous.predictions)}
+
+        def same_plan(pl: object) -> bool:
+            return (pl.z is last.z or torch.equal(pl.z, last.z)) and pl.release_time == last.release_time \
+                and pl.theta == last.theta and torch.equal(pl.tau, last.tau)
+
+        out = []
+        for pl in plans[:-1]:
+            if id(pl) in held:
+                out.append(held[id(pl)])
+            elif same_plan(pl):
+                out.append(executed)
+            else:
+                out.append(self.landings.predict(pl))
+        return (*out, executed)
+
     def adopt(self, schedule: Schedule, checked: ExecutedThrow, seeds: tuple) -> ExecutedThrow:
         """``checked``'s arrays, verdict and predictions under ``schedule``, whose pieces and plans must
         be ``checked``'s own (a kept plan, or a replan's records updated after its check); no work."""
@@ -217,9 +243,7 @@ class ThrowCheck:
         t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
-        last = len(schedule.plans) - 1  # the executed plan: its window on the executed trajectory
-        predictions = tuple(self.landings.predict(pl, schedule.pieces, st) if i == last
-                            else self.landings.predict(pl) for i, pl in enumerate(schedule.plans))
+        predictions = self._predictions(schedule, st, previous)
         t3 = time.perf_counter()
         ms = 1e3 * (t3 - t0)
         if self._warm:  # the first check of a planner warms its caches: not a cost to plan by
