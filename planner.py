@@ -308,10 +308,12 @@ class Planner:
         schedule = dataclasses.replace(schedule, phases=base.schedule.phases)
         return self.check.adopt(schedule, base, (*throw.seeds, seed))
 
-    def _checker(self, seed: int | None, previous: ExecutedThrow):
-        """The float64 check a replan runs on its new schedule before its deadline."""
-        def check(schedule: Schedule, deadline: float) -> ExecutedThrow:
-            return self.check.execute(schedule, seed, previous=previous, deadline=deadline)
+    def _checker(self, seed: int | None, throw: ExecutedThrow):
+        """The float64 check a replan runs on its new schedule before its deadline, reusing what the
+        throw it replans from (``throw``, or the last checked replan of a track) already holds."""
+        def check(schedule: Schedule, deadline: float, previous: ExecutedThrow | None) -> ExecutedThrow:
+            return self.check.execute(schedule, seed, previous=throw if previous is None else previous,
+                                      deadline=deadline)
         return check
 
     def kernel_names(self) -> dict:

@@ -36,6 +36,9 @@ from transitions import CONTROL_RATE_HZ, check_deadline
 
 _CHECKED = object()  # only ThrowCheck.execute holds it: the one way to make an ExecutedThrow
 CHECK_HISTORY = 20  # checks whose cost per state bounds the next one's (ThrowCheck.expected_ms)
+# ... at this quantile of them: their largest doubled the estimate beside another job (40 ms expected
+# for checks that took 18-22 ms), and a check that overruns its estimate overruns the budget by that
+CHECK_QUANTILE = 0.9
 
 
 class ExecutedThrow:
@@ -211,9 +214,11 @@ class ThrowCheck:
 
     def expected_ms(self, schedule: Schedule) -> float:
         """[ms] what the float64 check of ``schedule`` is expected to cost: its 1 kHz states at the
-        largest cost per state of the last checks (``PlannerConfig.check64_us_per_state`` until one
-        has been measured; a planner's first check, which warms its caches, is not counted)."""
-        return 1e-3 * self._states(schedule) * max(self._us_per_state)
+        :data:`CHECK_QUANTILE` of the cost per state of the last :data:`CHECK_HISTORY` checks
+        (``PlannerConfig.check64_us_per_state`` until one has been measured; a planner's first check,
+        which warms its caches, is not counted)."""
+        costs = sorted(self._us_per_state)
+        return 1e-3 * self._states(schedule) * costs[int(CHECK_QUANTILE * (len(costs) - 1))]
 
     @staticmethod
     def _states(schedule: Schedule) -> int:

@@ -38,9 +38,10 @@ from planner_types import (ActivePlan, Candidates, NoFeasiblePlan, PlannerConfig
                            on_grid)
 from transitions import CONTROL_RATE_HZ, Boundary, OutOfTime, check_deadline
 
-# The float64 check of a re-targeted schedule: (schedule, deadline) -> its checked throw, or
-# NoFeasiblePlan when a sample breaks a row, or OutOfTime when it would end past the deadline.
-Check = Callable[[Schedule, float], object]
+# The float64 check of a re-targeted schedule: (schedule, deadline, the checked throw it replans
+# from, or None for the call's own) -> its checked throw, or NoFeasiblePlan when a sample breaks a
+# row, or OutOfTime when it would end past the deadline.
+Check = Callable[[Schedule, float, object], object]
 
 
 def nearest_switch(q_c: torch.Tensor, q: torch.Tensor, t: torch.Tensor, eta: torch.Tensor,
@@ -170,7 +171,8 @@ class Replanner:
 
     def retarget(self, schedule: Schedule, tau2: torch.Tensor, at: float, n: int, g: torch.Generator,
                  budget_ms: float, check: Check, trigger: float | None = None,
-                 start: float | None = None) -> tuple[Schedule, object | None]:
+                 start: float | None = None,
+                 previous: object | None = None) -> tuple[Schedule, object | None]:
         """``schedule`` followed until log time ``at`` [s] (on the 1 kHz grid), then joined into a plan
         for ``tau2: (3,)`` [m] from n candidates, the whole within ``budget_ms`` from ``start`` (a
         ``time.perf_counter()`` time; default now): sampling, rejection, joining and ``check``, the
@@ -179,7 +181,8 @@ class Replanner:
         past the deadline). A joined candidate that fails it gives way to the next. Returns
         ``(new schedule, its checked throw)``, its Replan's ``ms`` the whole call, or ``(schedule
         with one more failed Replan saying why, None)``: the current plan is kept.
-        ``trigger``: the log time of the report it answers (default ``at``)."""
+        ``trigger``: the log time of the report it answers (default ``at``); ``previous``: the checked
+        throw of ``schedule``, handed to ``check`` (None: the call's own)."""
         start = time.perf_counter() if start is None else start
         deadline = start + budget_ms / 1e3
         trigger = at if trigger is None else trigger
@@ -218,7 +221,7 @@ class Replanner:
                                schedule.plan_ms, plans=records, replans=list(schedule.replans),
                                release_lead=schedule.release_lead)
                 try:
-                    checked = check(new, deadline)
+                    checked = check(new, deadline, previous)
                 except NoFeasiblePlan:
                     failed_checks += 1
                     continue
@@ -255,11 +258,13 @@ class Replanner:
             t_switch = on_grid(t_trig + cfg.switch_delay)
             if schedule.release_lead > 0.0 and t_switch > schedule.open_command_time - 1e-9:
                 # kept, saying why
-                schedule, _ = self.retarget(schedule, tau, t_switch, n, g, budget_ms, check, trigger=t_trig)
+                schedule, _ = self.retarget(schedule, tau, t_switch, n, g, budget_ms, check, trigger=t_trig,
+                                            previous=checked)
                 break
             if t_switch > schedule.last_safe_switch(cfg.safe_switch_margin) + 1e-9:
                 break
-            schedule, new = self.retarget(schedule, tau, t_switch, n, g, budget_ms, check, trigger=t_trig)
+            schedule, new = self.retarget(schedule, tau, t_switch, n, g, budget_ms, check, trigger=t_trig,
+                                          previous=checked)
             checked = new if new is not None else checked
             last_trigger = t_trig
         return schedule, checked
