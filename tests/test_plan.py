@@ -246,7 +246,8 @@ def test_an_exhausted_time_budget_keeps_the_current_plan_and_returns_at_once(pla
     assert ok.replans[-1].ok and ok.replans[-1].ms < 1e4
 
 
-def test_a_retargets_budget_and_its_reported_time_cover_the_float64_check_of_the_new_throw(planner, monkeypatch):
+def test_a_retargets_budget_and_its_reported_time_cover_the_float64_check_of_the_new_throw(planner,
+                                                                                           monkeypatch):
     g = torch.Generator().manual_seed(7)
     tau1, tau2 = pl.target(1.3, 0.0), pl.target(1.7, 0.2, theta=-0.2)
     throw = planner.plan(tau1, 100, generator=g)

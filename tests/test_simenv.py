@@ -255,7 +255,8 @@ def test_every_server_thread_runs_under_sched_fifo_where_the_os_allows_it():
         priorities = {os.sched_getparam(t).sched_priority for t in tids}
         if permitted:
             assert sim.scheduling == f"SCHED_FIFO {simenv.REALTIME_PRIORITY}"
-            assert policies == {os.SCHED_FIFO} and priorities == {simenv.REALTIME_PRIORITY}, (policies, priorities)
+            assert policies == {os.SCHED_FIFO}, policies
+            assert priorities == {simenv.REALTIME_PRIORITY}, priorities
         else:
             assert sim.scheduling.startswith("normal: SCHED_FIFO not permitted")
             assert os.SCHED_FIFO not in policies

@@ -244,7 +244,8 @@ def test_cartesian_row_applies_to_the_configured_point():
 
 
 @pytest.mark.parametrize("description", [robots.PANDA, robots.FR3], ids=lambda d: d.name)
-def test_the_release_instants_cartesian_rows_are_the_speed_of_the_limit_point_by_finite_differences(description):
+def test_the_release_instants_cartesian_rows_are_the_speed_of_the_limit_point_by_finite_differences(
+        description):
     lim = tt.solver_limits(description)
     model = description.model
     q = torch.from_numpy(random_configurations(16, 3, description.limits))
