@@ -16,8 +16,8 @@ Run:
 The grids are the paper's, cut to the robot's task space (``RobotDescription.task_space``: the
 FR3's ends at its reach edge); a task where rejection sampling keeps nothing counts in the kept
 minimum as 0. The RS row judges what rejection sampling keeps (``Planner.select``); the shipped
-path is ``Planner.plan``, one throw per task after its float64 1 kHz check, judged the same way,
-and a task with no feasible plan counts as a failed task.
+path is the throw ``Planner.plan`` returns (``Selection.throw``, one per task after its float64
+1 kHz check), judged the same way, and a task with no feasible plan counts as a failed task.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import checkpoint_io  # noqa: E402
 
-from planner import NoFeasiblePlan, Planner, PlannerConfig  # noqa: E402
+from planner import Planner, PlannerConfig  # noqa: E402
 
 import dmmp  # noqa: E402
 import robot  # noqa: E402
@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
                 parts.append(judge(m, z, tau, t_dense))
             table[(name, grid)] = tt.summarise(parts)
         parts, kept, widths = [], [], []
+        ok, failures = 0, []  # the shipped path, below
         for i, tau in enumerate(tasks):
             plan = planner.select(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i))
             plan_ms.append(plan.ms["total"])
@@ -126,24 +127,19 @@ def main(argv: list[str] | None = None) -> int:
                 per_task.append({"grid": grid, "r": round(r, 4), "h": round(h, 4), "kept": plan.n_feasible,
                                  "window_p50_ms": round(float(w.median()), 2),
                                  "share_10ms": round(float((w >= 10.0 - 1e-9).double().mean()), 4)})
-        windows[grid] = widths
-        table[("DMMFP + TMO + RS", grid)] = tt.summarise(parts)
-        kept_all[grid] = kept
-        # The shipped path: what Planner.plan returns for the task (its float64 1 kHz check included),
-        # judged like the rows above; a task with no feasible plan is a failure.
-        ok, failures = 0, []
-        for i, tau in enumerate(tasks):
-            try:
-                g = torch.Generator().manual_seed(args.seed * 1000 + i)
-                throw = planner.plan(tau, args.samples, generator=g)
-            except NoFeasiblePlan as exc:
-                failures.append(f"{_where(tau)}: {exc}")
+            # The shipped path: select's throw is what Planner.plan returns from rest (its float64
+            # 1 kHz check included), judged like the rows above; a task with no feasible plan fails.
+            if plan.throw is None:
+                failures.append(f"{_where(tau)}: {plan.reason}")
                 continue
-            m = judge(model, throw.schedule.plans[-1].z, tau, t_dense)
+            m = judge(model, plan.z[plan.chosen:plan.chosen + 1], tau, t_dense)
             if bool(m.success[0]):
                 ok += 1
             else:
                 failures.append(f"{_where(tau)}: its throw misses (error {float(m.error[0]):.3f} m)")
+        windows[grid] = widths
+        table[("DMMFP + TMO + RS", grid)] = tt.summarise(parts)
+        kept_all[grid] = kept
         shipped[grid] = (ok, len(tasks), failures)
         print(f"{grid}: kept per task min {min(kept)}, mean {statistics.mean(kept):.1f} of {args.samples}",
               flush=True)
