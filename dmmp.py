@@ -115,19 +115,26 @@ class TaylorMLP(nn.Module):
 
     def forward(self, x: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
         """``x: (L,)`` -> list of ``order + 1`` tensors (L, n_out): d^k/dx^k of the output."""
+        last = self.layers[-1]
+        h = self.hidden(x, order)
+        return [last(h[0])] + [h[k] @ last.weight.T for k in range(1, len(h))]
+
+    def hidden(self, x: torch.Tensor, order: int = 3) -> list[torch.Tensor]:
+        """The last hidden layer's activations at ``x: (L,)`` and their x-derivatives: ``order + 1``
+        tensors (L, width). The output is their image under the last (linear) layer, so anything
+        linear in the output can be contracted with its weights first (:class:`FactoredBasisCache`)."""
         h = self.features(x, order)
-        for i, layer in enumerate(self.layers):
+        for layer in self.layers[:-1]:
             h = [layer(h[0])] + [h[k] @ layer.weight.T for k in range(1, len(h))]
-            if i < len(self.layers) - 1:
-                g = _gelu_derivatives(h[0])
-                out = [g[0]]
-                if len(h) > 1:
-                    out.append(g[1] * h[1])
-                if len(h) > 2:
-                    out.append(g[2] * h[1] * h[1] + g[1] * h[2])
-                if len(h) > 3:
-                    out.append(g[3] * h[1] ** 3 + 3 * g[2] * h[1] * h[2] + g[1] * h[3])
-                h = out
+            g = _gelu_derivatives(h[0])
+            out = [g[0]]
+            if len(h) > 1:
+                out.append(g[1] * h[1])
+            if len(h) > 2:
+                out.append(g[2] * h[1] * h[1] + g[1] * h[2])
+            if len(h) > 3:
+                out.append(g[3] * h[1] ** 3 + 3 * g[2] * h[1] * h[2] + g[1] * h[3])
+            h = out
         return h
 
 
@@ -373,6 +380,63 @@ class BasisCache:
             u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, D).index_select(1, rows))
                  for M in self.matrices[:order + 1]]
         return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
+
+
+class FactoredBasisCache:
+    """The time basis on a fixed grid, held as the basis network's last hidden layer: decoding one
+    latent reads (L, width + 5) numbers per derivative order instead of (N_b, L D).
+
+    phi_b(t) is linear in the last hidden activations h(t) (:meth:`TaylorMLP.hidden`), and the
+    rest correction is linear in four t-functions (:func:`rest_coefficients`), so
+    u(z, t) = sum_b psi_b(z) phi_b(t) = [h_k(t) (2/T)^k, [k = 0], c_k(t)] @ A(z), with
+    A(z) = [psi W, psi b, -psi E] (width + 5, D) from the last layer's weights W and bias b and
+    the end derivatives E. The same sums as :class:`BasisCache` taken in another order: equal to
+    it to rounding (float64: about 1e-15 rad), 5x less memory on the Panda's model (21 MB against
+    112 MB at 1 kHz over 5 s, float64), and a read about 2.5x faster for one latent.
+    """
+
+    def __init__(self, decoder: Decoder, t: torch.Tensor) -> None:
+        """``t: (L,)`` [s] the grid (in the decoder's dtype)."""
+        T = decoder.cfg.horizon
+        with torch.no_grad():
+            self.t = t
+            h = decoder.basis_net.hidden(2 * t / T - 1, 3)  # (L, width) each, d/dx^k
+            coef = rest_coefficients(t, T, decoder.cfg.rest_window)  # (L, 4) each
+            one = torch.ones_like(t)[:, None]
+            # (4, L, width + 5): the features of each derivative order, in time
+            self.features = torch.stack([torch.cat([h[k] * (2 / T) ** k, one if k == 0 else 0 * one, coef[k]], 1)
+                                         for k in range(4)]).contiguous()
+            # (N_b, width + 5, D): what psi contracts with, [W, b, -E] per basis function
+            N, D = decoder.cfg.n_bases, decoder.dof
+            last = decoder.basis_net.layers[-1]
+            W = last.weight.reshape(N, D, -1).transpose(1, 2)  # (N_b, width, D)
+            E = decoder._end_derivatives(t)  # (4, N_b, D)
+            self.combine = torch.cat([W, last.bias.reshape(N, 1, D), -E.transpose(0, 1)], 1).contiguous()
+
+    def weights(self, psi: torch.Tensor) -> torch.Tensor:
+        """A(z) ``(B, width + 5, D)`` of ``psi: (B, N_b)`` (= ``decoder.psi(z)``): one product."""
+        N, C, D = self.combine.shape
+        return (psi @ self.combine.reshape(N, C * D)).reshape(-1, C, D)
+
+    def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
+               rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None) -> Decoded:
+        """As :meth:`BasisCache.decode`: ``z: (B, m)`` -> trajectories on the grid (or its ``rows``:
+        a step-1 slice or an index tensor), derivatives up to ``order``."""
+        psi = decoder.psi(z) if psi is None else psi
+        A = self.weights(psi)  # (B, C, D)
+        F = self.features[:order + 1]
+        if isinstance(rows, slice):
+            start, stop, step = rows.indices(self.t.shape[0])
+            if step != 1:
+                raise ValueError(f"FactoredBasisCache.decode: rows must be a step-1 slice, got step {step}")
+            F = F[:, start:stop]
+        elif rows is not None:
+            F = F.index_select(1, rows)
+        if z.shape[0] == 1:  # one latent: one (K L, C) @ (C, D) product
+            u = (F.reshape(-1, F.shape[-1]) @ A[0]).reshape(F.shape[0], 1, F.shape[1], -1)
+        else:
+            u = torch.einsum("klc,bcj->kblj", F, A)
+        return Decoded(decoder.release_time(z), *_squash(list(u), decoder.q_mid, decoder.q_half))
 
 
 def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: torch.Tensor,

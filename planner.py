@@ -70,18 +70,30 @@ __all__ = ["ActivePlan", "BadInput", "Candidates", "ExecutedThrow", "LandingPred
 
 @dataclasses.dataclass
 class Selection:
-    """The outcome of one planning call from rest: the kept candidates ranked, and the first whose
-    executed trajectory passed the float64 1 kHz check (``chosen``, ``throw``)."""
+    """The outcome of one planning call from rest: the kept candidates found, in the order they
+    were tried, and the first whose executed trajectory passed the float64 1 kHz check (``chosen``,
+    ``throw``).
+
+    The words mean one thing each: ``n_sampled`` latents are drawn; ``n_on_target`` of them land
+    within the tolerance with the Cartesian-speed rows holding at the release; ``n_checked`` of
+    those have their constraint rows evaluated on the check grid (all of them when the selection
+    is ``exhaustive``, else in ranked order until a candidate passes every check); ``n_kept`` of
+    the checked hold every row (the rows of ``z``); ``n_tried`` of the kept went through the
+    float64 check."""
 
     tau: torch.Tensor  # (3,) [m] target
     theta: float  # [rad] azimuth served by turning joint 1
     z: torch.Tensor  # (K, m) latents of the K candidates kept, in the order they are tried
     eta: torch.Tensor  # (K,) [s] their release times
     error: torch.Tensor  # (K,) [m] their predicted landing errors
-    n_candidates: int  # n sampled
+    n_sampled: int  # n drawn
+    n_on_target: int
+    n_checked: int
+    n_tried: int
+    exhaustive: bool  # every candidate on target checked (the benchmarks' statistics), or lazily
     chosen: int | None  # row of z whose executed throw passed the check; None: no feasible plan
-    ms: dict  # wall time per phase [ms]: sample, decode, check, window, rank, verify (the float64
-    # checks until one passed), total
+    ms: dict  # wall time per phase [ms]: sample, screen, window, rank, check (the check-grid rows),
+    # verify (the float64 checks until one passed), total
     throw: ExecutedThrow | None = None  # the chosen candidate's executed throw
     reason: str = ""  # why no plan is feasible, when none is
 
@@ -91,8 +103,8 @@ class Selection:
         return self.chosen is not None
 
     @property
-    def n_feasible(self) -> int:
-        """How many candidates passed rejection sampling."""
+    def n_kept(self) -> int:
+        """How many of the checked candidates held every constraint row."""
         return int(self.z.shape[0])
 
 
@@ -107,7 +119,7 @@ class Planner:
     The network runs in its own dtype (float32) to sample and check candidates; what a robot is
     sent (:meth:`trajectory`) runs a float64 copy of the decoder, so the positions carry no float32
     rounding. Construction caches the time basis on the check grid and on the 1 kHz grid (about
-    150 MB); keep one planner per process.
+    80 MB); keep one planner per process.
     """
 
     def __init__(self, model: dmmp.DMMP, config: PlannerConfig = PlannerConfig(),
@@ -175,43 +187,71 @@ class Planner:
 
     # ---- the user's verbs -----------------------------------------------------------
     def select(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None, *,
-               seed: int | None = None, release_lead: float = 0.0) -> Selection:
-        """Plan from rest for ``tau: (3,)`` [m] from n candidates drawn from ``generator``: the kept
-        candidates ranked by estimated release window (widest first; ``prefer_wide_windows``), then
-        by predicted error, each tried through the float64 1 kHz check of its executed trajectory
-        until one passes (``chosen``, ``throw``). The one selection path: :meth:`plan` returns its
-        ``throw``, and the benchmarks measure it. ``seed``: what the throw records as its seed;
-        ``release_lead`` [s]: the gripper's latency (:class:`BadInput` when longer than a release)."""
+               seed: int | None = None, release_lead: float = 0.0, exhaustive: bool = False) -> Selection:
+        """Plan from rest for ``tau: (3,)`` [m] from n candidates drawn from ``generator``: the
+        candidates on target ranked by estimated release window (widest first;
+        ``prefer_wide_windows``), then by predicted error; in that order, each one's constraint rows
+        are checked on the check grid and, where they hold, its executed trajectory goes through the
+        float64 1 kHz check, until one passes (``chosen``, ``throw``). The one selection path:
+        :meth:`plan` returns its ``throw``, and the benchmarks measure it.
+
+        ``exhaustive``: evaluate the rows of every candidate on target first (one batch), so that
+        ``z`` holds every kept candidate (the benchmarks' kept counts and windows); the throw chosen
+        is the same either way. ``seed``: what the throw records as its seed; ``release_lead`` [s]:
+        the gripper's latency (:class:`BadInput` when longer than a release)."""
         t0 = time.perf_counter()
-        c = self.sampler.candidates(tau, n, generator)
-        order = ranking(c, self.config.prefer_wide_windows)
+        s = self.sampler.screen(tau, n, generator)
+        order = ranking(s, self.config.prefer_wide_windows).tolist()
         t1 = time.perf_counter()
-        ms = 1e3 * (t1 - t0)
-        phases = {**c.ms, "rank": ms - sum(c.ms.values())}
-        chosen, throw = None, None
-        # From rest at the plan's own start: the executed trajectory is the candidate itself, so its
-        # float64 1 kHz check is the dense check, one pass; a candidate that fails it gives way to
-        # the next in the ranking.
-        for k, i in enumerate(order.tolist()):
-            z, release = c.z[i:i + 1], float(c.eta[i])
-            whole = Piece("plan", 0.0, self.horizon, z=z, theta=c.theta)
-            active = ActivePlan(0.0, tau, z, c.theta, release, release)
-            schedule = self._with_lead(Schedule(tau, [whole], release, n, len(c), ms, plans=[active],
-                                                phases=phases), release_lead)
-            try:
-                throw = self.check.execute(schedule, seed)
-            except NoFeasiblePlan:
+        phases = {**s.ms, "rank": 1e3 * (t1 - t0) - sum(s.ms.values())}
+        if exhaustive:
+            hold = self.sampler.rows_hold(s, slice(None))[0].tolist()
+        check_s, verify_s = time.perf_counter() - t1, 0.0
+        kept, chosen, throw, checked, tried = [], None, None, 0, 0
+        for i in order:
+            if not exhaustive:
+                tc = time.perf_counter()
+                held = bool(self.sampler.rows_hold(s, slice(i, i + 1))[0][0])
+                check_s += time.perf_counter() - tc
+            else:
+                held = hold[i]
+            checked += 1
+            if not held:
                 continue
-            chosen = k
-            break
+            kept.append(i)
+            if chosen is not None:  # exhaustive: the kept after the chosen one are listed, not tried
+                continue
+            tv = time.perf_counter()
+            # From rest at the plan's own start: the executed trajectory is the candidate itself, so
+            # its float64 1 kHz check is the dense check, one pass; a candidate that fails it gives
+            # way to the next in the ranking.
+            z, release = s.z[i:i + 1], float(s.eta[i])
+            whole = Piece("plan", 0.0, self.horizon, z=z, theta=s.theta)
+            active = ActivePlan(0.0, tau, z, s.theta, release, release)
+            ms = 1e3 * (tv - t0)  # to this candidate
+            tried += 1
+            try:
+                throw = self.check.execute(self._with_lead(
+                    Schedule(tau, [whole], release, n, len(s) if exhaustive else checked, len(kept), ms,
+                             plans=[active], phases={**phases, "check": 1e3 * check_s}), release_lead), seed)
+                chosen = len(kept) - 1
+            except NoFeasiblePlan:
+                pass
+            verify_s += time.perf_counter() - tv
+            if chosen is not None and not exhaustive:
+                break
         t2 = time.perf_counter()
         reason = "" if chosen is not None else (
-            f"none of {n} candidates passed rejection sampling" if len(c) == 0 else
-            f"{len(c)} of {n} candidates passed the {self.config.check_points}-point check, "
+            f"none of {n} candidates passed rejection sampling ({len(s)} on target, their "
+            f"{self.config.check_points}-point rows broken)" if not kept else
+            f"{len(kept)} of {n} candidates passed the {self.config.check_points}-point check, "
             "none the 1 kHz one")
-        return Selection(tau=c.tau, theta=c.theta, z=c.z[order], eta=c.eta[order], error=c.error[order],
-                         n_candidates=n, chosen=chosen,
-                         ms={**phases, "verify": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)},
+        idx = torch.tensor(kept, dtype=torch.long)
+        return Selection(tau=s.tau, theta=s.theta, z=s.z[idx], eta=s.eta[idx], error=s.error[idx],
+                         n_sampled=n, n_on_target=len(s), n_checked=checked, n_tried=tried,
+                         exhaustive=exhaustive, chosen=chosen,
+                         ms={**phases, "check": 1e3 * check_s, "verify": 1e3 * verify_s,
+                             "total": 1e3 * (t2 - t0)},
                          throw=throw, reason=reason)
 
     def plan(self, tau: torch.Tensor, n: int = 100, seed: int = 0, q_current: torch.Tensor | None = None,

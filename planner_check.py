@@ -140,8 +140,8 @@ class ExecutedThrow:
         s = self.schedule
         out = {"robot": self.robot.name, "robot_fingerprint": self.robot.fingerprint(),
                "target": [float(x) for x in s.tau], "release_time": s.release_time,
-               "predicted_error_m": self.predicted_error, "n_candidates": s.n_candidates,
-               "n_feasible": s.n_feasible, "plan_ms": s.plan_ms, "check_ms": self.check_ms,
+               "predicted_error_m": self.predicted_error, "n_sampled": s.n_sampled, "n_checked": s.n_checked,
+               "n_kept": s.n_kept, "plan_ms": s.plan_ms, "check_ms": self.check_ms,
                "release_window_ms": [1e3 * w for w in self.release_window],
                "release_window_margin_m": self.window_margin,
                "phases_ms": dict(s.phases),

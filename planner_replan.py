@@ -167,7 +167,8 @@ class Replanner:
         i = joined.row
         z, eta = cands.z[i:i + 1], float(cands.eta[i])
         records = [ActivePlan(pc.t0, tau, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
-        return Schedule(tau, joined.pieces, joined.release_time, n, len(cands), ms, plans=records)
+        return Schedule(tau, joined.pieces, joined.release_time, n, cands.n_checked, len(cands), ms,
+                        plans=records)
 
     def retarget(self, schedule: Schedule, tau2: torch.Tensor, at: float, n: int, g: torch.Generator,
                  budget_ms: float, check: Check, trigger: float | None = None,
@@ -217,7 +218,7 @@ class Replanner:
                 z, eta = cands.z[i:i + 1], float(cands.eta[i])
                 records = [pl for pl in schedule.plans if pl.stamp < at] + [
                     ActivePlan(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
-                new = Schedule(tau2, before + joined.pieces, joined.release_time, n, len(cands),
+                new = Schedule(tau2, before + joined.pieces, joined.release_time, n, cands.n_checked, len(cands),
                                schedule.plan_ms, plans=records, replans=list(schedule.replans),
                                release_lead=schedule.release_lead)
                 try:

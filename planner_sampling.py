@@ -28,7 +28,7 @@ import dmmp
 import planner_windows
 import robot
 import throw_task as tt
-from planner_types import Candidates, PlannerConfig
+from planner_types import Candidates, PlannerConfig, Screened
 from transitions import check_deadline
 
 
@@ -70,9 +70,12 @@ class RejectionSampler:
         cond = dmmp.DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
         return self.model.flow.sample(cond, generator=generator, temperature=self.config.temperature)
 
-    def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
-                   deadline: float | None = None) -> Candidates:
-        """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep the feasible ones.
+    def screen(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
+               deadline: float | None = None) -> Screened:
+        """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep those on target: the ball
+        released at eta crosses the target height within ``success_tol`` and the Cartesian-speed
+        rows hold at that instant. Their constraint rows on the check grid are not evaluated
+        (:meth:`rows_hold`); their release windows are estimated, so that they can be ranked.
 
         ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
         :class:`transitions.OutOfTime` is raised.
@@ -82,33 +85,57 @@ class RejectionSampler:
         _, theta_t, _ = tt.polar_from_task(tau)
         theta = float(theta_t)
         arm = self.robot.model
+        decoder = self.model.decoder
         with torch.no_grad():
             check_deadline(deadline, "sampling")
             t0 = time.perf_counter()
             z = self.sample(tau, n, generator)
-            check_deadline(deadline, "decoding")
+            check_deadline(deadline, "the landing screen")
             t1 = time.perf_counter()
-            psi = self.model.decoder.psi(z)  # (n, N_b): shared by every decoding below
-            d = self.cache.decode(self.model.decoder, z, psi=psi)
-            check_deadline(deadline, "the rejection check")
-            t2 = time.perf_counter()
-            ok_rows = self.rows(d, theta).amax((1, 2)) <= 0
+            psi = decoder.psi(z)  # (n, N_b): shared by every decoding below
+            eta = decoder.release_time(z)
             # the release state between the dense cache's 1 kHz samples (no basis network)
-            q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, self.model.decoder, z, d.eta, psi)
+            q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, decoder, z, eta, psi)
             q_eta = tt.rotate_joint1(q_eta, theta) if theta else q_eta
             err, crosses = tt.task_error(q_eta, dq_eta, tau.expand(z.shape[0], 3), arm, task_space=None)
             # the Cartesian speed at the release instant, which the check grid falls between
             ok_release = tt.release_cartesian_rows(q_eta, dq_eta, self.limits, arm).amax(-1) <= 0
-            keep = ok_rows & ok_release & crosses & (err < self.config.success_tol)
+            on = ok_release & crosses & (err < self.config.success_tol)
+            check_deadline(deadline, "the window estimate")
+            t2 = time.perf_counter()
+            window = self.window_estimate(z[on], eta[on], err[on], tau, theta, psi=psi[on])
             t3 = time.perf_counter()
-            window = self.window_estimate(z[keep], d.eta[keep], err[keep], tau, theta, psi=psi[keep])
-            t4 = time.perf_counter()
-        q = d.q[keep]
-        return Candidates(tau=tau, theta=theta, z=z[keep], eta=d.eta[keep], error=err[keep],
-                          q=tt.rotate_joint1(q, theta) if theta else q, n_sampled=n,
-                          ms={"sample": 1e3 * (t1 - t0), "decode": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2),
-                              "window": 1e3 * (t4 - t3)},
-                          window_est=window)
+        return Screened(tau=tau, theta=theta, z=z[on], psi=psi[on], eta=eta[on], error=err[on],
+                        window_est=window, n_sampled=n,
+                        ms={"sample": 1e3 * (t1 - t0), "screen": 1e3 * (t2 - t1), "window": 1e3 * (t3 - t2)})
+
+    def rows_hold(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """Whether every constraint row holds at every check-grid time, for the candidates ``rows``
+        of ``s`` (an index tensor or a slice): (B,) bool, and their positions (B, L, 7) [rad] on the
+        check grid, joint 1 turned by theta."""
+        with torch.no_grad():
+            d = self.cache.decode(self.model.decoder, s.z[rows], psi=s.psi[rows])
+            if d.q.shape[0] == 0:  # nothing on target: no states to check
+                return torch.zeros(0, dtype=torch.bool, device=d.q.device), d.q
+            ok = self.rows(d, s.theta).amax((1, 2)) <= 0
+        return ok, tt.rotate_joint1(d.q, s.theta) if s.theta else d.q
+
+    def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
+                   deadline: float | None = None) -> Candidates:
+        """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep the feasible ones: those on
+        target (:meth:`screen`) whose constraint rows all hold (:meth:`rows_hold`), every one checked.
+
+        ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
+        :class:`transitions.OutOfTime` is raised.
+        """
+        s = self.screen(tau, n, generator, deadline)
+        check_deadline(deadline, "the rejection check")
+        t0 = time.perf_counter()
+        keep, q = self.rows_hold(s, slice(None))
+        t1 = time.perf_counter()
+        return Candidates(tau=s.tau, theta=s.theta, z=s.z[keep], eta=s.eta[keep], error=s.error[keep],
+                          q=q[keep], n_sampled=n, ms={**s.ms, "check": 1e3 * (t1 - t0)},
+                          window_est=s.window_est[keep], n_checked=len(s))
 
     def window_estimate(self, z: torch.Tensor, eta: torch.Tensor, error: torch.Tensor, tau: torch.Tensor,
                         theta: float, psi: torch.Tensor | None = None) -> torch.Tensor:
@@ -127,7 +154,7 @@ class RejectionSampler:
             return bool(self.rows(d, theta).amax() <= 0)
 
 
-def ranking(c: Candidates, prefer_wide_windows: bool) -> torch.Tensor:
+def ranking(c: Candidates | Screened, prefer_wide_windows: bool) -> torch.Tensor:
     """Rows of ``c`` in the order they are tried: the widest estimated window first
     (``prefer_wide_windows``), ties (and without it, all) by predicted error."""
     order = torch.argsort(c.error)

@@ -50,9 +50,10 @@ class Schedule:
     tau: torch.Tensor  # (3,) [m] the final target
     pieces: list  # of Piece, back to back from t = 0
     release_time: float  # [s] log time of the release
-    n_candidates: int
-    n_feasible: int
-    plan_ms: float  # the first planning call, up to its ranked candidates (their 1 kHz check: check_ms)
+    n_sampled: int  # latents drawn by the planning call that made the executed plan
+    n_checked: int  # of them, those whose constraint rows were evaluated (in ranked order, or all)
+    n_kept: int  # of those checked, the ones whose rows all held (rejection sampling kept them)
+    plan_ms: float  # the first planning call, up to the float64 check of the executed plan (check_ms)
     plans: list  # of planner_types.ActivePlan, in time order; the last is executed
     replans: list = dataclasses.field(default_factory=list)  # of planner_types.Replan
     release_lead: float = 0.0  # [s] the gripper's open command goes out this long before the release
@@ -119,8 +120,9 @@ class PlanTrajectories:
     """The float64 trajectories of a model's plans, and of a schedule's pieces.
 
     ``model``: a trained :class:`dmmp.DMMP`; ``n_dense``: samples of the 1 kHz grid over the horizon
-    (``rate`` [Hz]). Holds a float64 copy of the decoder and its basis on that grid (about 110 MB),
-    so that what a robot is sent carries no float32 rounding.
+    (``rate`` [Hz]). Holds a float64 copy of the decoder and its basis on that grid, factored
+    through the basis network's last hidden layer (``dmmp.FactoredBasisCache``: about 21 MB for a
+    5 s horizon), so that what a robot is sent carries no float32 rounding.
     """
 
     def __init__(self, model: dmmp.DMMP, n_dense: int, rate: float, device: torch.device):
@@ -129,9 +131,9 @@ class PlanTrajectories:
         self.rate = rate
         self.n_dense = n_dense
         self.device = device
-        # What the robot is sent, in float64, on the 1 kHz grid: (N_b, L 7) x 4.
+        # What the robot is sent, in float64, on the 1 kHz grid: (4, L, width + 5).
         t64 = torch.linspace(0.0, self.horizon, n_dense, dtype=torch.float64, device=device)
-        self.cache64 = dmmp.BasisCache(self.decoder64, t64)
+        self.cache64 = dmmp.FactoredBasisCache(self.decoder64, t64)
 
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3) -> dmmp.Decoded:
         """The throw of ``z: (1, m)`` at plan times ``t: (L,) [s]``, joint 1 turned by ``theta``, in

@@ -8,6 +8,7 @@ computes a trajectory: these are the values the planner's parts hand each other 
 - :class:`BadInput`, :class:`NoFeasiblePlan`: a request it does not accept, and one it cannot meet;
 - :func:`target`, :func:`check_q_current`, :func:`on_grid`: the checked inputs of a request;
 - :class:`Candidates`: the latents that passed rejection sampling (``planner_sampling.py``);
+- :class:`Screened`: the latents on target, before their constraint rows are evaluated;
 - :class:`ActivePlan`, :class:`Replan`, :class:`LandingPrediction`: what an executed throw says
   about each of its plans (``planner_check.py``).
 
@@ -179,8 +180,29 @@ class Candidates:
     error: torch.Tensor  # (K,) [m] predicted landing errors (the network's dtype)
     q: torch.Tensor  # (K, L, 7) [rad] on the planner's check grid ``Planner.t``, joint 1 turned by theta
     n_sampled: int
-    ms: dict  # wall time per phase [ms]: sample, decode, check, window
+    ms: dict  # wall time per phase [ms]: sample, screen, window, check
     window_est: torch.Tensor | None = None  # (K,) [s] estimated min(early, late) of each release window
+    n_checked: int = 0  # candidates whose constraint rows were evaluated (those on target)
+
+    def __len__(self) -> int:
+        return int(self.z.shape[0])
+
+
+@dataclasses.dataclass
+class Screened:
+    """The latents on target for one target, in sampling order (S of them): the ball released at
+    eta lands within the tolerance and the Cartesian-speed rows hold at that instant; their
+    constraint rows over the check grid are not yet evaluated (``RejectionSampler.rows_hold``)."""
+
+    tau: torch.Tensor  # (3,) [m] target
+    theta: float  # [rad] azimuth served by turning joint 1
+    z: torch.Tensor  # (S, m)
+    psi: torch.Tensor  # (S, N_b) their basis weights, ``decoder.psi(z)``
+    eta: torch.Tensor  # (S,) [s] release times (plan time)
+    error: torch.Tensor  # (S,) [m] predicted landing errors (the network's dtype)
+    window_est: torch.Tensor  # (S,) [s] estimated min(early, late) of each release window
+    n_sampled: int
+    ms: dict  # wall time per phase [ms]: sample, screen, window
 
     def __len__(self) -> int:
         return int(self.z.shape[0])

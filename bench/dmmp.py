@@ -116,15 +116,16 @@ def main(argv: list[str] | None = None) -> int:
         parts, kept, widths = [], [], []
         ok, failures = 0, []  # the shipped path, below
         for i, tau in enumerate(tasks):
-            plan = planner.select(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i))
+            plan = planner.select(tau, args.samples, torch.Generator().manual_seed(args.seed * 1000 + i),
+                                  exhaustive=True)
             plan_ms.append(plan.ms["total"])
-            kept.append(plan.n_feasible)
-            if plan.n_feasible:
+            kept.append(plan.n_kept)
+            if plan.n_kept:
                 parts.append(judge(model, plan.z, tau, t_dense))
                 w = planner.measure_windows(plan.z, plan.eta, tau, plan.theta).amin(1) * 1e3  # (K,) [ms]
                 widths += w.tolist()
                 r, _, h = (float(x) for x in tt.polar_from_task(tau))
-                per_task.append({"grid": grid, "r": round(r, 4), "h": round(h, 4), "kept": plan.n_feasible,
+                per_task.append({"grid": grid, "r": round(r, 4), "h": round(h, 4), "kept": plan.n_kept,
                                  "window_p50_ms": round(float(w.median()), 2),
                                  "share_10ms": round(float((w >= 10.0 - 1e-9).double().mean()), 4)})
             # The shipped path: select's throw is what Planner.plan returns from rest (its float64

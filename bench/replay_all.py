@@ -83,12 +83,12 @@ def main(argv=None) -> int:
                                      "--n", str(args.n), "--seed", str(args.seed + k),
                                      "--checkpoint", args.checkpoint, "--json", "--out", log, *extra])
             row = {"grid": grid, "r": round(r, 4), "h": round(h, 4), "theta": round(th, 4),
-                   "plan_exit": rc_plan, "n_feasible": "", "predicted_error_m": "", "replay_exit": "",
+                   "plan_exit": rc_plan, "n_kept": "", "predicted_error_m": "", "replay_exit": "",
                    "landing_error_m": "", "failed_checks": "", "switched": "", "window_early_ms": "",
                    "window_late_ms": ""}
             if rc_plan == 0:
                 s = json.loads(out.getvalue())
-                row.update(n_feasible=s["n_feasible"], predicted_error_m=round(s["predicted_error_m"], 4),
+                row.update(n_kept=s["n_kept"], predicted_error_m=round(s["predicted_error_m"], 4),
                            window_early_ms=round(s["release_window_ms"][0], 2),
                            window_late_ms=round(s["release_window_ms"][1], 2))
                 if "replans" in s:

@@ -175,8 +175,8 @@ def window_rows(planner, grids: dict, samples: int, seed: int) -> list[str]:
     for grid, tasks in grids.items():
         widths = []
         for i, tau in enumerate(tasks):
-            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i))
-            if plan.n_feasible:
+            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i), exhaustive=True)
+            if plan.n_kept:
                 widths += (planner.measure_windows(plan.z, plan.eta, tau, plan.theta).amin(1) * 1e3).tolist()
         if widths:
             share = 100.0 * sum(w >= 10.0 - 1e-9 for w in widths) / len(widths)
@@ -233,9 +233,9 @@ def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, lo
             log(f"  {name:12s} {grid:6s} SR {tt.summarise(parts)['SR']:5.1f} %", flush=True)
         parts, ms, kept, failed = [], [], [], []
         for i, tau in enumerate(tasks):
-            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i))
-            kept.append(plan.n_feasible)
-            if plan.n_feasible:
+            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i), exhaustive=True)
+            kept.append(plan.n_kept)
+            if plan.n_kept:
                 parts.append(judge_dmmp(planner.model, plan.z, tau, t_dense))
             # the time is the user's call, Planner.plan (its float64 check included), timed from outside;
             # a task with no feasible plan is a failed task, not one fewer in the denominator
@@ -466,9 +466,9 @@ def figure_throws(planner, targets: list, path: str, seed: int = 0, per_target: 
         tau = torch.tensor(target, dtype=torch.float32)
         kept, drawn = [], 0
         for s in range(seed, seed + max_batches):  # batches of 100 until per_target throws are kept
-            plan = planner.select(tau, 100, torch.Generator().manual_seed(s))
+            plan = planner.select(tau, 100, torch.Generator().manual_seed(s), exhaustive=True)
             drawn += 100
-            kept += [(plan.z[k:k + 1], plan.eta[k:k + 1]) for k in range(plan.n_feasible)]
+            kept += [(plan.z[k:k + 1], plan.eta[k:k + 1]) for k in range(plan.n_kept)]
             if len(kept) >= per_target:
                 break
         for z, eta in kept[:per_target]:

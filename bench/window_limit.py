@@ -193,9 +193,9 @@ def compare(checkpoint: str, out: str, seed: int, argv) -> int:
     for i, row in enumerate(limit):
         r, h, w_star = float(row["r"]), float(row["h"]), float(row["w_star_ms"])
         tau = tt.task_from_polar(torch.tensor(r), torch.tensor(0.0), torch.tensor(h)).float()
-        sel = planner.select(tau, 100, torch.Generator().manual_seed(seed * 1000 + i))
+        sel = planner.select(tau, 100, torch.Generator().manual_seed(seed * 1000 + i), exhaustive=True)
         w = []
-        if sel.n_feasible:
+        if sel.n_kept:
             w = (planner.measure_windows(sel.z, sel.eta, tau, sel.theta).amin(1) * 1e3).tolist()
         share = 100.0 * sum(x >= 10.0 - 1e-9 for x in w) / max(1, len(w))
         med = statistics.median(w) if w else 0.0

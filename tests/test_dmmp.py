@@ -364,3 +364,31 @@ def test_the_landing_error_is_the_ball_released_by_the_arm_it_is_given():
     want = [independent_landing_error(d.q[i, 0].numpy(), d.dq[i, 0].numpy(), tau.double().numpy())
             for i in range(8)]
     torch.testing.assert_close(err, torch.tensor(want, dtype=torch.float64), rtol=0, atol=1e-9)
+
+
+def test_factored_basis_cache_equals_the_basis_cache_and_the_decoder_in_float64():
+    """The 1 kHz float64 cache held as the basis network's last hidden layer gives the same q and its
+    three derivatives as the full basis (N_b, L D) and as the decoder evaluated directly, on the whole
+    grid, on a slice and at scattered rows, for one latent and for several."""
+    model = dmmp.DMMP(dmmp.DMMPConfig(latent_dim=8, n_bases=12, width=32, depth=2, time_width=24),
+                      robots.PANDA).double()
+    torch.manual_seed(0)
+    for p in model.decoder.basis_net.parameters():
+        p.data.normal_(0.0, 0.5)
+    t = torch.linspace(0.0, model.cfg.horizon, 2001, dtype=torch.float64)
+    full, factored = dmmp.BasisCache(model.decoder, t), dmmp.FactoredBasisCache(model.decoder, t)
+    z = torch.randn(3, 8, dtype=torch.float64)
+    with torch.no_grad():
+        direct = model.decoder(z, t)
+        for rows in (None, slice(250, 1800), torch.tensor([0, 17, 999, 2000])):
+            for zz in (z[:1], z):
+                a = full.decode(model.decoder, zz, rows=rows)
+                b = factored.decode(model.decoder, zz, rows=rows)
+                for x, y in zip((a.q, a.dq, a.ddq, a.dddq), (b.q, b.dq, b.ddq, b.dddq)):
+                    torch.testing.assert_close(y, x, rtol=0, atol=1e-10 * max(1.0, float(x.abs().max())))
+                torch.testing.assert_close(b.eta, a.eta, rtol=0, atol=0)
+        b = factored.decode(model.decoder, z)
+        for x, y in zip((direct.q, direct.dq, direct.ddq, direct.dddq), (b.q, b.dq, b.ddq, b.dddq)):
+            torch.testing.assert_close(y, x, rtol=0, atol=1e-10 * max(1.0, float(x.abs().max())))
+        assert factored.decode(model.decoder, z[:1], order=1).ddq is None
+    assert factored.features.numel() < full.matrices[0].numel() * 4  # less to read than the full basis

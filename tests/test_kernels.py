@@ -106,7 +106,7 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     assert slow.kernel_names() == {"rejection_check": "eager", "executed_check": "eager"}
     tau = pl.target(1.6, 0.2, 0.3)
     a, b = fast.plan(tau, seed=4), slow.plan(tau, seed=4)
-    assert a.schedule.n_feasible == b.schedule.n_feasible
+    assert (a.schedule.n_checked, a.schedule.n_kept) == (b.schedule.n_checked, b.schedule.n_kept)
     np.testing.assert_array_equal(a.q, b.q)  # the same candidate, decoded by the same float64 decoder
     np.testing.assert_allclose(a.effort, b.effort, rtol=0, atol=1e-9)
     assert a.margins == pytest.approx(dict(b.margins), abs=1e-10)

@@ -175,7 +175,7 @@ def test_shipped_checkpoint_plans_a_throw_that_passes_an_independent_dense_check
     planner = Planner(model)
     tau = torch.tensor([1.5, 0.0, 0.1])
     plan = planner.select(tau, 100, torch.Generator().manual_seed(0))
-    assert plan.feasible, f"{plan.n_feasible} kept"
+    assert plan.feasible, f"{plan.n_kept} kept"
     z = plan.z[plan.chosen:plan.chosen + 1]
     d = planner.trajectory(z, torch.linspace(0, model.cfg.horizon, 5001), 0.0)
     lim, arm = tt.solver_limits(model.robot), model.robot.model

@@ -2,6 +2,7 @@
 robot it plans for, the CLI."""
 
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -94,7 +95,7 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     summary = json.loads(captured.out)
     # no compiled kernels there: one line on stderr says so and how to build them, and it runs eager
     assert "no compiled kernels" in captured.err and "--warm-up" in captured.err
-    for key in ("target", "release_time", "predicted_error_m", "n_candidates", "n_feasible", "plan_ms",
+    for key in ("target", "release_time", "predicted_error_m", "n_sampled", "n_checked", "n_kept", "plan_ms",
                 "q_start", "log", "release_window_ms", "kernels", "robot", "robot_fingerprint", "stock_arm"):
         assert key in summary
     assert summary["robot"] == "panda" and summary["robot_fingerprint"] == PANDA.fingerprint()
@@ -107,7 +108,7 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     assert abs(log.dq[0]).max() < 1e-9 and abs(log.ddq[0]).max() < 1e-9  # at rest there
     assert abs(log.dq[-1]).max() < 1e-9 and abs(log.ddq[-1]).max() < 1e-9  # and at the end
     assert summary["target"] == pytest.approx([1.5 * math.cos(0.3), 1.5 * math.sin(0.3), 0.1], abs=1e-6)
-    assert summary["n_candidates"] == 100 and 1 <= summary["n_feasible"] <= 100
+    assert summary["n_sampled"] == 100 and 1 <= summary["n_kept"] <= summary["n_checked"] <= 100
     assert summary["predicted_error_m"] < tt.SUCCESS_TOLERANCE
     assert os.path.getsize(out) > 0 and summary["log"] == str(out)
 
@@ -137,13 +138,14 @@ def test_missing_checkpoint_names_the_training_command(capsys, tmp_path):
 
 
 def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tmp_path):
-    real = planner_sampling.RejectionSampler.candidates  # where every planning call gets its candidates
+    real = planner_sampling.RejectionSampler.screen  # where every planning call gets its candidates
 
-    def none_kept(self, tau, n=100, generator=None, deadline=None):
-        c = real(self, tau, n, generator, deadline)
-        return pl.Candidates(c.tau, c.theta, c.z[:0], c.eta[:0], c.error[:0], c.q[:0], n, c.ms)
+    def none_on_target(self, tau, n=100, generator=None, deadline=None):
+        s = real(self, tau, n, generator, deadline)
+        return dataclasses.replace(s, z=s.z[:0], psi=s.psi[:0], eta=s.eta[:0], error=s.error[:0],
+                                   window_est=s.window_est[:0])
 
-    monkeypatch.setattr(planner_sampling.RejectionSampler, "candidates", none_kept)
+    monkeypatch.setattr(planner_sampling.RejectionSampler, "screen", none_on_target)
     out = tmp_path / "x.mcap"
     code = plan.main(["--target", "1.5", "0.1", "--out", str(out)])
     assert code == 3
@@ -725,3 +727,31 @@ def test_warm_up_builds_the_kernels_of_the_checkpoints_robot_and_exits_6_when_it
     assert plan.main(["--warm-up", "--checkpoint", str(tmp_path / "none.pt")]) == 4
     assert plan.main(["--warm-up", "--target", "2.5", "0.1"]) == 2
     assert len(calls) == 1
+
+
+def test_lazy_selection_chooses_the_throw_the_exhaustive_one_does_and_counts_what_it_checked(planner):
+    """Checking candidates' rows in ranked order, until one passes every check, picks the same throw
+    as checking every candidate first (the rule before lazy checking), on targets across the task
+    space; each count means one thing: sampled >= on target >= checked >= kept >= tried >= 1, and the
+    exhaustive selection keeps exactly what RejectionSampler.candidates keeps from the same draw."""
+    g = torch.Generator().manual_seed(3)
+    lazy_checks = []
+    for i in range(8):
+        r, h, th = 1.1 + 0.9 * float(torch.rand(1, generator=g)), 0.3 * float(torch.rand(1, generator=g)), \
+            2 * float(torch.rand(1, generator=g)) - 1
+        tau = pl.target(r, h, theta=th)
+        lazy = planner.select(tau, 100, torch.Generator().manual_seed(i))
+        full = planner.select(tau, 100, torch.Generator().manual_seed(i), exhaustive=True)
+        kept = planner.candidates(tau, 100, torch.Generator().manual_seed(i))
+        assert full.n_kept == len(kept) and full.n_checked == full.n_on_target
+        torch.testing.assert_close(torch.sort(full.z, 0).values, torch.sort(kept.z, 0).values, rtol=0, atol=0)
+        assert lazy.feasible == full.feasible
+        if lazy.feasible:
+            torch.testing.assert_close(lazy.z[lazy.chosen], full.z[full.chosen], rtol=0, atol=0)
+            np.testing.assert_array_equal(lazy.throw.q, full.throw.q)
+            assert 100 >= lazy.n_on_target >= lazy.n_checked >= lazy.n_kept >= lazy.n_tried >= 1
+            assert lazy.chosen == lazy.n_kept - 1  # the last kept is the one that passed
+            s = lazy.throw.schedule
+            assert (s.n_sampled, s.n_checked, s.n_kept) == (100, lazy.n_checked, lazy.n_kept)
+            lazy_checks.append(lazy.n_checked)
+    assert lazy_checks and max(lazy_checks) < 100  # it did not check them all
