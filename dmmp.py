@@ -404,8 +404,9 @@ class FactoredBasisCache:
             coef = rest_coefficients(t, T, decoder.cfg.rest_window)  # (L, 4) each
             one = torch.ones_like(t)[:, None]
             # (4, L, width + 5): the features of each derivative order, in time
-            self.features = torch.stack([torch.cat([h[k] * (2 / T) ** k, one if k == 0 else 0 * one, coef[k]], 1)
-                                         for k in range(4)]).contiguous()
+            self.features = torch.stack([
+                torch.cat([h[k] * (2 / T) ** k, one if k == 0 else 0 * one, coef[k]], 1) for k in range(4)
+            ]).contiguous()
             # (N_b, width + 5, D): what psi contracts with, [W, b, -E] per basis function
             N, D = decoder.cfg.n_bases, decoder.dof
             last = decoder.basis_net.layers[-1]

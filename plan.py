@@ -208,8 +208,8 @@ def _print_summary(summary: dict, throw: pl.ExecutedThrow, from_q_current: bool 
     x, y, z = summary["target"]
     s = throw.schedule
     print(f"{summary['robot']}: target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {s.release_time:.3f} s, "
-          f"predicted error {1e3 * throw.predicted_error:.1f} mm, {s.n_kept} kept of {s.n_checked} checked of "
-          f"{s.n_sampled} sampled, "
+          f"predicted error {1e3 * throw.predicted_error:.1f} mm, {s.n_kept} kept of {s.n_checked} "
+          f"checked of {s.n_sampled} sampled, "
           f"planned in {s.plan_ms:.1f} ms")
     early, late = summary["release_window_ms"]
     within = 1e2 * (spec.SUCCESS_TOLERANCE - summary["release_window_margin_m"])

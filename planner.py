@@ -273,8 +273,9 @@ class Planner:
         lead = check_lead(self.config.release_lead if release_lead is None else release_lead)
         seed_ = None if generator is not None else seed
         if q_current is not None:
-            schedule = self.replanner.from_rest(tau, n, g, check_q_current(q_current, self.robot))
-            return self.check.execute(self._with_lead(schedule, lead), seed_)
+            def check(schedule: Schedule) -> ExecutedThrow:
+                return self.check.execute(self._with_lead(schedule, lead), seed_)
+            return self.replanner.from_rest(tau, n, g, check_q_current(q_current, self.robot), check)
         chosen = self.select(tau, n, g, seed=seed_, release_lead=lead)
         if chosen.throw is None:
             raise NoFeasiblePlan(chosen.reason, n)

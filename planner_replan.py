@@ -7,7 +7,8 @@ returns a :class:`planner_timeline.Schedule`; the planner hands it to the float6
 
 - The nearest rule: (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)| over the kept candidates
   (:func:`nearest_switch`, :func:`nearest_rule`).
-- Joining (:meth:`Replanner.join`): in that order, a dense check of the candidate from t*, then a
+- Joining (:meth:`Replanner.join`): in that order, the candidate's constraint rows on the check grid
+  (evaluated as the ranking reaches it, so that only the candidates tried are checked), then a
   jerk-limited transition from the current state into it (``transitions.transition_into``:
   Ruckig, slower in turn, until one holds every constraint row of the robot at 1 kHz).
 - Re-targeting (:meth:`Replanner.retarget`): follow the current throw until a switch time and join
@@ -34,8 +35,8 @@ import robot
 import transitions
 from planner_sampling import RejectionSampler
 from planner_timeline import Piece, PlanTrajectories, Schedule
-from planner_types import (ActivePlan, Candidates, NoFeasiblePlan, PlannerConfig, Replan, check_target,
-                           on_grid)
+from planner_types import (ActivePlan, Candidates, NoFeasiblePlan, PlannerConfig, Replan, Screened,
+                           check_target, on_grid)
 from transitions import CONTROL_RATE_HZ, Boundary, OutOfTime, check_deadline
 
 # The float64 check of a re-targeted schedule: (schedule, deadline, the checked throw it replans
@@ -68,9 +69,9 @@ class Ranking:
     t_star: torch.Tensor  # (K,) [s] plan time of the switch into each
 
 
-def nearest_rule(cands: Candidates, t: torch.Tensor, q_c: torch.Tensor, lead: float) -> Ranking:
-    """Rank ``cands`` (decoded on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``; equal
-    distances by the wider estimated release window."""
+def nearest_rule(cands: Candidates | Screened, t: torch.Tensor, q_c: torch.Tensor, lead: float) -> Ranking:
+    """Rank ``cands`` (their positions ``q`` on the grid ``t: (L,)``) by their distance to ``q_c: (7,)``;
+    equal distances by the wider estimated release window."""
     dist, j = nearest_switch(q_c, cands.q, t, cands.eta, lead)
     order = torch.arange(len(dist))
     if cands.window_est is not None:
@@ -91,6 +92,14 @@ class Join:
     tries: int  # Ruckig transitions computed and checked
 
 
+@dataclasses.dataclass
+class Tally:
+    """What :meth:`Replanner.joins` has looked at so far, in the ranking's order."""
+
+    checked: int = 0  # candidates whose constraint rows were evaluated
+    kept: int = 0  # of them, those whose rows all held (the ones a join is tried for)
+
+
 class Replanner:
     """Joins, re-targets and tracks for one robot.
 
@@ -107,27 +116,39 @@ class Replanner:
         self.robot = description
         self.config = config
 
-    def joins(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
-              deadline: float | None = None) -> Iterator[Join]:
+    def joins(self, cands: Candidates | Screened, ranking: Ranking, current: Boundary, t_now: float,
+              deadline: float | None = None, tally: Tally | None = None) -> Iterator[Join]:
         """Pieces from state ``current`` (each (1, 7)) at log time ``t_now`` into each candidate that
-        can be joined, in the ranking's order (at most ``max_candidates`` tried): a dense check of
-        the candidate from t*, then a Ruckig transition per scale until one holds every row at
-        1 kHz. :class:`transitions.OutOfTime` past ``deadline``."""
+        can be joined, in the ranking's order (at most ``max_candidates`` kept ones tried): a Ruckig
+        transition per scale until one holds every row at 1 kHz (the joined plan's own samples
+        from t* are the caller's float64 check). ``cands``: kept by rejection sampling
+        (:class:`planner_types.Candidates`), or
+        on target (:class:`planner_types.Screened`), whose rows are then checked here, one by one in
+        the ranking's order, a candidate whose rows break being passed over; ``tally`` counts them.
+        :class:`transitions.OutOfTime` past ``deadline``."""
         cfg = self.config
         T = self.plans.horizon
+        tally = Tally() if tally is None else tally
+        lazy = isinstance(cands, Screened)
         tries = 0
-        for k in range(min(len(ranking.rows), cfg.max_candidates)):
+        for k in range(len(ranking.rows)):
+            if tally.kept >= cfg.max_candidates:
+                return
             dist = float(ranking.dist[k])
             if not math.isfinite(dist):
                 return  # ranked last: no time before its release to join it
             i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
+            if lazy:
+                check_deadline(deadline, "checking a candidate's rows")
+                tally.checked += 1
+                if not bool(self.sampler.rows_hold(cands, slice(i, i + 1))[0][0]):
+                    continue
+            else:
+                tally.checked = cands.n_checked
+            tally.kept += 1
             z = cands.z[i:i + 1]
-            if deadline is not None:  # the dense check of [t*, T] must end before the deadline
-                states = (T - t_star) * CONTROL_RATE_HZ
-                check_deadline(deadline - 1e-6 * cfg.transitions.check_us_per_state * states,
-                               "checking a candidate")
-            if not self.sampler.verify(z, cands.theta, t_from=t_star):
-                continue
+            # no dense check of the candidate here: the caller's float64 1 kHz check of the joined
+            # schedule covers [t*, T] (1.5 % of kept Panda candidates fail it; they cost a transition)
             release = float(cands.eta[i])
             end = self.plans.plan_state(z, t_star, cands.theta)
             at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
@@ -144,31 +165,53 @@ class Replanner:
                           Piece("plan", t1, t1 + (T - t_star), z=z, theta=cands.theta, offset=t_star)]
                 yield Join(pieces, t1 + (release - t_star), i, tries)
 
-    def join(self, cands: Candidates, ranking: Ranking, current: Boundary, t_now: float,
-             deadline: float | None = None) -> Join | None:
+    def join(self, cands: Candidates | Screened, ranking: Ranking, current: Boundary, t_now: float,
+             deadline: float | None = None, tally: Tally | None = None) -> Join | None:
         """The first of :meth:`joins`, or None when nothing can be joined."""
-        return next(self.joins(cands, ranking, current, t_now, deadline), None)
+        return next(self.joins(cands, ranking, current, t_now, deadline, tally), None)
 
-    def from_rest(self, tau: torch.Tensor, n: int, g: torch.Generator, q_current: torch.Tensor) -> Schedule:
-        """The schedule from ``q_current: (7,)`` at rest into the nearest candidate (the nearest rule)."""
+    def on_target(self, tau: torch.Tensor, n: int, g: torch.Generator,
+                  deadline: float | None = None) -> Screened:
+        """n candidates for ``tau: (3,)`` screened for their landing, with their positions on the check
+        grid for the nearest rule; their rows are checked as :meth:`joins` reaches them."""
+        s = self.sampler.screen(tau, n, g, deadline)
+        return self.sampler.with_positions(s) if len(s) else s
+
+    @staticmethod
+    def none_kept(n: int, s: Screened, tally: Tally) -> str:
+        """Why nothing passed rejection sampling, or an empty string when something did."""
+        if tally.kept:
+            return ""
+        return (f"none of {n} candidates passed rejection sampling ({len(s)} on target"
+                + (f", the rows of all {tally.checked} checked broken)" if tally.checked else ")"))
+
+    def from_rest(self, tau: torch.Tensor, n: int, g: torch.Generator, q_current: torch.Tensor,
+                  check: Callable[[Schedule], object]) -> object:
+        """The checked throw from ``q_current: (7,)`` at rest into the nearest candidate (the nearest
+        rule): ``check(schedule)`` (the float64 check: the checked throw, or
+        :class:`planner_types.NoFeasiblePlan`) of each joined candidate in turn, until one passes."""
         t0 = time.perf_counter()
-        cands = self.sampler.candidates(tau, n, g)
-        if len(cands) == 0:
-            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling", n)
+        s = self.on_target(tau, n, g)
+        if len(s) == 0:
+            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling (none on target)", n)
         q_c = q_current.to(torch.float64).reshape(1, self.robot.dof)
         rest = Boundary(q_c, torch.zeros_like(q_c), torch.zeros_like(q_c))
-        ranking = nearest_rule(cands, self.sampler.t, q_c[0], self.config.lead)
-        joined = self.join(cands, ranking, rest, 0.0)
-        if joined is None:
-            raise NoFeasiblePlan(f"{len(cands)} candidates passed rejection sampling, but no feasible "
-                                 f"transition from q_current into the nearest {self.config.max_candidates} "
-                                 "was found", n)
-        ms = 1e3 * (time.perf_counter() - t0)
-        i = joined.row
-        z, eta = cands.z[i:i + 1], float(cands.eta[i])
-        records = [ActivePlan(pc.t0, tau, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
-        return Schedule(tau, joined.pieces, joined.release_time, n, cands.n_checked, len(cands), ms,
-                        plans=records)
+        ranking = nearest_rule(s, self.sampler.t, q_c[0], self.config.lead)
+        tally, failed = Tally(), 0
+        for joined in self.joins(s, ranking, rest, 0.0, tally=tally):
+            ms = 1e3 * (time.perf_counter() - t0)
+            i = joined.row
+            z, eta = s.z[i:i + 1], float(s.eta[i])
+            records = [ActivePlan(pc.t0, tau, z, s.theta, joined.release_time, eta) for pc in joined.pieces]
+            try:
+                return check(Schedule(tau, joined.pieces, joined.release_time, n, tally.checked, tally.kept,
+                                      ms, plans=records))
+            except NoFeasiblePlan:
+                failed += 1
+        why = f" ({failed} joined but failed the float64 1 kHz check)" if failed else ""
+        raise NoFeasiblePlan(self.none_kept(n, s, tally) or (
+            f"{tally.kept} candidates passed rejection sampling, but no feasible transition from "
+            f"q_current into the nearest {self.config.max_candidates} was found{why}"), n)
 
     def retarget(self, schedule: Schedule, tau2: torch.Tensor, at: float, n: int, g: torch.Generator,
                  budget_ms: float, check: Check, trigger: float | None = None,
@@ -203,23 +246,25 @@ class Replanner:
             return kept(f"the switch at {at:.3f} s would come after the last safe switch point "
                         f"{safe:.3f} s ({self.config.safe_switch_margin} s before the release)")
         failed_checks = 0
+        tally, cands = Tally(), None
         try:
             check_deadline(deadline, "sampling")
             current = self.plans.state_at(schedule, at)
-            cands = self.sampler.candidates(tau2, n, g, deadline)
+            cands = self.on_target(tau2, n, g, deadline)
             if len(cands) == 0:
-                return kept(f"none of {n} candidates for the new target passed rejection sampling")
+                return kept(f"none of {n} candidates for the new target passed rejection sampling "
+                            "(none on target)")
             # the new release must come later than the gripper's lead after the switch
             ranking = nearest_rule(cands, self.sampler.t, current.q[0],
                                    max(self.config.lead, schedule.release_lead))
             before = [dataclasses.replace(pc, t1=min(pc.t1, at)) for pc in schedule.pieces if pc.t0 < at]
-            for joined in self.joins(cands, ranking, current, at, deadline):
+            for joined in self.joins(cands, ranking, current, at, deadline, tally):
                 i = joined.row
                 z, eta = cands.z[i:i + 1], float(cands.eta[i])
                 records = [pl for pl in schedule.plans if pl.stamp < at] + [
                     ActivePlan(pc.t0, tau2, z, cands.theta, joined.release_time, eta) for pc in joined.pieces]
-                new = Schedule(tau2, before + joined.pieces, joined.release_time, n, cands.n_checked, len(cands),
-                               schedule.plan_ms, plans=records, replans=list(schedule.replans),
+                new = Schedule(tau2, before + joined.pieces, joined.release_time, n, tally.checked,
+                               tally.kept, schedule.plan_ms, plans=records, replans=list(schedule.replans),
                                release_lead=schedule.release_lead)
                 try:
                     checked = check(new, deadline, previous)
@@ -231,9 +276,12 @@ class Replanner:
                 return dataclasses.replace(new, replans=[*schedule.replans, done]), checked
         except OutOfTime as exc:
             return kept(f"out of time ({budget_ms:.0f} ms budget, the float64 check included): {exc}")
+        if not tally.kept:
+            why = self.none_kept(n, cands, tally)
+            return kept(why.replace("candidates", "candidates for the new target", 1))
         failed = f" ({failed_checks} joined but failed the float64 1 kHz check)" if failed_checks else ""
-        return kept(f"no feasible transition into the nearest {self.config.max_candidates} of "
-                    f"{len(cands)} candidates{failed}")
+        return kept(f"no feasible transition into the nearest {tally.kept} kept candidates ({tally.checked} "
+                    f"checked){failed}")
 
     def track(self, schedule: Schedule, reports: list, n: int, g: torch.Generator,
               budget_ms: float, check: Check) -> tuple[Schedule, object | None]:

@@ -19,6 +19,7 @@ Units rad, s, m; ``q: (K, L, 7)`` on the check grid ``RejectionSampler.t``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -119,6 +120,13 @@ class RejectionSampler:
                 return torch.zeros(0, dtype=torch.bool, device=d.q.device), d.q
             ok = self.rows(d, s.theta).amax((1, 2)) <= 0
         return ok, tt.rotate_joint1(d.q, s.theta) if s.theta else d.q
+
+    def with_positions(self, s: Screened) -> Screened:
+        """``s`` with the positions ``q: (S, L, 7)`` [rad] of its candidates on the check grid, joint 1
+        turned by theta (one product, no derivatives; no constraint row evaluated)."""
+        with torch.no_grad():
+            q = self.cache.decode(self.model.decoder, s.z, order=0, psi=s.psi).q
+        return dataclasses.replace(s, q=tt.rotate_joint1(q, s.theta) if s.theta else q)
 
     def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
                    deadline: float | None = None) -> Candidates:

@@ -203,6 +203,8 @@ class Screened:
     window_est: torch.Tensor  # (S,) [s] estimated min(early, late) of each release window
     n_sampled: int
     ms: dict  # wall time per phase [ms]: sample, screen, window
+    q: torch.Tensor | None = None  # (S, L, 7) [rad] on the check grid, joint 1 turned by theta, when
+    # decoded (``RejectionSampler.with_positions``: what the nearest rule ranks by)
 
     def __len__(self) -> int:
         return int(self.z.shape[0])

@@ -175,7 +175,8 @@ def window_rows(planner, grids: dict, samples: int, seed: int) -> list[str]:
     for grid, tasks in grids.items():
         widths = []
         for i, tau in enumerate(tasks):
-            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i), exhaustive=True)
+            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i),
+                                  exhaustive=True)
             if plan.n_kept:
                 widths += (planner.measure_windows(plan.z, plan.eta, tau, plan.theta).amin(1) * 1e3).tolist()
         if widths:
@@ -233,7 +234,8 @@ def learned_rows(models: dict, planner, grids: dict, samples: int, seed: int, lo
             log(f"  {name:12s} {grid:6s} SR {tt.summarise(parts)['SR']:5.1f} %", flush=True)
         parts, ms, kept, failed = [], [], [], []
         for i, tau in enumerate(tasks):
-            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i), exhaustive=True)
+            plan = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i),
+                                  exhaustive=True)
             kept.append(plan.n_kept)
             if plan.n_kept:
                 parts.append(judge_dmmp(planner.model, plan.z, tau, t_dense))

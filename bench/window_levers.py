@@ -56,7 +56,8 @@ def evaluate(model: dmmp.DMMP, grids: dict, samples: int, seed: int) -> dict:
             with torch.no_grad():
                 z = model.flow.sample(dmmp.DMMP.condition(tau[None]).expand(samples, 2), generator=g)
             parts.append(judge(model, z, tau, t_dense))
-            sel = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i), exhaustive=True)
+            sel = planner.select(tau, samples, torch.Generator().manual_seed(seed * 1000 + i),
+                                  exhaustive=True)
             kept.append(sel.n_kept)
             if sel.n_kept:
                 widths += (planner.measure_windows(sel.z, sel.eta, tau, sel.theta).amin(1) * 1e3).tolist()

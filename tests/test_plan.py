@@ -278,8 +278,8 @@ def test_a_retargets_budget_and_its_reported_time_cover_the_float64_check_of_the
 
     monkeypatch.setattr(planner.check, "execute", first_fails)
     second = planner.retarget(throw, tau2, at, 100, seed=3, budget_ms=1e5)
-    assert len(tried) == 2 and second.replans[-1].ok
-    first_z, second_z = (s.plans[-1].z for s in tried)
+    assert len(tried) >= 2 and second.replans[-1].ok, (len(tried), second.replans[-1])
+    first_z, second_z = tried[0].plans[-1].z, tried[-1].plans[-1].z
     assert torch.equal(first_z, ok.schedule.plans[-1].z)  # the same ranking as the first call's
     assert not torch.equal(first_z, second_z) and torch.equal(second.schedule.plans[-1].z, second_z)
 
@@ -755,3 +755,31 @@ def test_lazy_selection_chooses_the_throw_the_exhaustive_one_does_and_counts_wha
             assert (s.n_sampled, s.n_checked, s.n_kept) == (100, lazy.n_checked, lazy.n_kept)
             lazy_checks.append(lazy.n_checked)
     assert lazy_checks and max(lazy_checks) < 100  # it did not check them all
+
+
+def test_lazy_joining_joins_the_candidate_that_joining_the_kept_set_joins(planner):
+    """Re-targeting checks the rows of candidates as the nearest rule reaches them; the joined
+    candidate, its switch and its transition are those of the rule over the candidates rejection
+    sampling keeps when every one is checked first."""
+    from planner_replan import Tally, nearest_rule
+
+    rp = planner.replanner
+    throw = planner.plan(pl.target(1.5, 0.1, theta=0.2), seed=0)
+    joined = 0
+    cases = [(1.8, 0.2, -0.3, 0.4), (1.2, 0.0, 0.6, 0.6), (1.6, 0.25, 0.1, 0.5)]
+    for i, (r, h, th, frac) in enumerate(cases):
+        tau2, at = pl.target(r, h, theta=th), pl.on_grid(frac * throw.release_time)
+        current = planner.plans.state_at(throw.schedule, at)
+        full = planner.candidates(tau2, 100, torch.Generator().manual_seed(i))
+        lazy = rp.on_target(tau2, 100, torch.Generator().manual_seed(i))
+        lead = planner.config.lead
+        a = rp.join(full, nearest_rule(full, planner.t, current.q[0], lead), current, at)
+        tally = Tally()
+        b = rp.join(lazy, nearest_rule(lazy, planner.t, current.q[0], lead), current, at, tally=tally)
+        assert (a is None) == (b is None)
+        if a is not None:
+            joined += 1
+            torch.testing.assert_close(lazy.z[b.row], full.z[a.row], rtol=0, atol=0)
+            assert [(p.kind, p.t0, p.t1) for p in b.pieces] == [(p.kind, p.t0, p.t1) for p in a.pieces]
+            assert 1 <= tally.kept <= tally.checked <= len(lazy) and tally.kept <= len(full)
+    assert joined >= 2
