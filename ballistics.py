@@ -126,9 +126,21 @@ def ball_point(p0: np.ndarray, v0: np.ndarray, s: float, gravity: float = spec.G
 # --------------------------------------------------------------------------------------
 # Release windows
 # --------------------------------------------------------------------------------------
+def window_scan(release_time: float, cap: float, step: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """The instants [s] :func:`release_window` scans first: the multiples of ``step`` within ``cap``
+    of ``release_time``, ``(early, late)``, each ordered outwards."""
+    n = int(math.floor(cap / step + 1e-9)) + 1
+    k = np.arange(1, n + 1)
+    grid = [(math.ceil(release_time / step - 1e-9) - k) * step,
+            (math.floor(release_time / step + 1e-9) + k) * step]
+    early, late = (g[np.abs(g - release_time) <= cap + 1e-12] for g in grid)
+    return early, late
+
+
 def release_window(lands: Callable[[np.ndarray], np.ndarray], release_time: float, cap: float,
                    step: float = 1e-3, fine: float = 5e-5,
-                   lands_at_release: bool | None = None) -> tuple[float, float]:
+                   lands_at_release: bool | None = None,
+                   scanned: np.ndarray | None = None) -> tuple[float, float]:
     """The release window [release_time - early, release_time + late] of a throw: ``(early, late)`` [s].
 
     ``lands(t: (N,) float64 numpy [s]) -> (N,) bool``: whether a ball released at each log time t
@@ -139,18 +151,15 @@ def release_window(lands: Callable[[np.ndarray], np.ndarray], release_time: floa
     that missed is refined every ``fine``, so a side is exact to ``fine`` (given that no miss
     hides between two fine samples). A side that lands all the way to ``cap`` is reported as
     ``cap``. ``(0, 0)`` when the planned instant itself misses (``lands_at_release``, when the
-    caller knows it; else asked of ``lands``).
+    caller knows it; else asked of ``lands``). ``scanned``: ``lands`` at the instants of
+    :func:`window_scan` (early then late), when the caller has evaluated them with the release.
     """
     if lands_at_release is None:
         lands_at_release = bool(lands(np.array([release_time]))[0])
     if not lands_at_release:
         return 0.0, 0.0
-    n = int(math.floor(cap / step + 1e-9)) + 1
-    k = np.arange(1, n + 1)
-    grid = [(math.ceil(release_time / step - 1e-9) - k) * step,
-            (math.floor(release_time / step + 1e-9) + k) * step]
-    grid = [g[np.abs(g - release_time) <= cap + 1e-12] for g in grid]  # (early, late) instants, outwards
-    ok = lands(np.concatenate(grid))
+    grid = window_scan(release_time, cap, step)  # (early, late) instants, outwards
+    ok = lands(np.concatenate(grid)) if scanned is None else np.asarray(scanned, dtype=bool)
     ok = (ok[:grid[0].size], ok[grid[0].size:])
     sides, refine = [cap, cap], []
     for side in (0, 1):

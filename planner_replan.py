@@ -115,6 +115,8 @@ class Replanner:
         self.limits = limits
         self.robot = description
         self.config = config
+        k = sampler.kernels  # the float64 rows of the robot's margined limits, compiled, when loaded
+        self._rows64 = None if k is None else (lambda *states: k.report64(*states)[0])
 
     def joins(self, cands: Candidates | Screened, ranking: Ranking, current: Boundary, t_now: float,
               deadline: float | None = None, tally: Tally | None = None) -> Iterator[Join]:
@@ -157,7 +159,7 @@ class Replanner:
                 yield Join([whole], t_now + release, i, tries)
                 continue
             tr, n_tried = transitions.transition_into(current, end, self.limits, self.robot.model,
-                                                      cfg.transitions, deadline)
+                                                      cfg.transitions, deadline, self._rows64)
             tries += n_tried
             if tr is not None:
                 t1 = t_now + tr.duration

@@ -106,6 +106,9 @@ def grid_hermite(pieces: list, grid: trajopt.States, t: np.ndarray,
             smooth |= (i0 >= pc.t0 * rate - 1e-6) & end_ok
         if not (smooth | on).all():
             return None
+    if on.all():  # every time on a sample: read it (the interpolant there is the sample itself)
+        a = torch.from_numpy(i0)
+        return grid.q[a], grid.dq[a]
     i1 = np.minimum(i0 + 1, last)
     s_t = torch.from_numpy(s)[:, None]
     a, b = torch.from_numpy(i0), torch.from_numpy(i1)

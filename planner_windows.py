@@ -123,20 +123,30 @@ class Landings:
         ``PlannerConfig.window_margin``): on the executed trajectory ``pieces`` when given (the
         plan that is executed; ``grid``: its states on the 1 kHz grid from t = 0, read instead of
         evaluated there), else on the plan's own trajectory (a superseded plan)."""
-        at = None
+        cfg = self.config
+        at, scanned = None, None
         if grid is not None and pieces is not None:
-            at = grid_hermite(pieces, grid, np.array([plan.release_time]))
+            # the release and the window's first scan, read from the 1 kHz samples in one pass
+            scan = np.concatenate(ballistics.window_scan(plan.release_time, cfg.window_cap, cfg.window_step))
+            inside = bool(((scan >= float(pieces[0].t0)) & (scan <= float(pieces[-1].t1))).all())
+            at = grid_hermite(pieces, grid, np.concatenate([[plan.release_time], scan])) if inside else None
+            if at is None:
+                at = grid_hermite(pieces, grid, np.array([plan.release_time]))
         if at is not None:  # the executed plan's release, from its 1 kHz samples
             p, v = tt.release_state(*at, self.arm)
+            if p.shape[0] > 1:  # the scan's landings, as ``lands`` computes them
+                e, c = ballistics.landing_error(p[1:], v[1:], plan.tau.double().expand(p.shape[0] - 1, 3))
+                scanned = (c & (e < cfg.window_tolerance)).numpy()
+                p, v = p[:1], v[:1]
         else:
             rel = self.plans.plan_state(plan.z, plan.eta, plan.theta)
             p, v = tt.release_state(rel.q, rel.dq, self.arm)
         cross = ballistics.crossing(p, v, float(plan.tau[2]))
         err = float(torch.linalg.vector_norm(cross.point[0] - plan.tau.double()))
-        cfg = self.config
         at_release = bool(cross.crosses[0]) and err < cfg.window_tolerance
         window = ballistics.release_window(self.lands(plan, pieces, grid), plan.release_time, cfg.window_cap,
-                                           cfg.window_step, cfg.window_fine, lands_at_release=at_release)
+                                           cfg.window_step, cfg.window_fine, lands_at_release=at_release,
+                                           scanned=scanned)
         return LandingPrediction(tuple(float(x) for x in p[0]), tuple(float(x) for x in v[0]),
                                  tuple(float(x) for x in cross.point[0]), err, window)
 

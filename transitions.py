@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -138,15 +139,15 @@ def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
 
 
 def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model: robot.ArmModel,
-                    cfg: TransitionConfig = TransitionConfig(),
-                    deadline: float | None = None) -> tuple[RuckigTransition | None, int]:
+                    cfg: TransitionConfig = TransitionConfig(), deadline: float | None = None,
+                    kernel: Callable | None = None) -> tuple[RuckigTransition | None, int]:
     """The first of Ruckig's transitions at ``cfg.scales`` x the rate limits that holds every row
     of ``limits`` of the arm ``model`` at 1 kHz: ``(RuckigTransition or None, how many were
     tried)``. A transition that breaks a limit outside Ruckig's model (torque, Cartesian speed,
     collision, floor, a position-based velocity envelope) is replaced by the next, slower one; one
     longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime` when the check would end past
-    ``deadline``. The check runs eagerly (float64, a few thousand states: compiling it for each
-    new length would cost more than it saves)."""
+    ``deadline``. The check runs in float64, eager, or through ``kernel`` (the robot's compiled
+    float64 rows for ``limits``, e.g. the rows of ``kernels.Kernels.report64``; any number of states)."""
     if not isinstance(model, robot.ArmModel):
         raise TypeError(f"transition_into(start, end, limits, model, cfg, deadline): model must be a "
                         f"robot.ArmModel (the robot's description.model), got {type(model).__name__}")
@@ -158,16 +159,17 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
         states = tr.duration * CONTROL_RATE_HZ + 1
         if deadline is not None:
             check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
-        if transition_ok(tr, limits, model):
+        if transition_ok(tr, limits, model, kernel=kernel):
             return tr, k + 1
     return None, len(cfg.scales)
 
 
 def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmModel,
-                  compiled: bool = False) -> bool:
+                  compiled: bool = False, kernel: Callable | None = None) -> bool:
     """Every row of ``limits`` (``throw_task.row_layout``) <= 0 for the arm ``model`` at every 1 kHz
-    sample of the transition, both ends included."""
+    sample of the transition, both ends included. ``kernel``: the compiled float64 rows of these
+    very limits and model (states (7, N) each -> rows (K, N); ``throw_task.constraint_vector``)."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
-    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled)
+    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled, kernel=kernel)
     return bool(rows.amax() <= 0)

@@ -110,6 +110,22 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     np.testing.assert_array_equal(a.q, b.q)  # the same candidate, decoded by the same float64 decoder
     np.testing.assert_allclose(a.effort, b.effort, rtol=0, atol=1e-9)
     assert a.margins == pytest.approx(dict(b.margins), abs=1e-10)
+    # a re-target joins by a Ruckig transition checked through the compiled float64 rows: the same
+    # transition, the same switch and the same samples as the eager check
+    tau2 = pl.target(1.3, 0.05, -0.4)
+    at = pl.on_grid(0.5 * a.release_time)
+    c = fast.retarget(a, tau2, at, seed=5, budget_ms=1e5)
+    d = slow.retarget(b, tau2, at, seed=5, budget_ms=1e5)
+    assert c.replans[-1].ok and d.replans[-1].ok and c.switch_times == d.switch_times
+    assert [p.kind for p in c.schedule.pieces] == ["plan", "transition", "plan"]
+    np.testing.assert_allclose(c.q, d.q, rtol=0, atol=1e-12)
+    tr = c.schedule.pieces[1].transition
+    st = tr.states(np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0)
+    limits = tt.solver_limits(model.robot)
+    eager = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model.robot.model)
+    compiled = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model.robot.model,
+                                    kernel=lambda *x: k.report64(*x)[0])
+    torch.testing.assert_close(compiled, eager, rtol=0, atol=1e-9)
 
 
 def test_the_fingerprint_changes_with_anything_of_the_description_it_compiles_in():

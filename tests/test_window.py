@@ -197,3 +197,22 @@ def test_the_log_carries_the_window_margin_and_open_command_time(planner, tmp_pa
     assert pm.release_window_ms == pytest.approx(tuple(1e3 * w for w in throw.release_window))
     assert pm.release_window_margin_m == throw.window_margin == planner.config.window_margin
     assert pm.open_command_time == pytest.approx(throw.release_time - 0.05, abs=1e-9)
+
+
+def test_the_executed_plans_window_read_with_its_release_in_one_pass_equals_the_scan_it_replaces(planner):
+    """The executed plan's release and the window's first scan are read from the 1 kHz samples in one
+    pass; the prediction equals the one from separate evaluations (lands at every scanned instant,
+    then the refinement), to the bit."""
+    import trajopt
+
+    throw = planner.plan(pl.target(1.6, 0.1, theta=0.2), seed=2)
+    plan = throw.schedule.plans[-1]
+    st = trajopt.States(*(torch.from_numpy(np.array(x)) for x in (throw.q, throw.dq, throw.ddq, throw.dddq)))
+    landings = planner.check.landings
+    one_pass = landings.predict(plan, throw.schedule.pieces, st)
+    lands = landings.lands(plan, throw.schedule.pieces, st)
+    cfg = planner.config
+    separate = ballistics.release_window(lands, plan.release_time, cfg.window_cap, cfg.window_step,
+                                         cfg.window_fine)
+    assert one_pass.window == separate and min(separate) > 0.0
+    assert one_pass == throw.predictions[-1]
