@@ -63,7 +63,8 @@ class Kernels:
 
     - ``rows32(qs, dqs, ddqs, dddqs)``: float32 -> ``(K, N)`` rows against the robot's solver limits;
     - ``report64(qs, dqs, ddqs, dddqs)``: float64 -> ``(rows (K, N), nominal_worst (n_cat,),
-      torque (D, N))`` (``throw_task.state_report`` against the solver and nominal limits).
+      torque (D, N), peak TCP speed ())`` (``throw_task.state_report`` against the solver and nominal
+      limits).
     """
 
     rows32: Callable[..., torch.Tensor]

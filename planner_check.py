@@ -63,7 +63,8 @@ class ExecutedThrow:
 
     def __init__(self, description: robot.RobotDescription, schedule: Schedule, t: np.ndarray, states: tuple,
                  effort: np.ndarray, margins: dict, predictions: tuple, worst_row: float, check_ms: float,
-                 seeds: tuple, window_margin: float, *, key: object = None):
+                 seeds: tuple, window_margin: float, *, key: object = None,
+                 peak_tcp_speed: float | None = None):
         if key is not _CHECKED:
             raise TypeError("an ExecutedThrow is made only by the planner's 1 kHz check "
                             "(Planner.plan, .retarget or .track)")
@@ -79,7 +80,8 @@ class ExecutedThrow:
         self.check_ms = float(check_ms)
         self.seeds = tuple(seeds)
         self.window_margin = float(window_margin)  # [m] the release windows' margin
-        self._peak_tcp_speed = None  # [m/s] computed when first asked for (it is not part of the verdict)
+        # [m/s] from the check's own pass, or computed when first asked for (not part of the verdict)
+        self._peak_tcp_speed = None if peak_tcp_speed is None else float(peak_tcp_speed)
 
     # the schedule's facts, read through
     @property
@@ -210,7 +212,7 @@ class ThrowCheck:
         arrays = (checked.q, checked.dq, checked.ddq, checked.dddq)
         return ExecutedThrow(checked.robot, schedule, checked.t, arrays, checked.effort, checked.margins,
                              checked.predictions, checked.worst_row, checked.check_ms, tuple(seeds),
-                             checked.window_margin, key=_CHECKED)
+                             checked.window_margin, key=_CHECKED, peak_tcp_speed=checked._peak_tcp_speed)
 
     def expected_ms(self, schedule: Schedule) -> float:
         """[ms] what the float64 check of ``schedule`` is expected to cost: its 1 kHz states at the
@@ -260,4 +262,5 @@ class ThrowCheck:
         states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
         margins = dict(zip(tt.row_layout(self.nominal).categories, report.nominal_worst.tolist()))
         return ExecutedThrow(self.robot, schedule, t.numpy(), states, report.torque.detach().cpu().numpy(),
-                             margins, predictions, worst, ms, seeds, self.config.window_margin, key=_CHECKED)
+                             margins, predictions, worst, ms, seeds, self.config.window_margin, key=_CHECKED,
+                             peak_tcp_speed=report.peak_tcp_speed)

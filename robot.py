@@ -482,20 +482,23 @@ class StateChecks:
     w_hand: torch.Tensor  # (3, N) [rad/s]
     self_distance: torch.Tensor  # (N,) [m]
     floor_clearance: torch.Tensor  # (N,) [m]
+    v_tcp: torch.Tensor | None = None  # (3, N) [m/s] linear velocity of the TCP, when asked for
 
 
 def state_checks(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, point_frame: str,
-                 model: ArmModel) -> StateChecks:
+                 model: ArmModel, tcp: bool = False) -> StateChecks:
     """One pass of FK, velocities, RNEA and capsules for ``qs, dqs, ddqs: (7, N)`` (internal layout).
 
     The hot path of constraint checking: FK and the capsule points are computed once and
-    shared.
+    shared. ``tcp``: also the TCP's linear velocity (the same as ``v_point`` where the point is
+    the TCP).
     """
     kin = _forward_kinematics(qs, torch.Size([qs.shape[1]]), model)
     v, w = _velocity(kin, dqs, point_frame)
     d, A, B = _pair_distances(kin, model)
+    v_tcp = None if not tcp else v if point_frame == "tcp" else _velocity(kin, dqs, "tcp")[0]
     return StateChecks(torque=_rnea(kin, dqs, ddqs, model), v_point=v, w_hand=w,
-                       self_distance=d.amin(0), floor_clearance=_floor_clearance(A, B, model))
+                       self_distance=d.amin(0), floor_clearance=_floor_clearance(A, B, model), v_tcp=v_tcp)
 
 
 # --------------------------------------------------------------------------------------

@@ -366,6 +366,7 @@ class StateReport:
     rows: torch.Tensor  # (N, K) normalised rows against the checked (margined) limits, <= 0 satisfied
     nominal_worst: torch.Tensor  # (n_cat,) each category's worst row (layout order), nominal limits
     torque: torch.Tensor  # (N, 7) [N m] rigid-body inverse dynamics (RNEA, no friction)
+    peak_tcp_speed: float  # [m/s] the largest linear TCP speed over the N states (the robot's FK)
 
 
 def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
@@ -391,22 +392,23 @@ def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: tor
                          f"{row_layout(limits).categories} and {row_layout(nominal).categories}")
     states = [x.T.contiguous() for x in (q, dq, ddq, dddq)]
     if kernel is not None:
-        rows, nominal_worst, torque = kernel(*states)
+        rows, nominal_worst, torque, peak = kernel(*states)
     else:
-        rows, nominal_worst, torque = state_report_rows(*states, limits, nominal, model)
-    return StateReport(rows=rows.T, nominal_worst=nominal_worst, torque=torque.T)
+        rows, nominal_worst, torque, peak = state_report_rows(*states, limits, nominal, model)
+    return StateReport(rows=rows.T, nominal_worst=nominal_worst, torque=torque.T, peak_tcp_speed=float(peak))
 
 
 def state_report_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
                       limits: robot.Limits, nominal: robot.Limits,
                       model: robot.ArmModel) -> tuple[torch.Tensor, ...]:
     """:func:`state_report` in the internal layout (each state ``(7, N)``): rows ``(K, N)``,
-    nominal worst ``(n_cat,)``, torques ``(7, N)`` (what the kernels compile)."""
-    sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model)
+    nominal worst ``(n_cat,)``, torques ``(7, N)``, the peak TCP speed ``()`` [m/s] (what the
+    kernels compile)."""
+    sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model, tcp=True)
     x = RowInputs(qs, dqs, ddqs, dddqs, sc)
     rows = _rows_of(x, limits)
     nominal_worst = category_worst(_rows_of(x, nominal).amax(1), nominal)
-    return rows, nominal_worst, sc.torque
+    return rows, nominal_worst, sc.torque, torch.linalg.vector_norm(sc.v_tcp, dim=0).amax()
 
 
 @functools.cache

@@ -50,14 +50,18 @@ def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(bui
         want32 = tt.constraint_rows(*s32, limits, arm)
         torch.testing.assert_close(k.rows32(*s32), want32, rtol=1e-5, atol=2e-5)
         s64 = _states(n, torch.float64, n + 1)
-        rows, worst, torque = k.report64(*s64)
+        rows, worst, torque, peak = k.report64(*s64)
         want = tt.state_report_rows(*s64, limits, nominal, arm)
         torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
         torch.testing.assert_close(worst, want[1], rtol=0, atol=1e-10)
         torch.testing.assert_close(torque, want[2], rtol=0, atol=1e-9)
+        torch.testing.assert_close(peak, want[3], rtol=0, atol=1e-10)
         # and the torques are the rigid-body inverse dynamics, not merely the eager code's
         ref = robot.inverse_dynamics(*(x.T for x in s64[:3]), arm)
         torch.testing.assert_close(torque.T, ref, rtol=0, atol=1e-9)
+        # and the peak TCP speed is that of the robot's own TCP velocity
+        v, _ = robot.tcp_velocity(s64[0].T, s64[1].T, arm)
+        assert float(peak) == pytest.approx(float(torch.linalg.vector_norm(v, dim=-1).max()), abs=1e-10)
 
 
 def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
@@ -72,11 +76,14 @@ def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
         assert got.shape == (52, n)
         torch.testing.assert_close(got, tt.constraint_rows(*s32, lim, FR3.model), rtol=1e-5, atol=2e-5)
         s64 = _states(n, torch.float64, n + 1, FR3.limits)
-        rows, worst, torque = report64(*s64)
+        rows, worst, torque, peak = report64(*s64)
         want = tt.state_report_rows(*s64, lim, FR3.limits, FR3.model)
         assert rows.shape == (52, n) and worst.shape == (9,)
         torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
         torch.testing.assert_close(worst, want[1], rtol=0, atol=1e-10)
+        torch.testing.assert_close(peak, want[3], rtol=0, atol=1e-10)
+        v, _ = robot.tcp_velocity(s64[0].T, s64[1].T, FR3.model)  # its point is the TCP itself
+        assert float(peak) == pytest.approx(float(torch.linalg.vector_norm(v, dim=-1).max()), abs=1e-10)
 
 
 def test_two_robots_packages_in_one_folder_load_by_name_and_none_is_guessed(built, tmp_path):
