@@ -370,12 +370,14 @@ class BasisCache:
         psi = decoder.psi(z) if psi is None else psi  # (B, N_b)
         B, D = z.shape[0], decoder.dof
         if rows is None:
-            u = [(psi @ M).reshape(B, -1, D) for M in self.matrices[:order + 1]]
+            L = self.t.shape[0]
+            u = [(psi @ M).reshape(B, L, D) for M in self.matrices[:order + 1]]
         elif isinstance(rows, slice):
             start, stop, step = rows.indices(self.t.shape[0])
             if step != 1:
                 raise ValueError(f"BasisCache.decode: rows must be a step-1 slice, got step {step}")
-            u = [(psi @ M[:, D * start:D * stop]).reshape(B, -1, D) for M in self.matrices[:order + 1]]
+            u = [(psi @ M[:, D * start:D * stop]).reshape(B, max(0, stop - start), D)
+                 for M in self.matrices[:order + 1]]
         else:
             u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, D).index_select(1, rows))
                  for M in self.matrices[:order + 1]]

@@ -783,3 +783,23 @@ def test_lazy_joining_joins_the_candidate_that_joining_the_kept_set_joins(planne
             assert [(p.kind, p.t0, p.t1) for p in b.pieces] == [(p.kind, p.t0, p.t1) for p in a.pieces]
             assert 1 <= tally.kept <= tally.checked <= len(lazy) and tally.kept <= len(full)
     assert joined >= 2
+
+
+def test_a_draw_with_nothing_on_target_is_no_plan_lazily_and_exhaustively(planner, monkeypatch):
+    """When no sample lands on target, both selections report no feasible plan and say why, and the
+    benchmarks' exhaustive one counts the task as a failure rather than failing itself."""
+    real = planner_sampling.RejectionSampler.screen
+
+    def none_on_target(self, tau, n=100, generator=None, deadline=None):
+        s = real(self, tau, n, generator, deadline)
+        return dataclasses.replace(s, z=s.z[:0], psi=s.psi[:0], eta=s.eta[:0], error=s.error[:0],
+                                   window_est=s.window_est[:0])
+
+    monkeypatch.setattr(planner_sampling.RejectionSampler, "screen", none_on_target)
+    for exhaustive in (False, True):
+        sel = planner.select(pl.target(1.5, 0.1), 100, torch.Generator().manual_seed(0),
+                             exhaustive=exhaustive)
+        assert not sel.feasible and sel.throw is None
+        assert (sel.n_on_target, sel.n_checked, sel.n_kept) == (0, 0, 0)
+        assert "none of 100 candidates passed rejection sampling" in sel.reason
+    assert len(planner.candidates(pl.target(1.5, 0.1), 100, torch.Generator().manual_seed(0))) == 0
