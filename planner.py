@@ -242,8 +242,9 @@ class Planner:
                 break
         t2 = time.perf_counter()
         reason = "" if chosen is not None else (
-            f"none of {n} candidates passed rejection sampling ({len(s)} on target, their "
-            f"{self.config.check_points}-point rows broken)" if not kept else
+            f"none of {n} candidates passed rejection sampling (none on target)" if not len(s) else
+            f"none of {n} candidates passed rejection sampling ({len(s)} on target, the "
+            f"{self.config.check_points}-point rows of each broken)" if not kept else
             f"{len(kept)} of {n} candidates passed the {self.config.check_points}-point check, "
             "none the 1 kHz one")
         idx = torch.tensor(kept, dtype=torch.long)
