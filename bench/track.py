@@ -79,6 +79,9 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default=plan.DEFAULT_CHECKPOINT)
     ap.add_argument("--kernels", choices=("aot", "compile", "eager"), default="aot",
                     help="as plan.py; aot (default) needs `python plan.py --warm-up` first and fails without")
+    ap.add_argument("--budget-ms", type=float, default=PlannerConfig.budget_ms,
+                    help="each replan's budget (PlannerConfig.budget_ms; track takes the smaller of it and "
+                         "the switch delay)")
     ap.add_argument("--out", default=os.path.join("results", "track"))
     args = ap.parse_args(argv)
     load0 = load_average()
@@ -88,7 +91,8 @@ def main(argv=None) -> int:
         loaded, why = kernels.load(model.robot)
         if loaded is None:  # asked for the compiled kernels: an eager run would answer another question
             raise SystemExit(f"bench/track.py: {why}")
-    planner = Planner(model, PlannerConfig(compiled=args.kernels == "compile"), kernels=loaded)
+    planner = Planner(model, PlannerConfig(compiled=args.kernels == "compile", budget_ms=args.budget_ms),
+                      kernels=loaded)
     source = logwriter.LogSource.of_checkpoint(args.checkpoint, blob, ["bench/track.py"])
     planner.warm_up()
     g = torch.Generator().manual_seed(args.seed)
@@ -140,7 +144,8 @@ def main(argv=None) -> int:
     planned = [r for r in rows if r["planned"]]
     cmd = " ".join(argv if argv is not None else sys.argv[1:])
     lines = [f"Measured by `python bench/track.py {cmd}` ({args.tracks} tracks, n = {args.n}, "
-             f"{args.kernels} kernels, {torch.get_num_threads()} torch threads, "
+             f"{args.kernels} kernels, {torch.get_num_threads()} torch threads, replan budget "
+             f"{min(args.budget_ms, 1e3 * planner.config.switch_delay):g} ms, "
              f"{(time.perf_counter() - start) / 60:.1f} min, checkpoint {args.checkpoint})", "",
              "| success | replay passed | landing within 4 cm of the final box | replans (kept the plan) | "
              "replan p50 / p99 / max [ms] | switches per track (median, max) |",
