@@ -200,6 +200,25 @@ def stop_trajectory(
     return np.array([traj.at_time(k / RATE)[0] for k in range(1, n + 1)], dtype=np.float64)
 
 
+def stop_after(cmd: np.ndarray, j: int, description: robot.RobotDescription) -> np.ndarray:
+    """:func:`stop_trajectory` from row ``j`` of the commands ``cmd: (N, J)`` [rad] at 1 kHz: the
+    commanded velocity and acceleration there by central differences (the stream is known ahead),
+    so that the stop continues the command with no step in the acceleration the robot differences
+    from it. Backward differences lag by half a cycle in velocity and a cycle in acceleration: a stop
+    begun from them halves the commanded acceleration in one cycle, a jerk of a / (2 ms), which at
+    10 rad/s^2 is the FR3's whole 5000 rad/s^3 (``joint_motion_generator_acceleration_discontinuity``)."""
+    dof = cmd.shape[1]
+    if 1 <= j < cmd.shape[0] - 1:
+        v = (cmd[j + 1] - cmd[j - 1]) * (0.5 * RATE)
+        a = (cmd[j + 1] - 2 * cmd[j] + cmd[j - 1]) * RATE**2
+    elif j >= 2:  # the last row: nothing ahead
+        v = (cmd[j] - cmd[j - 1]) * RATE
+        a = (cmd[j] - 2 * cmd[j - 1] + cmd[j - 2]) * RATE**2
+    else:
+        v, a = np.zeros(dof), np.zeros(dof)
+    return stop_trajectory(cmd[j], v, a, description)
+
+
 @dataclass
 class Stream:
     """The whole command of one run: ``q: (N, J)`` [rad], one row per 1 kHz cycle."""
@@ -525,11 +544,8 @@ def stream(
         st["k"] += int(round(period.to_sec() * RATE))
         k, c, cmd = st["k"], st["c"], st["cmd"]
         if interrupt is not None and interrupt.requested and st["stop"] is None:
-            j = min(max(k - 1, 0), cmd.shape[0] - 1)
-            prev = cmd[max(j - 2, 0) : j + 1]
-            v = (prev[-1] - prev[-2]) * RATE if prev.shape[0] >= 2 else np.zeros(dof)
-            a = (prev[-1] - 2 * prev[-2] + prev[-3]) * RATE**2 if prev.shape[0] >= 3 else np.zeros(dof)
-            st["stop"] = stop_trajectory(cmd[j], v, a, description)
+            j = min(max(k - 1, 0), cmd.shape[0] - 1)  # the last row sent
+            st["stop"] = stop_after(cmd, j, description)
             cmd = st["cmd"] = np.concatenate([cmd[: j + 1], st["stop"]])
             run.outcome = "stopped"
         row = min(k, cmd.shape[0] - 1)

@@ -65,7 +65,8 @@ import throw_task as tt
 import trajopt
 from robot import RobotDescription
 from tmo import trajectory_manifold_optimisation
-from train_config import FitConfig, FlowConfig, Preset, TMOConfig, presets, quick_collection
+from train_config import (GMM_COMPONENTS, GMM_REGS, FitConfig, FlowConfig, Preset, TMOConfig, presets,
+                          quick_collection)
 from train_loop import DatasetStates, Log, dataset_states, reconstruction, recon_terms, run_loop
 
 DEFAULT_ROBOT = "panda"  # the command line's robot when none is named (the one robot default)
@@ -269,10 +270,6 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, description: Robo
 
 # The baselines of Table I: MMP and MMFP on a discrete-time autoencoder
 # --------------------------------------------------------------------------------------
-GMM_COMPONENTS = (1, 2, 3, 4, 6, 8)  # candidates for the MMP mixtures, chosen on held-out latents
-# ... with the covariance regularisation (added to each diagonal of the standardised latents'
-# covariances): ~100 latents per task in 32 dimensions leave a full covariance poorly estimated.
-GMM_REGS = (1e-3, 1e-2, 1e-1, 3e-1)
 
 
 def baseline_config(preset: Preset, kind: str) -> baselines.MMPConfig:
@@ -366,7 +363,8 @@ def run_baseline(preset: Preset, kind: str, data_path: str, out_dir: str, descri
 
     def prior() -> dict | None:
         if kind == "mmp":
-            scores = fit_mixtures(model, data, out_dir, log, seed + 1, device)
+            scores = fit_mixtures(model, data, out_dir, log, seed + 1, device, preset.gmm_components,
+                                  preset.gmm_regs)
             return {"gmm_selection": {gmm_key(k, reg): v for (k, reg), v in scores.items()}}
         fit_flow(model, data, preset.flow, out_dir, log, seed + 1, device)
         return None

@@ -120,6 +120,12 @@ class TMOConfig:
         return self.task_weight * grow, self.constraint_weight * grow
 
 
+GMM_COMPONENTS = (1, 2, 3, 4, 6, 8)  # candidates for the MMP mixtures, chosen on held-out latents
+# ... with the covariance regularisation (added to each diagonal of the standardised latents'
+# covariances): ~100 latents per task in 32 dimensions leave a full covariance poorly estimated.
+GMM_REGS = (1e-3, 1e-2, 1e-1, 3e-1)
+
+
 @dataclasses.dataclass(frozen=True)
 class Preset:
     """Sizes and budgets of one pipeline run."""
@@ -130,6 +136,9 @@ class Preset:
     flow: FlowConfig
     tmo: TMOConfig
     window: TMOConfig | None = None  # step 4b: TMO continued with the release-tolerance term (None: none)
+    # MMP's mixtures: the (components, regularisation) candidates chosen among on held-out latents
+    gmm_components: tuple = GMM_COMPONENTS
+    gmm_regs: tuple = GMM_REGS
 
 
 def window_continuation(tmo: TMOConfig, steps: int, weight: float, limit: tuple = ()) -> TMOConfig:
@@ -173,7 +182,8 @@ def presets(description: RobotDescription, log: Log = print) -> dict[str, Preset
         "quick": Preset("quick", small, FitConfig(steps=300, batch=64), FlowConfig(steps=400, batch=128),
                         TMOConfig(steps=60, batch=16, times=16, recon_batch=16, warmup=10),
                         window_continuation(TMOConfig(steps=60, batch=16, times=16, recon_batch=16), 20,
-                                            DEFAULT_WINDOW_WEIGHT, limit)),
+                                            DEFAULT_WINDOW_WEIGHT, limit),
+                        gmm_components=(1, 2), gmm_regs=(1e-2, 1e-1)),  # 4 candidates, not 24: seconds
         "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), TMOConfig(),
                           window_continuation(TMOConfig(), DEFAULT_WINDOW_STEPS, DEFAULT_WINDOW_WEIGHT,
                                               limit)),

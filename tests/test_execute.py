@@ -144,7 +144,12 @@ def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_t
     res = run_execute(far_throw_path, "--robot-ip", franka_sim.host)
     assert res.returncode == execute.EXIT_ROBOT and "a plan for the panda" in res.stderr
     res = run_execute(far_throw_path, "--robot-ip", franka_sim.host, "--no-precheck")
+    if res.returncode == execute.EXIT_REFLEX and "before the throw" in res.stderr:
+        # franka-sim's measured velocity now and then kicks above a smooth command (docs/NOTES.md
+        # section 17) and aborts the approach: that is not the plan's reflex, so run it once more
+        res = run_execute(far_throw_path, "--robot-ip", franka_sim.host, "--no-precheck")
     assert res.returncode == execute.EXIT_REFLEX, res.stdout + res.stderr
+    assert "before the throw" not in res.stderr, res.stderr  # the throw itself was aborted
     reflexes = (
         "joint_motion_generator_velocity_discontinuity",
         "cartesian_velocity_violation",
@@ -243,6 +248,31 @@ def test_the_stop_brings_a_moving_command_to_rest_within_the_limits():
     acc = np.diff(v, axis=0) * 1e3
     assert np.all(np.abs(acc[2:]) <= np.array(d.limits.ddq_max) + 1e-6)
     assert np.all(np.abs(np.diff(acc[2:], axis=0) * 1e3) <= np.array(d.limits.dddq_max) * 1.001)
+
+
+def test_a_stop_begun_at_full_acceleration_keeps_the_jerk_the_robot_differences_within_its_limit():
+    """Ctrl-C mid-throw: the stop continues the commanded stream from its state at the last row sent.
+    Taken from central differences of the stream, the robot's own differences of the commands stay
+    within the FR3's acceleration and jerk limits; taken from backward differences (lagging half a
+    cycle), the commanded acceleration halves in one cycle, beyond the jerk limit."""
+    d = robots.FR3
+    t = np.arange(2000) / 1000.0
+    amp, omega = 9.0 / 16.0, 4.0  # 9 rad/s^2 at the turning points, at rest there
+    cmd = np.array(d.ready) + amp * np.sin(omega * t)[:, None] * np.ones(7)
+    j = int(np.argmin(np.abs(t - 0.5 * np.pi / omega)))  # the first turning point: |ddq| = 9
+    jerk_max, acc_max = np.array(d.limits.dddq_max), np.array(d.limits.ddq_max)
+
+    def seen(stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        full = np.concatenate([cmd[: j + 1], stop])[j - 5:]
+        acc = np.diff(full, 2, axis=0) * 1e6
+        return np.abs(acc).max(0), np.abs(np.diff(acc, axis=0) * 1e3).max(0)
+
+    acc, jerk = seen(execute.stop_after(cmd, j, d))
+    assert np.all(acc <= acc_max) and np.all(jerk <= jerk_max * 1.001), (acc, jerk)
+    back = cmd[j - 2:j + 1]
+    v_back, a_back = (back[2] - back[1]) * 1e3, (back[2] - 2 * back[1] + back[0]) * 1e6
+    lagging = execute.stop_trajectory(cmd[j], v_back, a_back, d)
+    assert np.any(seen(lagging)[1] > jerk_max)  # what the stop did before: the robot's reflex
 
 
 def test_the_ee_frame_sent_to_libfranka_is_the_tcp_of_the_forward_kinematics():

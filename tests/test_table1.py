@@ -169,9 +169,10 @@ def test_baselines_share_one_autoencoder_and_sample_near_their_latents(quick_bas
     mmp, blob = checkpoint_io.load_checkpoint(out / "mmp.pt", kinds=("mmp",))
     mmfp, _ = checkpoint_io.load_checkpoint(out / "mmfp.pt", kinds=("mmfp",))
     assert mmp.robot == robots.PANDA and blob["robot"]["name"] == "panda"  # the baselines record theirs too
-    assert blob["stage"] == "prior" and mmp.cfg.n_tasks == 40 and mmp.cfg.components in train.GMM_COMPONENTS
-    assert set(blob["extra"]["gmm_selection"]) == {train.gmm_key(k, reg) for k in train.GMM_COMPONENTS
-                                                   for reg in train.GMM_REGS}
+    quick = train.presets(robots.PANDA)["quick"]  # its grid: 4 candidates (the default's: 24)
+    assert blob["stage"] == "prior" and mmp.cfg.n_tasks == 40 and mmp.cfg.components in quick.gmm_components
+    assert set(blob["extra"]["gmm_selection"]) == {train.gmm_key(k, reg) for k in quick.gmm_components
+                                                   for reg in quick.gmm_regs}
     for name, x in mmp.encoder.state_dict().items():  # MMFP reused the autoencoder MMP trained
         assert torch.equal(x, mmfp.encoder.state_dict()[name])
     # MMP samples for a seen task lie where that task's latents lie.
