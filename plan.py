@@ -210,7 +210,7 @@ def _print_summary(summary: dict, throw: pl.ExecutedThrow, from_q_current: bool 
     print(f"{summary['robot']}: target ({x:.3f}, {y:.3f}, {z:.3f}) m: release at {s.release_time:.3f} s, "
           f"predicted error {1e3 * throw.predicted_error:.1f} mm, {s.n_kept} kept of {s.n_checked} "
           f"checked of {s.n_sampled} sampled, "
-          f"planned in {s.plan_ms:.1f} ms")
+          f"planned in {s.plan_ms:.1f} ms, then its float64 1 kHz check {throw.check_ms:.1f} ms")
     early, late = summary["release_window_ms"]
     within = 1e2 * (spec.SUCCESS_TOLERANCE - summary["release_window_margin_m"])
     print(f"release window -{early:.2f} / +{late:.2f} ms (lands within {within:.1f} cm throughout)"
