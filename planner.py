@@ -16,9 +16,11 @@ built for another robot. What it does, in the paper's terms (DMMFP + TMO + RS), 
 - sampling and rejection (``planner_sampling.py``): n latents from the flow p(z | r, h), kept when
   every constraint row holds at ``check_points`` times and the predicted landing is within the
   success tolerance; an azimuth theta is served by turning joint 1;
-- :meth:`Planner.select` (what :meth:`Planner.plan` and the benchmarks both run): the kept
-  candidates ranked by their estimated release window (``planner_windows.py``), widest first,
-  then by predicted error; the first whose executed trajectory passes the float64 check is chosen;
+- :meth:`Planner.select` (what :meth:`Planner.plan` and the benchmarks both run): the candidates
+  on target ranked by their estimated release window (``planner_windows.py``), widest first, then
+  by predicted error; in that order each one's rows are checked and, where they hold, its
+  executed trajectory goes through the float64 check, until one passes (lazily: the same choice
+  as checking every candidate first, which ``exhaustive=True`` does for the benchmarks' counts);
 - the float64 check (``planner_check.py``): the trajectory a robot is sent, on the 1 kHz control
   grid, checked against every margined row at every sample, with the float64 landing and the
   release window of each of its plans; the only maker of an :class:`ExecutedThrow`;

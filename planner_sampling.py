@@ -8,8 +8,14 @@ of the robot's safety-margined limits: 46 for the Panda, 52 for the FR3) hold at
 those times, its Cartesian-speed rows hold at its own release instant (where the TCP is fastest;
 ``throw_task.release_cartesian_rows``), and the ball released at its eta lands within
 ``success_tol``. An azimuth theta is
-served by turning joint 1 (the task is symmetric about the base axis). Each kept candidate's
-release window is estimated (``planner_windows.estimate``) so that the planner can rank them.
+served by turning joint 1 (the task is symmetric about the base axis).
+
+In two steps, so that a caller can check only what it needs: :meth:`RejectionSampler.screen`
+keeps the candidates on target (the landing and the release-instant rows, from each release
+state read between the 1 kHz cache's samples) and estimates their release windows
+(``planner_windows.estimate``) so that they can be ranked; :meth:`RejectionSampler.rows_hold`
+checks the rows of any of them on the check grid. :meth:`RejectionSampler.candidates` does both
+for every candidate (the benchmarks' statistics); the planner checks lazily, in ranked order.
 
 The network runs in its own dtype (float32). The rows run eager, through ``torch.compile``
 (``PlannerConfig.compiled``), or as the robot's AOTInductor package (``kernels.Kernels.rows32``).
