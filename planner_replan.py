@@ -175,8 +175,10 @@ class Replanner:
     def on_target(self, tau: torch.Tensor, n: int, g: torch.Generator,
                   deadline: float | None = None) -> Screened:
         """n candidates for ``tau: (3,)`` screened for their landing, with their positions on the check
-        grid for the nearest rule; their rows are checked as :meth:`joins` reaches them."""
-        s = self.sampler.screen(tau, n, g, deadline)
+        grid for the nearest rule; their rows are checked as :meth:`joins` reaches them. Their windows
+        are not estimated: the nearest rule orders by distance, a window only breaking exact ties
+        (which continuous distances do not have)."""
+        s = self.sampler.screen(tau, n, g, deadline, windows=False)
         return self.sampler.with_positions(s) if len(s) else s
 
     @staticmethod

@@ -78,11 +78,12 @@ class RejectionSampler:
         return self.model.flow.sample(cond, generator=generator, temperature=self.config.temperature)
 
     def screen(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
-               deadline: float | None = None) -> Screened:
+               deadline: float | None = None, windows: bool = True) -> Screened:
         """Sample n latents for ``tau: (3,)`` [m] (any azimuth) and keep those on target: the ball
         released at eta crosses the target height within ``success_tol`` and the Cartesian-speed
         rows hold at that instant. Their constraint rows on the check grid are not evaluated
-        (:meth:`rows_hold`); their release windows are estimated, so that they can be ranked.
+        (:meth:`rows_hold`); their release windows are estimated, so that they can be ranked
+        (``windows``; without, ``window_est`` is None).
 
         ``deadline`` (a ``time.perf_counter()`` time) is checked before each phase; past it,
         :class:`transitions.OutOfTime` is raised.
@@ -110,7 +111,8 @@ class RejectionSampler:
             on = ok_release & crosses & (err < self.config.success_tol)
             check_deadline(deadline, "the window estimate")
             t2 = time.perf_counter()
-            window = self.window_estimate(z[on], eta[on], err[on], tau, theta, psi=psi[on])
+            window = (self.window_estimate(z[on], eta[on], err[on], tau, theta, psi=psi[on]) if windows
+                      else None)
             t3 = time.perf_counter()
         return Screened(tau=tau, theta=theta, z=z[on], psi=psi[on], eta=eta[on], error=err[on],
                         window_est=window, n_sampled=n,

@@ -200,7 +200,7 @@ class Screened:
     psi: torch.Tensor  # (S, N_b) their basis weights, ``decoder.psi(z)``
     eta: torch.Tensor  # (S,) [s] release times (plan time)
     error: torch.Tensor  # (S,) [m] predicted landing errors (the network's dtype)
-    window_est: torch.Tensor  # (S,) [s] estimated min(early, late) of each release window
+    window_est: torch.Tensor | None  # (S,) [s] estimated min(early, late) of each release window
     n_sampled: int
     ms: dict  # wall time per phase [ms]: sample, screen, window
     q: torch.Tensor | None = None  # (S, L, 7) [rad] on the check grid, joint 1 turned by theta, when

@@ -140,10 +140,10 @@ def test_missing_checkpoint_names_the_training_command(capsys, tmp_path):
 def test_no_feasible_candidate_exits_3_and_writes_no_log(monkeypatch, capsys, tmp_path):
     real = planner_sampling.RejectionSampler.screen  # where every planning call gets its candidates
 
-    def none_on_target(self, tau, n=100, generator=None, deadline=None):
-        s = real(self, tau, n, generator, deadline)
+    def none_on_target(self, tau, n=100, generator=None, deadline=None, windows=True):
+        s = real(self, tau, n, generator, deadline, windows)
         return dataclasses.replace(s, z=s.z[:0], psi=s.psi[:0], eta=s.eta[:0], error=s.error[:0],
-                                   window_est=s.window_est[:0])
+                                   window_est=None if s.window_est is None else s.window_est[:0])
 
     monkeypatch.setattr(planner_sampling.RejectionSampler, "screen", none_on_target)
     out = tmp_path / "x.mcap"
@@ -790,10 +790,10 @@ def test_a_draw_with_nothing_on_target_is_no_plan_lazily_and_exhaustively(planne
     benchmarks' exhaustive one counts the task as a failure rather than failing itself."""
     real = planner_sampling.RejectionSampler.screen
 
-    def none_on_target(self, tau, n=100, generator=None, deadline=None):
-        s = real(self, tau, n, generator, deadline)
+    def none_on_target(self, tau, n=100, generator=None, deadline=None, windows=True):
+        s = real(self, tau, n, generator, deadline, windows)
         return dataclasses.replace(s, z=s.z[:0], psi=s.psi[:0], eta=s.eta[:0], error=s.error[:0],
-                                   window_est=s.window_est[:0])
+                                   window_est=None if s.window_est is None else s.window_est[:0])
 
     monkeypatch.setattr(planner_sampling.RejectionSampler, "screen", none_on_target)
     for exhaustive in (False, True):
