@@ -436,7 +436,7 @@ class FactoredBasisCache:
         elif rows is not None:
             F = F.index_select(1, rows)
         if z.shape[0] == 1:  # one latent: one (K L, C) @ (C, D) product
-            u = (F.reshape(-1, F.shape[-1]) @ A[0]).reshape(F.shape[0], 1, F.shape[1], -1)
+            u = (F.reshape(-1, F.shape[-1]) @ A[0]).reshape(F.shape[0], 1, F.shape[1], A.shape[-1])
         else:
             u = torch.einsum("klc,bcj->kblj", F, A)
         return Decoded(decoder.release_time(z), *_squash(list(u), decoder.q_mid, decoder.q_half))

@@ -211,9 +211,9 @@ def stop_after(cmd: np.ndarray, j: int, description: robot.RobotDescription) -> 
     if 1 <= j < cmd.shape[0] - 1:
         v = (cmd[j + 1] - cmd[j - 1]) * (0.5 * RATE)
         a = (cmd[j + 1] - 2 * cmd[j] + cmd[j - 1]) * RATE**2
-    elif j >= 2:  # the last row: nothing ahead
+    elif j >= 1:  # the last row: nothing ahead
         v = (cmd[j] - cmd[j - 1]) * RATE
-        a = (cmd[j] - 2 * cmd[j - 1] + cmd[j - 2]) * RATE**2
+        a = (cmd[j] - 2 * cmd[j - 1] + cmd[j - 2]) * RATE**2 if j >= 2 else np.zeros(dof)
     else:
         v, a = np.zeros(dof), np.zeros(dof)
     return stop_trajectory(cmd[j], v, a, description)

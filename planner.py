@@ -197,17 +197,18 @@ class Planner:
         float64 1 kHz check, until one passes (``chosen``, ``throw``). The one selection path:
         :meth:`plan` returns its ``throw``, and the benchmarks measure it.
 
-        ``exhaustive``: evaluate the rows of every candidate on target first (one batch), so that
-        ``z`` holds every kept candidate (the benchmarks' kept counts and windows); the throw chosen
-        is the same either way. ``seed``: what the throw records as its seed; ``release_lead`` [s]:
-        the gripper's latency (:class:`BadInput` when longer than a release)."""
+        ``exhaustive``: evaluate the rows of every candidate on target first (each as the lazy path
+        does, so that no rounding differs), so that ``z`` holds every kept candidate (the
+        benchmarks' kept counts and windows); the throw chosen is the same either way. ``seed``:
+        what the throw records as its seed; ``release_lead`` [s]: the gripper's latency
+        (:class:`BadInput` when longer than a release)."""
         t0 = time.perf_counter()
         s = self.sampler.screen(tau, n, generator)
         order = ranking(s, self.config.prefer_wide_windows).tolist()
         t1 = time.perf_counter()
         phases = {**s.ms, "rank": 1e3 * (t1 - t0) - sum(s.ms.values())}
         if exhaustive:
-            hold = self.sampler.rows_hold(s, slice(None))[0].tolist()
+            hold = [bool(self.sampler.rows_hold(s, slice(i, i + 1))[0][0]) for i in range(len(s))]
         check_s, verify_s = time.perf_counter() - t1, 0.0
         kept, chosen, throw, checked, tried = [], None, None, 0, 0
         for i in order:
@@ -234,7 +235,8 @@ class Planner:
             tried += 1
             try:
                 throw = self.check.execute(self._with_lead(
-                    Schedule(tau, [whole], release, n, len(s) if exhaustive else checked, len(kept), ms,
+                    Schedule(tau, [whole], release, n, len(s) if exhaustive else checked,
+                             sum(hold) if exhaustive else len(kept), ms,
                              plans=[active], phases={**phases, "check": 1e3 * check_s}), release_lead), seed)
                 chosen = len(kept) - 1
             except NoFeasiblePlan:

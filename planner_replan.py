@@ -77,7 +77,7 @@ def nearest_rule(cands: Candidates | Screened, t: torch.Tensor, q_c: torch.Tenso
     if cands.window_est is not None:
         order = torch.argsort(-cands.window_est, stable=True)
     order = order[torch.argsort(dist[order], stable=True)]
-    # t* on the 1 kHz grid, so that the joined plan's samples are the ones its dense check saw
+    # t* on the 1 kHz grid, so that the joined plan's samples are the 1 kHz samples of its own trajectory
     t_star = torch.round(t[j[order]].double() * CONTROL_RATE_HZ) / CONTROL_RATE_HZ
     return Ranking(rows=order, dist=dist[order], t_star=t_star)
 
@@ -96,8 +96,9 @@ class Join:
 class Tally:
     """What :meth:`Replanner.joins` has looked at so far, in the ranking's order."""
 
-    checked: int = 0  # candidates whose constraint rows were evaluated
+    checked: int = 0  # candidates the ranking reached whose constraint rows were evaluated
     kept: int = 0  # of them, those whose rows all held (the ones a join is tried for)
+    unjoinable: bool = False  # the ranking ended at candidates that release too soon to be joined
 
 
 class Replanner:
@@ -138,15 +139,14 @@ class Replanner:
                 return
             dist = float(ranking.dist[k])
             if not math.isfinite(dist):
+                tally.unjoinable = True
                 return  # ranked last: no time before its release to join it
             i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
+            tally.checked += 1  # kept candidates had their rows evaluated before; the others here
             if lazy:
                 check_deadline(deadline, "checking a candidate's rows")
-                tally.checked += 1
                 if not bool(self.sampler.rows_hold(cands, slice(i, i + 1))[0][0]):
                     continue
-            else:
-                tally.checked = cands.n_checked
             tally.kept += 1
             z = cands.z[i:i + 1]
             # no dense check of the candidate here: the caller's float64 1 kHz check of the joined
@@ -183,9 +183,13 @@ class Replanner:
 
     @staticmethod
     def none_kept(n: int, s: Screened, tally: Tally) -> str:
-        """Why nothing passed rejection sampling, or an empty string when something did."""
+        """Why no candidate could be tried, or an empty string when one was kept."""
         if tally.kept:
             return ""
+        if tally.unjoinable:
+            return (f"none of {n} candidates can be joined: the rest of the {len(s)} on target release too "
+                    f"soon after the switch" + (f" (the rows of the {tally.checked} before them broken)"
+                                                if tally.checked else ""))
         return (f"none of {n} candidates passed rejection sampling ({len(s)} on target"
                 + (f", the rows of all {tally.checked} checked broken)" if tally.checked else ")"))
 

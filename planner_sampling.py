@@ -163,7 +163,7 @@ class RejectionSampler:
 
     def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
         """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits,
-        network dtype): what a candidate must pass before a transition into it is computed."""
+        network dtype); the planner's own check is the float64 one of what it executes."""
         k = int(math.floor(t_from * self.dense_hz + 1e-9))
         with torch.no_grad():
             d = self.dense_cache.decode(self.model.decoder, z, rows=slice(k, None))

@@ -171,5 +171,6 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
     very limits and model (states (7, N) each -> rows (K, N); ``throw_task.constraint_vector``)."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
+    kernel = kernel if n >= 2 else None  # the compiled kernels take 2 or more states
     rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled, kernel=kernel)
     return bool(rows.amax() <= 0)

@@ -391,4 +391,8 @@ def test_factored_basis_cache_equals_the_basis_cache_and_the_decoder_in_float64(
         for x, y in zip((direct.q, direct.dq, direct.ddq, direct.dddq), (b.q, b.dq, b.ddq, b.dddq)):
             torch.testing.assert_close(y, x, rtol=0, atol=1e-10 * max(1.0, float(x.abs().max())))
         assert factored.decode(model.decoder, z[:1], order=1).ddq is None
+        for empty in (slice(7, 7), torch.zeros(0, dtype=torch.long)):  # no rows: empty, as the full cache
+            for zz in (z[:1], z):
+                assert factored.decode(model.decoder, zz, rows=empty).q.shape == \
+                    full.decode(model.decoder, zz, rows=empty).q.shape == (zz.shape[0], 0, 7)
     assert factored.features.numel() < full.matrices[0].numel() * 4  # less to read than the full basis

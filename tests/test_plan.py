@@ -803,3 +803,15 @@ def test_a_draw_with_nothing_on_target_is_no_plan_lazily_and_exhaustively(planne
         assert (sel.n_on_target, sel.n_checked, sel.n_kept) == (0, 0, 0)
         assert "none of 100 candidates passed rejection sampling" in sel.reason
     assert len(planner.candidates(pl.target(1.5, 0.1), 100, torch.Generator().manual_seed(0))) == 0
+
+
+def test_a_retarget_whose_candidates_all_release_too_soon_says_so(planner):
+    """With a join lead longer than any release, the nearest rule admits no switch point in any
+    candidate: the re-target keeps the plan and says that no candidate can be joined, not that
+    none passed rejection sampling (none of them had its rows checked)."""
+    throw = planner.plan(pl.target(1.5, 0.1), seed=0)
+    hurried = pl.Planner(planner.model, dataclasses.replace(planner.config, lead=10.0))
+    kept = hurried.retarget(throw, pl.target(1.7, 0.2), pl.on_grid(0.5 * throw.release_time), seed=1,
+                            budget_ms=1e5)
+    assert not kept.replans[-1].ok and kept.schedule.pieces is throw.schedule.pieces
+    assert "can be joined" in kept.replans[-1].reason and "rows of" not in kept.replans[-1].reason
