@@ -157,10 +157,6 @@ class Planner:
         """The kept candidates of n samples for ``tau: (3,)`` (``RejectionSampler.candidates``)."""
         return self.sampler.candidates(tau, n, generator, deadline)
 
-    def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
-        """Dense check of one latent ``z: (1, m)`` over [t_from, T] (``RejectionSampler.verify``)."""
-        return self.sampler.verify(z, theta, t_from)
-
     def window_estimate(self, z: torch.Tensor, eta: torch.Tensor, error: torch.Tensor, tau: torch.Tensor,
                         theta: float, psi: torch.Tensor | None = None) -> torch.Tensor:
         """min(early, late) [s] of the estimated release windows of ``z: (K, m)``: (K,)."""
@@ -207,17 +203,13 @@ class Planner:
         order = ranking(s, self.config.prefer_wide_windows).tolist()
         t1 = time.perf_counter()
         phases = {**s.ms, "rank": 1e3 * (t1 - t0) - sum(s.ms.values())}
-        if exhaustive:
-            hold = [bool(self.sampler.rows_hold(s, slice(i, i + 1))[0][0]) for i in range(len(s))]
+        hold = [self.sampler.holds(s, i) for i in range(len(s))] if exhaustive else None
         check_s, verify_s = time.perf_counter() - t1, 0.0
         kept, chosen, throw, checked, tried = [], None, None, 0, 0
         for i in order:
-            if not exhaustive:
-                tc = time.perf_counter()
-                held = bool(self.sampler.rows_hold(s, slice(i, i + 1))[0][0])
-                check_s += time.perf_counter() - tc
-            else:
-                held = hold[i]
+            tc = time.perf_counter()
+            held = hold[i] if exhaustive else self.sampler.holds(s, i)
+            check_s += time.perf_counter() - tc
             checked += 1
             if not held:
                 continue
@@ -233,11 +225,11 @@ class Planner:
             active = ActivePlan(0.0, tau, z, s.theta, release, release)
             ms = 1e3 * (tv - t0)  # to this candidate
             tried += 1
+            counts = (len(s), sum(hold)) if exhaustive else (checked, len(kept))  # checked, kept
             try:
                 throw = self.check.execute(self._with_lead(
-                    Schedule(tau, [whole], release, n, len(s) if exhaustive else checked,
-                             sum(hold) if exhaustive else len(kept), ms,
-                             plans=[active], phases={**phases, "check": 1e3 * check_s}), release_lead), seed)
+                    Schedule(tau, [whole], release, n, *counts, ms, plans=[active],
+                             phases={**phases, "check": 1e3 * check_s}), release_lead), seed)
                 chosen = len(kept) - 1
             except NoFeasiblePlan:
                 pass

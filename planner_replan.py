@@ -145,7 +145,7 @@ class Replanner:
             tally.checked += 1  # kept candidates had their rows evaluated before; the others here
             if lazy:
                 check_deadline(deadline, "checking a candidate's rows")
-                if not bool(self.sampler.rows_hold(cands, slice(i, i + 1))[0][0]):
+                if not self.sampler.holds(cands, i):
                     continue
             tally.kept += 1
             z = cands.z[i:i + 1]

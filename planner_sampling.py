@@ -129,6 +129,11 @@ class RejectionSampler:
             ok = self.rows(d, s.theta).amax((1, 2)) <= 0
         return ok, tt.rotate_joint1(d.q, s.theta) if s.theta else d.q
 
+    def holds(self, s: Screened, i: int) -> bool:
+        """Whether every constraint row of candidate ``i`` of ``s`` holds on the check grid (one
+        candidate alone, as every selection checks it: no batch rounding differs between them)."""
+        return bool(self.rows_hold(s, slice(i, i + 1))[0][0])
+
     def with_positions(self, s: Screened) -> Screened:
         """``s`` with the positions ``q: (S, L, 7)`` [rad] of its candidates on the check grid, joint 1
         turned by theta (one product, no derivatives; no constraint row evaluated)."""
@@ -160,14 +165,6 @@ class RejectionSampler:
         1 kHz basis cache."""
         return planner_windows.estimate(self.dense_cache, self.model.decoder, z, eta, error, tau, theta,
                                         self.robot.model, self.config, self.dense_hz, psi=psi)
-
-    def verify(self, z: torch.Tensor, theta: float, t_from: float = 0.0) -> bool:
-        """Dense check of one latent ``z: (1, m)`` (>= 1 kHz over [t_from, T], margined limits,
-        network dtype); the planner's own check is the float64 one of what it executes."""
-        k = int(math.floor(t_from * self.dense_hz + 1e-9))
-        with torch.no_grad():
-            d = self.dense_cache.decode(self.model.decoder, z, rows=slice(k, None))
-            return bool(self.rows(d, theta).amax() <= 0)
 
 
 def ranking(c: Candidates | Screened, prefer_wide_windows: bool) -> torch.Tensor:
