@@ -319,12 +319,20 @@ class Decoder(nn.Module):
         B, K = t.shape
         T, N, D = self.cfg.horizon, self.cfg.n_bases, self.dof
         flat = t.reshape(-1)
-        raw = self.basis_net(2 * flat / T - 1, order)  # (B K, N_b D) each
+        # psi is contracted with the basis network's last layer first (as FactoredBasisCache does):
+        # (B, width, D) weights per trajectory instead of the (B K, N_b D) basis at every time
+        h = self.basis_net.hidden(2 * flat / T - 1, order)  # (B K, width) each
+        last = self.basis_net.layers[-1]
         coef, E = rest_coefficients(flat, T, self.cfg.rest_window), self._end_derivatives(flat)
         psi = self.psi(z)
+        A = (psi @ last.weight.reshape(N, -1)).reshape(B, D, -1).transpose(1, 2)  # (B, width, D)
+        bias = psi @ last.bias.reshape(N, D)  # (B, D)
         pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, D)
-        u = [torch.einsum("bn,bknj->bkj", psi, x.reshape(B, K, N, D)) * (2 / T) ** k
-             - torch.einsum("bkc,bcj->bkj", coef[k].reshape(B, K, 4), pE) for k, x in enumerate(raw)]
+        u = []
+        for k, x in enumerate(h):
+            uk = torch.bmm(x.reshape(B, K, -1), A)
+            uk = (uk + bias[:, None, :]) if k == 0 else uk * (2 / T) ** k
+            u.append(uk - torch.bmm(coef[k].reshape(B, K, 4), pE))
         return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
 
     def landing_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor, arm: ArmModel,

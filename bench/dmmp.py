@@ -82,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="flow sampling temperature of the RS planner (1: the paper's sampler)")
     ap.add_argument("--out", default=None, help="default results/dmmp[_<robot>].md")
+    ap.add_argument("--no-adam", action="store_true",
+                    help="skip the Adam TO timing of the first and last seen task (the ratio line)")
     args = ap.parse_args(argv)
     suffix = "" if args.robot == "panda" else f"_{args.robot}"
     args.checkpoint = args.checkpoint or os.path.join("checkpoints", f"dmmp{suffix}.pt")
@@ -144,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         shipped[grid] = (ok, len(tasks), failures)
         print(f"{grid}: kept per task min {min(kept)}, mean {statistics.mean(kept):.1f} of {args.samples}",
               flush=True)
-    for tau in (grids["seen"][0], grids["seen"][-1]):
+    for tau in () if args.no_adam else (grids["seen"][0], grids["seen"][-1]):
         adam_s.append(adam_time(tau, model.robot))
 
     cols = ["SR", "Error"] + list(tt.row_layout(model.robot.limits).categories)
@@ -173,8 +175,10 @@ def main(argv: list[str] | None = None) -> int:
         f"failure): {shipped_text}",
         "", f"RS kept per task: {kept_text} (of {args.samples})",
         f"planning time (sample {args.samples}, decode, check, verify): median {med:.1f} ms over "
-        f"{len(plan_ms)} calls; one Adam TO of the same tasks: {', '.join(f'{s:.2f} s' for s in adam_s)}; "
-        f"ratio {statistics.mean(adam_s) * 1e3 / med:.0f}x",
+        f"{len(plan_ms)} calls; " + ("one Adam TO of the same tasks: "
+                                     f"{', '.join(f'{s:.2f} s' for s in adam_s)}; "
+                                     f"ratio {statistics.mean(adam_s) * 1e3 / med:.0f}x" if adam_s
+                                     else "the Adam TO not timed (--no-adam)"),
         load_note(load0, load_average()),
     ]
     text = "\n".join(lines + summary)

@@ -59,6 +59,25 @@ def test_cached_basis_decode_equals_network_decode(model):
         torch.testing.assert_close(getattr(a, name), getattr(b, name))
 
 
+def test_decoding_each_trajectory_at_its_own_times_equals_the_network_at_those_times(model):
+    """at_times contracts psi with the basis network's last layer first; the decoder's forward
+    (the whole basis at shared times, then psi) of each trajectory alone is the independent answer,
+    and so are the parameter gradients TMO takes through it."""
+    z = torch.randn(5, TINY.latent_dim, dtype=torch.float64)
+    t = torch.rand(5, 6, dtype=torch.float64) * TINY.horizon
+    d = model.decoder.at_times(z, t)
+    for b in range(5):
+        ref = model.decoder(z[b:b + 1], t[b])
+        for name in ("q", "dq", "ddq", "dddq"):
+            torch.testing.assert_close(getattr(d, name)[b], getattr(ref, name)[0], rtol=1e-12, atol=1e-12)
+    params = [p for n, p in model.decoder.named_parameters() if not n.startswith("eta_head")]
+    grads = torch.autograd.grad((d.q ** 2).sum() + (d.dddq ** 2).sum(), params)
+    refs = [model.decoder(z[b:b + 1], t[b]) for b in range(5)]
+    ref_grads = torch.autograd.grad(sum((r.q ** 2).sum() + (r.dddq ** 2).sum() for r in refs), params)
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10)
+
+
 def test_decoder_stays_inside_joint_limits_and_horizon_by_construction(model):
     z = 50 * torch.randn(64, TINY.latent_dim, dtype=torch.float64)
     with torch.no_grad():
