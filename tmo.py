@@ -9,7 +9,10 @@ around their release, and minimises
 with C the robot's margined constraint rows (``throw_task.constraint_vector`` against
 ``throw_task.solver_limits(model.robot)``) and the landing error that of ``ballistics``. Step 4b
 (``stage="window"``, ``train_config.window_continuation``) adds the landing errors of the throw
-released at eta -+ ``TMOConfig.window_offsets``, where the robot's W* map allows them.
+released at eta -+ ``TMOConfig.window_offsets``, where the robot's W* map allows them. Step 4c
+(``stage="edge"``, ``train_config.edge_continuation``, robots whose task space ends at a reach
+edge) continues 4b with half of each batch drawn near that edge, where every throw needs nearly
+the robot's whole Cartesian speed, and a smaller buffer inside the limits.
 
 Run by ``python train.py`` (``train.run_pipeline``). Units: rad, s, m.
 """
@@ -26,10 +29,18 @@ from train_config import TMOConfig
 from train_loop import Log, dataset_states, reconstruction, run_loop
 
 
-def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.TaskSpace()) -> torch.Tensor:
+def sample_tasks(n: int, generator: torch.Generator, space: tt.TaskSpace = tt.TaskSpace(),
+                 edge_share: float = 0.0, edge_strip: float = 0.15) -> torch.Tensor:
     """tau ~ U(T) at theta = 0: (n, 3) [m]. Where ``space`` ends at a reach edge, r is uniform up to the
-    edge at each sampled h (the same draws as the paper's box where there is no edge)."""
+    edge at each sampled h (the same draws as the paper's box where there is no edge).
+
+    ``edge_share`` > 0 draws the first ``round(edge_share * n)`` targets from the far strip instead:
+    r uniform over the last ``edge_strip`` of [r_min, edge] at their h (the same random numbers,
+    so ``edge_share = 0`` gives the draws above)."""
     u = torch.rand(n, 2, generator=generator)
+    k = int(round(edge_share * n))
+    if k:
+        u[:k, 0] = 1.0 - edge_strip * u[:k, 0]
     r, h = space.from_unit(u[:, 0], u[:, 1])
     return torch.stack([r, torch.zeros_like(r), h], 1)
 
@@ -51,7 +62,7 @@ def trajectory_manifold_optimisation(model: dmmp.DMMP, data: trajopt.ThrowDatase
 
     def step(g: torch.Generator, k: int) -> dict:
         w_task, w_constraint = cfg.weights(k)
-        tau = sample_tasks(cfg.batch, g, model.robot.task_space).to(device)
+        tau = sample_tasks(cfg.batch, g, model.robot.task_space, cfg.edge_share, cfg.edge_strip).to(device)
         with torch.no_grad():
             z = model.flow.sample(dmmp.DMMP.condition(tau), generator=g)
         k = cfg.times
@@ -63,8 +74,13 @@ def trajectory_manifold_optimisation(model: dmmp.DMMP, data: trajopt.ThrowDatase
             offsets = (torch.arange(n, device=device) - (n - 1) / 2) * (cfg.release_spread / max(n - 1, 1))
             t = torch.cat([t, (eta_z[:, None] + offsets).clamp(0.0, T)], 1)
         d = model.decoder.at_times(z, t)
-        C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, limits, arm)  # (B, times, K)
+        C = tt.constraint_vector(d.q, d.dq, d.ddq, d.dddq, limits, arm,
+                                 compiled=cfg.compiled)  # (B, times, K)
         penalty = (torch.relu(C + cfg.constraint_offset) ** 2).sum(-1).mean()
+        if cfg.release_penalty > 0 and cfg.release_points > 0:  # the rows around the release, once more
+            near = C[:, -cfg.release_points:]  # (B, release_points, K)
+            near = (torch.relu(near + cfg.constraint_offset) ** 2).sum(-1).mean()
+            penalty = penalty + cfg.release_penalty * near
         err, _ = model.decoder.landing_error(z, d.eta, tau, arm)
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
         task = (w_task * err ** 2).mean() + w1 * jerk

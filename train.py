@@ -1,7 +1,7 @@
 """The offline pipeline of DMMP (paper Sec. II, IV): data, manifold, latent flow, TMO.
 
 Commands:
-    python train.py                                  # steps 2-4b from the shipped dataset (~73 min, 2 cores)
+    python train.py                                  # steps 2-4b from the shipped dataset (~55 min, 2 cores)
     python train.py --quick                          # tiny models, seconds (what the tests run)
     python train.py --paper                          # the paper's 1024-wide networks (hours on a CPU)
     python train.py --model mmp                      # Table I baseline: discrete AE + mixture prior
@@ -19,9 +19,13 @@ where it stopped, and the merged dataset (``trajopt.ThrowDataset``) is the same 
 (``ThrowDataset.digest``) in this process or on a cluster.
 
 Steps 2-4b write ``<out-dir>/{fit,flow,tmo,window}.pt`` (``checkpoint_io.save_checkpoint``; 4b is TMO
-continued with the release-window term, ``train_config.window_continuation``) and a training
-curve per stage (``curve_<stage>.csv`` and ``.png``); a finished stage is loaded, not rerun,
-and a stage in progress resumes from its last partial checkpoint (every 500 steps). The
+continued with the release-window term, ``train_config.window_continuation``; a robot whose task
+space ends at a reach edge, the FR3, adds ``edge.pt``, step 4c, ``train_config.edge_continuation``)
+and a training curve per stage (``curve_<stage>.csv`` and ``.png``). The latest finished stage is
+loaded (its record holds every earlier stage's settings, compared with this run's), the stages
+before it are not needed, and a stage in progress resumes from its last partial checkpoint
+(every 500 steps). Copying a final model into an empty ``--out-dir`` under its stage's name
+(``window.pt``) therefore continues it with the stages after. The
 final model is copied to ``checkpoints/dmmp.pt`` (``dmmp_<preset>.pt`` for other presets).
 The baselines (``--model mmp|mmfp``) share ``runs/baselines_<preset>``: one ``fit.pt`` (the
 discrete autoencoder, trained by whichever runs first) and ``mmp.pt`` / ``mmfp.pt``; they end in
@@ -202,16 +206,20 @@ def _stage(name: str, path: str, model: Model, preset_name: str, kinds: tuple,
                              "use another --out-dir")
         # A checkpoint older than a setting has no record of it: a missing key is not compared,
         # a missing field of a stage config is taken at its default (what the code did then).
-        defaults = {"fit": FitConfig(), "flow": FlowConfig(), "tmo": TMOConfig(), "window": TMOConfig()}
+        defaults = {"fit": FitConfig(), "flow": FlowConfig(), "tmo": TMOConfig(), "window": TMOConfig(),
+                    "edge": TMOConfig()}
         differ = []
         for k in same:
             if k not in made:
                 log(f"stage {name}: {path} predates the record of {k!r}; not compared")
                 continue
             old = made[k]
+            new = extra.get(k)
             if k in defaults and isinstance(old, dict):
-                old = {**dataclasses.asdict(defaults[k]), **old}
-            if old != extra.get(k):
+                # how a stage ran (eager or compiled) is not a setting of what it learns
+                old = {**dataclasses.asdict(defaults[k]), **old, "compiled": None}
+                new = {**new, "compiled": None} if isinstance(new, dict) else new
+            if old != new:
                 differ.append(k)
         if _sizes(loaded.cfg) != _sizes(model.cfg):
             differ.insert(0, "model sizes")
@@ -252,16 +260,24 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, description: Robo
     extra = {"preset": preset.name, "data": data_path, "n_throws": len(data), "data_digest": data.digest(),
              "seed": seed, "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow),
              "tmo": dataclasses.asdict(preset.tmo)}
-    if preset.window is not None:
-        extra["window"] = dataclasses.asdict(preset.window)
+    for name in ("window", "edge"):
+        if getattr(preset, name) is not None:
+            extra[name] = dataclasses.asdict(getattr(preset, name))
     log(f"train: preset {preset.name}, {len(data)} throws of the {description.name} from {data_path}, "
         f"into {out_dir}, device {device}")
     stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
               ("tmo", trajectory_manifold_optimisation, preset.tmo))
-    if preset.window is not None:
-        continued = functools.partial(trajectory_manifold_optimisation, stage="window")
-        stages += (("window", continued, preset.window),)
+    for name in ("window", "edge"):
+        if getattr(preset, name) is not None:
+            continued = functools.partial(trajectory_manifold_optimisation, stage=name)
+            stages += ((name, continued, getattr(preset, name)),)
+    # the latest finished stage holds the model: the ones before it are not loaded (nor needed)
+    done = [k for k, s in enumerate(stages) if os.path.exists(os.path.join(out_dir, f"{s[0]}.pt"))]
+    first = done[-1] if done else 0
     for k, (name, run, cfg) in enumerate(stages):
+        if k < first:
+            log(f"stage {name}: superseded by the finished stage {stages[first][0]}")
+            continue
         same = ("data_digest", "seed") + tuple(s[0] for s in stages[:k + 1])  # this stage and the earlier
         _stage(name, os.path.join(out_dir, f"{name}.pt"), model, preset.name, ("dmmp",),
                lambda: run(model, data, cfg, out_dir, log, seed + k, device), extra, log, same)
@@ -440,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     ap.add_argument("--model", choices=("dmmp", "mmp", "mmfp"), default="dmmp",
                     help="dmmp (steps 2-4), or a Table I baseline: mmp (mixture prior) / mmfp (flow)")
-    for stage in ("fit", "flow", "tmo", "window"):
+    for stage in ("fit", "flow", "tmo", "window", "edge"):
         ap.add_argument(f"--{stage}-steps", type=int, default=None, help=f"override the {stage} steps")
     ap.add_argument("--release-weight", type=float, default=None,
                     help="override FitConfig.release_weight: the weight of the reconstructed throws' "
@@ -496,7 +512,7 @@ def _train(args: argparse.Namespace) -> int:
     description = robots.get(args.robot)
     name = "quick" if args.quick else "paper" if args.paper else "default"
     preset = presets(description)[name]
-    for stage in ("fit", "flow", "tmo", "window"):
+    for stage in ("fit", "flow", "tmo", "window", "edge"):
         steps = getattr(args, f"{stage}_steps")
         if steps is not None:
             if steps < 1:
@@ -527,7 +543,8 @@ def _train(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"no dataset at {data}; make one with `python train.py collect{named}`")
     if args.model == "dmmp":
         run_pipeline(preset, data, out_dir, description, seed=args.seed, device=args.device)
-        last = "window.pt" if preset.window is not None else "tmo.pt"
+        last = ("edge.pt" if preset.edge is not None else "window.pt" if preset.window is not None
+                else "tmo.pt")
     else:
         run_baseline(preset, args.model, data, out_dir, description, seed=args.seed, device=args.device)
         last = f"{args.model}.pt"

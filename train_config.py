@@ -40,7 +40,7 @@ WINDOW_LIMIT_MAPS = {"panda": os.path.join("results", "window_limit_map.csv"),
 class FitConfig:
     """Step 2: the autoencoder on eq. (3)."""
 
-    steps: int = 30000  # 992 s in one whole default run on 2 idle cores (about 31 steps/s)
+    steps: int = 20000  # 30,000 took 992 s once (31 steps/s), 21 steps/s today; see docs/NOTES.md section 18
     batch: int = 128
     lr: float = 1e-3  # cosine-decayed to zero
     recon_floor: float = 0.1  # added to c(t) of eq. (3); 0 is the paper's weight
@@ -77,7 +77,7 @@ class FlowConfig:
 class TMOConfig:
     """Step 4: fine-tune the decoder on w_recon L_recon + E[J + W^T ReLU(C)^2] (eq. (6), (7))."""
 
-    steps: int = 19000  # 2,614 s in one whole default run on 2 idle cores (about 7 steps/s)
+    steps: int = 16000  # 19,000 took 2,614 s eager (about 7 steps/s); see docs/NOTES.md section 18
     batch: int = 64  # tasks tau ~ U(T), one z ~ p(z | tau) each, per step
     times: int = 32  # t ~ U[0, T] per trajectory per step (stratified)
     lr: float = 3e-4  # after a linear warm-up; 1e-3 without one wrecked the manifold in its first steps
@@ -113,6 +113,17 @@ class TMOConfig:
     # offset, everywhere.
     window_limit: tuple = ()
     window_reach: float = 0.9
+    # Step 4c: the share of each batch drawn from the far strip of the task space (the last
+    # edge_strip of [r_min, edge] at each h; tmo.sample_tasks). 0: every task uniform.
+    edge_share: float = 0.0
+    edge_strip: float = 0.15
+    # The weight of the constraint rows at the release points once more, as their own mean (0: off).
+    # In the mean over every sampled time they weigh 1 / (times + release_points) each, so a
+    # throw that lands by breaking the Cartesian cap at its release alone pays little for it.
+    release_penalty: float = 0.0
+    # Run the constraint rows (FK, RNEA, capsules and their backward) through torch.compile: the
+    # same sums, fused; eager they are thousands of small per-joint products a step.
+    compiled: bool = False
 
     def weights(self, step: int) -> tuple[float, float]:
         """(task weight, constraint weight W) at ``step`` of ``steps``."""
@@ -136,6 +147,7 @@ class Preset:
     flow: FlowConfig
     tmo: TMOConfig
     window: TMOConfig | None = None  # step 4b: TMO continued with the release-tolerance term (None: none)
+    edge: TMOConfig | None = None  # step 4c: 4b continued near the reach edge (None: none)
     # MMP's mixtures: the (components, regularisation) candidates chosen among on held-out latents
     gmm_components: tuple = GMM_COMPONENTS
     gmm_regs: tuple = GMM_REGS
@@ -152,6 +164,18 @@ def window_continuation(tmo: TMOConfig, steps: int, weight: float, limit: tuple 
                                warmup=min(100, max(1, steps // 10)), window_weight=weight, window_limit=limit)
 
 
+def edge_continuation(window: TMOConfig, steps: int, share: float = 0.5, offset: float = 0.01,
+                      release_penalty: float = 0.3) -> TMOConfig:
+    """Step 4c: ``window`` (step 4b) continued for ``steps`` steps with ``share`` of each batch drawn
+    near the reach edge (``TMOConfig.edge_share``) and the buffer inside the limits cut to ``offset``.
+    At the FR3's edge every throw needs 2.84-2.90 m/s at the TCP against its 2.91 m/s planning cap:
+    the 2 % buffer of steps 4 and 4b (2.85 m/s) leaves no throw that lands, and TMO had settled
+    0.2-0.9 % over the cap there (docs/NOTES.md section 18)."""
+    return dataclasses.replace(window, steps=steps, warmup=min(100, max(1, steps // 10)), edge_share=share,
+                               constraint_offset=offset, release_penalty=release_penalty)
+
+
+DEFAULT_EDGE_STEPS = 3000  # step 4c of a robot with a reach edge (the FR3)
 DEFAULT_WINDOW_STEPS = 1500  # step 4b of the default preset
 DEFAULT_WINDOW_WEIGHT = 1.0  # chosen on bench/window_levers.py (docs/NOTES.md section 13)
 
@@ -176,6 +200,9 @@ def presets(description: RobotDescription, log: Log = print) -> dict[str, Preset
     """quick (<= 3 min, for tests), default (<= 75 min on 2 cores), paper (the paper's sizes), for the
     robot ``description``: its W* map (:func:`window_limit_table`) bounds step 4b's window term."""
     limit = window_limit_table(description, log)
+    tmo = TMOConfig(compiled=True)
+    window = window_continuation(tmo, DEFAULT_WINDOW_STEPS, DEFAULT_WINDOW_WEIGHT, limit)
+    edged = bool(description.task_space.edge)
     small = dmmp.DMMPConfig(width=64, depth=2, time_width=32, n_bases=32, flow_width=64, flow_depth=2,
                             encoder_points=50)
     return {
@@ -184,9 +211,8 @@ def presets(description: RobotDescription, log: Log = print) -> dict[str, Preset
                         window_continuation(TMOConfig(steps=60, batch=16, times=16, recon_batch=16), 20,
                                             DEFAULT_WINDOW_WEIGHT, limit),
                         gmm_components=(1, 2), gmm_regs=(1e-2, 1e-1)),  # 4 candidates, not 24: seconds
-        "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), TMOConfig(),
-                          window_continuation(TMOConfig(), DEFAULT_WINDOW_STEPS, DEFAULT_WINDOW_WEIGHT,
-                                              limit)),
+        "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), tmo, window,
+                          edge_continuation(window, DEFAULT_EDGE_STEPS) if edged else None),
         "paper": Preset("paper", dmmp.DMMPConfig(width=1024, depth=5, time_width=512, flow_width=1024,
                                                  flow_depth=5),
                         FitConfig(steps=20000), FlowConfig(steps=20000), TMOConfig(steps=10000)),

@@ -28,6 +28,8 @@ Run:
     python plan.py --warm-up                       # once: the compiled kernels (mode aot, --serve)
     python bench/plan.py                           # eager and aot, 200 trials each, and --serve
     python bench/plan.py --trials 40 --modes eager  # quicker
+    python bench/plan.py --versus checkpoints/dmmp_fr3.pt --trials 200 --out results/plan_fr3_vs_panda.md
+                                                   # the Panda's and the FR3's calls interleaved
 Writes results/plan_timing.md (and prints it).
 """
 
@@ -122,6 +124,29 @@ def time_planner(planner, trials: int, n: int, seed: int) -> dict:
             out["kept"] += 1
             key = rp.reason.split(":")[0]
             out["reasons"][key] = out["reasons"].get(key, 0) + 1
+    return out
+
+
+def time_alternating(planners: dict, trials: int, n: int, seed: int) -> dict:
+    """``Planner.plan`` of each planner in ``planners`` (name -> planner), timed from outside and
+    interleaved call by call (the order turned every trial: A B, B A, ...), so that a drift of the
+    machine's speed falls on both alike. Each draws its targets over its own robot's space from a
+    generator of its own (the same seed). -> name -> list of wall ms (a call with no plan included)."""
+    gens = {name: torch.Generator().manual_seed(seed) for name in planners}
+    for planner in planners.values():
+        planner.warm_up()
+    out = {name: [] for name in planners}
+    names = list(planners)
+    for k in range(trials):
+        for name in (names if k % 2 == 0 else names[::-1]):
+            planner, g = planners[name], gens[name]
+            tau, _, _ = random_pair(g, planner.robot.task_space)
+            t0 = time.perf_counter()
+            try:
+                planner.plan(tau, n, generator=g)
+            except NoFeasiblePlan:
+                pass
+            out[name].append(1e3 * (time.perf_counter() - t0))
     return out
 
 
@@ -221,12 +246,17 @@ def main(argv=None) -> int:
     ap.add_argument("--memory-requests", type=int, default=0,
                     help="also a --serve run of this many requests for the memory row (e.g. 1000)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--versus", default=None, metavar="CHECKPOINT",
+                    help="instead: planning calls of --checkpoint and of this checkpoint interleaved one "
+                    "by one (aot kernels), --trials each, for a comparison no drift of the machine biases")
     ap.add_argument("--out", default=os.path.join("results", "plan_timing.md"))
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     load0 = load_average()
     print(f"bench/plan.py: load average {load0:.2f} at the start", flush=True)
+    if args.versus:
+        return versus(args, argv, load0)
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     budget = PlannerConfig().budget_ms
     lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
@@ -298,6 +328,34 @@ def main(argv=None) -> int:
                          + f"; outside the planner (request, summary, log hand-off, pipes) "
                          f"{client - sum(med.values()):.1f}; the median whole {client:.1f}")
     publish("\n".join(lines + [""] + notes + [load_note(load0, load_average())]), args.out)
+    return 0
+
+
+def versus(args: argparse.Namespace, argv: list | None, load0: float) -> int:
+    """``--versus``: the planning calls of two checkpoints (aot kernels), interleaved."""
+    planners = {}
+    for path in (args.checkpoint, args.versus):
+        model, _ = checkpoint_io.load_checkpoint(path)
+        loaded, why = kernels.load(model.robot)
+        if loaded is None:
+            raise SystemExit(f"bench/plan.py: --versus needs the aot kernels of the {model.robot.name}: "
+                             f"{why}")
+        planners[f"{model.robot.name} ({path})"] = Planner(model, PlannerConfig(), kernels=loaded)
+    if len(planners) != 2:
+        raise SystemExit("bench/plan.py: --versus needs two different checkpoints")
+    res = time_alternating(planners, args.trials, args.n, args.seed)
+    lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+             f" ({args.trials} planning calls each, interleaved one by one, n = {args.n}, "
+             f"{torch.get_num_threads()} torch threads, aot kernels). Times in ms, the call timed outside "
+             "(every float64 check tried, and calls with no plan, included).", "",
+             "| planner | p50 | p99 | max | target | calls | notes |", "|---|---|---|---|---|---|---|"]
+    for name, xs in res.items():
+        lines.append(row(name, xs, "-", ""))
+    (a, xa), (b, xb) = res.items()
+    ratio = statistics.median(xb) / statistics.median(xa)
+    lines += ["", f"median of {b.split(' ')[0]} / median of {a.split(' ')[0]}: {ratio:.3f}",
+              load_note(load0, load_average())]
+    publish("\n".join(lines), args.out)
     return 0
 
 
