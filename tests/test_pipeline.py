@@ -337,7 +337,7 @@ def test_an_fr3_quick_run_on_a_handful_of_its_throws_writes_an_fr3_checkpoint(tm
     # its stages resume for the FR3, and are refused for the Panda (naming both)
     capsys.readouterr()
     assert train.main(args) == 0
-    assert capsys.readouterr().out.count("done before, loaded") == 4
+    assert capsys.readouterr().out.count("stage window: done before, loaded") == 1
     panda = ["--quick", "--data", DATA, "--out-dir", stages, "--checkpoint", str(tmp_path / "p.pt"), *short]
     assert train.main(panda) == 2
-    assert "fit.pt was trained for the fr3; asked to plan for the panda" in capsys.readouterr().err
+    assert "window.pt was trained for the fr3; asked to plan for the panda" in capsys.readouterr().err
