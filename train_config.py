@@ -167,7 +167,8 @@ def window_continuation(tmo: TMOConfig, steps: int, weight: float, limit: tuple 
 def edge_continuation(window: TMOConfig, steps: int, share: float = 0.5, offset: float = 0.01,
                       release_penalty: float = 0.3) -> TMOConfig:
     """Step 4c: ``window`` (step 4b) continued for ``steps`` steps with ``share`` of each batch drawn
-    near the reach edge (``TMOConfig.edge_share``) and the buffer inside the limits cut to ``offset``.
+    near the reach edge (``TMOConfig.edge_share``), the buffer inside the limits cut to ``offset``, and
+    the rows at the release points weighed once more by ``release_penalty`` (``TMOConfig``).
     At the FR3's edge every throw needs 2.84-2.90 m/s at the TCP against its 2.91 m/s planning cap:
     the 2 % buffer of steps 4 and 4b (2.85 m/s) leaves no throw that lands, and TMO had settled
     0.2-0.9 % over the cap there (docs/NOTES.md section 18)."""
@@ -197,7 +198,7 @@ def window_limit_table(description: RobotDescription, log: Log = print) -> tuple
 
 
 def presets(description: RobotDescription, log: Log = print) -> dict[str, Preset]:
-    """quick (<= 3 min, for tests), default (<= 75 min on 2 cores), paper (the paper's sizes), for the
+    """quick (<= 3 min, for tests), default (<= 60 min on 2 cores), paper (the paper's sizes), for the
     robot ``description``: its W* map (:func:`window_limit_table`) bounds step 4b's window term."""
     limit = window_limit_table(description, log)
     tmo = TMOConfig(compiled=True)
