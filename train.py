@@ -1,7 +1,7 @@
 """The offline pipeline of DMMP (paper Sec. II, IV): data, manifold, latent flow, TMO.
 
 Commands:
-    python train.py                                  # steps 2-4b from the shipped dataset (~55 min, 2 cores)
+    python train.py                                  # steps 2-4b from the shipped dataset (~50 min, 2 cores)
     python train.py --quick                          # tiny models, seconds (what the tests run)
     python train.py --paper                          # the paper's 1024-wide networks (hours on a CPU)
     python train.py --model mmp                      # Table I baseline: discrete AE + mixture prior
@@ -257,20 +257,16 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, description: Robo
     os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(seed)
     model = dmmp.DMMP(preset.model, description).to(device)
-    extra = {"preset": preset.name, "data": data_path, "n_throws": len(data), "data_digest": data.digest(),
-             "seed": seed, "fit": dataclasses.asdict(preset.fit), "flow": dataclasses.asdict(preset.flow),
-             "tmo": dataclasses.asdict(preset.tmo)}
-    for name in ("window", "edge"):
-        if getattr(preset, name) is not None:
-            extra[name] = dataclasses.asdict(getattr(preset, name))
     log(f"train: preset {preset.name}, {len(data)} throws of the {description.name} from {data_path}, "
         f"into {out_dir}, device {device}")
     stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
               ("tmo", trajectory_manifold_optimisation, preset.tmo))
-    for name in ("window", "edge"):
+    for name in ("window", "edge"):  # the TMO continuations the preset has
         if getattr(preset, name) is not None:
             continued = functools.partial(trajectory_manifold_optimisation, stage=name)
             stages += ((name, continued, getattr(preset, name)),)
+    extra = {"preset": preset.name, "data": data_path, "n_throws": len(data), "data_digest": data.digest(),
+             "seed": seed, **{name: dataclasses.asdict(cfg) for name, _, cfg in stages}}
     # the latest finished stage holds the model: the ones before it are not loaded (nor needed)
     done = [k for k, s in enumerate(stages) if os.path.exists(os.path.join(out_dir, f"{s[0]}.pt"))]
     first = done[-1] if done else 0

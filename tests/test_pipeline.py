@@ -263,8 +263,7 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
                            "window_reach": 0.9, **later}, "window": later}
     # Where the default moved off the shipped model on purpose, with the measurement that allows it:
     # 20,000 fit and 16,000 TMO steps, compiled (docs/NOTES.md section 18), against the 30,000 and
-    # 19,000 eager it was trained with
-    # with; how a stage runs is not compared (train._stage does not either).
+    # 19,000 eager it was trained with; how a stage runs is not compared (train._stage does not either).
     moved = {"fit": {"steps": 30000}, "tmo": {"steps": 19000}}
     for stage in ("fit", "flow", "tmo", "window"):
         trained_with = {**added.get(stage, {}), **blob["extra"][stage], "compiled": None}
