@@ -52,6 +52,7 @@ Units rad, rad/s, m, s, N m; the timeline is the plan log's.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import importlib
 import math
@@ -70,6 +71,7 @@ import execlog
 import robot
 import robots
 import throw_task as tt
+import tracking
 from planlog import Log, LogError, read_log
 from replay_checks import CheckResult, joint_check, position_check, robot_ready_checks
 
@@ -251,6 +253,50 @@ def command_stream(
     return Stream(
         q=q, throw_start=start, throw_samples=log.q.shape[0], open_row=start + int(round(open_time * RATE))
     )
+
+
+def _controller_failures(q: np.ndarray, description: robot.RobotDescription) -> list[str]:
+    """The controller's checks of the stream ``q: (N, J)`` (velocity, acceleration, jerk by backward
+    differences, the joint range) that fail; its ends are the rest states it was built between."""
+    t = np.arange(q.shape[0]) / RATE
+    ready = robot_ready_checks(t, q, np.gradient(q, 1 / RATE, axis=0), np.zeros_like(q), description)
+    checks = [c for c in ready if c.name.startswith("controller")]
+    checks.append(position_check(q, description.limits, t, description.joint_names))
+    return describe_failures(checks)
+
+
+def with_feedforward(
+    s: Stream, tm: tracking.TrackingModel, description: robot.RobotDescription, halvings: int = 8
+) -> tuple[Stream, list[str], float, np.ndarray]:
+    """``s`` with its command corrected by the tracking model ``tm`` (``tracking.compensate``: the
+    controller then follows the plan), blended in over the first stand and out over the last.
+
+    A plan at its limits leaves the correction no room on some joint (the servo's lag is made up
+    with acceleration the robot refuses): there the correction is scaled by the largest factor in
+    [0, 1] that keeps the joint's checks (``halvings`` bisection steps), and that joint follows the
+    plan less well. Returns the stream, the checks of the final command that still fail (empty:
+    none), the largest correction [rad] and the factor per joint ``(J,)``."""
+    full = tracking.compensate(tm, s.q, description.model, taper=int(SETTLE * RATE))
+    delta = full - s.q
+    J = delta.shape[1]
+    scale = np.ones(J)
+    if _controller_failures(full, description):
+        for j in range(J):
+            def ok(f: float, j: int = j) -> bool:
+                q = s.q.copy()
+                q[:, j] += f * delta[:, j]
+                return not _controller_failures(q, description)
+
+            if ok(1.0):
+                continue
+            lo, hi = 0.0, 1.0
+            for _ in range(halvings):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+            scale[j] = lo
+    q = s.q + delta * scale
+    failed = _controller_failures(q, description)
+    return dataclasses.replace(s, q=q), failed, float(np.abs(q - s.q).max()), scale
 
 
 # --------------------------------------------------------------------------------------
@@ -674,6 +720,13 @@ def main(argv: list[str] | None = None) -> int:
         help=f"fifo: the control loop under SCHED_FIFO {CONTROL_PRIORITY} where the OS allows (else normal, "
         "and the record says why)",
     )
+    ap.add_argument(
+        "--feedforward",
+        default=None,
+        metavar="MODEL",
+        help="a tracking model of this robot's controller (tracking.py identify): send the command under "
+        "which it follows the plan, checked like the plan before any motion",
+    )
     ap.add_argument("--json", action="store_true", help="one JSON summary on stdout")
     args = ap.parse_args(argv)
 
@@ -686,6 +739,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"execute.py: {exc}", file=sys.stderr)
         return EXIT_INPUT
     description = robots.get(args.robot)
+    feedforward = None
+    if args.feedforward is not None:
+        try:
+            feedforward = tracking.load(args.feedforward, description.name)
+        except ValueError as exc:
+            print(f"execute.py: --feedforward: {exc}", file=sys.stderr)
+            return EXIT_INPUT
     if log.robot != description.name:
         msg = (
             f"{args.log} is a plan for the {log.robot}; the connected robot is the {description.name}. "
@@ -754,6 +814,24 @@ def main(argv: list[str] | None = None) -> int:
         print("execute.py: the approach breaks a limit (a bug): " + "; ".join(a_failed), file=sys.stderr)
         return EXIT_PRECHECK
     info["approach_s"] = f"{s.throw_start / RATE - SETTLE:.3f}"
+    if feedforward is not None:
+        s, ff_failed, correction, scale = with_feedforward(s, feedforward, description)
+        if ff_failed:
+            print(
+                f"execute.py: refused before any motion: with the feedforward of {args.feedforward} the "
+                f"command breaks the {description.name}'s limits (run without --feedforward, or with a "
+                "model identified on this robot):\n  " + "\n  ".join(ff_failed),
+                file=sys.stderr,
+            )
+            return EXIT_PRECHECK
+        info["feedforward"] = os.path.abspath(args.feedforward)
+        info["feedforward_max_mrad"] = f"{1e3 * correction:.3f}"
+        info["feedforward_scale"] = " ".join(f"{f:.3f}" for f in scale)
+        scaled = "" if scale.min() == 1.0 else (
+            "; scaled to stay within the limits on " + ", ".join(
+                f"{description.joint_names[j]} ({scale[j]:.2f})" for j in np.flatnonzero(scale < 1.0)))
+        say(f"feedforward {args.feedforward}: the command differs from the plan by at most "
+            f"{1e3 * correction:.1f} mrad{scaled}")
     say(
         f"{description.name} at {args.robot_ip}: approach {s.throw_start / RATE - SETTLE:.2f} s from "
         f"{np.round(q0, 3).tolist()}, then the throw ({log.t[-1]:.2f} s, release at "

@@ -4,7 +4,8 @@
 ``execute.py``). From the measured joint states alone it finds:
 
 - how the run ended (completed, or the reflex the robot named), and the cycles it lost;
-- the tracking error |q_measured - q_commanded|, its maximum (joint, time) and at the release;
+- the tracking error |q_measured - q_planned| (the plan at the cycle's stamp; under a feedforward the
+  command sent differs from it by the correction), its maximum (joint, time) and at the release;
 - the release: the instant the fingers parted, from the gripper's measured width where a gripper
   answered (``Execution.fingers_parted``), else the plan's release time; the measured state there
   is interpolated between the two cycles around it;
@@ -44,7 +45,7 @@ class ExecutionReport:
     where: str  # where the run ended (execute.py's words)
     lost_cycles: int
     cycles: int
-    tracking_max: float  # [rad] max over joints and throw cycles of |q - q_commanded|
+    tracking_max: float  # [rad] max over joints and throw cycles of |q - q_planned|
     tracking_joint: str
     tracking_time: float  # [s]
     tracking_release: float  # [rad] max over joints at the release
@@ -150,7 +151,10 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
                 planned_err,
                 False,
             )
-        track = np.abs(ex.q - ex.q_c)
+        # Against the plan at the cycle's stamp, not the command sent: under a feedforward
+        # (execute.py --feedforward) the two differ by the correction, and the plan is what must land.
+        q_plan = np.stack([np.interp(ex.t, log.t, log.q[:, k]) for k in range(log.q.shape[1])], axis=1)
+        track = np.abs(ex.q - q_plan)
         i, j = np.unravel_index(np.argmax(track), track.shape)
         parted = ex.fingers_parted()
         release, source = (
@@ -167,7 +171,7 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
             q_r, dq_r = _interp(ex.t, ex.q, release), _interp(ex.t, ex.dq, release)
             p, v = _tcp(world, model, q_r, dq_r)
             landing, err = _landing(p, v, target, model.gravity)
-            track_release = float(np.abs(q_r - _interp(ex.t, ex.q_c, release)).max())
+            track_release = float(np.abs(q_r - _interp(log.t, log.q, release)).max())
             speed = float(np.linalg.norm(v))
         else:
             landing, err, track_release, speed = None, math.inf, math.nan, None

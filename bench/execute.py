@@ -155,10 +155,12 @@ class PlanMaker:
 # --------------------------------------------------------------------------------------
 # One run on the simulator, judged
 # --------------------------------------------------------------------------------------
-def run_execute(log: str, out: str) -> tuple[int, dict, str]:
-    """``python execute.py LOG --robot-ip 127.0.0.1 --json --out OUT``: (exit code, its JSON, what it said
-    on stderr, in one line)."""
+def run_execute(log: str, out: str, feedforward: str | None = None) -> tuple[int, dict, str]:
+    """``python execute.py LOG --robot-ip 127.0.0.1 --json --out OUT [--feedforward MODEL]``: (exit code,
+    its JSON, what it said on stderr, in one line)."""
     cmd = [sys.executable, "execute.py", log, "--robot-ip", simenv.HOST, "--json", "--out", out]
+    if feedforward:
+        cmd += ["--feedforward", feedforward]
     try:
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT,
                               stdin=subprocess.DEVNULL)
@@ -196,12 +198,13 @@ def _num(x: float | None, scale: float = 1.0, digits: int = 3) -> str:
 
 
 def execute_target(name: str, target: tuple, log: str, exec_path: str, comm: bool,
-                   sim_scheduling: str) -> dict:
-    """The CSV row of one run of ``log`` on the simulator (scheduled ``sim_scheduling``)."""
+                   sim_scheduling: str, feedforward: str | None = None) -> dict:
+    """The CSV row of one run of ``log`` on the simulator (scheduled ``sim_scheduling``), with the
+    tracking model ``feedforward`` (``execute.py --feedforward``) where one is given."""
     r, h, theta = target
     row = dict.fromkeys(COLUMNS, "")
     row.update(target=name, r=r, h=h, theta=theta, plan_ok=1, comm=int(comm), load=f"{load_average():.2f}")
-    code, doc, last = run_execute(log, exec_path)
+    code, doc, last = run_execute(log, exec_path, feedforward)
     row.update({"exit": code, "outcome": doc.get("outcome", FAILED.get(code, "failed")),
                 "errors": doc.get("errors", ""), "note": "" if code == 0 else last,
                 "scheduling": f"sim {sim_scheduling}; client {doc.get('scheduling', 'unknown')}"})
@@ -352,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="franka-sim --enforce-comm-constraints: abort after 20 lost cycles, as the FCI does")
     ap.add_argument("--out", default=None, help="results prefix (default results/execute_fr3[_comm])")
     ap.add_argument("--fresh", action="store_true", help="redo the targets whose rows are in the .csv")
+    ap.add_argument("--feedforward", default=None, metavar="MODEL",
+                    help="run each throw with this tracking model (execute.py --feedforward; tracking.py)")
     args = ap.parse_args(argv)
     if args.targets < 1 or args.n < 1 or not 0 <= args.theta_max <= math.pi:
         print("bench/execute.py: --targets and --n must be >= 1, --theta-max in [0, pi]", file=sys.stderr)
@@ -376,6 +381,8 @@ def main(argv: list[str] | None = None) -> int:
                 for k, tau in enumerate(targets)]
         source = (f"{args.targets} targets uniform over the FR3's task space, theta in +-{args.theta_max:g} "
                   f"rad, seed {args.seed}, planned by {args.checkpoint} with n = {args.n}")
+    if args.feedforward:
+        source += f"; run with the feedforward of the tracking model {args.feedforward}"
     old = []
     if os.path.exists(out + ".csv") and not args.fresh:
         with open(out + ".csv", newline="") as f:
@@ -433,7 +440,8 @@ def main(argv: list[str] | None = None) -> int:
                     exec_path = os.path.join(args.workdir, f"{name}{tag}.exec.mcap")
                     if os.path.exists(exec_path):
                         os.remove(exec_path)  # never judge a record of an earlier run
-                    rows[name] = execute_target(name, target, log, exec_path, args.comm, sim.scheduling)
+                    rows[name] = execute_target(name, target, log, exec_path, args.comm, sim.scheduling,
+                                                 args.feedforward)
                     print(f"[run {k + 1}/{len(runs)}] {describe_row(rows[name])}", flush=True)
                     save()
                 load1 = load_average()

@@ -237,6 +237,30 @@ def test_the_approach_is_rest_to_rest_within_the_controllers_limits():
     assert all(c.ok for c in checks if c.name.startswith("controller")), [c for c in checks if not c.ok]
 
 
+def test_a_feedforward_keeps_the_controllers_limits_scaling_it_where_a_joint_has_no_room(fr3_plan):
+    import tracking
+
+    d = robots.FR3
+    log = planlog.read_log(fr3_plan)
+    s = execute.command_stream(log, np.array(d.ready), d)
+    J = d.dof
+    # franka-sim's servo, as identified (tracking.py): about 1/K of the torque, a 2 ms lag.
+    servo = tracking.TrackingModel("fr3", (1 / 4000.0,) * J, (2e-3,) * J, (2e-4,) * J, (0.1,) * J)
+    ff, failed, correction, scale = execute.with_feedforward(s, servo, d)
+    assert failed == [] and 1e-4 < correction < 0.03, (failed, correction)
+    assert np.all((scale > 0.2) & (scale <= 1.0)), scale  # where a joint is at its limit, a share of it
+    q = ff.q
+    t = np.arange(q.shape[0]) / 1e3
+    checks = robot_ready_checks(t, q, np.gradient(q, 1e-3, axis=0), np.zeros_like(q), d)
+    assert all(c.ok for c in checks if c.name.startswith("controller")), [c for c in checks if not c.ok]
+    assert np.abs(ff.q[0] - s.q[0]).max() < 1e-12 and np.abs(ff.q[-1] - s.q[-1]).max() < 1e-12
+    assert ff.throw_start == s.throw_start and ff.open_row == s.open_row
+    # A controller 100x as compliant would need far more than the limits leave: scaled towards none.
+    soft = tracking.TrackingModel("fr3", (1 / 40.0,) * J, (2e-3,) * J, (2e-4,) * J, (0.1,) * J)
+    _, failed, _, scale = execute.with_feedforward(s, soft, d)
+    assert failed == [] and scale[:4].max() < 0.1, scale  # the heavy joints carry the torque
+
+
 def test_the_stop_brings_a_moving_command_to_rest_within_the_limits():
     d = robots.FR3
     q, dq, ddq = np.array(d.ready), np.array([1.0, -0.8, 0.5, 1.2, -2.0, 1.5, 2.5]), np.full(7, 2.0)

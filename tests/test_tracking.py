@@ -1,0 +1,119 @@
+"""The tracking model (tracking.py) against a simulated joint-impedance servo.
+
+The servo is integrated here on its own, independently of the model's formula: the FR3's rigid-body
+dynamics (robot.mass_matrix, robot.inverse_dynamics), gravity compensated, with dry friction
+``F tanh(dq / 0.01)``, driven by ``tau = K (q_c - q) + D (dq_c - dq)`` with ``dq_c`` the backward
+difference of the command, as franka-sim's position servo does; integrated linearly implicitly at
+1 kHz (stable at these gains), so that the state answers a command one cycle later.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+import robots
+import tracking
+
+K = np.array([4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0])  # franka-sim's position gains
+D = K / 10.0
+F = np.array([1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5])  # [N m] dry friction
+H = 1e-3
+
+
+def servo(q_c: np.ndarray, model) -> np.ndarray:
+    """The measured positions ``(N, 7)`` of the servo sent ``q_c: (N, 7)`` from rest at ``q_c[0]``."""
+    q, dq = q_c[0].copy(), np.zeros(7)
+    out = np.empty_like(q_c)
+    prev = q_c[0]
+    for k in range(q_c.shape[0]):
+        out[k] = q
+        dq_c = (q_c[k] - prev) / H
+        prev = q_c[k]
+        # One batched RNEA: the mass matrix's columns (unit accelerations), the Coriolis, the gravity.
+        qs = torch.tensor(q).expand(9, 7)
+        dqs = torch.zeros(9, 7, dtype=torch.float64)
+        dqs[7] = torch.tensor(dq)
+        ddqs = torch.zeros(9, 7, dtype=torch.float64)
+        ddqs[:7] = torch.eye(7, dtype=torch.float64)
+        with torch.no_grad():
+            tau = robot.inverse_dynamics(qs, dqs, ddqs, model).numpy()
+        M = (tau[:7] - tau[8]).T
+        bias = tau[7] - tau[8] + F * np.tanh(dq / 0.01)
+        # M (dq+ - dq) / h = K (q_c - q - h dq+) + D (dq_c - dq+) - bias
+        A = M + H * np.diag(D) + H * H * np.diag(K)
+        rhs = M @ dq + H * (K * (q_c[k] - q) + D * dq_c - bias)
+        dq = np.linalg.solve(A, rhs)
+        q = q + H * dq
+    return out
+
+
+def plan(q0: np.ndarray, delta: np.ndarray, move: float = 0.6, hold: float = 0.4) -> np.ndarray:
+    """A rest-to-rest quintic from ``q0`` by ``delta`` in ``move`` s, then ``hold`` s standing: (N, 7)."""
+    s = np.clip(np.arange(int((move + hold) * 1000)) * H / move, 0.0, 1.0)[:, None]
+    return q0 + delta * s**3 * (10 - 15 * s + 6 * s**2)
+
+
+@pytest.fixture(scope="module")
+def fr3():
+    return robots.get("fr3")
+
+
+@pytest.fixture(scope="module")
+def identified(fr3):
+    """A model identified from two servo runs of moves the test below does not use."""
+    lo, hi = np.array(fr3.limits.q_min), np.array(fr3.limits.q_max)
+    mid = 0.5 * (lo + hi)
+    runs = []
+    moves = (np.array([0.5, -0.4, 0.5, 0.6, -0.6, 0.5, 0.8]),
+             np.array([-0.4, 0.5, -0.6, -0.5, 0.7, -0.6, -0.7]))
+    for delta in moves:
+        # Out and back: each joint moves both ways, so that the friction sign is not the lag's twin.
+        out = plan(mid, delta, hold=0.1)
+        q_p = np.concatenate([out, plan(out[-1], -delta, move=0.45, hold=0.3)])
+        runs.append((q_p, servo(q_p, fr3.model)))
+    return tracking.identify(runs, fr3, source="two simulated servo runs")
+
+
+def test_identified_compliance_and_time_constant_are_the_servos_gains(identified):
+    tm = identified.model
+    # The heavy joints carry the motion's torque: there the error is tau / K low-passed at D / K.
+    for j in range(4):
+        assert 1.0 / tm.compliance[j] == pytest.approx(K[j], rel=0.2), (j, tm)  # friction takes a share
+        assert tm.time_constant[j] == pytest.approx(D[j] / K[j], abs=0.03), (j, tm)
+        assert tm.r2[j] > 0.95, (j, tm.r2)
+    # The state answers a command a cycle later: a lag of one cycle.
+    assert np.allclose(tm.lag, H, rtol=0.2), tm.lag
+
+
+def test_feedforward_cancels_the_servos_tracking_error(fr3, identified):
+    lo, hi = np.array(fr3.limits.q_min), np.array(fr3.limits.q_max)
+    q_p = plan(0.5 * (lo + hi) + 0.1, np.array([0.6, 0.5, -0.5, 0.7, 0.5, -0.7, 0.6]), move=0.5)
+    q_p = np.concatenate([np.repeat(q_p[:1], 300, 0), q_p])  # standing 0.3 s first, as a stream does
+    plain = np.abs(servo(q_p, fr3.model) - q_p).max(axis=0)
+    q_c = tracking.compensate(identified.model, q_p, fr3.model, taper=300)
+    compensated = np.abs(servo(q_c, fr3.model) - q_p).max(axis=0)
+    assert plain.min() > 1e-3, plain  # the servo lags by mrad without the feedforward ...
+    assert np.all(compensated < 0.25 * plain), (plain, compensated)  # ... and at least 4x less with it
+    # The command still starts and ends where the plan does, at rest.
+    assert np.abs(q_c[0] - q_p[0]).max() < 1e-12 and np.abs(q_c[-1] - q_p[-1]).max() < 1e-12
+    assert np.abs(q_c[-1] - q_c[-2]).max() < 1e-9
+
+
+def test_predicted_error_of_a_standing_command_is_zero(fr3, identified):
+    q = np.repeat(np.array(fr3.limits.q_min)[None] * 0.5 + np.array(fr3.limits.q_max)[None] * 0.5, 50, 0)
+    assert np.abs(tracking.predicted_error(identified.model, q, fr3.model)).max() < 1e-12
+
+
+def test_a_model_of_another_robot_or_not_a_model_is_refused(tmp_path, identified):
+    path = tmp_path / "tm.json"
+    tracking.save(identified.model, path)
+    assert tracking.load(path, "fr3") == identified.model
+    with pytest.raises(ValueError, match="the fr3's tracking model; the robot here is the panda"):
+        tracking.load(path, "panda")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": 1, "robot": "fr3"}')
+    with pytest.raises(ValueError, match="not a tracking model"):
+        tracking.load(bad)
+    with pytest.raises(ValueError, match="time_constant must be positive"):
+        tracking.TrackingModel("fr3", (0.0,), (0.0,), (0.0,), (0.0,))
