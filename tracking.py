@@ -145,10 +145,25 @@ class Identification:
     predicted: np.ndarray = field(repr=False)  # (N, J) [rad] the model's
 
 
+def _huber_fit(X: np.ndarray, y: np.ndarray, iterations: int = 6) -> np.ndarray:
+    """Least squares ``X w ~ y`` (``X: (N, P)``, ``y: (N,)``) with Huber weights, iteratively reweighted:
+    a cycle the controller did not serve (a lost or late state, the servo's catch-up after it)
+    weighs as an outlier, not as a square."""
+    w, *_ = np.linalg.lstsq(X, y, rcond=None)
+    for _ in range(iterations):
+        r = y - X @ w
+        k = 1.345 * 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-15  # Huber's 95 % point
+        wt = np.minimum(1.0, k / np.maximum(np.abs(r), 1e-300))
+        sw = np.sqrt(wt)
+        w, *_ = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)
+    return w
+
+
 def identify(runs: list, description: object, source: str = "") -> Identification:
     """Fit a :class:`TrackingModel` to ``runs``: a list of ``(q_c, q)`` pairs, each ``(N_i, J)`` [rad] at
     1 kHz, the positions commanded and measured over one run that starts at rest. Per joint, for each
-    ``T`` of :data:`TIME_CONSTANTS`, least squares for ``(a, b, c)``; the ``T`` that explains most wins."""
+    ``T`` of :data:`TIME_CONSTANTS`, Huber-weighted least squares for ``(a, b, c)``; the ``T`` that
+    explains most wins."""
     if not runs:
         raise ValueError("identify needs at least one run (commanded, measured)")
     J = description.dof
@@ -169,7 +184,7 @@ def identify(runs: list, description: object, source: str = "") -> Identificatio
         for tc in TIME_CONSTANTS:
             X = np.concatenate([_features(tau[:, j:j + 1], dq[:, j:j + 1], np.array([tc]))[:, 0]
                                 for tau, dq in feats])  # (N, 3)
-            w, *_ = np.linalg.lstsq(X, y, rcond=None)
+            w = _huber_fit(X, y)
             r = y - X @ w
             score = 1.0 - float(r @ r) / var if var > 0 else 0.0
             if best is None or score > best[0]:
@@ -208,9 +223,11 @@ def load(path: str | os.PathLike, robot_name: str | None = None) -> TrackingMode
     return tm
 
 
-def runs_of(paths: list) -> tuple[list, str]:
+def runs_of(paths: list, max_lost: int = 5) -> tuple[list, str]:
     """The ``(q_c, q)`` pairs of execution logs (``execute.py``'s ``.exec.mcap``) that ran to their end,
-    over the throw, and the robot they were run on; a log that is not one is refused, naming it."""
+    over the throw on the 1 kHz grid, and the robot they were run on; a log that is not one is
+    refused, naming it. A run that lost more than ``max_lost`` cycles is left out: the host, not the
+    controller, made its error (the servo's catch-up after a starved cycle)."""
     import execlog
     from planlog import LogError, read_log
 
@@ -226,11 +243,18 @@ def runs_of(paths: list) -> tuple[list, str]:
         if robot_name not in (None, log.robot):
             raise ValueError(f"{p} ran on the {log.robot}, the logs before on the {robot_name}")
         robot_name = log.robot
-        if ex.info.get("outcome") != "completed":
+        if ex.info.get("outcome") != "completed" or int(ex.info.get("lost_cycles", 0) or 0) > max_lost:
             continue
         if ex.info.get("feedforward"):
             raise ValueError(f"{p} ran with a feedforward already; identify from runs without one")
-        runs.append((ex.q_c, ex.q))
+        # On the robot's clock a lost cycle is a gap in the stamps: back onto the 1 kHz grid.
+        t = np.arange(int(round(ex.t[-1] * RATE)) + 1) / RATE
+        t = t[t >= ex.t[0]]
+
+        def grid(x: np.ndarray) -> np.ndarray:
+            return np.stack([np.interp(t, ex.t, x[:, j]) for j in range(x.shape[1])], axis=1)
+
+        runs.append((grid(ex.q_c), grid(ex.q)))
     return runs, robot_name
 
 
@@ -241,20 +265,23 @@ def main(argv: list[str] | None = None) -> int:
     idp = sub.add_parser("identify", help="fit a tracking model to execution logs (.exec.mcap)")
     idp.add_argument("logs", nargs="+", help="execution logs of throws run without a feedforward")
     idp.add_argument("--out", required=True, help="the model's JSON file")
+    idp.add_argument("--max-lost", type=int, default=5, help="leave out runs that lost more cycles (5)")
     args = ap.parse_args(argv)
     import robots
 
     try:
-        runs, robot_name = runs_of(args.logs)
+        runs, robot_name = runs_of(args.logs, args.max_lost)
     except ValueError as exc:
         print(f"tracking.py: {exc}", file=sys.stderr)
         return 2
     if not runs:
-        print(f"tracking.py: none of the {len(args.logs)} logs ran to its end: nothing to fit",
+        print(f"tracking.py: none of the {len(args.logs)} logs ran to its end within {args.max_lost} lost "
+              "cycles: nothing to fit",
               file=sys.stderr)
         return 2
     description = robots.get(robot_name)
-    fit = identify(runs, description, source=f"{len(runs)} completed runs of {len(args.logs)} logs")
+    fit = identify(runs, description, source=f"{len(runs)} of {len(args.logs)} execution logs (completed, "
+                   f"<= {args.max_lost} lost cycles)")
     save(fit.model, args.out)
     tm = fit.model
     print(f"tracking.py: the {tm.robot}'s tracking model from {len(runs)} runs"

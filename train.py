@@ -201,6 +201,10 @@ def _stage(name: str, path: str, model: Model, preset_name: str, kinds: tuple,
     if os.path.exists(path):
         loaded, blob = checkpoint_io.load_checkpoint(path, model.robot, kinds=kinds)
         made = blob.get("extra", {})
+        if blob.get("stage", name) != name:  # e.g. a final model copied in under an earlier stage's name
+            raise ValueError(f"{path} holds the model after stage {blob['stage']!r}, not {name!r}: its "
+                             f"record would be overwritten by this run's {name!r} and later stages; copy it "
+                             f"in as {blob['stage']}.pt, or use another --out-dir")
         if made.get("preset") != preset_name:
             raise ValueError(f"{path} belongs to preset {made.get('preset')!r}, not {preset_name!r}; "
                              "use another --out-dir")

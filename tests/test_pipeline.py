@@ -4,6 +4,7 @@ its checkpoint plans."""
 
 import dataclasses
 import os
+import shutil
 
 import pytest
 import torch
@@ -54,6 +55,19 @@ def test_a_stage_trained_with_other_settings_is_refused_not_reused(quick_run, ca
     # the final stage's record holds every earlier stage's settings: the change is found there
     assert "window.pt was trained with other settings (fit differ" in err and "--out-dir" in err
     assert (out / "stages" / "fit.pt").stat().st_mtime == before  # nothing lost
+
+
+@pytest.mark.slow
+def test_a_stage_file_holding_another_stages_model_is_refused(quick_run, tmp_path, capsys):
+    out, ck = quick_run
+    stages = tmp_path / "stages"
+    stages.mkdir()
+    shutil.copy(out / "stages" / "window.pt", stages / "tmo.pt")  # the final model under an earlier name
+    assert train.main(quick_args(tmp_path, tmp_path / "x.pt")) == 2
+    err = capsys.readouterr().err
+    assert "tmo.pt holds the model after stage 'window', not 'tmo'" in err
+    assert "copy it in as window.pt" in err
+    assert not (tmp_path / "x.pt").exists()
 
 
 def _independent_keep(model, z: torch.Tensor, t: torch.Tensor, tau: torch.Tensor, tol: float) -> torch.Tensor:
