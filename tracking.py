@@ -23,8 +23,9 @@ order the servo then leaves ``q = q_p``, the plan.
 
 Usage::
 
-    python tracking.py identify runs/x/*.exec.mcap --out tracking/fr3_franka_sim.json
-    python execute.py LOG --robot-ip 127.0.0.1 --feedforward tracking/fr3_franka_sim.json
+    python tracking.py identify runs/x/*.exec.mcap --out checkpoints/tracking_fr3_franka_sim.json
+    python execute.py LOG --robot-ip 127.0.0.1 --feedforward checkpoints/tracking_fr3_franka_sim.json
+    python tracking.py plot before.exec.mcap after.exec.mcap --out tracking.png   # the error, looked at
 
 A model is the controller's, not the plan's: identify it on the arm (or simulator) it will run
 on, from throws run without it. Units rad, rad/s, N m, s; 1 kHz throughout.
@@ -258,15 +259,80 @@ def runs_of(paths: list, max_lost: int = 5) -> tuple[list, str]:
     return runs, robot_name
 
 
+def plot(paths: list, out: str, labels: list | None = None) -> str:
+    """A figure of executed throws against their plans: per log, the measured error q_plan - q of
+    each joint [mrad] and the TCP speed measured minus planned [m/s], around the release. Returns ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    import execlog
+    import robot
+    import robots
+    from planlog import read_log
+
+    fig, axes = plt.subplots(2, len(paths), figsize=(5.5 * len(paths), 6.5), squeeze=False, sharey="row")
+    for k, p in enumerate(paths):
+        log, ex = read_log(p), execlog.read_execution(p)
+        if ex is None:
+            raise ValueError(f"{p} is a plan log, not an execution log")
+        model = robots.get(log.robot).model
+        q_plan = np.stack([np.interp(ex.t, log.t, log.q[:, j]) for j in range(log.q.shape[1])], axis=1)
+        dq_plan = np.stack([np.interp(ex.t, log.t, log.dq[:, j]) for j in range(log.q.shape[1])], axis=1)
+
+        def speed(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+            J = robot.jacobian(torch.as_tensor(q), model, "tcp")[:, :3]
+            v = torch.einsum("nij,nj->ni", J, torch.as_tensor(dq))
+            return torch.linalg.vector_norm(v, dim=-1).numpy()
+
+        release = log.plans[-1].release_time
+        ax = axes[0, k]
+        for j in range(q_plan.shape[1]):
+            ax.plot(ex.t - release, 1e3 * (q_plan[:, j] - ex.q[:, j]), lw=1, label=f"joint {j + 1}")
+        ff = "with the feedforward" if ex.info.get("feedforward") else "without a feedforward"
+        ax.set_title(f"{labels[k] if labels else os.path.basename(p)}\n{ff}", fontsize=9)
+        ax.set_ylabel("q_plan - q measured [mrad]")
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax = axes[1, k]
+        ax.plot(ex.t - release, speed(ex.q, ex.dq) - speed(q_plan, dq_plan), color="tab:red", lw=1)
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_ylabel("TCP speed, measured - planned [m/s]")
+        ax.set_xlabel("time from the planned release [s]")
+        for ax in axes[:, k]:
+            ax.set_xlim(-1.0, 0.3)
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python tracking.py identify LOGS --out FILE``; returns the exit code."""
+    """``python tracking.py identify LOGS --out FILE`` or ``plot LOGS --out PNG``; the exit code."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
+    pp = sub.add_parser("plot", help="executed throws against their plans: tracking and TCP speed error")
+    pp.add_argument("logs", nargs="+", help="execution logs (.exec.mcap), one column each")
+    pp.add_argument("--out", required=True, help="the PNG")
+    pp.add_argument("--labels", nargs="*", default=None, help="a title per log")
     idp = sub.add_parser("identify", help="fit a tracking model to execution logs (.exec.mcap)")
     idp.add_argument("logs", nargs="+", help="execution logs of throws run without a feedforward")
     idp.add_argument("--out", required=True, help="the model's JSON file")
     idp.add_argument("--max-lost", type=int, default=5, help="leave out runs that lost more cycles (5)")
     args = ap.parse_args(argv)
+    if args.command == "plot":
+        if args.labels and len(args.labels) != len(args.logs):
+            print(f"tracking.py: {len(args.labels)} labels for {len(args.logs)} logs", file=sys.stderr)
+            return 2
+        try:
+            print(f"tracking.py: {plot(args.logs, args.out, args.labels)}")
+        except (OSError, ValueError) as exc:
+            print(f"tracking.py: {exc}", file=sys.stderr)
+            return 2
+        return 0
     import robots
 
     try:
