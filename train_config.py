@@ -176,7 +176,9 @@ def edge_continuation(window: TMOConfig, steps: int, share: float = 0.5, offset:
                                constraint_offset=offset, release_penalty=release_penalty)
 
 
-DEFAULT_EDGE_STEPS = 3000  # step 4c of a robot with a reach edge (the FR3)
+# step 4c of a robot with a reach edge (the FR3): 6,000 steps in one run gave the shipped FR3 model's
+# table (two rounds of 3,000) to within a kept sample per task (results/dmmp_fr3_edge6k_one_run.md)
+DEFAULT_EDGE_STEPS = 6000
 DEFAULT_WINDOW_STEPS = 1500  # step 4b of the default preset
 DEFAULT_WINDOW_WEIGHT = 1.0  # chosen on bench/window_levers.py (docs/NOTES.md section 13)
 
