@@ -117,3 +117,43 @@ def test_a_model_of_another_robot_or_not_a_model_is_refused(tmp_path, identified
         tracking.load(bad)
     with pytest.raises(ValueError, match="time_constant must be positive"):
         tracking.TrackingModel("fr3", (0.0,), (0.0,), (0.0,), (0.0,))
+
+
+def _execution(q_c: np.ndarray, q: np.ndarray, t: np.ndarray, **info) -> object:
+    import execlog
+
+    n = t.shape[0]
+    return execlog.Execution(t=t, q=q, dq=np.zeros((n, 7)), tau_J=np.zeros((n, 7)), q_d=q_c, q_c=q_c,
+                             joint_names=robots.PANDA.joint_names,
+                             info={"outcome": "completed", "cycles": str(n), **info})
+
+
+def test_execution_logs_are_read_back_onto_the_1_khz_grid_and_unfit_runs_are_left_out(far_throw_path,
+                                                                                       tmp_path):
+    import execlog
+
+    t = np.arange(400) / 1000.0
+    q_c = np.sin(np.outer(t, np.arange(1, 8)))
+    q = q_c - 1e-3
+    keep = np.ones(400, dtype=bool)
+    keep[[100, 250, 251]] = False  # three lost cycles: gaps in the robot's stamps
+    logs = {
+        "gaps": _execution(q_c[keep], q[keep], t[keep], lost_cycles="3"),
+        "lost_many": _execution(q_c, q, t, lost_cycles="40"),
+        "reflex": _execution(q_c, q, t, outcome="reflex"),
+    }
+    paths = {k: execlog.write_execution_log(far_throw_path, str(tmp_path / f"{k}.exec.mcap"), ex)
+             for k, ex in logs.items()}
+    runs, robot_name = tracking.runs_of(list(paths.values()))
+    assert robot_name == "panda" and len(runs) == 1  # the one that ran to its end, within 5 lost cycles
+    got_c, got = runs[0]
+    assert got_c.shape == (400, 7)  # the gaps filled back in, between their neighbours
+    np.testing.assert_allclose(got_c[keep], q_c[keep], atol=1e-12)
+    np.testing.assert_allclose(got_c[~keep], q_c[~keep], atol=1e-4)  # linear over 2 ms of sin(7 t)
+    np.testing.assert_allclose(got_c - got, 1e-3, atol=1e-12)
+    with pytest.raises(ValueError, match="is a plan log, not an execution log"):
+        tracking.runs_of([far_throw_path])
+    ff = execlog.write_execution_log(far_throw_path, str(tmp_path / "ff.exec.mcap"),
+                                     _execution(q_c, q, t, feedforward="/x/tm.json"))
+    with pytest.raises(ValueError, match="ran with a feedforward already"):
+        tracking.runs_of([ff])
