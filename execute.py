@@ -269,7 +269,8 @@ def with_feedforward(
     s: Stream, tm: tracking.TrackingModel, description: robot.RobotDescription, halvings: int = 8
 ) -> tuple[Stream, list[str], float, np.ndarray]:
     """``s`` with its command corrected by the tracking model ``tm`` (``tracking.compensate``: the
-    controller then follows the plan), blended in over the first stand and out over the last.
+    controller then follows the plan), blended in over the stream's first half second (the
+    approach's slow start, or the stand before the throw) and out over the final stand.
 
     A plan at its limits leaves the correction no room on some joint (the servo's lag is made up
     with acceleration the robot refuses): there the correction is scaled by the largest factor in
@@ -725,7 +726,8 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         metavar="MODEL",
         help="a tracking model of this robot's controller (tracking.py identify): send the command under "
-        "which it follows the plan, checked like the plan before any motion",
+        "which it follows the plan; that command is checked before any motion against the controller's "
+        "velocity, acceleration and jerk limits and the joint range",
     )
     ap.add_argument("--json", action="store_true", help="one JSON summary on stdout")
     args = ap.parse_args(argv)
@@ -816,7 +818,9 @@ def main(argv: list[str] | None = None) -> int:
     info["approach_s"] = f"{s.throw_start / RATE - SETTLE:.3f}"
     if feedforward is not None:
         s, ff_failed, correction, scale = with_feedforward(s, feedforward, description)
-        if ff_failed:
+        if ff_failed and args.no_precheck:  # the plan itself may break them: the robot judges
+            say("pre-check overridden (--no-precheck) for the feedforward's command: " + "; ".join(ff_failed))
+        elif ff_failed:
             print(
                 f"execute.py: refused before any motion: with the feedforward of {args.feedforward} the "
                 f"command breaks the {description.name}'s limits (run without --feedforward, or with a "

@@ -154,7 +154,8 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
         # Against the plan at the cycle's stamp, not the command sent: under a feedforward
         # (execute.py --feedforward) the two differ by the correction, and the plan is what must land.
         q_plan = np.stack([np.interp(ex.t, log.t, log.q[:, k]) for k in range(log.q.shape[1])], axis=1)
-        track = np.abs(ex.q - q_plan)
+        # A stopped run's rows after Ctrl-C carry the stop's commands, not the plan's.
+        track = np.abs(ex.q - (ex.q_c if info.get("outcome") == "stopped" else q_plan))
         i, j = np.unravel_index(np.argmax(track), track.shape)
         parted = ex.fingers_parted()
         release, source = (

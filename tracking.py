@@ -17,8 +17,8 @@ gives ``tau_j``, with gravity removed, as the robot compensates it)::
 ``a`` [rad / N m] is the servo's compliance (1 / K where the plan's inertias are the robot's),
 ``b`` [s] a lag (the command arrives a cycle late and its velocity is a backward difference),
 ``c`` [rad] the dry friction's share. :func:`identify` fits them by least squares from execution
-logs (``execute.py``'s record: the commanded and the measured positions at every cycle), with
-``T_j`` from a grid. :func:`compensate` returns the command ``q_c = q_p + e(q_p)``: to first
+logs (``execute.py``'s record: the commanded and the measured positions at every cycle of the
+throw), with ``T_j`` from a grid. :func:`compensate` returns the command ``q_c = q_p + e(q_p)``: to first
 order the servo then leaves ``q = q_p``, the plan.
 
 Usage::
@@ -153,7 +153,10 @@ def _huber_fit(X: np.ndarray, y: np.ndarray, iterations: int = 6) -> np.ndarray:
     w, *_ = np.linalg.lstsq(X, y, rcond=None)
     for _ in range(iterations):
         r = y - X @ w
-        k = 1.345 * 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-15  # Huber's 95 % point
+        # Huber's tuning for 95 % efficiency on Gaussian noise, on the residuals' robust scale (MAD);
+        # floored, so that an exact fit does not weigh every residual as an outlier
+        scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        k = 1.345 * max(scale, 1e-9 * float(np.std(y)), 1e-15)
         wt = np.minimum(1.0, k / np.maximum(np.abs(r), 1e-300))
         sw = np.sqrt(wt)
         w, *_ = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)
@@ -163,8 +166,10 @@ def _huber_fit(X: np.ndarray, y: np.ndarray, iterations: int = 6) -> np.ndarray:
 def identify(runs: list, description: object, source: str = "") -> Identification:
     """Fit a :class:`TrackingModel` to ``runs``: a list of ``(q_c, q)`` pairs, each ``(N_i, J)`` [rad] at
     1 kHz, the positions commanded and measured over one run that starts at rest. Per joint, for each
-    ``T`` of :data:`TIME_CONSTANTS`, Huber-weighted least squares for ``(a, b, c)``; the ``T`` that
-    explains most wins."""
+    ``T`` of :data:`TIME_CONSTANTS`, Huber-weighted least squares for ``(a, b, c)``; the ``T`` whose fit
+    explains most of the error's variance (``r2``, outliers included) wins. The features are the
+    command's: without a feedforward, the plan's, which is what :func:`compensate` evaluates them at
+    (the measured motion differs from it by the error, a second-order difference)."""
     if not runs:
         raise ValueError("identify needs at least one run (commanded, measured)")
     J = description.dof
@@ -187,6 +192,9 @@ def identify(runs: list, description: object, source: str = "") -> Identificatio
                                 for tau, dq in feats])  # (N, 3)
             w = _huber_fit(X, y)
             r = y - X @ w
+            # T by the plain share explained. Chosen by the Huber loss instead, T came out at franka-sim's
+            # own 0.1 s on joints 1-5, but the model predicted the release speed of 45 held-out runs
+            # worse (median error -0.009 against 0.001 m/s; docs/NOTES.md section 19).
             score = 1.0 - float(r @ r) / var if var > 0 else 0.0
             if best is None or score > best[0]:
                 best = (score, tc, w, X @ w)
@@ -244,10 +252,13 @@ def runs_of(paths: list, max_lost: int = 5) -> tuple[list, str]:
         if robot_name not in (None, log.robot):
             raise ValueError(f"{p} ran on the {log.robot}, the logs before on the {robot_name}")
         robot_name = log.robot
-        if ex.info.get("outcome") != "completed" or int(ex.info.get("lost_cycles", 0) or 0) > max_lost:
-            continue
         if ex.info.get("feedforward"):
             raise ValueError(f"{p} ran with a feedforward already; identify from runs without one")
+        # lost_cycles counts the whole stream (approach, stands, throw): a strict rule
+        if ex.info.get("outcome") != "completed" or int(ex.info.get("lost_cycles", 0) or 0) > max_lost:
+            continue
+        if ex.t.shape[0] < 3:
+            raise ValueError(f"{p}: {ex.t.shape[0]} measured cycles, too few to fit")
         # On the robot's clock a lost cycle is a gap in the stamps: back onto the 1 kHz grid.
         t = np.arange(int(round(ex.t[-1] * RATE)) + 1) / RATE
         t = t[t >= ex.t[0]]

@@ -17,7 +17,7 @@ landing is found again from the measured state at the release +-5 and +-10 ms
 
 Counted: accepted (exit 0, the throw ran to its end), aborted by a reflex (by the robot's error
 name), other failures (the pre-check refused, no connection, ...), landed (the ball released from
-the measured state lands within 4 cm). Over the accepted runs: the tracking error |q - q_commanded|
+the measured state lands within 4 cm). Over the accepted runs: the tracking error |q - q_planned|
 (max over the throw, and at the release), the measured release speed against the planned one,
 and the landing for each gripper offset; over every run, the share of lost cycles.
 
@@ -76,7 +76,7 @@ COLUMNS = ("target", "r", "h", "theta", "plan_ok", "exit", "outcome", "errors", 
            "tracking_max_mrad", "tracking_release_mrad", "release_speed_planned", "release_speed_measured",
            "landing_planned_mm", "landing_measured_mm", "tcp_peak_planned", "tcp_peak_measured",
            *(f"landed_{'m' if o < 0 else 'p' if o > 0 else ''}{abs(o)}ms" for o in OFFSETS_MS),
-           "comm", "load", "scheduling", "note")
+           "comm", "load", "scheduling", "feedforward", "note")
 FAILED = {1: "refused by the pre-check", 2: "bad input", 4: "another robot's plan", 7: "no connection",
           -1: "timed out"}  # execute.py's exit codes without a run (its docstring)
 LANDED_AT = COLUMNS[COLUMNS.index("tcp_peak_measured") + 1: COLUMNS.index("comm")]
@@ -203,7 +203,8 @@ def execute_target(name: str, target: tuple, log: str, exec_path: str, comm: boo
     tracking model ``feedforward`` (``execute.py --feedforward``) where one is given."""
     r, h, theta = target
     row = dict.fromkeys(COLUMNS, "")
-    row.update(target=name, r=r, h=h, theta=theta, plan_ok=1, comm=int(comm), load=f"{load_average():.2f}")
+    row.update(target=name, r=r, h=h, theta=theta, plan_ok=1, comm=int(comm), load=f"{load_average():.2f}",
+               feedforward=feedforward or "")
     code, doc, last = run_execute(log, exec_path, feedforward)
     row.update({"exit": code, "outcome": doc.get("outcome", FAILED.get(code, "failed")),
                 "errors": doc.get("errors", ""), "note": "" if code == 0 else last,
@@ -392,7 +393,10 @@ def main(argv: list[str] | None = None) -> int:
     if dropped:
         print(f"bench/execute.py: {len(dropped)} rows of {out}.csv are not targets of this run and are "
               f"dropped ({', '.join(dropped[:5])}{', ...' if len(dropped) > 5 else ''})", flush=True)
-    done = {row["target"]: row for row in old if row["target"] in wanted}
+    # a run with another feedforward (or none) than this one's is redone, not mixed in; a target
+    # with no plan is one either way
+    done = {row["target"]: row for row in old if row["target"] in wanted
+            and (row.get("plan_ok") == "0" or row.get("feedforward", "") == (args.feedforward or ""))}
     pending = [t for t in todo if t[0] not in done]
     if pending and simenv.port_in_use(simenv.COMMAND_PORT):
         print(f"bench/execute.py: cannot run the simulator: {simenv.busy_message(simenv.COMMAND_PORT)}",

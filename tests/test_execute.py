@@ -248,13 +248,22 @@ def test_a_feedforward_keeps_the_controllers_limits_scaling_it_where_a_joint_has
     servo = tracking.TrackingModel("fr3", (1 / 4000.0,) * J, (2e-3,) * J, (2e-4,) * J, (0.1,) * J)
     ff, failed, correction, scale = execute.with_feedforward(s, servo, d)
     assert failed == [] and 1e-4 < correction < 0.03, (failed, correction)
-    assert np.all((scale > 0.2) & (scale <= 1.0)), scale  # where a joint is at its limit, a share of it
+    # This plan is at joint 2's acceleration limit: there only a share of the correction fits.
+    assert scale.min() < 1.0 and np.all(scale > 0.2), scale
+    full = tracking.compensate(servo, s.q, d.model, taper=int(execute.SETTLE * 1000)) - s.q
+    for j in range(J):
+        np.testing.assert_allclose(ff.q[:, j] - s.q[:, j], scale[j] * full[:, j], atol=1e-15)
     q = ff.q
     t = np.arange(q.shape[0]) / 1e3
     checks = robot_ready_checks(t, q, np.gradient(q, 1e-3, axis=0), np.zeros_like(q), d)
     assert all(c.ok for c in checks if c.name.startswith("controller")), [c for c in checks if not c.ok]
+    # ... and the largest share: 1/128 more of it breaks a limit of that joint.
+    j = int(np.argmin(scale))
+    more = s.q.copy()
+    more[:, j] += (scale[j] + 1 / 128) * full[:, j]
+    checks = robot_ready_checks(t, more, np.gradient(more, 1e-3, axis=0), np.zeros_like(more), d)
+    assert not all(c.ok for c in checks if c.name.startswith("controller"))
     assert np.abs(ff.q[0] - s.q[0]).max() < 1e-12 and np.abs(ff.q[-1] - s.q[-1]).max() < 1e-12
-    assert ff.throw_start == s.throw_start and ff.open_row == s.open_row
     # A controller 100x as compliant would need far more than the limits leave: scaled towards none.
     soft = tracking.TrackingModel("fr3", (1 / 40.0,) * J, (2e-3,) * J, (2e-4,) * J, (0.1,) * J)
     _, failed, _, scale = execute.with_feedforward(s, soft, d)

@@ -100,7 +100,17 @@ def test_feedforward_cancels_the_servos_tracking_error(fr3, identified):
     assert np.abs(q_c[-1] - q_c[-2]).max() < 1e-9
 
 
-def test_predicted_error_of_a_standing_command_is_zero(fr3, identified):
+def test_the_low_pass_is_backward_euler_from_rest():
+    """Its step response against the closed form of y_n = y_(n-1) + h (1 - y_n) / T: 1 - (T / (T + h))^(n+1);
+    forward Euler, 1 - (1 - h / T)^(n+1), differs by 2 % at T = 10 h."""
+    T = np.array([0.01, 0.1])
+    y = tracking.low_pass(np.ones((50, 2)), T)
+    n = np.arange(50)[:, None]
+    np.testing.assert_allclose(y, 1.0 - (T / (T + H)) ** (n + 1), rtol=1e-12)
+    assert abs(y[9, 0] - (1.0 - (1.0 - H / T[0]) ** 10)) > 0.02
+
+
+def test_a_standing_command_predicts_no_error_the_robot_compensating_gravity(fr3, identified):
     q = np.repeat(np.array(fr3.limits.q_min)[None] * 0.5 + np.array(fr3.limits.q_max)[None] * 0.5, 50, 0)
     assert np.abs(tracking.predicted_error(identified.model, q, fr3.model)).max() < 1e-12
 
