@@ -24,6 +24,7 @@ from conftest import ROOT, independent_landing_error
 from replay_checks import robot_ready_checks
 
 FR3_CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp_fr3.pt")
+TRACKING_MODEL = os.path.join(ROOT, "checkpoints", "tracking_fr3_franka_sim.json")
 
 
 def run_execute(*args: str) -> subprocess.CompletedProcess:
@@ -63,8 +64,9 @@ def fr3_plan(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def fr3_run(franka_sim, fr3_plan):
-    """The shipped FR3 plan run once on the simulator, from wherever the simulated arm stands."""
-    res = run_execute(fr3_plan, "--robot-ip", franka_sim.host)
+    """The shipped FR3 plan run once on the simulator, from wherever the simulated arm stands, with the
+    shipped tracking model's feedforward (as the README runs it on franka-sim)."""
+    res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
     return res, fr3_plan.replace(".mcap", ".exec.mcap")
 
 
@@ -99,6 +101,12 @@ def test_a_shipped_fr3_plan_runs_to_the_end_and_lands_within_4_cm_from_its_measu
     target = np.array(log.plans[-1].target)
     error = independent_landing_error(q, dq, target, robots.FR3.model)
     assert abs(error - report.execution.landing_error) < 1e-3
+    # Under the feedforward the arm follows the plan, not the command. At the release, over 45 runs
+    # without it the servo lagged the plan by 8.6-14.3 mrad (results/execute_fr3_before_feedforward.md),
+    # over 44 with it by 4.6 mrad at most (results/execute_fr3.md).
+    assert ex.info["feedforward"] == TRACKING_MODEL and float(ex.info["feedforward_max_mrad"]) > 2.0
+    q_plan = np.array([np.interp(t_r, plan.t, plan.q[:, j]) for j in range(7)])
+    assert np.abs(q - q_plan).max() < 7e-3, np.abs(q - q_plan)
 
 
 def _with_step(src: str, out: str, step: float, joint: int, at: int) -> str:
