@@ -238,7 +238,7 @@ class Planner:
                 break
         t2 = time.perf_counter()
         reason = "" if chosen is not None else (
-            f"none of {n} candidates passed rejection sampling (none on target)" if not len(s) else
+            f"none of {n} candidates passed rejection sampling ({s.miss()})" if not len(s) else
             f"none of {n} candidates passed rejection sampling ({len(s)} on target, the "
             f"{self.config.check_points}-point rows of each broken)" if not kept else
             f"{len(kept)} of {n} candidates passed the {self.config.check_points}-point check, "

@@ -201,7 +201,7 @@ class Replanner:
         t0 = time.perf_counter()
         s = self.on_target(tau, n, g)
         if len(s) == 0:
-            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling (none on target)", n)
+            raise NoFeasiblePlan(f"none of {n} candidates passed rejection sampling ({s.miss()})", n)
         q_c = q_current.to(torch.float64).reshape(1, self.robot.dof)
         rest = Boundary(q_c, torch.zeros_like(q_c), torch.zeros_like(q_c))
         ranking = nearest_rule(s, self.sampler.t, q_c[0], self.config.lead)
@@ -261,7 +261,7 @@ class Replanner:
             cands = self.on_target(tau2, n, g, deadline)
             if len(cands) == 0:
                 return kept(f"none of {n} candidates for the new target passed rejection sampling "
-                            "(none on target)")
+                            f"({cands.miss()})")
             # the new release must come later than the gripper's lead after the switch
             ranking = nearest_rule(cands, self.sampler.t, current.q[0],
                                    max(self.config.lead, schedule.release_lead))

@@ -114,9 +114,12 @@ class RejectionSampler:
             window = (self.window_estimate(z[on], eta[on], err[on], tau, theta, psi=psi[on]) if windows
                       else None)
             t3 = time.perf_counter()
+        landed = crosses & (err < self.config.success_tol)
         return Screened(tau=tau, theta=theta, z=z[on], psi=psi[on], eta=eta[on], error=err[on],
                         window_est=window, n_sampled=n,
-                        ms={"sample": 1e3 * (t1 - t0), "screen": 1e3 * (t2 - t1), "window": 1e3 * (t3 - t2)})
+                        ms={"sample": 1e3 * (t1 - t0), "screen": 1e3 * (t2 - t1), "window": 1e3 * (t3 - t2)},
+                        nearest_error=float(err[crosses].min()) if bool(crosses.any()) else math.inf,
+                        landed_over_cap=int((landed & ~ok_release).sum()))
 
     def rows_hold(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether every constraint row holds at every check-grid time, for the candidates ``rows``

@@ -205,9 +205,19 @@ class Screened:
     ms: dict  # wall time per phase [ms]: sample, screen, window
     q: torch.Tensor | None = None  # (S, L, 7) [rad] on the check grid, joint 1 turned by theta, when
     # decoded (``RejectionSampler.with_positions``: what the nearest rule ranks by)
+    nearest_error: float = math.inf  # [m] the least landing error of all n samples (on target or not)
+    landed_over_cap: int = 0  # how many of the n landed within the tolerance but broke a Cartesian row
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
+
+    def miss(self) -> str:
+        """Why none is on target, for a person (``S == 0``)."""
+        if not math.isfinite(self.nearest_error):
+            return "none on target: no sample's ball crosses the target's height"
+        capped = (f"; {self.landed_over_cap} landed but broke the Cartesian speed cap at their release"
+                  if self.landed_over_cap else "")
+        return f"none on target: the nearest landed {100 * self.nearest_error:.1f} cm off{capped}"
 
 
 # --------------------------------------------------------------------------------------

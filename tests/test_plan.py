@@ -623,8 +623,15 @@ def test_a_lowered_acceleration_limit_in_the_panda_description_keeps_exactly_the
 
 def test_a_lowered_cartesian_limit_in_the_panda_description_leaves_no_feasible_plan(panda_model):
     crawl = pl.Planner(_with_robot(panda_model, PANDA.with_limits(v_max=1.0)))  # 1 m/s at the wrist
-    with pytest.raises(pl.NoFeasiblePlan, match="rejection sampling"):
+    with pytest.raises(pl.NoFeasiblePlan, match="rejection sampling") as info:
         crawl.plan(pl.target(1.6, 0.1), seed=0)
+    # The message says how near the samples came: the same draws under the real limit land as many.
+    real = pl.Planner(panda_model).sampler.screen(pl.target(1.6, 0.1), 100, torch.Generator().manual_seed(0))
+    slow = crawl.sampler.screen(pl.target(1.6, 0.1), 100, torch.Generator().manual_seed(0))
+    assert len(slow) == 0 and slow.landed_over_cap == len(real) + real.landed_over_cap > 50
+    assert slow.nearest_error == pytest.approx(real.nearest_error, abs=1e-9)
+    said = str(info.value)
+    assert f"{slow.landed_over_cap} landed but broke the Cartesian speed cap at their release" in said
 
 
 def test_rejection_drops_exactly_the_candidates_over_the_cartesian_cap_at_their_own_release(panda_model,
