@@ -23,7 +23,9 @@ What it does (SPEC section 7, 8, 9):
    where the OS allows it (``--scheduling``), as libfranka's own loop does on a real-time kernel.
    The gripper's open command (``Gripper.move``, which blocks) is sent at the plan's
    ``open_command_time`` by a process of its own (:func:`_gripper_main`: the bindings hold the GIL
-   while a gripper call blocks), which also polls the gripper's width.
+   while a gripper call blocks), which also polls the gripper's width. With ``--feedforward MODEL``
+   (``tracking.py``) the command is the plan corrected for the controller's tracking lag, so that
+   the arm, not the command, follows the plan (:func:`with_feedforward`; checked before any motion).
 4. **The record.** An execution log (``execlog.py``): the plan's records copied, plus
    ``/measured_joint_states`` at every cycle and ``/measured_gripper``. The plan log is never
    changed. Judge it with ``python replay.py OUT``: the measured trajectory's tracking error and
