@@ -5,8 +5,7 @@ The same command runs a log on a real FR3 and on the simulator (``python simenv.
     python execute.py runs/plan.mcap --robot-ip 127.0.0.1        # franka-sim on this machine
     python execute.py runs/plan.mcap --robot-ip 172.16.0.2       # a real FR3 (its FCI address)
     python execute.py runs/plan.mcap --robot-ip 127.0.0.1 --no-precheck   # let the robot judge
-    python execute.py runs/plan.mcap --robot-ip 127.0.0.1 \
-        --feedforward checkpoints/tracking_fr3_franka_sim.json   # the arm follows the plan, not the command
+    python execute.py runs/plan.mcap --robot-ip 127.0.0.1 --feedforward TM.json   # tracking.py's model
 
 What it does (SPEC section 7, 8, 9):
 
