@@ -142,6 +142,11 @@ def _gripper_schema() -> bytes:
     )
 
 
+def columns_at(t: np.ndarray, x: np.ndarray, at: np.ndarray | float) -> np.ndarray:
+    """``x: (N, J)`` on ``t: (N,)`` linearly interpolated at ``at`` [s]: (J,) at one time, (M, J) at (M,)."""
+    return np.stack([np.interp(at, t, x[:, j]) for j in range(x.shape[1])], axis=-1)
+
+
 def _check(ex: Execution) -> None:
     n, j = ex.q.shape if ex.q.ndim == 2 else (-1, -1)
     if ex.t.ndim != 1 or ex.t.shape[0] != n or len(ex.joint_names) != j:

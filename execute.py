@@ -258,13 +258,16 @@ def command_stream(
     )
 
 
-def _controller_failures(q: np.ndarray, description: robot.RobotDescription) -> list[str]:
+def _controller_failures(q: np.ndarray, description: robot.RobotDescription,
+                         joint_range: bool = True) -> list[str]:
     """The controller's checks of the stream ``q: (N, J)`` (velocity, acceleration, jerk by backward
-    differences, the joint range) that fail; its ends are the rest states it was built between."""
+    differences; the joint range with ``joint_range``) that fail; its ends are the rest states it
+    was built between."""
     t = np.arange(q.shape[0]) / RATE
     ready = robot_ready_checks(t, q, np.gradient(q, 1 / RATE, axis=0), np.zeros_like(q), description)
     checks = [c for c in ready if c.name.startswith("controller")]
-    checks.append(position_check(q, description.limits, t, description.joint_names))
+    if joint_range:
+        checks.append(position_check(q, description.limits, t, description.joint_names))
     return describe_failures(checks)
 
 
@@ -806,15 +809,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"execute.py: {exc}", file=sys.stderr)
         return EXIT_INPUT
-    a_checks = robot_ready_checks(
-        np.arange(s.throw_start) / RATE,
-        s.q[: s.throw_start],
-        np.gradient(s.q[: s.throw_start], 1 / RATE, axis=0),
-        np.zeros_like(s.q[: s.throw_start]),
-        description,
-    )
-    # The controller's differences of the approach (its ends are the rest states it was built between).
-    a_failed = describe_failures([c for c in a_checks if c.name.startswith("controller")])
+    # The controller's differences of the approach (between the two joint configurations it joins).
+    a_failed = _controller_failures(s.q[: s.throw_start], description, joint_range=False)
     if a_failed:
         print("execute.py: the approach breaks a limit (a bug): " + "; ".join(a_failed), file=sys.stderr)
         return EXIT_PRECHECK

@@ -108,13 +108,13 @@ class RejectionSampler:
             err, crosses = tt.task_error(q_eta, dq_eta, tau.expand(z.shape[0], 3), arm, task_space=None)
             # the Cartesian speed at the release instant, which the check grid falls between
             ok_release = tt.release_cartesian_rows(q_eta, dq_eta, self.limits, arm).amax(-1) <= 0
-            on = ok_release & crosses & (err < self.config.success_tol)
+            landed = crosses & (err < self.config.success_tol)
+            on = ok_release & landed
             check_deadline(deadline, "the window estimate")
             t2 = time.perf_counter()
             window = (self.window_estimate(z[on], eta[on], err[on], tau, theta, psi=psi[on]) if windows
                       else None)
             t3 = time.perf_counter()
-        landed = crosses & (err < self.config.success_tol)
         return Screened(tau=tau, theta=theta, z=z[on], psi=psi[on], eta=eta[on], error=err[on],
                         window_est=window, n_sampled=n,
                         ms={"sample": 1e3 * (t1 - t0), "screen": 1e3 * (t2 - t1), "window": 1e3 * (t3 - t2)},

@@ -30,7 +30,7 @@ import torch
 import ballistics
 import robot
 import spec
-from execlog import Execution
+from execlog import Execution, columns_at
 from planlog import Log
 from replay_checks import CheckResult
 from replay_world import BULLET_HAND, World
@@ -91,11 +91,6 @@ class ExecutionReport:
         return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}
 
 
-def _interp(t: np.ndarray, x: np.ndarray, at: float) -> np.ndarray:
-    """``x: (N, J)`` linearly interpolated at ``at`` [s] on ``t: (N,)``."""
-    return np.array([np.interp(at, t, x[:, j]) for j in range(x.shape[1])])
-
-
 def _tcp(world: World, model: robot.ArmModel, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     world.set_arm(q, dq)
     p, v, _ = world.point_velocity(BULLET_HAND, model.tcp_d)
@@ -125,7 +120,8 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
     world = World(gui=False, dt=1e-3, gravity=model.gravity)
     try:
         planned_p, planned_v = _tcp(
-            world, model, _interp(log.t, log.q, plan.release_time), _interp(log.t, log.dq, plan.release_time)
+            world, model, columns_at(log.t, log.q, plan.release_time),
+            columns_at(log.t, log.dq, plan.release_time)
         )
         _, planned_err = _landing(planned_p, planned_v, target, model.gravity)
         if ex.t.shape[0] == 0:
@@ -153,7 +149,7 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
             )
         # Against the plan at the cycle's stamp, not the command sent: under a feedforward
         # (execute.py --feedforward) the two differ by the correction, and the plan is what must land.
-        q_plan = np.stack([np.interp(ex.t, log.t, log.q[:, k]) for k in range(log.q.shape[1])], axis=1)
+        q_plan = columns_at(log.t, log.q, ex.t)
         # A stopped run's rows after Ctrl-C carry the stop's commands, not the plan's.
         track = np.abs(ex.q - (ex.q_c if info.get("outcome") == "stopped" else q_plan))
         i, j = np.unravel_index(np.argmax(track), track.shape)
@@ -169,10 +165,10 @@ def judge_execution(log: Log, ex: Execution, description: robot.RobotDescription
             speeds.append(np.linalg.norm(_tcp(world, model, ex.q[k], ex.dq[k])[1]))
         peak = float(max(speeds)) if speeds else math.nan
         if covered:
-            q_r, dq_r = _interp(ex.t, ex.q, release), _interp(ex.t, ex.dq, release)
+            q_r, dq_r = columns_at(ex.t, ex.q, release), columns_at(ex.t, ex.dq, release)
             p, v = _tcp(world, model, q_r, dq_r)
             landing, err = _landing(p, v, target, model.gravity)
-            track_release = float(np.abs(q_r - _interp(log.t, log.q, release)).max())
+            track_release = float(np.abs(q_r - columns_at(log.t, log.q, release)).max())
             speed = float(np.linalg.norm(v))
         else:
             landing, err, track_release, speed = None, math.inf, math.nan, None
@@ -213,7 +209,7 @@ def landing_at(log: Log, ex: Execution, description: robot.RobotDescription, t: 
     model = description.model
     world = World(gui=False, dt=1e-3, gravity=model.gravity)
     try:
-        p, v = _tcp(world, model, _interp(ex.t, ex.q, t), _interp(ex.t, ex.dq, t))
+        p, v = _tcp(world, model, columns_at(ex.t, ex.q, t), columns_at(ex.t, ex.dq, t))
     finally:
         world.close()
     return _landing(p, v, np.array(log.plans[-1].target, dtype=np.float64), model.gravity)[1]

@@ -34,6 +34,7 @@ on, from throws run without it. Units rad, rad/s, N m, s; 1 kHz throughout.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -77,10 +78,8 @@ def motion_torque(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, model: object)
     import robot
 
     qt, dqt, ddqt = (torch.as_tensor(x, dtype=torch.float64) for x in (q, dq, ddq))
-    with torch.no_grad():
-        full = robot.inverse_dynamics(qt, dqt, ddqt, model)
-        gravity = robot.inverse_dynamics(qt, torch.zeros_like(dqt), torch.zeros_like(ddqt), model)
-    return (full - gravity).numpy()
+    with torch.no_grad():  # the robot compensates gravity: the arm's RNEA without it (as robot.mass_matrix)
+        return robot.inverse_dynamics(qt, dqt, ddqt, dataclasses.replace(model, gravity=0.0)).numpy()
 
 
 def derivatives(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -262,11 +261,7 @@ def runs_of(paths: list, max_lost: int = 5) -> tuple[list, str]:
         # On the robot's clock a lost cycle is a gap in the stamps: back onto the 1 kHz grid.
         t = np.arange(int(round(ex.t[-1] * RATE)) + 1) / RATE
         t = t[t >= ex.t[0]]
-
-        def grid(x: np.ndarray) -> np.ndarray:
-            return np.stack([np.interp(t, ex.t, x[:, j]) for j in range(x.shape[1])], axis=1)
-
-        runs.append((grid(ex.q_c), grid(ex.q)))
+        runs.append((execlog.columns_at(ex.t, ex.q_c, t), execlog.columns_at(ex.t, ex.q, t)))
     return runs, robot_name
 
 
@@ -290,12 +285,10 @@ def plot(paths: list, out: str, labels: list | None = None) -> str:
         if ex is None:
             raise ValueError(f"{p} is a plan log, not an execution log")
         model = robots.get(log.robot).model
-        q_plan = np.stack([np.interp(ex.t, log.t, log.q[:, j]) for j in range(log.q.shape[1])], axis=1)
-        dq_plan = np.stack([np.interp(ex.t, log.t, log.dq[:, j]) for j in range(log.q.shape[1])], axis=1)
+        q_plan, dq_plan = execlog.columns_at(log.t, log.q, ex.t), execlog.columns_at(log.t, log.dq, ex.t)
 
         def speed(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-            J = robot.jacobian(torch.as_tensor(q), model, "tcp")[:, :3]
-            v = torch.einsum("nij,nj->ni", J, torch.as_tensor(dq))
+            v, _ = robot.tcp_velocity(torch.as_tensor(q), torch.as_tensor(dq), model)
             return torch.linalg.vector_norm(v, dim=-1).numpy()
 
         release = log.plans[-1].release_time
