@@ -57,6 +57,7 @@ class CollectConfig:
     tasks: str = "seen"  # which grid: "seen" (40 tasks) or "unseen" (27 tasks)
     first_tasks: int = 0  # only the first k tasks of the grid (0: all); for smoke tests
     curve: str = "eq2"  # trajopt.CurveConfig.form: "eq2" (the paper's) or "c2" (zero end acceleration)
+    near_edge: float = 0.0  # [m] > 0: only the tasks within this distance inside the reach edge (a supplement)
 
     @property
     def description(self) -> RobotDescription:
@@ -76,8 +77,17 @@ def task_grid(cfg: CollectConfig) -> torch.Tensor:
 def task_indices(cfg: CollectConfig) -> list[int]:
     """Indices into :func:`task_grid` of the tasks the robot's task space holds (the FR3's ends at its
     reach edge, ``RobotDescription.task_space``). A task keeps its grid index, so its seed and its unit
-    do not depend on which others are served."""
-    return torch.nonzero(cfg.description.task_space.contains(task_grid(cfg))).flatten().tolist()
+    do not depend on which others are served. With ``cfg.near_edge`` > 0, only the tasks within that
+    distance [m] inside the edge: a supplement of throws where trajectory optimisation converges least."""
+    space, tasks = cfg.description.task_space, task_grid(cfg)
+    keep = space.contains(tasks)
+    if cfg.near_edge > 0:
+        if not space.edge:
+            raise ValueError(f"near_edge {cfg.near_edge} m: the {cfg.robot}'s task space has no reach edge; "
+                             "accepted only for a robot with one (robots.py, bench/reach.py)")
+        r = torch.linalg.vector_norm(tasks[:, :2].double(), dim=1)
+        keep &= r >= space.r_edge(tasks[:, 2].double()) - cfg.near_edge
+    return torch.nonzero(keep).flatten().tolist()
 
 
 def collect_task(task_index: int, tau: torch.Tensor, cfg: CollectConfig,
@@ -118,8 +128,10 @@ def load_unit(path: str, cfg: CollectConfig) -> trajopt.ThrowDataset:
     another version of its description, or with other settings than ``cfg``."""
     unit = trajopt.ThrowDataset.load(path)
     _same_robot(path, unit, cfg.description, "resume into it")
-    # The robot is compared above; units from before it was a setting have no "robot" entry.
-    made_with = {k: v for k, v in (unit.config.get("collect") or {}).items() if k != "robot"}
+    # The robot is compared above; units from before it was a setting have no "robot" entry, and units
+    # from before a later setting (near_edge) were made at its default.
+    defaults = {f.name: f.default for f in dataclasses.fields(CollectConfig) if f.name != "robot"}
+    made_with = {**defaults, **{k: v for k, v in (unit.config.get("collect") or {}).items() if k != "robot"}}
     wanted = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "robot"}
     if made_with != wanted:
         raise ValueError(f"{path} was collected with {made_with}, not {wanted}. "

@@ -12,11 +12,17 @@ Commands:
     python train.py collect --robot fr3              # the FR3's throws, into data/throws_fr3.pt
     python train.py collect --cluster local:2        # the same on Dask: 2 worker processes here
     python train.py collect --cluster tcp://HOST:8786  # ... or on a running scheduler (cluster.py)
+    python train.py collect --robot fr3 --near-edge 0.08 --seed 1 --runs-per-task 256 --max-iters 3000 \
+        --workdir runs/collect_fr3_edge --out data/throws_fr3_edge.pt   # more throws at the reach edge
+    python train.py join data/throws_fr3.pt data/throws_fr3_edge.pt --out data/throws_fr3_joined.pt
 
 Collection works task by task (``collect.py``; ``cluster.py`` with ``--cluster``): each task is
 one unit, written to ``<workdir>/units/task_XX.pt`` as it finishes, so a killed run resumes
 where it stopped, and the merged dataset (``trajopt.ThrowDataset``) is the same bit for bit
-(``ThrowDataset.digest``) in this process or on a cluster.
+(``ThrowDataset.digest``) in this process or on a cluster. ``--near-edge M`` collects only the tasks
+within M [m] inside the robot's reach edge, where trajectory optimisation converges least; ``join``
+adds such a supplement (another ``--seed``) to a dataset (``ThrowDataset.join``: a task in both keeps
+one row, its attempts and throws summed).
 
 Steps 2-4b write ``<out-dir>/{fit,flow,tmo,window}.pt`` (``checkpoint_io.save_checkpoint``; 4b is TMO
 continued with the release-window term, ``train_config.window_continuation``; a robot whose task
@@ -418,6 +424,8 @@ def _add_collect_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--points", type=int, default=d.n_points, help="collocation points per iteration")
     ap.add_argument("--no-compile", action="store_true", help="run the constraints eagerly (no compile)")
     ap.add_argument("--tasks", choices=("seen", "unseen"), default=d.tasks)
+    ap.add_argument("--near-edge", type=float, default=d.near_edge, metavar="M",
+                    help="[m] only the tasks within M inside the robot's reach edge (0: all it holds)")
     ap.add_argument("--first-tasks", type=int, default=0, help="only the first k tasks (smoke tests)")
     ap.add_argument("--curve", choices=trajopt.CURVE_FORMS, default=d.curve,
                     help="throw curve: eq2 (the paper's eq. (2), default) or c2 (zero end acceleration too)")
@@ -428,11 +436,13 @@ def _add_collect_args(ap: argparse.ArgumentParser) -> None:
 
 
 def _collect_config(args: argparse.Namespace) -> collect.CollectConfig:
-    if args.runs_per_task < 1 or args.max_iters < 1 or args.points < 2:
-        raise SystemExit("train.py: --runs-per-task and --max-iters must be >= 1, --points >= 2")
+    if args.runs_per_task < 1 or args.max_iters < 1 or args.points < 2 or args.near_edge < 0:
+        raise SystemExit("train.py: --runs-per-task and --max-iters must be >= 1, --points >= 2, "
+                         "--near-edge >= 0")
     return collect.CollectConfig(robot=args.robot, runs_per_task=args.runs_per_task, seed=args.seed,
                                  max_iters=args.max_iters, n_points=args.points, compiled=not args.no_compile,
-                                 tasks=args.tasks, first_tasks=args.first_tasks, curve=args.curve)
+                                 tasks=args.tasks, first_tasks=args.first_tasks, curve=args.curve,
+                                 near_edge=args.near_edge)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -471,10 +481,15 @@ def main(argv: list[str] | None = None) -> int:
                                 "tcp://HOST:PORT (a running scheduler); default: in this process")
     p_collect.add_argument("--connect-timeout", type=float, default=5.0,
                            help="[s] how long to try reaching a tcp:// scheduler")
+    p_join = sub.add_parser("join", help="join datasets of one robot (a collection and its supplements)")
+    p_join.add_argument("datasets", nargs="+", help="dataset files (train.py collect's --out)")
+    p_join.add_argument("--out", required=True, help="the joined dataset file (never one of the inputs)")
     args = ap.parse_args(argv)
     try:
         if args.command is None:
             return _train(args)
+        if args.command == "join":
+            return _join(args.datasets, args.out)
         cfg = _collect_config(args)
         workdir = args.workdir or collect_workdir(cfg.robot)
         out = args.out or dataset_path(cfg.robot)
@@ -488,6 +503,23 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"train.py: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _join(paths: list[str], out: str, log: Log = print) -> int:
+    """``train.py join``: the datasets at ``paths`` joined into ``out`` (``ThrowDataset.join``)."""
+    if any(os.path.abspath(p) == os.path.abspath(out) for p in paths):
+        raise ValueError(f"--out {out} is one of the inputs; write the joined dataset to a new file")
+    parts = [trajopt.ThrowDataset.load(p) for p in paths]
+    config = dict(parts[0].config)
+    config["joined"] = [{"path": p, "digest": d.digest(), "throws": len(d), "collect": d.config.get("collect")}
+                        for p, d in zip(paths, parts)]
+    config["command"] = " ".join(["train.py", "join", *paths, "--out", out])
+    data = trajopt.ThrowDataset.join(parts, config)
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    data.save(out)
+    log(f"join: {len(data)} throws of the {data.robot} over {data.tasks.shape[0]} tasks from "
+        f"{', '.join(f'{p} ({len(d)})' for p, d in zip(paths, parts))} -> {out}, digest {data.digest()[:16]}")
     return 0
 
 

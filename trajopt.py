@@ -511,3 +511,50 @@ class ThrowDataset:
             offset += part.tasks.shape[0]
         return ThrowDataset(config=config, **{k: torch.cat(v) for k, v in fields.items()},
                             robot=parts[0].robot, robot_fingerprint=parts[0].robot_fingerprint)
+
+    @staticmethod
+    def join(datasets: list[ThrowDataset], config: dict, tol: float = 1e-6) -> ThrowDataset:
+        """Join whole datasets of one robot, version and curve (a collection and its supplements) into
+        one. A task held by several (equal within ``tol`` [m]) becomes one task: its attempts, valid
+        throws and seconds are summed, and its throws' ``run_index`` counts on past the earlier
+        datasets' attempts, so each run keeps a distinct index. A ``ValueError`` names what differs."""
+        if not datasets:
+            raise ValueError("nothing to join: no dataset given")
+        first = datasets[0]
+        for d in datasets[1:]:
+            if (d.robot, d.robot_fingerprint) != (first.robot, first.robot_fingerprint):
+                raise ValueError(f"cannot join throws of the {d.robot} (fingerprint {d.robot_fingerprint}) "
+                                 f"with the {first.robot}'s (fingerprint {first.robot_fingerprint})")
+            if d.curve != first.curve:
+                raise ValueError(f"cannot join throws on another curve: {d.curve} against {first.curve}")
+        tasks: list[torch.Tensor] = []
+        attempts: list[int] = []
+        valid: list[int] = []
+        seconds: list[float] = []
+        per_throw = {k: [] for k in _PER_THROW}
+        for d in datasets:
+            index = []
+            for k in range(d.tasks.shape[0]):
+                match = [i for i, t in enumerate(tasks) if float((t - d.tasks[k]).abs().max()) <= tol]
+                if match:
+                    i = match[0]
+                else:
+                    i = len(tasks)
+                    tasks.append(d.tasks[k])
+                    attempts.append(0)
+                    valid.append(0)
+                    seconds.append(0.0)
+                index.append((i, attempts[i]))
+                attempts[i] += int(d.attempts[k])
+                valid[i] += int(d.valid[k])
+                seconds[i] += float(d.task_seconds[k])
+            new_task = torch.tensor([index[int(k)][0] for k in d.task_index], dtype=torch.long)
+            run_offset = torch.tensor([index[int(k)][1] for k in d.task_index], dtype=torch.long)
+            for k in _PER_THROW:
+                value = getattr(d, k)
+                per_throw[k].append(new_task if k == "task_index" else
+                                    value + run_offset if k == "run_index" else value)
+        return ThrowDataset(config=config, **{k: torch.cat(v) for k, v in per_throw.items()},
+                            tasks=torch.stack(tasks), attempts=torch.tensor(attempts),
+                            valid=torch.tensor(valid), task_seconds=torch.tensor(seconds, dtype=torch.float64),
+                            robot=first.robot, robot_fingerprint=first.robot_fingerprint)

@@ -132,3 +132,65 @@ def test_an_fr3_unit_is_optimised_against_the_fr3s_limits_and_records_the_fr3():
     sat = tt.satisfaction(st.q, st.dq, st.ddq, st.dddq, lim, robots.FR3.model)
     assert "PVL" in sat.categories and bool(sat.all.all())
     assert bool((st.q[..., 5] > lim.q_min[5]).all())  # the FR3's joint 6 starts at 0.5409 + 0.02 rad
+
+
+def test_near_edge_keeps_only_the_tasks_within_that_distance_of_the_fr3s_reach_edge():
+    cfg = collect.CollectConfig(robot="fr3", near_edge=0.08)
+    tasks = collect.task_grid(cfg)
+    picked = {(round(float(torch.linalg.vector_norm(tasks[i, :2])), 3), round(float(tasks[i, 2]), 3))
+              for i in collect.task_indices(cfg)}
+    # the edge is 1.75 m at h = 0, 1.6 at 0.15, 1.5 at 0.3, linear between (robots.FR3.task_space)
+    assert picked == {(1.7, 0.0), (1.6, 0.1), (1.5, 0.2), (1.5, 0.3)}
+    every = collect.task_indices(dataclasses.replace(cfg, near_edge=0.0))
+    assert set(collect.task_indices(cfg)) < set(every) and len(every) == 23
+    with pytest.raises(ValueError, match="panda's task space has no reach edge"):
+        collect.task_indices(collect.CollectConfig(robot="panda", near_edge=0.08))
+
+
+def _synthetic(tasks: list[list[float]], throws_per_task: list[int], attempts: int, seed: int) -> trajopt.ThrowDataset:
+    g = torch.Generator().manual_seed(seed)
+    m = sum(throws_per_task)
+    task_index = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(throws_per_task))
+    run_index = torch.cat([torch.randperm(attempts, generator=g)[:k] for k in throws_per_task])
+    t = torch.tensor(tasks)
+    return trajopt.ThrowDataset(
+        q0=torch.randn(m, 7, generator=g), qT=torch.randn(m, 7, generator=g), w=torch.randn(m, 20, 7, generator=g),
+        eta=torch.rand(m, generator=g), tau=t[task_index], task_index=task_index, run_index=run_index,
+        iterations=torch.randint(1, 100, (m,), generator=g), seconds=torch.rand(m, dtype=torch.float64),
+        error=torch.rand(m), tasks=t, attempts=torch.full((len(tasks),), attempts),
+        valid=torch.tensor(throws_per_task), task_seconds=torch.rand(len(tasks), dtype=torch.float64),
+        config={"curve": dataclasses.asdict(trajopt.CurveConfig())}, robot="fr3",
+        robot_fingerprint=robots.FR3.fingerprint())
+
+
+def test_join_sums_a_shared_task_and_keeps_every_throw_with_a_distinct_run(tmp_path):
+    base = _synthetic([[1.1, 0.0, 0.0], [1.7, 0.0, 0.0]], [5, 2], attempts=8, seed=0)
+    extra = _synthetic([[1.7, 0.0, 0.0], [1.5, 0.0, 0.3]], [6, 3], attempts=10, seed=1)
+    joined = trajopt.ThrowDataset.join([base, extra], {"curve": base.config["curve"]})
+    assert len(joined) == 16 and joined.tasks.shape == (3, 3)
+    torch.testing.assert_close(joined.tasks, torch.tensor([[1.1, 0.0, 0.0], [1.7, 0.0, 0.0], [1.5, 0.0, 0.3]]))
+    assert joined.attempts.tolist() == [8, 18, 10] and joined.valid.tolist() == [5, 8, 3]
+    # every throw's tau is its task's row, and (task, run) pairs are unique: the supplement's runs count on
+    torch.testing.assert_close(joined.tasks[joined.task_index], joined.tau)
+    pairs = {(int(k), int(r)) for k, r in zip(joined.task_index, joined.run_index)}
+    assert len(pairs) == len(joined)
+    assert int(joined.run_index[joined.task_index == 1].min()) >= 0
+    assert (joined.run_index[7:13] >= 8).all()  # the supplement's throws at (1.7, 0) after the base's 8 runs
+    torch.testing.assert_close(joined.q0, torch.cat([base.q0, extra.q0]))
+    path = str(tmp_path / "joined.pt")
+    joined.save(path)
+    assert trajopt.ThrowDataset.load(path, robots.FR3).digest() == joined.digest()
+
+
+def test_join_refuses_another_robot_or_curve_and_an_output_that_is_an_input(tmp_path):
+    base = _synthetic([[1.1, 0.0, 0.0]], [2], attempts=4, seed=0)
+    panda = dataclasses.replace(base, robot="panda", robot_fingerprint=robots.PANDA.fingerprint())
+    with pytest.raises(ValueError, match="cannot join throws of the panda"):
+        trajopt.ThrowDataset.join([base, panda], {})
+    c2 = dataclasses.replace(base, config={"curve": dataclasses.asdict(trajopt.CurveConfig(form="c2"))})
+    with pytest.raises(ValueError, match="another curve"):
+        trajopt.ThrowDataset.join([base, c2], {})
+    path = str(tmp_path / "a.pt")
+    base.save(path)
+    assert train.main(["join", path, "--out", path]) == 2
+    assert trajopt.ThrowDataset.load(path).digest() == base.digest()  # nothing overwritten
