@@ -57,7 +57,7 @@ class CollectConfig:
     tasks: str = "seen"  # which grid: "seen" (40 tasks) or "unseen" (27 tasks)
     first_tasks: int = 0  # only the first k tasks of the grid (0: all); for smoke tests
     curve: str = "eq2"  # trajopt.CurveConfig.form: "eq2" (the paper's) or "c2" (zero end acceleration)
-    near_edge: float = 0.0  # [m] > 0: only the tasks within this distance inside the reach edge (a supplement)
+    near_edge: float = 0.0  # [m] > 0: only the tasks this close inside the reach edge (a supplement)
 
     @property
     def description(self) -> RobotDescription:

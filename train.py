@@ -512,8 +512,8 @@ def _join(paths: list[str], out: str, log: Log = print) -> int:
         raise ValueError(f"--out {out} is one of the inputs; write the joined dataset to a new file")
     parts = [trajopt.ThrowDataset.load(p) for p in paths]
     config = dict(parts[0].config)
-    config["joined"] = [{"path": p, "digest": d.digest(), "throws": len(d), "collect": d.config.get("collect")}
-                        for p, d in zip(paths, parts)]
+    config["joined"] = [{"path": p, "digest": d.digest(), "throws": len(d),
+                         "collect": d.config.get("collect")} for p, d in zip(paths, parts)]
     config["command"] = " ".join(["train.py", "join", *paths, "--out", out])
     data = trajopt.ThrowDataset.join(parts, config)
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)

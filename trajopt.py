@@ -556,5 +556,6 @@ class ThrowDataset:
                                     value + run_offset if k == "run_index" else value)
         return ThrowDataset(config=config, **{k: torch.cat(v) for k, v in per_throw.items()},
                             tasks=torch.stack(tasks), attempts=torch.tensor(attempts),
-                            valid=torch.tensor(valid), task_seconds=torch.tensor(seconds, dtype=torch.float64),
+                            valid=torch.tensor(valid),
+                            task_seconds=torch.tensor(seconds, dtype=torch.float64),
                             robot=first.robot, robot_fingerprint=first.robot_fingerprint)

@@ -147,14 +147,16 @@ def test_near_edge_keeps_only_the_tasks_within_that_distance_of_the_fr3s_reach_e
         collect.task_indices(collect.CollectConfig(robot="panda", near_edge=0.08))
 
 
-def _synthetic(tasks: list[list[float]], throws_per_task: list[int], attempts: int, seed: int) -> trajopt.ThrowDataset:
+def _synthetic(tasks: list[list[float]], throws_per_task: list[int], attempts: int,
+               seed: int) -> trajopt.ThrowDataset:
     g = torch.Generator().manual_seed(seed)
     m = sum(throws_per_task)
     task_index = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(throws_per_task))
     run_index = torch.cat([torch.randperm(attempts, generator=g)[:k] for k in throws_per_task])
     t = torch.tensor(tasks)
     return trajopt.ThrowDataset(
-        q0=torch.randn(m, 7, generator=g), qT=torch.randn(m, 7, generator=g), w=torch.randn(m, 20, 7, generator=g),
+        q0=torch.randn(m, 7, generator=g), qT=torch.randn(m, 7, generator=g),
+        w=torch.randn(m, 20, 7, generator=g),
         eta=torch.rand(m, generator=g), tau=t[task_index], task_index=task_index, run_index=run_index,
         iterations=torch.randint(1, 100, (m,), generator=g), seconds=torch.rand(m, dtype=torch.float64),
         error=torch.rand(m), tasks=t, attempts=torch.full((len(tasks),), attempts),
@@ -168,7 +170,8 @@ def test_join_sums_a_shared_task_and_keeps_every_throw_with_a_distinct_run(tmp_p
     extra = _synthetic([[1.7, 0.0, 0.0], [1.5, 0.0, 0.3]], [6, 3], attempts=10, seed=1)
     joined = trajopt.ThrowDataset.join([base, extra], {"curve": base.config["curve"]})
     assert len(joined) == 16 and joined.tasks.shape == (3, 3)
-    torch.testing.assert_close(joined.tasks, torch.tensor([[1.1, 0.0, 0.0], [1.7, 0.0, 0.0], [1.5, 0.0, 0.3]]))
+    expected = torch.tensor([[1.1, 0.0, 0.0], [1.7, 0.0, 0.0], [1.5, 0.0, 0.3]])
+    torch.testing.assert_close(joined.tasks, expected)
     assert joined.attempts.tolist() == [8, 18, 10] and joined.valid.tolist() == [5, 8, 3]
     # every throw's tau is its task's row, and (task, run) pairs are unique: the supplement's runs count on
     torch.testing.assert_close(joined.tasks[joined.task_index], joined.tau)
