@@ -1,8 +1,10 @@
 """Ahead-of-time compiled constraint kernels (AOTInductor packages) for the online planner.
 
-The planner's two hot loops are the constraint rows of its candidates (float32, 10,000 states
-per call) and the one float64 pass over the executed throw (5,001 states: verdict rows,
-nominal margins and torques, ``throw_task.state_report``). ``torch.compile`` makes both about
+The planner's two hot loops are the constraint rows of its candidates (10,000 states per call)
+and the pass over the executed throw (5,001 states: verdict rows, nominal margins and torques,
+``throw_task.state_report``). Both run ``report32``, the report in float32; the executed throw's
+float64 states fall back to ``report64`` where a float32 row comes within
+``planner_check.REPORT32_GUARD`` of its limit (``planner_check.ThrowCheck``). ``torch.compile`` makes both about
 4x faster, but every new process pays seconds of compilation before its first fast call. An
 AOTInductor package is that compilation done once and saved: a later process loads it in
 milliseconds (torch's C++ package loader) and runs compiled kernels from its first answer.
@@ -21,7 +23,7 @@ Each package runs the same Python functions as the eager path (``throw_task``), 
 
 Layout: one folder per robot, ``kernels/<robot name>/``: ``manifest.json`` (the robot's name and
 fingerprint, the package fingerprint it was built for, the torch version, the files),
-``rows32.pt2``, ``report64.pt2``. Units as ``throw_task``; states in the internal layout (D, N),
+``report32.pt2``, ``report64.pt2``. Units as ``throw_task``; states in the internal layout (D, N),
 D the robot's joints.
 
 Usage::
@@ -52,7 +54,7 @@ from robot import RobotDescription
 
 DEFAULT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels")
 MANIFEST = "manifest.json"
-FILES = {"rows32": "rows32.pt2", "report64": "report64.pt2"}
+FILES = {"report32": "report32.pt2", "report64": "report64.pt2"}
 _SOURCES = ("robot.py", "throw_task.py", "kernels.py")  # what the kernels are compiled from
 _REBUILD = "build them with `python plan.py --warm-up`; running eager"
 
@@ -61,27 +63,22 @@ _REBUILD = "build them with `python plan.py --warm-up`; running eager"
 class Kernels:
     """Loaded kernels of one robot, in the internal layout (every state array ``(D, N)``).
 
-    - ``rows32(qs, dqs, ddqs, dddqs)``: float32 -> ``(K, N)`` rows against the robot's solver limits;
     - ``report64(qs, dqs, ddqs, dddqs)``: float64 -> ``(rows (K, N), nominal_worst (n_cat,),
       torque (D, N), peak TCP speed ())`` (``throw_task.state_report`` against the solver and nominal
-      limits).
+      limits);
+    - ``report32``: the same in float32 (one compiled pass as cheap as the rows alone);
+    - :meth:`rows32`: its rows, ``(K, N)`` against the robot's solver limits.
     """
 
-    rows32: Callable[..., torch.Tensor]
+    report32: Callable[..., tuple]
     report64: Callable[..., tuple]
     folder: str  # the robot's package folder, ``<folder>/<robot name>``
     robot: str  # the name of the robot description they were compiled for
     robot_fingerprint: str  # its ``fingerprint()``
 
-
-class _Rows(torch.nn.Module):
-    def __init__(self, limits: robot.Limits, model: robot.ArmModel) -> None:
-        super().__init__()
-        self.limits, self.model = limits, model
-
-    def forward(self, qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor,
-                dddqs: torch.Tensor) -> torch.Tensor:
-        return tt.constraint_rows(qs, dqs, ddqs, dddqs, self.limits, self.model)
+    def rows32(self, *states: torch.Tensor) -> torch.Tensor:
+        """float32 states ``(D, N)`` each -> their rows ``(K, N)`` against the solver limits."""
+        return self.report32(*states)[0]
 
 
 class _Report(torch.nn.Module):
@@ -121,11 +118,13 @@ def _example(dtype: torch.dtype, dof: int, n: int = 64) -> tuple:
 
 
 def export(description: RobotDescription, key: str) -> torch.export.ExportedProgram:
-    """The traced program of kernel ``key`` ("rows32" or "report64") of ``description``, for any
+    """The traced program of kernel ``key`` ("report32" or "report64") of ``description``, for any
     number of states: what a build compiles (its ``.module()`` runs it uncompiled)."""
+    if key not in FILES:
+        raise ValueError(f"unknown kernel {key!r}; accepted: {', '.join(FILES)}")
     limits, model = tt.solver_limits(description), description.model
-    module, dtype = {"rows32": (_Rows(limits, model), torch.float32),
-                     "report64": (_Report(limits, description.limits, model), torch.float64)}[key]
+    module = _Report(limits, description.limits, model)
+    dtype = {"report32": torch.float32, "report64": torch.float64}[key]
     n = torch.export.Dim("N", min=2, max=10_000_000)
     robot.build_constants(model, dtype, torch.device("cpu"))  # outside the trace
     shapes = tuple({1: n} for _ in range(4))
@@ -140,7 +139,7 @@ def _build_here(description: RobotDescription, folder: str) -> dict:
     limits = tt.solver_limits(description)
     stamp = fingerprint(description)  # of the sources as the build starts
     timings = {}
-    for key in ("rows32", "report64"):
+    for key in FILES:
         t0 = time.perf_counter()
         exported = export(description, key)
         tmp = os.path.join(where, "tmp-" + FILES[key])  # aoti wants a .pt2 name
@@ -262,7 +261,7 @@ def load(description: RobotDescription | None = None,
         loaded = {k: _load_package(p) for k, p in paths.items()}
     except Exception as exc:  # a package that does not load on this machine: say so, run eager
         return None, f"the compiled kernels in {where} do not load ({type(exc).__name__}: {exc}; {_REBUILD})"
-    return Kernels(loaded["rows32"], loaded["report64"], where, description.name,
+    return Kernels(loaded["report32"], loaded["report64"], where, description.name,
                    description.fingerprint()), None
 
 

@@ -4,7 +4,10 @@ Part of the online planner (``planner.py`` is the one entry point; paper Sec. IV
 of the planner ends here: the schedule's pieces (plans and transitions, ``planner_timeline.py``)
 are evaluated in float64 on the 1 kHz control grid and checked, in one pass of FK, RNEA and
 capsules (``throw_task.state_report``), against every margined constraint row of the robot at
-every sample. A schedule that breaks one is :class:`planner_types.NoFeasiblePlan`; one that
+every sample. The pass runs in float32 over those float64 states: its rows are within 2.4e-6 of
+the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds it on extreme states), and where
+any row comes within :data:`REPORT32_GUARD` of its limit the float64 pass decides instead, so the
+verdict is the float64 one at a third of its cost. A schedule that breaks one is :class:`planner_types.NoFeasiblePlan`; one that
 holds becomes an :class:`ExecutedThrow` with the float64 predicted landing and release window of
 each of its plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key
 that constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
@@ -23,6 +26,7 @@ import dataclasses
 import math
 import time
 import types
+from typing import Callable
 
 import numpy as np
 import torch
@@ -39,6 +43,22 @@ CHECK_HISTORY = 20  # checks whose cost per state bounds the next one's (ThrowCh
 # ... at this quantile of them: their largest doubled the estimate beside another job (40 ms expected
 # for checks that took 18-22 ms), and a check that overruns its estimate overruns the budget by that
 CHECK_QUANTILE = 0.9
+# A float32 row of the check must lie this far below 0 (inside its limit) for the float32 pass to
+# decide; else the float64 pass does. 40x the largest float32 error measured (2.4e-6).
+REPORT32_GUARD = 1e-4
+
+
+def guarded_rows(kernels: object) -> Callable[..., torch.Tensor]:
+    """The margined rows of float64 states ``(D, N)`` each -> ``(K, N)`` through the robot's compiled
+    kernels, decided as :class:`ThrowCheck` decides: the float32 rows when every one lies
+    :data:`REPORT32_GUARD` inside its limit, else the float64 rows (for checks that need only
+    whether every row is <= 0, such as a transition's)."""
+
+    def rows(*states: torch.Tensor) -> torch.Tensor:
+        r32 = kernels.report32(*(x.float() for x in states))[0]
+        return r32 if float(r32.amax()) <= -REPORT32_GUARD else kernels.report64(*states)[0]
+
+    return rows
 
 
 class ExecutedThrow:
@@ -51,7 +71,8 @@ class ExecutedThrow:
       :class:`planner_types.LandingPrediction` per plan of ``schedule.plans``, float64;
     - ``effort: (L, 7)`` [N m] the rigid-body torques (RNEA, no friction) of every sample, and
       ``margins``: category -> its worst row against the nominal limits, both from the same
-      float64 pass as the verdict (``throw_task.state_report``);
+      pass as the verdict (``throw_task.state_report``; float32 over the float64 states, float64
+      where a row comes within ``REPORT32_GUARD`` of its limit);
     - ``worst_row``: the largest of the robot's margined constraint rows over every sample (<= 0);
     - ``check_ms``: the wall time of the float64 trajectory and its check; ``seeds``: the seed of
       each call that made it, in order (None for a call given a generator); ``window_margin``:
@@ -226,6 +247,23 @@ class ThrowCheck:
     def _states(schedule: Schedule) -> int:
         return int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
 
+    def _report(self, st: object) -> tuple[tt.StateReport, float, float, float]:
+        """(report, its worst margined row, ms of the float32 pass, ms of the float64 pass) of the
+        float64 states ``st``: the float32 pass, or the float64 pass too (then its report) where a
+        float32 row lies within :data:`REPORT32_GUARD` of its limit (else 0 ms)."""
+        k = self.kernels
+        states = (st.q, st.dq, st.ddq, st.dddq)
+        t0 = time.perf_counter()
+        report = tt.state_report(*(x.float() for x in states), self.limits, self.nominal, self.robot.model,
+                                 kernel=None if k is None else k.report32)
+        worst = float(report.rows.amax())
+        t1 = time.perf_counter()
+        if worst <= -REPORT32_GUARD:
+            return report, worst, 1e3 * (t1 - t0), 0.0
+        report = tt.state_report(*states, self.limits, self.nominal, self.robot.model,
+                                 kernel=None if k is None else k.report64)
+        return report, float(report.rows.amax()), 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
+
     def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None,
                 deadline: float | None = None) -> ExecutedThrow:
         """The 1 kHz float64 check of ``schedule``: an :class:`ExecutedThrow`, or
@@ -244,9 +282,7 @@ class ThrowCheck:
         st = self.plans.sample_pieces(schedule.pieces, t)
         t1 = time.perf_counter()
         # One pass: the verdict (margined rows), the nominal margins and the effort for the log.
-        report = tt.state_report(st.q, st.dq, st.ddq, st.dddq, self.limits, self.nominal, self.robot.model,
-                                 kernel=None if self.kernels is None else self.kernels.report64)
-        worst = float(report.rows.amax())
+        report, worst, ms32, ms64 = self._report(st)
         t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
@@ -257,8 +293,8 @@ class ThrowCheck:
             self._us_per_state.append(1e3 * ms / n)
         self._warm = True
         schedule = dataclasses.replace(schedule, phases={
-            **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows64": 1e3 * (t2 - t1),
-            "landing_window": 1e3 * (t3 - t2)})
+            **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows32": ms32,
+            "rows64": ms64, "landing_window": 1e3 * (t3 - t2)})
         states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
         margins = dict(zip(tt.row_layout(self.nominal).categories, report.nominal_worst.tolist()))
         return ExecutedThrow(self.robot, schedule, t.numpy(), states, report.torque.detach().cpu().numpy(),

@@ -33,6 +33,7 @@ import torch
 
 import robot
 import transitions
+from planner_check import guarded_rows
 from planner_sampling import RejectionSampler
 from planner_timeline import Piece, PlanTrajectories, Schedule
 from planner_types import (ActivePlan, Candidates, NoFeasiblePlan, PlannerConfig, Replan, Screened,
@@ -116,8 +117,9 @@ class Replanner:
         self.limits = limits
         self.robot = description
         self.config = config
-        k = sampler.kernels  # the float64 rows of the robot's margined limits, compiled, when loaded
-        self._rows64 = None if k is None else (lambda *states: k.report64(*states)[0])
+        k = sampler.kernels  # the rows of the robot's margined limits, compiled, when loaded (float32,
+        # float64 near a limit: planner_check.guarded_rows)
+        self._rows = None if k is None else guarded_rows(k)
 
     def joins(self, cands: Candidates | Screened, ranking: Ranking, current: Boundary, t_now: float,
               deadline: float | None = None, tally: Tally | None = None) -> Iterator[Join]:
@@ -159,7 +161,7 @@ class Replanner:
                 yield Join([whole], t_now + release, i, tries)
                 continue
             tr, n_tried = transitions.transition_into(current, end, self.limits, self.robot.model,
-                                                      cfg.transitions, deadline, self._rows64)
+                                                      cfg.transitions, deadline, self._rows)
             tries += n_tried
             if tr is not None:
                 t1 = t_now + tr.duration

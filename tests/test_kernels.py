@@ -28,7 +28,7 @@ def built(tmp_path_factory):
     assert manifest["fingerprint"] == kernels.fingerprint(PANDA)
     recorded = (manifest["robot"], manifest["robot_fingerprint"], manifest["rows"])
     assert recorded == ("panda", PANDA.fingerprint(), 46)
-    assert os.path.isfile(os.path.join(folder, "panda", kernels.FILES["rows32"]))
+    assert all(os.path.isfile(os.path.join(folder, "panda", f)) for f in kernels.FILES.values())
     return folder
 
 
@@ -49,6 +49,8 @@ def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(bui
         s32 = _states(n, torch.float32, n)
         want32 = tt.constraint_rows(*s32, limits, arm)
         torch.testing.assert_close(k.rows32(*s32), want32, rtol=1e-5, atol=2e-5)
+        for got, want in zip(k.report32(*s32), tt.state_report_rows(*s32, limits, nominal, arm)):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=2e-5)
         s64 = _states(n, torch.float64, n + 1)
         rows, worst, torque, peak = k.report64(*s64)
         want = tt.state_report_rows(*s64, limits, nominal, arm)
@@ -69,10 +71,10 @@ def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
     # AOTInductor path, a minute per robot, is not run twice in the suite).
     lim = tt.solver_limits(FR3)
     assert tt.row_layout(lim).n == 52 and "PVL" in tt.row_layout(lim).categories
-    rows32, report64 = (kernels.export(FR3, key).module() for key in ("rows32", "report64"))
+    report32, report64 = (kernels.export(FR3, key).module() for key in ("report32", "report64"))
     for n in (2, 501):
         s32 = _states(n, torch.float32, n, FR3.limits)
-        got = rows32(*s32)
+        got = report32(*s32)[0]
         assert got.shape == (52, n)
         torch.testing.assert_close(got, tt.constraint_rows(*s32, lim, FR3.model), rtol=1e-5, atol=2e-5)
         s64 = _states(n, torch.float64, n + 1, FR3.limits)
@@ -115,9 +117,10 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     a, b = fast.plan(tau, seed=4), slow.plan(tau, seed=4)
     assert (a.schedule.n_checked, a.schedule.n_kept) == (b.schedule.n_checked, b.schedule.n_kept)
     np.testing.assert_array_equal(a.q, b.q)  # the same candidate, decoded by the same float64 decoder
-    np.testing.assert_allclose(a.effort, b.effort, rtol=0, atol=1e-9)
-    assert a.margins == pytest.approx(dict(b.margins), abs=1e-10)
-    # a re-target joins by a Ruckig transition checked through the compiled float64 rows: the same
+    # both from the float32 pass (planner_check.REPORT32_GUARD), compiled and eager
+    np.testing.assert_allclose(a.effort, b.effort, rtol=0, atol=1e-4)
+    assert a.margins == pytest.approx(dict(b.margins), abs=1e-5)
+    # a re-target joins by a Ruckig transition checked through the compiled rows: the same
     # transition, the same switch and the same samples as the eager check
     tau2 = pl.target(1.3, 0.05, -0.4)
     at = pl.on_grid(0.5 * a.release_time)

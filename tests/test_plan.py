@@ -505,9 +505,9 @@ def test_the_float64_check_holds_every_margined_limit_by_pybullets_and_closed_fo
 
 
 def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(checked, independent, tmp_path):
-    """What the log holds is the throw's own float64 pass, and that pass is right: the effort is
-    PyBullet's inverse dynamics of the logged states, the margins each category's worst row against
-    the nominal limits as closed forms and PyBullet give them."""
+    """What the log holds is the throw's own pass (float32 over its float64 states), and that pass is
+    right: the effort is PyBullet's inverse dynamics of the logged states, the margins each
+    category's worst row against the nominal limits as closed forms and PyBullet give them."""
     import planlog
 
     throw = checked
@@ -515,8 +515,9 @@ def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(checked
     want = _worst_rows(throw, independent, PANDA.limits)
     assert set(throw.margins) == set(tt.row_layout(PANDA.limits).categories)
     for category, value in want.items():
-        # PyBullet's torques agree within 1e-4 N m, its link orientations (quaternions) within 1e-7 m
-        tol = {"JTL": 1e-4, "FLR": 1e-6}.get(category, 1e-9)
+        # PyBullet's torques agree within 1e-4 N m, its link orientations (quaternions) within 1e-7 m;
+        # the float32 pass within 1e-5 (planner_check.REPORT32_GUARD / 10)
+        tol = {"JTL": 1e-4}.get(category, 1e-5)
         assert throw.margins[category] == pytest.approx(value, abs=tol), category
     out = str(tmp_path / "m.mcap")
     logwriter.write_plan_log(out, throw, logwriter.LogSource({"model": "test"}, {}))
@@ -524,6 +525,64 @@ def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(checked
     np.testing.assert_array_equal(log.effort, throw.effort)
     assert log.plans[-1].constraint_margins == dict(throw.margins)
     assert log.robot == "panda" and log.robot_fingerprint == PANDA.fingerprint()
+
+
+def _extreme_states(n: int, description: robot.RobotDescription, dtype, seed: int) -> list:
+    """(D, N) states: configurations across the joint ranges, velocities, accelerations and jerks
+    beyond every limit."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = (torch.tensor(x, dtype=torch.float64) for x in (description.limits.q_min, description.limits.q_max))
+    q = lo + (hi - lo) * torch.rand(n, description.dof, generator=g, dtype=torch.float64)
+    rest = [(2 * torch.rand(n, description.dof, generator=g, dtype=torch.float64) - 1) * s
+            for s in (3.0, 15.0, 10000.0)]
+    return [x.T.contiguous().to(dtype) for x in (q, *rest)]
+
+
+@pytest.mark.parametrize("description", [PANDA, robots.FR3], ids=["panda", "fr3"])
+def test_the_checks_float32_pass_is_within_a_tenth_of_its_guard_of_the_float64_pass(description, checked):
+    """The float32 pass decides a throw only when its worst row lies REPORT32_GUARD inside the limit;
+    that is sound because its rows, nominal worsts and peak TCP speed stay within a tenth of the
+    guard of the float64 pass's, on states across the joint ranges and beyond every rate limit,
+    and on a shipped throw's own 1 kHz samples."""
+    import planner_check
+
+    lim, nominal, arm = tt.solver_limits(description), description.limits, description.model
+    cases = [_extreme_states(4000, description, torch.float64, seed) for seed in (0, 1)]
+    if description is PANDA:
+        cases.append([torch.from_numpy(np.ascontiguousarray(x.T)) for x in
+                      (checked.q, checked.dq, checked.ddq, checked.dddq)])
+    bound = planner_check.REPORT32_GUARD / 10
+    for s64 in cases:
+        want = tt.state_report_rows(*s64, lim, nominal, arm)
+        got = tt.state_report_rows(*(x.float() for x in s64), lim, nominal, arm)
+        assert got[0].dtype == torch.float32
+        assert float((got[0].double() - want[0]).abs().max()) < bound
+        assert float((got[1].double() - want[1]).abs().max()) < bound
+        assert abs(float(got[3]) - float(want[3])) < bound
+        # torques within 1e-3 N m (0.0012 % of the smallest torque limit, 12 N m)
+        assert float((got[2].double() - want[2]).abs().max()) < 1e-3
+
+
+def test_a_throw_within_the_guard_of_a_limit_is_decided_by_the_float64_pass(planner, monkeypatch):
+    """With the guard wider than the throw's distance to its limit the float64 pass runs and its
+    effort is float64 RNEA exactly; with the default guard the float32 pass decides, and its
+    effort is RNEA to float32 precision."""
+    import planner_check
+
+    tau = pl.target(1.3, 0.0)
+    fast = planner.plan(tau, seed=1)
+    assert fast.worst_row < -planner_check.REPORT32_GUARD
+    assert fast.schedule.phases["rows64"] == 0.0 and fast.schedule.phases["rows32"] > 0
+    monkeypatch.setattr(planner_check, "REPORT32_GUARD", 1.0)  # every throw is within 1.0 of a limit
+    exact = planner.plan(tau, seed=1)
+    assert exact.schedule.phases["rows64"] > 0
+    np.testing.assert_array_equal(exact.q, fast.q)
+    ref = robot.inverse_dynamics(*(torch.from_numpy(x.copy()) for x in (exact.q, exact.dq, exact.ddq)),
+                                 PANDA.model).numpy()
+    np.testing.assert_allclose(exact.effort, ref, rtol=0, atol=1e-9)
+    gap = float(np.abs(fast.effort - ref).max())
+    assert 0 < gap < 1e-3
+    assert exact.worst_row == pytest.approx(fast.worst_row, abs=planner_check.REPORT32_GUARD / 10)
 
 
 def test_the_summary_says_the_robot_and_whether_its_stock_arm_accepts_the_throw(checked):
@@ -667,7 +726,7 @@ def _fake_kernels(name: str, fingerprint: str) -> kernels.Kernels:
     def unused(*_):
         raise AssertionError("kernels of another robot must not run")
 
-    return kernels.Kernels(rows32=unused, report64=unused, folder="kernels/" + name, robot=name,
+    return kernels.Kernels(report32=unused, report64=unused, folder="kernels/" + name, robot=name,
                            robot_fingerprint=fingerprint)
 
 
