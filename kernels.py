@@ -2,10 +2,10 @@
 
 The planner's two hot loops are the constraint rows of its candidates (10,000 states per call)
 and the pass over the executed throw (5,001 states: verdict rows, nominal margins and torques,
-``throw_task.state_report``). Both run ``report32``, the report in float32; the executed throw's
-float64 states fall back to ``report64`` where a float32 row comes within
-``planner_check.REPORT32_GUARD`` of its limit (``planner_check.ThrowCheck``). ``torch.compile`` makes both about
-4x faster, but every new process pays seconds of compilation before its first fast call. An
+``throw_task.state_report``). Both run ``report32``, the report in float32; the executed
+throw's float64 states fall back to ``report64`` where a float32 row comes within
+``planner_check.REPORT32_GUARD`` of its limit (``planner_check.ThrowCheck``). ``torch.compile``
+makes both about 4x faster, but every new process pays seconds of compilation before its first fast call. An
 AOTInductor package is that compilation done once and saved: a later process loads it in
 milliseconds (torch's C++ package loader) and runs compiled kernels from its first answer.
 

@@ -23,8 +23,8 @@ built for another robot. What it does, in the paper's terms (DMMFP + TMO + RS), 
   as checking every candidate first, which ``exhaustive=True`` does for the benchmarks' counts);
 - the float64 check (``planner_check.py``): the trajectory a robot is sent, on the 1 kHz control
   grid in float64, checked against every margined row at every sample (its rows in float32, in
-  float64 where one comes within ``planner_check.REPORT32_GUARD`` of its limit), with the float64 landing and the
-  release window of each of its plans; the only maker of an :class:`ExecutedThrow`;
+  float64 where one comes within ``planner_check.REPORT32_GUARD`` of its limit), with the float64
+  landing and the release window of each of its plans; the only maker of an :class:`ExecutedThrow`;
 - re-planning (``planner_replan.py``): with ``q_current`` (the robot at rest there) the paper's
   nearest rule, (i*, t*) = argmin_{i, t < eta_i} |q_c - q_i(t)|, joined by a Ruckig transition;
   :meth:`Planner.retarget` switches to a plan for a new target under a time budget that covers

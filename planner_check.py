@@ -5,10 +5,10 @@ of the planner ends here: the schedule's pieces (plans and transitions, ``planne
 are evaluated in float64 on the 1 kHz control grid and checked, in one pass of FK, RNEA and
 capsules (``throw_task.state_report``), against every margined constraint row of the robot at
 every sample. The pass runs in float32 over those float64 states: its rows are within 2.4e-6 of
-the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds it on extreme states), and where
-any row comes within :data:`REPORT32_GUARD` of its limit the float64 pass decides instead, so the
-verdict is the float64 one at a third of its cost. A schedule that breaks one is :class:`planner_types.NoFeasiblePlan`; one that
-holds becomes an :class:`ExecutedThrow` with the float64 predicted landing and release window of
+the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds them on extreme
+states), and where any row comes within :data:`REPORT32_GUARD` of its limit the float64 pass
+decides instead, so the verdict is the float64 one at a third of its cost. A schedule that
+breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an :class:`ExecutedThrow` with the float64 predicted landing and release window of
 each of its plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key
 that constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
 

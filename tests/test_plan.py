@@ -531,7 +531,8 @@ def _extreme_states(n: int, description: robot.RobotDescription, dtype, seed: in
     """(D, N) states: configurations across the joint ranges, velocities, accelerations and jerks
     beyond every limit."""
     g = torch.Generator().manual_seed(seed)
-    lo, hi = (torch.tensor(x, dtype=torch.float64) for x in (description.limits.q_min, description.limits.q_max))
+    lo, hi = (torch.tensor(x, dtype=torch.float64)
+              for x in (description.limits.q_min, description.limits.q_max))
     q = lo + (hi - lo) * torch.rand(n, description.dof, generator=g, dtype=torch.float64)
     rest = [(2 * torch.rand(n, description.dof, generator=g, dtype=torch.float64) - 1) * s
             for s in (3.0, 15.0, 10000.0)]
