@@ -8,8 +8,8 @@ every sample. The pass runs in float32 over those float64 states: its rows are w
 the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds them on extreme
 states), and where any row comes within :data:`REPORT32_GUARD` of its limit the float64 pass
 decides instead, so the verdict is the float64 one at a third of its cost. A schedule that
-breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an :class:`ExecutedThrow` with the float64 predicted landing and release window of
-each of its plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key
+breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an
+:class:`ExecutedThrow` with the float64 predicted landing and release window of each of its plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key
 that constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
 
 The throw also says whether the robot's stock arm would accept it: the peak TCP speed over its
