@@ -9,8 +9,9 @@ the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds th
 states), and where any row comes within :data:`REPORT32_GUARD` of its limit the float64 pass
 decides instead, so the verdict is the float64 one at a third of its cost. A schedule that
 breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an
-:class:`ExecutedThrow` with the float64 predicted landing and release window of each of its plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key
-that constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
+:class:`ExecutedThrow` with the float64 predicted landing and release window of each of its
+plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key that
+constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
 
 The throw also says whether the robot's stock arm would accept it: the peak TCP speed over its
 float64 1 kHz samples against ``RobotDescription.stock_tcp_speed`` (the stock Panda's controller
