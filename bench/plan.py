@@ -28,6 +28,7 @@ Run:
     python plan.py --warm-up                       # once: the compiled kernels (mode aot, --serve)
     python bench/plan.py                           # eager and aot, 200 trials each, and --serve
     python bench/plan.py --trials 40 --modes eager  # quicker
+    python bench/plan.py --modes aot --budget-ms 50 --serve-requests 0   # re-targets under another budget
     python bench/plan.py --versus checkpoints/dmmp_fr3.pt --trials 200 --out results/plan_fr3_vs_panda.md
                                                    # the Panda's and the FR3's calls interleaved
 Writes results/plan_timing.md (and prints it).
@@ -36,6 +37,7 @@ Writes results/plan_timing.md (and prints it).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -246,6 +248,9 @@ def main(argv=None) -> int:
     ap.add_argument("--memory-requests", type=int, default=0,
                     help="also a --serve run of this many requests for the memory row (e.g. 1000)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--budget-ms", type=float, default=None,
+                    help="[ms] the re-targets' budget (PlannerConfig.budget_ms; default its default; "
+                    "not the --serve row's)")
     ap.add_argument("--versus", default=None, metavar="CHECKPOINT",
                     help="instead: planning calls of --checkpoint and of this checkpoint interleaved one "
                     "by one (aot kernels), --trials each, for a comparison no drift of the machine biases")
@@ -258,7 +263,10 @@ def main(argv=None) -> int:
     if args.versus:
         return versus(args, argv, load0)
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
-    budget = PlannerConfig().budget_ms
+    if args.budget_ms is not None and not args.budget_ms > 0:
+        raise SystemExit(f"bench/plan.py: --budget-ms must be > 0 [ms], got {args.budget_ms}")
+    config = PlannerConfig() if args.budget_ms is None else PlannerConfig(budget_ms=args.budget_ms)
+    budget = config.budget_ms
     lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
              f" ({args.trials} trials per mode, n = {args.n}, {torch.get_num_threads()} torch threads, "
              f"checkpoint {args.checkpoint}, re-targeting budget {budget:g} ms). Times in ms.", "",
@@ -272,7 +280,7 @@ def main(argv=None) -> int:
             loaded, why = kernels.load(model.robot)
             if loaded is None:  # asked for compiled kernels: a run that falls back to eager is no answer
                 raise SystemExit(f"bench/plan.py: mode aot: {why}")
-        planner = Planner(model, PlannerConfig(compiled=mode == "compiled"), kernels=loaded)
+        planner = Planner(model, dataclasses.replace(config, compiled=mode == "compiled"), kernels=loaded)
         if planner.kernel_names()["rejection_check"] != mode:
             raise SystemExit(f"bench/plan.py: mode {mode} asked for, but the planner runs "
                              f"{planner.kernel_names()}")
