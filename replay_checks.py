@@ -61,9 +61,11 @@ class ReplayConfig:
     # its limit is not the derivative of the logged signal.
     fd_fraction: float = 0.01
     # PyBullet's Featherstone ID on robot.urdf_text (10 significant digits) against the
-    # logged RNEA: 3e-10 to 1.3e-9 N m measured on dataset throws; 1e-6 leaves room for the
-    # rounding of the URDF; a wrong inertial or a stale effort column is off by far more.
-    torque_agreement: float = 1e-6  # [N m]
+    # logged RNEA: 3e-10 to 1.3e-9 N m measured on dataset throws in float64. The planner logs
+    # the RNEA of its check's float32 pass over the float64 states (planner_check), within
+    # 3e-5 N m of float64's; 1e-4 leaves room for both. A wrong inertial or a stale effort
+    # column is off by far more (N m).
+    torque_agreement: float = 1e-4  # [N m]
     # The plan's release state against PyBullet's TCP at the logged release time (measured
     # 1e-8 m, 1e-7 m/s; the tolerances admit a float32 planner).
     release_position_tol: float = 1e-3  # [m]
