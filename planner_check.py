@@ -6,8 +6,8 @@ are evaluated in float64 on the 1 kHz control grid and checked, in one pass of F
 capsules (``throw_task.state_report``), against every margined constraint row of the robot at
 every sample. The pass runs in float32 over those float64 states: its rows are within 2.4e-6 of
 the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds them on extreme
-states), and where any row comes within :data:`REPORT32_GUARD` of its limit the float64 pass
-decides instead, so the verdict is the float64 one at a third of its cost. A schedule that
+states), and the states with a row within :data:`REPORT32_GUARD` of its limit go through the
+float64 pass, which decides them, so the verdict is the float64 one at a third of its cost. A schedule that
 breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an
 :class:`ExecutedThrow` with the float64 predicted landing and release window of each of its
 plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key that
@@ -27,7 +27,6 @@ import dataclasses
 import math
 import time
 import types
-from typing import Callable
 
 import numpy as np
 import torch
@@ -44,22 +43,9 @@ CHECK_HISTORY = 20  # checks whose cost per state bounds the next one's (ThrowCh
 # ... at this quantile of them: their largest doubled the estimate beside another job (40 ms expected
 # for checks that took 18-22 ms), and a check that overruns its estimate overruns the budget by that
 CHECK_QUANTILE = 0.9
-# A float32 row of the check must lie this far below 0 (inside its limit) for the float32 pass to
-# decide; else the float64 pass does. 40x the largest float32 error measured (2.4e-6).
+# A state's float32 rows must lie this far below 0 (inside their limits) for the float32 pass to
+# decide it; else the float64 pass does. 40x the largest float32 error measured (2.4e-6).
 REPORT32_GUARD = 1e-4
-
-
-def guarded_rows(kernels: object) -> Callable[..., torch.Tensor]:
-    """The margined rows of float64 states ``(D, N)`` each -> ``(K, N)`` through the robot's compiled
-    kernels, decided as :class:`ThrowCheck` decides: the float32 rows when every one lies
-    :data:`REPORT32_GUARD` inside its limit, else the float64 rows (for checks that need only
-    whether every row is <= 0, such as a transition's)."""
-
-    def rows(*states: torch.Tensor) -> torch.Tensor:
-        r32 = kernels.report32(*(x.float() for x in states))[0]
-        return r32 if float(r32.amax()) <= -REPORT32_GUARD else kernels.report64(*states)[0]
-
-    return rows
 
 
 class ExecutedThrow:
@@ -249,21 +235,34 @@ class ThrowCheck:
         return int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
 
     def _report(self, st: object) -> tuple[tt.StateReport, float, float, float]:
-        """(report, its worst margined row, ms of the float32 pass, ms of the float64 pass) of the
-        float64 states ``st``: the float32 pass, or the float64 pass too (then its report) where a
-        float32 row lies within :data:`REPORT32_GUARD` of its limit (else 0 ms)."""
+        """(report, the worst margined row, ms of the float32 pass, ms of the float64 pass) of the
+        float64 states ``st``. Every state goes through the float32 pass; the states with a float32
+        row within :data:`REPORT32_GUARD` of its limit (a time-optimal transition's, mostly) go
+        through the float64 pass too, which decides them and gives their torques (0 ms when there
+        are none). Each state's rows depend on that state alone."""
         k = self.kernels
         states = (st.q, st.dq, st.ddq, st.dddq)
         t0 = time.perf_counter()
         report = tt.state_report(*(x.float() for x in states), self.limits, self.nominal, self.robot.model,
                                  kernel=None if k is None else k.report32)
-        worst = float(report.rows.amax())
+        per_state = report.rows.amax(1)  # (N,)
+        near = per_state > -REPORT32_GUARD
         t1 = time.perf_counter()
-        if worst <= -REPORT32_GUARD:
-            return report, worst, 1e3 * (t1 - t0), 0.0
-        report = tt.state_report(*states, self.limits, self.nominal, self.robot.model,
-                                 kernel=None if k is None else k.report64)
-        return report, float(report.rows.amax()), 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
+        if not bool(near.any()):
+            return report, float(per_state.amax()), 1e3 * (t1 - t0), 0.0
+        idx = torch.nonzero(near).flatten()
+        if idx.numel() < 2:  # the compiled kernels take 2 or more states
+            idx = torch.cat([idx, idx])
+        exact = tt.state_report(*(x[idx] for x in states), self.limits, self.nominal, self.robot.model,
+                                kernel=None if k is None else k.report64)
+        far = per_state[~near]
+        worst = max(float(exact.rows.amax()), float(far.amax()) if far.numel() else -math.inf)
+        torque = report.torque.double()
+        torque[idx] = exact.torque
+        report = tt.StateReport(rows=report.rows, nominal_worst=torch.maximum(
+            report.nominal_worst.double(), exact.nominal_worst), torque=torque,
+            peak_tcp_speed=max(report.peak_tcp_speed, exact.peak_tcp_speed))
+        return report, worst, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
 
     def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None,
                 deadline: float | None = None) -> ExecutedThrow:

@@ -33,7 +33,6 @@ import torch
 
 import robot
 import transitions
-from planner_check import guarded_rows
 from planner_sampling import RejectionSampler
 from planner_timeline import Piece, PlanTrajectories, Schedule
 from planner_types import (ActivePlan, Candidates, NoFeasiblePlan, PlannerConfig, Replan, Screened,
@@ -117,9 +116,11 @@ class Replanner:
         self.limits = limits
         self.robot = description
         self.config = config
-        k = sampler.kernels  # the rows of the robot's margined limits, compiled, when loaded (float32,
-        # float64 near a limit: planner_check.guarded_rows)
-        self._rows = None if k is None else guarded_rows(k)
+        # the float64 rows of the robot's margined limits, compiled, when loaded. Not the executed
+        # check's float32 pass with its guard: a Ruckig transition is time-optimal, so its rate rows
+        # reach their limits and the guard would run both passes
+        k = sampler.kernels
+        self._rows = None if k is None else (lambda *states: k.report64(*states)[0])
 
     def joins(self, cands: Candidates | Screened, ranking: Ranking, current: Boundary, t_now: float,
               deadline: float | None = None, tally: Tally | None = None) -> Iterator[Join]:

@@ -147,7 +147,7 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
     collision, floor, a position-based velocity envelope) is replaced by the next, slower one; one
     longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime` when the check would end past
     ``deadline``. The check runs in float64, eager, or through ``kernel`` (the robot's compiled
-    rows for ``limits`` of float64 states, e.g. ``planner_check.guarded_rows``; any number of states)."""
+    float64 rows for ``limits``, e.g. the rows of ``kernels.Kernels.report64``; any number of states)."""
     if not isinstance(model, robot.ArmModel):
         raise TypeError(f"transition_into(start, end, limits, model, cfg, deadline): model must be a "
                         f"robot.ArmModel (the robot's description.model), got {type(model).__name__}")
