@@ -234,35 +234,52 @@ class ThrowCheck:
     def _states(schedule: Schedule) -> int:
         return int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
 
-    def _report(self, st: object) -> tuple[tt.StateReport, float, float, float]:
+    def _report(self, st: object, t: torch.Tensor,
+                schedule: Schedule) -> tuple[tt.StateReport, float, float, float]:
         """(report, the worst margined row, ms of the float32 pass, ms of the float64 pass) of the
-        float64 states ``st``. Every state goes through the float32 pass; the states with a float32
-        row within :data:`REPORT32_GUARD` of its limit (a time-optimal transition's, mostly) go
-        through the float64 pass too, which decides them and gives their torques (0 ms when there
-        are none). Each state's rows depend on that state alone."""
+        float64 states ``st`` at the times ``t: (N,)`` [s] of ``schedule``. The states of its plan
+        pieces go through the float32 pass; those of a float32 row within :data:`REPORT32_GUARD` of
+        its limit, and every state of a transition (time-optimal, so at its rate limits), go through
+        the float64 pass, which decides them and gives their torques. Each state's rows depend on
+        that state alone."""
         k = self.kernels
         states = (st.q, st.dq, st.ddq, st.dddq)
+        exact_mask = torch.zeros(t.shape[0], dtype=torch.bool)
+        for pc in schedule.pieces:
+            if pc.kind != "plan":
+                exact_mask |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
         t0 = time.perf_counter()
-        report = tt.state_report(*(x.float() for x in states), self.limits, self.nominal, self.robot.model,
-                                 kernel=None if k is None else k.report32)
-        per_state = report.rows.amax(1)  # (N,)
-        near = per_state > -REPORT32_GUARD
+        fast = torch.nonzero(~exact_mask).flatten()
+        if fast.numel() < 2:  # the compiled kernels take 2 or more states: all of them in float64
+            fast = fast[:0]
+            exact_mask[:] = True
+        torque = torch.empty(t.shape[0], self.robot.dof, dtype=torch.float64)
+        worst, nominal, peak = -math.inf, None, 0.0
+        if fast.numel():
+            r32 = tt.state_report(*(x[fast].float() for x in states), self.limits, self.nominal,
+                                  self.robot.model, kernel=None if k is None else k.report32)
+            per_state = r32.rows.amax(1)
+            near = per_state > -REPORT32_GUARD
+            exact_mask[fast[near]] = True
+            far = per_state[~near]
+            worst = float(far.amax()) if far.numel() else worst
+            torque[fast] = r32.torque.double()
+            nominal, peak = r32.nominal_worst.double(), r32.peak_tcp_speed
         t1 = time.perf_counter()
-        if not bool(near.any()):
-            return report, float(per_state.amax()), 1e3 * (t1 - t0), 0.0
-        idx = torch.nonzero(near).flatten()
-        if idx.numel() < 2:  # the compiled kernels take 2 or more states
+        idx = torch.nonzero(exact_mask).flatten()
+        if idx.numel() == 1:  # the compiled kernels take 2 or more states
             idx = torch.cat([idx, idx])
-        exact = tt.state_report(*(x[idx] for x in states), self.limits, self.nominal, self.robot.model,
-                                kernel=None if k is None else k.report64)
-        far = per_state[~near]
-        worst = max(float(exact.rows.amax()), float(far.amax()) if far.numel() else -math.inf)
-        torque = report.torque.double()
-        torque[idx] = exact.torque
-        report = tt.StateReport(rows=report.rows, nominal_worst=torch.maximum(
-            report.nominal_worst.double(), exact.nominal_worst), torque=torque,
-            peak_tcp_speed=max(report.peak_tcp_speed, exact.peak_tcp_speed))
-        return report, worst, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
+        if idx.numel():
+            r64 = tt.state_report(*(x[idx] for x in states), self.limits, self.nominal, self.robot.model,
+                                  kernel=None if k is None else k.report64)
+            worst = max(worst, float(r64.rows.amax()))
+            torque[idx] = r64.torque
+            nominal = r64.nominal_worst if nominal is None else torch.maximum(nominal, r64.nominal_worst)
+            peak = max(peak, r64.peak_tcp_speed)
+        report = tt.StateReport(rows=torch.zeros(0, tt.row_layout(self.limits).n), nominal_worst=nominal,
+                                torque=torque, peak_tcp_speed=peak)  # the rows are not kept: ``worst``
+        ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
+        return report, worst, 1e3 * (t1 - t0), ms64
 
     def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None,
                 deadline: float | None = None) -> ExecutedThrow:
@@ -282,7 +299,7 @@ class ThrowCheck:
         st = self.plans.sample_pieces(schedule.pieces, t)
         t1 = time.perf_counter()
         # One pass: the verdict (margined rows), the nominal margins and the effort for the log.
-        report, worst, ms32, ms64 = self._report(st)
+        report, worst, ms32, ms64 = self._report(st, t, schedule)
         t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")

@@ -584,8 +584,9 @@ def test_a_throw_within_the_guard_of_a_limit_is_decided_by_the_float64_pass(plan
     gap = float(np.abs(fast.effort - ref).max())
     assert 0 < gap < 1e-3
     assert exact.worst_row == pytest.approx(fast.worst_row, abs=planner_check.REPORT32_GUARD / 10)
-    # a re-target's time-optimal transition reaches its rate limits: its states, and only the states
-    # within the guard, are decided by the float64 pass, whose torques the throw then carries
+    # a re-target's time-optimal transition reaches its rate limits: its states (and the plan's
+    # states within the guard: none here) are decided by the float64 pass, whose torques the throw
+    # then carries
     monkeypatch.setattr(planner_check, "REPORT32_GUARD", 1e-4)
     moved = planner.retarget(fast, pl.target(1.5, 0.1, 0.4), pl.on_grid(0.5 * fast.release_time), seed=3,
                              budget_ms=1e5)
@@ -596,11 +597,11 @@ def test_a_throw_within_the_guard_of_a_limit_is_decided_by_the_float64_pass(plan
     near = per_state > -planner_check.REPORT32_GUARD
     tr = [p for p in moved.schedule.pieces if p.kind == "transition"][0]
     inside = (moved.t >= tr.t0) & (moved.t <= tr.t1)
-    assert near.any() and near[inside].mean() > 0.5 and not near[~inside].any()
+    assert near[inside].mean() > 0.5 and not near[~inside].any()
     ref = robot.inverse_dynamics(*(torch.from_numpy(x.copy()) for x in (moved.q, moved.dq, moved.ddq)),
                                  PANDA.model).numpy()
-    np.testing.assert_allclose(moved.effort[near], ref[near], rtol=0, atol=1e-9)
-    assert 0 < float(np.abs(moved.effort[~near] - ref[~near]).max()) < 1e-3
+    np.testing.assert_allclose(moved.effort[inside], ref[inside], rtol=0, atol=1e-9)
+    assert 0 < float(np.abs(moved.effort[~inside] - ref[~inside]).max()) < 1e-3
     assert moved.worst_row == pytest.approx(float(per_state.max()), abs=1e-12)
 
 
