@@ -241,10 +241,10 @@ class ThrowCheck:
         pieces go through the float32 pass; those of a float32 row within :data:`REPORT32_GUARD` of
         its limit, and every state of a transition (time-optimal, so at its rate limits), go through
         the float64 pass, which decides them and gives their torques. Each state's rows depend on
-        that state alone."""
+        that state alone. ``PlannerConfig.check_rows32`` False: every state in float64."""
         k = self.kernels
         states = (st.q, st.dq, st.ddq, st.dddq)
-        exact_mask = torch.zeros(t.shape[0], dtype=torch.bool)
+        exact_mask = torch.full((t.shape[0],), not self.config.check_rows32, dtype=torch.bool)
         for pc in schedule.pieces:
             if pc.kind != "plan":
                 exact_mask |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
@@ -278,8 +278,9 @@ class ThrowCheck:
             peak = max(peak, r64.peak_tcp_speed)
         report = tt.StateReport(rows=torch.zeros(0, tt.row_layout(self.limits).n), nominal_worst=nominal,
                                 torque=torque, peak_tcp_speed=peak)  # the rows are not kept: ``worst``
+        ms32 = 1e3 * (t1 - t0) if fast.numel() else 0.0
         ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
-        return report, worst, 1e3 * (t1 - t0), ms64
+        return report, worst, ms32, ms64
 
     def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None,
                 deadline: float | None = None) -> ExecutedThrow:

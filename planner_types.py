@@ -43,6 +43,8 @@ class PlannerConfig:
     lead: float = 0.05  # [s] a plan is joined at t* < eta - lead (before its release)
     budget_ms: float = 85.0  # [ms] bound on one re-targeting call, its float64 check included: no step
     # starts that would end past it (the call returns within it plus the step it notices in)
+    check_rows32: bool = True  # the executed check's plan states through its float32 pass, float64 within
+    # planner_check.REPORT32_GUARD of a limit (the same verdict); False: every state in float64
     check64_us_per_state: float = 4.0  # [us] the float64 check's cost per 1 kHz state before one is
     # measured (then: the worst of the last checks, planner_check.ThrowCheck.expected_ms)
     switch_delay: float = 0.1  # [s] tracking: a replan triggered at t switches at t + switch_delay

@@ -248,6 +248,9 @@ def main(argv=None) -> int:
     ap.add_argument("--memory-requests", type=int, default=0,
                     help="also a --serve run of this many requests for the memory row (e.g. 1000)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--rows64", action="store_true",
+                    help="the executed check's every state in float64 (PlannerConfig.check_rows32 False); "
+                    "not the --serve row's")
     ap.add_argument("--budget-ms", type=float, default=None,
                     help="[ms] the re-targets' budget (PlannerConfig.budget_ms; default its default; "
                     "not the --serve row's)")
@@ -265,7 +268,9 @@ def main(argv=None) -> int:
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     if args.budget_ms is not None and not args.budget_ms > 0:
         raise SystemExit(f"bench/plan.py: --budget-ms must be > 0 [ms], got {args.budget_ms}")
-    config = PlannerConfig() if args.budget_ms is None else PlannerConfig(budget_ms=args.budget_ms)
+    config = PlannerConfig(check_rows32=not args.rows64)
+    if args.budget_ms is not None:
+        config = dataclasses.replace(config, budget_ms=args.budget_ms)
     budget = config.budget_ms
     lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
              f" ({args.trials} trials per mode, n = {args.n}, {torch.get_num_threads()} torch threads, "

@@ -14,6 +14,7 @@ would execute), and every check of the replay (robot-ready included) holds.
 Run:
     python bench/track.py                  # 50 tracks
     python bench/track.py --tracks 10      # quicker
+    python bench/track.py --rows64 --out runs/track_rows64   # the executed check all in float64, for an A/B
 Writes results/track.md and results/track.csv (one row per track).
 """
 
@@ -82,6 +83,9 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-ms", type=float, default=PlannerConfig.budget_ms,
                     help="each replan's budget (PlannerConfig.budget_ms; track takes the smaller of it and "
                          "the switch delay)")
+    ap.add_argument("--rows64", action="store_true",
+                    help="the executed check's every state in float64 (PlannerConfig.check_rows32 False), "
+                         "as before its float32 pass")
     ap.add_argument("--out", default=os.path.join("results", "track"))
     args = ap.parse_args(argv)
     load0 = load_average()
@@ -91,8 +95,8 @@ def main(argv=None) -> int:
         loaded, why = kernels.load(model.robot)
         if loaded is None:  # asked for the compiled kernels: an eager run would answer another question
             raise SystemExit(f"bench/track.py: {why}")
-    planner = Planner(model, PlannerConfig(compiled=args.kernels == "compile", budget_ms=args.budget_ms),
-                      kernels=loaded)
+    planner = Planner(model, PlannerConfig(compiled=args.kernels == "compile", budget_ms=args.budget_ms,
+                                           check_rows32=not args.rows64), kernels=loaded)
     source = logwriter.LogSource.of_checkpoint(args.checkpoint, blob, ["bench/track.py"])
     planner.warm_up()
     g = torch.Generator().manual_seed(args.seed)

@@ -603,6 +603,12 @@ def test_a_throw_within_the_guard_of_a_limit_is_decided_by_the_float64_pass(plan
     np.testing.assert_allclose(moved.effort[inside], ref[inside], rtol=0, atol=1e-9)
     assert 0 < float(np.abs(moved.effort[~inside] - ref[~inside]).max()) < 1e-3
     assert moved.worst_row == pytest.approx(float(per_state.max()), abs=1e-12)
+    # and a planner told to check every state in float64 does, with the same verdict
+    exact_planner = pl.Planner(planner.model, dataclasses.replace(planner.config, check_rows32=False))
+    every = exact_planner.plan(tau, seed=1)
+    assert every.schedule.phases["rows32"] == 0.0 and every.schedule.phases["rows64"] > 0
+    np.testing.assert_allclose(every.effort, exact.effort, rtol=0, atol=1e-12)
+    assert every.worst_row == pytest.approx(exact.worst_row, abs=1e-12)
 
 
 def test_the_summary_says_the_robot_and_whether_its_stock_arm_accepts_the_throw(checked):
