@@ -7,7 +7,8 @@ capsules (``throw_task.state_report``), against every margined constraint row of
 every sample. The pass runs in float32 over those float64 states: its rows are within 2.4e-6 of
 the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds them on extreme
 states), and the states with a row within :data:`REPORT32_GUARD` of its limit go through the
-float64 pass, which decides them, so the verdict is the float64 one at a third of its cost. A schedule that
+float64 pass, which decides them, as do every transition's (time-optimal, at its rate limits):
+the verdict is the float64 one at 55-65 % of its cost (``docs/NOTES.md`` section 20). A schedule that
 breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an
 :class:`ExecutedThrow` with the float64 predicted landing and release window of each of its
 plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key that
@@ -59,7 +60,7 @@ class ExecutedThrow:
     - ``effort: (L, 7)`` [N m] the rigid-body torques (RNEA, no friction) of every sample, and
       ``margins``: category -> its worst row against the nominal limits, both from the same
       pass as the verdict (``throw_task.state_report``; float32 over the float64 states, float64
-      where a row comes within ``REPORT32_GUARD`` of its limit);
+      on transitions and where a row comes within ``REPORT32_GUARD`` of its limit);
     - ``worst_row``: the largest of the robot's margined constraint rows over every sample (<= 0);
     - ``check_ms``: the wall time of the float64 trajectory and its check; ``seeds``: the seed of
       each call that made it, in order (None for a call given a generator); ``window_margin``:
@@ -254,15 +255,14 @@ class ThrowCheck:
             fast = fast[:0]
             exact_mask[:] = True
         torque = torch.empty(t.shape[0], self.robot.dof, dtype=torch.float64)
-        worst, nominal, peak = -math.inf, None, 0.0
+        worsts, nominal, peak = [], None, 0.0  # torch's amax keeps a NaN, so a NaN row is infeasible
         if fast.numel():
             r32 = tt.state_report(*(x[fast].float() for x in states), self.limits, self.nominal,
                                   self.robot.model, kernel=None if k is None else k.report32)
             per_state = r32.rows.amax(1)
-            near = per_state > -REPORT32_GUARD
+            near = ~(per_state <= -REPORT32_GUARD)  # a NaN goes to float64 too
             exact_mask[fast[near]] = True
-            far = per_state[~near]
-            worst = float(far.amax()) if far.numel() else worst
+            worsts.append(per_state[~near].double())
             torque[fast] = r32.torque.double()
             nominal, peak = r32.nominal_worst.double(), r32.peak_tcp_speed
         t1 = time.perf_counter()
@@ -272,12 +272,13 @@ class ThrowCheck:
         if idx.numel():
             r64 = tt.state_report(*(x[idx] for x in states), self.limits, self.nominal, self.robot.model,
                                   kernel=None if k is None else k.report64)
-            worst = max(worst, float(r64.rows.amax()))
+            worsts.append(r64.rows.amax(1))
             torque[idx] = r64.torque
             nominal = r64.nominal_worst if nominal is None else torch.maximum(nominal, r64.nominal_worst)
             peak = max(peak, r64.peak_tcp_speed)
         report = tt.StateReport(rows=torch.zeros(0, tt.row_layout(self.limits).n), nominal_worst=nominal,
                                 torque=torque, peak_tcp_speed=peak)  # the rows are not kept: ``worst``
+        worst = float(torch.cat(worsts).amax())
         ms32 = 1e3 * (t1 - t0) if fast.numel() else 0.0
         ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
         return report, worst, ms32, ms64
