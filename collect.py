@@ -208,7 +208,7 @@ def merge(cfg: CollectConfig, workdir: str, out: str, log: Log = print) -> trajo
     if os.path.exists(out):
         _same_robot(out, trajopt.ThrowDataset.load(out), cfg.description, "overwriting it")
     units = [load_unit(unit_path(workdir, i), cfg) for i in served]
-    data = trajopt.ThrowDataset.concatenate(units, {
+    data = trajopt.ThrowDataset.join(units, {
         "collect": dataclasses.asdict(cfg), "adam": units[0].config["adam"],
         "curve": units[0].config["curve"], "command": " ".join(sys.argv),
         "limits": f"throw_task.solver_limits(robots.get({cfg.robot!r}))",

@@ -235,9 +235,9 @@ class ThrowCheck:
     def _states(schedule: Schedule) -> int:
         return int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
 
-    def _report(self, st: object, t: torch.Tensor,
-                schedule: Schedule) -> tuple[tt.StateReport, float, float, float]:
-        """(report, the worst margined row, ms of the float32 pass, ms of the float64 pass) of the
+    def _report(self, st: object, t: torch.Tensor, schedule: Schedule) -> tuple:
+        """(the worst margined row, the nominal worst per category ``(n_cat,)``, the torques ``(N, 7)``
+        [N m], the peak TCP speed [m/s], ms of the float32 pass, ms of the float64 pass) of the
         float64 states ``st`` at the times ``t: (N,)`` [s] of ``schedule``. The states of its plan
         pieces go through the float32 pass; those of a float32 row within :data:`REPORT32_GUARD` of
         its limit, and every state of a transition (time-optimal, so at its rate limits), go through
@@ -257,8 +257,9 @@ class ThrowCheck:
         torque = torch.empty(t.shape[0], self.robot.dof, dtype=torch.float64)
         worsts, nominal, peak = [], None, 0.0  # torch's amax keeps a NaN, so a NaN row is infeasible
         if fast.numel():
-            r32 = tt.state_report(*(x[fast].float() for x in states), self.limits, self.nominal,
-                                  self.robot.model, kernel=None if k is None else k.report32)
+            every = fast.numel() == t.shape[0]  # a plan from rest: no transition, nothing to gather
+            r32 = tt.state_report(*((x if every else x[fast]).float() for x in states), self.limits,
+                                  self.nominal, self.robot.model, kernel=None if k is None else k.report32)
             per_state = r32.rows.amax(1)
             near = ~(per_state <= -REPORT32_GUARD)  # a NaN goes to float64 too
             exact_mask[fast[near]] = True
@@ -276,12 +277,9 @@ class ThrowCheck:
             torque[idx] = r64.torque
             nominal = r64.nominal_worst if nominal is None else torch.maximum(nominal, r64.nominal_worst)
             peak = max(peak, r64.peak_tcp_speed)
-        report = tt.StateReport(rows=torch.zeros(0, tt.row_layout(self.limits).n), nominal_worst=nominal,
-                                torque=torque, peak_tcp_speed=peak)  # the rows are not kept: ``worst``
-        worst = float(torch.cat(worsts).amax())
         ms32 = 1e3 * (t1 - t0) if fast.numel() else 0.0
         ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
-        return report, worst, ms32, ms64
+        return float(torch.cat(worsts).amax()), nominal, torque, peak, ms32, ms64
 
     def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None,
                 deadline: float | None = None) -> ExecutedThrow:
@@ -300,8 +298,9 @@ class ThrowCheck:
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
         st = self.plans.sample_pieces(schedule.pieces, t)
         t1 = time.perf_counter()
-        # One pass: the verdict (margined rows), the nominal margins and the effort for the log.
-        report, worst, ms32, ms64 = self._report(st, t, schedule)
+        # The verdict (margined rows), the nominal margins and the effort for the log, per state from
+        # the float32 or the float64 pass (:meth:`_report`).
+        worst, nominal_worst, torque, peak, ms32, ms64 = self._report(st, t, schedule)
         t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
@@ -315,7 +314,7 @@ class ThrowCheck:
             **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows32": ms32,
             "rows64": ms64, "landing_window": 1e3 * (t3 - t2)})
         states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
-        margins = dict(zip(tt.row_layout(self.nominal).categories, report.nominal_worst.tolist()))
-        return ExecutedThrow(self.robot, schedule, t.numpy(), states, report.torque.detach().cpu().numpy(),
+        margins = dict(zip(tt.row_layout(self.nominal).categories, nominal_worst.tolist()))
+        return ExecutedThrow(self.robot, schedule, t.numpy(), states, torque.detach().cpu().numpy(),
                              margins, predictions, worst, ms, seeds, self.config.window_margin, key=_CHECKED,
-                             peak_tcp_speed=report.peak_tcp_speed)
+                             peak_tcp_speed=peak)

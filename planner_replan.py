@@ -120,7 +120,7 @@ class Replanner:
         # check's float32 pass with its guard: a Ruckig transition is time-optimal, so its rate rows
         # reach their limits and the guard would run both passes
         k = sampler.kernels
-        self._rows = None if k is None else (lambda *states: k.report64(*states)[0])
+        self._rows64 = None if k is None else (lambda *states: k.report64(*states)[0])
 
     def joins(self, cands: Candidates | Screened, ranking: Ranking, current: Boundary, t_now: float,
               deadline: float | None = None, tally: Tally | None = None) -> Iterator[Join]:
@@ -162,7 +162,7 @@ class Replanner:
                 yield Join([whole], t_now + release, i, tries)
                 continue
             tr, n_tried = transitions.transition_into(current, end, self.limits, self.robot.model,
-                                                      cfg.transitions, deadline, self._rows)
+                                                      cfg.transitions, deadline, self._rows64)
             tries += n_tried
             if tr is not None:
                 t1 = t_now + tr.duration

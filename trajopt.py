@@ -498,33 +498,22 @@ class ThrowDataset:
                             robot_note=note)
 
     @staticmethod
-    def concatenate(parts: list[ThrowDataset], config: dict) -> ThrowDataset:
-        """Join per-task parts (each with its own `tasks` rows, all of one robot) into one dataset."""
-        robots_seen = sorted({part.robot for part in parts})
-        if len(robots_seen) != 1:
-            named = " and ".join(robots_seen) or "no robot"
-            raise ValueError(f"cannot join throws of {named} into one dataset")
-        offset, fields = 0, {k: [] for k in _PER_THROW + _PER_TASK}
-        for part in parts:
-            for k in _PER_THROW + _PER_TASK:
-                fields[k].append(part.task_index + offset if k == "task_index" else getattr(part, k))
-            offset += part.tasks.shape[0]
-        return ThrowDataset(config=config, **{k: torch.cat(v) for k, v in fields.items()},
-                            robot=parts[0].robot, robot_fingerprint=parts[0].robot_fingerprint)
-
-    @staticmethod
     def join(datasets: list[ThrowDataset], config: dict, tol: float = 1e-6) -> ThrowDataset:
-        """Join whole datasets of one robot, version and curve (a collection and its supplements) into
-        one. A task held by several (equal within ``tol`` [m]) becomes one task: its attempts, valid
-        throws and seconds are summed, and its throws' ``run_index`` counts on past the earlier
-        datasets' attempts, so each run keeps a distinct index. A ``ValueError`` names what differs."""
+        """Join datasets of one robot, version and curve into one: the units of a collection (one task
+        each), or a collection and its supplements. A task held by several (equal within ``tol`` [m])
+        becomes one task: its attempts, valid throws and seconds are summed, and its throws'
+        ``run_index`` counts on past the earlier datasets' attempts, so each run keeps a distinct
+        index. A ``ValueError`` names what differs."""
         if not datasets:
             raise ValueError("nothing to join: no dataset given")
         first = datasets[0]
+        robots_seen = sorted({d.robot for d in datasets})
+        if len(robots_seen) != 1:
+            raise ValueError(f"cannot join throws of {' and '.join(robots_seen)} into one dataset")
         for d in datasets[1:]:
-            if (d.robot, d.robot_fingerprint) != (first.robot, first.robot_fingerprint):
-                raise ValueError(f"cannot join throws of the {d.robot} (fingerprint {d.robot_fingerprint}) "
-                                 f"with the {first.robot}'s (fingerprint {first.robot_fingerprint})")
+            if d.robot_fingerprint != first.robot_fingerprint:
+                raise ValueError(f"cannot join throws of two versions of the {d.robot}'s description "
+                                 f"(fingerprints {first.robot_fingerprint} and {d.robot_fingerprint})")
             if d.curve != first.curve:
                 raise ValueError(f"cannot join throws on another curve: {d.curve} against {first.curve}")
         tasks: list[torch.Tensor] = []

@@ -78,6 +78,15 @@ def random_configurations(n: int, seed: int, limits: robot.Limits = robots.PANDA
     return rng.uniform(limits.q_min, limits.q_max, size=(n, 7))
 
 
+def states_in_layout(n: int, dtype, seed: int, limits: robot.Limits = robots.PANDA.limits) -> list:
+    """(q, dq, ddq, dddq), each (7, n) (the kernels' layout): configurations uniform within ``limits``,
+    rates uniform within -+2.5 rad/s, -+12 rad/s^2, -+9,000 rad/s^3 (beyond most of either robot's limits)."""
+    rng = np.random.default_rng(seed)
+    q = random_configurations(n, seed=seed, limits=limits)
+    rest = [rng.uniform(-1, 1, (n, 7)) * s for s in (2.5, 12.0, 9000.0)]
+    return [torch.tensor(x, dtype=dtype).T.contiguous() for x in (q, *rest)]
+
+
 def set_joints(p, client, body, q, dq=None):
     """Put the 7 arm joints of ``body`` at q (and dq)."""
     for j in range(7):

@@ -188,7 +188,7 @@ def test_join_sums_a_shared_task_and_keeps_every_throw_with_a_distinct_run(tmp_p
 def test_join_refuses_another_robot_or_curve_and_an_output_that_is_an_input(tmp_path):
     base = _synthetic([[1.1, 0.0, 0.0]], [2], attempts=4, seed=0)
     panda = dataclasses.replace(base, robot="panda", robot_fingerprint=robots.PANDA.fingerprint())
-    with pytest.raises(ValueError, match="cannot join throws of the panda"):
+    with pytest.raises(ValueError, match="cannot join throws of fr3 and panda"):
         trajopt.ThrowDataset.join([base, panda], {})
     c2 = dataclasses.replace(base, config={"curve": dataclasses.asdict(trajopt.CurveConfig(form="c2"))})
     with pytest.raises(ValueError, match="another curve"):

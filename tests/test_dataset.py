@@ -86,7 +86,7 @@ def test_a_saved_dataset_records_its_robot_and_its_fingerprint(dataset, tmp_path
     noted = trajopt.ThrowDataset.load(path, edited)
     assert robots.FR3.fingerprint() in noted.robot_note and edited.fingerprint() in noted.robot_note
     with pytest.raises(ValueError, match="cannot join throws of fr3 and panda"):
-        trajopt.ThrowDataset.concatenate([dataset.rows(torch.arange(2)), fr3], config={})
+        trajopt.ThrowDataset.join([dataset.rows(torch.arange(2)), fr3], config={})
 
 
 def test_collection_refuses_units_or_a_dataset_of_another_robot_naming_both(dataset, tmp_path):

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import random_configurations
+from conftest import states_in_layout
 
 import kernels
 import robot
@@ -32,13 +32,6 @@ def built(tmp_path_factory):
     return folder
 
 
-def _states(n: int, dtype, seed: int, limits: robot.Limits = PANDA.limits):
-    rng = np.random.default_rng(seed)
-    q = random_configurations(n, seed=seed, limits=limits)
-    rest = [rng.uniform(-1, 1, (n, 7)) * s for s in (2.5, 12.0, 9000.0)]
-    return [torch.tensor(x, dtype=dtype).T.contiguous() for x in (q, *rest)]
-
-
 @pytest.mark.slow
 def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(built):
     k, why = kernels.load(PANDA, built)
@@ -46,12 +39,12 @@ def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(bui
     assert (k.robot, k.robot_fingerprint) == ("panda", PANDA.fingerprint())
     limits, nominal, arm = tt.solver_limits(PANDA), PANDA.limits, PANDA.model
     for n in (2, 37, 5001, 10000):
-        s32 = _states(n, torch.float32, n)
+        s32 = states_in_layout(n, torch.float32, n)
         want32 = tt.constraint_rows(*s32, limits, arm)
         torch.testing.assert_close(k.rows32(*s32), want32, rtol=1e-5, atol=2e-5)
         for got, want in zip(k.report32(*s32), tt.state_report_rows(*s32, limits, nominal, arm)):
             torch.testing.assert_close(got, want, rtol=1e-5, atol=2e-5)
-        s64 = _states(n, torch.float64, n + 1)
+        s64 = states_in_layout(n, torch.float64, n + 1)
         rows, worst, torque, peak = k.report64(*s64)
         want = tt.state_report_rows(*s64, limits, nominal, arm)
         torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
@@ -73,11 +66,11 @@ def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
     assert tt.row_layout(lim).n == 52 and "PVL" in tt.row_layout(lim).categories
     report32, report64 = (kernels.export(FR3, key).module() for key in ("report32", "report64"))
     for n in (2, 501):
-        s32 = _states(n, torch.float32, n, FR3.limits)
+        s32 = states_in_layout(n, torch.float32, n, FR3.limits)
         got = report32(*s32)[0]
         assert got.shape == (52, n)
         torch.testing.assert_close(got, tt.constraint_rows(*s32, lim, FR3.model), rtol=1e-5, atol=2e-5)
-        s64 = _states(n, torch.float64, n + 1, FR3.limits)
+        s64 = states_in_layout(n, torch.float64, n + 1, FR3.limits)
         rows, worst, torque, peak = report64(*s64)
         want = tt.state_report_rows(*s64, lim, FR3.limits, FR3.model)
         assert rows.shape == (52, n) and worst.shape == (9,)

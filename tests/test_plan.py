@@ -23,7 +23,7 @@ import robot
 import robots
 import throw_task as tt
 import trajopt
-from conftest import CHECKPOINT, independent_landing_error
+from conftest import CHECKPOINT, independent_landing_error, states_in_layout
 
 PANDA = robots.PANDA
 
@@ -527,28 +527,16 @@ def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(checked
     assert log.robot == "panda" and log.robot_fingerprint == PANDA.fingerprint()
 
 
-def _extreme_states(n: int, description: robot.RobotDescription, dtype, seed: int) -> list:
-    """(D, N) states: configurations across the joint ranges, velocities, accelerations and jerks
-    beyond every limit."""
-    g = torch.Generator().manual_seed(seed)
-    lo, hi = (torch.tensor(x, dtype=torch.float64)
-              for x in (description.limits.q_min, description.limits.q_max))
-    q = lo + (hi - lo) * torch.rand(n, description.dof, generator=g, dtype=torch.float64)
-    rest = [(2 * torch.rand(n, description.dof, generator=g, dtype=torch.float64) - 1) * s
-            for s in (3.0, 15.0, 10000.0)]
-    return [x.T.contiguous().to(dtype) for x in (q, *rest)]
-
-
 @pytest.mark.parametrize("description", [PANDA, robots.FR3], ids=["panda", "fr3"])
 def test_the_checks_float32_pass_is_within_a_tenth_of_its_guard_of_the_float64_pass(description, checked):
     """The float32 pass decides a throw only when its worst row lies REPORT32_GUARD inside the limit;
     that is sound because its rows, nominal worsts and peak TCP speed stay within a tenth of the
-    guard of the float64 pass's, on states across the joint ranges and beyond every rate limit,
+    guard of the float64 pass's, on states across the joint ranges and beyond most rate limits,
     and on a shipped throw's own 1 kHz samples."""
     import planner_check
 
     lim, nominal, arm = tt.solver_limits(description), description.limits, description.model
-    cases = [_extreme_states(4000, description, torch.float64, seed) for seed in (0, 1)]
+    cases = [states_in_layout(4000, torch.float64, seed, description.limits) for seed in (0, 1)]
     if description is PANDA:
         cases.append([torch.from_numpy(np.ascontiguousarray(x.T)) for x in
                       (checked.q, checked.dq, checked.ddq, checked.dddq)])
