@@ -1,0 +1,186 @@
+"""franka-sim's own servo and physics, offline and in lockstep, on the command a plan log streams.
+
+On franka-sim the measured joint velocity sometimes chatters at about 500 Hz (the simulator's
+"kick", docs/NOTES.md sections 17, 19, 20): cycle by cycle it leaves the velocity of the measured
+positions by 0.3-0.6 rad/s, and where the command is near the position-based envelope the
+safety controller answers ``joint_velocity_violation``. This benchmark separates what is sent from
+how the server runs it. It builds each log's whole command as ``execute.py`` does (the Ruckig
+approach from franka-sim's start pose, the stand, the 1 kHz throw, the final stand; with
+``--feedforward`` the tracking model's correction, ``execute.with_feedforward``), then steps
+franka-sim's own ``MujocoFrankaSim`` (its MJCF, its POSITION servo ``KP e + KD (dq_c - dq)``, its
+``PositionFeedforward``) exactly once per command row, in franka-sim's venv, with no server, no
+network and no clock. ``--beat P`` makes a share P of the physics steps see no new target and the
+next one two (the ``[0, 2]`` beat of two 1 kHz clocks that franka-sim's ``PositionFeedforward``
+describes).
+
+Reported per log: the largest gap |dq - dq(q)| per joint, where dq(q) is the central difference of
+the positions over 2 ms, and the cycles where some joint's gap exceeds 0.15 rad/s; with
+``--execution EXEC`` (an ``execute.py`` execution log of the same plan) the same from what the
+server measured, side by side.
+
+Run (the simulator's env first: ``python simenv.py build``)::
+
+    python bench/servo_lockstep.py runs/bench_execute/target_024.mcap \
+        --execution runs/bench_execute/target_024.exec.mcap \
+        --feedforward checkpoints/tracking_fr3_franka_sim.json
+    python bench/servo_lockstep.py LOG [LOG ...] --beat 0.1
+
+Units: rad, rad/s, s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+
+CHATTER = 0.15  # [rad/s] a gap |dq - dq(q)| above this counts as a chattering cycle
+DT = 0.001  # [s] franka-sim's physics step and the command's period
+
+
+def gaps(t: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+    """|dq - dq(q)| ``(N - 2, J)`` [rad/s] at the inner samples of ``t: (N,)``, ``q, dq: (N, J)``: the
+    reported velocity against the central difference of the positions."""
+    v = (q[2:] - q[:-2]) / (t[2:] - t[:-2])[:, None]
+    return np.abs(dq[1:-1] - v)
+
+
+def summary(g: np.ndarray) -> dict:
+    """The largest gap per joint and the chattering cycles of ``gaps``' output ``g: (N, J)``."""
+    return {"max_gap": [round(float(x), 4) for x in g.max(0)], "cycles": int((g.max(1) > CHATTER).sum())}
+
+
+# --------------------------------------------------------------------------------------
+# The child: runs in franka-sim's venv (numpy, mujoco, franka_sim; none of this project's modules)
+# --------------------------------------------------------------------------------------
+def child_start_pose() -> None:
+    from franka_sim.mujoco_franka_sim import ARM_INITIAL_Q
+
+    print(json.dumps([float(x) for x in ARM_INITIAL_Q]))
+
+
+def child_run(path: str, beat: float, seed: int) -> None:
+    import mujoco
+    from franka_sim.mujoco_franka_sim import MujocoFrankaSim
+
+    q_cmd = np.load(path)["q"]
+    sim = MujocoFrankaSim(enable_hand=False)
+    sim.dt = DT
+    sim.initialize_simulation()
+    sim.data.qpos[sim.arm_qpos_adr] = q_cmd[0]
+    sim.data.qvel[:] = 0.0
+    sim._position_feedforward.reset(q_cmd[0])
+    sim.update_joint_positions(q_cmd[0])
+    mujoco.mj_forward(sim.model, sim.data)
+    for _ in range(200):  # settle at the first row
+        sim.step(1)
+    rng = np.random.default_rng(seed)
+    N = q_cmd.shape[0]
+    Q, DQ = np.zeros((N, 7)), np.zeros((N, 7))
+    held = False
+    for i in range(N):
+        if held:
+            held = False  # this step sees two new targets: the latest
+        elif beat > 0 and i + 1 < N and rng.random() < beat:
+            held = True  # this step sees none
+        if not held:
+            sim.update_joint_positions(q_cmd[i])
+        sim._apply_control()
+        mujoco.mj_step(sim.model, sim.data)
+        Q[i] = sim.data.qpos[sim.arm_qpos_adr]
+        DQ[i] = sim.data.qvel[sim.arm_dofs_idx]
+    t = np.arange(N) * DT
+    g = gaps(t, Q, DQ)
+    out = summary(g)
+    out["tracking_max"] = float(np.abs(Q - q_cmd).max())
+    print(json.dumps(out))
+
+
+# --------------------------------------------------------------------------------------
+# The bench: builds the command in this project's env, runs the child in franka-sim's
+# --------------------------------------------------------------------------------------
+def _child(python: str, *args: str) -> dict | list:
+    env = {**os.environ, "FR3_MJCF": str(_layout().mjcf), "PYTHONPATH": ""}
+    r = subprocess.run([python, os.path.abspath(__file__), *args], capture_output=True, text=True, env=env)
+    if r.returncode != 0:
+        raise RuntimeError(f"franka-sim's venv failed ({' '.join(args)}):\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _layout():
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import simenv
+
+    return simenv.layout()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("logs", nargs="*", help="plan logs (.mcap)")
+    p.add_argument("--execution", action="append", default=[],
+                   help="an execution log of the same plan (one per log, in order; repeatable)")
+    p.add_argument("--feedforward", metavar="MODEL", help="stream the tracking model's correction too")
+    p.add_argument("--beat", type=float, default=0.0, help="share of physics steps that see no new target")
+    p.add_argument("--seed", type=int, default=0, help="seed of the beats")
+    p.add_argument("--child", nargs=1, help=argparse.SUPPRESS)
+    p.add_argument("--child-start-pose", action="store_true", help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.child_start_pose:
+        child_start_pose()
+        return 0
+    if a.child:
+        child_run(a.child[0], a.beat, a.seed)
+        return 0
+    if not a.logs:
+        p.error("give at least one plan log")
+    if a.execution and len(a.execution) != len(a.logs):
+        p.error(f"--execution: {len(a.execution)} given for {len(a.logs)} logs; give one per log or none")
+    if not 0.0 <= a.beat < 1.0:
+        p.error(f"--beat must be in [0, 1), got {a.beat}")
+
+    layout = _layout()
+    import simenv
+
+    problem = simenv.check(layout.root)
+    if problem is not None:
+        print(f"servo_lockstep: franka-sim's env is not ready: {problem}", file=sys.stderr)
+        return 2
+    import execlog
+    import execute
+    import planlog
+    import robots
+    import tracking
+
+    description = robots.get("fr3")
+    tm = tracking.load(a.feedforward, "fr3") if a.feedforward else None
+    start = np.asarray(_child(str(layout.python), "--child-start-pose"))
+    print(f"franka-sim lockstep, {'with' if tm else 'without'} the feedforward, beat {a.beat}: "
+          f"largest |dq - dq(q)| per joint [rad/s], cycles above {CHATTER} rad/s")
+    for k, path in enumerate(a.logs):
+        log = planlog.read_log(path)
+        s = execute.command_stream(log, start, description)
+        if tm is not None:
+            s = execute.with_feedforward(s, tm, description)[0]
+        with tempfile.TemporaryDirectory() as tmp:
+            npz = os.path.join(tmp, "stream.npz")
+            np.savez(npz, q=s.q)
+            r = _child(str(layout.python), "--child", npz, "--beat", str(a.beat), "--seed", str(a.seed))
+        print(f"{path}: lockstep {r['max_gap']}, {r['cycles']} cycles; "
+              f"largest |q - q_command| {1e3 * r['tracking_max']:.1f} mrad")
+        if a.execution:
+            ex = execlog.read_execution(a.execution[k])
+            if ex is None:
+                print(f"  {a.execution[k]}: no measured joint states")
+                continue
+            m = summary(gaps(ex.t, ex.q, ex.dq))
+            print(f"  {a.execution[k]}: measured on the server {m['max_gap']}, {m['cycles']} cycles")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
