@@ -9,9 +9,10 @@ approach from franka-sim's start pose, the stand, the 1 kHz throw, the final sta
 ``--feedforward`` the tracking model's correction, ``execute.with_feedforward``), then steps
 franka-sim's own ``MujocoFrankaSim`` (its MJCF, its POSITION servo ``KP e + KD (dq_c - dq)``, its
 ``PositionFeedforward``) exactly once per command row, in franka-sim's venv, with no server, no
-network and no clock. ``--beat P`` makes a share P of the physics steps see no new target and the
-next one two (the ``[0, 2]`` beat of two 1 kHz clocks that franka-sim's ``PositionFeedforward``
-describes).
+network and no clock. ``--beat P`` makes a share P of the physics steps see no new target for
+``--hold N`` steps, and the next one the latest (N = 1: the ``[0, 2]`` beat of two 1 kHz clocks
+that franka-sim's ``PositionFeedforward`` describes; from N = 3 its commanded velocity drops to
+zero, and the servo brakes with ``KD dq``).
 
 Reported per log: the largest gap |dq - dq(q)| per joint, where dq(q) is the central difference of
 the positions over 2 ms, and the cycles where some joint's gap exceeds 0.15 rad/s; with
@@ -50,6 +51,26 @@ def gaps(t: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
     return np.abs(dq[1:-1] - v)
 
 
+def stalls(q_d: np.ndarray, q_c: np.ndarray, shortest: int = 3) -> list[tuple[int, int]]:
+    """Runs of at least ``shortest`` cycles where the target the server reports, ``q_d: (N, J)``
+    [rad], stays the same while the command sent, ``q_c: (N, J)``, moves: ``(first cycle, length)``
+    each. franka-sim's ``PositionFeedforward`` drops its commanded velocity to zero after 3 steps
+    with no new target, and its servo then brakes with ``KD dq``."""
+    held = np.all(q_d[1:] == q_d[:-1], axis=1) & np.any(q_c[1:] != q_c[:-1], axis=1)
+    out, k = [], 0
+    while k < held.shape[0]:
+        if held[k]:
+            j = k
+            while j < held.shape[0] and held[j]:
+                j += 1
+            if j - k >= shortest:
+                out.append((k + 1, j - k))
+            k = j
+        else:
+            k += 1
+    return out
+
+
 def summary(g: np.ndarray) -> dict:
     """The largest gap per joint and the chattering cycles of ``gaps``' output ``g: (N, J)``."""
     return {"max_gap": [round(float(x), 4) for x in g.max(0)], "cycles": int((g.max(1) > CHATTER).sum())}
@@ -64,7 +85,7 @@ def child_start_pose() -> None:
     print(json.dumps([float(x) for x in ARM_INITIAL_Q]))
 
 
-def child_run(path: str, beat: float, seed: int) -> None:
+def child_run(path: str, beat: float, hold: int, seed: int) -> None:
     import mujoco
     from franka_sim.mujoco_franka_sim import MujocoFrankaSim
 
@@ -82,13 +103,13 @@ def child_run(path: str, beat: float, seed: int) -> None:
     rng = np.random.default_rng(seed)
     N = q_cmd.shape[0]
     Q, DQ = np.zeros((N, 7)), np.zeros((N, 7))
-    held = False
+    held = 0  # steps still to run on an old target
     for i in range(N):
         if held:
-            held = False  # this step sees two new targets: the latest
-        elif beat > 0 and i + 1 < N and rng.random() < beat:
-            held = True  # this step sees none
-        if not held:
+            held -= 1
+        elif beat > 0 and i + hold < N and rng.random() < beat:
+            held = hold - 1  # this step and hold - 1 more see no new target; the next, the latest
+        else:
             sim.update_joint_positions(q_cmd[i])
         sim._apply_control()
         mujoco.mj_step(sim.model, sim.data)
@@ -126,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="an execution log of the same plan (one per log, in order; repeatable)")
     p.add_argument("--feedforward", metavar="MODEL", help="stream the tracking model's correction too")
     p.add_argument("--beat", type=float, default=0.0, help="share of physics steps that see no new target")
+    p.add_argument("--hold", type=int, default=1,
+                   help="physics steps a beat runs on the old target (1: the [0, 2] beat; franka-sim's "
+                        "feedforward drops to zero from the third)")
     p.add_argument("--seed", type=int, default=0, help="seed of the beats")
     p.add_argument("--child", nargs=1, help=argparse.SUPPRESS)
     p.add_argument("--child-start-pose", action="store_true", help=argparse.SUPPRESS)
@@ -134,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         child_start_pose()
         return 0
     if a.child:
-        child_run(a.child[0], a.beat, a.seed)
+        child_run(a.child[0], a.beat, a.hold, a.seed)
         return 0
     if not a.logs:
         p.error("give at least one plan log")
@@ -142,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--execution: {len(a.execution)} given for {len(a.logs)} logs; give one per log or none")
     if not 0.0 <= a.beat < 1.0:
         p.error(f"--beat must be in [0, 1), got {a.beat}")
+    if a.hold < 1:
+        p.error(f"--hold must be at least 1 step, got {a.hold}")
 
     layout = _layout()
     import simenv
@@ -159,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     description = robots.get("fr3")
     tm = tracking.load(a.feedforward, "fr3") if a.feedforward else None
     start = np.asarray(_child(str(layout.python), "--child-start-pose"))
-    print(f"franka-sim lockstep, {'with' if tm else 'without'} the feedforward, beat {a.beat}: "
+    print(f"franka-sim lockstep, {'with' if tm else 'without'} the feedforward, beat {a.beat} "
+          f"holding {a.hold}: "
           f"largest |dq - dq(q)| per joint [rad/s], cycles above {CHATTER} rad/s")
     for k, path in enumerate(a.logs):
         log = planlog.read_log(path)
@@ -169,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             npz = os.path.join(tmp, "stream.npz")
             np.savez(npz, q=s.q)
-            r = _child(str(layout.python), "--child", npz, "--beat", str(a.beat), "--seed", str(a.seed))
+            r = _child(str(layout.python), "--child", npz, "--beat", str(a.beat), "--hold", str(a.hold),
+                       "--seed", str(a.seed))
         print(f"{path}: lockstep {r['max_gap']}, {r['cycles']} cycles; "
               f"largest |q - q_command| {1e3 * r['tracking_max']:.1f} mrad")
         if a.execution:
@@ -177,8 +205,20 @@ def main(argv: list[str] | None = None) -> int:
             if ex is None:
                 print(f"  {a.execution[k]}: no measured joint states")
                 continue
-            m = summary(gaps(ex.t, ex.q, ex.dq))
+            g = gaps(ex.t, ex.q, ex.dq)
+            m = summary(g)
             print(f"  {a.execution[k]}: measured on the server {m['max_gap']}, {m['cycles']} cycles")
+            held = stalls(ex.q_d, ex.q_c)
+            chat = np.flatnonzero(g.max(1) > CHATTER) + 1
+            print(f"  the server's target held 3 or more cycles while the command moved: {len(held)} times"
+                  + "".join(f"; t = {ex.t[c]:.3f} s for {n}" for c, n in held[:8]))
+            if chat.size:
+                first = [c for i, c in enumerate(chat) if i == 0 or c - chat[i - 1] > 20]
+                for c in first[:8]:
+                    before = [(c - h, n) for h, n in held if 0 <= c - h <= 50]
+                    print(f"  chatter from t = {ex.t[c]:.3f} s: "
+                          + (f"{before[-1][0]} cycles after a {before[-1][1]}-cycle hold" if before
+                             else "no hold within the 50 cycles before"))
     return 0
 
 
