@@ -210,8 +210,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {a.execution[k]}: measured on the server {m['max_gap']}, {m['cycles']} cycles")
             held = stalls(ex.q_d, ex.q_c)
             chat = np.flatnonzero(g.max(1) > CHATTER) + 1
+            late = (np.diff(ex.host_t) if ex.host_t.shape[0] == ex.t.shape[0]
+                    else np.full(ex.t.shape[0] - 1, np.nan))
             print(f"  the server's target held 3 or more cycles while the command moved: {len(held)} times"
-                  + "".join(f"; t = {ex.t[c]:.3f} s for {n}" for c, n in held[:8]))
+                  + "".join(f"; t = {ex.t[c]:.3f} s for {n} (the client's longest cycle there "
+                            f"{1e3 * np.nanmax(late[max(0, c - 3):c + n]):.1f} ms)" for c, n in held[:8]))
             if chat.size:
                 first = [c for i, c in enumerate(chat) if i == 0 or c - chat[i - 1] > 20]
                 for c in first[:8]:
