@@ -119,6 +119,7 @@ def child_run(path: str, beat: float, hold: int, seed: int) -> None:
     g = gaps(t, Q, DQ)
     out = summary(g)
     out["tracking_max"] = float(np.abs(Q - q_cmd).max())
+    out["velocity_error_max"] = float(np.abs(DQ - np.gradient(q_cmd, DT, axis=0)).max())
     print(json.dumps(out))
 
 
@@ -199,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
             r = _child(str(layout.python), "--child", npz, "--beat", str(a.beat), "--hold", str(a.hold),
                        "--seed", str(a.seed))
         print(f"{path}: lockstep {r['max_gap']}, {r['cycles']} cycles; "
-              f"largest |q - q_command| {1e3 * r['tracking_max']:.1f} mrad")
+              f"largest |q - q_command| {1e3 * r['tracking_max']:.1f} mrad, "
+              f"|dq - dq_command| {r['velocity_error_max']:.3f} rad/s")
         if a.execution:
             ex = execlog.read_execution(a.execution[k])
             if ex is None:
