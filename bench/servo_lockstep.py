@@ -12,7 +12,11 @@ franka-sim's own ``MujocoFrankaSim`` (its MJCF, its POSITION servo ``KP e + KD (
 network and no clock. ``--beat P`` makes a share P of the physics steps see no new target for
 ``--hold N`` steps, and the next one the latest (N = 1: the ``[0, 2]`` beat of two 1 kHz clocks
 that franka-sim's ``PositionFeedforward`` describes; from N = 3 its commanded velocity drops to
-zero, and the servo brakes with ``KD dq``).
+zero, and the servo brakes with ``KD dq``). ``--early P`` makes a share P of the steps see the
+next row before their own, and the step after none: the ``[2, 0]`` beat, which the step count does
+not catch (the first step differences two rows over one step, 2x the velocity, and the second
+holds it), and which the execution log's ``q_d`` cannot show (the state is published before the
+step reads its target).
 
 Reported per log: the largest gap |dq - dq(q)| per joint, where dq(q) is the central difference of
 the positions over 2 ms, and the cycles where some joint's gap exceeds 0.15 rad/s; with
@@ -85,7 +89,7 @@ def child_start_pose() -> None:
     print(json.dumps([float(x) for x in ARM_INITIAL_Q]))
 
 
-def child_run(path: str, beat: float, hold: int, seed: int) -> None:
+def child_run(path: str, beat: float, hold: int, early: float, seed: int) -> None:
     import mujoco
     from franka_sim.mujoco_franka_sim import MujocoFrankaSim
 
@@ -104,11 +108,17 @@ def child_run(path: str, beat: float, hold: int, seed: int) -> None:
     N = q_cmd.shape[0]
     Q, DQ = np.zeros((N, 7)), np.zeros((N, 7))
     held = 0  # steps still to run on an old target
+    ahead = False  # the last step ran on the next row already
     for i in range(N):
         if held:
             held -= 1
+        elif ahead:
+            ahead = False  # this step's own row arrived early: it sees no new target
         elif beat > 0 and i + hold < N and rng.random() < beat:
             held = hold - 1  # this step and hold - 1 more see no new target; the next, the latest
+        elif early > 0 and i + 1 < N and rng.random() < early:
+            ahead = True  # the next row arrives before this step reads its target: two at once
+            sim.update_joint_positions(q_cmd[i + 1])
         else:
             sim.update_joint_positions(q_cmd[i])
         sim._apply_control()
@@ -151,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", type=int, default=1,
                    help="physics steps a beat runs on the old target (1: the [0, 2] beat; franka-sim's "
                         "feedforward drops to zero from the third)")
+    p.add_argument("--early", type=float, default=0.0,
+                   help="share of physics steps that see the next row already and then none (a [2, 0] beat)")
     p.add_argument("--seed", type=int, default=0, help="seed of the beats")
     p.add_argument("--child", nargs=1, help=argparse.SUPPRESS)
     p.add_argument("--child-start-pose", action="store_true", help=argparse.SUPPRESS)
@@ -159,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         child_start_pose()
         return 0
     if a.child:
-        child_run(a.child[0], a.beat, a.hold, a.seed)
+        child_run(a.child[0], a.beat, a.hold, a.early, a.seed)
         return 0
     if not a.logs:
         p.error("give at least one plan log")
@@ -167,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--execution: {len(a.execution)} given for {len(a.logs)} logs; give one per log or none")
     if not 0.0 <= a.beat < 1.0:
         p.error(f"--beat must be in [0, 1), got {a.beat}")
+    if not 0.0 <= a.early < 1.0:
+        p.error(f"--early must be in [0, 1), got {a.early}")
     if a.hold < 1:
         p.error(f"--hold must be at least 1 step, got {a.hold}")
 
@@ -187,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     tm = tracking.load(a.feedforward, "fr3") if a.feedforward else None
     start = np.asarray(_child(str(layout.python), "--child-start-pose"))
     print(f"franka-sim lockstep, {'with' if tm else 'without'} the feedforward, beat {a.beat} "
-          f"holding {a.hold}: "
+          f"holding {a.hold}, early {a.early}: "
           f"largest |dq - dq(q)| per joint [rad/s], cycles above {CHATTER} rad/s")
     for k, path in enumerate(a.logs):
         log = planlog.read_log(path)
@@ -198,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
             npz = os.path.join(tmp, "stream.npz")
             np.savez(npz, q=s.q)
             r = _child(str(layout.python), "--child", npz, "--beat", str(a.beat), "--hold", str(a.hold),
-                       "--seed", str(a.seed))
+                       "--early", str(a.early), "--seed", str(a.seed))
         print(f"{path}: lockstep {r['max_gap']}, {r['cycles']} cycles; "
               f"largest |q - q_command| {1e3 * r['tracking_max']:.1f} mrad, "
               f"|dq - dq_command| {r['velocity_error_max']:.3f} rad/s")

@@ -49,7 +49,7 @@ def test_a_target_standing_still_while_the_command_moves_is_found_with_its_lengt
 
 
 @pytest.mark.slow
-def test_frankas_servo_in_lockstep_tracks_a_smooth_command_and_brakes_after_a_held_target(tmp_path):
+def test_frankas_servo_in_lockstep_tracks_a_smooth_command_and_kicks_after_a_held_or_early_target(tmp_path):
     problem = simenv.check()
     assert problem is None, f"franka-sim's env is needed: {problem}"
     layout = simenv.layout()
@@ -76,3 +76,6 @@ def test_frankas_servo_in_lockstep_tracks_a_smooth_command_and_brakes_after_a_he
     # ...from the third, franka-sim's feedforward drops to zero and its servo brakes with KD dq
     held = run("--beat", "0.02", "--hold", "6", "--seed", "1")
     assert held["velocity_error_max"] > smooth["velocity_error_max"] + 0.1
+    # and a step that sees the next row early, then none, differences two rows over one step
+    early = run("--early", "0.02", "--seed", "1")
+    assert early["velocity_error_max"] > smooth["velocity_error_max"] + 0.1
