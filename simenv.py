@@ -300,12 +300,16 @@ class Server:
 
     def __init__(self, enforce_motion_limits: bool = True, enforce_comm_constraints: bool = False,
                  gripper: bool = True, env_dir: str | os.PathLike | None = None, port: int = COMMAND_PORT,
-                 timeout: float = 60.0, log_path: str | os.PathLike | None = None, realtime: bool = True):
+                 timeout: float = 60.0, log_path: str | os.PathLike | None = None, realtime: bool = True,
+                 feedforward_per_command: bool = False):
         self.realtime = realtime  # SCHED_FIFO for the server's threads, where the OS allows it
         self.scheduling = "not started"  # how its threads are scheduled, once started
         self.enforce_motion_limits = enforce_motion_limits  # abort on the FCI's joint limits, as the FR3
         self.enforce_comm_constraints = enforce_comm_constraints  # abort after 20 lost command cycles
         self.gripper = gripper  # also serve the gripper protocol, on GRIPPER_PORT
+        # franka-sim's position feedforward differenced per command instead of per physics step
+        # (run_patched_server); False: franka-sim as published
+        self.feedforward_per_command = feedforward_per_command
         self.layout = layout(env_dir)
         self.port = port
         self.timeout = timeout  # [s] for the server to become ready
@@ -315,7 +319,9 @@ class Server:
     def command(self) -> list[str]:
         """The server's command line."""
         flag = {True: "--", False: "--no-"}
-        cmd = [str(self.layout.server), "--physics", "mujoco", "--port", str(self.port),
+        server = ([str(self.layout.python), str(REPO / "simenv.py"), PATCHED_VERB]
+                  if self.feedforward_per_command else [str(self.layout.server)])
+        cmd = [*server, "--physics", "mujoco", "--port", str(self.port),
                f"{flag[self.enforce_motion_limits]}enforce-motion-limits",
                f"{flag[self.enforce_comm_constraints]}enforce-comm-constraints"]
         return cmd if self.gripper else [*cmd, "--no-gripper"]
@@ -418,11 +424,74 @@ def _signal_group(pgid: int, sig: int) -> bool:
 
 def server(enforce_motion_limits: bool = True, enforce_comm_constraints: bool = False, gripper: bool = True,
            env_dir: str | os.PathLike | None = None, port: int = COMMAND_PORT, timeout: float = 60.0,
-           log_path: str | os.PathLike | None = None, realtime: bool = True) -> Server:
+           log_path: str | os.PathLike | None = None, realtime: bool = True,
+           feedforward_per_command: bool = False) -> Server:
     """A franka-sim server for a ``with`` block: ``with simenv.server() as sim: ...`` (see ``Server``)."""
     return Server(enforce_motion_limits=enforce_motion_limits,
                   enforce_comm_constraints=enforce_comm_constraints, gripper=gripper, env_dir=env_dir,
-                  port=port, timeout=timeout, log_path=log_path, realtime=realtime)
+                  port=port, timeout=timeout, log_path=log_path, realtime=realtime,
+                  feedforward_per_command=feedforward_per_command)
+
+
+PATCHED_VERB = "run-patched-server"  # simenv.py's hidden verb, run by the simulator's own interpreter
+COMMAND_PERIOD = 0.001  # [s] one joint command per FCI cycle
+
+
+def run_patched_server(argv: list[str]) -> int:
+    """franka-sim's server (``argv``: its own options) with its position feedforward differenced per
+    command. Runs in the simulator's venv (``Server(feedforward_per_command=True)``).
+
+    franka-sim 1.1.7's POSITION servo damps against ``dq_c``, the commanded target differenced over
+    the physics steps it took to change (``PositionFeedforward``). That handles a step that sees no
+    new command and then two (a ``[0, 2]`` beat of the network's and the physics' clocks), but not
+    the reverse: a step that sees the next command early differences two commands over one step,
+    twice the velocity, and the step after, which sees none, holds it. At KD = 350-450 N m s/rad
+    and 2 rad/s that asks for 700-900 N m, clipped at the joint's torque limit: a kick of the
+    measured velocity (``bench/servo_lockstep.py --early``). Here ``dq_c`` is each command's own
+    difference from the one before, over the FCI's 1 ms period, as a robot whose motion generator
+    runs in step with its controller sees it; the step count's drop to zero after three steps with
+    no new command is kept. Nothing else of franka-sim changes."""
+    import numpy as np
+    from franka_sim import mujoco_franka_sim, sim_common
+    from franka_sim.run_server import main as server_main
+
+    class PerCommandFeedforward(sim_common.PositionFeedforward):
+        def reset(self, baseline) -> None:
+            super().reset(baseline)
+            with self._lock:
+                self.command = np.array(baseline, dtype=float)
+                self.command_dq = np.zeros_like(self.command)
+
+        def note(self, target) -> None:
+            target = np.array(target, dtype=float)
+            with self._lock:
+                self.command_dq = (target - self.command) / COMMAND_PERIOD
+                self.command = target
+
+        def step(self, target, dt: float):
+            dq_c = super().step(target, dt)
+            with self._lock:
+                if self._unchanged_steps >= sim_common.POSITION_FEEDFORWARD_HOLD_STEPS:
+                    return dq_c
+                if np.array_equal(np.asarray(target, dtype=float), self.command):
+                    return self.command_dq.copy()
+            return dq_c
+
+    cls = mujoco_franka_sim.MujocoFrankaSim
+    init, update = cls.__init__, cls.update_joint_positions
+
+    def patched_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self._position_feedforward = PerCommandFeedforward(mujoco_franka_sim.ARM_INITIAL_Q)
+
+    def patched_update(self, positions):
+        update(self, positions)
+        self._position_feedforward.note(self.latest_joint_positions)
+
+    cls.__init__, cls.update_joint_positions = patched_init, patched_update
+    print("simenv.py: franka-sim with its position feedforward differenced per command", flush=True)
+    sys.argv = ["run-franka-sim-server", *argv]
+    return server_main()
 
 
 def _serve(args) -> int:
@@ -460,6 +529,9 @@ def _serve(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == [PATCHED_VERB]:
+        return run_patched_server(argv[1:])
     ap = argparse.ArgumentParser(prog="simenv.py", description="franka-sim, the FR3 simulator, in its own "
                                  "venv. Exit 0 = done, 1 = the build or the server failed, 2 = bad usage, "
                                  "the env missing or the port busy (the message says what to do).")

@@ -356,6 +356,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="franka-sim --enforce-comm-constraints: abort after 20 lost cycles, as the FCI does")
     ap.add_argument("--out", default=None, help="results prefix (default results/execute_fr3[_comm])")
     ap.add_argument("--fresh", action="store_true", help="redo the targets whose rows are in the .csv")
+    ap.add_argument("--sim-feedforward-per-command", action="store_true",
+                    help="franka-sim with its position feedforward differenced per command, not per "
+                         "physics step (simenv.run_patched_server; a diagnosis of its velocity kick)")
     ap.add_argument("--feedforward", default=None, metavar="MODEL",
                     help="run each throw with this tracking model (execute.py --feedforward; tracking.py)")
     args = ap.parse_args(argv)
@@ -436,7 +439,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{len(runs)} runs, load average {load_average():.2f}", flush=True)
         t0 = time.monotonic()
         try:
-            with simenv.server(enforce_motion_limits=True, enforce_comm_constraints=args.comm) as sim:
+            with simenv.server(enforce_motion_limits=True, enforce_comm_constraints=args.comm,
+                               feedforward_per_command=args.sim_feedforward_per_command) as sim:
+                if args.sim_feedforward_per_command:
+                    sim.scheduling += "; feedforward differenced per command (simenv.run_patched_server)"
                 print(f"bench/execute.py: franka-sim ready, scheduled {sim.scheduling} (its log: "
                       f"{sim.log_path})", flush=True)
                 load0 = load_average()
