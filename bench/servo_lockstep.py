@@ -29,6 +29,7 @@ Run (the simulator's env first: ``python simenv.py build``)::
         --execution runs/bench_execute/target_024.exec.mcap \
         --feedforward checkpoints/tracking_fr3_franka_sim.json
     python bench/servo_lockstep.py LOG [LOG ...] --beat 0.1
+    python bench/servo_lockstep.py --executions runs/bench_execute   # the measured side of every run
 
 Units: rad, rad/s, s.
 """
@@ -73,6 +74,15 @@ def stalls(q_d: np.ndarray, q_c: np.ndarray, shortest: int = 3) -> list[tuple[in
         else:
             k += 1
     return out
+
+
+def kick(t: np.ndarray, dq: np.ndarray, q_c: np.ndarray, trim: int = 5) -> np.ndarray:
+    """|dq - dq_c| ``(N - 2 trim,)`` [rad/s], the largest over the joints: the measured velocity
+    ``dq: (N, J)`` against the velocity of the command sent, ``q_c: (N, J)`` (central differences
+    over ``t: (N,)``), without the first and last ``trim`` cycles. A kick of the servo shows here;
+    the commanded velocity is what the servo should follow."""
+    v = np.gradient(q_c, t, axis=0)
+    return np.abs(dq - v)[trim:dq.shape[0] - trim].max(1)
 
 
 def summary(g: np.ndarray) -> dict:
@@ -151,9 +161,44 @@ def _layout():
     return simenv.layout()
 
 
+def measured_side(folder: str, threshold: float = 0.3) -> int:
+    """Over every execution log in ``folder``: the measured velocity against the command's
+    (:func:`kick`), the gap against the positions (:func:`gaps`) and the held targets."""
+    import glob
+
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import execlog
+
+    paths = sorted(glob.glob(os.path.join(folder, "*.exec.mcap")))
+    rows = []
+    for path in paths:
+        ex = execlog.read_execution(path)
+        if ex is None or ex.t.shape[0] < 20:
+            continue
+        k, g = kick(ex.t, ex.dq, ex.q_c), gaps(ex.t, ex.q, ex.dq).max(1)
+        rows.append((os.path.basename(path), float(k.max()), int((k > threshold).sum()), float(g.max()),
+                     int((g > CHATTER).sum()), len(stalls(ex.q_d, ex.q_c, 1))))
+    if not rows:
+        print(f"servo_lockstep: no execution logs with measured joint states in {folder}", file=sys.stderr)
+        return 2
+    k = np.array([r[1] for r in rows])
+    print(f"{folder}: {len(rows)} execution logs")
+    print(f"  |dq - dq_command|, the largest of each run [rad/s]: median {np.median(k):.3f}, 90 % "
+          f"{np.quantile(k, 0.9):.3f}, max {k.max():.3f}; runs with a cycle above {threshold}: "
+          f"{sum(r[2] > 0 for r in rows)} ({sum(r[2] for r in rows)} cycles)")
+    g = np.array([r[3] for r in rows])
+    print(f"  |dq - dq(q)|, the largest of each run [rad/s]: median {np.median(g):.3f}, max {g.max():.3f}; "
+          f"runs with a cycle above {CHATTER}: {sum(r[4] > 0 for r in rows)}")
+    print("  cycles where the reported target stood still while the command moved: "
+          f"{sum(r[5] for r in rows)}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("logs", nargs="*", help="plan logs (.mcap)")
+    p.add_argument("--executions", metavar="DIR",
+                   help="only the measured side: every *.exec.mcap in DIR (bench/execute.py's --workdir)")
     p.add_argument("--execution", action="append", default=[],
                    help="an execution log of the same plan (one per log, in order; repeatable)")
     p.add_argument("--feedforward", metavar="MODEL", help="stream the tracking model's correction too")
@@ -173,8 +218,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.child:
         child_run(a.child[0], a.beat, a.hold, a.early, a.seed)
         return 0
+    if a.executions:
+        return measured_side(a.executions)
     if not a.logs:
-        p.error("give at least one plan log")
+        p.error("give at least one plan log, or --executions DIR")
     if a.execution and len(a.execution) != len(a.logs):
         p.error(f"--execution: {len(a.execution)} given for {len(a.logs)} logs; give one per log or none")
     if not 0.0 <= a.beat < 1.0:

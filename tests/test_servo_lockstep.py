@@ -36,6 +36,17 @@ def test_a_smooth_motion_has_no_gap_and_a_500_hz_alternation_its_amplitude():
     assert s["cycles"] == 198 and s["max_gap"][1] < 1e-4
 
 
+def test_the_kick_is_the_measured_velocity_off_the_commands_and_nothing_when_it_follows():
+    b = _bench()
+    t = np.arange(300) * 1e-3
+    q_c = np.sin(2.0 * t)[:, None] * np.ones((1, 3))
+    dq = 2.0 * np.cos(2.0 * t)[:, None] * np.ones((1, 3))
+    assert b.kick(t, dq, q_c).max() < 1e-5
+    dq[150, 1] += 0.4  # one cycle of joint 2 kicked 0.4 rad/s above the command
+    k = b.kick(t, dq, q_c)
+    assert abs(k.max() - 0.4) < 1e-5 and int((k > 0.3).sum()) == 1 and k.shape == (290,)
+
+
 def test_a_target_standing_still_while_the_command_moves_is_found_with_its_length():
     b = _bench()
     q_c = np.linspace(0.0, 1.0, 100)[:, None] * np.ones((1, 7))

@@ -213,9 +213,26 @@ def test_the_command_line_passes_each_switch_both_ways():
     assert Path(on[0]).name == "run-franka-sim-server"
 
 
+def test_the_per_command_feedforward_runs_the_simulators_python_on_the_hidden_verb():
+    cmd = simenv.Server(gripper=False, port=TEST_PORT, feedforward_per_command=True).command()
+    layout = simenv.layout()
+    assert cmd[:3] == [str(layout.python), str(simenv.REPO / "simenv.py"), simenv.PATCHED_VERB]
+    assert cmd[3:] == simenv.Server(gripper=False, port=TEST_PORT).command()[1:]
+
+
 # --------------------------------------------------------------------------------------
 # A real franka-sim server from the built env
 # --------------------------------------------------------------------------------------
+def test_a_server_with_the_per_command_feedforward_says_so_and_serves():
+    built_env()
+    assert not simenv.port_in_use(TEST_PORT), f"something else listens on {TEST_PORT}; stop it first"
+    with simenv.server(port=TEST_PORT, gripper=False, timeout=90.0, feedforward_per_command=True) as sim:
+        log = sim.log_tail(200)
+        assert "position feedforward differenced per command" in log and simenv.READY_LINE in log
+        assert accepted_by_server(sim), f"franka-sim did not accept a TCP connection; log:\n{sim.log_tail()}"
+        assert sim.running, f"the patched franka-sim died after a bare connection; log:\n{sim.log_tail()}"
+
+
 def test_built_env_serves_a_port_inside_the_block_and_leaves_nothing_after():
     built_env()
     assert not simenv.port_in_use(TEST_PORT), f"something else listens on {TEST_PORT}; stop it first"
