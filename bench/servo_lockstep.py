@@ -30,6 +30,7 @@ Run (the simulator's env first: ``python simenv.py build``)::
         --feedforward checkpoints/tracking_fr3_franka_sim.json
     python bench/servo_lockstep.py LOG [LOG ...] --beat 0.1
     python bench/servo_lockstep.py --executions runs/bench_execute   # the measured side of every run
+    python bench/servo_lockstep.py --executions DIR_A DIR_B --plot results/fig_kick_fr3.png
 
 Units: rad, rad/s, s.
 """
@@ -161,9 +162,34 @@ def _layout():
     return simenv.layout()
 
 
-def measured_side(folder: str, threshold: float = 0.3) -> int:
+def plot_kicks(kicks: dict, path: str, threshold: float = 0.3) -> None:
+    """Each folder's runs sorted by their largest ``|dq - dq_command|`` (``kicks``: folder -> (R,)
+    [rad/s]), to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for folder, k in kicks.items():
+        k = np.sort(k)[::-1]
+        above = int((k > threshold).sum())
+        ax.step(np.arange(1, k.size + 1), k, where="mid", label=f"{folder} ({above} above {threshold})")
+    ax.axhline(threshold, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("runs, by their largest kick")
+    ax.set_ylabel("largest |dq - dq_command| of the run [rad/s]")
+    ax.set_title("franka-sim: the measured velocity against the command's")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"plot: {path}")
+
+
+def measured_side(folder: str, threshold: float = 0.3) -> tuple[int, np.ndarray]:
     """Over every execution log in ``folder``: the measured velocity against the command's
-    (:func:`kick`), the gap against the positions (:func:`gaps`) and the held targets."""
+    (:func:`kick`), the gap against the positions (:func:`gaps`) and the held targets. Returns the
+    exit code and each run's largest kick ``(R,)`` [rad/s]."""
     import glob
 
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -180,7 +206,7 @@ def measured_side(folder: str, threshold: float = 0.3) -> int:
                      int((g > CHATTER).sum()), len(stalls(ex.q_d, ex.q_c, 1))))
     if not rows:
         print(f"servo_lockstep: no execution logs with measured joint states in {folder}", file=sys.stderr)
-        return 2
+        return 2, np.zeros(0)
     k = np.array([r[1] for r in rows])
     print(f"{folder}: {len(rows)} execution logs")
     print(f"  |dq - dq_command|, the largest of each run [rad/s]: median {np.median(k):.3f}, 90 % "
@@ -191,14 +217,15 @@ def measured_side(folder: str, threshold: float = 0.3) -> int:
           f"runs with a cycle above {CHATTER}: {sum(r[4] > 0 for r in rows)}")
     print("  cycles where the reported target stood still while the command moved: "
           f"{sum(r[5] for r in rows)}")
-    return 0
+    return 0, k
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("logs", nargs="*", help="plan logs (.mcap)")
-    p.add_argument("--executions", metavar="DIR",
-                   help="only the measured side: every *.exec.mcap in DIR (bench/execute.py's --workdir)")
+    p.add_argument("--executions", metavar="DIR", nargs="+",
+                   help="only the measured side: every *.exec.mcap in each DIR (bench/execute.py --workdir)")
+    p.add_argument("--plot", metavar="PNG", help="with --executions: each DIR's runs, by their largest kick")
     p.add_argument("--execution", action="append", default=[],
                    help="an execution log of the same plan (one per log, in order; repeatable)")
     p.add_argument("--feedforward", metavar="MODEL", help="stream the tracking model's correction too")
@@ -219,7 +246,14 @@ def main(argv: list[str] | None = None) -> int:
         child_run(a.child[0], a.beat, a.hold, a.early, a.seed)
         return 0
     if a.executions:
-        return measured_side(a.executions)
+        kicks = {}
+        for folder in a.executions:
+            code, kicks[folder] = measured_side(folder)
+            if code:
+                return code
+        if a.plot:
+            plot_kicks(kicks, a.plot)
+        return 0
     if not a.logs:
         p.error("give at least one plan log, or --executions DIR")
     if a.execution and len(a.execution) != len(a.logs):
