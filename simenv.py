@@ -22,6 +22,10 @@ Usage::
 libfranka clients always connect to port 1337 (the gripper to 1338), so only one server per host
 can serve libfranka; other ports are for tests of the server itself.
 
+``Server(feedforward_per_command=True)`` runs franka-sim through :func:`run_patched_server`, with its
+position servo's velocity feedforward differenced per command instead of per physics step: a test
+of what kicks its measured velocity (docs/NOTES.md section 21), patched in that process only.
+
 The env dir (``DEFAULT_DIR``, ``<repo>/.franka-sim``, or ``$DMMP_FRANKA_SIM_ENV``) holds the venv,
 ``fr3_mjcf/fr3.xml`` with ``fr3_mjcf/assets`` (the MJCF's ``meshdir``) linked to franky-sim's
 meshes, ``build.log`` (pip's output), and ``BUILT``: the hash of the requirements it was built

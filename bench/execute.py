@@ -36,7 +36,12 @@ since libfranka only connects to port 1337)::
     python bench/execute.py --comm                          # abort after 20 lost cycles, as the FCI
     python bench/execute.py --fresh                         # redo the targets already in the .csv
 
-Writes results/execute_fr3.md and .csv (``results/execute_fr3_comm.*`` with ``--comm``), one row per
+``--sim-feedforward-per-command`` runs franka-sim with its position feedforward differenced per
+command instead of per physics step (``simenv.run_patched_server``; docs/NOTES.md section 21): a
+test of what kicks its measured velocity, not the judge, which is franka-sim as published.
+
+Writes results/execute_fr3.md and .csv (``results/execute_fr3_comm.*`` with ``--comm``,
+``..._patched.*`` with ``--sim-feedforward-per-command``), one row per
 target; plan and execution logs in ``--workdir`` (default runs/bench_execute/). Resumable: a target
 whose row is in the .csv is skipped (``--fresh`` redoes it). Exit 0 when every target has a row,
 1 when some have none, 2 for bad arguments, a model that is not the FR3's, or a simulator that
@@ -354,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="plan logs and execution logs (default runs/bench_execute/)")
     ap.add_argument("--comm", action="store_true",
                     help="franka-sim --enforce-comm-constraints: abort after 20 lost cycles, as the FCI does")
-    ap.add_argument("--out", default=None, help="results prefix (default results/execute_fr3[_comm])")
+    ap.add_argument("--out", default=None,
+                    help="results prefix (default results/execute_fr3[_comm][_patched])")
     ap.add_argument("--fresh", action="store_true", help="redo the targets whose rows are in the .csv")
     ap.add_argument("--sim-feedforward-per-command", action="store_true",
                     help="franka-sim with its position feedforward differenced per command, not per "
@@ -366,7 +372,8 @@ def main(argv: list[str] | None = None) -> int:
         print("bench/execute.py: --targets and --n must be >= 1, --theta-max in [0, pi]", file=sys.stderr)
         return 2
     os.chdir(ROOT)
-    out = args.out or os.path.join("results", "execute_fr3_comm" if args.comm else "execute_fr3")
+    out = args.out or os.path.join("results", "execute_fr3" + ("_comm" if args.comm else "")
+                                   + ("_patched" if args.sim_feedforward_per_command else ""))
     os.makedirs(args.workdir, exist_ok=True)
     tag = ".comm" if args.comm else ""
 
