@@ -1,12 +1,12 @@
 """franka-sim's own servo and physics, offline and in lockstep, on the command a plan log streams.
 
-On franka-sim the measured joint velocity sometimes chatters at about 500 Hz (the simulator's
-"kick", docs/NOTES.md sections 17, 19, 20): cycle by cycle it leaves the velocity of the measured
-positions by 0.3-0.6 rad/s, and where the command is near the position-based envelope the
-safety controller answers ``joint_velocity_violation``. This benchmark separates what is sent from
-how the server runs it. It builds each log's whole command as ``execute.py`` does (the Ruckig
-approach from franka-sim's start pose, the stand, the 1 kHz throw, the final stand; with
-``--feedforward`` the tracking model's correction, ``execute.with_feedforward``), then steps
+On franka-sim the measured joint velocity is sometimes kicked 0.3-1 rad/s off the command's (the
+simulator's "kick", docs/NOTES.md sections 17, 19-21), and where the command is near the
+position-based envelope the safety controller answers ``joint_velocity_violation``. This
+benchmark separates what is sent from how the server runs it. It builds each log's whole command
+as ``execute.py`` does (the Ruckig approach from franka-sim's start pose, the stand, the 1 kHz
+throw, the final stand; with ``--feedforward`` the tracking model's correction,
+``execute.with_feedforward``), then steps
 franka-sim's own ``MujocoFrankaSim`` (its MJCF, its POSITION servo ``KP e + KD (dq_c - dq)``, its
 ``PositionFeedforward``) exactly once per command row, in franka-sim's venv, with no server, no
 network and no clock. ``--beat P`` makes a share P of the physics steps see no new target for
