@@ -63,18 +63,9 @@ def stalls(q_d: np.ndarray, q_c: np.ndarray, shortest: int = 3) -> list[tuple[in
     each. franka-sim's ``PositionFeedforward`` drops its commanded velocity to zero after 3 steps
     with no new target, and its servo then brakes with ``KD dq``."""
     held = np.all(q_d[1:] == q_d[:-1], axis=1) & np.any(q_c[1:] != q_c[:-1], axis=1)
-    out, k = [], 0
-    while k < held.shape[0]:
-        if held[k]:
-            j = k
-            while j < held.shape[0] and held[j]:
-                j += 1
-            if j - k >= shortest:
-                out.append((k + 1, j - k))
-            k = j
-        else:
-            k += 1
-    return out
+    edges = np.diff(np.concatenate([[0], held.astype(int), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return [(int(a) + 1, int(b - a)) for a, b in zip(starts, ends) if b - a >= shortest]
 
 
 def kick(t: np.ndarray, dq: np.ndarray, q_c: np.ndarray, trim: int = 5) -> np.ndarray:
@@ -140,7 +131,7 @@ def child_run(path: str, beat: float, hold: int, early: float, seed: int) -> Non
     g = gaps(t, Q, DQ)
     out = summary(g)
     out["tracking_max"] = float(np.abs(Q - q_cmd).max())
-    out["velocity_error_max"] = float(np.abs(DQ - np.gradient(q_cmd, DT, axis=0)).max())
+    out["velocity_error_max"] = float(kick(t, DQ, q_cmd, trim=0).max())
     print(json.dumps(out))
 
 
@@ -155,8 +146,15 @@ def _child(python: str, *args: str) -> dict | list:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def _project() -> None:
+    """This project's modules importable (the bench runs from the repository's root or bench/)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if root not in sys.path:
+        sys.path.insert(0, root)
+
+
 def _layout():
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    _project()
     import simenv
 
     return simenv.layout()
@@ -186,37 +184,41 @@ def plot_kicks(kicks: dict, path: str, threshold: float = 0.3) -> None:
     print(f"plot: {path}")
 
 
+def measured(ex, threshold: float = 0.3) -> dict:
+    """What one execution log ``ex`` (``execlog.Execution``) measured: its largest ``|dq - dq_command|``
+    (:func:`kick`) [rad/s] and the cycles above ``threshold``, its largest gap against the positions
+    (:func:`gaps`) and the cycles above :data:`CHATTER`, and the cycles where the reported target
+    stood still while the command moved (:func:`stalls`)."""
+    k, g = kick(ex.t, ex.dq, ex.q_c), gaps(ex.t, ex.q, ex.dq).max(1)
+    return {"kick": float(k.max()), "kicked": int((k > threshold).sum()), "gap": float(g.max()),
+            "chattered": int((g > CHATTER).sum()), "held": len(stalls(ex.q_d, ex.q_c, 1))}
+
+
 def measured_side(folder: str, threshold: float = 0.3) -> tuple[int, np.ndarray]:
-    """Over every execution log in ``folder``: the measured velocity against the command's
-    (:func:`kick`), the gap against the positions (:func:`gaps`) and the held targets. Returns the
-    exit code and each run's largest kick ``(R,)`` [rad/s]."""
+    """Over every execution log in ``folder``: :func:`measured`, summed up. Returns the exit code and
+    each run's largest kick ``(R,)`` [rad/s]."""
     import glob
 
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    _project()
     import execlog
 
-    paths = sorted(glob.glob(os.path.join(folder, "*.exec.mcap")))
     rows = []
-    for path in paths:
+    for path in sorted(glob.glob(os.path.join(folder, "*.exec.mcap"))):
         ex = execlog.read_execution(path)
-        if ex is None or ex.t.shape[0] < 20:
-            continue
-        k, g = kick(ex.t, ex.dq, ex.q_c), gaps(ex.t, ex.q, ex.dq).max(1)
-        rows.append((os.path.basename(path), float(k.max()), int((k > threshold).sum()), float(g.max()),
-                     int((g > CHATTER).sum()), len(stalls(ex.q_d, ex.q_c, 1))))
+        if ex is not None and ex.t.shape[0] >= 20:
+            rows.append(measured(ex, threshold))
     if not rows:
         print(f"servo_lockstep: no execution logs with measured joint states in {folder}", file=sys.stderr)
         return 2, np.zeros(0)
-    k = np.array([r[1] for r in rows])
+    k, g = np.array([r["kick"] for r in rows]), np.array([r["gap"] for r in rows])
     print(f"{folder}: {len(rows)} execution logs")
     print(f"  |dq - dq_command|, the largest of each run [rad/s]: median {np.median(k):.3f}, 90 % "
           f"{np.quantile(k, 0.9):.3f}, max {k.max():.3f}; runs with a cycle above {threshold}: "
-          f"{sum(r[2] > 0 for r in rows)} ({sum(r[2] for r in rows)} cycles)")
-    g = np.array([r[3] for r in rows])
+          f"{sum(r['kicked'] > 0 for r in rows)} ({sum(r['kicked'] for r in rows)} cycles)")
     print(f"  |dq - dq(q)|, the largest of each run [rad/s]: median {np.median(g):.3f}, max {g.max():.3f}; "
-          f"runs with a cycle above {CHATTER}: {sum(r[4] > 0 for r in rows)}")
+          f"runs with a cycle above {CHATTER}: {sum(r['chattered'] > 0 for r in rows)}")
     print("  cycles where the reported target stood still while the command moved: "
-          f"{sum(r[5] for r in rows)}")
+          f"{sum(r['held'] for r in rows)}")
     return 0, k
 
 
@@ -302,23 +304,11 @@ def main(argv: list[str] | None = None) -> int:
             if ex is None:
                 print(f"  {a.execution[k]}: no measured joint states")
                 continue
-            g = gaps(ex.t, ex.q, ex.dq)
-            m = summary(g)
-            print(f"  {a.execution[k]}: measured on the server {m['max_gap']}, {m['cycles']} cycles")
-            held = stalls(ex.q_d, ex.q_c)
-            chat = np.flatnonzero(g.max(1) > CHATTER) + 1
-            late = (np.diff(ex.host_t) if ex.host_t.shape[0] == ex.t.shape[0]
-                    else np.full(ex.t.shape[0] - 1, np.nan))
-            print(f"  the server's target held 3 or more cycles while the command moved: {len(held)} times"
-                  + "".join(f"; t = {ex.t[c]:.3f} s for {n} (the client's longest cycle there "
-                            f"{1e3 * np.nanmax(late[max(0, c - 3):c + n]):.1f} ms)" for c, n in held[:8]))
-            if chat.size:
-                first = [c for i, c in enumerate(chat) if i == 0 or c - chat[i - 1] > 20]
-                for c in first[:8]:
-                    before = [(c - h, n) for h, n in held if 0 <= c - h <= 50]
-                    print(f"  chatter from t = {ex.t[c]:.3f} s: "
-                          + (f"{before[-1][0]} cycles after a {before[-1][1]}-cycle hold" if before
-                             else "no hold within the 50 cycles before"))
+            m = measured(ex)
+            print(f"  {a.execution[k]}, on the server: |dq - dq_command| {m['kick']:.3f} rad/s "
+                  f"({m['kicked']} cycles above 0.3), |dq - dq(q)| {m['gap']:.3f} ({m['chattered']} cycles "
+                  f"above {CHATTER}), the reported target standing while the command moved: "
+                  f"{m['held']} cycles")
     return 0
 
 
