@@ -131,62 +131,64 @@ def export(description: RobotDescription, key: str) -> torch.export.ExportedProg
     return torch.export.export(module, _example(dtype, description.dof), dynamic_shapes=shapes)
 
 
-def _build_here(description: RobotDescription, folder: str) -> dict:
-    """Export and compile both kernels of ``description`` into its folder under ``folder``, in this
-    process; returns the manifest."""
+def _compile(description: RobotDescription, folder: str, key: str) -> None:
+    """Export and compile kernel ``key`` of ``description`` into its folder under ``folder``, in this
+    process (the file appears whole or not at all)."""
     where = robot_folder(description, folder)
-    os.makedirs(where, exist_ok=True)
-    limits = tt.solver_limits(description)
-    stamp = fingerprint(description)  # of the sources as the build starts
-    timings = {}
-    for key in FILES:
-        t0 = time.perf_counter()
-        exported = export(description, key)
-        tmp = os.path.join(where, "tmp-" + FILES[key])  # aoti wants a .pt2 name
-        try:
-            torch._inductor.aoti_compile_and_package(exported, package_path=tmp)
-            os.replace(tmp, os.path.join(where, FILES[key]))
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-        timings[key] = round(time.perf_counter() - t0, 1)
-        print(f"kernels: {description.name} {key} compiled in {timings[key]:.0f} s", flush=True)
-    layout = tt.row_layout(limits)
-    manifest = {"robot": description.name, "robot_fingerprint": description.fingerprint(),
-                "fingerprint": stamp, "rows": layout.n, "categories": list(layout.categories),
-                "torch": torch.__version__, "machine": platform.machine(),
-                "cpu_capability": torch.backends.cpu.get_cpu_capability(), "files": FILES, "build_s": timings}
-    with open(os.path.join(where, MANIFEST + ".tmp"), "w") as f:
-        json.dump(manifest, f, indent=1)
-    os.replace(os.path.join(where, MANIFEST + ".tmp"), os.path.join(where, MANIFEST))
-    return manifest
+    exported = export(description, key)
+    tmp = os.path.join(where, "tmp-" + FILES[key])  # aoti wants a .pt2 name
+    try:
+        torch._inductor.aoti_compile_and_package(exported, package_path=tmp)
+        os.replace(tmp, os.path.join(where, FILES[key]))
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
-def _build_child(description: RobotDescription, folder: str) -> None:
+def _build_child(description: RobotDescription, folder: str, key: str, threads: int) -> None:
     import warnings
 
     warnings.filterwarnings("ignore")  # torch.export's deprecation notes; errors still raise
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
-    _build_here(description, folder)
+    torch.set_num_threads(threads)
+    _compile(description, folder, key)
 
 
 def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
-    """Build both packages of ``description`` into ``<folder>/<robot name>`` in a child process
-    (tracing leaves nothing behind in the caller's caches); returns the manifest. Raises
-    ``RuntimeError`` when the build fails."""
+    """Build both packages of ``description`` into ``<folder>/<robot name>``, each in a child process
+    of its own, the two at once (tracing leaves nothing behind in the caller's caches, and a
+    package's compilation is mostly one thread's work); returns the manifest, which is written last.
+    Raises ``RuntimeError`` when a build fails."""
     _check_description(description, "build")
+    where = robot_folder(description, folder)
+    os.makedirs(where, exist_ok=True)
+    stamp = fingerprint(description)  # of the sources as the build starts
+    threads = max(1, (os.cpu_count() or 1) // len(FILES))
     ctx = multiprocessing.get_context("spawn")
-    proc = ctx.Process(target=_build_child, args=(description, folder), name="kernel-build")
-    proc.start()
-    proc.join()
-    if proc.exitcode != 0:
-        raise RuntimeError(f"building the compiled kernels of the {description.name} into "
-                           f"{robot_folder(description, folder)} failed (exit {proc.exitcode}); "
-                           "the planner still runs eager (--kernels eager)")
-    manifest = read_manifest(robot_folder(description, folder))
-    if manifest is None:
-        raise RuntimeError(f"building the compiled kernels of the {description.name} left no manifest in "
-                           f"{robot_folder(description, folder)}")
+    t0 = time.perf_counter()
+    procs = {key: ctx.Process(target=_build_child, args=(description, folder, key, threads),
+                              name=f"kernel-build-{key}") for key in FILES}
+    for proc in procs.values():
+        proc.start()
+    timings, failed = {}, []
+    for key, proc in procs.items():
+        proc.join()
+        timings[key] = round(time.perf_counter() - t0, 1)
+        if proc.exitcode != 0:
+            failed.append(f"{key} (exit {proc.exitcode})")
+        else:
+            print(f"kernels: {description.name} {key} compiled in {timings[key]:.0f} s", flush=True)
+    if failed:
+        raise RuntimeError(f"building the compiled kernels of the {description.name} into {where} failed: "
+                           f"{', '.join(failed)}; the planner still runs eager (--kernels eager)")
+    layout = tt.row_layout(tt.solver_limits(description))
+    manifest = {"robot": description.name, "robot_fingerprint": description.fingerprint(),
+                "fingerprint": stamp, "rows": layout.n, "categories": list(layout.categories),
+                "torch": torch.__version__, "machine": platform.machine(),
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(), "files": FILES,
+                "build_s": timings}
+    with open(os.path.join(where, MANIFEST + ".tmp"), "w") as f:
+        json.dump(manifest, f, indent=1)
+    os.replace(os.path.join(where, MANIFEST + ".tmp"), os.path.join(where, MANIFEST))
     return manifest
 
 
