@@ -75,7 +75,8 @@ class RejectionSampler:
     def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n latents ``(n, m)`` from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
         cond = dmmp.DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
-        return self.model.flow.sample(cond, generator=generator, temperature=self.config.temperature)
+        return self.model.flow.sample(cond, generator=generator, d_nu=1.0 / self.config.flow_steps,
+                                      temperature=self.config.temperature)
 
     def screen(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
                deadline: float | None = None, windows: bool = True) -> Screened:

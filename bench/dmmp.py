@@ -81,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compile", action="store_true", help="torch.compile the rejection check")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="flow sampling temperature of the RS planner (1: the paper's sampler)")
+    ap.add_argument("--flow-steps", type=int, default=PlannerConfig.flow_steps,
+                    help="Euler steps of the latent ODE, every row (10: the paper's ds = 0.1)")
     ap.add_argument("--out", default=None, help="default results/dmmp[_<robot>].md")
     ap.add_argument("--no-adam", action="store_true",
                     help="skip the Adam TO timing of the first and last seen task (the ratio line)")
@@ -104,7 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench/dmmp.py: the {model.robot.name}'s model, {n_seen} seen and {n_unseen} unseen tasks inside "
           "its task space", flush=True)
     table, kept_all, plan_ms, adam_s, windows, per_task, shipped = {}, {}, [], [], {}, [], {}
-    planner = Planner(model, PlannerConfig(compiled=args.compile, temperature=args.temperature))
+    try:
+        config = PlannerConfig(compiled=args.compile, temperature=args.temperature,
+                               flow_steps=args.flow_steps)
+    except ValueError as exc:
+        raise SystemExit(f"bench/dmmp.py: {exc}") from None
+    planner = Planner(model, config)
     planner.select(grids["seen"][0], args.samples, torch.Generator().manual_seed(0))  # warm-up (and compile)
     for grid, tasks in grids.items():
         for name, m in rows_of.items():
@@ -112,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
             for i, tau in enumerate(tasks):
                 g = torch.Generator().manual_seed(args.seed * 1000 + i)
                 with torch.no_grad():
-                    z = m.flow.sample(dmmp.DMMP.condition(tau[None]).expand(args.samples, 2), generator=g)
+                    z = m.flow.sample(dmmp.DMMP.condition(tau[None]).expand(args.samples, 2), generator=g,
+                                      d_nu=1.0 / args.flow_steps)
                 parts.append(judge(m, z, tau, t_dense))
             table[(name, grid)] = tt.summarise(parts)
         parts, kept, widths = [], [], []

@@ -257,6 +257,9 @@ def main(argv=None) -> int:
     ap.add_argument("--versus", default=None, metavar="CHECKPOINT",
                     help="instead: planning calls of --checkpoint and of this checkpoint interleaved one "
                     "by one (aot kernels), --trials each, for a comparison no drift of the machine biases")
+    ap.add_argument("--flow-steps", type=int, default=PlannerConfig.flow_steps,
+                    help="Euler steps of the planner's latent ODE (10: the paper's ds = 0.1); not the "
+                    "--serve row's")
     ap.add_argument("--out", default=os.path.join("results", "plan_timing.md"))
     args = ap.parse_args(argv)
     if args.threads:
@@ -268,7 +271,10 @@ def main(argv=None) -> int:
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     if args.budget_ms is not None and not args.budget_ms > 0:
         raise SystemExit(f"bench/plan.py: --budget-ms must be > 0 [ms], got {args.budget_ms}")
-    config = PlannerConfig(check_rows32=not args.rows64)
+    try:
+        config = PlannerConfig(check_rows32=not args.rows64, flow_steps=args.flow_steps)
+    except ValueError as exc:
+        raise SystemExit(f"bench/plan.py: {exc}") from None
     if args.budget_ms is not None:
         config = dataclasses.replace(config, budget_ms=args.budget_ms)
     budget = config.budget_ms

@@ -648,6 +648,35 @@ def test_a_retargets_samples_do_not_depend_on_the_first_calls_draws(planner, mon
     torch.testing.assert_close(retarget_a, retarget_b, rtol=0, atol=0)  # the same 50 latents
 
 
+def _euler_by_hand(flow: dmmp.LatentFlow, cond: torch.Tensor, x0: torch.Tensor, steps: int) -> torch.Tensor:
+    """The latent ODE dx/dnu = v(nu, cond, x) from x0 by ``steps`` explicit Euler steps, written out."""
+    x, h = x0.clone(), 1.0 / steps
+    for i in range(steps):
+        x = x + h * flow.net(torch.cat([x, (cond - flow.c_mean) / flow.c_std,
+                                        torch.full((x.shape[0], 1), i * h)], 1))
+    return x * flow.z_std + flow.z_mean
+
+
+@pytest.mark.parametrize("steps", [10, 5, 1])
+def test_the_sampler_integrates_the_latent_ode_with_the_configured_euler_steps(planner, steps):
+    sampler = planner_sampling.RejectionSampler(planner.model, planner.robot, planner.limits,
+                                                pl.PlannerConfig(flow_steps=steps))
+    tau = pl.target(1.5, 0.15, theta=0.4)  # the flow sees (r, h) only
+    with torch.no_grad():
+        z = sampler.sample(tau, 16, torch.Generator().manual_seed(3))
+        x0 = torch.randn(16, z.shape[1], generator=torch.Generator().manual_seed(3))
+        want = _euler_by_hand(planner.model.flow, torch.tensor([[1.5, 0.15]]).expand(16, 2), x0, steps)
+    torch.testing.assert_close(z, want, rtol=1e-5, atol=1e-5)
+    if steps == 10:  # the default is the paper's ds = 0.1
+        assert pl.PlannerConfig().flow_steps == 10
+
+
+@pytest.mark.parametrize("steps", [0, -3, 2.5, True])
+def test_a_flow_step_count_that_is_not_a_positive_integer_is_refused_naming_it(steps):
+    with pytest.raises(ValueError, match=r"flow_steps = .*accepted: an integer >= 1"):
+        pl.PlannerConfig(flow_steps=steps)
+
+
 # --------------------------------------------------------------------------------------
 # The robot it plans for
 # --------------------------------------------------------------------------------------
