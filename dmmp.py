@@ -11,7 +11,8 @@
   so that decoding a batch of z is one matrix product (plus the squash).
 - :class:`LatentFlow` v(nu, tau, z): a task-conditioned velocity field trained by flow
   matching on the straight (optimal-transport) path z_nu = (1 - nu) z0 + nu z1 and sampled
-  by Euler steps of d nu = 0.1 (paper Sec. II-C, IV). Its flow time is called ``nu`` here
+  by Euler steps of d nu = 0.1 (paper Sec. II-C, IV; training does, and the planner takes 5 by
+  default, ``PlannerConfig.flow_steps``). Its flow time is called ``nu`` here
   (the paper's s), because ``s`` is the trajectory phase t / T everywhere else.
 
 Saving and loading checkpoints is ``checkpoint_io.py``; planning with a trained model is

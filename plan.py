@@ -273,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="load once, then answer one JSON request per stdin line with one JSON line")
     ap.add_argument("--temperature", default="1", help="flow sampling temperature in (0, 1] (default 1, the "
                     "paper's sampler; 0.5 keeps about 1.6x as many candidates, less diverse)")
+    ap.add_argument("--flow-steps", default=str(defaults.flow_steps),
+                    help=f"Euler steps of the latent ODE (default {defaults.flow_steps}; 10: the paper's "
+                    "ds = 0.1)")
     ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT,
                     help="the model; it plans for the robot it was trained for (default: the Panda's, "
                     f"{DEFAULT_CHECKPOINT})")
@@ -356,7 +359,9 @@ def _run(args: argparse.Namespace, argv: list, stdin: object, stdout: object) ->
     (budget,) = _finite("--budget-ms", [args.budget_ms])
     if budget < 0:
         raise pl.BadInput(f"--budget-ms: {args.budget_ms!r}; accepted: a number >= 0")
-    config = pl.PlannerConfig(budget_ms=budget, temperature=temperature, compiled=args.kernels == "compile")
+    flow_steps = _count("--flow-steps", args.flow_steps, 1, 1000)
+    config = pl.PlannerConfig(budget_ms=budget, temperature=temperature, flow_steps=flow_steps,
+                              compiled=args.kernels == "compile")
     threads = None if args.threads is None else _count("--threads", args.threads, 1, 1024)
     only_warm_up = args.warm_up and args.target is None and not args.serve
     if not (args.serve or only_warm_up) and args.target is None:

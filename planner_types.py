@@ -38,8 +38,9 @@ class PlannerConfig:
     dense_hz: float = CONTROL_RATE_HZ  # rate of the dense check of a chosen candidate [Hz]
     success_tol: float = spec.SUCCESS_TOLERANCE  # [m] kept candidates land at most this far off
     temperature: float = 1.0  # of the flow's x0 ~ N(0, temperature^2 I); 1 = the paper's sampler
-    flow_steps: int = 10  # Euler steps of the flow's latent ODE; 10 = the paper's ds = 0.1, which TMO
-    # trained the decoder on. Fewer cost less and draw latents nearer the modes (docs/NOTES.md section 22)
+    flow_steps: int = 5  # Euler steps of the flow's latent ODE. The paper's ds = 0.1 is 10, which TMO trains
+    # the decoder on; 5 take half the time and, on bench/dmmp.py, keep as many or more throws with
+    # windows as wide, drawing latents nearer the modes (11 % less spread; docs/NOTES.md section 22)
     compiled: bool = False  # torch.compile the constraint rows (a slow first call, then faster)
     max_candidates: int = 6  # (i*, t*) candidates tried per join, in the nearest rule's order
     lead: float = 0.05  # [s] a plan is joined at t* < eta - lead (before its release)
@@ -70,7 +71,7 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.temperature = {self.temperature}; accepted: (0, 1]")
         if isinstance(self.flow_steps, bool) or not isinstance(self.flow_steps, int) or self.flow_steps < 1:
             raise ValueError(f"PlannerConfig.flow_steps = {self.flow_steps!r}; accepted: an integer >= 1 "
-                             "(Euler steps of the latent ODE; 10 is the paper's)")
+                             "(Euler steps of the latent ODE; 10 is the paper's ds = 0.1)")
         if self.budget_ms < 0:
             raise ValueError(f"PlannerConfig.budget_ms = {self.budget_ms}; accepted: >= 0")
         if self.check_points < 2 or self.dense_hz < CONTROL_RATE_HZ:

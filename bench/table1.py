@@ -598,6 +598,9 @@ def main(argv=None) -> int:
     ap.add_argument("--slsqp", type=int, nargs=2, default=(3, 3), metavar=("SEEN", "UNSEEN"))
     ap.add_argument("--cobyla", type=int, nargs=2, default=(2, 2), metavar=("SEEN", "UNSEEN"))
     ap.add_argument("--cap", type=float, default=600.0, help="wall-clock cap per SLSQP / COBYLA problem [s]")
+    ap.add_argument("--flow-steps", type=int, default=10,
+                    help="Euler steps of the RS planner's latent ODE (default 10, the paper's ds = 0.1, "
+                         "as the DMMFP rows sample; the planner's own default is PlannerConfig.flow_steps)")
     ap.add_argument("--no-compile", action="store_true", help="run the RS planner's check eagerly")
     ap.add_argument("--figures", action="store_true", help="only the figures")
     ap.add_argument("--quick", action="store_true", help="tiny budgets: 2 tasks per grid, 10 samples, "
@@ -608,8 +611,8 @@ def main(argv=None) -> int:
             print(f"table1.py: no checkpoint at {getattr(args, name)} (--{name.replace('_', '-')}); train it "
                   "with `python train.py` (DMMP) or `python train.py --model mmp|mmfp`", file=sys.stderr)
             return 2
-    if args.samples < 1 or args.workers < 1 or args.cap <= 0:
-        print("table1.py: --samples and --workers must be >= 1, --cap > 0", file=sys.stderr)
+    if args.samples < 1 or args.workers < 1 or args.cap <= 0 or args.flow_steps < 1:
+        print("table1.py: --samples, --workers and --flow-steps must be >= 1, --cap > 0", file=sys.stderr)
         return 2
     os.makedirs(args.out_dir, exist_ok=True)
     try:
@@ -620,7 +623,8 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"table1.py: {exc}", file=sys.stderr)
         return 2
-    planner = Planner(model, PlannerConfig(compiled=not args.no_compile and not args.quick))
+    planner = Planner(model, PlannerConfig(compiled=not args.no_compile and not args.quick,
+                                           flow_steps=args.flow_steps))
     planner.select(tt.seen_tasks(torch.float32)[0], args.samples, torch.Generator().manual_seed(0))  # warm-up
     if args.figures:
         figures(planner, args.data, args.out_dir, args.quick)

@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rows64", action="store_true",
                     help="the executed check's every state in float64 (PlannerConfig.check_rows32 False), "
                          "as before its float32 pass")
+    ap.add_argument("--flow-steps", type=int, default=PlannerConfig.flow_steps,
+                    help="Euler steps of the planner's latent ODE (PlannerConfig.flow_steps)")
     ap.add_argument("--out", default=os.path.join("results", "track"))
     args = ap.parse_args(argv)
     load0 = load_average()
@@ -95,8 +97,12 @@ def main(argv=None) -> int:
         loaded, why = kernels.load(model.robot)
         if loaded is None:  # asked for the compiled kernels: an eager run would answer another question
             raise SystemExit(f"bench/track.py: {why}")
-    planner = Planner(model, PlannerConfig(compiled=args.kernels == "compile", budget_ms=args.budget_ms,
-                                           check_rows32=not args.rows64), kernels=loaded)
+    try:
+        config = PlannerConfig(compiled=args.kernels == "compile", budget_ms=args.budget_ms,
+                               check_rows32=not args.rows64, flow_steps=args.flow_steps)
+    except ValueError as exc:
+        raise SystemExit(f"bench/track.py: {exc}") from None
+    planner = Planner(model, config, kernels=loaded)
     source = logwriter.LogSource.of_checkpoint(args.checkpoint, blob, ["bench/track.py"])
     planner.warm_up()
     g = torch.Generator().manual_seed(args.seed)

@@ -123,6 +123,7 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     (["--target", "1.5", "0.1", "--retarget", "1.8", "0.1"], "--at"),
     (["--target", "1.5", "0.1", "--n", "0"], "--n"),
     (["--target", "1.5", "0.1", "--temperature", "0"], "(0, 1]"),
+    (["--target", "1.5", "0.1", "--flow-steps", "2.5"], "--flow-steps: '2.5'; accepted: an integer in [1, 1000]"),
 ])
 def test_bad_input_exits_2_and_says_what_is_accepted(argv, needle, capsys, tmp_path):
     code = plan.main([*argv, "--out", str(tmp_path / "x.mcap")])
@@ -657,7 +658,7 @@ def _euler_by_hand(flow: dmmp.LatentFlow, cond: torch.Tensor, x0: torch.Tensor, 
     return x * flow.z_std + flow.z_mean
 
 
-@pytest.mark.parametrize("steps", [10, 5, 1])
+@pytest.mark.parametrize("steps", [10, 5, 1])  # 10: the paper's ds = 0.1; 5: the default
 def test_the_sampler_integrates_the_latent_ode_with_the_configured_euler_steps(planner, steps):
     sampler = planner_sampling.RejectionSampler(planner.model, planner.robot, planner.limits,
                                                 pl.PlannerConfig(flow_steps=steps))
@@ -667,8 +668,6 @@ def test_the_sampler_integrates_the_latent_ode_with_the_configured_euler_steps(p
         x0 = torch.randn(16, z.shape[1], generator=torch.Generator().manual_seed(3))
         want = _euler_by_hand(planner.model.flow, torch.tensor([[1.5, 0.15]]).expand(16, 2), x0, steps)
     torch.testing.assert_close(z, want, rtol=1e-5, atol=1e-5)
-    if steps == 10:  # the default is the paper's ds = 0.1
-        assert pl.PlannerConfig().flow_steps == 10
 
 
 @pytest.mark.parametrize("steps", [0, -3, 2.5, True])
