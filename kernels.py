@@ -162,7 +162,9 @@ def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
     where = robot_folder(description, folder)
     os.makedirs(where, exist_ok=True)
     stamp = fingerprint(description)  # of the sources as the build starts
-    threads = max(1, (os.cpu_count() or 1) // len(FILES))
+    # Every child traces with all the machine's threads: inductor writes its parallel loops for the
+    # thread count it sees (with one, none), and the planner runs the packages with torch's threads.
+    threads = max(1, os.cpu_count() or 1)
     ctx = multiprocessing.get_context("spawn")
     t0 = time.perf_counter()
     procs = {key: ctx.Process(target=_build_child, args=(description, folder, key, threads),

@@ -179,13 +179,15 @@ BAD_LINES = ('{"target": [5.0, 0.1]}', "not json", '{"target": [1.5]}', '{"targe
 
 
 def time_serve(requests: int, seed: int, checkpoint: str, bad_every: int = 10,
-               space: tt.TaskSpace = tt.TaskSpace()) -> dict:
+               space: tt.TaskSpace = tt.TaskSpace(), flow_steps: int = PlannerConfig.flow_steps) -> dict:
     """Client-side times of a ``plan.py --serve`` process [ms], one request line in ``bad_every``
     bad (each must get ``"ok": false`` and the process must go on), and the memory of the
-    process and its children (the log writer) after the first answer and at the end."""
+    process and its children (the log writer) after the first answer and at the end. The process
+    integrates the latent ODE in ``flow_steps`` Euler steps."""
     g = torch.Generator().manual_seed(seed)
     start = time.perf_counter()
-    cmd = [sys.executable, os.path.join(ROOT, "plan.py"), "--serve", "--checkpoint", checkpoint]
+    cmd = [sys.executable, os.path.join(ROOT, "plan.py"), "--serve", "--checkpoint", checkpoint,
+           "--flow-steps", str(flow_steps)]
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True, cwd=ROOT, bufsize=1)
     times, first, failed, bad_ok, bad, waits = [], None, 0, 0, 0, []
@@ -258,8 +260,8 @@ def main(argv=None) -> int:
                     help="instead: planning calls of --checkpoint and of this checkpoint interleaved one "
                     "by one (aot kernels), --trials each, for a comparison no drift of the machine biases")
     ap.add_argument("--flow-steps", type=int, default=PlannerConfig.flow_steps,
-                    help="Euler steps of the planner's latent ODE (10: the paper's ds = 0.1); not the "
-                    "--serve row's")
+                    help="Euler steps of the planner's latent ODE, the --serve process's too (10: the "
+                    "paper's ds = 0.1)")
     ap.add_argument("--out", default=os.path.join("results", "plan_timing.md"))
     args = ap.parse_args(argv)
     if args.threads:
@@ -280,7 +282,8 @@ def main(argv=None) -> int:
     budget = config.budget_ms
     lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
              f" ({args.trials} trials per mode, n = {args.n}, {torch.get_num_threads()} torch threads, "
-             f"checkpoint {args.checkpoint}, re-targeting budget {budget:g} ms). Times in ms.", "",
+             f"checkpoint {args.checkpoint}, re-targeting budget {budget:g} ms, {config.flow_steps} Euler "
+             "steps of the latent ODE). Times in ms.", "",
              "| | p50 | p99 | max | target | calls | notes |", "|---|---|---|---|---|---|---|"]
     notes = []
     for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
@@ -325,7 +328,8 @@ def main(argv=None) -> int:
                          ("--serve, memory run", args.memory_requests)):
         if count <= 0:
             continue
-        s = time_serve(count, args.seed, args.checkpoint, space=model.robot.task_space)
+        s = time_serve(count, args.seed, args.checkpoint, space=model.robot.task_space,
+                       flow_steps=config.flow_steps)
         aot = json.dumps({"executed_check": "aot", "rejection_check": "aot"}, sort_keys=True)
         if s["kernels"] != [aot]:
             raise SystemExit(f"bench/plan.py: --serve ran {s['kernels']}, not the compiled kernels; "
