@@ -137,7 +137,12 @@ def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the
     assert res.returncode == execute.EXIT_PRECHECK, res.stdout + res.stderr
     assert "controller velocity" in res.stderr and "fr3_joint4" in res.stderr and "1.50" in res.stderr
     res = run_execute(stepped, "--robot-ip", franka_sim.host, "--no-precheck")
+    if res.returncode == execute.EXIT_REFLEX and "before the throw" in res.stderr:
+        # franka-sim now and then aborts a smooth approach (its kick, docs/NOTES.md sections 17 and 21):
+        # that is not the step's reflex, so run it once more, as the Panda plan's test does
+        res = run_execute(stepped, "--robot-ip", franka_sim.host, "--no-precheck")
     assert res.returncode == execute.EXIT_REFLEX, res.stdout + res.stderr
+    assert "before the throw" not in res.stderr, res.stderr  # the throw itself was aborted
     assert "joint_motion_generator_velocity_discontinuity" in res.stderr
     ex = execlog.read_execution(str(tmp_path / "step.exec.mcap"))
     assert ex.info["outcome"] == "reflex"
