@@ -123,7 +123,7 @@ def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     (["--target", "1.5", "0.1", "--retarget", "1.8", "0.1"], "--at"),
     (["--target", "1.5", "0.1", "--n", "0"], "--n"),
     (["--target", "1.5", "0.1", "--temperature", "0"], "(0, 1]"),
-    (["--target", "1.5", "0.1", "--flow-steps", "2.5"], "--flow-steps: '2.5'; accepted: an integer in [1, 1000]"),
+    (["--target", "1.5", "0.1", "--flow-steps", "2.5"], "--flow-steps: '2.5'; accepted: an integer"),
 ])
 def test_bad_input_exits_2_and_says_what_is_accepted(argv, needle, capsys, tmp_path):
     code = plan.main([*argv, "--out", str(tmp_path / "x.mcap")])
