@@ -268,6 +268,9 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     load0 = load_average()
     print(f"bench/plan.py: load average {load0:.2f} at the start", flush=True)
+    if args.flow_steps < 1:
+        raise SystemExit(f"bench/plan.py: --flow-steps {args.flow_steps}; accepted: an integer >= 1 (Euler "
+                         "steps of the latent ODE)")
     if args.versus:
         return versus(args, argv, load0)
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
@@ -363,7 +366,8 @@ def versus(args: argparse.Namespace, argv: list | None, load0: float) -> int:
         if loaded is None:
             raise SystemExit(f"bench/plan.py: --versus needs the aot kernels of the {model.robot.name}: "
                              f"{why}")
-        planners[f"{model.robot.name} ({path})"] = Planner(model, PlannerConfig(), kernels=loaded)
+        planners[f"{model.robot.name} ({path})"] = Planner(model, PlannerConfig(flow_steps=args.flow_steps),
+                                                             kernels=loaded)
     if len(planners) != 2:
         raise SystemExit("bench/plan.py: --versus needs two different checkpoints")
     res = time_alternating(planners, args.trials, args.n, args.seed)
