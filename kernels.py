@@ -171,14 +171,10 @@ def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
                               name=f"kernel-build-{key}") for key in FILES}
     for proc in procs.values():
         proc.start()
-    timings, failed = {}, []
-    for key, proc in procs.items():
+    for proc in procs.values():
         proc.join()
-        timings[key] = round(time.perf_counter() - t0, 1)
-        if proc.exitcode != 0:
-            failed.append(f"{key} (exit {proc.exitcode})")
-        else:
-            print(f"kernels: {description.name} {key} compiled in {timings[key]:.0f} s", flush=True)
+    wall = round(time.perf_counter() - t0, 1)  # of both: they ran at once
+    failed = [f"{key} (exit {proc.exitcode})" for key, proc in procs.items() if proc.exitcode != 0]
     if failed:
         raise RuntimeError(f"building the compiled kernels of the {description.name} into {where} failed: "
                            f"{', '.join(failed)}; the planner still runs eager (--kernels eager)")
@@ -187,10 +183,11 @@ def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
                 "fingerprint": stamp, "rows": layout.n, "categories": list(layout.categories),
                 "torch": torch.__version__, "machine": platform.machine(),
                 "cpu_capability": torch.backends.cpu.get_cpu_capability(), "files": FILES,
-                "build_s": timings}
+                "build_s": wall}
     with open(os.path.join(where, MANIFEST + ".tmp"), "w") as f:
         json.dump(manifest, f, indent=1)
     os.replace(os.path.join(where, MANIFEST + ".tmp"), os.path.join(where, MANIFEST))
+    print(f"kernels: {description.name} {' and '.join(FILES)} compiled in {wall:.0f} s", flush=True)
     return manifest
 
 

@@ -426,15 +426,10 @@ def _signal_group(pgid: int, sig: int) -> bool:
     return True
 
 
-def server(enforce_motion_limits: bool = True, enforce_comm_constraints: bool = False, gripper: bool = True,
-           env_dir: str | os.PathLike | None = None, port: int = COMMAND_PORT, timeout: float = 60.0,
-           log_path: str | os.PathLike | None = None, realtime: bool = True,
-           feedforward_per_command: bool = False) -> Server:
-    """A franka-sim server for a ``with`` block: ``with simenv.server() as sim: ...`` (see ``Server``)."""
-    return Server(enforce_motion_limits=enforce_motion_limits,
-                  enforce_comm_constraints=enforce_comm_constraints, gripper=gripper, env_dir=env_dir,
-                  port=port, timeout=timeout, log_path=log_path, realtime=realtime,
-                  feedforward_per_command=feedforward_per_command)
+def server(**options) -> Server:
+    """A franka-sim server for a ``with`` block: ``with simenv.server() as sim: ...``; ``options`` are
+    :class:`Server`'s, by keyword."""
+    return Server(**options)
 
 
 PATCHED_VERB = "run-patched-server"  # simenv.py's hidden verb, run by the simulator's own interpreter

@@ -276,10 +276,7 @@ def main(argv=None) -> int:
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     if args.budget_ms is not None and not args.budget_ms > 0:
         raise SystemExit(f"bench/plan.py: --budget-ms must be > 0 [ms], got {args.budget_ms}")
-    try:
-        config = PlannerConfig(check_rows32=not args.rows64, flow_steps=args.flow_steps)
-    except ValueError as exc:
-        raise SystemExit(f"bench/plan.py: {exc}") from None
+    config = PlannerConfig(check_rows32=not args.rows64, flow_steps=args.flow_steps)  # steps checked above
     if args.budget_ms is not None:
         config = dataclasses.replace(config, budget_ms=args.budget_ms)
     budget = config.budget_ms

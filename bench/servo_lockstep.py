@@ -47,6 +47,7 @@ import tempfile
 import numpy as np
 
 CHATTER = 0.15  # [rad/s] a gap |dq - dq(q)| above this counts as a chattering cycle
+KICKED = 0.3  # [rad/s] a velocity |dq - dq_command| above this counts as a kicked cycle
 DT = 0.001  # [s] franka-sim's physics step and the command's period
 
 
@@ -160,7 +161,7 @@ def _layout():
     return simenv.layout()
 
 
-def plot_kicks(kicks: dict, path: str, threshold: float = 0.3) -> None:
+def plot_kicks(kicks: dict, path: str, threshold: float = KICKED) -> None:
     """Each folder's runs sorted by their largest ``|dq - dq_command|`` (``kicks``: folder -> (R,)
     [rad/s]), to ``path``."""
     import matplotlib
@@ -184,17 +185,17 @@ def plot_kicks(kicks: dict, path: str, threshold: float = 0.3) -> None:
     print(f"plot: {path}")
 
 
-def measured(ex, threshold: float = 0.3) -> dict:
+def measured(ex, threshold: float = KICKED) -> dict:
     """What one execution log ``ex`` (``execlog.Execution``) measured: its largest ``|dq - dq_command|``
     (:func:`kick`) [rad/s] and the cycles above ``threshold``, its largest gap against the positions
     (:func:`gaps`) and the cycles above :data:`CHATTER`, and the cycles where the reported target
     stood still while the command moved (:func:`stalls`)."""
     k, g = kick(ex.t, ex.dq, ex.q_c), gaps(ex.t, ex.q, ex.dq).max(1)
     return {"kick": float(k.max()), "kicked": int((k > threshold).sum()), "gap": float(g.max()),
-            "chattered": int((g > CHATTER).sum()), "held": len(stalls(ex.q_d, ex.q_c, 1))}
+            "chattered": int((g > CHATTER).sum()), "held": sum(n for _, n in stalls(ex.q_d, ex.q_c, 1))}
 
 
-def measured_side(folder: str, threshold: float = 0.3) -> tuple[int, np.ndarray]:
+def measured_side(folder: str, threshold: float = KICKED) -> tuple[int, np.ndarray]:
     """Over every execution log in ``folder``: :func:`measured`, summed up. Returns the exit code and
     each run's largest kick ``(R,)`` [rad/s]."""
     import glob
@@ -306,9 +307,9 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             m = measured(ex)
             print(f"  {a.execution[k]}, on the server: |dq - dq_command| {m['kick']:.3f} rad/s "
-                  f"({m['kicked']} cycles above 0.3), |dq - dq(q)| {m['gap']:.3f} ({m['chattered']} cycles "
-                  f"above {CHATTER}), the reported target standing while the command moved: "
-                  f"{m['held']} cycles")
+                  f"({m['kicked']} cycles above {KICKED}), |dq - dq(q)| {m['gap']:.3f} "
+                  f"({m['chattered']} cycles above {CHATTER}), the reported target standing while the "
+                  f"command moved: {m['held']} cycles")
     return 0
 
 
