@@ -63,9 +63,9 @@ _REBUILD = "build them with `python plan.py --warm-up`; running eager"
 class Kernels:
     """Loaded kernels of one robot, in the internal layout (every state array ``(D, N)``).
 
-    - ``report64(qs, dqs, ddqs, dddqs)``: float64 -> ``(rows (K, N), nominal_worst (n_cat,),
-      torque (D, N), peak TCP speed ())`` (``throw_task.state_report`` against the solver and nominal
-      limits);
+    - ``report64(qs, dqs, ddqs, dddqs)``: float64 -> ``(rows (K, N), each state's nominal worst per
+      category (n_cat, N), torque (D, N), TCP speed (N,))`` (``throw_task.state_report_rows`` against
+      the solver and nominal limits);
     - ``report32``: the same in float32 (one compiled pass as cheap as the rows alone);
     - :meth:`rows32`: its rows, ``(K, N)`` against the robot's solver limits.
     """

@@ -49,6 +49,27 @@ CHECK_QUANTILE = 0.9
 REPORT32_GUARD = 1e-4
 
 
+@dataclasses.dataclass(frozen=True)
+class PerState:
+    """What the 1 kHz check found at each of a throw's L samples, float64: ``worst (L,)`` its worst
+    margined row, ``nominal (L, n_cat)`` its worst nominal row per category, ``tcp_speed (L,)``
+    [m/s]. A re-target from the throw takes these for the samples it shares with it."""
+
+    worst: torch.Tensor
+    nominal: torch.Tensor
+    tcp_speed: torch.Tensor
+
+    def head(self, n: int) -> "PerState":
+        """The first ``n`` samples'."""
+        return PerState(self.worst[:n], self.nominal[:n], self.tcp_speed[:n])
+
+    @staticmethod
+    def cat(parts: list) -> "PerState":
+        """``parts`` one after the other in time."""
+        fields = ("worst", "nominal", "tcp_speed")
+        return PerState(*(torch.cat([getattr(p, f) for p in parts]) for f in fields))
+
+
 class ExecutedThrow:
     """A throw as the robot executes it, checked at 1 kHz in float64. Made only by the planner's check.
 
@@ -68,12 +89,12 @@ class ExecutedThrow:
     """
 
     __slots__ = ("robot", "schedule", "t", "q", "dq", "ddq", "dddq", "effort", "margins", "predictions",
-                 "worst_row", "check_ms", "seeds", "window_margin", "_peak_tcp_speed")
+                 "worst_row", "check_ms", "seeds", "window_margin", "_peak_tcp_speed", "_per_state")
 
     def __init__(self, description: robot.RobotDescription, schedule: Schedule, t: np.ndarray, states: tuple,
                  effort: np.ndarray, margins: dict, predictions: tuple, worst_row: float, check_ms: float,
                  seeds: tuple, window_margin: float, *, key: object = None,
-                 peak_tcp_speed: float | None = None):
+                 peak_tcp_speed: float | None = None, per_state: "PerState | None" = None):
         if key is not _CHECKED:
             raise TypeError("an ExecutedThrow is made only by the planner's 1 kHz check "
                             "(Planner.plan, .retarget or .track)")
@@ -91,6 +112,8 @@ class ExecutedThrow:
         self.window_margin = float(window_margin)  # [m] the release windows' margin
         # [m/s] from the check's own pass, or computed when first asked for (not part of the verdict)
         self._peak_tcp_speed = None if peak_tcp_speed is None else float(peak_tcp_speed)
+        # the check's own per-state results, so that a re-target from this throw checks only its new part
+        self._per_state = per_state
 
     # the schedule's facts, read through
     @property
@@ -221,31 +244,34 @@ class ThrowCheck:
         arrays = (checked.q, checked.dq, checked.ddq, checked.dddq)
         return ExecutedThrow(checked.robot, schedule, checked.t, arrays, checked.effort, checked.margins,
                              checked.predictions, checked.worst_row, checked.check_ms, tuple(seeds),
-                             checked.window_margin, key=_CHECKED, peak_tcp_speed=checked._peak_tcp_speed)
+                             checked.window_margin, key=_CHECKED, peak_tcp_speed=checked._peak_tcp_speed,
+                             per_state=checked._per_state)
 
-    def expected_ms(self, schedule: Schedule) -> float:
-        """[ms] what the float64 check of ``schedule`` is expected to cost: its 1 kHz states at the
-        :data:`CHECK_QUANTILE` of the cost per state of the last :data:`CHECK_HISTORY` checks
-        (``PlannerConfig.check64_us_per_state`` until one has been measured; a planner's first check,
-        which warms its caches, is not counted)."""
+    def expected_ms(self, schedule: Schedule, states: int | None = None) -> float:
+        """[ms] what the float64 check of ``schedule`` is expected to cost: the 1 kHz states it
+        evaluates (``states``; default all of them) at the :data:`CHECK_QUANTILE` of the cost per
+        state of the last :data:`CHECK_HISTORY` checks (``PlannerConfig.check64_us_per_state`` until
+        one has been measured; a planner's first check, which warms its caches, is not counted)."""
         costs = sorted(self._us_per_state)
-        return 1e-3 * self._states(schedule) * costs[int(CHECK_QUANTILE * (len(costs) - 1))]
+        n = self._states(schedule) if states is None else states
+        return 1e-3 * n * costs[int(CHECK_QUANTILE * (len(costs) - 1))]
 
     @staticmethod
     def _states(schedule: Schedule) -> int:
         return int(math.floor(schedule.end_time * CONTROL_RATE_HZ + 1e-9)) + 1
 
     def _report(self, st: object, t: torch.Tensor, schedule: Schedule) -> tuple:
-        """(the worst margined row, the nominal worst per category ``(n_cat,)``, the torques ``(N, 7)``
-        [N m], the peak TCP speed [m/s], ms of the float32 pass, ms of the float64 pass) of the
-        float64 states ``st`` at the times ``t: (N,)`` [s] of ``schedule``. The states of its plan
-        pieces go through the float32 pass; those of a float32 row within :data:`REPORT32_GUARD` of
-        its limit, and every state of a transition (time-optimal, so at its rate limits), go through
-        the float64 pass, which decides them and gives their torques. Each state's rows depend on
-        that state alone. ``PlannerConfig.check_rows32`` False: every state in float64."""
+        """(:class:`PerState` of the float64 states ``st`` at the times ``t: (N,)`` [s] of ``schedule``,
+        their torques ``(N, 7)`` [N m], ms of the float32 pass, ms of the float64 pass). The states of
+        its plan pieces go through the float32 pass; those of a float32 row within
+        :data:`REPORT32_GUARD` of its limit, and every state of a transition (time-optimal, so at its
+        rate limits), go through the float64 pass, which decides them and gives their torques. Each
+        state's rows depend on that state alone. ``PlannerConfig.check_rows32`` False: every state in
+        float64."""
         k = self.kernels
         states = (st.q, st.dq, st.ddq, st.dddq)
-        exact_mask = torch.full((t.shape[0],), not self.config.check_rows32, dtype=torch.bool)
+        n_states = t.shape[0]
+        exact_mask = torch.full((n_states,), not self.config.check_rows32, dtype=torch.bool)
         for pc in schedule.pieces:
             if pc.kind != "plan":
                 exact_mask |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
@@ -254,18 +280,22 @@ class ThrowCheck:
         if fast.numel() < 2:  # the compiled kernels take 2 or more states: all of them in float64
             fast = fast[:0]
             exact_mask[:] = True
-        torque = torch.empty(t.shape[0], self.robot.dof, dtype=torch.float64)
-        worsts, nominal, peak = [], None, 0.0  # torch's amax keeps a NaN, so a NaN row is infeasible
+        n_cat = len(tt.row_layout(self.nominal).categories)
+        torque = torch.empty(n_states, self.robot.dof, dtype=torch.float64)
+        # torch's amax keeps a NaN, so a NaN row is infeasible
+        worst = torch.empty(n_states, dtype=torch.float64)
+        nominal = torch.empty(n_states, n_cat, dtype=torch.float64)
+        speed = torch.empty(n_states, dtype=torch.float64)
         if fast.numel():
-            every = fast.numel() == t.shape[0]  # a plan from rest: no transition, nothing to gather
+            every = fast.numel() == n_states  # a plan from rest: no transition, nothing to gather
             r32 = tt.state_report(*((x if every else x[fast]).float() for x in states), self.limits,
                                   self.nominal, self.robot.model, kernel=None if k is None else k.report32)
             per_state = r32.rows.amax(1)
             near = ~(per_state <= -REPORT32_GUARD)  # a NaN goes to float64 too
             exact_mask[fast[near]] = True
-            worsts.append(per_state[~near].double())
+            worst[fast], nominal[fast], speed[fast] = per_state.double(), r32.nominal.double(), \
+                r32.tcp_speed.double()
             torque[fast] = r32.torque.double()
-            nominal, peak = r32.nominal_worst.double(), r32.peak_tcp_speed
         t1 = time.perf_counter()
         idx = torch.nonzero(exact_mask).flatten()
         if idx.numel() == 1:  # the compiled kernels take 2 or more states
@@ -273,13 +303,34 @@ class ThrowCheck:
         if idx.numel():
             r64 = tt.state_report(*(x[idx] for x in states), self.limits, self.nominal, self.robot.model,
                                   kernel=None if k is None else k.report64)
-            worsts.append(r64.rows.amax(1))
+            worst[idx], nominal[idx], speed[idx] = r64.rows.amax(1), r64.nominal, r64.tcp_speed
             torque[idx] = r64.torque
-            nominal = r64.nominal_worst if nominal is None else torch.maximum(nominal, r64.nominal_worst)
-            peak = max(peak, r64.peak_tcp_speed)
         ms32 = 1e3 * (t1 - t0) if fast.numel() else 0.0
         ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
-        return float(torch.cat(worsts).amax()), nominal, torque, peak, ms32, ms64
+        return PerState(worst, nominal, speed), torque, ms32, ms64
+
+    def shared_samples(self, schedule: Schedule, previous: ExecutedThrow | None) -> int:
+        """How many leading 1 kHz samples of ``schedule`` are ``previous``'s own: its pieces up to a
+        switch are those of ``previous``, the last of them possibly cut short there (a re-target
+        follows the current throw until it switches). Those samples are what the robot has been
+        sent, and ``previous``'s check has held them: the check takes them as they are. 0 when the
+        first piece differs or ``previous`` kept no per-state results."""
+        if previous is None or previous._per_state is None:
+            return 0
+        end = 0.0
+        for new, old in zip(schedule.pieces, previous.schedule.pieces):
+            same = (new.kind == old.kind and abs(new.t0 - old.t0) < 1e-9 and new.theta == old.theta
+                    and new.offset == old.offset and new.transition is old.transition
+                    and (new.z is old.z or (new.z is not None and old.z is not None
+                                            and torch.equal(new.z, old.z))))
+            if not same or new.t1 > old.t1 + 1e-9:
+                break
+            end = new.t1
+            if new.t1 < old.t1 - 1e-9:  # cut short at the switch: the pieces after it are new
+                break
+        # the samples strictly before ``end`` (a piece's end sample belongs to the next piece)
+        n = int(math.floor(end * CONTROL_RATE_HZ - 1e-6)) + 1 if end > 0 else 0
+        return max(0, min(n, previous.t.shape[0] - 1))
 
     def execute(self, schedule: Schedule, seed: int | None, previous: ExecutedThrow | None = None,
                 deadline: float | None = None) -> ExecutedThrow:
@@ -293,28 +344,41 @@ class ThrowCheck:
         if previous is not None and schedule.pieces is previous.schedule.pieces:
             return self.adopt(schedule, previous, seeds)
         n = self._states(schedule)
+        shared = self.shared_samples(schedule, previous)  # already sent and checked: taken as they are
         if deadline is not None:
-            check_deadline(deadline - 1e-3 * self.expected_ms(schedule), "the float64 1 kHz check")
+            check_deadline(deadline - 1e-3 * self.expected_ms(schedule, n - shared),
+                           "the float64 1 kHz check")
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
-        st = self.plans.sample_pieces(schedule.pieces, t)
+        new_t = t[shared:]
+        st_new = self.plans.sample_pieces(schedule.pieces, new_t)
         t1 = time.perf_counter()
         # The verdict (margined rows), the nominal margins and the effort for the log, per state from
-        # the float32 or the float64 pass (:meth:`_report`).
-        worst, nominal_worst, torque, peak, ms32, ms64 = self._report(st, t, schedule)
+        # the float32 or the float64 pass (:meth:`_report`), of the samples not shared with ``previous``.
+        found, torque_new, ms32, ms64 = self._report(st_new, new_t, schedule)
+        worst = float(found.worst.amax())
         t2 = time.perf_counter()
         if not worst <= 0:  # never hand out an infeasible throw as feasible
             raise NoFeasiblePlan(f"the executed trajectory breaks a margined limit by {worst:.3g}")
+        if shared:
+            sent = (previous.q, previous.dq, previous.ddq, previous.dddq)
+            new = (st_new.q, st_new.dq, st_new.ddq, st_new.dddq)
+            st = type(st_new)(*(torch.cat([torch.tensor(a[:shared]), b]) for a, b in zip(sent, new)))
+            torque = torch.cat([torch.tensor(previous.effort[:shared]), torque_new])
+            found = PerState.cat([previous._per_state.head(shared), found])
+            worst = float(found.worst.amax())
+        else:
+            st, torque = st_new, torque_new
         predictions = self._predictions(schedule, st, previous)
         t3 = time.perf_counter()
         ms = 1e3 * (t3 - t0)
         if self._warm:  # the first check of a planner warms its caches: not a cost to plan by
-            self._us_per_state.append(1e3 * ms / n)
+            self._us_per_state.append(1e3 * ms / max(1, n - shared))
         self._warm = True
         schedule = dataclasses.replace(schedule, phases={
             **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows32": ms32,
             "rows64": ms64, "landing_window": 1e3 * (t3 - t2)})
         states = tuple(x.detach().cpu().numpy() for x in (st.q, st.dq, st.ddq, st.dddq))
-        margins = dict(zip(tt.row_layout(self.nominal).categories, nominal_worst.tolist()))
+        margins = dict(zip(tt.row_layout(self.nominal).categories, found.nominal.amax(0).tolist()))
         return ExecutedThrow(self.robot, schedule, t.numpy(), states, torque.detach().cpu().numpy(),
                              margins, predictions, worst, ms, seeds, self.config.window_margin, key=_CHECKED,
-                             peak_tcp_speed=peak)
+                             peak_tcp_speed=float(found.tcp_speed.amax()), per_state=found)

@@ -364,9 +364,19 @@ class StateReport:
     """One pass over N states: the verdict rows, the nominal margins and the torques."""
 
     rows: torch.Tensor  # (N, K) normalised rows against the checked (margined) limits, <= 0 satisfied
-    nominal_worst: torch.Tensor  # (n_cat,) each category's worst row (layout order), nominal limits
+    nominal: torch.Tensor  # (N, n_cat) each state's worst row per category (layout order), nominal limits
     torque: torch.Tensor  # (N, 7) [N m] rigid-body inverse dynamics (RNEA, no friction)
-    peak_tcp_speed: float  # [m/s] the largest linear TCP speed over the N states (the robot's FK)
+    tcp_speed: torch.Tensor  # (N,) [m/s] each state's linear TCP speed (the robot's FK)
+
+    @property
+    def nominal_worst(self) -> torch.Tensor:
+        """(n_cat,) each category's worst row over the N states, nominal limits."""
+        return self.nominal.amax(0)
+
+    @property
+    def peak_tcp_speed(self) -> float:
+        """[m/s] the largest linear TCP speed over the N states."""
+        return float(self.tcp_speed.amax())
 
 
 def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: torch.Tensor,
@@ -392,23 +402,24 @@ def state_report(q: torch.Tensor, dq: torch.Tensor, ddq: torch.Tensor, dddq: tor
                          f"{row_layout(limits).categories} and {row_layout(nominal).categories}")
     states = [x.T.contiguous() for x in (q, dq, ddq, dddq)]
     if kernel is not None:
-        rows, nominal_worst, torque, peak = kernel(*states)
+        rows, per_category, torque, speed = kernel(*states)
     else:
-        rows, nominal_worst, torque, peak = state_report_rows(*states, limits, nominal, model)
-    return StateReport(rows=rows.T, nominal_worst=nominal_worst, torque=torque.T, peak_tcp_speed=float(peak))
+        rows, per_category, torque, speed = state_report_rows(*states, limits, nominal, model)
+    return StateReport(rows=rows.T, nominal=per_category.T, torque=torque.T, tcp_speed=speed)
 
 
 def state_report_rows(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, dddqs: torch.Tensor,
                       limits: robot.Limits, nominal: robot.Limits,
                       model: robot.ArmModel) -> tuple[torch.Tensor, ...]:
-    """:func:`state_report` in the internal layout (each state ``(7, N)``): rows ``(K, N)``,
-    nominal worst ``(n_cat,)``, torques ``(7, N)``, the peak TCP speed ``()`` [m/s] (what the
-    kernels compile)."""
+    """:func:`state_report` in the internal layout (each state ``(7, N)``): rows ``(K, N)``, each
+    state's worst nominal row per category ``(n_cat, N)``, torques ``(7, N)``, each state's TCP
+    speed ``(N,)`` [m/s] (what the kernels compile). Per state, so that a caller can take the worst
+    over any part of a trajectory (a re-target's new part beside the part already checked)."""
     sc = robot.state_checks(qs, dqs, ddqs, _POINT_FRAME[limits.cartesian_point], model, tcp=True)
     x = RowInputs(qs, dqs, ddqs, dddqs, sc)
     rows = _rows_of(x, limits)
-    nominal_worst = category_worst(_rows_of(x, nominal).amax(1), nominal)
-    return rows, nominal_worst, sc.torque, torch.linalg.vector_norm(sc.v_tcp, dim=0).amax()
+    per_category = category_worst(_rows_of(x, nominal).T, nominal).T
+    return rows, per_category, sc.torque, torch.linalg.vector_norm(sc.v_tcp, dim=0)
 
 
 @functools.cache

@@ -45,18 +45,22 @@ def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(bui
         for got, want in zip(k.report32(*s32), tt.state_report_rows(*s32, limits, nominal, arm)):
             torch.testing.assert_close(got, want, rtol=1e-5, atol=2e-5)
         s64 = states_in_layout(n, torch.float64, n + 1)
-        rows, worst, torque, peak = k.report64(*s64)
+        rows, worst, torque, speed = k.report64(*s64)
         want = tt.state_report_rows(*s64, limits, nominal, arm)
         torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
         torch.testing.assert_close(worst, want[1], rtol=0, atol=1e-10)
         torch.testing.assert_close(torque, want[2], rtol=0, atol=1e-9)
-        torch.testing.assert_close(peak, want[3], rtol=0, atol=1e-10)
+        torch.testing.assert_close(speed, want[3], rtol=0, atol=1e-10)
+        # each state's nominal worst per category is that of the nominal rows of that state alone
+        per_state = tt.category_worst(tt.constraint_rows(*s64, nominal, arm).T, nominal).T
+        assert worst.shape == (len(tt.row_layout(nominal).categories), n)
+        torch.testing.assert_close(worst, per_state, rtol=0, atol=1e-10)
         # and the torques are the rigid-body inverse dynamics, not merely the eager code's
         ref = robot.inverse_dynamics(*(x.T for x in s64[:3]), arm)
         torch.testing.assert_close(torque.T, ref, rtol=0, atol=1e-9)
-        # and the peak TCP speed is that of the robot's own TCP velocity
+        # and each state's TCP speed is that of the robot's own TCP velocity
         v, _ = robot.tcp_velocity(s64[0].T, s64[1].T, arm)
-        assert float(peak) == pytest.approx(float(torch.linalg.vector_norm(v, dim=-1).max()), abs=1e-10)
+        torch.testing.assert_close(speed, torch.linalg.vector_norm(v, dim=-1), rtol=0, atol=1e-10)
 
 
 def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
@@ -71,14 +75,14 @@ def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
         assert got.shape == (52, n)
         torch.testing.assert_close(got, tt.constraint_rows(*s32, lim, FR3.model), rtol=1e-5, atol=2e-5)
         s64 = states_in_layout(n, torch.float64, n + 1, FR3.limits)
-        rows, worst, torque, peak = report64(*s64)
+        rows, worst, torque, speed = report64(*s64)
         want = tt.state_report_rows(*s64, lim, FR3.limits, FR3.model)
-        assert rows.shape == (52, n) and worst.shape == (9,)
+        assert rows.shape == (52, n) and worst.shape == (9, n) and speed.shape == (n,)
         torch.testing.assert_close(rows, want[0], rtol=0, atol=1e-10)
         torch.testing.assert_close(worst, want[1], rtol=0, atol=1e-10)
-        torch.testing.assert_close(peak, want[3], rtol=0, atol=1e-10)
+        torch.testing.assert_close(speed, want[3], rtol=0, atol=1e-10)
         v, _ = robot.tcp_velocity(s64[0].T, s64[1].T, FR3.model)  # its point is the TCP itself
-        assert float(peak) == pytest.approx(float(torch.linalg.vector_norm(v, dim=-1).max()), abs=1e-10)
+        torch.testing.assert_close(speed, torch.linalg.vector_norm(v, dim=-1), rtol=0, atol=1e-10)
 
 
 def test_two_robots_packages_in_one_folder_load_by_name_and_none_is_guessed(built, tmp_path):

@@ -83,6 +83,40 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
     assert err < tt.SUCCESS_TOLERANCE + 0.01
 
 
+def test_a_retargets_check_takes_the_samples_already_sent_as_sent_and_judges_as_a_whole_check(planner):
+    """The samples before the switch are the current throw's, bit for bit (what the robot has been
+    sent), and the check of the rest gives the verdict, margins, torques and peak TCP speed of a
+    check of the whole new trajectory, run here without the current throw."""
+    tau1, tau2 = pl.target(1.5, 0.1, theta=0.2), pl.target(1.8, 0.2, theta=-0.3)
+    throw = planner.plan(tau1, 100, seed=3)
+    at = round(0.5 * throw.release_time, 3)
+    moved = planner.retarget(throw, tau2, at, 100, seed=5, budget_ms=1e4)
+    assert moved.replans[-1].ok, moved.replans[-1].reason
+    k = int(round(at * 1000))
+    assert planner.check.shared_samples(moved.schedule, throw) == k
+    for new, old in ((moved.q, throw.q), (moved.dq, throw.dq), (moved.ddq, throw.ddq),
+                     (moved.dddq, throw.dddq), (moved.effort, throw.effort)):
+        assert np.array_equal(new[:k], old[:k])
+    whole = planner.check.execute(moved.schedule, None)  # no previous throw: every sample evaluated
+    assert planner.check.shared_samples(moved.schedule, None) == 0
+    for new, full in ((moved.q, whole.q), (moved.dq, whole.dq), (moved.ddq, whole.ddq),
+                      (moved.dddq, whole.dddq)):
+        np.testing.assert_allclose(new, full, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(moved.effort, whole.effort, rtol=0, atol=1e-4)
+    assert moved.margins.keys() == whole.margins.keys()
+    for cat in whole.margins:
+        assert moved.margins[cat] == pytest.approx(whole.margins[cat], abs=1e-5), cat
+    assert moved.worst_row == pytest.approx(whole.worst_row, abs=1e-5)
+    assert moved.peak_tcp_speed == pytest.approx(whole.peak_tcp_speed, abs=1e-5)
+    # the peak from the robot's own FK over the whole executed trajectory, independently
+    q, dq = (torch.from_numpy(x.copy()) for x in (moved.q, moved.dq))
+    v, _ = robot.tcp_velocity(q, dq, PANDA.model)
+    assert moved.peak_tcp_speed == pytest.approx(float(torch.linalg.vector_norm(v, dim=-1).max()), abs=1e-5)
+    # a schedule whose first piece is not the throw's shares nothing with it
+    other = planner.plan(tau2, 100, seed=8)
+    assert planner.check.shared_samples(other.schedule, throw) == 0
+
+
 @pytest.mark.slow
 def test_cli_json_prints_one_object_and_writes_the_log(tmp_path, capsys):
     out = tmp_path / "p.mcap"
@@ -262,7 +296,7 @@ def test_a_retargets_budget_and_its_reported_time_cover_the_float64_check_of_the
     # measured outside >= reported >= the float64 check's own time (ThrowCheck's clock)
     assert wall >= ok.replans[-1].ms >= ok.check_ms > 0.0, (wall, ok.replans[-1].ms, ok.check_ms)
     # A check that would end past the deadline is not started: the current plan is kept, saying so.
-    monkeypatch.setattr(planner.check, "expected_ms", lambda schedule: 1e9)
+    monkeypatch.setattr(planner.check, "expected_ms", lambda schedule, states=None: 1e9)
     kept = planner.retarget(throw, tau2, at, 100, seed=3, budget_ms=1e5)
     assert not kept.replans[-1].ok and "float64 1 kHz check" in kept.replans[-1].reason
     assert kept.schedule.pieces is throw.schedule.pieces
@@ -531,7 +565,7 @@ def test_the_log_carries_the_effort_and_margins_of_the_planners_one_pass(checked
 @pytest.mark.parametrize("description", [PANDA, robots.FR3], ids=["panda", "fr3"])
 def test_the_checks_float32_pass_is_within_a_tenth_of_its_guard_of_the_float64_pass(description, checked):
     """The float32 pass decides a throw only when its worst row lies REPORT32_GUARD inside the limit;
-    that is sound because its rows, nominal worsts and peak TCP speed stay within a tenth of the
+    that is sound because its rows, nominal worsts and TCP speeds stay within a tenth of the
     guard of the float64 pass's, on states across the joint ranges and beyond most rate limits,
     and on a shipped throw's own 1 kHz samples."""
     import planner_check
@@ -548,7 +582,7 @@ def test_the_checks_float32_pass_is_within_a_tenth_of_its_guard_of_the_float64_p
         assert got[0].dtype == torch.float32
         assert float((got[0].double() - want[0]).abs().max()) < bound
         assert float((got[1].double() - want[1]).abs().max()) < bound
-        assert abs(float(got[3]) - float(want[3])) < bound
+        assert float((got[3].double() - want[3]).abs().max()) < bound  # each state's TCP speed
         # torques within 1e-3 N m (0.0012 % of the smallest torque limit, 12 N m)
         assert float((got[2].double() - want[2]).abs().max()) < 1e-3
 
