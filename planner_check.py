@@ -14,6 +14,13 @@ breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an
 plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key that
 constructs one, so a log (``logwriter.write_plan_log``) can hold nothing else.
 
+A re-target's schedule follows the throw it replans from until its switch: those samples are
+what the robot has been sent, and that throw's check has held them. The check takes them from it
+as they are, bit for bit, with their per-state results (:class:`PerState`), and evaluates only the
+samples from the switch on (:meth:`ThrowCheck.shared_samples`); the verdict, margins, torques and
+peak TCP speed are those of the whole trajectory (``tests/test_plan.py`` compares them with a check
+of every sample).
+
 The throw also says whether the robot's stock arm would accept it: the peak TCP speed over its
 float64 1 kHz samples against ``RobotDescription.stock_tcp_speed`` (the stock Panda's controller
 aborts above about 2 m/s, while the paper's limit is 3.4 m/s at the wrist).

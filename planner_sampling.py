@@ -106,9 +106,10 @@ class RejectionSampler:
             # the release state between the dense cache's 1 kHz samples (no basis network)
             q_eta, dq_eta = dmmp.decode_between_rows(self.dense_cache, decoder, z, eta, psi)
             q_eta = tt.rotate_joint1(q_eta, theta) if theta else q_eta
-            err, crosses = tt.task_error(q_eta, dq_eta, tau.expand(z.shape[0], 3), arm, task_space=None)
-            # the Cartesian speed at the release instant, which the check grid falls between
-            ok_release = tt.release_cartesian_rows(q_eta, dq_eta, self.limits, arm).amax(-1) <= 0
+            # the landing, and the Cartesian speed at the release instant, which the check grid falls
+            # between, from one FK
+            err, crosses, cart = tt.release_screen(q_eta, dq_eta, tau.expand(z.shape[0], 3), self.limits, arm)
+            ok_release = cart.amax(-1) <= 0
             landed = crosses & (err < self.config.success_tol)
             on = ok_release & landed
             check_deadline(deadline, "the window estimate")

@@ -141,6 +141,24 @@ def release_cartesian_rows(q_eta: torch.Tensor, dq_eta: torch.Tensor, limits: ro
     return torch.stack(rows, -1)
 
 
+def release_screen(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, limits: robot.Limits,
+                   model: robot.ArmModel, gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, ...]:
+    """:func:`task_error` and :func:`release_cartesian_rows` of the same release states from one FK:
+    ``q_eta, dq_eta: (..., 7)``, ``tau: (..., 3)`` (broadcast) -> the landing error (...,) [m],
+    ``crosses`` (...,) and the Cartesian-speed rows (..., C) at the release (rejection sampling's
+    screen of every sample)."""
+    robot.check_same_shape(q_eta, ("dq_eta", dq_eta))
+    kin = robot.forward_kinematics(q_eta, model)
+    v_tcp, w_tcp = robot.frame_velocity(kin, dq_eta, "tcp")
+    err, crosses = ballistics.landing_error(kin.frame("tcp")[1], v_tcp, tau, gravity)
+    frame = _POINT_FRAME[limits.cartesian_point]
+    v, w = (v_tcp, w_tcp) if frame == "tcp" else robot.frame_velocity(kin, dq_eta, frame)
+    rows = [torch.linalg.vector_norm(v, dim=-1) / limits.v_max - 1.0]
+    if limits.w_max is not None:  # w: the angular velocity of link 7, the hand's
+        rows.append(torch.linalg.vector_norm(w, dim=-1) / limits.w_max - 1.0)
+    return err, crosses, torch.stack(rows, -1)
+
+
 def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, model: robot.ArmModel,
                task_space: TaskSpace | None = TaskSpace(),
                gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, torch.Tensor]:

@@ -778,8 +778,9 @@ def test_rejection_drops_exactly_the_candidates_over_the_cartesian_cap_at_their_
     capped = pl.Planner(_with_robot(panda_model, PANDA.with_limits(v_max=3.2)))
     tau = pl.target(1.9, 0.2)
     kept = capped.candidates(tau, 100, torch.Generator().manual_seed(0))
-    monkeypatch.setattr(tt, "release_cartesian_rows",
-                        lambda q, dq, lim, model: torch.zeros((*q.shape[:-1], 1), dtype=q.dtype))
+    screen = tt.release_screen  # its landing kept, its Cartesian rows at the release all held
+    monkeypatch.setattr(tt, "release_screen", lambda q, dq, tau, lim, model: (
+        *screen(q, dq, tau, lim, model)[:2], torch.zeros((*q.shape[:-1], 1), dtype=q.dtype)))
     grid_only = capped.candidates(tau, 100, torch.Generator().manual_seed(0))
     monkeypatch.undo()
     assert len(kept) < len(grid_only)

@@ -264,6 +264,13 @@ def test_the_release_instants_cartesian_rows_are_the_speed_of_the_limit_point_by
     C = tt.constraint_vector(q, dq, z, z, lim, model)  # (16, K)
     cvl = C[:, tt.row_layout(lim).slice("CVL")]
     torch.testing.assert_close(rows, cvl, atol=1e-12, rtol=0)
+    # ... and rejection sampling's one-FK screen gives these rows and task_error's landing
+    tau = tt.task_from_polar(torch.tensor(1.5), torch.tensor(0.2), torch.tensor(0.1)).double().expand(16, 3)
+    err, crosses, screened = tt.release_screen(q, dq, tau, lim, model)
+    want_err, want_crosses = tt.task_error(q, dq, tau, model, task_space=None)
+    torch.testing.assert_close(screened, rows, atol=1e-12, rtol=0)
+    torch.testing.assert_close(err, want_err, atol=1e-12, rtol=0)
+    assert torch.equal(crosses, want_crosses)
 
 
 def test_margined_limits_reject_a_state_exactly_at_the_nominal_limit():
