@@ -49,6 +49,7 @@ Plan time runs from a plan's own t = 0; log time from the executed trajectory's 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import time
 
 import torch
@@ -362,14 +363,28 @@ class Planner:
         return {"rejection_check": "aot" if aot else "compiled" if self.config.compiled else "eager",
                 "executed_check": "aot" if aot else "eager"}
 
-    def warm_up(self) -> None:
-        """One planning and one re-targeting call on a fixed target: the first answer is not the slowest."""
+    def warm_up(self, freeze_gc: bool = True) -> None:
+        """One planning and one re-targeting call on a fixed target, so that the first answer is not
+        the slowest; then (``freeze_gc``) a full garbage collection, and every object alive moved out
+        of the collector's reach (``gc.freeze``: torch's, the model's, the planner's).
+
+        Why the freeze: a process that holds a planner holds about 170,000 Python objects, and a
+        full (generation 2) collection walks them all: 85-100 ms on this machine, falling inside
+        whichever call allocates when it comes due. It did, once per 200 re-targets of
+        ``bench/plan.py`` (a 125 ms re-target against its 85 ms budget). Frozen, a full collection
+        walks only what was made since: about 0.04 ms. Objects frozen are never freed by the
+        cycle collector (reference counting still frees them); call it once per process, after
+        the planner is built. Every program of this project that keeps a planner (``plan.py
+        --serve``, its one-shot re-targets, the benchmarks) calls it."""
         tau = target(1.5, 0.1)
         try:
             throw = self.plan(tau, 100, seed=12345)
             self.retarget(throw, tau, on_grid(0.5 * throw.release_time), 100, seed=12346)
         except NoFeasiblePlan:
             pass
+        if freeze_gc:
+            gc.collect()
+            gc.freeze()
 
     @staticmethod
     def _require_executed(throw: object) -> None:

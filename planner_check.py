@@ -287,22 +287,25 @@ class ThrowCheck:
         if fast.numel() < 2:  # the compiled kernels take 2 or more states: all of them in float64
             fast = fast[:0]
             exact_mask[:] = True
-        n_cat = len(tt.row_layout(self.nominal).categories)
-        torque = torch.empty(n_states, self.robot.dof, dtype=torch.float64)
-        # torch's amax keeps a NaN, so a NaN row is infeasible
-        worst = torch.empty(n_states, dtype=torch.float64)
-        nominal = torch.empty(n_states, n_cat, dtype=torch.float64)
-        speed = torch.empty(n_states, dtype=torch.float64)
+        every = fast.numel() == n_states  # a plan from rest: no transition, nothing to gather or scatter
+        if not every:
+            n_cat = len(tt.row_layout(self.nominal).categories)
+            torque = torch.empty(n_states, self.robot.dof, dtype=torch.float64)
+            # torch's amax keeps a NaN, so a NaN row is infeasible
+            worst = torch.empty(n_states, dtype=torch.float64)
+            nominal = torch.empty(n_states, n_cat, dtype=torch.float64)
+            speed = torch.empty(n_states, dtype=torch.float64)
         if fast.numel():
-            every = fast.numel() == n_states  # a plan from rest: no transition, nothing to gather
             r32 = tt.state_report(*((x if every else x[fast]).float() for x in states), self.limits,
                                   self.nominal, self.robot.model, kernel=None if k is None else k.report32)
             per_state = r32.rows.amax(1)
             near = ~(per_state <= -REPORT32_GUARD)  # a NaN goes to float64 too
             exact_mask[fast[near]] = True
-            worst[fast], nominal[fast], speed[fast] = per_state.double(), r32.nominal.double(), \
-                r32.tcp_speed.double()
-            torque[fast] = r32.torque.double()
+            found = (per_state.double(), r32.nominal.double(), r32.tcp_speed.double(), r32.torque.double())
+            if every:
+                worst, nominal, speed, torque = found
+            else:
+                worst[fast], nominal[fast], speed[fast], torque[fast] = found
         t1 = time.perf_counter()
         idx = torch.nonzero(exact_mask).flatten()
         if idx.numel() == 1:  # the compiled kernels take 2 or more states

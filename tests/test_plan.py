@@ -83,6 +83,27 @@ def test_retargeted_trajectory_is_continuous_at_both_switches_and_feasible_throu
     assert err < tt.SUCCESS_TOLERANCE + 0.01
 
 
+def test_warm_up_takes_the_objects_alive_out_of_the_full_collections_walk(planner):
+    """After warm_up, a full garbage collection no longer walks the objects of torch, the model and
+    the planner (gc.freeze): it would otherwise fall, at 85-100 ms, inside some planning call."""
+    import gc
+
+    gc.unfreeze()
+    try:
+        planner.warm_up(freeze_gc=False)
+        assert gc.get_freeze_count() == 0
+        t0 = time.perf_counter()
+        gc.collect()
+        walked = time.perf_counter() - t0
+        planner.warm_up()
+        assert gc.get_freeze_count() > 10_000
+        t0 = time.perf_counter()
+        gc.collect()
+        assert time.perf_counter() - t0 < 0.25 * walked, (walked, time.perf_counter() - t0)
+    finally:
+        gc.unfreeze()
+
+
 def test_a_retargets_check_takes_the_samples_already_sent_as_sent_and_judges_as_a_whole_check(planner):
     """The samples before the switch are the current throw's, bit for bit (what the robot has been
     sent), and the check of the rest gives the verdict, margins, torques and peak TCP speed of a
