@@ -208,9 +208,10 @@ class Planner:
         hold = [self.sampler.holds(s, i) for i in range(len(s))] if exhaustive else None
         check_s, verify_s = time.perf_counter() - t1, 0.0
         kept, chosen, throw, checked, tried = [], None, None, 0, 0
+        lazy = None if exhaustive else self.sampler.in_order(s, order)
         for i in order:
             tc = time.perf_counter()
-            held = hold[i] if exhaustive else self.sampler.holds(s, i)
+            held = hold[i] if exhaustive else next(lazy)[1]
             check_s += time.perf_counter() - tc
             checked += 1
             if not held:

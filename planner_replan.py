@@ -137,6 +137,8 @@ class Replanner:
         tally = Tally() if tally is None else tally
         lazy = isinstance(cands, Screened)
         tries = 0
+        joinable = ranking.rows[torch.isfinite(ranking.dist)].tolist()  # ranked first
+        verdicts = self.sampler.in_order(cands, joinable, deadline) if lazy else None
         for k in range(len(ranking.rows)):
             if tally.kept >= cfg.max_candidates:
                 return
@@ -147,8 +149,9 @@ class Replanner:
             i, t_star = int(ranking.rows[k]), float(ranking.t_star[k])
             tally.checked += 1  # kept candidates had their rows evaluated before; the others here
             if lazy:
-                check_deadline(deadline, "checking a candidate's rows")
-                if not self.sampler.holds(cands, i):
+                j, held = next(verdicts)
+                assert j == i
+                if not held:
                     continue
             tally.kept += 1
             z = cands.z[i:i + 1]

@@ -15,7 +15,12 @@ keeps the candidates on target (the landing and the release-instant rows, from e
 state read between the 1 kHz cache's samples) and estimates their release windows
 (``planner_windows.estimate``) so that they can be ranked; :meth:`RejectionSampler.rows_hold`
 checks the rows of any of them on the check grid. :meth:`RejectionSampler.candidates` does both
-for every candidate (the benchmarks' statistics); the planner checks lazily, in ranked order.
+for every candidate (the benchmarks' statistics); the planner checks lazily, in ranked order
+(:meth:`RejectionSampler.in_order`): one candidate at a time, each alone, until
+:data:`SCREEN_AFTER` have failed; then the next ones are screened in batches, and those whose rows it
+finds broken by more than :data:`BROKEN_GUARD` are passed over without their own check (they would
+fail it: the batch's rounding is far below the guard), so that a target every candidate fails
+(joint 1 turned beyond its range, say) costs a few batches instead of a check per candidate.
 
 The network runs in its own dtype (float32). The rows run eager, through ``torch.compile``
 (``PlannerConfig.compiled``), or as the robot's AOTInductor package (``kernels.Kernels.rows32``).
@@ -37,6 +42,16 @@ import robot
 import throw_task as tt
 from planner_types import Candidates, PlannerConfig, Screened
 from transitions import check_deadline
+
+# Checked one by one, this many candidates fail before the next ones are screened in batches: of
+# SCREEN_CHUNK candidates, then twice as many each time (a batch of 8 took 1.8 ms, of 100 12.6 ms;
+# one candidate's own check 1.0 ms).
+SCREEN_AFTER = 2
+SCREEN_CHUNK = 8
+# A candidate whose rows, decoded and evaluated in a batch, break by more than this (normalised) is
+# passed over: alone, its rows differ from the batch's by float32 rounding (3e-7 at most, measured on
+# 270 Panda candidates), so they break.
+BROKEN_GUARD = 1e-3
 
 
 class RejectionSampler:
@@ -133,6 +148,38 @@ class RejectionSampler:
                 return torch.zeros(0, dtype=torch.bool, device=d.q.device), d.q
             ok = self.rows(d, s.theta).amax((1, 2)) <= 0
         return ok, tt.rotate_joint1(d.q, s.theta) if s.theta else d.q
+
+    def broken(self, s: Screened, rows: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: whether the candidates ``rows`` (an index tensor) of ``s``, decoded and checked
+        on the check grid as one batch, break a row by more than :data:`BROKEN_GUARD`. For passing
+        candidates over, never for keeping one (:meth:`holds` decides that, each alone)."""
+        with torch.no_grad():
+            d = self.cache.decode(self.model.decoder, s.z[rows], psi=s.psi[rows])
+            if d.q.shape[0] == 0:
+                return torch.zeros(0, dtype=torch.bool)
+            return ~(self.rows(d, s.theta).amax((1, 2)) <= BROKEN_GUARD)  # a NaN is broken
+
+    def in_order(self, s: Screened, order: list, deadline: float | None = None):
+        """``(i, holds)`` for each candidate ``i`` of ``order`` (rows of ``s``), in that order, lazily:
+        :meth:`holds` of each alone, until :data:`SCREEN_AFTER` have failed; from then on the next
+        :data:`SCREEN_CHUNK` of ``order`` are screened in one batch (:meth:`broken`), then twice as
+        many, and so on, as the order reaches them; those a batch finds broken are yielded as not
+        holding without a check of their own. The same verdicts as :meth:`holds` of every one.
+        ``deadline``: checked before each candidate's own check."""
+        failed, passed_over, screened_to, chunk = 0, set(), 0, SCREEN_CHUNK
+        for k, i in enumerate(order):
+            if failed >= SCREEN_AFTER and k >= screened_to:  # the next chunk, twice as long each time
+                screened_to, chunk = k + chunk, 2 * chunk
+                rest = torch.tensor(order[k:screened_to], dtype=torch.long)
+                check_deadline(deadline, "screening the next candidates' rows")
+                passed_over |= set(rest[self.broken(s, rest)].tolist())
+            if i in passed_over:
+                yield i, False
+                continue
+            check_deadline(deadline, "checking a candidate's rows")
+            held = self.holds(s, i)
+            failed += not held
+            yield i, held
 
     def holds(self, s: Screened, i: int) -> bool:
         """Whether every constraint row of candidate ``i`` of ``s`` holds on the check grid (one

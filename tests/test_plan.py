@@ -921,6 +921,32 @@ def test_lazy_selection_chooses_the_throw_the_exhaustive_one_does_and_counts_wha
     assert lazy_checks and max(lazy_checks) < 100  # it did not check them all
 
 
+def test_checking_in_order_gives_each_candidates_own_verdict_and_screens_the_rest_in_one_batch(planner,
+                                                                                                monkeypatch):
+    """RejectionSampler.in_order yields the verdict holds() gives each candidate alone, on a target
+    where some fail and on one where joint 1 would have to turn beyond its range for every
+    candidate; after SCREEN_AFTER failures the next ones are screened in batches, so that the second
+    target costs a few checks of their own instead of one per candidate."""
+    sampler = planner.sampler
+    alone = []
+    holds = sampler.holds
+    monkeypatch.setattr(sampler, "holds", lambda s, i: alone.append(i) or holds(s, i))
+    for tau, all_fail in ((pl.target(1.9, 0.25, theta=0.9), False), (pl.target(1.8, 0.2, theta=2.39), True)):
+        s = sampler.screen(tau, 100, torch.Generator().manual_seed(0))
+        order = planner_sampling.ranking(s, True).tolist()
+        assert len(order) > 20
+        alone.clear()
+        got = list(sampler.in_order(s, order))
+        calls = list(alone)
+        want = [holds(s, i) for i in order]
+        assert [i for i, _ in got] == order and [h for _, h in got] == want
+        if all_fail:
+            assert not any(want)
+            assert len(calls) == planner_sampling.SCREEN_AFTER  # the rest passed over by the batch
+        else:
+            assert 0 < sum(want) < len(want)
+
+
 def test_lazy_joining_joins_the_candidate_that_joining_the_kept_set_joins(planner):
     """Re-targeting checks the rows of candidates as the nearest rule reaches them; the joined
     candidate, its switch and its transition are those of the rule over the candidates rejection
