@@ -5,6 +5,7 @@ Usage (``plan.py`` is the command line over this; ``logwriter.py`` writes what i
     import checkpoint_io, kernels, planner
     model, blob = checkpoint_io.load_checkpoint("checkpoints/dmmp.pt")   # model.robot: its robot
     p = planner.Planner(model, planner.PlannerConfig(), kernels.load(model.robot)[0])  # once, ask many
+    p.warm_up()                                                           # and out of the GC's walk
     throw = p.plan(planner.target(1.6, 0.1, theta=0.3), seed=0)
     throw = p.retarget(throw, planner.target(1.8, 0.2, theta=-0.2), at=0.8, seed=1)
 
@@ -123,7 +124,7 @@ class Planner:
     The network runs in its own dtype (float32) to sample and check candidates; what a robot is
     sent (:meth:`trajectory`) runs a float64 copy of the decoder, so the positions carry no float32
     rounding. Construction caches the time basis on the check grid and on the 1 kHz grid (about
-    80 MB); keep one planner per process.
+    80 MB); keep one planner per process, and call :meth:`warm_up` once after building it.
     """
 
     def __init__(self, model: dmmp.DMMP, config: PlannerConfig = PlannerConfig(),
