@@ -215,6 +215,8 @@ class ThrowCheck:
         # [us] the cost per 1 kHz state of the last checks that ran to the end (the worst of them
         # bounds the next one's start against a deadline)
         self._us_per_state = collections.deque([config.check64_us_per_state], maxlen=CHECK_HISTORY)
+        # [ms] and the part of each that does not grow with the states evaluated (the landing and window)
+        self._fixed_ms = collections.deque([0.0], maxlen=CHECK_HISTORY)
         self._warm = False
 
     def _predictions(self, schedule: Schedule, st: object, previous: ExecutedThrow | None) -> tuple:
@@ -257,11 +259,16 @@ class ThrowCheck:
     def expected_ms(self, schedule: Schedule, states: int | None = None) -> float:
         """[ms] what the float64 check of ``schedule`` is expected to cost: the 1 kHz states it
         evaluates (``states``; default all of them) at the :data:`CHECK_QUANTILE` of the cost per
-        state of the last :data:`CHECK_HISTORY` checks (``PlannerConfig.check64_us_per_state`` until
-        one has been measured; a planner's first check, which warms its caches, is not counted)."""
-        costs = sorted(self._us_per_state)
+        evaluated state of the last :data:`CHECK_HISTORY` checks (``PlannerConfig.check64_us_per_state``
+        until one has been measured), plus that quantile of their landing and window part, which
+        does not grow with the states evaluated (a planner's first check, which warms its caches,
+        is not counted)."""
+        def quantile(xs):
+            xs = sorted(xs)
+            return xs[int(CHECK_QUANTILE * (len(xs) - 1))]
+
         n = self._states(schedule) if states is None else states
-        return 1e-3 * n * costs[int(CHECK_QUANTILE * (len(costs) - 1))]
+        return 1e-3 * n * quantile(self._us_per_state) + quantile(self._fixed_ms)
 
     @staticmethod
     def _states(schedule: Schedule) -> int:
@@ -324,9 +331,11 @@ class ThrowCheck:
         switch are those of ``previous``, the last of them possibly cut short there (a re-target
         follows the current throw until it switches). Those samples are what the robot has been
         sent, and ``previous``'s check has held them: the check takes them as they are. 0 when the
-        first piece differs or ``previous`` kept no per-state results."""
-        if previous is None or previous._per_state is None:
-            return 0
+        first piece differs, ``previous`` kept no per-state results, or it was checked for another
+        robot description."""
+        if previous is None or previous._per_state is None or not (
+                previous.robot is self.robot or previous.robot.fingerprint() == self.robot.fingerprint()):
+            return 0  # nothing checked, or checked against another robot's limits
         end = 0.0
         for new, old in zip(schedule.pieces, previous.schedule.pieces):
             same = (new.kind == old.kind and abs(new.t0 - old.t0) < 1e-9 and new.theta == old.theta
@@ -354,7 +363,8 @@ class ThrowCheck:
         if previous is not None and schedule.pieces is previous.schedule.pieces:
             return self.adopt(schedule, previous, seeds)
         n = self._states(schedule)
-        shared = self.shared_samples(schedule, previous)  # already sent and checked: taken as they are
+        # already sent and checked: taken as they are (the last sample is always evaluated)
+        shared = min(self.shared_samples(schedule, previous), n - 1)
         if deadline is not None:
             check_deadline(deadline - 1e-3 * self.expected_ms(schedule, n - shared),
                            "the float64 1 kHz check")
@@ -382,7 +392,8 @@ class ThrowCheck:
         t3 = time.perf_counter()
         ms = 1e3 * (t3 - t0)
         if self._warm:  # the first check of a planner warms its caches: not a cost to plan by
-            self._us_per_state.append(1e3 * ms / max(1, n - shared))
+            self._us_per_state.append(1e6 * (t2 - t0) / (n - shared))
+            self._fixed_ms.append(1e3 * (t3 - t2))
         self._warm = True
         schedule = dataclasses.replace(schedule, phases={
             **schedule.phases, "trajectory64": 1e3 * (t1 - t0), "rows32": ms32,

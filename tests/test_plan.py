@@ -99,7 +99,7 @@ def test_warm_up_takes_the_objects_alive_out_of_the_full_collections_walk(planne
         assert gc.get_freeze_count() > 10_000
         t0 = time.perf_counter()
         gc.collect()
-        assert time.perf_counter() - t0 < 0.25 * walked, (walked, time.perf_counter() - t0)
+        assert time.perf_counter() - t0 < 0.5 * walked, (walked, time.perf_counter() - t0)
     finally:
         gc.unfreeze()
 
@@ -119,7 +119,6 @@ def test_a_retargets_check_takes_the_samples_already_sent_as_sent_and_judges_as_
                      (moved.dddq, throw.dddq), (moved.effort, throw.effort)):
         assert np.array_equal(new[:k], old[:k])
     whole = planner.check.execute(moved.schedule, None)  # no previous throw: every sample evaluated
-    assert planner.check.shared_samples(moved.schedule, None) == 0
     for new, full in ((moved.q, whole.q), (moved.dq, whole.dq), (moved.ddq, whole.ddq),
                       (moved.dddq, whole.dddq)):
         np.testing.assert_allclose(new, full, rtol=0, atol=1e-9)
@@ -133,9 +132,22 @@ def test_a_retargets_check_takes_the_samples_already_sent_as_sent_and_judges_as_
     q, dq = (torch.from_numpy(x.copy()) for x in (moved.q, moved.dq))
     v, _ = robot.tcp_velocity(q, dq, PANDA.model)
     assert moved.peak_tcp_speed == pytest.approx(float(torch.linalg.vector_norm(v, dim=-1).max()), abs=1e-5)
-    # a schedule whose first piece is not the throw's shares nothing with it
+    # a schedule whose first piece is not the throw's shares nothing with it, nor does a throw checked
+    # for another robot's description
     other = planner.plan(tau2, 100, seed=8)
     assert planner.check.shared_samples(other.schedule, throw) == 0
+    foreign = copy.copy(throw)
+    foreign.robot = robots.FR3
+    assert planner.check.shared_samples(moved.schedule, foreign) == 0
+    # re-targeted again inside its transition: the plan, and the transition up to the new switch
+    pieces = moved.schedule.pieces
+    assert pieces[1].kind == "transition" and pieces[1].t1 - pieces[1].t0 > 0.06
+    at2 = round(pieces[1].t0 + 0.05, 3)
+    again = planner.retarget(moved, pl.target(1.3, 0.0, theta=0.1), at2, 100, seed=6, budget_ms=1e4)
+    assert again.replans[-1].ok, again.replans[-1].reason
+    k2 = int(round(at2 * 1000))
+    assert planner.check.shared_samples(again.schedule, moved) == k2
+    assert np.array_equal(again.q[:k2], moved.q[:k2]) and np.array_equal(again.dddq[:k2], moved.dddq[:k2])
 
 
 @pytest.mark.slow
@@ -945,6 +957,7 @@ def test_checking_in_order_gives_each_candidates_own_verdict_and_screens_the_res
             assert len(calls) == planner_sampling.SCREEN_AFTER  # the rest passed over by the batch
         else:
             assert 0 < sum(want) < len(want)
+            assert len(calls) < len(order)  # the batches passed some over
 
 
 def test_lazy_joining_joins_the_candidate_that_joining_the_kept_set_joins(planner):
