@@ -48,8 +48,8 @@ class PlannerConfig:
     # starts that would end past it (the call returns within it plus the step it notices in)
     check_rows32: bool = True  # the executed check's plan states through its float32 pass, float64 within
     # planner_check.REPORT32_GUARD of a limit (the same verdict); False: every state in float64
-    check64_us_per_state: float = 4.0  # [us] the float64 check's cost per 1 kHz state before one is
-    # measured (then: the worst of the last checks, planner_check.ThrowCheck.expected_ms)
+    check64_us_per_state: float = 4.0  # [us] the float64 check's cost per 1 kHz state evaluated before
+    # one is measured (then: the last checks' own, planner_check.ThrowCheck.expected_ms)
     switch_delay: float = 0.1  # [s] tracking: a replan triggered at t switches at t + switch_delay
     safe_switch_margin: float = 0.15  # [s] no switch later than this before the current release:
     # the wind-up into a release is where the arm is fastest, and a transition would have to undo it
