@@ -92,16 +92,17 @@ class ExecutedThrow:
     - ``worst_row``: the largest of the robot's margined constraint rows over every sample (<= 0);
     - ``check_ms``: the wall time of the float64 trajectory and its check; ``seeds``: the seed of
       each call that made it, in order (None for a call given a generator); ``window_margin``:
-      the margin [m] of the release windows in ``predictions``.
+      the margin [m] of the release windows in ``predictions``; ``per_state``: the check's
+      :class:`PerState` (always given by the check).
     """
 
     __slots__ = ("robot", "schedule", "t", "q", "dq", "ddq", "dddq", "effort", "margins", "predictions",
-                 "worst_row", "check_ms", "seeds", "window_margin", "_peak_tcp_speed", "_per_state")
+                 "worst_row", "check_ms", "seeds", "window_margin", "_per_state")
 
     def __init__(self, description: robot.RobotDescription, schedule: Schedule, t: np.ndarray, states: tuple,
                  effort: np.ndarray, margins: dict, predictions: tuple, worst_row: float, check_ms: float,
                  seeds: tuple, window_margin: float, *, key: object = None,
-                 peak_tcp_speed: float | None = None, per_state: "PerState | None" = None):
+                 per_state: PerState | None = None):
         if key is not _CHECKED:
             raise TypeError("an ExecutedThrow is made only by the planner's 1 kHz check "
                             "(Planner.plan, .retarget or .track)")
@@ -117,9 +118,8 @@ class ExecutedThrow:
         self.check_ms = float(check_ms)
         self.seeds = tuple(seeds)
         self.window_margin = float(window_margin)  # [m] the release windows' margin
-        # [m/s] from the check's own pass, or computed when first asked for (not part of the verdict)
-        self._peak_tcp_speed = None if peak_tcp_speed is None else float(peak_tcp_speed)
-        # the check's own per-state results, so that a re-target from this throw checks only its new part
+        # the check's own per-state results (the peak TCP speed's among them), so that a re-target
+        # from this throw checks only its new part
         self._per_state = per_state
 
     # the schedule's facts, read through
@@ -160,13 +160,9 @@ class ExecutedThrow:
 
     @property
     def peak_tcp_speed(self) -> float:
-        """[m/s] the largest linear TCP speed over the float64 1 kHz samples (the robot's FK)."""
-        if self._peak_tcp_speed is None:
-            q, dq = torch.from_numpy(self.q.copy()), torch.from_numpy(self.dq.copy())
-            with torch.no_grad():
-                v, _ = robot.tcp_velocity(q, dq, self.robot.model)
-            self._peak_tcp_speed = float(torch.linalg.vector_norm(v, dim=-1).max())
-        return self._peak_tcp_speed
+        """[m/s] the largest linear TCP speed over the float64 1 kHz samples (the robot's FK, from the
+        check's own pass)."""
+        return float(self._per_state.tcp_speed.amax())
 
     def stock_arm(self) -> dict:
         """Whether the robot's stock arm would accept this throw: ``{"accepts": bool (None where the
@@ -253,8 +249,7 @@ class ThrowCheck:
         arrays = (checked.q, checked.dq, checked.ddq, checked.dddq)
         return ExecutedThrow(checked.robot, schedule, checked.t, arrays, checked.effort, checked.margins,
                              checked.predictions, checked.worst_row, checked.check_ms, tuple(seeds),
-                             checked.window_margin, key=_CHECKED, peak_tcp_speed=checked._peak_tcp_speed,
-                             per_state=checked._per_state)
+                             checked.window_margin, key=_CHECKED, per_state=checked._per_state)
 
     def expected_ms(self, schedule: Schedule, states: int | None = None) -> float:
         """[ms] what the float64 check of ``schedule`` is expected to cost: the 1 kHz states it
@@ -331,11 +326,10 @@ class ThrowCheck:
         switch are those of ``previous``, the last of them possibly cut short there (a re-target
         follows the current throw until it switches). Those samples are what the robot has been
         sent, and ``previous``'s check has held them: the check takes them as they are. 0 when the
-        first piece differs, ``previous`` kept no per-state results, or it was checked for another
-        robot description."""
-        if previous is None or previous._per_state is None or not (
+        first piece differs or ``previous`` was checked for another robot description."""
+        if previous is None or not (
                 previous.robot is self.robot or previous.robot.fingerprint() == self.robot.fingerprint()):
-            return 0  # nothing checked, or checked against another robot's limits
+            return 0  # nothing to share, or checked against another robot's limits
         end = 0.0
         for new, old in zip(schedule.pieces, previous.schedule.pieces):
             same = (new.kind == old.kind and abs(new.t0 - old.t0) < 1e-9 and new.theta == old.theta
@@ -402,4 +396,4 @@ class ThrowCheck:
         margins = dict(zip(tt.row_layout(self.nominal).categories, found.nominal.amax(0).tolist()))
         return ExecutedThrow(self.robot, schedule, t.numpy(), states, torque.detach().cpu().numpy(),
                              margins, predictions, worst, ms, seeds, self.config.window_margin, key=_CHECKED,
-                             peak_tcp_speed=float(found.tcp_speed.amax()), per_state=found)
+                             per_state=found)

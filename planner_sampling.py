@@ -49,16 +49,16 @@ from transitions import check_deadline
 SCREEN_AFTER = 2
 SCREEN_CHUNK = 8
 SCREEN_CHUNK_MAX = 32  # the largest batch (about 4.5 ms), so that one screen stays short
+# A candidate whose rows, decoded and evaluated in a batch, break by more than this (normalised) is
+# passed over: alone, its rows differ from the batch's by float32 rounding (3e-7 at most, measured on
+# 270 Panda candidates), so they break.
+BROKEN_GUARD = 1e-3
 
 
 def screen_ms(batch: int) -> float:
     """[ms] what screening ``batch`` candidates is expected to cost: twice the 1.0 + 0.12 ms a
     candidate measured here (1.8 ms for 8, 4.5 ms for 32, 12.6 ms for 100)."""
     return 2.0 * (1.0 + 0.12 * batch)
-# A candidate whose rows, decoded and evaluated in a batch, break by more than this (normalised) is
-# passed over: alone, its rows differ from the batch's by float32 rounding (3e-7 at most, measured on
-# 270 Panda candidates), so they break.
-BROKEN_GUARD = 1e-3
 
 
 class RejectionSampler:

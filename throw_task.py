@@ -134,7 +134,12 @@ def release_cartesian_rows(q_eta: torch.Tensor, dq_eta: torch.Tensor, limits: ro
     coarse check grid falls between; rejection sampling adds these rows at each candidate's own eta."""
     robot.check_same_shape(q_eta, ("dq_eta", dq_eta))
     kin = robot.forward_kinematics(q_eta, model)
-    v, w = robot.frame_velocity(kin, dq_eta, _POINT_FRAME[limits.cartesian_point])
+    return _speed_rows(*robot.frame_velocity(kin, dq_eta, _POINT_FRAME[limits.cartesian_point]), limits)
+
+
+def _speed_rows(v: torch.Tensor, w: torch.Tensor, limits: robot.Limits) -> torch.Tensor:
+    """The CVL rows ``(..., C)`` of the limit point's velocity ``v`` and the hand's angular velocity
+    ``w`` (each (..., 3)): :func:`_cartesian_rows` in the public layout."""
     rows = [torch.linalg.vector_norm(v, dim=-1) / limits.v_max - 1.0]
     if limits.w_max is not None:  # w: the angular velocity of link 7, the hand's
         rows.append(torch.linalg.vector_norm(w, dim=-1) / limits.w_max - 1.0)
@@ -153,10 +158,7 @@ def release_screen(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
     err, crosses = ballistics.landing_error(kin.frame("tcp")[1], v_tcp, tau, gravity)
     frame = _POINT_FRAME[limits.cartesian_point]
     v, w = (v_tcp, w_tcp) if frame == "tcp" else robot.frame_velocity(kin, dq_eta, frame)
-    rows = [torch.linalg.vector_norm(v, dim=-1) / limits.v_max - 1.0]
-    if limits.w_max is not None:  # w: the angular velocity of link 7, the hand's
-        rows.append(torch.linalg.vector_norm(w, dim=-1) / limits.w_max - 1.0)
-    return err, crosses, torch.stack(rows, -1)
+    return err, crosses, _speed_rows(v, w, limits)
 
 
 def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, model: robot.ArmModel,
