@@ -73,7 +73,12 @@ def crossing(p: torch.Tensor, v: torch.Tensor, h: torch.Tensor | float,
     """
     check_vec3(p, "p")
     check_vec3(v, "v")
-    h = torch.as_tensor(h, dtype=p.dtype, device=p.device)
+    return _crossing(p, v, torch.as_tensor(h, dtype=p.dtype, device=p.device), gravity)
+
+
+def _crossing(p: torch.Tensor, v: torch.Tensor, h: torch.Tensor, gravity: float) -> Crossing:
+    """:func:`crossing` without its input checks (no data-dependent branch: the compiled kernels
+    trace it); ``h`` a tensor broadcasting with ``p[..., 2]``."""
     vz = v[..., 2]
     D = vz * vz + 2.0 * gravity * (p[..., 2] - h)
     # sqrt clamped away from 0 so that its gradient stays finite at the boundary.
@@ -92,8 +97,16 @@ def landing_error(p: torch.Tensor, v: torch.Tensor, tau: torch.Tensor,
     """Distance (...,) [m] from where a ball released at ``p`` with ``v`` (both (..., 3)) comes
     down through the height of ``tau: (..., 3)`` to ``tau``, and ``crosses`` (...,) bool. Where
     it never comes down the distance is :func:`crossing`'s surrogate and ``crosses`` is False."""
+    check_vec3(p, "p")
+    check_vec3(v, "v")
     check_vec3(tau, "tau")
-    cross = crossing(p, v, tau[..., 2], gravity)
+    return _landing_error(p, v, tau, gravity)
+
+
+def _landing_error(p: torch.Tensor, v: torch.Tensor, tau: torch.Tensor,
+                   gravity: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`landing_error` without its input checks (the compiled kernels trace it)."""
+    cross = _crossing(p, v, tau[..., 2], gravity)
     err = cross.point - tau
     return torch.sqrt((err * err).sum(-1).clamp_min(1e-18)), cross.crosses
 

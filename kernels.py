@@ -4,9 +4,13 @@ The planner's two hot loops are the constraint rows of its candidates (10,000 st
 and the pass over the executed throw (5,001 states: verdict rows, nominal margins and torques,
 ``throw_task.state_report``). Both run ``report32``, the report in float32; the executed
 throw's float64 states fall back to ``report64`` where a float32 row comes within
-``planner_check.REPORT32_GUARD`` of its limit (``planner_check.ThrowCheck``). ``torch.compile``
-makes both about 4x faster, but every new process pays seconds of compilation before its first fast call. An
-AOTInductor package is that compilation done once and saved: a later process loads it in
+``planner_check.REPORT32_GUARD`` of its limit (``planner_check.ThrowCheck``). Its landings (some
+hundred release states at a time: rejection sampling's screen, the window estimate, the executed
+throw's release window) are few states but some 300 small operations each when eager;
+``release32`` / ``release64`` run each as one call (``throw_task.release_report``).
+``torch.compile`` makes the reports about 4x faster (a compiled landing of 100 states takes 0.03
+ms against 0.8 eager), but every new process pays seconds of compilation before its first fast
+call. An AOTInductor package is that compilation done once and saved: a later process loads it in
 milliseconds (torch's C++ package loader) and runs compiled kernels from its first answer.
 
 A package is compiled for one robot: its arm model, its safety-margined limits
@@ -23,8 +27,8 @@ Each package runs the same Python functions as the eager path (``throw_task``), 
 
 Layout: one folder per robot, ``kernels/<robot name>/``: ``manifest.json`` (the robot's name and
 fingerprint, the package fingerprint it was built for, the torch version, the files),
-``report32.pt2``, ``report64.pt2``. Units as ``throw_task``; states in the internal layout (D, N),
-D the robot's joints.
+``report32.pt2``, ``report64.pt2``, ``release32.pt2``, ``release64.pt2``. Units as ``throw_task``;
+states in the internal layout (D, N), D the robot's joints.
 
 Usage::
 
@@ -54,8 +58,9 @@ from robot import RobotDescription
 
 DEFAULT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels")
 MANIFEST = "manifest.json"
-FILES = {"report32": "report32.pt2", "report64": "report64.pt2"}
-_SOURCES = ("robot.py", "throw_task.py", "kernels.py")  # what the kernels are compiled from
+FILES = {"report32": "report32.pt2", "report64": "report64.pt2", "release32": "release32.pt2",
+         "release64": "release64.pt2"}
+_SOURCES = ("robot.py", "throw_task.py", "ballistics.py", "kernels.py")  # what the kernels are compiled from
 _REBUILD = "build them with `python plan.py --warm-up`; running eager"
 
 
@@ -67,11 +72,18 @@ class Kernels:
       category (n_cat, N), torque (D, N), TCP speed (N,))`` (``throw_task.state_report_rows`` against
       the solver and nominal limits);
     - ``report32``: the same in float32 (one compiled pass as cheap as the rows alone);
-    - :meth:`rows32`: its rows, ``(K, N)`` against the robot's solver limits.
+    - :meth:`rows32`: its rows, ``(K, N)`` against the robot's solver limits;
+    - ``release64(qs, dqs, taus)``: release states ``(D, N)`` and targets ``(3, N)``, float64 ->
+      ``(p (3, N), v (3, N), landing error (N,), crosses (N,), Cartesian-speed rows (C, N))``
+      (``throw_task.release_report_rows`` against the solver limits): the landings of rejection
+      sampling's screen, of the window estimate and of an executed throw's release window;
+    - ``release32``: the same in float32.
     """
 
     report32: Callable[..., tuple]
     report64: Callable[..., tuple]
+    release32: Callable[..., tuple]
+    release64: Callable[..., tuple]
     folder: str  # the robot's package folder, ``<folder>/<robot name>``
     robot: str  # the name of the robot description they were compiled for
     robot_fingerprint: str  # its ``fingerprint()``
@@ -89,6 +101,15 @@ class _Report(torch.nn.Module):
     def forward(self, qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor,
                 dddqs: torch.Tensor) -> tuple:
         return tt.state_report_rows(qs, dqs, ddqs, dddqs, self.limits, self.nominal, self.model)
+
+
+class _Release(torch.nn.Module):
+    def __init__(self, limits: robot.Limits, model: robot.ArmModel) -> None:
+        super().__init__()
+        self.limits, self.model = limits, model
+
+    def forward(self, qs: torch.Tensor, dqs: torch.Tensor, taus: torch.Tensor) -> tuple:
+        return tt.release_report_rows(qs, dqs, taus, self.limits, self.model)
 
 
 def robot_folder(description: RobotDescription, folder: str = DEFAULT_DIR) -> str:
@@ -118,17 +139,22 @@ def _example(dtype: torch.dtype, dof: int, n: int = 64) -> tuple:
 
 
 def export(description: RobotDescription, key: str) -> torch.export.ExportedProgram:
-    """The traced program of kernel ``key`` ("report32" or "report64") of ``description``, for any
+    """The traced program of kernel ``key`` (one of :data:`FILES`) of ``description``, for any
     number of states: what a build compiles (its ``.module()`` runs it uncompiled)."""
     if key not in FILES:
         raise ValueError(f"unknown kernel {key!r}; accepted: {', '.join(FILES)}")
     limits, model = tt.solver_limits(description), description.model
-    module = _Report(limits, description.limits, model)
-    dtype = {"report32": torch.float32, "report64": torch.float64}[key]
+    dtype = torch.float32 if key.endswith("32") else torch.float64
     n = torch.export.Dim("N", min=2, max=10_000_000)
     robot.build_constants(model, dtype, torch.device("cpu"))  # outside the trace
-    shapes = tuple({1: n} for _ in range(4))
-    return torch.export.export(module, _example(dtype, description.dof), dynamic_shapes=shapes)
+    if key.startswith("report"):
+        module, example = _Report(limits, description.limits, model), _example(dtype, description.dof)
+    else:  # release states and their targets, near the task's so that the ball comes down
+        q, dq = _example(dtype, description.dof)[:2]
+        example = (q, dq, torch.tensor([[1.5], [0.0], [0.1]], dtype=dtype).expand(3, q.shape[1]).contiguous())
+        module = _Release(limits, model)
+    shapes = tuple({1: n} for _ in example)
+    return torch.export.export(module, example, dynamic_shapes=shapes)
 
 
 def _compile(description: RobotDescription, folder: str, key: str) -> None:
@@ -154,8 +180,8 @@ def _build_child(description: RobotDescription, folder: str, key: str, threads: 
 
 
 def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
-    """Build both packages of ``description`` into ``<folder>/<robot name>``, each in a child process
-    of its own, the two at once (tracing leaves nothing behind in the caller's caches, and a
+    """Build every package of ``description`` into ``<folder>/<robot name>``, each in a child process
+    of its own, all at once (tracing leaves nothing behind in the caller's caches, and a
     package's compilation is mostly one thread's work); returns the manifest, which is written last.
     Raises ``RuntimeError`` when a build fails."""
     _check_description(description, "build")
@@ -262,8 +288,8 @@ def load(description: RobotDescription | None = None,
         loaded = {k: _load_package(p) for k, p in paths.items()}
     except Exception as exc:  # a package that does not load on this machine: say so, run eager
         return None, f"the compiled kernels in {where} do not load ({type(exc).__name__}: {exc}; {_REBUILD})"
-    return Kernels(loaded["report32"], loaded["report64"], where, description.name,
-                   description.fingerprint()), None
+    return Kernels(loaded["report32"], loaded["report64"], loaded["release32"], loaded["release64"], where,
+                   description.name, description.fingerprint()), None
 
 
 class _Package:

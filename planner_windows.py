@@ -35,7 +35,8 @@ from planner_types import ActivePlan, LandingPrediction, PlannerConfig
 
 def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta: torch.Tensor,
              error: torch.Tensor, tau: torch.Tensor, theta: float, arm: robot.ArmModel,
-             config: PlannerConfig, rate: float, psi: torch.Tensor | None = None) -> torch.Tensor:
+             config: PlannerConfig, rate: float, psi: torch.Tensor | None = None,
+             limits: robot.Limits | None = None, kernel: Callable | None = None) -> torch.Tensor:
     """min(early, late) [s] of the release windows of ``z: (K, m)`` released at ``eta: (K,)``
     with landing errors ``error: (K,)`` there, for ``tau: (3,)``: (K,).
 
@@ -44,7 +45,8 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
     probes, first reaches ``success_tol - window_margin``; a side that lands at every probe counts
     as the largest probe. A ranking device, cheap enough for every candidate; the executed plan's
     window is measured exactly (:class:`Landings`). ``psi: (K, N_b)``: ``decoder.psi(z)`` when
-    already computed."""
+    already computed; ``kernel``: the robot's compiled landings in the network's dtype
+    (``throw_task.release_report``; ``limits`` its solver limits), else eager."""
     K = z.shape[0]
     probes = torch.tensor(config.window_probes, dtype=eta.dtype, device=eta.device)
     if K == 0 or probes.numel() == 0:
@@ -55,7 +57,7 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
     rows = torch.round((eta[:, None] + offsets) * rate).long().clamp(0, last)  # (K, 2P)
     d = dmmp.decode_at_rows(cache, decoder, z, rows, order=1, eta=eta, psi=psi)  # (K, 2P, 7)
     q = tt.rotate_joint1(d.q, theta) if theta else d.q
-    e, crosses = tt.task_error(q, d.dq, tau.expand(K, offsets.numel(), 3), arm, task_space=None)
+    e, crosses = _landings(q, d.dq, tau, arm, limits, kernel)
     probes = (rows[:, offsets.numel() // 2:] / rate - eta[:, None]).abs()  # (K, P) as read
     probes_early = (eta[:, None] - rows[:, :offsets.numel() // 2].flip(1) / rate).abs()
     tol = config.window_tolerance
@@ -76,6 +78,16 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
             done = done | hit
         sides.append(side)
     return torch.minimum(*sides)
+
+
+def _landings(q: torch.Tensor, dq: torch.Tensor, tau: torch.Tensor, arm: robot.ArmModel,
+              limits: robot.Limits | None, kernel: Callable | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``throw_task.task_error`` of release states ``q, dq: (..., 7)`` for ``tau: (3,)`` (no task-space
+    check): through the compiled ``kernel`` (``throw_task.release_report``) when given."""
+    if kernel is None or limits is None:
+        return tt.task_error(q, dq, tau.to(q.dtype).expand(*q.shape[:-1], 3), arm, task_space=None)
+    r = tt.release_report(q, dq, tau, limits, arm, kernel=kernel)
+    return r.error, r.crosses
 
 
 def measure(plans: PlanTrajectories, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor, theta: float,
@@ -111,10 +123,13 @@ class Landings:
     ``config``: the tolerance, margin and window search.
     """
 
-    def __init__(self, plans: PlanTrajectories, arm: robot.ArmModel, config: PlannerConfig):
+    def __init__(self, plans: PlanTrajectories, arm: robot.ArmModel, config: PlannerConfig,
+                 limits: robot.Limits | None = None, kernel: Callable | None = None):
         self.plans = plans
         self.arm = arm
         self.config = config
+        self.limits = limits  # the robot's solver limits, which ``kernel`` was compiled for
+        self.kernel = kernel  # the robot's compiled float64 landings (``kernels.Kernels.release64``), or None
 
     def predict(self, plan: ActivePlan, pieces: list | None = None,
                 grid: trajopt.States | None = None) -> LandingPrediction:
@@ -133,9 +148,14 @@ class Landings:
             if at is None:
                 at = grid_hermite(pieces, grid, np.array([plan.release_time]))
         if at is not None:  # the executed plan's release, from its 1 kHz samples
-            p, v = tt.release_state(*at, self.arm)
+            if self.kernel is not None and self.limits is not None:  # and the scan's landings, in one call
+                r = tt.release_report(*at, plan.tau.double(), self.limits, self.arm, kernel=self.kernel)
+                p, v, landed = r.p, r.v, (r.error[1:], r.crosses[1:])
+            else:
+                (p, v), landed = tt.release_state(*at, self.arm), None
             if p.shape[0] > 1:  # the scan's landings, as ``lands`` computes them
-                e, c = ballistics.landing_error(p[1:], v[1:], plan.tau.double().expand(p.shape[0] - 1, 3))
+                e, c = landed if landed is not None else ballistics.landing_error(
+                    p[1:], v[1:], plan.tau.double().expand(p.shape[0] - 1, 3))
                 scanned = (c & (e < cfg.window_tolerance)).numpy()
                 p, v = p[:1], v[:1]
         else:
@@ -178,7 +198,7 @@ class Landings:
             else:
                 d = self.plans.trajectory(plan.z, tk - plan.release_time + plan.eta, plan.theta, order=1)
                 q, dq = d.q[0], d.dq[0]
-            err, crosses = tt.task_error(q, dq, tau.expand(q.shape[0], 3), self.arm, task_space=None)
+            err, crosses = _landings(q, dq, tau, self.arm, self.limits, self.kernel)
             ok = np.empty(order.shape, dtype=bool)
             ok[order] = (crosses & (err < tol)).numpy()
             out[inside] = ok

@@ -147,18 +147,66 @@ def _speed_rows(v: torch.Tensor, w: torch.Tensor, limits: robot.Limits) -> torch
 
 
 def release_screen(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, limits: robot.Limits,
-                   model: robot.ArmModel, gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, ...]:
+                   model: robot.ArmModel, gravity: float = spec.GRAVITY,
+                   kernel: Callable | None = None) -> tuple[torch.Tensor, ...]:
     """:func:`task_error` and :func:`release_cartesian_rows` of the same release states from one FK:
     ``q_eta, dq_eta: (..., 7)``, ``tau: (..., 3)`` (broadcast) -> the landing error (...,) [m],
     ``crosses`` (...,) and the Cartesian-speed rows (..., C) at the release (rejection sampling's
-    screen of every sample)."""
+    screen of every sample). ``kernel``: as :func:`release_report`."""
+    r = release_report(q_eta, dq_eta, tau, limits, model, gravity, kernel)
+    return r.error, r.crosses, r.cartesian
+
+
+@dataclass(frozen=True)
+class ReleaseReport:
+    """What a release state gives (:func:`release_report`), batch-first."""
+
+    p: torch.Tensor  # (..., 3) [m] the TCP's position
+    v: torch.Tensor  # (..., 3) [m/s] its linear velocity
+    error: torch.Tensor  # (...,) [m] the landing error (``task_error``)
+    crosses: torch.Tensor  # (...,) bool: the ball comes down through the target height
+    cartesian: torch.Tensor  # (..., C) the Cartesian-speed rows (``release_cartesian_rows``)
+
+
+def release_report(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, limits: robot.Limits,
+                   model: robot.ArmModel, gravity: float = spec.GRAVITY,
+                   kernel: Callable | None = None) -> ReleaseReport:
+    """The release state, landing and Cartesian-speed rows of balls released at ``q_eta, dq_eta:
+    (..., 7)`` for targets ``tau: (..., 3)`` (broadcast), from one FK: :func:`release_state`,
+    :func:`task_error` (no task-space check) and :func:`release_cartesian_rows` in one pass.
+
+    ``kernel``: a compiled :func:`release_report_rows` for these limits and model, in the states'
+    dtype (``kernels.Kernels.release32`` / ``release64``), which takes 2 or more states (fewer are
+    padded); without, the same function eager."""
     robot.check_same_shape(q_eta, ("dq_eta", dq_eta))
-    kin = robot.forward_kinematics(q_eta, model)
-    v_tcp, w_tcp = robot.frame_velocity(kin, dq_eta, "tcp")
-    err, crosses = ballistics.landing_error(kin.frame("tcp")[1], v_tcp, tau, gravity)
+    robot.check_joints(q_eta, "q_eta", model.dof)
+    ballistics.check_vec3(tau, "tau")
+    batch = q_eta.shape[:-1]
+    qs, dqs = robot._soa(q_eta), robot._soa(dq_eta)
+    taus = robot._soa(tau.to(q_eta.dtype).expand(*batch, 3))
+    n = qs.shape[1]
+    if kernel is None:
+        p, v, err, crosses, rows = release_report_rows(qs, dqs, taus, limits, model, gravity)
+    else:
+        if n < 2:  # the compiled kernels take 2 or more states: the one repeated
+            qs, dqs, taus = (torch.cat([x, x[:, :1].expand(-1, 2 - n)], 1) for x in (qs, dqs, taus))
+        p, v, err, crosses, rows = (x[..., :n] for x in kernel(qs, dqs, taus))
+    return ReleaseReport(p.T.reshape(*batch, 3), v.T.reshape(*batch, 3), err.reshape(batch),
+                         crosses.reshape(batch), rows.T.reshape(*batch, rows.shape[0]))
+
+
+def release_report_rows(qs: torch.Tensor, dqs: torch.Tensor, taus: torch.Tensor, limits: robot.Limits,
+                        model: robot.ArmModel, gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, ...]:
+    """:func:`release_report` in the internal layout (what the kernels compile): ``qs, dqs: (7, N)``,
+    ``taus: (3, N)`` -> the TCP's position and velocity ``(3, N)`` each, the landing error ``(N,)``
+    [m], ``crosses`` ``(N,)`` bool and the Cartesian-speed rows ``(C, N)``."""
+    kin = robot._forward_kinematics(qs, torch.Size([qs.shape[1]]), model)
+    v_tcp, w = robot._velocity(kin, dqs, "tcp")
+    p_tcp = kin.origin[robot.FRAMES.index("tcp")]
+    err, crosses = ballistics._landing_error(p_tcp.T, v_tcp.T, taus.T, gravity)
     frame = _POINT_FRAME[limits.cartesian_point]
-    v, w = (v_tcp, w_tcp) if frame == "tcp" else robot.frame_velocity(kin, dq_eta, frame)
-    return err, crosses, _speed_rows(v, w, limits)
+    v = v_tcp if frame == "tcp" else robot._velocity(kin, dqs, frame)[0]
+    return p_tcp, v_tcp, err, crosses, _speed_rows(v.T, w.T, limits).T
 
 
 def task_error(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor, model: robot.ArmModel,

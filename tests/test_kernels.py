@@ -12,6 +12,7 @@ import pytest
 import torch
 from conftest import states_in_layout
 
+import ballistics
 import kernels
 import robot
 import robots
@@ -22,7 +23,7 @@ PANDA, FR3 = robots.PANDA, robots.FR3
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """Both packages of the Panda built once, in a child process, into a temporary folder (about a minute)."""
+    """Every package of the Panda built once, in child processes, into a temporary folder (about 100 s)."""
     folder = str(tmp_path_factory.mktemp("kernels"))
     manifest = kernels.build(PANDA, folder)
     assert manifest["fingerprint"] == kernels.fingerprint(PANDA)
@@ -63,12 +64,35 @@ def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(bui
         torch.testing.assert_close(speed, torch.linalg.vector_norm(v, dim=-1), rtol=0, atol=1e-10)
 
 
+@pytest.mark.slow
+def test_compiled_landings_equal_the_eager_ones_and_the_robots_fk_for_any_number_of_states(built):
+    k, _ = kernels.load(PANDA, built)
+    limits, arm = tt.solver_limits(PANDA), PANDA.model
+    g = torch.Generator().manual_seed(3)
+    for n in (2, 37, 600):
+        for kernel, dtype, tol in ((k.release32, torch.float32, 2e-5), (k.release64, torch.float64, 1e-10)):
+            q = (0.6 * torch.randn(n, 7, generator=g, dtype=torch.float64)).to(dtype)
+            dq = (2.0 * torch.randn(n, 7, generator=g, dtype=torch.float64)).to(dtype)
+            tau = torch.tensor([1.5, 0.2, 0.1], dtype=dtype)
+            got = tt.release_report(q, dq, tau, limits, arm, kernel=kernel)
+            want = tt.release_report(q, dq, tau, limits, arm)
+            for name in ("p", "v", "error", "cartesian"):
+                torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=tol, atol=tol)
+            assert torch.equal(got.crosses, want.crosses) and bool(got.crosses.any())
+            # and against the robot's own FK and the ball's flight, not only the same code eager
+            p, v = robot.forward_kinematics(q, arm).frame("tcp")[1], robot.tcp_velocity(q, dq, arm)[0]
+            torch.testing.assert_close(got.p, p, rtol=tol, atol=tol)
+            err, _ = ballistics.landing_error(p, v, tau.expand(n, 3))
+            torch.testing.assert_close(got.error, err, rtol=tol, atol=10 * tol)
+
+
 def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
     # The traced programs a build compiles (the compile itself is the Panda's test's: the same
     # AOTInductor path, a minute per robot, is not run twice in the suite).
     lim = tt.solver_limits(FR3)
     assert tt.row_layout(lim).n == 52 and "PVL" in tt.row_layout(lim).categories
-    report32, report64 = (kernels.export(FR3, key).module() for key in ("report32", "report64"))
+    report32, report64, release64 = (kernels.export(FR3, key).module()
+                                     for key in ("report32", "report64", "release64"))
     for n in (2, 501):
         s32 = states_in_layout(n, torch.float32, n, FR3.limits)
         got = report32(*s32)[0]
@@ -83,6 +107,14 @@ def test_the_fr3s_kernels_export_its_52_rows_and_equal_the_eager_functions():
         torch.testing.assert_close(speed, want[3], rtol=0, atol=1e-10)
         v, _ = robot.tcp_velocity(s64[0].T, s64[1].T, FR3.model)  # its point is the TCP itself
         torch.testing.assert_close(speed, torch.linalg.vector_norm(v, dim=-1), rtol=0, atol=1e-10)
+        # its landings, with its speed row of the TCP
+        taus = torch.tensor([[1.5], [0.0], [0.1]], dtype=torch.float64).expand(3, n).contiguous()
+        p, v_tcp, err, crosses, cart = release64(s64[0], s64[1], taus)
+        assert cart.shape == (1 if lim.w_max is None else 2, n)
+        want = tt.release_report(s64[0].T, s64[1].T, taus.T, lim, FR3.model)
+        torch.testing.assert_close(cart.T, want.cartesian, rtol=0, atol=1e-10)
+        torch.testing.assert_close(err, want.error, rtol=0, atol=1e-10)
+        torch.testing.assert_close(cart[0], speed / lim.v_max - 1.0, rtol=0, atol=1e-10)
 
 
 def test_two_robots_packages_in_one_folder_load_by_name_and_none_is_guessed(built, tmp_path):

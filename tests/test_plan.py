@@ -812,8 +812,8 @@ def test_rejection_drops_exactly_the_candidates_over_the_cartesian_cap_at_their_
     tau = pl.target(1.9, 0.2)
     kept = capped.candidates(tau, 100, torch.Generator().manual_seed(0))
     screen = tt.release_screen  # its landing kept, its Cartesian rows at the release all held
-    monkeypatch.setattr(tt, "release_screen", lambda q, dq, tau, lim, model: (
-        *screen(q, dq, tau, lim, model)[:2], torch.zeros((*q.shape[:-1], 1), dtype=q.dtype)))
+    monkeypatch.setattr(tt, "release_screen", lambda q, dq, tau, lim, model, **kw: (
+        *screen(q, dq, tau, lim, model, **kw)[:2], torch.zeros((*q.shape[:-1], 1), dtype=q.dtype)))
     grid_only = capped.candidates(tau, 100, torch.Generator().manual_seed(0))
     monkeypatch.undo()
     assert len(kept) < len(grid_only)
@@ -836,8 +836,8 @@ def _fake_kernels(name: str, fingerprint: str) -> kernels.Kernels:
     def unused(*_):
         raise AssertionError("kernels of another robot must not run")
 
-    return kernels.Kernels(report32=unused, report64=unused, folder="kernels/" + name, robot=name,
-                           robot_fingerprint=fingerprint)
+    return kernels.Kernels(report32=unused, report64=unused, release32=unused, release64=unused,
+                           folder="kernels/" + name, robot=name, robot_fingerprint=fingerprint)
 
 
 @pytest.fixture(scope="module")

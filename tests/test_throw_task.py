@@ -273,6 +273,36 @@ def test_the_release_instants_cartesian_rows_are_the_speed_of_the_limit_point_by
     assert torch.equal(crosses, want_crosses)
 
 
+@pytest.mark.parametrize("description", [robots.PANDA, robots.FR3], ids=lambda d: d.name)
+def test_the_release_report_is_the_tcps_fk_state_its_landing_and_its_rows_for_any_batch_shape(description):
+    lim, model = tt.solver_limits(description), description.model
+    q = torch.from_numpy(random_configurations(12, 5, description.limits)).reshape(3, 4, 7)
+    dq = torch.from_numpy(np.random.default_rng(6).uniform(-2.0, 2.0, size=(3, 4, 7)))
+    tau = torch.tensor([1.6, -0.3, 0.2], dtype=torch.float64)
+    r = tt.release_report(q, dq, tau, lim, model)
+    assert r.p.shape == r.v.shape == (3, 4, 3) and r.error.shape == r.crosses.shape == (3, 4)
+    p, v = tt.release_state(q, dq, model)
+    torch.testing.assert_close(r.p, p, atol=1e-12, rtol=0)
+    torch.testing.assert_close(r.v, v, atol=1e-12, rtol=0)
+    err, crosses = ballistics.landing_error(p, v, tau.expand(3, 4, 3))
+    torch.testing.assert_close(r.error, err, atol=1e-12, rtol=0)
+    assert torch.equal(r.crosses, crosses) and bool(crosses.any())
+    torch.testing.assert_close(r.cartesian, tt.release_cartesian_rows(q, dq, lim, model), atol=1e-12, rtol=0)
+    # A kernel is handed the internal layout, and at least two states: one state is padded.
+    seen = []
+
+    def kernel(*x):
+        seen.append(x[0].shape)
+        return tt.release_report_rows(*x, lim, model)
+
+    one = tt.release_report(q[0, :1], dq[0, :1], tau, lim, model, kernel=kernel)
+    assert seen == [(7, 2)] and one.error.shape == (1,)
+    torch.testing.assert_close(one.error, r.error[0, :1], atol=1e-12, rtol=0)
+    torch.testing.assert_close(one.cartesian, r.cartesian[0, :1], atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="tau"):
+        tt.release_report(q, dq, torch.zeros(2, dtype=torch.float64), lim, model)
+
+
 def test_margined_limits_reject_a_state_exactly_at_the_nominal_limit():
     q, dq, ddq, dddq = safe_state()
     dq[0, 4] = LIM.dq_max[4]
