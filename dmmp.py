@@ -404,6 +404,12 @@ class FactoredBasisCache:
     the end derivatives E. The same sums as :class:`BasisCache` taken in another order: equal to
     it to rounding (float64: about 1e-15 rad), 5x less memory on the Panda's model (21 MB against
     112 MB at 1 kHz over 5 s, float64), and a read about 2.5x faster for one latent.
+
+    The features are stored time-last, ``(width + 5, 4 L)`` (order k's times at columns k L ..
+    (k + 1) L - 1), so that one latent's decode is the product A(z)^T (D, width + 5) @ features:
+    a matrix product with D = 7 rows and 4 L columns. Measured in one process on the Panda's model
+    (2 threads), a whole 1 kHz decode took 5.2-5.7 ms this way against 6.3-6.4 ms with D as the
+    product's narrow last dimension; the results differ by rounding (2e-15 rad).
     """
 
     def __init__(self, decoder: Decoder, t: torch.Tensor) -> None:
@@ -414,16 +420,22 @@ class FactoredBasisCache:
             h = decoder.basis_net.hidden(2 * t / T - 1, 3)  # (L, width) each, d/dx^k
             coef = rest_coefficients(t, T, decoder.cfg.rest_window)  # (L, 4) each
             one = torch.ones_like(t)[:, None]
-            # (4, L, width + 5): the features of each derivative order, in time
-            self.features = torch.stack([
+            # (width + 5, 4 L): the features of each derivative order, in time
+            self.features_t = torch.cat([
                 torch.cat([h[k] * (2 / T) ** k, one if k == 0 else 0 * one, coef[k]], 1) for k in range(4)
-            ]).contiguous()
+            ]).T.contiguous()
             # (N_b, width + 5, D): what psi contracts with, [W, b, -E] per basis function
             N, D = decoder.cfg.n_bases, decoder.dof
             last = decoder.basis_net.layers[-1]
             W = last.weight.reshape(N, D, -1).transpose(1, 2)  # (N_b, width, D)
             E = decoder._end_derivatives(t)  # (4, N_b, D)
             self.combine = torch.cat([W, last.bias.reshape(N, 1, D), -E.transpose(0, 1)], 1).contiguous()
+
+    @property
+    def features(self) -> torch.Tensor:
+        """``(4, L, width + 5)``: the features per derivative order and time (a view)."""
+        C, L = self.features_t.shape[0], self.t.shape[0]
+        return self.features_t.reshape(C, 4, L).permute(1, 2, 0)
 
     def weights(self, psi: torch.Tensor) -> torch.Tensor:
         """A(z) ``(B, width + 5, D)`` of ``psi: (B, N_b)`` (= ``decoder.psi(z)``): one product."""
@@ -436,19 +448,25 @@ class FactoredBasisCache:
         a step-1 slice or an index tensor), derivatives up to ``order``."""
         psi = decoder.psi(z) if psi is None else psi
         A = self.weights(psi)  # (B, C, D)
-        F = self.features[:order + 1]
+        L = self.t.shape[0]
+        start, stop = 0, L
         if isinstance(rows, slice):
-            start, stop, step = rows.indices(self.t.shape[0])
+            start, stop, step = rows.indices(L)
             if step != 1:
                 raise ValueError(f"FactoredBasisCache.decode: rows must be a step-1 slice, got step {step}")
-            F = F[:, start:stop]
-        elif rows is not None:
-            F = F.index_select(1, rows)
-        if z.shape[0] == 1:  # one latent: one (K L, C) @ (C, D) product
-            u = (F.reshape(-1, F.shape[-1]) @ A[0]).reshape(F.shape[0], 1, F.shape[1], A.shape[-1])
+            stop = max(start, stop)
+        if z.shape[0] == 1 and not isinstance(rows, torch.Tensor):  # one latent: (D, C) @ (C, times)
+            At = A[0].T
+            if (start, stop) == (0, L):  # every time of every order in one product
+                u = (At @ self.features_t[:, :(order + 1) * L]).reshape(-1, order + 1, L)
+                u = [u[:, k].T[None] for k in range(order + 1)]
+            else:
+                u = [(At @ self.features_t[:, k * L + start:k * L + stop]).T[None] for k in range(order + 1)]
         else:
-            u = torch.einsum("klc,bcj->kblj", F, A)
-        return Decoded(decoder.release_time(z), *_squash(list(u), decoder.q_mid, decoder.q_half))
+            F = self.features[:order + 1]
+            F = F[:, start:stop] if rows is None or isinstance(rows, slice) else F.index_select(1, rows)
+            u = list(torch.einsum("klc,bcj->kblj", F, A))
+        return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
 
 
 def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: torch.Tensor,
