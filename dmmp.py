@@ -358,16 +358,19 @@ def _rename_basis_keys(module: nn.Module, state_dict: dict, prefix: str, *_) -> 
 class BasisCache:
     """The time basis phi(t) and its derivatives on a fixed grid, evaluated once after training.
 
-    Stored as matrices (N_b, L * D), so decoding a batch of z is one matrix product per
-    derivative order, psi(z) @ Theta_k, plus the squash.
+    Stored time-major, ``by_row: (4, L * D, N_b)`` (each time's and joint's N_b basis values
+    contiguous, so that gathering some times, :func:`decode_at_rows`, reads whole rows), and seen
+    as the matrices Theta_k ``(N_b, L * D)`` (``matrices``, views): decoding a batch of z is one
+    matrix product per derivative order, psi(z) @ Theta_k, plus the squash.
     """
 
     def __init__(self, decoder: Decoder, t: torch.Tensor) -> None:
         """``t: (L,)`` [s] the grid."""
         with torch.no_grad():
             self.t = t
-            self.matrices = [x.permute(1, 0, 2).reshape(x.shape[1], -1).contiguous()  # from (L, N_b, D)
-                             for x in decoder.basis(t)]
+            self.by_row = torch.stack([x.transpose(1, 2).reshape(-1, x.shape[1])  # from (L, N_b, D)
+                                       for x in decoder.basis(t)]).contiguous()
+            self.matrices = [m.T for m in self.by_row]
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
                rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None) -> Decoded:
@@ -473,19 +476,33 @@ def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows:
                    order: int = 1, eta: torch.Tensor | None = None, psi: torch.Tensor | None = None
                    ) -> Decoded:
     """Each trajectory at its own rows of ``cache``'s grid: ``z: (B, m)``, ``rows: (B, K)`` long ->
-    q etc. (B, K, D), derivatives up to ``order``; one gathered product per order, no basis
-    network. ``eta: (B,)`` when known (else decoded) is passed through as the result's eta;
-    ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it."""
+    q etc. (B, K, D), derivatives up to ``order``; one gather and one batched product for every
+    order, no basis network. ``eta: (B,)`` when known (else decoded) is passed through as the
+    result's eta; ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it."""
     B, K = rows.shape
     D = decoder.dof
-    psi = (decoder.psi(z) if psi is None else psi)[:, None, :]  # (B, 1, N_b)
+    psi = decoder.psi(z) if psi is None else psi  # (B, N_b)
     cols = (D * rows[..., None] + torch.arange(D, device=rows.device)).reshape(-1)  # (B K D,)
-    u = []
-    for M in cache.matrices[:order + 1]:  # (N_b, L D)
-        picked = M.index_select(1, cols).reshape(M.shape[0], B, K * D).transpose(0, 1)  # (B, N_b, K D)
-        u.append(torch.bmm(psi, picked).reshape(B, K, D))
+    by_row = cache.by_row[:order + 1]  # (o, L D, N_b)
+    picked = by_row.index_select(1, cols).reshape(order + 1, B, K * D, by_row.shape[-1])
+    # a multiply and a sum: for these shapes (B small matrix-vector products) 4x faster than einsum's bmm
+    u = (picked * psi[None, :, None, :]).sum(-1).reshape(order + 1, B, K, D)
     eta = decoder.release_time(z) if eta is None else eta
-    return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
+    return Decoded(eta, *_squash(list(u), decoder.q_mid, decoder.q_half))
+
+
+# The quintic Hermite basis on [0, 1]: its weights of (f0, h f0', h^2 f0'', f1, h f1', h^2 f1'')
+# (columns) in the powers 1, s, .., s^5 (rows).
+_HERMITE5 = ((1, 0, 0, 0, 0, 0), (0, 1, 0, 0, 0, 0), (0, 0, 0.5, 0, 0, 0), (-10, -6, -1.5, 10, -4, 0.5),
+             (15, 8, 1.5, -15, 7, -1), (-6, -3, -0.5, 6, -3, 0.5))
+
+
+def hermite_weights(s: torch.Tensor, h: float) -> torch.Tensor:
+    """The weights ``(..., 6)`` of (f0, f0', f0'', f1, f1', f1'') in the quintic Hermite
+    interpolant at ``s: (...,)`` in [0, 1] of a step ``h`` [s] (:func:`quintic_hermite`)."""
+    powers = torch.stack([torch.ones_like(s), s, s * s, s ** 3, s ** 4, s ** 5], -1)  # (..., 6)
+    scale = torch.tensor([1.0, h, h * h, 1.0, h, h * h], dtype=s.dtype, device=s.device)
+    return (powers @ torch.tensor(_HERMITE5, dtype=s.dtype, device=s.device)) * scale
 
 
 def quintic_hermite(s: torch.Tensor, h: float, f0: torch.Tensor, df0: torch.Tensor, d2f0: torch.Tensor,
@@ -503,23 +520,33 @@ def quintic_hermite(s: torch.Tensor, h: float, f0: torch.Tensor, df0: torch.Tens
             + (0.5 * s3 - s4 + 0.5 * s5) * h * h * d2f1)
 
 
+def hermite_pair(s: torch.Tensor, h: float, a: tuple, b: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(f, df)`` at ``s: (B,)`` in [0, 1] between two samples ``a`` and ``b``, each the four
+    ``(f, df, d2f, d3f)`` of shape ``(B, D)``, a step ``h`` [s] apart: the quintic Hermite
+    interpolants of f (from f, df, d2f at both) and of df (from df, d2f, d3f), with one set of
+    weights (:func:`hermite_weights`); :func:`quintic_hermite` twice, to rounding."""
+    w = hermite_weights(s, h)[:, :, None]  # (B, 6, 1)
+    values = torch.stack([*a, *b], 1)  # (B, 8, D): f, df, d2f, d3f at a, then at b
+    of_f, of_df = (torch.tensor(i, device=values.device) for i in ((0, 1, 2, 4, 5, 6), (1, 2, 3, 5, 6, 7)))
+    return (w * values.index_select(1, of_f)).sum(1), (w * values.index_select(1, of_df)).sum(1)
+
+
 def decode_between_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, t: torch.Tensor,
                         psi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``(q, dq)``, each ``(B, D)``, of trajectories ``z: (B, m)`` at one time each, ``t: (B,)``
     [s] inside ``cache``'s uniform grid: the quintic Hermite interpolant between the two cached
-    samples around t (q from q, dq, ddq; dq from dq, ddq, dddq), no basis network. On a 1 kHz
-    grid its interpolation error is far below float32's rounding (the grid's own float32 times
-    are within float32 rounding of i h). ``psi``: as :func:`decode_at_rows`."""
+    samples around t (q from q, dq, ddq; dq from dq, ddq, dddq; :func:`hermite_pair`), no basis
+    network. On a 1 kHz grid its interpolation error is far below float32's rounding (the grid's
+    own float32 times are within float32 rounding of i h). ``psi``: as :func:`decode_at_rows`."""
     grid = cache.t
     L = grid.shape[0]
     h = float(grid[-1] - grid[0]) / (L - 1)
     x = (t - grid[0]) / h
     i0 = torch.floor(x).long().clamp(0, L - 2)
-    s = (x - i0.to(x.dtype)).clamp(0.0, 1.0)[:, None]
+    s = (x - i0.to(x.dtype)).clamp(0.0, 1.0)
     d = decode_at_rows(cache, decoder, z, torch.stack([i0, i0 + 1], 1), order=3, eta=t, psi=psi)  # (B, 2, D)
-    q = quintic_hermite(s, h, d.q[:, 0], d.dq[:, 0], d.ddq[:, 0], d.q[:, 1], d.dq[:, 1], d.ddq[:, 1])
-    dq = quintic_hermite(s, h, d.dq[:, 0], d.ddq[:, 0], d.dddq[:, 0], d.dq[:, 1], d.ddq[:, 1], d.dddq[:, 1])
-    return q, dq
+    states = (d.q, d.dq, d.ddq, d.dddq)
+    return hermite_pair(s, h, tuple(x[:, 0] for x in states), tuple(x[:, 1] for x in states))
 
 
 def reconstruction_weight(t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:

@@ -110,13 +110,10 @@ def grid_hermite(pieces: list, grid: trajopt.States, t: np.ndarray,
         a = torch.from_numpy(i0)
         return grid.q[a], grid.dq[a]
     i1 = np.minimum(i0 + 1, last)
-    s_t = torch.from_numpy(s)[:, None]
     a, b = torch.from_numpy(i0), torch.from_numpy(i1)
-    h = 1.0 / rate
-    q = dmmp.quintic_hermite(s_t, h, grid.q[a], grid.dq[a], grid.ddq[a], grid.q[b], grid.dq[b], grid.ddq[b])
-    dq = dmmp.quintic_hermite(s_t, h, grid.dq[a], grid.ddq[a], grid.dddq[a], grid.dq[b], grid.ddq[b],
-                              grid.dddq[b])
-    return q, dq
+    states = (grid.q, grid.dq, grid.ddq, grid.dddq)
+    return dmmp.hermite_pair(torch.from_numpy(s), 1.0 / rate, tuple(x[a] for x in states),
+                             tuple(x[b] for x in states))
 
 
 class PlanTrajectories:

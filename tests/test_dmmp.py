@@ -304,6 +304,16 @@ def test_decoding_between_cached_samples_matches_the_network_at_those_times(mode
     h, x0, s = 0.3, 0.7, torch.tensor([[0.0], [0.25], [0.8], [1.0]], dtype=torch.float64)
     got = dmmp.quintic_hermite(s, h, f[0](x0), f[1](x0), f[2](x0), f[0](x0 + h), f[1](x0 + h), f[2](x0 + h))
     torch.testing.assert_close(got, f[0](x0 + h * s), rtol=0, atol=1e-12)
+    # and the pair of interpolants from one set of weights: f and its derivative, exact for a quintic
+    # and a quartic, and equal to the interpolant written out term by term
+    g = [lambda x, k=k: f[k](x) if k < 3 else sum(c[i] * math.perm(i, 3) * x ** (i - 3) for i in range(3, 6))
+         for k in range(4)]
+    at = tuple(torch.full((4, 1), float(g[k](x0)), dtype=torch.float64) for k in range(4))
+    nxt = tuple(torch.full((4, 1), float(g[k](x0 + h)), dtype=torch.float64) for k in range(4))
+    val, der = dmmp.hermite_pair(s[:, 0], h, at, nxt)
+    torch.testing.assert_close(val, f[0](x0 + h * s), rtol=0, atol=1e-12)
+    torch.testing.assert_close(val, dmmp.quintic_hermite(s, h, *at[:3], *nxt[:3]), rtol=0, atol=1e-14)
+    torch.testing.assert_close(der, f[1](x0 + h * s), rtol=0, atol=1e-11)
 
 
 # ------------------------------------------------------------------------------- the robot of a model
