@@ -93,19 +93,16 @@ def _crossing(p: torch.Tensor, v: torch.Tensor, h: torch.Tensor, gravity: float)
 
 
 def landing_error(p: torch.Tensor, v: torch.Tensor, tau: torch.Tensor,
-                  gravity: float = spec.GRAVITY) -> tuple[torch.Tensor, torch.Tensor]:
+                  gravity: float = spec.GRAVITY, check: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance (...,) [m] from where a ball released at ``p`` with ``v`` (both (..., 3)) comes
     down through the height of ``tau: (..., 3)`` to ``tau``, and ``crosses`` (...,) bool. Where
-    it never comes down the distance is :func:`crossing`'s surrogate and ``crosses`` is False."""
-    check_vec3(p, "p")
-    check_vec3(v, "v")
-    check_vec3(tau, "tau")
-    return _landing_error(p, v, tau, gravity)
-
-
-def _landing_error(p: torch.Tensor, v: torch.Tensor, tau: torch.Tensor,
-                   gravity: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`landing_error` without its input checks (the compiled kernels trace it)."""
+    it never comes down the distance is :func:`crossing`'s surrogate and ``crosses`` is False.
+    ``check=False`` skips the input checks (shapes, finite values), which branch on the data: for
+    code that is traced and compiled (``throw_task.release_report_rows``)."""
+    if check:
+        check_vec3(p, "p")
+        check_vec3(v, "v")
+        check_vec3(tau, "tau")
     cross = _crossing(p, v, tau[..., 2], gravity)
     err = cross.point - tau
     return torch.sqrt((err * err).sum(-1).clamp_min(1e-18)), cross.crosses

@@ -19,7 +19,7 @@ A package is compiled for one robot: its arm model, its safety-margined limits
 robot (and again after a change to the robot's description, the constraint code or torch; a
 stale package is refused, and the planner runs eager)::
 
-    python plan.py --warm-up        # about a minute on 2 cores per robot; writes kernels/<robot>/
+    python plan.py --warm-up        # about 100 s on 2 cores per robot; writes kernels/<robot>/
 
 then every ``python plan.py`` and ``--serve`` loads them (``--kernels eager`` to run without).
 Each package runs the same Python functions as the eager path (``throw_task``), exported with
@@ -171,19 +171,21 @@ def _compile(description: RobotDescription, folder: str, key: str) -> None:
             os.remove(tmp)
 
 
-def _build_child(description: RobotDescription, folder: str, key: str, threads: int) -> None:
+def _build_child(description: RobotDescription, folder: str, keys: tuple, threads: int) -> None:
     import warnings
 
     warnings.filterwarnings("ignore")  # torch.export's deprecation notes; errors still raise
     torch.set_num_threads(threads)
-    _compile(description, folder, key)
+    for key in keys:
+        _compile(description, folder, key)
 
 
 def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
-    """Build every package of ``description`` into ``<folder>/<robot name>``, each in a child process
-    of its own, all at once (tracing leaves nothing behind in the caller's caches, and a
-    package's compilation is mostly one thread's work); returns the manifest, which is written last.
-    Raises ``RuntimeError`` when a build fails."""
+    """Build every package of ``description`` into ``<folder>/<robot name>``: two child processes at
+    once, one per precision, each compiling its report and then its landings (tracing leaves
+    nothing behind in the caller's caches, and a package's compilation is mostly one thread's
+    work; the Panda's four took 84 s this way against 102 s as four children at once); returns the
+    manifest, which is written last. Raises ``RuntimeError`` when a build fails."""
     _check_description(description, "build")
     where = robot_folder(description, folder)
     os.makedirs(where, exist_ok=True)
@@ -193,14 +195,17 @@ def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
     threads = max(1, os.cpu_count() or 1)
     ctx = multiprocessing.get_context("spawn")
     t0 = time.perf_counter()
-    procs = {key: ctx.Process(target=_build_child, args=(description, folder, key, threads),
-                              name=f"kernel-build-{key}") for key in FILES}
+    # one child per precision: half the compilers competing for the cores of four children at once
+    groups = {bits: tuple(k for k in FILES if k.endswith(bits)) for bits in ("32", "64")}
+    procs = {bits: ctx.Process(target=_build_child, args=(description, folder, keys, threads),
+                               name=f"kernel-build-{bits}") for bits, keys in groups.items()}
     for proc in procs.values():
         proc.start()
     for proc in procs.values():
         proc.join()
     wall = round(time.perf_counter() - t0, 1)  # of both: they ran at once
-    failed = [f"{key} (exit {proc.exitcode})" for key, proc in procs.items() if proc.exitcode != 0]
+    failed = [f"{', '.join(groups[bits])} (exit {proc.exitcode})" for bits, proc in procs.items()
+              if proc.exitcode != 0]
     if failed:
         raise RuntimeError(f"building the compiled kernels of the {description.name} into {where} failed: "
                            f"{', '.join(failed)}; the planner still runs eager (--kernels eager)")
@@ -213,7 +218,7 @@ def build(description: RobotDescription, folder: str = DEFAULT_DIR) -> dict:
     with open(os.path.join(where, MANIFEST + ".tmp"), "w") as f:
         json.dump(manifest, f, indent=1)
     os.replace(os.path.join(where, MANIFEST + ".tmp"), os.path.join(where, MANIFEST))
-    print(f"kernels: {description.name} {' and '.join(FILES)} compiled in {wall:.0f} s", flush=True)
+    print(f"kernels: {description.name} {', '.join(FILES)} compiled in {wall:.0f} s", flush=True)
     return manifest
 
 

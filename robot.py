@@ -501,6 +501,17 @@ def state_checks(qs: torch.Tensor, dqs: torch.Tensor, ddqs: torch.Tensor, point_
                        self_distance=d.amin(0), floor_clearance=_floor_clearance(A, B, model), v_tcp=v_tcp)
 
 
+def release_kinematics(qs: torch.Tensor, dqs: torch.Tensor, point_frame: str,
+                       model: ArmModel) -> tuple[torch.Tensor, ...]:
+    """The TCP's position and linear velocity, the linear velocity of ``point_frame`` and the hand's
+    angular velocity, each ``(3, N)``, of ``qs, dqs: (7, N)`` (internal layout): what a ball released
+    there, and the Cartesian-speed limit there, need (``throw_task.release_report_rows``)."""
+    kin = _forward_kinematics(qs, torch.Size([qs.shape[1]]), model)
+    v_tcp, w = _velocity(kin, dqs, "tcp")
+    v = v_tcp if point_frame == "tcp" else _velocity(kin, dqs, point_frame)[0]
+    return kin.origin[FRAMES.index("tcp")], v_tcp, v, w
+
+
 # --------------------------------------------------------------------------------------
 # URDF export (for PyBullet as an independent oracle)
 # --------------------------------------------------------------------------------------

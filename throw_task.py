@@ -182,8 +182,8 @@ def release_report(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
     robot.check_joints(q_eta, "q_eta", model.dof)
     ballistics.check_vec3(tau, "tau")
     batch = q_eta.shape[:-1]
-    qs, dqs = robot._soa(q_eta), robot._soa(dq_eta)
-    taus = robot._soa(tau.to(q_eta.dtype).expand(*batch, 3))
+    qs, dqs = (x.reshape(-1, model.dof).T.contiguous() for x in (q_eta, dq_eta))
+    taus = tau.to(q_eta.dtype).expand(*batch, 3).reshape(-1, 3).T.contiguous()
     n = qs.shape[1]
     if kernel is None:
         p, v, err, crosses, rows = release_report_rows(qs, dqs, taus, limits, model, gravity)
@@ -200,12 +200,8 @@ def release_report_rows(qs: torch.Tensor, dqs: torch.Tensor, taus: torch.Tensor,
     """:func:`release_report` in the internal layout (what the kernels compile): ``qs, dqs: (7, N)``,
     ``taus: (3, N)`` -> the TCP's position and velocity ``(3, N)`` each, the landing error ``(N,)``
     [m], ``crosses`` ``(N,)`` bool and the Cartesian-speed rows ``(C, N)``."""
-    kin = robot._forward_kinematics(qs, torch.Size([qs.shape[1]]), model)
-    v_tcp, w = robot._velocity(kin, dqs, "tcp")
-    p_tcp = kin.origin[robot.FRAMES.index("tcp")]
-    err, crosses = ballistics._landing_error(p_tcp.T, v_tcp.T, taus.T, gravity)
-    frame = _POINT_FRAME[limits.cartesian_point]
-    v = v_tcp if frame == "tcp" else robot._velocity(kin, dqs, frame)[0]
+    p_tcp, v_tcp, v, w = robot.release_kinematics(qs, dqs, _POINT_FRAME[limits.cartesian_point], model)
+    err, crosses = ballistics.landing_error(p_tcp.T, v_tcp.T, taus.T, gravity, check=False)
     return p_tcp, v_tcp, err, crosses, _speed_rows(v.T, w.T, limits).T
 
 

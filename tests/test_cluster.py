@@ -19,9 +19,9 @@ import collect
 import trajopt
 from conftest import ROOT
 
-# 4 tasks x 8 short runs, eager: a unit takes about a second, so a kill lands mid-run.
-TINY = collect.CollectConfig(robot="panda", runs_per_task=8, max_iters=300, first_tasks=4, compiled=False)
-CLI = ["--first-tasks", "4", "--runs-per-task", "8", "--max-iters", "300", "--no-compile"]
+# 4 tasks x 4 short runs, eager: a unit takes a few seconds on 2 cores, so a kill lands mid-run.
+TINY = collect.CollectConfig(robot="panda", runs_per_task=4, max_iters=300, first_tasks=4, compiled=False)
+CLI = ["--first-tasks", "4", "--runs-per-task", "4", "--max-iters", "300", "--no-compile"]
 
 
 
