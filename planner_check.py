@@ -196,7 +196,8 @@ class ThrowCheck:
 
     ``description``: the robot; ``limits``: the margined limits of the verdict; ``nominal``: the
     limits the margins are reported against (``description.limits``); ``plans``: the float64
-    trajectories; ``kernels``: the robot's AOTInductor kernels (``report64``), or None (eager).
+    trajectories; ``kernels``: the robot's AOTInductor kernels (``report32``, ``report64``, and
+    ``release64`` for the landings and window of each plan), or None (eager).
     """
 
     def __init__(self, description: robot.RobotDescription, limits: robot.Limits, nominal: robot.Limits,

@@ -23,7 +23,9 @@ fail it: the batch's rounding is far below the guard), so that a target every ca
 (joint 1 turned beyond its range, say) costs a few batches instead of a check per candidate.
 
 The network runs in its own dtype (float32). The rows run eager, through ``torch.compile``
-(``PlannerConfig.compiled``), or as the robot's AOTInductor package (``kernels.Kernels.rows32``).
+(``PlannerConfig.compiled``), or as the robot's AOTInductor package (``kernels.Kernels.rows32``);
+the landings and Cartesian rows of the screen and the window estimate as its ``release32``
+(``throw_task.release_report``), else eager.
 
 Units rad, s, m; ``q: (K, L, 7)`` on the check grid ``RejectionSampler.t``.
 """
