@@ -185,7 +185,10 @@ def release_report(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
     qs, dqs = (x.reshape(-1, model.dof).T.contiguous() for x in (q_eta, dq_eta))
     taus = tau.to(q_eta.dtype).expand(*batch, 3).reshape(-1, 3).T.contiguous()
     n = qs.shape[1]
-    if kernel is None:
+    if kernel is not None and gravity != spec.GRAVITY:
+        raise ValueError(f"release_report: the compiled kernels assume gravity {spec.GRAVITY} m/s^2, got "
+                         f"{gravity}; pass kernel=None for another")
+    if kernel is None or n == 0:
         p, v, err, crosses, rows = release_report_rows(qs, dqs, taus, limits, model, gravity)
     else:
         if n < 2:  # the compiled kernels take 2 or more states: the one repeated

@@ -301,6 +301,9 @@ def test_the_release_report_is_the_tcps_fk_state_its_landing_and_its_rows_for_an
     torch.testing.assert_close(one.cartesian, r.cartesian[0, :1], atol=1e-12, rtol=0)
     with pytest.raises(ValueError, match="tau"):
         tt.release_report(q, dq, torch.zeros(2, dtype=torch.float64), lim, model)
+    with pytest.raises(ValueError, match="gravity"):
+        tt.release_report(q, dq, tau, lim, model, gravity=9.0, kernel=kernel)
+    assert tt.release_report(q[:0, 0], dq[:0, 0], tau, lim, model, kernel=kernel).error.shape == (0,)
 
 
 def test_margined_limits_reject_a_state_exactly_at_the_nominal_limit():
