@@ -410,7 +410,8 @@ class FactoredBasisCache:
 
     The features are stored time-last, ``(width + 5, 4 L)`` (order k's times at columns k L ..
     (k + 1) L - 1), so that one latent's decode is the product A(z)^T (D, width + 5) @ features:
-    a matrix product with D = 7 rows and 4 L columns. Measured in one process on the Panda's model
+    over the whole grid, one product with D = 7 rows and (order + 1) L columns (over part of it, one
+    per order). Measured in one process on the Panda's model
     (2 threads), a whole 1 kHz decode took 5.2-5.7 ms this way against 6.3-6.4 ms with D as the
     product's narrow last dimension; the results differ by rounding (2e-15 rad).
     """
@@ -448,7 +449,11 @@ class FactoredBasisCache:
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
                rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None) -> Decoded:
         """As :meth:`BasisCache.decode`: ``z: (B, m)`` -> trajectories on the grid (or its ``rows``:
-        a step-1 slice or an index tensor), derivatives up to ``order``."""
+        a step-1 slice or an index tensor), derivatives up to ``order``. For one latent and a slice,
+        each result is a time-last view ``(1, L, D)`` with strides ``(., 1, L)``, not contiguous."""
+        if rows is not None and not isinstance(rows, (slice, torch.Tensor)):
+            raise TypeError(f"FactoredBasisCache.decode: rows must be a slice or an index tensor, got "
+                            f"{type(rows).__name__}")
         psi = decoder.psi(z) if psi is None else psi
         A = self.weights(psi)  # (B, C, D)
         L = self.t.shape[0]
@@ -476,8 +481,8 @@ def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows:
                    order: int = 1, eta: torch.Tensor | None = None, psi: torch.Tensor | None = None
                    ) -> Decoded:
     """Each trajectory at its own rows of ``cache``'s grid: ``z: (B, m)``, ``rows: (B, K)`` long ->
-    q etc. (B, K, D), derivatives up to ``order``; one gather and one batched product for every
-    order, no basis network. ``eta: (B,)`` when known (else decoded) is passed through as the
+    q etc. (B, K, D), derivatives up to ``order``; one gather and one multiply-and-sum for all
+    the orders, no basis network. ``eta: (B,)`` when known (else decoded) is passed through as the
     result's eta; ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it."""
     B, K = rows.shape
     D = decoder.dof

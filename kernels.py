@@ -60,7 +60,8 @@ DEFAULT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels"
 MANIFEST = "manifest.json"
 FILES = {"report32": "report32.pt2", "report64": "report64.pt2", "release32": "release32.pt2",
          "release64": "release64.pt2"}
-_SOURCES = ("robot.py", "throw_task.py", "ballistics.py", "kernels.py")  # what the kernels are compiled from
+# what the kernels are compiled from (spec.py: the gravity the landings assume)
+_SOURCES = ("robot.py", "throw_task.py", "ballistics.py", "spec.py", "kernels.py")
 _REBUILD = "build them with `python plan.py --warm-up`; running eager"
 
 
@@ -91,6 +92,16 @@ class Kernels:
     def rows32(self, *states: torch.Tensor) -> torch.Tensor:
         """float32 states ``(D, N)`` each -> their rows ``(K, N)`` against the solver limits."""
         return self.report32(*states)[0]
+
+    def release(self, dtype: torch.dtype) -> Callable[..., tuple]:
+        """The landings' kernel of states in ``dtype`` (``release32`` or ``release64``): a package
+        reads its inputs as the precision it was compiled for, so a state of the other precision
+        gives numbers that mean nothing. ``ValueError`` for another dtype."""
+        if dtype == torch.float32:
+            return self.release32
+        if dtype == torch.float64:
+            return self.release64
+        raise ValueError(f"the landings' kernels take float32 or float64 states, got {dtype}")
 
 
 class _Report(torch.nn.Module):

@@ -208,8 +208,7 @@ class ThrowCheck:
         self.plans = plans
         self.config = config
         self.kernels = kernels
-        self.landings = Landings(plans, description.model, config, limits,
-                                 None if kernels is None else kernels.release64)
+        self.landings = Landings(plans, description.model, config, limits, kernels)
         # [us] the cost per 1 kHz state of the last checks that ran to the end (the worst of them
         # bounds the next one's start against a deadline)
         self._us_per_state = collections.deque([config.check64_us_per_state], maxlen=CHECK_HISTORY)

@@ -96,12 +96,6 @@ class RejectionSampler:
         return tt.constraint_vector(q, d.dq, d.ddq, d.dddq, self.limits, self.robot.model,
                                     compiled=self.config.compiled, kernel=kernel)
 
-    def release_kernel(self, dtype: torch.dtype):
-        """The compiled ``throw_task.release_report_rows`` of the robot in ``dtype``, or None (eager)."""
-        if self.kernels is None:
-            return None
-        return {torch.float32: self.kernels.release32, torch.float64: self.kernels.release64}.get(dtype)
-
     def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n latents ``(n, m)`` from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
         cond = dmmp.DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
@@ -139,7 +133,8 @@ class RejectionSampler:
             # the landing, and the Cartesian speed at the release instant, which the check grid falls
             # between, from one FK
             err, crosses, cart = tt.release_screen(q_eta, dq_eta, tau.expand(z.shape[0], 3), self.limits, arm,
-                                                   kernel=self.release_kernel(q_eta.dtype))
+                                                   kernel=None if self.kernels is None
+                                                   else self.kernels.release(q_eta.dtype))
             ok_release = cart.amax(-1) <= 0
             landed = crosses & (err < self.config.success_tol)
             on = ok_release & landed
@@ -236,7 +231,7 @@ class RejectionSampler:
         1 kHz basis cache."""
         return planner_windows.estimate(self.dense_cache, self.model.decoder, z, eta, error, tau, theta,
                                         self.robot.model, self.config, self.dense_hz, psi=psi,
-                                        limits=self.limits, kernel=self.release_kernel(z.dtype))
+                                        limits=self.limits, kernels=self.kernels)
 
 
 def ranking(c: Candidates | Screened, prefer_wide_windows: bool) -> torch.Tensor:

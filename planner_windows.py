@@ -5,7 +5,8 @@ Part of the online planner (``planner.py`` is the one entry point; paper Sec. IV
 8). The release window of a throw is the widest [eta - early, eta + late] whose every release
 instant lands within ``PlannerConfig.success_tol - window_margin``; the search itself is
 ``ballistics.release_window`` (over a ``lands(t)`` predicate) and ``ballistics.grid_window``, and
-every landing is ``throw_task.task_error`` / ``ballistics.crossing`` with the robot's arm model.
+every landing is ``throw_task.task_error`` / ``ballistics.crossing`` with the robot's arm model, or
+its compiled form (``throw_task.release_report`` through the robot's kernels).
 
 - :func:`estimate`: min(early, late) of K candidates from their landings at the release offsets
   ``PlannerConfig.window_probes`` (default ``ballistics.WINDOW_OFFSETS``), network dtype;
@@ -36,7 +37,7 @@ from planner_types import ActivePlan, LandingPrediction, PlannerConfig
 def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta: torch.Tensor,
              error: torch.Tensor, tau: torch.Tensor, theta: float, arm: robot.ArmModel,
              config: PlannerConfig, rate: float, psi: torch.Tensor | None = None,
-             limits: robot.Limits | None = None, kernel: Callable | None = None) -> torch.Tensor:
+             limits: robot.Limits | None = None, kernels: object | None = None) -> torch.Tensor:
     """min(early, late) [s] of the release windows of ``z: (K, m)`` released at ``eta: (K,)``
     with landing errors ``error: (K,)`` there, for ``tau: (3,)``: (K,).
 
@@ -45,8 +46,9 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
     probes, first reaches ``success_tol - window_margin``; a side that lands at every probe counts
     as the largest probe. A ranking device, cheap enough for every candidate; the executed plan's
     window is measured exactly (:class:`Landings`). ``psi: (K, N_b)``: ``decoder.psi(z)`` when
-    already computed; ``kernel``: the robot's compiled landings in the network's dtype
-    (``throw_task.release_report``; ``limits`` its solver limits), else eager."""
+    already computed; ``kernels``: the robot's ``kernels.Kernels``, whose landings
+    (``throw_task.release_report``) are used in the states' precision, with ``limits`` its solver
+    limits (required with them), else eager."""
     K = z.shape[0]
     probes = torch.tensor(config.window_probes, dtype=eta.dtype, device=eta.device)
     if K == 0 or probes.numel() == 0:
@@ -57,7 +59,7 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
     rows = torch.round((eta[:, None] + offsets) * rate).long().clamp(0, last)  # (K, 2P)
     d = dmmp.decode_at_rows(cache, decoder, z, rows, order=1, eta=eta, psi=psi)  # (K, 2P, 7)
     q = tt.rotate_joint1(d.q, theta) if theta else d.q
-    e, crosses = _landings(q, d.dq, tau, arm, limits, kernel)
+    e, crosses = _landings(q, d.dq, tau, arm, limits, kernels)
     probes = (rows[:, offsets.numel() // 2:] / rate - eta[:, None]).abs()  # (K, P) as read
     probes_early = (eta[:, None] - rows[:, :offsets.numel() // 2].flip(1) / rate).abs()
     tol = config.window_tolerance
@@ -81,12 +83,15 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
 
 
 def _landings(q: torch.Tensor, dq: torch.Tensor, tau: torch.Tensor, arm: robot.ArmModel,
-              limits: robot.Limits | None, kernel: Callable | None) -> tuple[torch.Tensor, torch.Tensor]:
+              limits: robot.Limits | None, kernels: object | None) -> tuple[torch.Tensor, torch.Tensor]:
     """``throw_task.task_error`` of release states ``q, dq: (..., 7)`` for ``tau: (3,)`` (no task-space
-    check): through the compiled ``kernel`` (``throw_task.release_report``) when given."""
-    if kernel is None or limits is None:
+    check): through the robot's compiled landings in the states' precision (``kernels.release``,
+    ``throw_task.release_report``) when ``kernels`` is given, which needs the solver ``limits``."""
+    if kernels is None:
         return tt.task_error(q, dq, tau.to(q.dtype).expand(*q.shape[:-1], 3), arm, task_space=None)
-    r = tt.release_report(q, dq, tau, limits, arm, kernel=kernel)
+    if limits is None:
+        raise ValueError("the compiled landings need the solver limits they were built for; got limits=None")
+    r = tt.release_report(q, dq, tau, limits, arm, kernel=kernels.release(q.dtype))
     return r.error, r.crosses
 
 
@@ -120,16 +125,20 @@ class Landings:
     """The float64 landing and release window of a plan, on the executed trajectory or its own.
 
     ``plans``: the float64 trajectories; ``arm``: the robot's arm model (release state by its FK);
-    ``config``: the tolerance, margin and window search.
+    ``config``: the tolerance, margin and window search; ``kernels``: the robot's
+    ``kernels.Kernels`` (its landings in the states' precision), or None (eager); ``limits``: the
+    solver limits they were built for (required with them).
     """
 
     def __init__(self, plans: PlanTrajectories, arm: robot.ArmModel, config: PlannerConfig,
-                 limits: robot.Limits | None = None, kernel: Callable | None = None):
+                 limits: robot.Limits | None = None, kernels: object | None = None):
+        if kernels is not None and limits is None:
+            raise ValueError("Landings: the compiled landings need the solver limits they were built for")
         self.plans = plans
         self.arm = arm
         self.config = config
-        self.limits = limits  # the robot's solver limits, which ``kernel`` was compiled for
-        self.kernel = kernel  # the robot's compiled float64 landings (``kernels.Kernels.release64``), or None
+        self.limits = limits
+        self.kernels = kernels
 
     def predict(self, plan: ActivePlan, pieces: list | None = None,
                 grid: trajopt.States | None = None) -> LandingPrediction:
@@ -148,8 +157,9 @@ class Landings:
             if at is None:
                 at = grid_hermite(pieces, grid, np.array([plan.release_time]))
         if at is not None:  # the executed plan's release, from its 1 kHz samples
-            if self.kernel is not None and self.limits is not None:  # and the scan's landings, in one call
-                r = tt.release_report(*at, plan.tau.double(), self.limits, self.arm, kernel=self.kernel)
+            if self.kernels is not None:  # and the scan's landings, in one call
+                r = tt.release_report(*at, plan.tau.double(), self.limits, self.arm,
+                                      kernel=self.kernels.release(at[0].dtype))
                 p, v, landed = r.p, r.v, (r.error[1:], r.crosses[1:])
             else:
                 (p, v), landed = tt.release_state(*at, self.arm), None
@@ -198,7 +208,7 @@ class Landings:
             else:
                 d = self.plans.trajectory(plan.z, tk - plan.release_time + plan.eta, plan.theta, order=1)
                 q, dq = d.q[0], d.dq[0]
-            err, crosses = _landings(q, dq, tau, self.arm, self.limits, self.kernel)
+            err, crosses = _landings(q, dq, tau, self.arm, self.limits, self.kernels)
             ok = np.empty(order.shape, dtype=bool)
             ok[order] = (crosses & (err < tol)).numpy()
             out[inside] = ok

@@ -150,7 +150,8 @@ def release_screen(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
                    model: robot.ArmModel, gravity: float = spec.GRAVITY,
                    kernel: Callable | None = None) -> tuple[torch.Tensor, ...]:
     """:func:`task_error` and :func:`release_cartesian_rows` of the same release states from one FK:
-    ``q_eta, dq_eta: (..., 7)``, ``tau: (..., 3)`` (broadcast) -> the landing error (...,) [m],
+    ``q_eta, dq_eta: (..., 7)``, ``tau: (..., 3)`` (expanded to the states' batch) -> the landing
+    error (...,) [m],
     ``crosses`` (...,) and the Cartesian-speed rows (..., C) at the release (rejection sampling's
     screen of every sample). ``kernel``: as :func:`release_report`."""
     r = release_report(q_eta, dq_eta, tau, limits, model, gravity, kernel)
@@ -172,8 +173,9 @@ def release_report(q_eta: torch.Tensor, dq_eta: torch.Tensor, tau: torch.Tensor,
                    model: robot.ArmModel, gravity: float = spec.GRAVITY,
                    kernel: Callable | None = None) -> ReleaseReport:
     """The release state, landing and Cartesian-speed rows of balls released at ``q_eta, dq_eta:
-    (..., 7)`` for targets ``tau: (..., 3)`` (broadcast), from one FK: :func:`release_state`,
-    :func:`task_error` (no task-space check) and :func:`release_cartesian_rows` in one pass.
+    (..., 7)`` for targets ``tau: (..., 3)`` (expanded to the states' batch), from one FK:
+    :func:`release_state`, :func:`task_error` (no task-space check) and
+    :func:`release_cartesian_rows` in one pass.
 
     ``kernel``: a compiled :func:`release_report_rows` for these limits and model, in the states'
     dtype (``kernels.Kernels.release32`` / ``release64``), which takes 2 or more states (fewer are

@@ -226,7 +226,7 @@ def test_the_readme_cluster_recipe_run_as_written_gives_the_sequential_dataset(s
                                ("/path/to/checkout", shlex.quote(ROOT)), (r"--nworkers \d+", "--nworkers 2")):
         worker_line = _substitute(worker_line, placeholder, value)
     out = os.path.join(work, "throws.pt")
-    tiny = " ".join([*CLI, "--workdir", shlex.quote(work), "--out", shlex.quote(out)])  # 4 tasks x 8 runs
+    tiny = " ".join([*CLI, "--workdir", shlex.quote(work), "--out", shlex.quote(out)])  # 4 tasks x 4 runs
     for placeholder, value in ((r"\bHOST\b", "127.0.0.1"), (r"\b8786\b", str(port)),
                                (r"--runs-per-task \d+", tiny)):
         client_line = _substitute(client_line, placeholder, value)

@@ -149,6 +149,14 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     # both from the float32 pass (planner_check.REPORT32_GUARD), compiled and eager
     np.testing.assert_allclose(a.effort, b.effort, rtol=0, atol=1e-4)
     assert a.margins == pytest.approx(dict(b.margins), abs=1e-5)
+    # the landing and the release window of the executed throw, from the compiled landings (the scan
+    # and its refinement): those of the eager path
+    (pa,), (pb,) = a.predictions[-1:], b.predictions[-1:]
+    np.testing.assert_allclose(pa.landing, pb.landing, rtol=0, atol=1e-12)
+    assert pa.error == pytest.approx(pb.error, abs=1e-12) and pa.window == pytest.approx(pb.window, abs=1e-9)
+    assert pa.window[0] > 0 and pa.window[1] > 0
+    with pytest.raises(ValueError, match="float32 or float64"):
+        k.release(torch.float16)
     # a re-target joins by a Ruckig transition checked through the compiled rows: the same
     # transition, the same switch and the same samples as the eager check
     tau2 = pl.target(1.3, 0.05, -0.4)

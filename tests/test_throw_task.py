@@ -304,6 +304,7 @@ def test_the_release_report_is_the_tcps_fk_state_its_landing_and_its_rows_for_an
     with pytest.raises(ValueError, match="gravity"):
         tt.release_report(q, dq, tau, lim, model, gravity=9.0, kernel=kernel)
     assert tt.release_report(q[:0, 0], dq[:0, 0], tau, lim, model, kernel=kernel).error.shape == (0,)
+    assert seen == [(7, 2)]  # no states: evaluated eager, the kernel not called
 
 
 def test_margined_limits_reject_a_state_exactly_at_the_nominal_limit():
