@@ -504,32 +504,18 @@ _HERMITE5 = ((1, 0, 0, 0, 0, 0), (0, 1, 0, 0, 0, 0), (0, 0, 0.5, 0, 0, 0), (-10,
 
 def hermite_weights(s: torch.Tensor, h: float) -> torch.Tensor:
     """The weights ``(..., 6)`` of (f0, f0', f0'', f1, f1', f1'') in the quintic Hermite
-    interpolant at ``s: (...,)`` in [0, 1] of a step ``h`` [s] (:func:`quintic_hermite`)."""
+    interpolant at ``s: (...,)`` in [0, 1] of a step ``h`` [s]: exact for quintics, its error of
+    order h^6 f^(6) / 46080."""
     powers = torch.stack([torch.ones_like(s), s, s * s, s ** 3, s ** 4, s ** 5], -1)  # (..., 6)
     scale = torch.tensor([1.0, h, h * h, 1.0, h, h * h], dtype=s.dtype, device=s.device)
     return (powers @ torch.tensor(_HERMITE5, dtype=s.dtype, device=s.device)) * scale
-
-
-def quintic_hermite(s: torch.Tensor, h: float, f0: torch.Tensor, df0: torch.Tensor, d2f0: torch.Tensor,
-                    f1: torch.Tensor, df1: torch.Tensor, d2f1: torch.Tensor) -> torch.Tensor:
-    """The quintic Hermite interpolant at ``s`` in [0, 1] of a step ``h`` [s] between two samples
-    with their first and second derivatives: ``s: (B, 1)`` (or broadcasting), the six values
-    ``(B, D)`` (or anything broadcasting with ``s``). Exact for quintics; its error is of order
-    h^6 f^(6) / 46080."""
-    s2 = s * s
-    s3 = s2 * s
-    s4, s5 = s3 * s, s3 * s2
-    return ((1 - 10 * s3 + 15 * s4 - 6 * s5) * f0 + (s - 6 * s3 + 8 * s4 - 3 * s5) * h * df0
-            + (0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5) * h * h * d2f0
-            + (10 * s3 - 15 * s4 + 6 * s5) * f1 + (-4 * s3 + 7 * s4 - 3 * s5) * h * df1
-            + (0.5 * s3 - s4 + 0.5 * s5) * h * h * d2f1)
 
 
 def hermite_pair(s: torch.Tensor, h: float, a: tuple, b: tuple) -> tuple[torch.Tensor, torch.Tensor]:
     """``(f, df)`` at ``s: (B,)`` in [0, 1] between two samples ``a`` and ``b``, each the four
     ``(f, df, d2f, d3f)`` of shape ``(B, D)``, a step ``h`` [s] apart: the quintic Hermite
     interpolants of f (from f, df, d2f at both) and of df (from df, d2f, d3f), with one set of
-    weights (:func:`hermite_weights`); :func:`quintic_hermite` twice, to rounding."""
+    weights (:func:`hermite_weights`)."""
     w = hermite_weights(s, h)[:, :, None]  # (B, 6, 1)
     values = torch.stack([*a, *b], 1)  # (B, 8, D): f, df, d2f, d3f at a, then at b
     of_f, of_df = (torch.tensor(i, device=values.device) for i in ((0, 1, 2, 4, 5, 6), (1, 2, 3, 5, 6, 7)))

@@ -149,26 +149,28 @@ class RejectionSampler:
                         nearest_error=float(err[crosses].min()) if bool(crosses.any()) else math.inf,
                         landed_over_cap=int((landed & ~ok_release).sum()))
 
+    def _worst(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """The worst constraint row over the check grid ``(B,)`` (NaN where a row is NaN) of the
+        candidates ``rows`` of ``s``, decoded and evaluated as one batch, and their positions
+        ``(B, L, 7)`` [rad] (joint 1 not turned)."""
+        with torch.no_grad():
+            d = self.cache.decode(self.model.decoder, s.z[rows], psi=s.psi[rows])
+            if d.q.shape[0] == 0:  # nothing on target: no states to check
+                return torch.zeros(0, dtype=d.q.dtype, device=d.q.device), d.q
+            return self.rows(d, s.theta).amax((1, 2)), d.q
+
     def rows_hold(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether every constraint row holds at every check-grid time, for the candidates ``rows``
         of ``s`` (an index tensor or a slice): (B,) bool, and their positions (B, L, 7) [rad] on the
         check grid, joint 1 turned by theta."""
-        with torch.no_grad():
-            d = self.cache.decode(self.model.decoder, s.z[rows], psi=s.psi[rows])
-            if d.q.shape[0] == 0:  # nothing on target: no states to check
-                return torch.zeros(0, dtype=torch.bool, device=d.q.device), d.q
-            ok = self.rows(d, s.theta).amax((1, 2)) <= 0
-        return ok, tt.rotate_joint1(d.q, s.theta) if s.theta else d.q
+        worst, q = self._worst(s, rows)
+        return worst <= 0, tt.rotate_joint1(q, s.theta) if s.theta else q
 
     def broken(self, s: Screened, rows: torch.Tensor) -> torch.Tensor:
         """(B,) bool: whether the candidates ``rows`` (an index tensor) of ``s``, decoded and checked
         on the check grid as one batch, break a row by more than :data:`BROKEN_GUARD`. For passing
         candidates over, never for keeping one (:meth:`holds` decides that, each alone)."""
-        with torch.no_grad():
-            d = self.cache.decode(self.model.decoder, s.z[rows], psi=s.psi[rows])
-            if d.q.shape[0] == 0:
-                return torch.zeros(0, dtype=torch.bool)
-            return ~(self.rows(d, s.theta).amax((1, 2)) <= BROKEN_GUARD)  # a NaN is broken
+        return ~(self._worst(s, rows)[0] <= BROKEN_GUARD)  # a NaN is broken
 
     def in_order(self, s: Screened, order: list, deadline: float | None = None):
         """``(i, holds)`` for each candidate ``i`` of ``order`` (rows of ``s``), in that order, lazily:

@@ -5,8 +5,8 @@ Part of the online planner (``planner.py`` is the one entry point; paper Sec. IV
 8). The release window of a throw is the widest [eta - early, eta + late] whose every release
 instant lands within ``PlannerConfig.success_tol - window_margin``; the search itself is
 ``ballistics.release_window`` (over a ``lands(t)`` predicate) and ``ballistics.grid_window``, and
-every landing is ``throw_task.task_error`` / ``ballistics.crossing`` with the robot's arm model, or
-its compiled form (``throw_task.release_report`` through the robot's kernels).
+every landing is the robot's arm model and ``ballistics``: ``throw_task.release_report`` (compiled
+where the robot's kernels are given), ``throw_task.task_error`` in the benchmarks' measurement.
 
 - :func:`estimate`: min(early, late) of K candidates from their landings at the release offsets
   ``PlannerConfig.window_probes`` (default ``ballistics.WINDOW_OFFSETS``), network dtype;
@@ -37,7 +37,7 @@ from planner_types import ActivePlan, LandingPrediction, PlannerConfig
 def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta: torch.Tensor,
              error: torch.Tensor, tau: torch.Tensor, theta: float, arm: robot.ArmModel,
              config: PlannerConfig, rate: float, psi: torch.Tensor | None = None,
-             limits: robot.Limits | None = None, kernels: object | None = None) -> torch.Tensor:
+             *, limits: robot.Limits, kernels: object | None = None) -> torch.Tensor:
     """min(early, late) [s] of the release windows of ``z: (K, m)`` released at ``eta: (K,)``
     with landing errors ``error: (K,)`` there, for ``tau: (3,)``: (K,).
 
@@ -46,9 +46,8 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
     probes, first reaches ``success_tol - window_margin``; a side that lands at every probe counts
     as the largest probe. A ranking device, cheap enough for every candidate; the executed plan's
     window is measured exactly (:class:`Landings`). ``psi: (K, N_b)``: ``decoder.psi(z)`` when
-    already computed; ``kernels``: the robot's ``kernels.Kernels``, whose landings
-    (``throw_task.release_report``) are used in the states' precision, with ``limits`` its solver
-    limits (required with them), else eager."""
+    already computed; ``limits``: the robot's solver limits; ``kernels``: its ``kernels.Kernels``,
+    whose landings (``throw_task.release_report``) run in the states' precision, or None (eager)."""
     K = z.shape[0]
     probes = torch.tensor(config.window_probes, dtype=eta.dtype, device=eta.device)
     if K == 0 or probes.numel() == 0:
@@ -59,7 +58,8 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
     rows = torch.round((eta[:, None] + offsets) * rate).long().clamp(0, last)  # (K, 2P)
     d = dmmp.decode_at_rows(cache, decoder, z, rows, order=1, eta=eta, psi=psi)  # (K, 2P, 7)
     q = tt.rotate_joint1(d.q, theta) if theta else d.q
-    e, crosses = _landings(q, d.dq, tau, arm, limits, kernels)
+    landed = _landings(q, d.dq, tau, arm, limits, kernels)
+    e, crosses = landed.error, landed.crosses
     probes = (rows[:, offsets.numel() // 2:] / rate - eta[:, None]).abs()  # (K, P) as read
     probes_early = (eta[:, None] - rows[:, :offsets.numel() // 2].flip(1) / rate).abs()
     tol = config.window_tolerance
@@ -83,16 +83,12 @@ def estimate(cache: dmmp.BasisCache, decoder: dmmp.Decoder, z: torch.Tensor, eta
 
 
 def _landings(q: torch.Tensor, dq: torch.Tensor, tau: torch.Tensor, arm: robot.ArmModel,
-              limits: robot.Limits | None, kernels: object | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """``throw_task.task_error`` of release states ``q, dq: (..., 7)`` for ``tau: (3,)`` (no task-space
-    check): through the robot's compiled landings in the states' precision (``kernels.release``,
-    ``throw_task.release_report``) when ``kernels`` is given, which needs the solver ``limits``."""
-    if kernels is None:
-        return tt.task_error(q, dq, tau.to(q.dtype).expand(*q.shape[:-1], 3), arm, task_space=None)
-    if limits is None:
-        raise ValueError("the compiled landings need the solver limits they were built for; got limits=None")
-    r = tt.release_report(q, dq, tau, limits, arm, kernel=kernels.release(q.dtype))
-    return r.error, r.crosses
+              limits: robot.Limits, kernels: object | None) -> tt.ReleaseReport:
+    """``throw_task.release_report`` of release states ``q, dq: (..., 7)`` for ``tau: (3,)``: through
+    the robot's compiled landings in the states' precision (``kernels.release``) when ``kernels`` is
+    given, else eager."""
+    kernel = None if kernels is None else kernels.release(q.dtype)
+    return tt.release_report(q, dq, tau, limits, arm, kernel=kernel)
 
 
 def measure(plans: PlanTrajectories, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor, theta: float,
@@ -125,15 +121,12 @@ class Landings:
     """The float64 landing and release window of a plan, on the executed trajectory or its own.
 
     ``plans``: the float64 trajectories; ``arm``: the robot's arm model (release state by its FK);
-    ``config``: the tolerance, margin and window search; ``kernels``: the robot's
-    ``kernels.Kernels`` (its landings in the states' precision), or None (eager); ``limits``: the
-    solver limits they were built for (required with them).
+    ``config``: the tolerance, margin and window search; ``limits``: the robot's solver limits;
+    ``kernels``: its ``kernels.Kernels`` (its landings in the states' precision), or None (eager).
     """
 
     def __init__(self, plans: PlanTrajectories, arm: robot.ArmModel, config: PlannerConfig,
-                 limits: robot.Limits | None = None, kernels: object | None = None):
-        if kernels is not None and limits is None:
-            raise ValueError("Landings: the compiled landings need the solver limits they were built for")
+                 limits: robot.Limits, kernels: object | None = None):
         self.plans = plans
         self.arm = arm
         self.config = config
@@ -157,17 +150,11 @@ class Landings:
             if at is None:
                 at = grid_hermite(pieces, grid, np.array([plan.release_time]))
         if at is not None:  # the executed plan's release, from its 1 kHz samples
-            if self.kernels is not None:  # and the scan's landings, in one call
-                r = tt.release_report(*at, plan.tau.double(), self.limits, self.arm,
-                                      kernel=self.kernels.release(at[0].dtype))
-                p, v, landed = r.p, r.v, (r.error[1:], r.crosses[1:])
-            else:
-                (p, v), landed = tt.release_state(*at, self.arm), None
-            if p.shape[0] > 1:  # the scan's landings, as ``lands`` computes them
-                e, c = landed if landed is not None else ballistics.landing_error(
-                    p[1:], v[1:], plan.tau.double().expand(p.shape[0] - 1, 3))
-                scanned = (c & (e < cfg.window_tolerance)).numpy()
-                p, v = p[:1], v[:1]
+            # and the scan's landings, as ``lands`` computes them, in one call
+            r = _landings(*at, plan.tau.double(), self.arm, self.limits, self.kernels)
+            p, v = r.p[:1], r.v[:1]
+            if r.p.shape[0] > 1:
+                scanned = (r.crosses[1:] & (r.error[1:] < cfg.window_tolerance)).numpy()
         else:
             rel = self.plans.plan_state(plan.z, plan.eta, plan.theta)
             p, v = tt.release_state(rel.q, rel.dq, self.arm)
@@ -208,7 +195,8 @@ class Landings:
             else:
                 d = self.plans.trajectory(plan.z, tk - plan.release_time + plan.eta, plan.theta, order=1)
                 q, dq = d.q[0], d.dq[0]
-            err, crosses = _landings(q, dq, tau, self.arm, self.limits, self.kernels)
+            landed = _landings(q, dq, tau, self.arm, self.limits, self.kernels)
+            err, crosses = landed.error, landed.crosses
             ok = np.empty(order.shape, dtype=bool)
             ok[order] = (crosses & (err < tol)).numpy()
             out[inside] = ok

@@ -278,6 +278,18 @@ def test_cached_basis_decodes_a_slice_or_chosen_rows_like_the_whole_grid(model):
         torch.testing.assert_close(getattr(some, name), getattr(whole, name)[:, rows])
 
 
+def _quintic_hermite(s, h, f0, df0, d2f0, f1, df1, d2f1):
+    """The quintic Hermite interpolant at ``s`` in [0, 1] of a step ``h``, written out term by term:
+    the reference that ``dmmp.hermite_pair``'s weights are checked against."""
+    s2 = s * s
+    s3 = s2 * s
+    s4, s5 = s3 * s, s3 * s2
+    return ((1 - 10 * s3 + 15 * s4 - 6 * s5) * f0 + (s - 6 * s3 + 8 * s4 - 3 * s5) * h * df0
+            + (0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5) * h * h * d2f0
+            + (10 * s3 - 15 * s4 + 6 * s5) * f1 + (-4 * s3 + 7 * s4 - 3 * s5) * h * df1
+            + (0.5 * s3 - s4 + 0.5 * s5) * h * h * d2f1)
+
+
 def test_decoding_between_cached_samples_matches_the_network_at_those_times(model):
     """decode_between_rows (the rejection check's release state) against the decoder evaluated
     at the very times, float64, on a 1 kHz grid; and the interpolant is exact for a quintic."""
@@ -302,7 +314,7 @@ def test_decoding_between_cached_samples_matches_the_network_at_those_times(mode
     c = torch.randn(6, dtype=torch.float64)
     f = [lambda x, k=k: sum(c[i] * math.perm(i, k) * x ** (i - k) for i in range(k, 6)) for k in range(3)]
     h, x0, s = 0.3, 0.7, torch.tensor([[0.0], [0.25], [0.8], [1.0]], dtype=torch.float64)
-    got = dmmp.quintic_hermite(s, h, f[0](x0), f[1](x0), f[2](x0), f[0](x0 + h), f[1](x0 + h), f[2](x0 + h))
+    got = _quintic_hermite(s, h, f[0](x0), f[1](x0), f[2](x0), f[0](x0 + h), f[1](x0 + h), f[2](x0 + h))
     torch.testing.assert_close(got, f[0](x0 + h * s), rtol=0, atol=1e-12)
     # and the pair of interpolants from one set of weights: f and its derivative, exact for a quintic
     # and a quartic, and equal to the interpolant written out term by term
@@ -312,7 +324,7 @@ def test_decoding_between_cached_samples_matches_the_network_at_those_times(mode
     nxt = tuple(torch.full((4, 1), float(g[k](x0 + h)), dtype=torch.float64) for k in range(4))
     val, der = dmmp.hermite_pair(s[:, 0], h, at, nxt)
     torch.testing.assert_close(val, f[0](x0 + h * s), rtol=0, atol=1e-12)
-    torch.testing.assert_close(val, dmmp.quintic_hermite(s, h, *at[:3], *nxt[:3]), rtol=0, atol=1e-14)
+    torch.testing.assert_close(val, _quintic_hermite(s, h, *at[:3], *nxt[:3]), rtol=0, atol=1e-14)
     torch.testing.assert_close(der, f[1](x0 + h * s), rtol=0, atol=1e-11)
 
 
