@@ -414,6 +414,15 @@ class FactoredBasisCache:
     per order). Measured in one process on the Panda's model
     (2 threads), a whole 1 kHz decode took 5.2-5.7 ms this way against 6.3-6.4 ms with D as the
     product's narrow last dimension; the results differ by rounding (2e-15 rad).
+
+    ``decode(..., derivatives32=True)`` takes the positions from the float64 features and the
+    derivatives' sums u_k (k >= 1) from a float32 copy of theirs (``features32_t``, ``(width + 5,
+    3 L)``), then squashes in float64: for one latent over the whole grid, 1.3 ms of products against
+    3.6-3.9 ms. The positions are the float64 ones to rounding (4e-16 rad: a product of another
+    width); the derivatives differ from them by up to 5e-6 of each one's largest value (float32
+    rounding, grown by the sums' cancellation; measured on 36 planned Panda and FR3 throws), and the
+    constraint rows of the states by up to 5e-6. At rest (t = 0 and the horizon) the float64 sums
+    cancel to 0; these leave about 1e-7 rad/s.
     """
 
     def __init__(self, decoder: Decoder, t: torch.Tensor) -> None:
@@ -428,6 +437,9 @@ class FactoredBasisCache:
             self.features_t = torch.cat([
                 torch.cat([h[k] * (2 / T) ** k, one if k == 0 else 0 * one, coef[k]], 1) for k in range(4)
             ]).T.contiguous()
+            L = t.shape[0]
+            # (width + 5, 3 L): the derivatives' features in float32 (``decode(derivatives32=True)``)
+            self.features32_t = self.features_t[:, L:].float().contiguous()
             # (N_b, width + 5, D): what psi contracts with, [W, b, -E] per basis function
             N, D = decoder.cfg.n_bases, decoder.dof
             last = decoder.basis_net.layers[-1]
@@ -447,10 +459,14 @@ class FactoredBasisCache:
         return (psi @ self.combine.reshape(N, C * D)).reshape(-1, C, D)
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
-               rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None) -> Decoded:
+               rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None,
+               derivatives32: bool = False) -> Decoded:
         """As :meth:`BasisCache.decode`: ``z: (B, m)`` -> trajectories on the grid (or its ``rows``:
         a step-1 slice or an index tensor), derivatives up to ``order``. For one latent and a slice,
-        each result is a time-last view ``(1, L, D)`` with strides ``(., 1, L)``, not contiguous."""
+        each result is a time-last view ``(1, L, D)`` with strides ``(., 1, L)``, not contiguous.
+        ``derivatives32`` (one latent, over a slice or the whole grid; elsewhere ignored): the
+        derivatives' sums in float32, the positions' in float64 (the class docstring says how far
+        they differ)."""
         if rows is not None and not isinstance(rows, (slice, torch.Tensor)):
             raise TypeError(f"FactoredBasisCache.decode: rows must be a slice or an index tensor, got "
                             f"{type(rows).__name__}")
@@ -465,7 +481,16 @@ class FactoredBasisCache:
             stop = max(start, stop)
         if z.shape[0] == 1 and not isinstance(rows, torch.Tensor):  # one latent: (D, C) @ (C, times)
             At = A[0].T
-            if (start, stop) == (0, L):  # every time of every order in one product
+            if derivatives32 and order > 0:  # positions in float64, the derivatives' sums in float32
+                u = [(At @ self.features_t[:, start:stop]).T[None]]
+                At32 = At.to(self.features32_t.dtype)
+                if (start, stop) == (0, L):
+                    ud = (At32 @ self.features32_t[:, :order * L]).to(At.dtype).reshape(-1, order, L)
+                    u += [ud[:, k].T[None] for k in range(order)]
+                else:
+                    u += [(At32 @ self.features32_t[:, k * L + start:k * L + stop]).to(At.dtype).T[None]
+                          for k in range(order)]
+            elif (start, stop) == (0, L):  # every time of every order in one product
                 u = (At @ self.features_t[:, :(order + 1) * L]).reshape(-1, order + 1, L)
                 u = [u[:, k].T[None] for k in range(order + 1)]
             else:

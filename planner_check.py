@@ -8,7 +8,10 @@ every sample. The pass runs in float32 over those float64 states: its rows are w
 the float64 pass's (measured on shipped throws; ``tests/test_plan.py`` bounds them on extreme
 states), and the states with a row within :data:`REPORT32_GUARD` of its limit go through the
 float64 pass, which decides them, as do every transition's (time-optimal, at its rate limits):
-the verdict is the float64 one at 55-65 % of its cost (``docs/NOTES.md`` section 20). A schedule that
+the verdict is the float64 one at 55-65 % of its cost (``docs/NOTES.md`` section 20). The states the
+float32 pass decides have their positions in float64 and their derivatives summed in float32
+(``dmmp.FactoredBasisCache``), which moves their rows by up to 5e-6 more; the float64 pass decodes
+the derivatives of the plan states it takes in float64. A schedule that
 breaks a row is :class:`planner_types.NoFeasiblePlan`; one that holds becomes an
 :class:`ExecutedThrow` with the float64 predicted landing and release window of each of its
 plans (``planner_windows.Landings``). Only :meth:`ThrowCheck.execute` holds the key that
@@ -52,7 +55,8 @@ CHECK_HISTORY = 20  # checks whose cost per state bounds the next one's (ThrowCh
 # for checks that took 18-22 ms), and a check that overruns its estimate overruns the budget by that
 CHECK_QUANTILE = 0.9
 # A state's float32 rows must lie this far below 0 (inside their limits) for the float32 pass to
-# decide it; else the float64 pass does. 40x the largest float32 error measured (2.4e-6).
+# decide it; else the float64 pass does. 13x the largest float32 error measured: 2.4e-6 of the pass
+# and 5e-6 of the derivatives summed in float32.
 REPORT32_GUARD = 1e-4
 
 
@@ -82,7 +86,9 @@ class ExecutedThrow:
 
     - ``robot``: the :class:`robot.RobotDescription` it was planned and checked for;
     - ``t: (L,) [s]`` the 1 kHz grid from 0 to the end (at rest at both ends);
-    - ``q, dq, ddq, dddq: (L, 7)`` [rad, rad/s, rad/s^2, rad/s^3] float64 numpy arrays, read-only;
+    - ``q, dq, ddq, dddq: (L, 7)`` [rad, rad/s, rad/s^2, rad/s^3] float64 numpy arrays, read-only
+      (``q``, what the robot is sent, summed in float64; a plan's derivatives where the float32 pass
+      decided, summed in float32: within 5e-6 of each one's largest value);
     - ``schedule``: its pieces, plans and replans; ``predictions``: one
       :class:`planner_types.LandingPrediction` per plan of ``schedule.plans``, float64;
     - ``effort: (L, 7)`` [N m] the rigid-body torques (RNEA, no friction) of every sample, and
@@ -277,14 +283,20 @@ class ThrowCheck:
         :data:`REPORT32_GUARD` of its limit, and every state of a transition (time-optimal, so at its
         rate limits), go through the float64 pass, which decides them and gives their torques. Each
         state's rows depend on that state alone. ``PlannerConfig.check_rows32`` False: every state in
-        float64."""
+        float64.
+
+        With ``check_rows32``, the plan pieces' derivatives in ``st`` were summed in float32
+        (``PlanTrajectories.sample_pieces(derivatives32=True)``): the float64 pass first decodes the
+        derivatives of the plan states it takes in float64, and writes them into ``st``."""
         k = self.kernels
         states = (st.q, st.dq, st.ddq, st.dddq)
         n_states = t.shape[0]
         exact_mask = torch.full((n_states,), not self.config.check_rows32, dtype=torch.bool)
+        transition = torch.zeros(n_states, dtype=torch.bool)
         for pc in schedule.pieces:
             if pc.kind != "plan":
-                exact_mask |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
+                transition |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
+        exact_mask |= transition
         t0 = time.perf_counter()
         fast = torch.nonzero(~exact_mask).flatten()
         if fast.numel() < 2:  # the compiled kernels take 2 or more states: all of them in float64
@@ -311,6 +323,11 @@ class ThrowCheck:
                 worst[fast], nominal[fast], speed[fast], torque[fast] = found
         t1 = time.perf_counter()
         idx = torch.nonzero(exact_mask).flatten()
+        redo = torch.nonzero(exact_mask & ~transition).flatten()
+        if self.config.check_rows32 and redo.numel():  # their derivatives, summed in float64
+            exact = self.plans.sample_pieces(schedule.pieces, t[redo])
+            for x, e in zip(states[1:], (exact.dq, exact.ddq, exact.dddq)):
+                x[redo] = e
         if idx.numel() == 1:  # the compiled kernels take 2 or more states
             idx = torch.cat([idx, idx])
         if idx.numel():
@@ -321,6 +338,22 @@ class ThrowCheck:
         ms32 = 1e3 * (t1 - t0) if fast.numel() else 0.0
         ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
         return PerState(worst, nominal, speed), torque, ms32, ms64
+
+    def _float64_where_read(self, st: object, t: torch.Tensor, schedule: Schedule, first: bool) -> None:
+        """Write into ``st`` (states at the ascending 1 kHz times ``t: (N,)`` [s] of ``schedule``, the
+        derivatives of its plans summed in float32) the float64 derivatives of the samples read as
+        such: those within the window search (``window_cap``, and a sample more on each side) of the
+        executed plan's release, where the landing and its window are read (:meth:`_predictions`),
+        and the trajectory's ends, at rest (its last sample; its first, ``first``)."""
+        release, reach = schedule.plans[-1].release_time, self.config.window_cap + 2.0 / CONTROL_RATE_HZ
+        mask = (t >= release - reach) & (t <= release + reach)
+        mask[-1] = True
+        mask[0] |= first
+        near = torch.nonzero(mask).flatten()
+        if near.numel():
+            exact = self.plans.sample_pieces(schedule.pieces, t[near])
+            for x, e in zip((st.dq, st.ddq, st.dddq), (exact.dq, exact.ddq, exact.dddq)):
+                x[near] = e
 
     def shared_samples(self, schedule: Schedule, previous: ExecutedThrow | None) -> int:
         """How many leading 1 kHz samples of ``schedule`` are ``previous``'s own: its pieces up to a
@@ -365,7 +398,11 @@ class ThrowCheck:
                            "the float64 1 kHz check")
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
         new_t = t[shared:]
-        st_new = self.plans.sample_pieces(schedule.pieces, new_t)
+        # the derivatives summed in float32 where the float32 pass decides (:meth:`_report`), but in
+        # float64 about the executed plan's release, where the landing and its window are read
+        st_new = self.plans.sample_pieces(schedule.pieces, new_t, derivatives32=self.config.check_rows32)
+        if self.config.check_rows32:
+            self._float64_where_read(st_new, new_t, schedule, first=shared == 0)
         t1 = time.perf_counter()
         # The verdict (margined rows), the nominal margins and the effort for the log, per state from
         # the float32 or the float64 pass (:meth:`_report`), of the samples not shared with ``previous``.

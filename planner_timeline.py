@@ -135,12 +135,15 @@ class PlanTrajectories:
         t64 = torch.linspace(0.0, self.horizon, n_dense, dtype=torch.float64, device=device)
         self.cache64 = dmmp.FactoredBasisCache(self.decoder64, t64)
 
-    def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3) -> dmmp.Decoded:
+    def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3,
+                   derivatives32: bool = False) -> dmmp.Decoded:
         """The throw of ``z: (1, m)`` at plan times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
         float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7) up to ``order`` (higher
         ones None), eta (1,).
 
         Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
+        ``derivatives32``: consecutive times on the grid sum their derivatives in float32
+        (``dmmp.FactoredBasisCache``; the positions stay float64).
         """
         t = t.to(dtype=torch.float64, device=self.device)
         z = z.to(torch.float64)
@@ -152,7 +155,8 @@ class PlanTrajectories:
                 k = k.long()
                 consecutive = k.numel() > 0 and bool((torch.diff(k) == 1).all())
                 rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
-                d = self.cache64.decode(self.decoder64, z, order=order, rows=rows)
+                d = self.cache64.decode(self.decoder64, z, order=order, rows=rows,
+                                        derivatives32=derivatives32)
             else:
                 d = self.decoder64(z, t, order=order)
         return dmmp.Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)
@@ -162,9 +166,11 @@ class PlanTrajectories:
         d = self.trajectory(z, torch.tensor([t], dtype=torch.float64), theta)
         return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
 
-    def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3) -> trajopt.States:
+    def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3,
+                      derivatives32: bool = False) -> trajopt.States:
         """The trajectory of ``pieces`` at ascending log times ``t: (L,) [s]``: each state (L, 7),
-        float64, up to the derivative ``order`` (higher ones None)."""
+        float64, up to the derivative ``order`` (higher ones None). ``derivatives32``: the plan
+        pieces' derivatives summed in float32 (:meth:`trajectory`)."""
         t = t.to(torch.float64)
         eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
         parts = []
@@ -175,7 +181,7 @@ class PlanTrajectories:
             if tk.numel() == 0:
                 continue
             if pc.kind == "plan":
-                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order)
+                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32)
                 parts.append([x[0] for x in (d.q, d.dq, d.ddq, d.dddq)[:order + 1]])
             else:
                 st = pc.transition.states((tk - pc.t0).numpy())

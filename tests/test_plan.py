@@ -104,6 +104,41 @@ def test_warm_up_takes_the_objects_alive_out_of_the_full_collections_walk(planne
         gc.unfreeze()
 
 
+def test_derivatives_summed_in_float32_keep_float64_positions_and_the_check_reads_float64_where_it_must(
+        planner):
+    """The check's float32 pass takes the plan's derivatives summed in float32 (its positions in
+    float64): on the shipped model's planned latents, they are within 5e-6 of each one's largest
+    value of the float64 decode and of the decoder evaluated directly, and the positions are
+    within 1e-14 rad. The executed throw carries the float64 derivatives at rest at both ends and
+    about its release, where the landing and the window are read."""
+    plans, cache = planner.plans, planner.plans.cache64
+    L = cache.t.shape[0]
+    for i, (r, h, theta) in enumerate(((1.3, 0.0, 0.0), (1.7, 0.25, 0.4), (1.95, 0.1, -0.6))):
+        throw = planner.plan(pl.target(r, h, theta=theta), 100, seed=i)
+        z = throw.schedule.plans[-1].z.double()
+        with torch.no_grad():
+            exact = cache.decode(plans.decoder64, z)
+            some = torch.tensor([0, 1, 777, 2500, L - 2, L - 1])
+            direct = plans.decoder64(z, cache.t[some], order=3)
+            for rows in (slice(None), slice(300, 4100)):
+                mixed = cache.decode(plans.decoder64, z, rows=rows, derivatives32=True)
+                torch.testing.assert_close(mixed.q, exact.q[:, rows], rtol=0, atol=1e-14)
+                for x, y in zip((exact.dq, exact.ddq, exact.dddq), (mixed.dq, mixed.ddq, mixed.dddq)):
+                    x = x[:, rows]
+                    assert 0 < float((y - x).abs().max()) <= 5e-6 * float(x.abs().max())
+            mixed = cache.decode(plans.decoder64, z, derivatives32=True)
+            for x, y in zip((direct.dq, direct.ddq, direct.dddq), (mixed.dq, mixed.ddq, mixed.dddq)):
+                torch.testing.assert_close(y[:, some], x, rtol=0, atol=5e-6 * float(x.abs().max()))
+        # what the check keeps: float64 at rest at both ends, and about the release
+        d = plans.trajectory(z, torch.tensor(throw.t), throw.schedule.plans[-1].theta)
+        k = int(round(throw.release_time * 1000))
+        reach = int(round(planner.config.window_cap * 1000)) + 1
+        for got, want in ((throw.dq, d.dq[0]), (throw.ddq, d.ddq[0]), (throw.dddq, d.dddq[0])):
+            for part in (slice(0, 1), slice(L - 1, L), slice(k - reach, k + reach + 1)):
+                np.testing.assert_allclose(got[part], want[part].numpy(), rtol=0, atol=1e-12)
+        assert np.abs(throw.dq[[0, -1]]).max() < 1e-12 and np.abs(throw.ddq[[0, -1]]).max() < 1e-12
+
+
 def test_a_retargets_check_takes_the_samples_already_sent_as_sent_and_judges_as_a_whole_check(planner):
     """The samples before the switch are the current throw's, bit for bit (what the robot has been
     sent), and the check of the rest gives the verdict, margins, torques and peak TCP speed of a
@@ -119,9 +154,11 @@ def test_a_retargets_check_takes_the_samples_already_sent_as_sent_and_judges_as_
                      (moved.dddq, throw.dddq), (moved.effort, throw.effort)):
         assert np.array_equal(new[:k], old[:k])
     whole = planner.check.execute(moved.schedule, None)  # no previous throw: every sample evaluated
-    for new, full in ((moved.q, whole.q), (moved.dq, whole.dq), (moved.ddq, whole.ddq),
-                      (moved.dddq, whole.dddq)):
-        np.testing.assert_allclose(new, full, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(moved.q, whole.q, rtol=0, atol=1e-9)
+    # the derivatives where the float32 pass decided are summed in float32, by one product over the
+    # whole grid or one per order over a part of it: within 5e-6 of each one's largest value
+    for new, full in ((moved.dq, whole.dq), (moved.ddq, whole.ddq), (moved.dddq, whole.dddq)):
+        np.testing.assert_allclose(new, full, rtol=0, atol=5e-6 * np.abs(full).max())
     np.testing.assert_allclose(moved.effort, whole.effort, rtol=0, atol=1e-4)
     assert moved.margins.keys() == whole.margins.keys()
     for cat in whole.margins:
