@@ -422,7 +422,8 @@ class FactoredBasisCache:
     width); the derivatives differ from them by up to 5e-6 of each one's largest value (float32
     rounding, grown by the sums' cancellation; measured on 36 planned Panda and FR3 throws), and the
     constraint rows of the states by up to 5e-6. At rest (t = 0 and the horizon) the float64 sums
-    cancel to 0; these leave about 1e-7 rad/s.
+    cancel to 0; there, and on the rows ``float64_rows`` asks for, the derivatives are summed in
+    float64 too.
     """
 
     def __init__(self, decoder: Decoder, t: torch.Tensor) -> None:
@@ -460,13 +461,14 @@ class FactoredBasisCache:
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
                rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None,
-               derivatives32: bool = False) -> Decoded:
+               derivatives32: bool = False, float64_rows: tuple = ()) -> Decoded:
         """As :meth:`BasisCache.decode`: ``z: (B, m)`` -> trajectories on the grid (or its ``rows``:
         a step-1 slice or an index tensor), derivatives up to ``order``. For one latent and a slice,
         each result is a time-last view ``(1, L, D)`` with strides ``(., 1, L)``, not contiguous.
         ``derivatives32`` (one latent, over a slice or the whole grid; elsewhere ignored): the
         derivatives' sums in float32, the positions' in float64 (the class docstring says how far
-        they differ)."""
+        they differ), except at the grid's first and last times and in ``float64_rows``, ``((a, b),
+        ...)`` grid rows a..b-1, where they are summed in float64 too."""
         if rows is not None and not isinstance(rows, (slice, torch.Tensor)):
             raise TypeError(f"FactoredBasisCache.decode: rows must be a slice or an index tensor, got "
                             f"{type(rows).__name__}")
@@ -486,19 +488,28 @@ class FactoredBasisCache:
                 At32 = At.to(self.features32_t.dtype)
                 if (start, stop) == (0, L):
                     ud = (At32 @ self.features32_t[:, :order * L]).to(At.dtype).reshape(-1, order, L)
-                    u += [ud[:, k].T[None] for k in range(order)]
                 else:
-                    u += [(At32 @ self.features32_t[:, k * L + start:k * L + stop]).to(At.dtype).T[None]
-                          for k in range(order)]
+                    ud = torch.stack([At32 @ self.features32_t[:, k * L + start:k * L + stop]
+                                      for k in range(order)], 1).to(At.dtype)  # (D, order, n)
+                # in float64 where asked, and at rest at the grid's ends (where they cancel to 0)
+                for a, b in ((0, 1), (L - 1, L), *float64_rows):
+                    a, b = max(a, start), min(b, stop)
+                    for k in range(1, order + 1 if a < b else 1):
+                        ud[:, k - 1, a - start:b - start] = At @ self.features_t[:, k * L + a:k * L + b]
+                u += [ud[:, k].T[None] for k in range(order)]
             elif (start, stop) == (0, L):  # every time of every order in one product
                 u = (At @ self.features_t[:, :(order + 1) * L]).reshape(-1, order + 1, L)
                 u = [u[:, k].T[None] for k in range(order + 1)]
             else:
                 u = [(At @ self.features_t[:, k * L + start:k * L + stop]).T[None] for k in range(order + 1)]
+        elif isinstance(rows, torch.Tensor):  # the rows' columns of each order, gathered: (C, K, n)
+            k = torch.arange(order + 1, device=rows.device)[:, None]
+            cols = (k * L + rows.reshape(1, -1)).reshape(-1)
+            F = self.features_t.index_select(1, cols).reshape(-1, order + 1, rows.numel()) if cols.numel() \
+                else self.features_t.new_zeros(self.features_t.shape[0], order + 1, 0)
+            u = list(torch.einsum("ckl,bcj->kblj", F, A))
         else:
-            F = self.features[:order + 1]
-            F = F[:, start:stop] if rows is None or isinstance(rows, slice) else F.index_select(1, rows)
-            u = list(torch.einsum("klc,bcj->kblj", F, A))
+            u = list(torch.einsum("klc,bcj->kblj", self.features[:order + 1, start:stop], A))
         return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
 
 

@@ -339,22 +339,6 @@ class ThrowCheck:
         ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
         return PerState(worst, nominal, speed), torque, ms32, ms64
 
-    def _float64_where_read(self, st: object, t: torch.Tensor, schedule: Schedule, first: bool) -> None:
-        """Write into ``st`` (states at the ascending 1 kHz times ``t: (N,)`` [s] of ``schedule``, the
-        derivatives of its plans summed in float32) the float64 derivatives of the samples read as
-        such: those within the window search (``window_cap``, and a sample more on each side) of the
-        executed plan's release, where the landing and its window are read (:meth:`_predictions`),
-        and the trajectory's ends, at rest (its last sample; its first, ``first``)."""
-        release, reach = schedule.plans[-1].release_time, self.config.window_cap + 2.0 / CONTROL_RATE_HZ
-        mask = (t >= release - reach) & (t <= release + reach)
-        mask[-1] = True
-        mask[0] |= first
-        near = torch.nonzero(mask).flatten()
-        if near.numel():
-            exact = self.plans.sample_pieces(schedule.pieces, t[near])
-            for x, e in zip((st.dq, st.ddq, st.dddq), (exact.dq, exact.ddq, exact.dddq)):
-                x[near] = e
-
     def shared_samples(self, schedule: Schedule, previous: ExecutedThrow | None) -> int:
         """How many leading 1 kHz samples of ``schedule`` are ``previous``'s own: its pieces up to a
         switch are those of ``previous``, the last of them possibly cut short there (a re-target
@@ -399,10 +383,11 @@ class ThrowCheck:
         t = torch.arange(n, dtype=torch.float64) / CONTROL_RATE_HZ
         new_t = t[shared:]
         # the derivatives summed in float32 where the float32 pass decides (:meth:`_report`), but in
-        # float64 about the executed plan's release, where the landing and its window are read
-        st_new = self.plans.sample_pieces(schedule.pieces, new_t, derivatives32=self.config.check_rows32)
-        if self.config.check_rows32:
-            self._float64_where_read(st_new, new_t, schedule, first=shared == 0)
+        # float64 at rest at the plans' ends, and within the window search (and a sample more on each
+        # side) of the executed plan's release, where the landing and its window are read
+        release, reach = schedule.plans[-1].release_time, self.config.window_cap + 2.0 / CONTROL_RATE_HZ
+        st_new = self.plans.sample_pieces(schedule.pieces, new_t, derivatives32=self.config.check_rows32,
+                                          float64_span=(release - reach, release + reach))
         t1 = time.perf_counter()
         # The verdict (margined rows), the nominal margins and the effort for the log, per state from
         # the float32 or the float64 pass (:meth:`_report`), of the samples not shared with ``previous``.

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 
 import numpy as np
 import torch
@@ -136,14 +137,15 @@ class PlanTrajectories:
         self.cache64 = dmmp.FactoredBasisCache(self.decoder64, t64)
 
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3,
-                   derivatives32: bool = False) -> dmmp.Decoded:
+                   derivatives32: bool = False, float64_span: tuple | None = None) -> dmmp.Decoded:
         """The throw of ``z: (1, m)`` at plan times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
         float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7) up to ``order`` (higher
         ones None), eta (1,).
 
         Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
         ``derivatives32``: consecutive times on the grid sum their derivatives in float32
-        (``dmmp.FactoredBasisCache``; the positions stay float64).
+        (``dmmp.FactoredBasisCache``; the positions stay float64), except at the grid's ends and at
+        the times within ``float64_span`` ``(lo, hi)`` [s], plan time.
         """
         t = t.to(dtype=torch.float64, device=self.device)
         z = z.to(torch.float64)
@@ -155,8 +157,10 @@ class PlanTrajectories:
                 k = k.long()
                 consecutive = k.numel() > 0 and bool((torch.diff(k) == 1).all())
                 rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
+                lo, hi = (0.0, -1.0) if float64_span is None else float64_span
+                exact = ((math.ceil(lo * self.rate - 1e-6), math.floor(hi * self.rate + 1e-6) + 1),)
                 d = self.cache64.decode(self.decoder64, z, order=order, rows=rows,
-                                        derivatives32=derivatives32)
+                                        derivatives32=derivatives32, float64_rows=exact)
             else:
                 d = self.decoder64(z, t, order=order)
         return dmmp.Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)
@@ -167,10 +171,11 @@ class PlanTrajectories:
         return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
 
     def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3,
-                      derivatives32: bool = False) -> trajopt.States:
+                      derivatives32: bool = False, float64_span: tuple | None = None) -> trajopt.States:
         """The trajectory of ``pieces`` at ascending log times ``t: (L,) [s]``: each state (L, 7),
         float64, up to the derivative ``order`` (higher ones None). ``derivatives32``: the plan
-        pieces' derivatives summed in float32 (:meth:`trajectory`)."""
+        pieces' derivatives summed in float32, but in float64 at the plans' ends and within
+        ``float64_span`` ``(lo, hi)`` [s], log time (:meth:`trajectory`)."""
         t = t.to(torch.float64)
         eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
         parts = []
@@ -181,7 +186,8 @@ class PlanTrajectories:
             if tk.numel() == 0:
                 continue
             if pc.kind == "plan":
-                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32)
+                span = None if float64_span is None else tuple(x - pc.t0 + pc.offset for x in float64_span)
+                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32, span)
                 parts.append([x[0] for x in (d.q, d.dq, d.ddq, d.dddq)[:order + 1]])
             else:
                 st = pc.transition.states((tk - pc.t0).numpy())
