@@ -36,6 +36,7 @@ import trajopt
 CONTROL_RATE_HZ = 1000.0  # the Franka arms' joint-position command rate: transitions end on its grid,
 # and every executed trajectory is checked and logged at it
 RUCKIG_HEADROOM = 1e-6  # Ruckig's limits sit this fraction inside the checked ones (it saturates them)
+COARSE_EVERY = 8  # transition_ok checks every this-many-th 1 kHz sample of a transition first
 
 
 class OutOfTime(RuntimeError):
@@ -168,9 +169,23 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
                   compiled: bool = False, kernel: Callable | None = None) -> bool:
     """Every row of ``limits`` (``throw_task.row_layout``) <= 0 for the arm ``model`` at every 1 kHz
     sample of the transition, both ends included. ``kernel``: the compiled float64 rows of these
-    very limits and model (states (7, N) each -> rows (K, N); ``throw_task.constraint_vector``)."""
+    very limits and model (states (7, N) each -> rows (K, N); ``throw_task.constraint_vector``).
+
+    Every :data:`COARSE_EVERY`-th sample (and the last) first, then the others: a transition that
+    breaks a row breaks it over tens of samples (a candidate's join tries a transition that fails
+    at 3 ms for 750 samples), so most failures end after the first eighth of the work; one that
+    holds costs the same states, in two calls."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
-    st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
-    kernel = kernel if n >= 2 else None  # the compiled kernels take 2 or more states
-    rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled, kernel=kernel)
-    return bool(rows.amax() <= 0)
+    coarse = np.zeros(n, dtype=bool)
+    coarse[::COARSE_EVERY] = True
+    coarse[-1] = True
+    for part in (coarse, ~coarse):
+        k = np.flatnonzero(part)
+        if k.size == 0:
+            continue
+        st = tr.states(k / CONTROL_RATE_HZ)
+        rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled,
+                                    kernel=kernel if k.size >= 2 else None)  # the kernels take 2 or more
+        if not bool(rows.amax() <= 0):  # a NaN row breaks
+            return False
+    return True

@@ -82,6 +82,46 @@ def test_a_transition_that_breaks_the_torque_limit_is_caught_and_replaced_by_a_s
         transitions.transition_into(start, end, tight, transitions.TransitionConfig())
 
 
+def test_a_transition_is_checked_at_every_sample_once_and_a_break_between_the_first_samples_is_found(
+        monkeypatch):
+    """transition_ok checks every COARSE_EVERY-th sample first, then the rest: whichever single
+    1 kHz sample breaks a row, the verdict is False, and a transition that holds has each of its
+    samples evaluated exactly once; the verdict equals the rows of every sample at once."""
+    start, end = _dataset_states(0, 1.0), _dataset_states(5, 1.0)
+    tr = transitions.ruckig_transition(start, end, LIMITS, 1.0)
+    n = int(round(tr.duration * 1000)) + 1
+    every = tr.states(np.arange(n) / 1000.0)
+    full = tt.constraint_vector(every.q, every.dq, every.ddq, every.dddq, LIMITS, ARM)
+    assert transitions.transition_ok(tr, LIMITS, ARM) == bool(full.amax() <= 0) is True
+    real = tt.constraint_vector
+    seen = []
+
+    def rows_breaking_at(bad):
+        def rows(q, dq, ddq, dddq, *args, **kwargs):
+            out = real(q, dq, ddq, dddq, *args, **kwargs)
+            k = torch.round(torch.from_numpy(np.asarray(seen_times[-1])) * 1000).long()
+            seen.extend(k.tolist())
+            return torch.where((k == bad)[None, :, None], torch.ones_like(out), out)
+        return rows
+
+    seen_times = []
+    states = tr.states
+
+    def recording(t):
+        seen_times.append(np.asarray(t))
+        return states(t)
+
+    monkeypatch.setattr(tr, "states", recording)
+    for bad in (3, transitions.COARSE_EVERY, n - 2, n - 1, -1):  # -1: nothing breaks
+        seen.clear()
+        monkeypatch.setattr(tt, "constraint_vector", rows_breaking_at(bad))
+        assert transitions.transition_ok(tr, LIMITS, ARM) is (bad == -1), bad
+        if bad == -1:
+            assert sorted(seen) == list(range(n))  # each sample once
+        elif bad % transitions.COARSE_EVERY == 0 or bad == n - 1:
+            assert len(seen) <= n // transitions.COARSE_EVERY + 2  # found among the first samples
+
+
 def test_ruckig_transition_states_in_closed_form_equal_ruckigs_own_evaluation():
     rng = np.random.default_rng(3)
     lim = LIMITS
