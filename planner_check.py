@@ -293,15 +293,25 @@ class ThrowCheck:
         n_states = t.shape[0]
         exact_mask = torch.full((n_states,), not self.config.check_rows32, dtype=torch.bool)
         transition = torch.zeros(n_states, dtype=torch.bool)
-        for pc in schedule.pieces:
+        # a transition's samples that its own check evaluated through this very float64 report
+        # (``transitions.transition_ok``; ``st`` holds its states there): taken as it found them
+        kept, kept_parts = torch.zeros(n_states, dtype=torch.bool), []
+        last = len(schedule.pieces) - 1
+        for j, pc in enumerate(schedule.pieces):
             if pc.kind != "plan":
                 transition |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
-        exact_mask |= transition
+                own = torch.nonzero((t >= pc.t0 - 1e-9) & ((t <= pc.t1 + 1e-9) if j == last
+                                                           else (t < pc.t1 - 1e-9))).flatten()
+                rows = pc.transition.checked_samples(t[own] - pc.t0, None if k is None else k.report64)
+                if own.numel() and rows is not None:
+                    kept[own] = True
+                    kept_parts.append((own, rows, pc.transition.checked))
+        exact_mask = (exact_mask | transition) & ~kept
         t0 = time.perf_counter()
-        fast = torch.nonzero(~exact_mask).flatten()
+        fast = torch.nonzero(~exact_mask & ~kept).flatten()
         if fast.numel() < 2:  # the compiled kernels take 2 or more states: all of them in float64
             fast = fast[:0]
-            exact_mask[:] = True
+            exact_mask = ~kept
         every = fast.numel() == n_states  # a plan from rest: no transition, nothing to gather or scatter
         if not every:
             n_cat = len(tt.row_layout(self.nominal).categories)
@@ -310,6 +320,9 @@ class ThrowCheck:
             worst = torch.empty(n_states, dtype=torch.float64)
             nominal = torch.empty(n_states, n_cat, dtype=torch.float64)
             speed = torch.empty(n_states, dtype=torch.float64)
+        for own, rows, c in kept_parts:
+            worst[own], nominal[own], speed[own], torque[own] = (
+                c.worst[rows], c.nominal[rows], c.tcp_speed[rows], c.torque[rows])
         if fast.numel():
             r32 = tt.state_report(*((x if every else x[fast]).float() for x in states), self.limits,
                                   self.nominal, self.robot.model, kernel=None if k is None else k.report32)
@@ -387,7 +400,8 @@ class ThrowCheck:
         # side) of the executed plan's release, where the landing and its window are read
         release, reach = schedule.plans[-1].release_time, self.config.window_cap + 2.0 / CONTROL_RATE_HZ
         st_new = self.plans.sample_pieces(schedule.pieces, new_t, derivatives32=self.config.check_rows32,
-                                          float64_span=(release - reach, release + reach))
+                                          float64_span=(release - reach, release + reach),
+                                          checked_by=None if self.kernels is None else self.kernels.report64)
         t1 = time.perf_counter()
         # The verdict (margined rows), the nominal margins and the effort for the log, per state from
         # the float32 or the float64 pass (:meth:`_report`), of the samples not shared with ``previous``.

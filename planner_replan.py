@@ -116,11 +116,12 @@ class Replanner:
         self.limits = limits
         self.robot = description
         self.config = config
-        # the float64 rows of the robot's margined limits, compiled, when loaded. Not the executed
+        # the float64 report of the robot's margined limits, compiled, when loaded. Not the executed
         # check's float32 pass with its guard: a Ruckig transition is time-optimal, so its rate rows
-        # reach their limits and the guard would run both passes
+        # reach their limits and the guard would run both passes. A transition that holds keeps what
+        # it found at each sample, which the executed check then takes (``ThrowCheck._report``)
         k = sampler.kernels
-        self._rows64 = None if k is None else (lambda *states: k.report64(*states)[0])
+        self._report64 = None if k is None else k.report64
 
     def joins(self, cands: Candidates | Screened, ranking: Ranking, current: Boundary, t_now: float,
               deadline: float | None = None, tally: Tally | None = None) -> Iterator[Join]:
@@ -165,7 +166,7 @@ class Replanner:
                 yield Join([whole], t_now + release, i, tries)
                 continue
             tr, n_tried = transitions.transition_into(current, end, self.limits, self.robot.model,
-                                                      cfg.transitions, deadline, self._rows64)
+                                                      cfg.transitions, deadline, report=self._report64)
             tries += n_tried
             if tr is not None:
                 t1 = t_now + tr.duration

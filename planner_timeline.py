@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -170,12 +171,15 @@ class PlanTrajectories:
         d = self.trajectory(z, torch.tensor([t], dtype=torch.float64), theta)
         return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
 
-    def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3,
-                      derivatives32: bool = False, float64_span: tuple | None = None) -> trajopt.States:
+    def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3, derivatives32: bool = False,
+                      float64_span: tuple | None = None,
+                      checked_by: Callable | None = None) -> trajopt.States:
         """The trajectory of ``pieces`` at ascending log times ``t: (L,) [s]``: each state (L, 7),
         float64, up to the derivative ``order`` (higher ones None). ``derivatives32``: the plan
         pieces' derivatives summed in float32, but in float64 at the plans' ends and within
-        ``float64_span`` ``(lo, hi)`` [s], log time (:meth:`trajectory`)."""
+        ``float64_span`` ``(lo, hi)`` [s], log time (:meth:`trajectory`). ``checked_by``: a compiled
+        report; a transition it checked gives the samples its check kept
+        (``transitions.RuckigTransition.checked``)."""
         t = t.to(torch.float64)
         eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
         parts = []
@@ -190,7 +194,13 @@ class PlanTrajectories:
                 d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32, span)
                 parts.append([x[0] for x in (d.q, d.dq, d.ddq, d.dddq)[:order + 1]])
             else:
-                st = pc.transition.states((tk - pc.t0).numpy())
+                local = tk - pc.t0
+                kept = pc.transition.checked_samples(local, checked_by)
+                if kept is not None:  # as its check evaluated them
+                    c = pc.transition.checked
+                    parts.append([x[kept] for x in (c.q, c.dq, c.ddq, c.dddq)[:order + 1]])
+                    continue
+                st = pc.transition.states(local.numpy())
                 parts.append([x[0] for x in (st.q, st.dq, st.ddq, st.dddq)[:order + 1]])
         cat = [torch.cat([p[k] for p in parts]) for k in range(order + 1)]
         return trajopt.States(*cat, *[None] * (3 - order))

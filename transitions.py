@@ -68,6 +68,25 @@ class Boundary:
     ddq: torch.Tensor  # [rad/s^2]
 
 
+@dataclasses.dataclass(frozen=True)
+class CheckedSamples:
+    """A transition's 1 kHz samples k = 0..n-1 (local time k ms) as :func:`transition_ok` checked them
+    through ``report`` (a compiled ``throw_task.state_report_rows``, ``kernels.Kernels.report64``):
+    the states ``q, dq, ddq, dddq: (n, D)`` and, per sample, its worst margined row ``(n,)``, its
+    worst nominal row per category ``(n, n_cat)``, its torques ``(n, D)`` [N m] and TCP speed
+    ``(n,)`` [m/s]. The executed check takes them instead of evaluating the samples again."""
+
+    report: Callable
+    q: torch.Tensor
+    dq: torch.Tensor
+    ddq: torch.Tensor
+    dddq: torch.Tensor
+    worst: torch.Tensor
+    nominal: torch.Tensor
+    torque: torch.Tensor
+    tcp_speed: torch.Tensor
+
+
 class RuckigTransition:
     """A jerk-limited, time-synchronised transition computed by Ruckig, on local time [0, duration]."""
 
@@ -91,6 +110,21 @@ class RuckigTransition:
             self._phases.append((np.cumsum(t), np.array([p.brake.j[k] for k in used] + list(p.j)),
                                  np.array(start)))
         self.dof = dof  # D, one profile per joint
+        # what :func:`transition_ok` found at each 1 kHz sample when it held through a compiled report
+        self.checked: CheckedSamples | None = None
+
+    def checked_samples(self, t: torch.Tensor, report: Callable | None) -> torch.Tensor | None:
+        """Indices into :attr:`checked` of local times ``t: (L,)`` [s], when every one of them is a
+        1 kHz sample that ``report`` (the same compiled report) checked; else None."""
+        c = self.checked
+        if c is None or report is None or c.report is not report:
+            return None
+        x = t.to(torch.float64) * CONTROL_RATE_HZ
+        j = torch.round(x)
+        if not bool(((x - j).abs() < 1e-6).all()) or (j.numel() and not (0 <= float(j.min()) and
+                                                                          float(j.max()) < c.worst.shape[0])):
+            return None
+        return j.long()
 
     def states(self, t: np.ndarray) -> trajopt.States:
         """q, dq, ddq, dddq at local times ``t: (L,) [s]`` in [0, duration]: each (1, L, D), float64.
@@ -141,14 +175,17 @@ def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
 
 def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model: robot.ArmModel,
                     cfg: TransitionConfig = TransitionConfig(), deadline: float | None = None,
-                    kernel: Callable | None = None) -> tuple[RuckigTransition | None, int]:
+                    kernel: Callable | None = None,
+                    report: Callable | None = None) -> tuple[RuckigTransition | None, int]:
     """The first of Ruckig's transitions at ``cfg.scales`` x the rate limits that holds every row
     of ``limits`` of the arm ``model`` at 1 kHz: ``(RuckigTransition or None, how many were
     tried)``. A transition that breaks a limit outside Ruckig's model (torque, Cartesian speed,
     collision, floor, a position-based velocity envelope) is replaced by the next, slower one; one
     longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime` when the check would end past
     ``deadline``. The check runs in float64, eager, or through ``kernel`` (the robot's compiled
-    float64 rows for ``limits``, e.g. the rows of ``kernels.Kernels.report64``; any number of states)."""
+    float64 rows for ``limits``, e.g. the rows of ``kernels.Kernels.report64``; any number of states),
+    or ``report`` (``kernels.Kernels.report64`` itself: the transition returned keeps what it found,
+    :attr:`RuckigTransition.checked`)."""
     if not isinstance(model, robot.ArmModel):
         raise TypeError(f"transition_into(start, end, limits, model, cfg, deadline): model must be a "
                         f"robot.ArmModel (the robot's description.model), got {type(model).__name__}")
@@ -160,13 +197,14 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
         states = tr.duration * CONTROL_RATE_HZ + 1
         if deadline is not None:
             check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
-        if transition_ok(tr, limits, model, kernel=kernel):
+        if transition_ok(tr, limits, model, kernel=kernel, report=report):
             return tr, k + 1
     return None, len(cfg.scales)
 
 
 def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmModel,
-                  compiled: bool = False, kernel: Callable | None = None) -> bool:
+                  compiled: bool = False, kernel: Callable | None = None,
+                  report: Callable | None = None) -> bool:
     """Every row of ``limits`` (``throw_task.row_layout``) <= 0 for the arm ``model`` at every 1 kHz
     sample of the transition, both ends included. ``kernel``: the compiled float64 rows of these
     very limits and model (states (7, N) each -> rows (K, N); ``throw_task.constraint_vector``).
@@ -174,18 +212,40 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
     Every :data:`COARSE_EVERY`-th sample (and the last) first, then the others: a transition that
     breaks a row breaks it over tens of samples (a candidate's join tries a transition that fails
     at 3 ms for 750 samples), so most failures end after the first eighth of the work; one that
-    holds costs the same states, in two calls."""
+    holds costs the same states, in two calls.
+
+    ``report``: the compiled ``throw_task.state_report_rows`` of ``limits`` and the robot's nominal
+    limits (``kernels.Kernels.report64``), run instead of the rows; a transition that holds then
+    keeps its samples and what the report found at each (:attr:`RuckigTransition.checked`)."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     coarse = np.zeros(n, dtype=bool)
     coarse[::COARSE_EVERY] = True
     coarse[-1] = True
+    found = []
     for part in (coarse, ~coarse):
         k = np.flatnonzero(part)
         if k.size == 0:
             continue
         st = tr.states(k / CONTROL_RATE_HZ)
-        rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled,
-                                    kernel=kernel if k.size >= 2 else None)  # the kernels take 2 or more
-        if not bool(rows.amax() <= 0):  # a NaN row breaks
+        if report is not None and k.size >= 2:  # the kernels take 2 or more states
+            out = report(*(x[0].T.contiguous() for x in (st.q, st.dq, st.ddq, st.dddq)))
+            worst = out[0].amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
+            found.append((k, st, worst, *out[1:]))
+        else:
+            rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled,
+                                        kernel=kernel if k.size >= 2 else None)
+            worst = rows.reshape(-1, rows.shape[-1]).amax(1)
+        if not bool(worst.amax() <= 0):  # a NaN row breaks
             return False
+    if report is not None and len(found) == 2:  # every sample through the report: keep them in order
+        (k0, s0, w0, c0, t0, v0), (k1, s1, w1, c1, t1, v1) = found
+        order = torch.from_numpy(np.argsort(np.concatenate([k0, k1]), kind="stable"))
+
+        def merged(a, b):  # along the samples' dimension, the last
+            return torch.cat([a, b], -1)[..., order]
+
+        states = [torch.cat([a[0], b[0]], 0)[order] for a, b in zip(
+            (s0.q, s0.dq, s0.ddq, s0.dddq), (s1.q, s1.dq, s1.ddq, s1.dddq))]
+        tr.checked = CheckedSamples(report, *states, worst=merged(w0, w1), nominal=merged(c0, c1).T,
+                                    torque=merged(t0, t1).T, tcp_speed=merged(v0, v1))
     return True

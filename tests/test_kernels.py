@@ -173,6 +173,24 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     compiled = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model.robot.model,
                                     kernel=lambda *x: k.report64(*x)[0])
     torch.testing.assert_close(compiled, eager, rtol=0, atol=1e-9)
+    # the transition kept what its check found at each sample, and the executed check took it: the
+    # states are the transition's own, the torques the rigid-body dynamics, and a check of the same
+    # schedule that evaluates those samples again gives the same samples, verdict, margins and effort
+    kept = tr.checked
+    assert kept is not None and kept.report is k.report64 and kept.worst.shape == (st.q.shape[1],)
+    for got, want in zip((kept.q, kept.dq, kept.ddq, kept.dddq), (st.q, st.dq, st.ddq, st.dddq)):
+        torch.testing.assert_close(got, want[0], rtol=0, atol=1e-12)
+    rnea = robot.inverse_dynamics(kept.q, kept.dq, kept.ddq, model.robot.model)
+    torch.testing.assert_close(kept.torque, rnea, rtol=0, atol=1e-9)
+    assert float(kept.worst.max()) <= 0
+    tr.checked = None
+    again = fast.check.execute(c.schedule, None)
+    tr.checked = kept
+    once = fast.check.execute(c.schedule, None)
+    for x, y in ((once.q, again.q), (once.dq, again.dq), (once.ddq, again.ddq), (once.effort, again.effort)):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-9)
+    assert once.worst_row == pytest.approx(again.worst_row, abs=1e-12)
+    assert once.margins == pytest.approx(dict(again.margins), abs=1e-12)
 
 
 def test_the_fingerprint_changes_with_anything_of_the_description_it_compiles_in():
