@@ -405,8 +405,9 @@ class FactoredBasisCache:
     u(z, t) = sum_b psi_b(z) phi_b(t) = [h_k(t) (2/T)^k, [k = 0], c_k(t)] @ A(z), with
     A(z) = [psi W, psi b, -psi E] (width + 5, D) from the last layer's weights W and bias b and
     the end derivatives E. The same sums as :class:`BasisCache` taken in another order: equal to
-    it to rounding (float64: about 1e-15 rad), 5x less memory on the Panda's model (21 MB against
-    112 MB at 1 kHz over 5 s, float64), and a read about 2.5x faster for one latent.
+    it to rounding (float64: about 1e-15 rad), less memory on the Panda's model (21 MB, and 8 MB
+    more for the float32 copy of the derivatives' features below, against 112 MB at 1 kHz over
+    5 s, float64), and a read about 2.5x faster for one latent.
 
     The features are stored time-last, ``(width + 5, 4 L)`` (order k's times at columns k L ..
     (k + 1) L - 1), so that one latent's decode is the product A(z)^T (D, width + 5) @ features:
@@ -503,6 +504,9 @@ class FactoredBasisCache:
             else:
                 u = [(At @ self.features_t[:, k * L + start:k * L + stop]).T[None] for k in range(order + 1)]
         elif isinstance(rows, torch.Tensor):  # the rows' columns of each order, gathered: (C, K, n)
+            if rows.numel() and not (0 <= int(rows.min()) and int(rows.max()) < L):
+                raise IndexError(f"FactoredBasisCache.decode: rows must lie in [0, {L}), got "
+                                 f"{int(rows.min())}..{int(rows.max())}")
             k = torch.arange(order + 1, device=rows.device)[:, None]
             cols = (k * L + rows.reshape(1, -1)).reshape(-1)
             F = self.features_t.index_select(1, cols).reshape(-1, order + 1, rows.numel()) if cols.numel() \

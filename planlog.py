@@ -2,10 +2,12 @@
 
 ``plan.py`` (through ``logwriter.py``) writes a log; ``replay.py`` (and any user) reads it back.
 A log holds one throw as the robot would execute it: the joint trajectory at >= 500 Hz
-(``plan.py`` writes 1 kHz) with its exact derivatives and the torques, the plan(s) (target,
-release, predicted landing, constraint margins, which model made it), the robot it was planned
-for (name, description fingerprint, joint names), the link frames and a 3D scene for Foxglove,
-and the run's metadata. This module writes and reads; it judges nothing (that is ``replay.py``).
+(``plan.py`` writes 1 kHz) with its analytic derivatives (``planner.ExecutedThrow``: within 5e-6
+of each one's largest value where the check summed them in float32) and the torques, the
+plan(s) (target, release, predicted landing, constraint margins, which model made it), the
+robot it was planned for (name, description fingerprint, joint names), the link frames and a
+3D scene for Foxglove, and the run's metadata. This module writes and reads; it judges nothing
+(that is ``replay.py``).
 
 Usage::
 
@@ -212,7 +214,7 @@ def write_log(path: str | os.PathLike, t: np.ndarray, q: np.ndarray, dq: np.ndar
     """Write a plan log (format in ``planlog_format``) atomically; return ``path``.
 
     ``t: (L,) [s]`` uniform from 0 at >= 500 Hz; ``q, dq, ddq, dddq: (L, J)`` [rad, rad/s,
-    rad/s^2, rad/s^3], the exact derivatives, J the robot's joints; ``plans``: at least one, in
+    rad/s^2, rad/s^3], the analytic derivatives, J the robot's joints; ``plans``: at least one, in
     time order, the executed one last. The robot (required): ``robot_name`` (``robots.get``
     knows it), ``robot_fingerprint`` (its description's ``fingerprint()`` as planned) and
     ``joint_names: (J,)``, the names of the ``/joint_states`` messages; all three go to the

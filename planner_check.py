@@ -283,16 +283,22 @@ class ThrowCheck:
         :data:`REPORT32_GUARD` of its limit, and every state of a transition (time-optimal, so at its
         rate limits), go through the float64 pass, which decides them and gives their torques. Each
         state's rows depend on that state alone. ``PlannerConfig.check_rows32`` False: every state in
-        float64.
+        float64. A transition's states that its own check evaluated through the same compiled float64
+        report (``transitions.RuckigTransition.checked``) are taken as it found them.
 
         With ``check_rows32``, the plan pieces' derivatives in ``st`` were summed in float32
         (``PlanTrajectories.sample_pieces(derivatives32=True)``): the float64 pass first decodes the
-        derivatives of the plan states it takes in float64, and writes them into ``st``."""
+        derivatives of the plan states it takes in float64 (the state a transition hands over to
+        included), and writes them into ``st``."""
         k = self.kernels
         states = (st.q, st.dq, st.ddq, st.dddq)
         n_states = t.shape[0]
         exact_mask = torch.full((n_states,), not self.config.check_rows32, dtype=torch.bool)
+        # every state of a transition and the plan state it hands over to go through the float64 pass;
+        # ``owned``: the states a transition owns (``PlanTrajectories.sample_pieces``' rule: a piece's
+        # end sample belongs to the next piece); the handover state is the plan's own
         transition = torch.zeros(n_states, dtype=torch.bool)
+        owned = torch.zeros(n_states, dtype=torch.bool)
         # a transition's samples that its own check evaluated through this very float64 report
         # (``transitions.transition_ok``; ``st`` holds its states there): taken as it found them
         kept, kept_parts = torch.zeros(n_states, dtype=torch.bool), []
@@ -300,8 +306,9 @@ class ThrowCheck:
         for j, pc in enumerate(schedule.pieces):
             if pc.kind != "plan":
                 transition |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
-                own = torch.nonzero((t >= pc.t0 - 1e-9) & ((t <= pc.t1 + 1e-9) if j == last
-                                                           else (t < pc.t1 - 1e-9))).flatten()
+                mine = (t >= pc.t0 - 1e-9) & ((t <= pc.t1 + 1e-9) if j == last else (t < pc.t1 - 1e-9))
+                owned |= mine
+                own = torch.nonzero(mine).flatten()
                 rows = pc.transition.checked_samples(t[own] - pc.t0, None if k is None else k.report64)
                 if own.numel() and rows is not None:
                     kept[own] = True
@@ -336,7 +343,7 @@ class ThrowCheck:
                 worst[fast], nominal[fast], speed[fast], torque[fast] = found
         t1 = time.perf_counter()
         idx = torch.nonzero(exact_mask).flatten()
-        redo = torch.nonzero(exact_mask & ~transition).flatten()
+        redo = torch.nonzero(exact_mask & ~owned).flatten()  # plan states, the handover ones included
         if self.config.check_rows32 and redo.numel():  # their derivatives, summed in float64
             exact = self.plans.sample_pieces(schedule.pieces, t[redo])
             for x, e in zip(states[1:], (exact.dq, exact.ddq, exact.dddq)):

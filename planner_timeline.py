@@ -123,8 +123,9 @@ class PlanTrajectories:
 
     ``model``: a trained :class:`dmmp.DMMP`; ``n_dense``: samples of the 1 kHz grid over the horizon
     (``rate`` [Hz]). Holds a float64 copy of the decoder and its basis on that grid, factored
-    through the basis network's last hidden layer (``dmmp.FactoredBasisCache``: about 21 MB for a
-    5 s horizon), so that what a robot is sent carries no float32 rounding.
+    through the basis network's last hidden layer (``dmmp.FactoredBasisCache``: about 29 MB for a
+    5 s horizon, a float32 copy of the derivatives' features included), so that what a robot is
+    sent carries no float32 rounding.
     """
 
     def __init__(self, model: dmmp.DMMP, n_dense: int, rate: float, device: torch.device):
@@ -176,7 +177,8 @@ class PlanTrajectories:
                       checked_by: Callable | None = None) -> trajopt.States:
         """The trajectory of ``pieces`` at ascending log times ``t: (L,) [s]``: each state (L, 7),
         float64, up to the derivative ``order`` (higher ones None). ``derivatives32``: the plan
-        pieces' derivatives summed in float32, but in float64 at the plans' ends and within
+        pieces' derivatives summed in float32, but in float64 at the grid's ends (plan time 0 and the
+        horizon) and within
         ``float64_span`` ``(lo, hi)`` [s], log time (:meth:`trajectory`). ``checked_by``: a compiled
         report; a transition it checked gives the samples its check kept
         (``transitions.RuckigTransition.checked``)."""

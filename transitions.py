@@ -73,7 +73,7 @@ class Boundary:
     ddq: torch.Tensor  # [rad/s^2]
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class CheckedSamples:
     """A transition's 1 kHz samples k = 0..n-1 (local time k ms) as :func:`transition_ok` checked them
     through ``report`` (a compiled ``throw_task.state_report_rows``, ``kernels.Kernels.report64``):
@@ -166,7 +166,7 @@ def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
         x[0].tolist() for x in (start.q, start.dq, start.ddq))
     inp.target_position, inp.target_velocity, inp.target_acceleration = (
         x[0].tolist() for x in (end.q, end.dq, end.ddq))
-    v_scale, a_scale = (scale, scale) if isinstance(scale, (int, float)) else scale
+    v_scale, a_scale = (float(scale), float(scale)) if np.ndim(scale) == 0 else (float(x) for x in scale)
     # Ruckig meets its limits exactly; the check wants <= 0
     v_scale, a_scale = (x * (1.0 - RUCKIG_HEADROOM) for x in (v_scale, a_scale))
     inp.max_velocity = [v_scale * v for v in limits.dq_max]
@@ -247,15 +247,14 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
             worst = rows.reshape(-1, rows.shape[-1]).amax(1)
         if not bool(worst.amax() <= 0):  # a NaN row breaks
             return False
-    if report is not None and len(found) == 2:  # every sample through the report: keep them in order
-        (k0, s0, w0, c0, t0, v0), (k1, s1, w1, c1, t1, v1) = found
-        order = torch.from_numpy(np.argsort(np.concatenate([k0, k1]), kind="stable"))
+    if report is not None and sum(f[0].size for f in found) == n:  # every sample through the report
+        order = torch.from_numpy(np.argsort(np.concatenate([f[0] for f in found]), kind="stable"))
 
-        def merged(a, b):  # along the samples' dimension, the last
-            return torch.cat([a, b], -1)[..., order]
+        def merged(i: int) -> torch.Tensor:  # part i of every found, in sample order (samples last)
+            return torch.cat([f[i] for f in found], -1)[..., order]
 
-        states = [torch.cat([a[0], b[0]], 0)[order] for a, b in zip(
-            (s0.q, s0.dq, s0.ddq, s0.dddq), (s1.q, s1.dq, s1.ddq, s1.dddq))]
-        tr.checked = CheckedSamples(report, *states, worst=merged(w0, w1), nominal=merged(c0, c1).T,
-                                    torque=merged(t0, t1).T, tcp_speed=merged(v0, v1))
+        states = [torch.cat([getattr(f[1], name)[0] for f in found], 0)[order]
+                  for name in ("q", "dq", "ddq", "dddq")]
+        tr.checked = CheckedSamples(report, *states, worst=merged(2), nominal=merged(3).T,
+                                    torque=merged(4).T, tcp_speed=merged(5))
     return True

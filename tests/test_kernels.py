@@ -186,7 +186,15 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     tr.checked = None
     again = fast.check.execute(c.schedule, None)
     tr.checked = kept
-    once = fast.check.execute(c.schedule, None)
+
+    def not_again(t):
+        raise AssertionError("the executed check evaluated the transition's kept samples again")
+
+    evaluate, tr.states = tr.states, not_again
+    try:
+        once = fast.check.execute(c.schedule, None)
+    finally:
+        tr.states = evaluate
     for x, y in ((once.q, again.q), (once.dq, again.dq), (once.ddq, again.ddq), (once.effort, again.effort)):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-9)
     assert once.worst_row == pytest.approx(again.worst_row, abs=1e-12)

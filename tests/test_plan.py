@@ -134,9 +134,21 @@ def test_derivatives_summed_in_float32_keep_float64_positions_and_the_check_read
         k = int(round(throw.release_time * 1000))
         reach = int(round(planner.config.window_cap * 1000)) + 1
         for got, want in ((throw.dq, d.dq[0]), (throw.ddq, d.ddq[0]), (throw.dddq, d.dddq[0])):
-            for part in (slice(0, 1), slice(L - 1, L), slice(k - reach, k + reach + 1)):
+            for part in (slice(0, 1), slice(-1, None), slice(k - reach, k + reach + 1)):
                 np.testing.assert_allclose(got[part], want[part].numpy(), rtol=0, atol=1e-12)
         assert np.abs(throw.dq[[0, -1]]).max() < 1e-12 and np.abs(throw.ddq[[0, -1]]).max() < 1e-12
+    # a re-target: the state its transition hands over to, which the float64 pass decides, carries
+    # the float64 derivatives, and the transition's own states are its closed form's
+    moved = planner.retarget(throw, pl.target(1.4, 0.1, theta=0.3), round(0.5 * throw.release_time, 3), 100,
+                             seed=7, budget_ms=1e4)
+    pieces = moved.schedule.pieces
+    assert moved.replans[-1].ok and [pc.kind for pc in pieces] == ["plan", "transition", "plan"]
+    handover = int(round(pieces[1].t1 * 1000))
+    times = torch.tensor(moved.t[int(round(pieces[1].t0 * 1000)):handover + 1])
+    exact = plans.sample_pieces(pieces, times)
+    for got, want in ((moved.dq, exact.dq), (moved.ddq, exact.ddq), (moved.dddq, exact.dddq)):
+        np.testing.assert_allclose(got[handover - times.numel() + 1:handover + 1], want.numpy(),
+                                   rtol=0, atol=1e-12)
 
 
 def test_a_retargets_check_takes_the_samples_already_sent_as_sent_and_judges_as_a_whole_check(planner):

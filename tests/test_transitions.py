@@ -76,7 +76,7 @@ def test_a_transition_that_breaks_the_torque_limit_is_caught_and_replaced_by_a_s
     assert not transitions.transition_ok(fast, tight, ARM) and transitions.transition_ok(fast, lim, ARM)
     tr, tried = transitions.transition_into(start, end, tight, ARM,
                                             transitions.TransitionConfig(max_duration=10.0))
-    assert tr is not None and tried >= 2 and min(tr.scale) < 1.0
+    assert tr is not None and tried >= 2 and min(tr.scale) < 0.99  # a slower one than the first
     assert transitions.transition_ok(tr, tight, ARM)
     with pytest.raises(TypeError, match="model must be a robot.ArmModel"):  # the signature before the robot
         transitions.transition_into(start, end, tight, transitions.TransitionConfig())
