@@ -343,7 +343,11 @@ class ThrowCheck:
                 worst[fast], nominal[fast], speed[fast], torque[fast] = found
         t1 = time.perf_counter()
         idx = torch.nonzero(exact_mask).flatten()
-        redo = torch.nonzero(exact_mask & ~owned).flatten()  # plan states, the handover ones included
+        # plan states; those a transition hands over to were decoded in float64 (:meth:`_handovers`)
+        handover = torch.zeros(n_states, dtype=torch.bool)
+        for lo, _ in self._handovers(schedule):
+            handover |= (t - lo).abs() < 1e-9
+        redo = torch.nonzero(exact_mask & ~owned & ~handover).flatten()
         if self.config.check_rows32 and redo.numel():  # their derivatives, summed in float64
             exact = self.plans.sample_pieces(schedule.pieces, t[redo])
             for x, e in zip(states[1:], (exact.dq, exact.ddq, exact.dddq)):
@@ -358,6 +362,14 @@ class ThrowCheck:
         ms32 = 1e3 * (t1 - t0) if fast.numel() else 0.0
         ms64 = 1e3 * (time.perf_counter() - t1) if idx.numel() else 0.0
         return PerState(worst, nominal, speed), torque, ms32, ms64
+
+    @staticmethod
+    def _handovers(schedule: Schedule) -> tuple:
+        """``((t, t), ...)`` [s]: the log time of each plan piece's first sample after a transition (the
+        state it hands over to, which the float64 pass decides), as spans for ``float64_spans``."""
+        pieces = schedule.pieces
+        return tuple((pc.t0, pc.t0) for prev, pc in zip(pieces, pieces[1:])
+                     if pc.kind == "plan" and prev.kind != "plan")
 
     def shared_samples(self, schedule: Schedule, previous: ExecutedThrow | None) -> int:
         """How many leading 1 kHz samples of ``schedule`` are ``previous``'s own: its pieces up to a
@@ -407,7 +419,8 @@ class ThrowCheck:
         # side) of the executed plan's release, where the landing and its window are read
         release, reach = schedule.plans[-1].release_time, self.config.window_cap + 2.0 / CONTROL_RATE_HZ
         st_new = self.plans.sample_pieces(schedule.pieces, new_t, derivatives32=self.config.check_rows32,
-                                          float64_span=(release - reach, release + reach),
+                                          float64_spans=((release - reach, release + reach),
+                                                         *self._handovers(schedule)),
                                           checked_by=None if self.kernels is None else self.kernels.report64)
         t1 = time.perf_counter()
         # The verdict (margined rows), the nominal margins and the effort for the log, per state from

@@ -139,7 +139,7 @@ class PlanTrajectories:
         self.cache64 = dmmp.FactoredBasisCache(self.decoder64, t64)
 
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3,
-                   derivatives32: bool = False, float64_span: tuple | None = None) -> dmmp.Decoded:
+                   derivatives32: bool = False, float64_spans: tuple = ()) -> dmmp.Decoded:
         """The throw of ``z: (1, m)`` at plan times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
         float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7) up to ``order`` (higher
         ones None), eta (1,).
@@ -147,7 +147,7 @@ class PlanTrajectories:
         Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
         ``derivatives32``: consecutive times on the grid sum their derivatives in float32
         (``dmmp.FactoredBasisCache``; the positions stay float64), except at the grid's ends and at
-        the times within ``float64_span`` ``(lo, hi)`` [s], plan time.
+        the times within each of ``float64_spans``, ``((lo, hi), ...)`` [s], plan time.
         """
         t = t.to(dtype=torch.float64, device=self.device)
         z = z.to(torch.float64)
@@ -159,8 +159,8 @@ class PlanTrajectories:
                 k = k.long()
                 consecutive = k.numel() > 0 and bool((torch.diff(k) == 1).all())
                 rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
-                lo, hi = (0.0, -1.0) if float64_span is None else float64_span
-                exact = ((math.ceil(lo * self.rate - 1e-6), math.floor(hi * self.rate + 1e-6) + 1),)
+                exact = tuple((math.ceil(lo * self.rate - 1e-6), math.floor(hi * self.rate + 1e-6) + 1)
+                              for lo, hi in float64_spans)
                 d = self.cache64.decode(self.decoder64, z, order=order, rows=rows,
                                         derivatives32=derivatives32, float64_rows=exact)
             else:
@@ -173,13 +173,14 @@ class PlanTrajectories:
         return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
 
     def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3, derivatives32: bool = False,
-                      float64_span: tuple | None = None,
+                      float64_spans: tuple = (),
                       checked_by: Callable | None = None) -> trajopt.States:
         """The trajectory of ``pieces`` at ascending log times ``t: (L,) [s]``: each state (L, 7),
         float64, up to the derivative ``order`` (higher ones None). ``derivatives32``: the plan
         pieces' derivatives summed in float32, but in float64 at the grid's ends (plan time 0 and the
         horizon) and within
-        ``float64_span`` ``(lo, hi)`` [s], log time (:meth:`trajectory`). ``checked_by``: a compiled
+        each of ``float64_spans``, ``((lo, hi), ...)`` [s], log time (:meth:`trajectory`).
+        ``checked_by``: a compiled
         report; a transition it checked gives the samples its check kept
         (``transitions.RuckigTransition.checked``)."""
         t = t.to(torch.float64)
@@ -192,8 +193,8 @@ class PlanTrajectories:
             if tk.numel() == 0:
                 continue
             if pc.kind == "plan":
-                span = None if float64_span is None else tuple(x - pc.t0 + pc.offset for x in float64_span)
-                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32, span)
+                spans = tuple((lo - pc.t0 + pc.offset, hi - pc.t0 + pc.offset) for lo, hi in float64_spans)
+                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32, spans)
                 parts.append([x[0] for x in (d.q, d.dq, d.ddq, d.dddq)[:order + 1]])
             else:
                 local = tk - pc.t0
