@@ -11,9 +11,8 @@ envelope) are checked at 1 kHz against every constraint row of the limits passed
 (``TransitionConfig.scales``): first with less acceleration and jerk at the full velocity limit,
 which lowers the torque that breaks most transitions (joint 2's, in 68 of the 73 row breaks over
 200 Panda re-targets; the Cartesian speed in the other 5) and still reaches a plan's fast state at
-t*, then with all three lowered.
-Ruckig is given the robot's constant velocity maxima; where the robot's velocity limit also
-depends on the position, that check catches what they miss.
+t*, then with all three lowered. Ruckig is given the robot's constant velocity maxima; where the
+robot's velocity limit also depends on the position, that check catches what they miss.
 
 Used by ``planner.py``; nothing here knows about the learned model. Time budgets: every step
 that may be long checks a ``time.perf_counter()`` deadline first and raises
@@ -128,9 +127,10 @@ class RuckigTransition:
             return None
         x = t.to(torch.float64) * CONTROL_RATE_HZ
         j = torch.round(x)
-        if not bool(((x - j).abs() < 1e-6).all()) or (j.numel() and not (0 <= float(j.min()) and
-                                                                          float(j.max()) < c.worst.shape[0])):
-            return None
+        if not bool(((x - j).abs() < 1e-6).all()):
+            return None  # between two samples
+        if j.numel() and not (0 <= float(j.min()) and float(j.max()) < c.worst.shape[0]):
+            return None  # beyond the transition
         return j.long()
 
     def states(self, t: np.ndarray) -> trajopt.States:
