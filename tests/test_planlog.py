@@ -82,14 +82,14 @@ def _foxglove_messages(path, topic: str):
     return out
 
 
-def test_file_is_zstd_mcap_with_our_topics_and_foxglove_schemas(far_throw_path):
+def test_file_is_lz4_mcap_with_our_topics_and_foxglove_schemas(far_throw_path):
     from mcap.reader import make_reader
 
     with open(far_throw_path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         assert reader.get_header().library.startswith("foxglove-sdk")
         summary = reader.get_summary()
-        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+        assert {c.compression for c in summary.chunk_indexes} == {"lz4"}
         schema_of = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
         assert schema_of == {"/joint_states": "dmmp.JointTrajectoryPoint", "/plan": "dmmp.PlanMessage",
                              "/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate"}
@@ -179,6 +179,23 @@ def test_a_format_1_json_log_still_reads_as_the_pandas():
     assert (log.robot, log.robot_fingerprint) == ("panda", "")
     assert log.joint_names == tuple(f"panda_joint{i}" for i in range(1, 8))
     assert "before robots were recorded" in log.robot_note
+
+
+def test_a_log_whose_compressed_chunk_is_damaged_is_refused_as_corrupt(far_throw_path, tmp_path):
+    """Bytes flipped inside a compressed chunk (at its start and in its middle) make a LogError
+    saying that a data chunk fails its check, not the compression library's own error."""
+    from mcap.reader import make_reader
+
+    with open(far_throw_path, "rb") as f:
+        chunk = make_reader(f, validate_crcs=True).get_summary().chunk_indexes[0]
+    blob = open(far_throw_path, "rb").read()
+    for where in (chunk.chunk_start_offset + 60, chunk.chunk_start_offset + chunk.chunk_length // 2):
+        damaged = bytearray(blob)
+        damaged[where:where + 16] = bytes(b ^ 0xFF for b in damaged[where:where + 16])
+        path = tmp_path / f"damaged_{where}.mcap"
+        path.write_bytes(bytes(damaged))
+        with pytest.raises(planlog.LogError, match="corrupt MCAP file: a data chunk fails its check"):
+            planlog.read_log(path)
 
 
 def test_a_corrupt_joint_state_message_is_refused_naming_the_problem(far_throw_path, tmp_path):
