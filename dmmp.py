@@ -495,8 +495,9 @@ class FactoredBasisCache:
                 # in float64 where asked, and at rest at the grid's ends (where they cancel to 0)
                 for a, b in ((0, 1), (L - 1, L), *float64_rows):
                     a, b = max(a, start), min(b, stop)
-                    for k in range(1, order + 1 if a < b else 1):
-                        ud[:, k - 1, a - start:b - start] = At @ self.features_t[:, k * L + a:k * L + b]
+                    if a < b:
+                        for k in range(1, order + 1):
+                            ud[:, k - 1, a - start:b - start] = At @ self.features_t[:, k * L + a:k * L + b]
                 u += [ud[:, k].T[None] for k in range(order)]
             elif (start, stop) == (0, L):  # every time of every order in one product
                 u = (At @ self.features_t[:, :(order + 1) * L]).reshape(-1, order + 1, L)
@@ -509,8 +510,8 @@ class FactoredBasisCache:
                                  f"{int(rows.min())}..{int(rows.max())}")
             k = torch.arange(order + 1, device=rows.device)[:, None]
             cols = (k * L + rows.reshape(1, -1)).reshape(-1)
-            F = self.features_t.index_select(1, cols).reshape(-1, order + 1, rows.numel()) if cols.numel() \
-                else self.features_t.new_zeros(self.features_t.shape[0], order + 1, 0)
+            C = self.features_t.shape[0]
+            F = self.features_t.index_select(1, cols).reshape(C, order + 1, rows.numel())
             u = list(torch.einsum("ckl,bcj->kblj", F, A))
         else:
             u = list(torch.einsum("klc,bcj->kblj", self.features[:order + 1, start:stop], A))

@@ -44,7 +44,7 @@ import torch
 
 import robot
 import throw_task as tt
-from planner_timeline import PlanTrajectories, Schedule
+from planner_timeline import PlanTrajectories, Schedule, owned_samples
 from planner_types import NoFeasiblePlan, PlannerConfig
 from planner_windows import Landings
 from transitions import CONTROL_RATE_HZ, check_deadline
@@ -294,26 +294,25 @@ class ThrowCheck:
         states = (st.q, st.dq, st.ddq, st.dddq)
         n_states = t.shape[0]
         exact_mask = torch.full((n_states,), not self.config.check_rows32, dtype=torch.bool)
-        # every state of a transition and the plan state it hands over to go through the float64 pass;
-        # ``owned``: the states a transition owns (``PlanTrajectories.sample_pieces``' rule: a piece's
-        # end sample belongs to the next piece); the handover state is the plan's own
-        transition = torch.zeros(n_states, dtype=torch.bool)
+        # every state a transition owns and the plan state it hands over to (decoded in float64:
+        # :meth:`_handovers`) go through the float64 pass
         owned = torch.zeros(n_states, dtype=torch.bool)
+        handover = torch.zeros(n_states, dtype=torch.bool)
+        for lo, _ in self._handovers(schedule):
+            handover |= (t - lo).abs() < 1e-9
         # a transition's samples that its own check evaluated through this very float64 report
         # (``transitions.transition_ok``; ``st`` holds its states there): taken as it found them
         kept, kept_parts = torch.zeros(n_states, dtype=torch.bool), []
-        last = len(schedule.pieces) - 1
         for j, pc in enumerate(schedule.pieces):
             if pc.kind != "plan":
-                transition |= (t >= pc.t0 - 1e-9) & (t <= pc.t1 + 1e-9)
-                mine = (t >= pc.t0 - 1e-9) & ((t <= pc.t1 + 1e-9) if j == last else (t < pc.t1 - 1e-9))
+                mine = owned_samples(schedule.pieces, j, t)
                 owned |= mine
                 own = torch.nonzero(mine).flatten()
                 rows = pc.transition.checked_samples(t[own] - pc.t0, None if k is None else k.report64)
                 if own.numel() and rows is not None:
                     kept[own] = True
                     kept_parts.append((own, rows, pc.transition.checked))
-        exact_mask = (exact_mask | transition) & ~kept
+        exact_mask = (exact_mask | owned | handover) & ~kept
         t0 = time.perf_counter()
         fast = torch.nonzero(~exact_mask & ~kept).flatten()
         if fast.numel() < 2:  # the compiled kernels take 2 or more states: all of them in float64
@@ -343,11 +342,7 @@ class ThrowCheck:
                 worst[fast], nominal[fast], speed[fast], torque[fast] = found
         t1 = time.perf_counter()
         idx = torch.nonzero(exact_mask).flatten()
-        # plan states; those a transition hands over to were decoded in float64 (:meth:`_handovers`)
-        handover = torch.zeros(n_states, dtype=torch.bool)
-        for lo, _ in self._handovers(schedule):
-            handover |= (t - lo).abs() < 1e-9
-        redo = torch.nonzero(exact_mask & ~owned & ~handover).flatten()
+        redo = torch.nonzero(exact_mask & ~owned & ~handover).flatten()  # plan states, not decoded so
         if self.config.check_rows32 and redo.numel():  # their derivatives, summed in float64
             exact = self.plans.sample_pieces(schedule.pieces, t[redo])
             for x, e in zip(states[1:], (exact.dq, exact.ddq, exact.dddq)):

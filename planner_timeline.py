@@ -118,6 +118,15 @@ def grid_hermite(pieces: list, grid: trajopt.States, t: np.ndarray,
                              tuple(x[b] for x in states))
 
 
+def owned_samples(pieces: list, k: int, t: torch.Tensor) -> torch.Tensor:
+    """``(L,)`` bool: which of the log times ``t: (L,)`` [s] piece ``k`` of ``pieces`` owns, from its
+    start to its end, the end excluded (a piece's end sample belongs to the next piece) but for
+    the last piece."""
+    eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
+    pc = pieces[k]
+    return (t >= pc.t0 - eps) & ((t <= pc.t1 + eps) if k == len(pieces) - 1 else (t < pc.t1 - eps))
+
+
 class PlanTrajectories:
     """The float64 trajectories of a model's plans, and of a schedule's pieces.
 
@@ -178,18 +187,13 @@ class PlanTrajectories:
         """The trajectory of ``pieces`` at ascending log times ``t: (L,) [s]``: each state (L, 7),
         float64, up to the derivative ``order`` (higher ones None). ``derivatives32``: the plan
         pieces' derivatives summed in float32, but in float64 at the grid's ends (plan time 0 and the
-        horizon) and within
-        each of ``float64_spans``, ``((lo, hi), ...)`` [s], log time (:meth:`trajectory`).
-        ``checked_by``: a compiled
-        report; a transition it checked gives the samples its check kept
-        (``transitions.RuckigTransition.checked``)."""
+        horizon) and within each of ``float64_spans``, ``((lo, hi), ...)`` [s], log time
+        (:meth:`trajectory`). ``checked_by``: a compiled report; a transition it checked gives the
+        samples its check kept (``transitions.RuckigTransition.checked``)."""
         t = t.to(torch.float64)
-        eps = 1e-9  # [s] piece ends are sums of floats: 0.889 + (5 - 1.919) is 3.9699999999999998
         parts = []
         for k, pc in enumerate(pieces):
-            last = k == len(pieces) - 1
-            m = (t >= pc.t0 - eps) & ((t <= pc.t1 + eps) if last else (t < pc.t1 - eps))
-            tk = t[m]
+            tk = t[owned_samples(pieces, k, t)]
             if tk.numel() == 0:
                 continue
             if pc.kind == "plan":

@@ -185,17 +185,15 @@ def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
 
 def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model: robot.ArmModel,
                     cfg: TransitionConfig = TransitionConfig(), deadline: float | None = None,
-                    kernel: Callable | None = None,
                     report: Callable | None = None) -> tuple[RuckigTransition | None, int]:
     """The first of Ruckig's transitions at ``cfg.scales`` x the rate limits that holds every row
     of ``limits`` of the arm ``model`` at 1 kHz: ``(RuckigTransition or None, how many were
     tried)``. A transition that breaks a limit outside Ruckig's model (torque, Cartesian speed,
     collision, floor, a position-based velocity envelope) is replaced by the next, slower one; one
     longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime` when the check would end past
-    ``deadline``. The check runs in float64, eager, or through ``kernel`` (the robot's compiled
-    float64 rows for ``limits``, e.g. the rows of ``kernels.Kernels.report64``; any number of states),
-    or ``report`` (``kernels.Kernels.report64`` itself: the transition returned keeps what it found,
-    :attr:`RuckigTransition.checked`)."""
+    ``deadline``. The check runs in float64, eager, or through ``report`` (the robot's compiled
+    float64 report for ``limits``, ``kernels.Kernels.report64``: the transition returned keeps what
+    it found, :attr:`RuckigTransition.checked`)."""
     if not isinstance(model, robot.ArmModel):
         raise TypeError(f"transition_into(start, end, limits, model, cfg, deadline): model must be a "
                         f"robot.ArmModel (the robot's description.model), got {type(model).__name__}")
@@ -207,17 +205,15 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
         states = tr.duration * CONTROL_RATE_HZ + 1
         if deadline is not None:
             check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
-        if transition_ok(tr, limits, model, kernel=kernel, report=report):
+        if transition_ok(tr, limits, model, report=report):
             return tr, k + 1
     return None, len(cfg.scales)
 
 
 def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmModel,
-                  compiled: bool = False, kernel: Callable | None = None,
-                  report: Callable | None = None) -> bool:
+                  compiled: bool = False, report: Callable | None = None) -> bool:
     """Every row of ``limits`` (``throw_task.row_layout``) <= 0 for the arm ``model`` at every 1 kHz
-    sample of the transition, both ends included. ``kernel``: the compiled float64 rows of these
-    very limits and model (states (7, N) each -> rows (K, N); ``throw_task.constraint_vector``).
+    sample of the transition, both ends included (eager, or through ``torch.compile``: ``compiled``).
 
     Every :data:`COARSE_EVERY`-th sample (and the last) first, then the others: a transition that
     breaks a row breaks it over tens of samples (a candidate's join tries a transition that fails
@@ -225,8 +221,9 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
     holds costs the same states, in two calls.
 
     ``report``: the compiled ``throw_task.state_report_rows`` of ``limits`` and the robot's nominal
-    limits (``kernels.Kernels.report64``), run instead of the rows; a transition that holds then
-    keeps its samples and what the report found at each (:attr:`RuckigTransition.checked`)."""
+    limits (``kernels.Kernels.report64``; states (7, N) each), run instead of the rows on two or more
+    states; a transition that holds then keeps its samples and what the report found at each
+    (:attr:`RuckigTransition.checked`)."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     coarse = np.zeros(n, dtype=bool)
     coarse[::COARSE_EVERY] = True
@@ -242,8 +239,7 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
             worst = out[0].amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
             found.append((k, st, worst, *out[1:]))
         else:
-            rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled,
-                                        kernel=kernel if k.size >= 2 else None)
+            rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled)
             worst = rows.reshape(-1, rows.shape[-1]).amax(1)
         if not bool(worst.amax() <= 0):  # a NaN row breaks
             return False
