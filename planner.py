@@ -15,8 +15,9 @@ The planner plans for the robot its model was trained for (``model.robot``, a
 built for another robot. What it does, in the paper's terms (DMMFP + TMO + RS), and where:
 
 - sampling and rejection (``planner_sampling.py``): n latents from the flow p(z | r, h), kept when
-  every constraint row holds at ``check_points`` times and the predicted landing is within the
-  success tolerance; an azimuth theta is served by turning joint 1;
+  every constraint row holds at ``check_points`` times and at the 1 kHz samples about its release
+  (``release_rows``) and the predicted landing is within the success tolerance; an azimuth theta is
+  served by turning joint 1;
 - :meth:`Planner.select` (what :meth:`Planner.plan` and the benchmarks both run): the candidates
   on target ranked by their estimated release window (``planner_windows.py``), widest first, then
   by predicted error; in that order each one's rows are checked and, where they hold, its
@@ -243,8 +244,8 @@ class Planner:
         t2 = time.perf_counter()
         reason = "" if chosen is not None else (
             f"none of {n} candidates passed rejection sampling ({s.miss()})" if not len(s) else
-            f"none of {n} candidates passed rejection sampling ({len(s)} on target, the "
-            f"{self.config.check_points}-point rows of each broken)" if not kept else
+            f"none of {n} candidates passed rejection sampling ({len(s)} on target, the rows of each "
+            f"broken at the {self.config.check_points} check points or about its release)" if not kept else
             f"{len(kept)} of {n} candidates passed the {self.config.check_points}-point check, "
             "none the 1 kHz one")
         idx = torch.tensor(kept, dtype=torch.long)

@@ -5,9 +5,11 @@ Part of the online planner (``planner.py`` is the one entry point). This is the 
 (Sec. IV-C, DMMFP + TMO + RS): the flow samples, the decoder decodes on ``check_points`` times
 (a cached basis), and a candidate is kept when its constraint rows (``throw_task.row_layout``
 of the robot's safety-margined limits: 46 for the Panda, 52 for the FR3) hold at every one of
-those times, its Cartesian-speed rows hold at its own release instant (where the TCP is fastest;
-``throw_task.release_cartesian_rows``), and the ball released at its eta lands within
-``success_tol``. An azimuth theta is
+those times and at the 1 kHz samples within ``release_rows`` of its release (where the arm is
+fastest and the check points fall 50 ms apart: the float64 1 kHz check found every break of the
+candidates that held at the check points there), its Cartesian-speed rows hold at its own release
+instant (where the TCP is fastest; ``throw_task.release_cartesian_rows``), and the ball released
+at its eta lands within ``success_tol``. An azimuth theta is
 served by turning joint 1 (the task is symmetric about the base axis).
 
 In two steps, so that a caller can check only what it needs: :meth:`RejectionSampler.screen`
@@ -149,15 +151,35 @@ class RejectionSampler:
                         nearest_error=float(err[crosses].min()) if bool(crosses.any()) else math.inf,
                         landed_over_cap=int((landed & ~ok_release).sum()))
 
+    def release_rows(self, eta: torch.Tensor) -> torch.Tensor | None:
+        """``(B, 2 k + 1)`` long: the dense grid's samples about each release ``eta: (B,)`` [s], centred
+        on the one nearest it, k = floor(``release_rows`` x ``dense_hz``), clamped into the grid; None
+        when ``PlannerConfig.release_rows`` is 0."""
+        k = int(math.floor(self.config.release_rows * self.dense_hz + 1e-9))
+        if k <= 0:
+            return None
+        centre = torch.round(eta.double() * self.dense_hz).long()
+        near = centre[:, None] + torch.arange(-k, k + 1, device=eta.device)
+        return near.clamp(0, self.t_dense.shape[0] - 1)
+
     def _worst(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
-        """The worst constraint row over the check grid ``(B,)`` (NaN where a row is NaN) of the
-        candidates ``rows`` of ``s``, decoded and evaluated as one batch, and their positions
-        ``(B, L, 7)`` [rad] (joint 1 not turned)."""
+        """The worst constraint row ``(B,)`` (NaN where a row is NaN) of the candidates ``rows`` of
+        ``s``, decoded and evaluated as one batch, over the check grid and the dense samples about
+        each one's release (:meth:`release_rows`), and their positions on the check grid ``(B, L, 7)``
+        [rad] (joint 1 not turned)."""
+        decoder = self.model.decoder
         with torch.no_grad():
-            d = self.cache.decode(self.model.decoder, s.z[rows], psi=s.psi[rows])
+            z, psi = s.z[rows], s.psi[rows]
+            d = self.cache.decode(decoder, z, psi=psi)
             if d.q.shape[0] == 0:  # nothing on target: no states to check
                 return torch.zeros(0, dtype=d.q.dtype, device=d.q.device), d.q
-            return self.rows(d, s.theta).amax((1, 2)), d.q
+            near = self.release_rows(s.eta[rows])
+            states = d
+            if near is not None:  # one evaluation of the rows over both sets of times
+                e = dmmp.decode_at_rows(self.dense_cache, decoder, z, near, order=3, eta=d.eta, psi=psi)
+                states = dmmp.Decoded(d.eta, *(torch.cat([a, b], 1) for a, b in
+                                               zip((d.q, d.dq, d.ddq, d.dddq), (e.q, e.dq, e.ddq, e.dddq))))
+            return self.rows(states, s.theta).amax((1, 2)), d.q
 
     def rows_hold(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether every constraint row holds at every check-grid time, for the candidates ``rows``

@@ -35,6 +35,10 @@ class PlannerConfig:
     """Everything the planner decides with, apart from the model."""
 
     check_points: int = 100  # times per candidate of the rejection check (the paper's 100)
+    release_rows: float = 0.01  # [s] the rejection check also holds each candidate's rows at the dense
+    # (1 kHz) samples within this of its release, where the arm is fastest and the 100 times fall
+    # far apart: there the float64 1 kHz check found every break of the candidates that had passed
+    # the 100 times (docs/NOTES.md section 26). 0: only the check_points times (the paper's rule)
     dense_hz: float = CONTROL_RATE_HZ  # rate of the dense check of a chosen candidate [Hz]
     success_tol: float = spec.SUCCESS_TOLERANCE  # [m] kept candidates land at most this far off
     temperature: float = 1.0  # of the flow's x0 ~ N(0, temperature^2 I); 1 = the paper's sampler
@@ -74,6 +78,8 @@ class PlannerConfig:
                              "(Euler steps of the latent ODE; 10 is the paper's ds = 0.1)")
         if self.budget_ms < 0:
             raise ValueError(f"PlannerConfig.budget_ms = {self.budget_ms}; accepted: >= 0")
+        if not 0.0 <= self.release_rows <= 0.5:
+            raise ValueError(f"PlannerConfig.release_rows = {self.release_rows}; accepted: [0, 0.5] s")
         if self.check_points < 2 or self.dense_hz < CONTROL_RATE_HZ:
             raise ValueError(f"PlannerConfig: check_points = {self.check_points} (>= 2) and dense_hz = "
                              f"{self.dense_hz} (>= {CONTROL_RATE_HZ:g}, the control rate)")

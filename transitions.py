@@ -11,8 +11,12 @@ envelope) are checked at 1 kHz against every constraint row of the limits passed
 (``TransitionConfig.scales``): first with less acceleration and jerk at the full velocity limit,
 which lowers the torque that breaks most transitions (joint 2's, in 68 of the 73 row breaks over
 200 Panda re-targets; the Cartesian speed in the other 5) and still reaches a plan's fast state at
-t*, then with all three lowered. Ruckig is given the robot's constant velocity maxima; where the
-robot's velocity limit also depends on the position, that check catches what they miss.
+t*, then with all three lowered. A lowered velocity or acceleration limit is raised, per joint, to
+what the transition's two ends themselves need: a plan's state at t* is often faster than the
+lowered limit, and Ruckig would otherwise find nothing (every slower try into 2 of the 200 Panda
+re-targets of ``bench/plan.py`` that kept their plan). Ruckig is given the robot's constant
+velocity maxima; where the robot's velocity limit also depends on the position, that check
+catches what they miss.
 
 Used by ``planner.py``; nothing here knows about the learned model. Time budgets: every step
 that may be long checks a ``time.perf_counter()`` deadline first and raises
@@ -153,6 +157,14 @@ class RuckigTransition:
         return trajopt.States(*(torch.from_numpy(np.ascontiguousarray(out[k]))[None] for k in range(4)))
 
 
+def _scaled(limit: tuple, scale: float, *ends: torch.Tensor) -> list[float]:
+    """Per joint: ``scale`` x ``limit`` [D], raised to what the boundary states ``ends`` (each (1, D))
+    reach there, with Ruckig's headroom, and never above ``limit`` less that headroom."""
+    need = torch.stack([e[0].abs() for e in ends]).amax(0).tolist()
+    top = 1.0 - RUCKIG_HEADROOM
+    return [min(top * x, max(scale * x, n * (1.0 + 1e-3))) for x, n in zip(limit, need)]
+
+
 def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
                       scale: float | tuple = 1.0) -> RuckigTransition | None:
     """The time-optimal transition from ``start`` to ``end`` (each (1, D)) under ``scale`` x the
@@ -169,8 +181,10 @@ def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
     v_scale, a_scale = (float(scale), float(scale)) if np.ndim(scale) == 0 else (float(x) for x in scale)
     # Ruckig meets its limits exactly; the check wants <= 0
     v_scale, a_scale = (x * (1.0 - RUCKIG_HEADROOM) for x in (v_scale, a_scale))
-    inp.max_velocity = [v_scale * v for v in limits.dq_max]
-    inp.max_acceleration = [a_scale * a for a in limits.ddq_max]
+    # a scaled limit never below what the two ends themselves need (a plan's state at t* is often
+    # faster than a scaled limit, and Ruckig would find nothing), nor above the limit
+    inp.max_velocity = _scaled(limits.dq_max, v_scale, start.dq, end.dq)
+    inp.max_acceleration = _scaled(limits.ddq_max, a_scale, start.ddq, end.ddq)
     inp.max_jerk = [a_scale * j for j in limits.dddq_max]
     inp.duration_discretization = DurationDiscretization.Discrete
     traj = Trajectory(dof)

@@ -3,10 +3,10 @@
 For every task it samples 100 latents, decodes them, and judges each throw on a dense grid
 (1,001 points over [0, T]) against the nominal limits: success (landing error < 4 cm, the
 ball coming down through the target height) and the per-category satisfaction of Table I.
-The RS row judges the samples that rejection sampling kept (100 check points, margined
-limits), and counts how many it kept. It also times a whole planning call (sample 100,
-decode, check, verify the chosen one densely) beside one batched-Adam optimisation of the
-same task, in the same process.
+The RS row judges the samples that rejection sampling kept (100 check points and the 1 kHz
+samples about each release, margined limits), and counts how many it kept. It also times a
+whole planning call (sample 100, decode, check, verify the chosen one densely) beside one
+batched-Adam optimisation of the same task, in the same process.
 
 Run:
     python bench/dmmp.py                                   # checkpoints/dmmp.pt (+ the pre-TMO one)

@@ -19,10 +19,11 @@ comes down through z = h within 4 cm of the target):
   linearly interpolated (as their users would). Time = sample 100 + decode.
 - DMMFP (before TMO), DMMFP + TMO: 100 samples per task, judged at 1,001 points with the
   decoder's exact derivatives. Time = sample 100 + decode on the 100-point check grid.
-- DMMFP + TMO + RS: the samples rejection sampling kept (``planner.Planner``; 100 check points,
-  margined limits), judged as above. # Traj = kept per task (mean). Time = ``Planner.plan``, the
-  user's call, timed from outside (sample, decode, check, the float64 1 kHz check of every
-  candidate tried); a task where it finds no feasible plan is counted as a failed task.
+- DMMFP + TMO + RS: the samples rejection sampling kept (``planner.Planner``; 100 check points and
+  the 1 kHz samples about each release, margined limits), judged as above. # Traj = kept per task
+  (mean). Time = ``Planner.plan``, the user's call, timed from outside (sample, decode, check, the
+  float64 1 kHz check of every candidate tried); a task where it finds no feasible plan is counted
+  as a failed task.
 
 Run:
     python bench/table1.py               # the full table + figures, ~35-45 min on 2 cores

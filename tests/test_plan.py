@@ -821,18 +821,30 @@ def test_a_lowered_acceleration_limit_in_the_panda_description_keeps_exactly_the
         planner, panda_model):
     """Joint 1's acceleration limit lowered from 15 to 10.8 rad/s^2: of the same samples, the planner
     keeps those it kept before whose joint 1 stays within the new margined limit at every check point
-    (a closed form on the decoded accelerations), and fewer of them."""
+    and at every 1 kHz sample within ``release_rows`` of the release (a closed form on the
+    accelerations, those about the release from the float64 decoder at those times), and fewer of them.
+    Some of the candidates the check points alone would keep break the limit about their release."""
     ddq_max = (10.8, *PANDA.limits.ddq_max[1:])
     slower = pl.Planner(_with_robot(panda_model, PANDA.with_limits(ddq_max=ddq_max)))
     assert slower.robot.fingerprint() != PANDA.fingerprint()
     tau = pl.target(1.6, 0.1)
     before = planner.candidates(tau, 100, torch.Generator().manual_seed(0))
     after = slower.candidates(tau, 100, torch.Generator().manual_seed(0))
+    cap = 0.97 * 10.8  # SafetyMargin: 3 % off every rate limit
     with torch.no_grad():
         ddq = planner.cache.decode(panda_model.decoder, before.z).ddq.double().numpy()  # (K, L, 7)
-    within = (np.abs(ddq[..., 0]) / (0.97 * 10.8)).max(1) <= 1.0  # SafetyMargin: 3 % off every rate limit
-    assert 0 < len(after) < len(before)
-    torch.testing.assert_close(after.z, before.z[torch.from_numpy(within)], rtol=0, atol=0)
+    on_grid = (np.abs(ddq[..., 0]) / cap).max(1) <= 1.0
+    k = round(1e3 * planner.config.release_rows)
+    about_release = []
+    for i in range(len(before)):
+        ms = round(1e3 * float(before.eta[i])) + np.arange(-k, k + 1)
+        d = planner.trajectory(before.z[i:i + 1], torch.from_numpy(ms / 1e3), 0.0, order=2)
+        worst = float(d.ddq[0, :, 0].abs().max()) / cap
+        assert abs(worst - 1.0) > 1e-4  # no candidate so near the limit that float32 rounding decides
+        about_release.append(worst <= 1.0)
+    about_release = np.array(about_release)
+    assert 0 < len(after) < len(before) and (on_grid & ~about_release).any()
+    torch.testing.assert_close(after.z, before.z[torch.from_numpy(on_grid & about_release)], rtol=0, atol=0)
     throw = slower.plan(tau, seed=0)
     assert np.abs(throw.ddq[:, 0]).max() <= 0.97 * 10.8 and throw.robot is slower.robot
     assert throw.summary()["robot_fingerprint"] == slower.robot.fingerprint()

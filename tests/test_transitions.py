@@ -170,3 +170,30 @@ def test_an_fr3_transition_is_checked_against_its_position_based_velocity_envelo
     rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, lim, fr3.model)[0]
     pvl = rows[:, tt.row_layout(lim).slice("PVL")]
     assert float(pvl.max()) > 0 and float(rows[:, tt.row_layout(lim).slice("JVL")].max()) <= 1e-9
+
+
+def test_a_slower_transition_into_a_fast_state_keeps_what_its_ends_need_and_no_more():
+    """A plan's state at its switch is often faster than a scaled limit: at half the velocity and
+    acceleration limits Ruckig alone would find no way to reach it. The scaled limits are raised, per
+    joint, to what the two ends need: the transition reaches the state, and at every 1 kHz sample each
+    joint stays within max(scale x limit, its ends' own) and within the limit."""
+    data = _dataset()
+    i = 5
+    eta = float(data.eta[i])
+    start = _dataset_states(0, 1.0)
+    end = _dataset_states(i, eta - 0.06)  # winding up into the release
+    lim, scale = LIMITS, 0.5
+    v, a = (torch.tensor(x, dtype=torch.float64) for x in (lim.dq_max, lim.ddq_max))
+    assert bool((end.dq[0].abs() > scale * v).any()) and bool((end.ddq[0].abs() > scale * a).any())
+    tr = transitions.ruckig_transition(start, end, lim, (scale, scale))
+    assert tr is not None
+    ends = tr.states(np.array([0.0, tr.duration]))
+    for got, want in ((ends.q, end.q), (ends.dq, end.dq), (ends.ddq, end.ddq)):
+        assert float((got[0, 1] - want[0]).abs().max()) < 1e-9
+    st = tr.states(np.arange(int(round(tr.duration * 1000)) + 1) / 1000.0)
+    for x, limit, s, b in ((st.dq, v, scale, (start.dq, end.dq)), (st.ddq, a, scale, (start.ddq, end.ddq))):
+        allowed = torch.maximum(s * limit, torch.maximum(b[0][0].abs(), b[1][0].abs()) * (1 + 1e-3))
+        assert bool((x[0].abs() <= torch.minimum(allowed, limit) * (1 + 1e-9)).all())
+    # and it is slower than the full-limit transition where the ends leave room
+    full = transitions.ruckig_transition(start, end, lim, 1.0)
+    assert full is not None and tr.duration > full.duration
