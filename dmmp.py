@@ -373,11 +373,13 @@ class BasisCache:
             self.matrices = [m.T for m in self.by_row]
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
-               rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None) -> Decoded:
+               rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None,
+               eta: torch.Tensor | None = None) -> Decoded:
         """``z: (B, m)`` -> trajectories on the cached grid, derivatives up to ``order``.
 
         ``rows`` (a step-1 slice, or an index tensor, into the grid) decodes only those times.
-        ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it.
+        ``psi: (B, N_b)``: ``decoder.psi(z)`` when the caller already has it; ``eta: (B,)`` likewise
+        ``decoder.release_time(z)``, passed through as the result's eta.
         """
         psi = decoder.psi(z) if psi is None else psi  # (B, N_b)
         B, D = z.shape[0], decoder.dof
@@ -393,7 +395,8 @@ class BasisCache:
         else:
             u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, D).index_select(1, rows))
                  for M in self.matrices[:order + 1]]
-        return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
+        eta = decoder.release_time(z) if eta is None else eta
+        return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
 
 
 class FactoredBasisCache:
@@ -462,10 +465,12 @@ class FactoredBasisCache:
 
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
                rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None,
-               derivatives32: bool = False, float64_rows: tuple = ()) -> Decoded:
+               derivatives32: bool = False, float64_rows: tuple = (),
+               eta: torch.Tensor | None = None) -> Decoded:
         """As :meth:`BasisCache.decode`: ``z: (B, m)`` -> trajectories on the grid (or its ``rows``:
-        a step-1 slice or an index tensor), derivatives up to ``order``. For one latent and a slice,
-        each result is a time-last view ``(1, L, D)`` with strides ``(., 1, L)``, not contiguous.
+        a step-1 slice or an index tensor), derivatives up to ``order``; ``psi`` and ``eta`` as there.
+        For one latent and a slice, each result is a time-last view ``(1, L, D)`` with strides
+        ``(., 1, L)``, not contiguous.
         ``derivatives32`` (one latent, over a slice or the whole grid; elsewhere ignored): the
         derivatives' sums in float32, the positions' in float64 (the class docstring says how far
         they differ), except at the grid's first and last times and in ``float64_rows``, ``((a, b),
@@ -515,7 +520,8 @@ class FactoredBasisCache:
             u = list(torch.einsum("ckl,bcj->kblj", F, A))
         else:
             u = list(torch.einsum("klc,bcj->kblj", self.features[:order + 1, start:stop], A))
-        return Decoded(decoder.release_time(z), *_squash(u, decoder.q_mid, decoder.q_half))
+        eta = decoder.release_time(z) if eta is None else eta
+        return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
 
 
 def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: torch.Tensor,

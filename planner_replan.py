@@ -159,7 +159,7 @@ class Replanner:
             # no dense check of the candidate here: the caller's float64 1 kHz check of the joined
             # schedule covers [t*, T] (1.5 % of kept Panda candidates fail it; they cost a transition)
             release = float(cands.eta[i])
-            end = self.plans.plan_state(z, t_star, cands.theta)
+            end = self.plans.plan_state(z, t_star, cands.theta, eta=cands.eta[i:i + 1])
             at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
             if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
                 whole = Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)

@@ -170,7 +170,7 @@ class RejectionSampler:
         decoder = self.model.decoder
         with torch.no_grad():
             z, psi = s.z[rows], s.psi[rows]
-            d = self.cache.decode(decoder, z, psi=psi)
+            d = self.cache.decode(decoder, z, psi=psi, eta=s.eta[rows])
             if d.q.shape[0] == 0:  # nothing on target: no states to check
                 return torch.zeros(0, dtype=d.q.dtype, device=d.q.device), d.q
             near = self.release_rows(s.eta[rows])
@@ -228,7 +228,7 @@ class RejectionSampler:
         """``s`` with the positions ``q: (S, L, 7)`` [rad] of its candidates on the check grid, joint 1
         turned by theta (one product, no derivatives; no constraint row evaluated)."""
         with torch.no_grad():
-            q = self.cache.decode(self.model.decoder, s.z, order=0, psi=s.psi).q
+            q = self.cache.decode(self.model.decoder, s.z, order=0, psi=s.psi, eta=s.eta).q
         return dataclasses.replace(s, q=tt.rotate_joint1(q, s.theta) if s.theta else q)
 
     def candidates(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,

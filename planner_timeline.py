@@ -148,7 +148,8 @@ class PlanTrajectories:
         self.cache64 = dmmp.FactoredBasisCache(self.decoder64, t64)
 
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3,
-                   derivatives32: bool = False, float64_spans: tuple = ()) -> dmmp.Decoded:
+                   derivatives32: bool = False, float64_spans: tuple = (),
+                   eta: torch.Tensor | None = None) -> dmmp.Decoded:
         """The throw of ``z: (1, m)`` at plan times ``t: (L,) [s]``, joint 1 turned by ``theta``, in
         float64 (the decoder's float64 copy): q, dq, ddq, dddq (1, L, 7) up to ``order`` (higher
         ones None), eta (1,).
@@ -156,7 +157,8 @@ class PlanTrajectories:
         Times on the 1 kHz grid are read from the float64 basis cache; others are evaluated.
         ``derivatives32``: consecutive times on the grid sum their derivatives in float32
         (``dmmp.FactoredBasisCache``; the positions stay float64), except at the grid's ends and at
-        the times within each of ``float64_spans``, ``((lo, hi), ...)`` [s], plan time.
+        the times within each of ``float64_spans``, ``((lo, hi), ...)`` [s], plan time. ``eta: (1,)``
+        [s]: the plan's release time when the caller knows it (else decoded), passed through.
         """
         t = t.to(dtype=torch.float64, device=self.device)
         z = z.to(torch.float64)
@@ -171,14 +173,17 @@ class PlanTrajectories:
                 exact = tuple((math.ceil(lo * self.rate - 1e-6), math.floor(hi * self.rate + 1e-6) + 1)
                               for lo, hi in float64_spans)
                 d = self.cache64.decode(self.decoder64, z, order=order, rows=rows,
-                                        derivatives32=derivatives32, float64_rows=exact)
+                                        derivatives32=derivatives32, float64_rows=exact,
+                                        eta=None if eta is None else eta.to(torch.float64).reshape(1))
             else:
                 d = self.decoder64(z, t, order=order)
         return dmmp.Decoded(d.eta, tt.rotate_joint1(d.q, theta) if theta else d.q, d.dq, d.ddq, d.dddq)
 
-    def plan_state(self, z: torch.Tensor, t: float, theta: float) -> Boundary:
-        """(q, dq, ddq) of plan ``z: (1, m)`` at plan time ``t`` [s], joint 1 turned by theta: each (1, 7)."""
-        d = self.trajectory(z, torch.tensor([t], dtype=torch.float64), theta)
+    def plan_state(self, z: torch.Tensor, t: float, theta: float,
+                   eta: torch.Tensor | None = None) -> Boundary:
+        """(q, dq, ddq) of plan ``z: (1, m)`` at plan time ``t`` [s], joint 1 turned by theta: each (1, 7).
+        ``eta``: its release time when known (not needed here, so not decoded)."""
+        d = self.trajectory(z, torch.tensor([t], dtype=torch.float64), theta, eta=eta)
         return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
 
     def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3, derivatives32: bool = False,

@@ -375,6 +375,15 @@ def test_bad_joint_input_raises_a_clear_value_error():
     q[1, 3] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         robot.forward_kinematics(q, MODEL)
+    for bad in ([math.inf], [-math.inf], [math.inf, -math.inf], [math.nan, 1.0]):  # one entry or two
+        for dtype in (torch.float32, torch.float64):
+            x = torch.zeros(3, 7, dtype=dtype)
+            x.view(-1)[[4, 11][:len(bad)]] = torch.tensor(bad, dtype=dtype)
+            with pytest.raises(ValueError, match="NaN or infinite"):
+                robot.check_joints(x, "q")
+    # finite entries whose sum overflows are finite: accepted
+    big = torch.full((2, 7), 3e38, dtype=torch.float32)
+    assert math.isinf(float(big.sum())) and robot.check_joints(big, "q") is big
     with pytest.raises(ValueError, match="dq must match q"):
         robot.inverse_dynamics(torch.zeros(2, 7), torch.zeros(3, 7), torch.zeros(2, 7), MODEL)
     with pytest.raises(ValueError, match="float"):
