@@ -171,7 +171,7 @@ def check_joints(x: torch.Tensor, name: str = "q", dof: int = 7) -> torch.Tensor
         raise ValueError(f"{name} must be a float32 or float64 tensor, got {x.dtype}")
     # A NaN or an infinity makes the sum non-finite, so a finite sum needs no second look (a sum that
     # overflows gets one): the same verdict as isfinite(x).all(), 3-12x faster on the planner's tensors
-    if not math.isfinite(float(x.sum())) and not bool(torch.isfinite(x).all()):
+    if not math.isfinite(float(x.detach().sum())) and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or infinite values")
     return x
 

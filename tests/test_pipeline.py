@@ -70,11 +70,13 @@ def test_a_stage_file_holding_another_stages_model_is_refused(quick_run, tmp_pat
     assert not (tmp_path / "x.pt").exists()
 
 
-def _independent_keep(model, z: torch.Tensor, t: torch.Tensor, tau: torch.Tensor, tol: float) -> torch.Tensor:
+def _independent_keep(model, z: torch.Tensor, t: torch.Tensor, tau: torch.Tensor, tol: float,
+                      release_rows: float) -> torch.Tensor:
     """Whether each latent of ``z: (n, m)`` passes rejection sampling, recomputed apart from the planner:
-    the network itself (not the planner's basis caches) on the check grid ``t``, joint 1 turned by the
-    target's azimuth, every margined row of the model's robot; its release state from the network at
-    eta, FK and the Jacobian, and the ball's descent through h written out (SPEC section 8). (n,) bool."""
+    the network itself (not the planner's basis caches) on the check grid ``t`` and at the 1 kHz samples
+    within ``release_rows`` [s] of the one nearest its release, joint 1 turned by the target's azimuth,
+    every margined row of the model's robot; its release state from the network at eta, FK and the
+    Jacobian, and the ball's descent through h written out (SPEC section 8). (n,) bool."""
     import math
 
     import numpy as np
@@ -87,6 +89,11 @@ def _independent_keep(model, z: torch.Tensor, t: torch.Tensor, tau: torch.Tensor
         d = model.decoder(z, t)
         rows = tt.constraint_vector(tt.rotate_joint1(d.q, theta), d.dq, d.ddq, d.dddq, lim, arm)
         rows_ok = rows.amax((1, 2)) <= 0
+        k = round(1e3 * release_rows)
+        ms = torch.round(1e3 * d.eta.double())[:, None] + torch.arange(-k, k + 1)
+        near = model.decoder.at_times(z, (ms.clamp(0, 1e3 * model.cfg.horizon) / 1e3).to(z.dtype))
+        rows = tt.constraint_vector(tt.rotate_joint1(near.q, theta), near.dq, near.ddq, near.dddq, lim, arm)
+        rows_ok &= rows.amax((1, 2)) <= 0
         rel = model.decoder.at_times(z, d.eta[:, None], order=1)
     q_eta = tt.rotate_joint1(rel.q[:, 0].double(), theta)
     p = robot.forward_kinematics(q_eta, arm).frame("tcp")[1].numpy()
@@ -104,9 +111,9 @@ def _independent_keep(model, z: torch.Tensor, t: torch.Tensor, tau: torch.Tensor
 @pytest.mark.slow
 def test_the_planner_keeps_exactly_the_candidates_an_independent_check_keeps(quick_run):
     """True of every outcome, whatever a model's quality: of the 100 latents sampled for each target,
-    the planner keeps exactly those that hold every margined row on its check grid and land within
-    the tolerance (:func:`_independent_keep`), in sampling order; so it never keeps one that breaks a
-    limit or misses. The quick model rarely keeps any; the shipped one keeps most."""
+    the planner keeps exactly those that hold every margined row on its check grid and about their
+    release, and land within the tolerance (:func:`_independent_keep`), in sampling order; so it
+    never keeps one that breaks a limit or misses. The quick model rarely keeps any; the shipped one keeps most."""
     from planner import Planner
 
     _, ck = quick_run
@@ -120,7 +127,8 @@ def test_the_planner_keeps_exactly_the_candidates_an_independent_check_keeps(qui
             z = planner.sample(tau, 100, torch.Generator().manual_seed(0))
             kept = planner.candidates(tau, 100, torch.Generator().manual_seed(0))
             assert kept.n_sampled == 100
-            want = _independent_keep(model, z, planner.t, tau, planner.config.success_tol)
+            want = _independent_keep(model, z, planner.t, tau, planner.config.success_tol,
+                                     planner.config.release_rows)
             assert torch.equal(kept.z, z[want]), (name, len(kept), int(want.sum()))
             kept_by[name] += len(kept)
     assert kept_by["shipped"] > 150  # the comparison was about real candidates too
