@@ -211,16 +211,22 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
     if not isinstance(model, robot.ArmModel):
         raise TypeError(f"transition_into(start, end, limits, model, cfg, deadline): model must be a "
                         f"robot.ArmModel (the robot's description.model), got {type(model).__name__}")
+    broke = set()  # the durations [1 kHz samples] of the tries that broke a row
     for k, scale in enumerate(cfg.scales):
         check_deadline(deadline, "a transition")
         tr = ruckig_transition(start, end, limits, scale)
         if tr is None or tr.duration > cfg.max_duration:
             continue
-        states = tr.duration * CONTROL_RATE_HZ + 1
+        samples = int(round(tr.duration * CONTROL_RATE_HZ))
+        # as long as a try that broke a row: the ends' needs set the pace, not the scale, and this is
+        # the same motion but for its jerk ramps (36 tries of 1.5 ms into an FR3 wrist at 4.4 rad/s)
+        if samples in broke:
+            continue
         if deadline is not None:
-            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
+            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * (samples + 1), "checking a transition")
         if transition_ok(tr, limits, model, report=report):
             return tr, k + 1
+        broke.add(samples)
     return None, len(cfg.scales)
 
 

@@ -113,7 +113,8 @@ def test_the_planner_keeps_exactly_the_candidates_an_independent_check_keeps(qui
     """True of every outcome, whatever a model's quality: of the 100 latents sampled for each target,
     the planner keeps exactly those that hold every margined row on its check grid and about their
     release, and land within the tolerance (:func:`_independent_keep`), in sampling order; so it
-    never keeps one that breaks a limit or misses. The quick model rarely keeps any; the shipped one keeps most."""
+    never keeps one that breaks a limit or misses. The quick model rarely keeps any; the shipped one
+    keeps most."""
     from planner import Planner
 
     _, ck = quick_run

@@ -197,3 +197,35 @@ def test_a_slower_transition_into_a_fast_state_keeps_what_its_ends_need_and_no_m
     # and it is slower than the full-limit transition where the ends leave room
     full = transitions.ruckig_transition(start, end, lim, 1.0)
     assert full is not None and tr.duration > full.duration
+
+
+def test_a_slower_try_as_long_as_one_that_broke_a_row_is_not_checked_again(monkeypatch):
+    """Where the velocity does not set the pace, the (1, 0.7) and (0.7, 0.7) scales give transitions
+    of the same duration: the same motion. With every transition breaking a row (a torque limit no
+    motion holds), each duration is checked once: as many checks as distinct durations, fewer than
+    the scales, and no transition found. Two FR3 throws of its dataset, one winding up."""
+    data = trajopt.ThrowDataset.load(os.path.join(ROOT, "data", "throws_fr3.pt"))
+    lim = tt.solver_limits(robots.FR3)
+
+    def state(i: int, t: float) -> transitions.Boundary:
+        params = trajopt.CurveParams(*(x[i:i + 1].double() for x in (data.q0, data.qT, data.w, data.eta)))
+        st = trajopt.evaluate(params, torch.tensor([t], dtype=torch.float64), data.curve)
+        return transitions.Boundary(st.q[:, 0], st.dq[:, 0], st.ddq[:, 0])
+
+    start, end = state(0, 1.0), state(25, float(data.eta[25]) - 0.06)
+    cfg = transitions.TransitionConfig(max_duration=10.0)
+    tries = [transitions.ruckig_transition(start, end, lim, s) for s in cfg.scales]
+    distinct = len({round(tr.duration * 1000) for tr in tries if tr is not None})
+    assert distinct < sum(tr is not None for tr in tries)
+    tight = dataclasses.replace(lim, torque_max=tuple(0.01 * x for x in lim.torque_max))
+    checked = []
+    ok = transitions.transition_ok
+
+    def counted(tr, *a, **kw):
+        checked.append(round(tr.duration * 1000))
+        return ok(tr, *a, **kw)
+
+    monkeypatch.setattr(transitions, "transition_ok", counted)
+    tr, tried = transitions.transition_into(start, end, tight, robots.FR3.model, cfg)
+    assert tr is None and tried == len(cfg.scales)
+    assert len(checked) == distinct == len(set(checked))
