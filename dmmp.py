@@ -398,6 +398,23 @@ class BasisCache:
         eta = decoder.release_time(z) if eta is None else eta
         return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
 
+    def decode_joined(self, other: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: slice,
+                      order: int = 3, psi: torch.Tensor | None = None,
+                      eta: torch.Tensor | None = None) -> Decoded:
+        """One latent ``z: (1, m)`` on this grid followed by ``other``'s grid ``rows`` (a step-1 slice):
+        ``(1, L + n, D)`` each, one product per order over both (``psi``, ``eta`` as :meth:`decode`)."""
+        psi = decoder.psi(z) if psi is None else psi
+        start, stop, step = rows.indices(other.t.shape[0])
+        if step != 1 or z.shape[0] != 1:
+            raise ValueError("BasisCache.decode_joined: one latent and a step-1 slice")
+        D, n = decoder.dof, self.t.shape[0] + max(0, stop - start)
+        # two products per order and their small results joined (joining the basis matrices would copy
+        # them, transposed, at every call)
+        u = [torch.cat([psi @ M, psi @ O[:, D * start:D * stop]], 1).reshape(1, n, D)
+             for M, O in zip(self.matrices[:order + 1], other.matrices[:order + 1])]
+        eta = decoder.release_time(z) if eta is None else eta
+        return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
+
 
 class FactoredBasisCache:
     """The time basis on a fixed grid, held as the basis network's last hidden layer: decoding one

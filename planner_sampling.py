@@ -152,34 +152,49 @@ class RejectionSampler:
                         landed_over_cap=int((landed & ~ok_release).sum()))
 
     def release_rows(self, eta: torch.Tensor) -> torch.Tensor | None:
-        """``(B, 2 k + 1)`` long: the dense grid's samples about each release ``eta: (B,)`` [s], centred
-        on the one nearest it, k = floor(``release_rows`` x ``dense_hz``), clamped into the grid; None
-        when ``PlannerConfig.release_rows`` is 0."""
+        """``(B, 2 k + 1)`` long: the dense grid's consecutive samples about each release ``eta: (B,)``
+        [s], centred on the one nearest it (shifted inside the grid at its ends), k =
+        floor(``release_rows`` x ``dense_hz``); None when ``PlannerConfig.release_rows`` is 0."""
         k = int(math.floor(self.config.release_rows * self.dense_hz + 1e-9))
         if k <= 0:
             return None
-        centre = torch.round(eta.double() * self.dense_hz).long()
-        near = centre[:, None] + torch.arange(-k, k + 1, device=eta.device)
-        return near.clamp(0, self.t_dense.shape[0] - 1)
+        start = torch.round(eta.double() * self.dense_hz).long() - k
+        start = start.clamp(0, self.t_dense.shape[0] - (2 * k + 1))
+        return start[:, None] + torch.arange(2 * k + 1, device=eta.device)
 
-    def _worst(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
+    def _checked_states(self, z: torch.Tensor, psi: torch.Tensor, eta: torch.Tensor,
+                        about_release: bool = True) -> tuple:
+        """The states ``(B, L + 2 k + 1, 7)`` the rows of ``z`` are checked at: the check grid, then
+        :meth:`release_rows` of each release ``eta`` (B,) [s] (``about_release``); and the positions
+        on the check grid ``(B, L, 7)``. One latent (the planner's lazy check): both in one product
+        per order."""
+        decoder, L = self.model.decoder, self.t.shape[0]
+        k = int(math.floor(self.config.release_rows * self.dense_hz + 1e-9)) if about_release else 0
+        if z.shape[0] == 1 and k > 0:
+            a = min(max(round(float(eta[0]) * self.dense_hz) - k, 0), self.t_dense.shape[0] - (2 * k + 1))
+            d = self.cache.decode_joined(self.dense_cache, decoder, z, slice(a, a + 2 * k + 1), psi=psi,
+                                         eta=eta)
+            return d, d.q[:, :L]
+        d = self.cache.decode(decoder, z, psi=psi, eta=eta)
+        near = self.release_rows(eta) if k > 0 else None
+        if near is None or d.q.shape[0] == 0:
+            return d, d.q
+        e = dmmp.decode_at_rows(self.dense_cache, decoder, z, near, order=3, eta=eta, psi=psi)
+        both = dmmp.Decoded(d.eta, *(torch.cat([a, b], 1) for a, b in
+                                     zip((d.q, d.dq, d.ddq, d.dddq), (e.q, e.dq, e.ddq, e.dddq))))
+        return both, d.q
+
+    def _worst(self, s: Screened, rows: torch.Tensor | slice,
+               about_release: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """The worst constraint row ``(B,)`` (NaN where a row is NaN) of the candidates ``rows`` of
-        ``s``, decoded and evaluated as one batch, over the check grid and the dense samples about
-        each one's release (:meth:`release_rows`), and their positions on the check grid ``(B, L, 7)``
-        [rad] (joint 1 not turned)."""
-        decoder = self.model.decoder
+        ``s``, decoded and evaluated as one batch, over the check grid and (``about_release``) the
+        dense samples about each one's release (:meth:`release_rows`), and their positions on the
+        check grid ``(B, L, 7)`` [rad] (joint 1 not turned)."""
         with torch.no_grad():
-            z, psi = s.z[rows], s.psi[rows]
-            d = self.cache.decode(decoder, z, psi=psi, eta=s.eta[rows])
-            if d.q.shape[0] == 0:  # nothing on target: no states to check
-                return torch.zeros(0, dtype=d.q.dtype, device=d.q.device), d.q
-            near = self.release_rows(s.eta[rows])
-            states = d
-            if near is not None:  # one evaluation of the rows over both sets of times
-                e = dmmp.decode_at_rows(self.dense_cache, decoder, z, near, order=3, eta=d.eta, psi=psi)
-                states = dmmp.Decoded(d.eta, *(torch.cat([a, b], 1) for a, b in
-                                               zip((d.q, d.dq, d.ddq, d.dddq), (e.q, e.dq, e.ddq, e.dddq))))
-            return self.rows(states, s.theta).amax((1, 2)), d.q
+            states, q = self._checked_states(s.z[rows], s.psi[rows], s.eta[rows], about_release)
+            if q.shape[0] == 0:  # nothing on target: no states to check
+                return torch.zeros(0, dtype=q.dtype, device=q.device), q
+            return self.rows(states, s.theta).amax((1, 2)), q  # one evaluation over every time
 
     def rows_hold(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether every constraint row holds at every check-grid time, for the candidates ``rows``
@@ -191,8 +206,9 @@ class RejectionSampler:
     def broken(self, s: Screened, rows: torch.Tensor) -> torch.Tensor:
         """(B,) bool: whether the candidates ``rows`` (an index tensor) of ``s``, decoded and checked
         on the check grid as one batch, break a row by more than :data:`BROKEN_GUARD`. For passing
-        candidates over, never for keeping one (:meth:`holds` decides that, each alone)."""
-        return ~(self._worst(s, rows)[0] <= BROKEN_GUARD)  # a NaN is broken
+        candidates over, never for keeping one (:meth:`holds` decides that, each alone, about its
+        release too: so a batch need not look there)."""
+        return ~(self._worst(s, rows, about_release=False)[0] <= BROKEN_GUARD)  # a NaN is broken
 
     def in_order(self, s: Screened, order: list, deadline: float | None = None):
         """``(i, holds)`` for each candidate ``i`` of ``order`` (rows of ``s``), in that order, lazily:

@@ -278,6 +278,28 @@ def test_cached_basis_decodes_a_slice_or_chosen_rows_like_the_whole_grid(model):
         torch.testing.assert_close(getattr(some, name), getattr(whole, name)[:, rows])
 
 
+def test_a_grid_joined_with_another_caches_rows_decodes_as_the_network_at_both_sets_of_times(model):
+    """``BasisCache.decode_joined``: one latent on a coarse grid followed by a fine grid's rows 200..220
+    (the rejection check's grid and the 1 kHz samples about a release), against the network at those
+    very times; and against the two caches decoded apart, to rounding."""
+    coarse = dmmp.BasisCache(model.decoder, torch.linspace(0, 5, 101, dtype=torch.float64))
+    fine = dmmp.BasisCache(model.decoder, torch.linspace(0, 5, 5001, dtype=torch.float64))
+    z = torch.randn(1, TINY.latent_dim, dtype=torch.float64)
+    with torch.no_grad():
+        joined = coarse.decode_joined(fine, model.decoder, z, slice(200, 221))
+        apart = (coarse.decode(model.decoder, z), fine.decode(model.decoder, z, rows=slice(200, 221)))
+        t = torch.cat([coarse.t, fine.t[200:221]])
+        direct = model.decoder(z, t)
+    assert joined.q.shape == (1, 122, model.decoder.dof)
+    for name in ("q", "dq", "ddq", "dddq"):
+        got = getattr(joined, name)
+        both = torch.cat([getattr(x, name) for x in apart], 1)
+        torch.testing.assert_close(got, both, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(got, getattr(direct, name), rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="one latent"):
+        coarse.decode_joined(fine, model.decoder, torch.cat([z, z]), slice(0, 3))
+
+
 def _quintic_hermite(s, h, f0, df0, d2f0, f1, df1, d2f1):
     """The quintic Hermite interpolant at ``s`` in [0, 1] of a step ``h``, written out term by term:
     the reference that ``dmmp.hermite_pair``'s weights are checked against."""
