@@ -865,11 +865,16 @@ def test_a_lowered_cartesian_limit_in_the_panda_description_leaves_no_feasible_p
 
 def test_rejection_drops_exactly_the_candidates_over_the_cartesian_cap_at_their_own_release(panda_model,
                                                                                           monkeypatch):
-    """The TCP is fastest near the release, between the check grid's points: a candidate is kept only
-    if the speed at its own eta holds too. With the wrist cap lowered to 3.2 m/s, the candidates the
-    grid alone keeps, less those kept, are exactly those whose wrist speed at eta (the float64
-    trajectory, FK differenced along dq) is over the margined cap."""
-    capped = pl.Planner(_with_robot(panda_model, PANDA.with_limits(v_max=3.2)))
+    """The TCP is fastest near the release, between the check grid's points and between the 1 kHz
+    samples about the release: a candidate is kept only if the speed at its own eta holds too. With
+    the wrist cap lowered to 3.2 m/s and only the check grid's times (``release_rows`` 0, so that the
+    release instant alone is what differs), the candidates the grid alone keeps, less those kept, are
+    exactly those whose wrist speed at eta (the float64 trajectory, FK differenced along dq) is over
+    the margined cap. With the samples about the release too, the planner keeps a subset of those."""
+    capped = pl.Planner(_with_robot(panda_model, PANDA.with_limits(v_max=3.2)),
+                        pl.PlannerConfig(release_rows=0.0))
+    default = pl.Planner(capped.model)
+    kept_default = default.candidates(pl.target(1.9, 0.2), 100, torch.Generator().manual_seed(0))
     tau = pl.target(1.9, 0.2)
     kept = capped.candidates(tau, 100, torch.Generator().manual_seed(0))
     screen = tt.release_screen  # its landing kept, its Cartesian rows at the release all held
@@ -891,6 +896,8 @@ def test_rejection_drops_exactly_the_candidates_over_the_cartesian_cap_at_their_
     over = torch.tensor(over)
     assert over.any() and not over.all()
     torch.testing.assert_close(kept.z, grid_only.z[~over], rtol=0, atol=0)
+    assert 0 < len(kept_default) <= len(kept)
+    assert all(any(torch.equal(a, b) for b in kept.z) for a in kept_default.z)
 
 
 def _fake_kernels(name: str, fingerprint: str) -> kernels.Kernels:
