@@ -53,6 +53,10 @@ from transitions import check_deadline
 SCREEN_AFTER = 2
 SCREEN_CHUNK = 8
 SCREEN_CHUNK_MAX = 32  # the largest batch (about 4.5 ms), so that one screen stays short
+# A candidate whose positions on the check grid (already decoded for the nearest rule) leave the
+# margined joint range by more than this [rad] is passed over: its position rows break (the rows'
+# decode of the same positions differs by float32 rounding, about 1e-7 rad)
+POSITION_GUARD = 1e-4
 # A candidate whose rows, decoded and evaluated in a batch, break by more than this (normalised) is
 # passed over: alone, its rows differ from the batch's by float32 rounding (3e-7 at most, measured on
 # 270 Panda candidates), so they break.
@@ -212,13 +216,14 @@ class RejectionSampler:
 
     def in_order(self, s: Screened, order: list, deadline: float | None = None):
         """``(i, holds)`` for each candidate ``i`` of ``order`` (rows of ``s``), in that order, lazily:
-        :meth:`holds` of each alone, until :data:`SCREEN_AFTER` have failed; from then on the next
+        those whose decoded positions leave the joint range (:meth:`out_of_range`) as not holding, the
+        others by :meth:`holds` of each alone, until :data:`SCREEN_AFTER` have failed; from then on the next
         :data:`SCREEN_CHUNK` of ``order`` are screened in one batch (:meth:`broken`), then twice as
         many, up to :data:`SCREEN_CHUNK_MAX`, as the order reaches them; those a batch finds broken
         are yielded as not holding without a check of their own. The same verdicts as :meth:`holds`
         of every one. ``deadline``: checked before each candidate's own check, and before each batch less its
         expected cost (:func:`screen_ms`)."""
-        failed, passed_over, screened_to, chunk = 0, set(), 0, SCREEN_CHUNK
+        failed, passed_over, screened_to, chunk = 0, self.out_of_range(s), 0, SCREEN_CHUNK
         for k, i in enumerate(order):
             if failed >= SCREEN_AFTER and k >= screened_to:  # the next chunk, twice as long each time
                 screened_to, chunk = k + chunk, min(2 * chunk, SCREEN_CHUNK_MAX)
@@ -234,6 +239,18 @@ class RejectionSampler:
             held = self.holds(s, i)
             failed += not held
             yield i, held
+
+    def out_of_range(self, s: Screened) -> set:
+        """The rows of ``s`` whose positions on the check grid (``s.q``, joint 1 turned; empty when
+        not decoded) leave the margined joint range by more than :data:`POSITION_GUARD` somewhere:
+        their rows break, so they are passed over without a check of their own (at an azimuth joint
+        1 can hardly turn to, most of them)."""
+        if s.q is None or len(s) == 0:
+            return set()
+        lo = torch.tensor(self.limits.q_min, dtype=s.q.dtype, device=s.q.device)
+        hi = torch.tensor(self.limits.q_max, dtype=s.q.dtype, device=s.q.device)
+        beyond = torch.maximum(s.q - hi, lo - s.q).amax((1, 2))
+        return set(torch.nonzero(~(beyond <= POSITION_GUARD)).flatten().tolist())  # a NaN is out
 
     def holds(self, s: Screened, i: int) -> bool:
         """Whether every constraint row of candidate ``i`` of ``s`` holds on the check grid (one

@@ -1028,6 +1028,34 @@ def test_checking_in_order_gives_each_candidates_own_verdict_and_screens_the_res
             assert len(calls) < len(order)  # the batches passed some over
 
 
+def test_candidates_whose_decoded_positions_leave_the_joint_range_are_passed_over_with_their_verdict(
+        planner, monkeypatch):
+    """With the positions decoded for the nearest rule (a re-target's candidates), a candidate whose
+    positions leave the margined joint range beyond POSITION_GUARD is passed over without a check of
+    its own: at an azimuth of 2.3 rad most candidates do, and in_order still yields holds()' verdict
+    for every one. Which ones leave the range is computed here from the network at the check times."""
+    sampler = planner.sampler
+    tau = pl.target(1.5, 0.1, theta=2.3)
+    s = sampler.with_positions(sampler.screen(tau, 100, torch.Generator().manual_seed(0), windows=False))
+    with torch.no_grad():
+        q = planner.model.decoder(s.z, sampler.t).q.double()
+    q[..., 0] += 2.3
+    lim = planner.limits
+    beyond = torch.maximum(q - torch.tensor(lim.q_max, dtype=torch.float64),
+                           torch.tensor(lim.q_min, dtype=torch.float64) - q).amax((1, 2))
+    assert bool(((beyond - planner_sampling.POSITION_GUARD).abs() > 1e-5).all())  # none at the guard
+    out = sampler.out_of_range(s)
+    assert out == set(torch.nonzero(beyond > planner_sampling.POSITION_GUARD).flatten().tolist())
+    assert 0 < len(out) < len(s)
+    alone = []
+    holds = sampler.holds
+    monkeypatch.setattr(sampler, "holds", lambda s_, i: alone.append(i) or holds(s_, i))
+    order = list(range(len(s)))
+    got = list(sampler.in_order(s, order))
+    assert not set(alone) & out
+    assert [h for _, h in got] == [holds(s, i) for i in order]
+
+
 def test_lazy_joining_joins_the_candidate_that_joining_the_kept_set_joins(planner):
     """Re-targeting checks the rows of candidates as the nearest rule reaches them; the joined
     candidate, its switch and its transition are those of the rule over the candidates rejection
