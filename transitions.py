@@ -158,8 +158,9 @@ class RuckigTransition:
 
 
 def _scaled(limit: tuple, scale: float, *ends: torch.Tensor) -> list[float]:
-    """Per joint: ``scale`` x ``limit`` [D], raised to what the boundary states ``ends`` (each (1, D))
-    reach there, with Ruckig's headroom, and never above ``limit`` less that headroom."""
+    """Per joint: ``scale`` x ``limit`` [D], raised to 1.001 x what the boundary states ``ends`` (each
+    (1, D)) reach there (a transition cannot end beyond its own limit), and never above ``limit`` less
+    Ruckig's headroom."""
     need = torch.stack([e[0].abs() for e in ends]).amax(0).tolist()
     top = 1.0 - RUCKIG_HEADROOM
     return [min(top * x, max(scale * x, n * (1.0 + 1e-3))) for x, n in zip(limit, need)]
@@ -219,7 +220,7 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
             continue
         samples = int(round(tr.duration * CONTROL_RATE_HZ))
         # as long as a try that broke a row: the ends' needs set the pace, not the scale, and this is
-        # the same motion but for its jerk ramps (36 tries of 1.5 ms into an FR3 wrist at 4.4 rad/s)
+        # the same motion but for its jerk ramps (an FR3 re-target into a wrist at 4.4 rad/s checked 19)
         if samples in broke:
             continue
         if deadline is not None:
