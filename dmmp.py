@@ -207,6 +207,14 @@ def _squash(u: list[torch.Tensor], mid: torch.Tensor, half: torch.Tensor) -> lis
     return out
 
 
+def _decoded(decoder: "Decoder", z: torch.Tensor, u: list[torch.Tensor],
+             eta: torch.Tensor | None = None) -> "Decoded":
+    """The :class:`Decoded` of the pre-squash sums ``u`` (u and its time derivatives, each (B, L, D))
+    of ``z: (B, m)``: ``eta`` as given, else ``decoder.release_time(z)``."""
+    eta = decoder.release_time(z) if eta is None else eta
+    return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
+
+
 # --------------------------------------------------------------------------------------
 # Autoencoder
 # --------------------------------------------------------------------------------------
@@ -297,7 +305,7 @@ class Decoder(nn.Module):
         """Decode with a precomputed time basis ``phi`` (e.g. :meth:`basis`): one contraction per order."""
         psi = self.psi(z)  # (B, N_b)
         u = [torch.einsum("bn,lnj->blj", psi, p) for p in phi]
-        return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
+        return _decoded(self, z, u)
 
     def forward(self, z: torch.Tensor, t: torch.Tensor, order: int = 3) -> Decoded:
         """``z: (B, m)``, ``t: (L,) [s]`` -> :class:`Decoded` with derivatives up to ``order``.
@@ -312,7 +320,7 @@ class Decoder(nn.Module):
         pE = torch.einsum("bn,cnj->bcj", psi, E)  # (B, 4, D)
         u = [torch.einsum("bn,lnj->blj", psi, x.reshape(L, N, D)) * (2 / T) ** k
              - torch.einsum("lc,bcj->blj", coef[k], pE) for k, x in enumerate(raw)]
-        return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
+        return _decoded(self, z, u)
 
     def at_times(self, z: torch.Tensor, t: torch.Tensor, order: int = 3) -> Decoded:
         """Each trajectory at its own times ``t: (B, K)`` (e.g. its release): q etc. (B, K, D), the
@@ -334,7 +342,7 @@ class Decoder(nn.Module):
             uk = torch.bmm(x.reshape(B, K, -1), A)
             uk = (uk + bias[:, None, :]) if k == 0 else uk * (2 / T) ** k
             u.append(uk - torch.bmm(coef[k].reshape(B, K, 4), pE))
-        return Decoded(self.release_time(z), *_squash(u, self.q_mid, self.q_half))
+        return _decoded(self, z, u)
 
     def landing_error(self, z: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor, arm: ArmModel,
                       theta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -395,8 +403,7 @@ class BasisCache:
         else:
             u = [torch.einsum("bn,nlj->blj", psi, M.reshape(M.shape[0], -1, D).index_select(1, rows))
                  for M in self.matrices[:order + 1]]
-        eta = decoder.release_time(z) if eta is None else eta
-        return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
+        return _decoded(decoder, z, u, eta)
 
     def decode_joined(self, other: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: slice,
                       order: int = 3, psi: torch.Tensor | None = None,
@@ -412,8 +419,7 @@ class BasisCache:
         # them, transposed, at every call)
         u = [torch.cat([psi @ M, psi @ O[:, D * start:D * stop]], 1).reshape(1, n, D)
              for M, O in zip(self.matrices[:order + 1], other.matrices[:order + 1])]
-        eta = decoder.release_time(z) if eta is None else eta
-        return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
+        return _decoded(decoder, z, u, eta)
 
 
 class FactoredBasisCache:
@@ -537,8 +543,7 @@ class FactoredBasisCache:
             u = list(torch.einsum("ckl,bcj->kblj", F, A))
         else:
             u = list(torch.einsum("klc,bcj->kblj", self.features[:order + 1, start:stop], A))
-        eta = decoder.release_time(z) if eta is None else eta
-        return Decoded(eta, *_squash(u, decoder.q_mid, decoder.q_half))
+        return _decoded(decoder, z, u, eta)
 
 
 def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows: torch.Tensor,
@@ -556,8 +561,7 @@ def decode_at_rows(cache: "BasisCache", decoder: Decoder, z: torch.Tensor, rows:
     picked = by_row.index_select(1, cols).reshape(order + 1, B, K * D, by_row.shape[-1])
     # a multiply and a sum: for these shapes (B small matrix-vector products) 4x faster than einsum's bmm
     u = (picked * psi[None, :, None, :]).sum(-1).reshape(order + 1, B, K, D)
-    eta = decoder.release_time(z) if eta is None else eta
-    return Decoded(eta, *_squash(list(u), decoder.q_mid, decoder.q_half))
+    return _decoded(decoder, z, list(u), eta)
 
 
 # The quintic Hermite basis on [0, 1]: its weights of (f0, h f0', h^2 f0'', f1, h f1', h^2 f1'')

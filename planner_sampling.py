@@ -93,6 +93,8 @@ class RejectionSampler:
                                       device=device)
         self.cache = dmmp.BasisCache(model.decoder, self.t)
         self.dense_cache = dmmp.BasisCache(model.decoder, self.t_dense)
+        # the dense samples on each side of a release whose rows are checked too (release_rows)
+        self._release_k = int(math.floor(config.release_rows * self.dense_hz + 1e-9))
 
     def rows(self, d: dmmp.Decoded, theta: float) -> torch.Tensor:
         """The margined constraint rows ``(B, L, K)`` of decoded trajectories ``d`` (each (B, L, 7)),
@@ -159,7 +161,7 @@ class RejectionSampler:
         """``(B, 2 k + 1)`` long: the dense grid's consecutive samples about each release ``eta: (B,)``
         [s], centred on the one nearest it (shifted inside the grid at its ends), k =
         floor(``release_rows`` x ``dense_hz``); None when ``PlannerConfig.release_rows`` is 0."""
-        k = int(math.floor(self.config.release_rows * self.dense_hz + 1e-9))
+        k = self._release_k
         if k <= 0:
             return None
         start = torch.round(eta.double() * self.dense_hz).long() - k
@@ -173,7 +175,7 @@ class RejectionSampler:
         on the check grid ``(B, L, 7)``. One latent (the planner's lazy check): both in one product
         per order."""
         decoder, L = self.model.decoder, self.t.shape[0]
-        k = int(math.floor(self.config.release_rows * self.dense_hz + 1e-9)) if about_release else 0
+        k = self._release_k if about_release else 0
         if z.shape[0] == 1 and k > 0:
             a = min(max(round(float(eta[0]) * self.dense_hz) - k, 0), self.t_dense.shape[0] - (2 * k + 1))
             d = self.cache.decode_joined(self.dense_cache, decoder, z, slice(a, a + 2 * k + 1), psi=psi,
@@ -201,9 +203,9 @@ class RejectionSampler:
             return self.rows(states, s.theta).amax((1, 2)), q  # one evaluation over every time
 
     def rows_hold(self, s: Screened, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
-        """Whether every constraint row holds at every check-grid time, for the candidates ``rows``
-        of ``s`` (an index tensor or a slice): (B,) bool, and their positions (B, L, 7) [rad] on the
-        check grid, joint 1 turned by theta."""
+        """Whether every constraint row holds at every check-grid time and about each release
+        (:meth:`release_rows`), for the candidates ``rows`` of ``s`` (an index tensor or a slice): (B,)
+        bool, and their positions (B, L, 7) [rad] on the check grid, joint 1 turned by theta."""
         worst, q = self._worst(s, rows)
         return worst <= 0, tt.rotate_joint1(q, s.theta) if s.theta else q
 
@@ -253,8 +255,9 @@ class RejectionSampler:
         return set(torch.nonzero(~(beyond <= POSITION_GUARD)).flatten().tolist())  # a NaN is out
 
     def holds(self, s: Screened, i: int) -> bool:
-        """Whether every constraint row of candidate ``i`` of ``s`` holds on the check grid (one
-        candidate alone, as every selection checks it: no batch rounding differs between them)."""
+        """Whether every constraint row of candidate ``i`` of ``s`` holds on the check grid and about
+        its release (one candidate alone, as every selection checks it: no batch rounding differs
+        between them)."""
         return bool(self.rows_hold(s, slice(i, i + 1))[0][0])
 
     def with_positions(self, s: Screened) -> Screened:
