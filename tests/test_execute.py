@@ -9,6 +9,7 @@ own checks, the EE frame against the forward kinematics, and the execution log's
 import os
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -67,6 +68,12 @@ def fr3_run(franka_sim, fr3_plan):
     """The shipped FR3 plan run once on the simulator, from wherever the simulated arm stands, with the
     shipped tracking model's feedforward (as the README runs it on franka-sim)."""
     res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
+    if res.returncode == execute.EXIT_REFLEX and "joint_velocity_violation" in res.stderr:
+        # franka-sim's measured velocity now and then chatters at about 500 Hz above a smooth command
+        # and trips this reflex where the command is near its envelope (docs/NOTES.md section 21: 1-3 of
+        # 46-50 runs a benchmark, moving from throw to throw between runs). It is said, and run once more.
+        warnings.warn(f"franka-sim aborted the shipped FR3 plan, run once more: {res.stderr.strip()}")
+        res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
     return res, fr3_plan.replace(".mcap", ".exec.mcap")
 
 

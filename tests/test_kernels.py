@@ -22,10 +22,17 @@ PANDA, FR3 = robots.PANDA, robots.FR3
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    """Every package of the Panda built once, in child processes, into a temporary folder (about 100 s)."""
-    folder = str(tmp_path_factory.mktemp("kernels"))
-    manifest = kernels.build(PANDA, folder)
+def built():
+    """The Panda's packages the planner runs: those ``python plan.py --warm-up`` builds into
+    ``kernels/`` (the README's set-up, and CI's), built there now (about 100 s, in child processes)
+    when they are missing or stale, as that command would. A fresh package is one whose fingerprint
+    is that of today's sources (``kernels.fingerprint``), so what is tested is what these sources
+    compile to, whichever call built it."""
+    folder = kernels.DEFAULT_DIR
+    if kernels.load(PANDA, folder)[0] is None:
+        manifest = kernels.build(PANDA, folder)
+        assert manifest["fingerprint"] == kernels.fingerprint(PANDA)
+    manifest = kernels.read_manifest(kernels.robot_folder(PANDA, folder))
     assert manifest["fingerprint"] == kernels.fingerprint(PANDA)
     recorded = (manifest["robot"], manifest["robot_fingerprint"], manifest["rows"])
     assert recorded == ("panda", PANDA.fingerprint(), 46)

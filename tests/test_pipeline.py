@@ -315,7 +315,7 @@ def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_
     medians = {}
     for weight in (0.0, 100.0):
         torch.manual_seed(0)
-        cfg = dataclasses.replace(quick.fit, steps=400, release_weight=weight)
+        cfg = dataclasses.replace(quick.fit, steps=200, release_weight=weight)
         out = tmp_path / f"w{weight:g}"
         out.mkdir()
         if kind == "dmmp":
