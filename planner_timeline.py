@@ -203,7 +203,9 @@ class PlanTrajectories:
                 continue
             if pc.kind == "plan":
                 spans = tuple((lo - pc.t0 + pc.offset, hi - pc.t0 + pc.offset) for lo, hi in float64_spans)
-                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32, spans)
+                # the states only: the release time is not decoded (NaN)
+                d = self.trajectory(pc.z, tk - pc.t0 + pc.offset, pc.theta, order, derivatives32, spans,
+                                    eta=torch.full((1,), math.nan, dtype=torch.float64))
                 parts.append([x[0] for x in (d.q, d.dq, d.ddq, d.dddq)[:order + 1]])
             else:
                 local = tk - pc.t0
@@ -214,7 +216,10 @@ class PlanTrajectories:
                     continue
                 st = pc.transition.states(local.numpy())
                 parts.append([x[0] for x in (st.q, st.dq, st.ddq, st.dddq)[:order + 1]])
-        cat = [torch.cat([p[k] for p in parts]) for k in range(order + 1)]
+        # one plan piece (a plan from rest): its states as decoded (time-last views of its own fresh
+        # tensors), not copied; anything else joined into new tensors
+        one_plan = len(parts) == 1 and len(pieces) == 1 and pieces[0].kind == "plan"
+        cat = parts[0] if one_plan else [torch.cat([p[k] for p in parts]) for k in range(order + 1)]
         return trajopt.States(*cat, *[None] * (3 - order))
 
     def state_at(self, schedule: Schedule, t: float) -> Boundary:

@@ -49,6 +49,19 @@ def test_decoder_time_derivatives_equal_central_differences(model):
         assert (fd - getattr(d, higher)).abs().max() < 1e-6 * (1 + getattr(d, higher).abs().max())
 
 
+
+def test_the_squash_written_in_place_has_the_gradients_of_its_finite_differences():
+    """Training backpropagates through the squash's in-place multiply-adds (dmmp._squash): gradcheck
+    against finite differences, every derivative order, float64."""
+    g = torch.Generator().manual_seed(2)
+    u = [torch.randn(2, 3, 7, dtype=torch.float64, generator=g).requires_grad_(True) for _ in range(4)]
+    mid = torch.randn(7, dtype=torch.float64, generator=g)
+    half = torch.rand(7, dtype=torch.float64, generator=g).requires_grad_(True)
+    for order in range(1, 5):
+        squashed = lambda h, *x: tuple(dmmp._squash(list(x), mid, h))  # noqa: E731
+        assert torch.autograd.gradcheck(squashed, (half, *u[:order]))
+
+
 def test_cached_basis_decode_equals_network_decode(model):
     t = torch.linspace(0, 5, 101, dtype=torch.float64)
     cache = dmmp.BasisCache(model.decoder, t)
