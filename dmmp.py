@@ -196,8 +196,9 @@ def _squash(u: list[torch.Tensor], mid: torch.Tensor, half: torch.Tensor) -> lis
     """q = mid + half tanh(u) and its time derivatives from those of u (Faa di Bruno): with y = tanh(u)
     and hs = half (1 - y^2), dq = hs u1, ddq = hs (u2 - 2 y u1^2), dddq = hs (u3 - 6 y u1 u2 +
     (6 y^2 - 2) u1^3), u_k the k-th time derivative of u. Written as fused multiply-adds, some in
-    place: 16 elementwise passes instead of 27 (0.44 against 0.66 ms for one 5 s trajectory at 1 kHz
-    in float64), equal to the term-by-term sums to rounding (2e-16 of each one's largest value)."""
+    place: 16 elementwise passes instead of 27 (0.37 against 0.49 ms for one 5 s trajectory at 1 kHz
+    in float64, alternating in one process), equal to the term-by-term sums to rounding (3e-16 of
+    each one's largest value)."""
     y = torch.tanh(u[0])
     out = [torch.addcmul(mid, half, y)]
     if len(u) == 1:
@@ -210,7 +211,8 @@ def _squash(u: list[torch.Tensor], mid: torch.Tensor, half: torch.Tensor) -> lis
     if len(u) > 3:
         d = hs * u[3]
         d.addcmul_(w, u[1] * u[2], value=-6)
-        d.addcmul_(hs * (6 * y * y - 2), a * u[1])
+        d.addcmul_(hs * torch.addcmul(torch.full((), -2.0, dtype=y.dtype, device=y.device), y, y, value=6),
+                   a * u[1])
         out.append(d)
     return out
 

@@ -60,8 +60,9 @@ DEFAULT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels"
 MANIFEST = "manifest.json"
 FILES = {"report32": "report32.pt2", "report64": "report64.pt2", "release32": "release32.pt2",
          "release64": "release64.pt2"}
-# what the kernels are compiled from (spec.py: the gravity the landings assume)
-_SOURCES = ("robot.py", "throw_task.py", "ballistics.py", "spec.py", "kernels.py")
+# what the kernels are compiled from (spec.py: the gravity the landings assume; description.py: the
+# arm model's own code, e.g. ArmModel.link7_with_hand, which RNEA's inertias come from)
+_SOURCES = ("robot.py", "throw_task.py", "ballistics.py", "spec.py", "description.py", "kernels.py")
 _REBUILD = "build them with `python plan.py --warm-up`; running eager"
 
 

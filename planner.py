@@ -179,7 +179,8 @@ class Planner:
         return self.plans.trajectory(z, t, theta, order)
 
     def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3) -> trajopt.States:
-        """The float64 states (L, 7) of ``pieces`` at ascending log times ``t: (L,)`` [s]."""
+        """The float64 states (L, 7) of ``pieces`` at ascending log times ``t: (L,)`` [s] (for one plan
+        piece, time-last views: strides (1, L); ``.contiguous()`` where a layout matters)."""
         return self.plans.sample_pieces(pieces, t, order)
 
     def predict_landing(self, plan: ActivePlan, pieces: list | None = None,

@@ -114,7 +114,8 @@ class ExecutedThrow:
                             "(Planner.plan, .retarget or .track)")
         self.robot = description
         self.schedule = schedule
-        arrays = [np.array(x, dtype=np.float64) for x in (t, *states, effort)]
+        # C order whatever the states' layout (a plan from rest's are time-last views)
+        arrays = [np.array(x, dtype=np.float64, order="C") for x in (t, *states, effort)]
         for a in arrays:
             a.flags.writeable = False
         self.t, self.q, self.dq, self.ddq, self.dddq, self.effort = arrays

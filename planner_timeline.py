@@ -194,7 +194,9 @@ class PlanTrajectories:
         pieces' derivatives summed in float32, but in float64 at the grid's ends (plan time 0 and the
         horizon) and within each of ``float64_spans``, ``((lo, hi), ...)`` [s], log time
         (:meth:`trajectory`). ``checked_by``: a compiled report; a transition it checked gives the
-        samples its check kept (``transitions.RuckigTransition.checked``)."""
+        samples its check kept (``transitions.RuckigTransition.checked``). For one plan piece the states
+        are the decode's own time-last views (strides (1, L)), not copies; otherwise new contiguous
+        tensors. Either way they are the caller's to write into."""
         t = t.to(torch.float64)
         parts = []
         for k, pc in enumerate(pieces):

@@ -472,3 +472,37 @@ def test_factored_basis_cache_equals_the_basis_cache_and_the_decoder_in_float64(
                 assert factored.decode(model.decoder, zz, rows=empty).q.shape == \
                     full.decode(model.decoder, zz, rows=empty).q.shape == (zz.shape[0], 0, 7)
     assert factored.features.numel() < full.matrices[0].numel() * 4  # less to read than the full basis
+
+
+def test_float32_derivatives_are_summed_in_float64_exactly_on_the_rows_asked_and_at_rest():
+    """FactoredBasisCache.decode(derivatives32=True): on a slice that starts inside the grid, the rows of
+    ``float64_rows`` (overlapping spans, one sticking out of the slice, one outside it) and the grid's
+    ends carry the float64 sums; every other row the float32 ones, for every order asked."""
+    model = dmmp.DMMP(dmmp.DMMPConfig(latent_dim=8, n_bases=12, width=32, depth=2, time_width=24),
+                      robots.PANDA).double()
+    torch.manual_seed(1)
+    for p in model.decoder.basis_net.parameters():
+        p.data.normal_(0.0, 0.5)
+    t = torch.linspace(0.0, model.cfg.horizon, 2001, dtype=torch.float64)
+    cache = dmmp.FactoredBasisCache(model.decoder, t)
+    z = torch.randn(1, 8, dtype=torch.float64)
+    spans = ((400, 420), (410, 430), (295, 305), (1900, 1950))
+    with torch.no_grad():
+        for rows, order in ((slice(300, 1200), 3), (slice(300, 1200), 2), (slice(0, 2001), 3)):
+            start, stop, _ = rows.indices(2001)
+            exact = cache.decode(model.decoder, z, order=order, rows=rows)
+            mixed = cache.decode(model.decoder, z, order=order, rows=rows, derivatives32=True,
+                                 float64_rows=spans)
+            in64 = torch.zeros(2001, dtype=torch.bool)
+            for a, b in ((0, 1), (2000, 2001), *spans):
+                in64[a:b] = True
+            in64 = in64[start:stop]
+            torch.testing.assert_close(mixed.q, exact.q, rtol=0, atol=1e-15)
+            for k, (x, y) in enumerate(zip((exact.dq, exact.ddq, exact.dddq)[:order],
+                                           (mixed.dq, mixed.ddq, mixed.dddq)[:order])):
+                scale = float(x.abs().max())
+                # float64 sums where asked (to the products' rounding), float32 ones elsewhere
+                assert float((y[0, in64] - x[0, in64]).abs().max()) < 1e-13 * scale, (rows, k)
+                off = (y[0, ~in64] - x[0, ~in64]).abs().max()
+                assert 1e-12 * scale < float(off) < 1e-5 * scale, (rows, k)
+            assert (mixed.dddq is None) == (order < 3)

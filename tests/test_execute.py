@@ -67,14 +67,19 @@ def fr3_plan(tmp_path_factory):
 def fr3_run(franka_sim, fr3_plan):
     """The shipped FR3 plan run once on the simulator, from wherever the simulated arm stands, with the
     shipped tracking model's feedforward (as the README runs it on franka-sim)."""
+    record = fr3_plan.replace(".mcap", ".exec.mcap")
     res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
-    if res.returncode == execute.EXIT_REFLEX and "joint_velocity_violation" in res.stderr:
-        # franka-sim's measured velocity now and then chatters at about 500 Hz above a smooth command
-        # and trips this reflex where the command is near its envelope (docs/NOTES.md section 21: 1-3 of
-        # 46-50 runs a benchmark, moving from throw to throw between runs). It is said, and run once more.
+    first = execlog.read_execution(record) if res.returncode == execute.EXIT_REFLEX else None
+    if first is not None and first.info.get("errors") == "joint_velocity_violation":
+        # franka-sim's measured velocity now and then chatters at about 500 Hz above a command that
+        # its pre-check held inside every limit, and trips this reflex alone where the command is near
+        # its envelope (docs/NOTES.md section 21: 1-3 of 46-50 runs a benchmark, moving from throw to
+        # throw between runs). Said, its record kept beside, and run once more (from where the arm
+        # stopped: the approach test then judges an approach from there).
         warnings.warn(f"franka-sim aborted the shipped FR3 plan, run once more: {res.stderr.strip()}")
+        os.replace(record, record.replace(".exec.mcap", ".first.exec.mcap"))
         res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
-    return res, fr3_plan.replace(".mcap", ".exec.mcap")
+    return res, record
 
 
 @pytest.mark.slow

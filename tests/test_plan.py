@@ -605,6 +605,9 @@ def test_only_the_planners_check_makes_an_executed_throw_and_only_that_can_be_lo
                          0.002)
     with pytest.raises(ValueError):  # the checked arrays are read-only
         throw.q[0, 0] = 1.0
+    # and in C order, (L, 7) row by row, whatever layout the check decoded them in
+    arrays = (throw.t, throw.q, throw.dq, throw.ddq, throw.dddq, throw.effort)
+    assert all(x.flags.c_contiguous for x in arrays)
     source = logwriter.LogSource({"model": "test"}, {})
     with pytest.raises(TypeError, match="ExecutedThrow"):
         logwriter.write_plan_log(str(tmp_path / "x.mcap"), throw.schedule, source)  # unchecked
