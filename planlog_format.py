@@ -306,6 +306,26 @@ def _varints(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return out, n
 
 
+def _timestamp_fields(ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Field 1 of ``ns: (N,)`` [ns] as a ``google.protobuf.Timestamp``: 0x0A, its length, then 0x08
+    seconds and 0x10 nanoseconds, each only when non-zero; bytes ``(N, 24)`` uint8 and lengths ``(N,)``."""
+    N = ns.shape[0]
+    sec, nsec = ns // NS, ns % NS
+    sv, sn = _varints(sec)
+    nv, nn = _varints(nsec)
+    sn, nn = np.where(sec > 0, sn + 1, 0), np.where(nsec > 0, nn + 1, 0)
+    inner = sn + nn  # < 128: one length byte
+    head = np.zeros((N, 24), dtype=np.uint8)
+    head[:, 0], head[:, 1] = 0x0A, inner
+    for tag, start, v, n in ((0x08, np.full(N, 2), sv, sn), (0x10, 2 + sn, nv, nn)):
+        present = n > 0
+        head[np.flatnonzero(present), start[present]] = tag
+        for k in range(10):
+            rows = np.flatnonzero(present & (k < n - 1))
+            head[rows, start[rows] + 1 + k] = v[rows, k]
+    return head, 2 + inner
+
+
 def encode_joint_states(ns: np.ndarray, columns: tuple, names: tuple) -> list[bytes]:
     """Every ``/joint_states`` message, encoded at once: ``(L,)`` byte strings, in sample order.
 
@@ -316,21 +336,7 @@ def encode_joint_states(ns: np.ndarray, columns: tuple, names: tuple) -> list[by
     a block at a time instead of one message object per sample.
     """
     L, J = ns.shape[0], len(names)
-    sec, nsec = ns // NS, ns % NS
-    # The timestamp field: 0x0A, its length, then 0x08 sec and 0x10 nsec, each only when non-zero.
-    sv, sn = _varints(sec)
-    nv, nn = _varints(nsec)
-    sn, nn = np.where(sec > 0, sn + 1, 0), np.where(nsec > 0, nn + 1, 0)
-    inner = sn + nn  # < 128: one length byte
-    head = np.zeros((L, 24), dtype=np.uint8)
-    head[:, 0], head[:, 1] = 0x0A, inner
-    for tag, start, v, n in ((0x08, np.full(L, 2), sv, sn), (0x10, 2 + sn, nv, nn)):
-        present = n > 0
-        head[np.flatnonzero(present), start[present]] = tag
-        for k in range(10):
-            rows = np.flatnonzero(present & (k < n - 1))
-            head[rows, start[rows] + 1 + k] = v[rows, k]
-    head_len = 2 + inner
+    head, head_len = _timestamp_fields(ns)
     # The body, the same length for every sample: the names, then five packed fields of J doubles.
     encoded = [s.encode() for s in names]
     if any(len(s) >= 128 for s in encoded) or 8 * J >= 128:
@@ -353,6 +359,65 @@ def encode_joint_states(ns: np.ndarray, columns: tuple, names: tuple) -> list[by
         data, size = block.tobytes(), hl + width
         for k, i in enumerate(rows.tolist()):
             out[i] = data[k * size:(k + 1) * size]
+    return out
+
+
+def encode_frame_transforms(ns: np.ndarray, parent: str, children: tuple, p: np.ndarray,
+                            quat: np.ndarray) -> list[bytes]:
+    """Every ``/tf`` message, encoded at once: ``(N,)`` byte strings of ``foxglove.FrameTransforms``.
+
+    ``ns: (N,)`` [ns] time stamps; ``children: (F,)`` the frames, each a transform from ``parent``;
+    ``p: (N, F, 3)`` [m] their positions and ``quat: (N, F, 4)`` their rotations (x, y, z, w). The
+    bytes are what foxglove-sdk's own encoder writes for the same messages (its ``FrameTransforms(
+    ...).encode()``: fields in number order, a double or a timestamp field only when non-zero, the
+    two sub-messages always; the tests compare the two), built a frame and a pattern of zeros at a
+    time with numpy instead of five message objects per transform.
+    """
+    N, F = p.shape[0], len(children)
+    if p.shape != (N, F, 3) or quat.shape != (N, F, 4):
+        raise ValueError(f"p must be (N, F, 3) and quat (N, F, 4) with F = {F}, got {p.shape}, {quat.shape}")
+    stamp, stamp_len = _timestamp_fields(ns)
+    vals = np.ascontiguousarray(np.concatenate([p, quat], 2), dtype="<f8")  # (N, F, 7)
+    raw = vals.view(np.uint8).reshape(N, F, 7, 8)
+    pattern = ((vals != 0.0) * (1 << np.arange(7))).sum(2)  # (N, F): the doubles written (-0.0 omitted too)
+    heads = []  # each transform's parent and child fields
+    for child in children:
+        head = b"\x12" + bytes([len(parent.encode())]) + parent.encode() + b"\x1a" + bytes(
+            [len(child.encode())]) + child.encode()
+        if len(head) > 1000:
+            raise ValueError(f"frame names must be under 500 bytes, got {parent!r} and {child!r}")
+        heads.append(np.frombuffer(head, dtype=np.uint8))
+    out = [b""] * N
+    # one block per distinct (timestamp length, pattern of every frame): every message in it has the
+    # same layout, so each column is filled for all of them at once
+    groups, which = np.unique(np.concatenate([stamp_len[:, None], pattern], 1), axis=0, return_inverse=True)
+    for g, (hl, *patterns) in enumerate(groups.tolist()):
+        rows = np.flatnonzero(which.reshape(-1) == g)
+        layout = [[i for i in range(7) if bits >> i & 1] for bits in patterns]
+        sizes = [hl + len(h) + 4 + 9 * len(on) for h, on in zip(heads, layout)]
+        # field 1 of FrameTransforms (one transform): 0x0A and the transform's length, a varint
+        prefixes = [bytes([0x0A, n]) if n < 128 else bytes([0x0A, n & 0x7F | 0x80, n >> 7]) for n in sizes]
+        width = sum(len(x) + n for x, n in zip(prefixes, sizes))
+        block = np.empty((rows.shape[0], width), dtype=np.uint8)
+        o = 0
+        for f, (h, on, prefix) in enumerate(zip(heads, layout, prefixes)):
+            block[:, o:o + len(prefix)] = np.frombuffer(prefix, dtype=np.uint8)
+            o += len(prefix)
+            block[:, o:o + hl] = stamp[rows, :hl]
+            o += hl
+            block[:, o:o + len(h)] = h
+            o += len(h)
+            v3, q4 = [i for i in on if i < 3], [i for i in on if i >= 3]
+            for tag, members, first in ((0x22, v3, 0), (0x2A, q4, 3)):
+                block[:, o], block[:, o + 1] = tag, 9 * len(members)
+                o += 2
+                for i in members:  # tags 0x09, 0x11, 0x19, 0x21: fields 1-4, 64-bit
+                    block[:, o] = ((i - first + 1) << 3) | 1
+                    block[:, o + 1:o + 9] = raw[rows, f, i]
+                    o += 9
+        data = block.tobytes()
+        for j, k in enumerate(rows.tolist()):
+            out[k] = data[j * width:(j + 1) * width]
     return out
 
 

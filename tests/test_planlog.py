@@ -153,6 +153,32 @@ def test_joint_states_are_the_bytes_protobufs_own_serialiser_writes(names):
             assert list(getattr(back, k)) == c[i].tolist(), k
 
 
+def test_frame_transforms_are_the_bytes_foxglove_sdks_own_encoder_writes():
+    """The vectorised /tf encoder against foxglove-sdk's FrameTransforms(...).encode(), message by
+    message: zero and negative-zero coordinates (omitted), identity rotations, stamps at whole
+    seconds, at 0 and with long varints, and frames of several name lengths."""
+    import foxglove.messages as fm
+
+    ns = np.array([0, 20_000_000, 10**9, 10**9 + 5, 3 * 10**9 + 268_435_456, 127 * 10**9, 128 * 10**9 + 1])
+    children = ("link0", "a", "tcp", "bé", "c" * 60)
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(ns.shape[0], len(children), 3))
+    quat = rng.normal(size=(ns.shape[0], len(children), 4))
+    p[:, 0] = 0.0  # a frame at the origin, unrotated
+    quat[:, 0] = (0.0, 0.0, 0.0, 1.0)
+    p[1, 1, 1], p[2, 2] = -0.0, (0.0, -0.0, 1e-300)
+    quat[3, 3, :3] = 0.0
+    got = planlog_format.encode_frame_transforms(ns, "world", children, p, quat)
+    for k, n in enumerate(ns.tolist()):
+        stamp = fm.Timestamp(sec=n // 10**9, nsec=n % 10**9)
+        want = fm.FrameTransforms(transforms=[fm.FrameTransform(
+            timestamp=stamp, parent_frame_id="world", child_frame_id=c,
+            translation=fm.Vector3(x=x[0], y=x[1], z=x[2]),
+            rotation=fm.Quaternion(x=r[0], y=r[1], z=r[2], w=r[3]))
+            for c, x, r in zip(children, p[k].tolist(), quat[k].tolist())]).encode()
+        assert got[k] == want, f"message {k} at {n} ns"
+
+
 def test_logs_written_one_after_another_each_hold_only_their_own_messages(dataset, tmp_path):
     """The writer's channels are made once per process and reused: each file still gets its
     own schemas, channels and messages, and nothing of the file before."""
