@@ -18,6 +18,7 @@ executed trajectory's t = 0: inside a plan piece, plan time = log time - t0 + of
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import math
@@ -30,6 +31,8 @@ import dmmp
 import throw_task as tt
 import trajopt
 from transitions import CONTROL_RATE_HZ, Boundary, RuckigTransition
+
+PSI_KEPT = 8  # latents whose float64 psi(z) PlanTrajectories keeps
 
 
 @dataclasses.dataclass
@@ -146,6 +149,24 @@ class PlanTrajectories:
         # What the robot is sent, in float64, on the 1 kHz grid: (4, L, width + 5).
         t64 = torch.linspace(0.0, self.horizon, n_dense, dtype=torch.float64, device=device)
         self.cache64 = dmmp.FactoredBasisCache(self.decoder64, t64)
+        # psi(z) of the last few latents decoded: a re-target decodes its new plan three times (the
+        # state it joins into, the executed trajectory, the states the float64 pass re-decodes), and
+        # the float64 copy of the decoder is fixed, so psi is a function of the latent alone
+        self._psi = collections.OrderedDict()
+
+    def psi(self, z: torch.Tensor) -> torch.Tensor:
+        """``decoder64.psi(z)`` of latents ``z: (B, m)`` float64, ``(B, N_b)``: kept for the last
+        :data:`PSI_KEPT` latents (keyed by their bytes), so that a plan decoded again costs no MLP."""
+        key = (tuple(z.shape), z.detach().cpu().numpy().tobytes())
+        hit = self._psi.get(key)
+        if hit is None:
+            with torch.no_grad():
+                hit = self._psi[key] = self.decoder64.psi(z)
+            while len(self._psi) > PSI_KEPT:
+                self._psi.popitem(last=False)
+        else:
+            self._psi.move_to_end(key)
+        return hit
 
     def trajectory(self, z: torch.Tensor, t: torch.Tensor, theta: float, order: int = 3,
                    derivatives32: bool = False, float64_spans: tuple = (),
@@ -172,7 +193,7 @@ class PlanTrajectories:
                 rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
                 exact = tuple((math.ceil(lo * self.rate - 1e-6), math.floor(hi * self.rate + 1e-6) + 1)
                               for lo, hi in float64_spans)
-                d = self.cache64.decode(self.decoder64, z, order=order, rows=rows,
+                d = self.cache64.decode(self.decoder64, z, order=order, rows=rows, psi=self.psi(z),
                                         derivatives32=derivatives32, float64_rows=exact,
                                         eta=None if eta is None else eta.to(torch.float64).reshape(1))
             else:

@@ -19,6 +19,7 @@ import logwriter
 import plan
 import planner as pl
 import planner_sampling
+import planner_timeline
 import robot
 import robots
 import throw_task as tt
@@ -533,6 +534,38 @@ def test_planner_trajectory_reads_the_float64_cache_on_the_1khz_grid_and_evaluat
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
     off = planner.trajectory(z, on + 2.5e-4, 0.3)  # between grid points: evaluated, not cached
     assert float((off.q - cached.q).abs().max()) > 0
+
+
+def test_a_latent_decoded_again_reuses_its_float64_psi_and_each_latent_has_its_own(planner):
+    """PlanTrajectories keeps psi(z) of its last few latents: decoding one again runs no MLP and gives
+    the same states bit for bit; another latent, or one evicted, is decoded afresh, and every
+    decode equals the decoder's own on those times."""
+    g = torch.Generator().manual_seed(2)
+    zs = planner.candidates(torch.tensor([1.6, 0.0, 0.15]), 12, g).z
+    plans = planner.plans
+    calls = []
+    hook = plans.decoder64.psi.register_forward_hook(lambda *a: calls.append(1))
+    t = torch.arange(0, 5001, 7, dtype=torch.float64) / 1000.0
+    try:
+        first = plans.trajectory(zs[:1], t, 0.0)
+        n = len(calls)
+        again = plans.trajectory(zs[:1].clone(), t, 0.0)  # an equal latent, another tensor
+        assert len(calls) == n
+        for name in ("q", "dq", "ddq", "dddq"):
+            assert torch.equal(getattr(first, name), getattr(again, name)), name
+        for i in range(1, 1 + planner_timeline.PSI_KEPT):  # others fill the cache, each decoded afresh
+            before = len(calls)
+            other = plans.trajectory(zs[i:i + 1], t, 0.0)
+            assert len(calls) == before + 1
+            with torch.no_grad():
+                direct = plans.decoder64(zs[i:i + 1].double(), t)
+            torch.testing.assert_close(other.q, direct.q, rtol=0, atol=1e-12)
+            torch.testing.assert_close(other.dddq, direct.dddq, rtol=0, atol=1e-9)
+        before = len(calls)
+        plans.trajectory(zs[:1], t, 0.0)  # the first latent was evicted: its psi is computed again
+        assert len(calls) == before + 1
+    finally:
+        hook.remove()
 
 
 @pytest.fixture(scope="module")
