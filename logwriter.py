@@ -138,8 +138,8 @@ def _writer_process(jobs: object, done: object, ready: object | None = None) -> 
 class LogWriter:
     """Writes logs in a separate process, one at a time, in submission order, with a bounded queue.
 
-    A log takes about 22-26 ms of CPU to write (5,001 protobuf messages and 251 frames), a third
-    of it Python: on a thread it would hold the interpreter lock against the planner, so it
+    A log takes about 25 ms of CPU to write (5,001 protobuf messages and 251 frames; ``bench/log.py``),
+    much of it Python: on a thread it would hold the interpreter lock against the planner, so it
     runs in its own process (which warms itself up; :meth:`wait_ready` waits for that) and
     the planner only hands it numpy arrays. At most ``max_pending`` logs (32 by
     default, each about 1.2 MB of arrays) wait to be written: when the queue is full,
