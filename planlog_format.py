@@ -326,6 +326,13 @@ def _timestamp_fields(ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return head, 2 + inner
 
 
+def _scatter_rows(out: list, rows: np.ndarray, block: np.ndarray) -> None:
+    """``out[rows[j]] = bytes of block[j]`` for each row of ``block: (len(rows), width)`` uint8."""
+    data, width = block.tobytes(), block.shape[1]
+    for j, k in enumerate(rows.tolist()):
+        out[k] = data[j * width:(j + 1) * width]
+
+
 def encode_joint_states(ns: np.ndarray, columns: tuple, names: tuple) -> list[bytes]:
     """Every ``/joint_states`` message, encoded at once: ``(L,)`` byte strings, in sample order.
 
@@ -356,9 +363,7 @@ def encode_joint_states(ns: np.ndarray, columns: tuple, names: tuple) -> list[by
             block[:, o], block[:, o + 1] = (number << 3) | 2, 8 * J
             block[:, o + 2:o + field_len] = np.ascontiguousarray(x[rows], dtype="<f8").view(np.uint8)
             o += field_len
-        data, size = block.tobytes(), hl + width
-        for k, i in enumerate(rows.tolist()):
-            out[i] = data[k * size:(k + 1) * size]
+        _scatter_rows(out, rows, block)
     return out
 
 
@@ -380,10 +385,10 @@ def encode_frame_transforms(ns: np.ndarray, parent: str, children: tuple, p: np.
     vals = np.ascontiguousarray(np.concatenate([p, quat], 2), dtype="<f8")  # (N, F, 7)
     raw = vals.view(np.uint8).reshape(N, F, 7, 8)
     pattern = ((vals != 0.0) * (1 << np.arange(7))).sum(2)  # (N, F): the doubles written (-0.0 omitted too)
+    parent_field = b"\x12" + bytes([len(parent.encode())]) + parent.encode()
     heads = []  # each transform's parent and child fields
     for child in children:
-        head = b"\x12" + bytes([len(parent.encode())]) + parent.encode() + b"\x1a" + bytes(
-            [len(child.encode())]) + child.encode()
+        head = parent_field + b"\x1a" + bytes([len(child.encode())]) + child.encode()
         if len(head) > 1000:
             raise ValueError(f"frame names must be under 500 bytes, got {parent!r} and {child!r}")
         heads.append(np.frombuffer(head, dtype=np.uint8))
@@ -415,9 +420,7 @@ def encode_frame_transforms(ns: np.ndarray, parent: str, children: tuple, p: np.
                     block[:, o] = ((i - first + 1) << 3) | 1
                     block[:, o + 1:o + 9] = raw[rows, f, i]
                     o += 9
-        data = block.tobytes()
-        for j, k in enumerate(rows.tolist()):
-            out[k] = data[j * width:(j + 1) * width]
+        _scatter_rows(out, rows, block)
     return out
 
 

@@ -442,16 +442,22 @@ def test_the_landing_error_is_the_ball_released_by_the_arm_it_is_given():
     torch.testing.assert_close(err, torch.tensor(want, dtype=torch.float64), rtol=0, atol=1e-9)
 
 
+def _rough_basis_model(seed: int) -> tuple:
+    """A small float64 model whose time basis has large random weights (derivatives of every size),
+    and a 2,001-point grid over its horizon: ``(model, t (2001,) [s])``."""
+    model = dmmp.DMMP(dmmp.DMMPConfig(latent_dim=8, n_bases=12, width=32, depth=2, time_width=24),
+                      robots.PANDA).double()
+    torch.manual_seed(seed)
+    for p in model.decoder.basis_net.parameters():
+        p.data.normal_(0.0, 0.5)
+    return model, torch.linspace(0.0, model.cfg.horizon, 2001, dtype=torch.float64)
+
+
 def test_factored_basis_cache_equals_the_basis_cache_and_the_decoder_in_float64():
     """The 1 kHz float64 cache held as the basis network's last hidden layer gives the same q and its
     three derivatives as the full basis (N_b, L D) and as the decoder evaluated directly, on the whole
     grid, on a slice and at scattered rows, for one latent and for several."""
-    model = dmmp.DMMP(dmmp.DMMPConfig(latent_dim=8, n_bases=12, width=32, depth=2, time_width=24),
-                      robots.PANDA).double()
-    torch.manual_seed(0)
-    for p in model.decoder.basis_net.parameters():
-        p.data.normal_(0.0, 0.5)
-    t = torch.linspace(0.0, model.cfg.horizon, 2001, dtype=torch.float64)
+    model, t = _rough_basis_model(seed=0)
     full, factored = dmmp.BasisCache(model.decoder, t), dmmp.FactoredBasisCache(model.decoder, t)
     z = torch.randn(3, 8, dtype=torch.float64)
     with torch.no_grad():
@@ -478,12 +484,7 @@ def test_float32_derivatives_are_summed_in_float64_exactly_on_the_rows_asked_and
     """FactoredBasisCache.decode(derivatives32=True): on a slice that starts inside the grid, the rows of
     ``float64_rows`` (overlapping spans, one sticking out of the slice, one outside it) and the grid's
     ends carry the float64 sums; every other row the float32 ones, for every order asked."""
-    model = dmmp.DMMP(dmmp.DMMPConfig(latent_dim=8, n_bases=12, width=32, depth=2, time_width=24),
-                      robots.PANDA).double()
-    torch.manual_seed(1)
-    for p in model.decoder.basis_net.parameters():
-        p.data.normal_(0.0, 0.5)
-    t = torch.linspace(0.0, model.cfg.horizon, 2001, dtype=torch.float64)
+    model, t = _rough_basis_model(seed=1)
     cache = dmmp.FactoredBasisCache(model.decoder, t)
     z = torch.randn(1, 8, dtype=torch.float64)
     spans = ((400, 420), (410, 430), (295, 305), (1900, 1950))
