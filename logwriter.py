@@ -15,6 +15,10 @@ description fingerprint and joint names; metadata and the model config) and owns
 :class:`LogWriter`, the background process ``plan.py --serve`` hands its logs to. The file
 format itself is ``planlog.py``.
 
+Importing this module imports no torch and nothing of the planner (each function imports what it
+needs): ``python plan.py --serve`` starts its writer process before its own imports, so that
+the two interpreters' start-ups (each mostly importing torch) overlap on two cores.
+
 Units rad, s, m, N m; log time in seconds from the executed trajectory's t = 0.
 """
 
@@ -27,12 +31,10 @@ import multiprocessing
 import os
 import queue
 import time
+from typing import TYPE_CHECKING
 
-import torch
-
-import checkpoint_io
-import planlog
-from planner import ExecutedThrow
+if TYPE_CHECKING:  # annotations only: importing the planner would import torch
+    from planner import ExecutedThrow
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +48,8 @@ class LogSource:
     @classmethod
     def of_checkpoint(cls, path: str, blob: dict, argv: tuple | list = ()) -> "LogSource":
         """The source of a model loaded from ``path`` (``checkpoint_io.load_checkpoint``'s blob)."""
+        import checkpoint_io
+
         return cls(checkpoint_io.identity(path, blob),
                    {"config": blob.get("config", {}), "extra": blob.get("extra", {})}, tuple(argv))
 
@@ -60,6 +64,9 @@ def log_contents(throw: ExecutedThrow, source: LogSource) -> dict:
     """The keyword arguments of :func:`planlog.write_log` for ``throw``: plain numpy and Python
     values, cheap to send to a writer process. The effort and the nominal constraint margins are
     the throw's own, from the planner's float64 1 kHz pass; nothing is recomputed here."""
+    import planlog
+    from planner import ExecutedThrow
+
     if not isinstance(throw, ExecutedThrow):
         raise TypeError(f"only a planner.ExecutedThrow (a throw that passed the planner's 1 kHz check) "
                         f"can be logged; got {type(throw).__name__}")
@@ -88,6 +95,8 @@ def log_contents(throw: ExecutedThrow, source: LogSource) -> dict:
 
 def write_plan_log(path: str, throw: ExecutedThrow, source: LogSource) -> str:
     """Write ``throw`` (a :class:`planner.ExecutedThrow`) to ``path`` atomically; returns the path."""
+    import planlog
+
     return planlog.write_log(path, **log_contents(throw, source))
 
 
@@ -118,6 +127,9 @@ def _writer_process(jobs: object, done: object, ready: object | None = None) -> 
         os.nice(10)
     except (AttributeError, OSError):  # not on this platform, or not permitted: run as it is
         pass
+    import planlog
+    import torch
+
     torch.set_num_threads(1)
     planlog.warm_up()  # if this fails, the process dies and wait_ready says so
     if ready is not None:
@@ -204,6 +216,19 @@ class LogWriter:
             self._finished += 1
             if why is not None:
                 out.append((path, why))
+
+    def running(self) -> bool:
+        """Whether the writer's process is alive."""
+        return self._proc.is_alive()
+
+    def discard(self) -> None:
+        """Stop a writer that was given no log (its process is terminated, warmed up or not);
+        ``RuntimeError`` if any was submitted (:meth:`close` writes them)."""
+        if self.submitted:
+            raise RuntimeError(f"LogWriter.discard: {self.submitted} log(s) were submitted; "
+                               "close() writes them")
+        self._proc.terminate()
+        self._proc.join()
 
     def close(self) -> list[tuple[str, str]]:
         """Wait for every pending log; the failures not yet reported by :meth:`failures`."""

@@ -54,15 +54,21 @@ import math
 import os
 import sys
 
-import torch
+import logwriter  # imports no torch: the --serve writer below starts before the imports after it
 
-import checkpoint_io
-import kernels
-import logwriter
-import planner as pl
-import robot
-import robots
-import spec
+# ``python plan.py --serve``: the log writer's process starts first, so that its start-up (mostly
+# importing torch, about 2 s) runs beside this process's imports and model loading instead of
+# after them. Only as a script: the writer's own interpreter imports this file as __mp_main__.
+_EARLY_WRITER = logwriter.LogWriter() if __name__ == "__main__" and "--serve" in sys.argv[1:] else None
+
+import torch  # noqa: E402
+
+import checkpoint_io  # noqa: E402
+import kernels  # noqa: E402
+import planner as pl  # noqa: E402
+import robot  # noqa: E402
+import robots  # noqa: E402
+import spec  # noqa: E402
 
 DEFAULT_CHECKPOINT = os.path.join("checkpoints", "dmmp.pt")
 
@@ -170,6 +176,13 @@ def _load_model(args: argparse.Namespace) -> tuple:
     if blob.get("robot_note"):
         print(f"plan.py: {blob['robot_note']}", file=sys.stderr, flush=True)
     return model, blob
+
+
+def _serve_writer() -> logwriter.LogWriter:
+    """The log writer of ``--serve``: the one started with the process (``_EARLY_WRITER``), else a new one."""
+    global _EARLY_WRITER
+    writer, _EARLY_WRITER = _EARLY_WRITER or logwriter.LogWriter(), None
+    return writer
 
 
 def _build_planner(args: argparse.Namespace, config: pl.PlannerConfig, model: object) -> pl.Planner:
@@ -387,7 +400,7 @@ def _run(args: argparse.Namespace, argv: list, stdin: object, stdout: object) ->
         torch.set_num_threads(threads)
     elif args.serve:
         torch.set_num_threads(1)
-    writer = logwriter.LogWriter() if args.serve else None  # it warms up while the planner is built
+    writer = _serve_writer() if args.serve else None  # it warms up while the planner is built
     try:
         planner = _build_planner(args, config, model)
         if args.serve:
@@ -507,4 +520,8 @@ def _writable(path: str, what: str) -> str:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    finally:
+        if _EARLY_WRITER is not None:  # not taken by --serve: bad input, or no usable checkpoint
+            _EARLY_WRITER.discard()

@@ -3,6 +3,9 @@ unwritable out refused before planning, and a lost log reported, never silent.""
 
 import io
 import json
+import os
+import subprocess
+import sys
 import time
 
 import pytest
@@ -12,6 +15,8 @@ import logwriter
 import plan
 import planner as pl
 from conftest import CHECKPOINT
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def slow_body(jobs, done):
@@ -104,3 +109,40 @@ def test_serve_refuses_an_unwritable_out_before_planning_and_reports_a_lost_log(
 def test_the_command_line_refuses_an_unwritable_out_before_planning(capsys):
     assert plan.main(["--target", "1.5", "0.1", "--out", "/proc/not/here.mcap"]) == 2
     assert "/proc/not/here.mcap" in capsys.readouterr().err
+
+
+def test_the_log_writer_module_imports_neither_torch_nor_the_planner():
+    # plan.py --serve starts its writer before its own imports; that only helps if this stays light
+    code = ("import sys, logwriter; "
+            "print(sorted(m for m in ('torch', 'planner', 'planlog') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_a_writer_given_nothing_is_discarded_and_one_given_a_log_is_not(loaded, tmp_path):
+    writer = logwriter.LogWriter()  # discarded while it still warms up
+    assert writer.running()
+    writer.discard()
+    assert not writer.running()
+    planner, blob = loaded
+    writer = logwriter.LogWriter(max_pending=2, body=slow_body)
+    writer.submit(str(tmp_path / "a.mcap"), planner.plan(pl.target(1.4, 0.1)),
+                  logwriter.LogSource.of_checkpoint(CHECKPOINT, blob))
+    with pytest.raises(RuntimeError, match="close"):
+        writer.discard()
+    assert writer.close() == []
+
+
+@pytest.mark.slow
+def test_serve_as_a_script_answers_through_the_writer_it_started_first(tmp_path):
+    lines = [json.dumps({"target": [1.4, 0.1], "out": str(tmp_path / "one.mcap")}), "{bad", ""]
+    run = subprocess.run([sys.executable, "plan.py", "--serve"], cwd=ROOT, input="\n".join(lines),
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    answers = [json.loads(a) for a in run.stdout.splitlines()]
+    assert [a["ok"] for a in answers] == [True, False]
+    assert (tmp_path / "one.mcap").stat().st_size > 100_000  # written by the early writer, then closed
+    # bad input before serving: the writer started with the process is stopped, the exit is 2
+    bad = subprocess.run([sys.executable, "plan.py", "--serve", "--temperature", "5"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--temperature" in bad.stderr, bad.stderr
