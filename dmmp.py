@@ -629,7 +629,8 @@ def reconstruction_weight(t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
 def reconstruction_loss(q_hat: torch.Tensor, eta_hat: torch.Tensor, q: torch.Tensor, eta: torch.Tensor,
                         t: torch.Tensor, floor: float = 0.0, dq_hat: torch.Tensor | None = None,
                         dq: torch.Tensor | None = None, ddq_hat: torch.Tensor | None = None,
-                        ddq: torch.Tensor | None = None, time_scale: float = 0.25) -> torch.Tensor:
+                        ddq: torch.Tensor | None = None, time_scale: float = 0.25,
+                        eta_weight: float = 1.0) -> torch.Tensor:
     """Eq. (3): the c(t)-weighted integral of |q_hat - q|^2 over [0, T] plus (eta_hat - eta)^2.
 
     ``q_hat, q: (B, L, D)`` on the uniform grid ``t: (L,)``; ``eta_hat, eta: (B,)``. Returns
@@ -641,7 +642,8 @@ def reconstruction_loss(q_hat: torch.Tensor, eta_hat: torch.Tensor, q: torch.Ten
     derivatives ``dq_hat, dq`` [rad/s] and ``ddq_hat, ddq`` [rad/s^2] (each (B, L, D)) add
     the same weighted integral of their errors, scaled by ``time_scale`` [s] and its square
     to radians (0.25 s: a 0.04 rad/s error counts as 0.01 rad). The release velocity sets
-    the landing, so it must be fitted, not only the positions.
+    the landing, so it must be fitted, not only the positions. ``eta_weight`` [1/s^2] weighs the
+    release time's term (1 is eq. (3)'s).
     """
     c = reconstruction_weight(t, eta) + floor  # weighted around each throw's own release time
     sq = ((q_hat - q) ** 2).sum(-1)
@@ -649,7 +651,7 @@ def reconstruction_loss(q_hat: torch.Tensor, eta_hat: torch.Tensor, q: torch.Ten
         sq = sq + time_scale ** 2 * ((dq_hat - dq) ** 2).sum(-1)
     if ddq_hat is not None:
         sq = sq + time_scale ** 4 * ((ddq_hat - ddq) ** 2).sum(-1)
-    return (torch.trapezoid(c * sq, t, dim=-1) + (eta_hat - eta) ** 2).mean()
+    return (torch.trapezoid(c * sq, t, dim=-1) + eta_weight * (eta_hat - eta) ** 2).mean()
 
 
 # --------------------------------------------------------------------------------------

@@ -96,7 +96,7 @@ def trajectory_manifold_optimisation(model: dmmp.DMMP, data: trajopt.ThrowDatase
             task = task + cfg.window_weight * (w_task * err_w ** 2).mean()
         idx = torch.randint(0, M, (cfg.recon_batch,), generator=g).to(device)
         recon = reconstruction(model, z_data[idx], idx, ds, cfg.recon_floor, cfg.recon_derivatives,
-                               cfg.recon_time_scale)
+                               cfg.recon_time_scale, cfg.eta_weight)
         loss = cfg.w_recon * recon + task + w_constraint * penalty
         return {"loss": loss, "recon": recon.detach(), "error_m": err.detach().mean(),
                 "violation": penalty.detach()}

@@ -161,11 +161,11 @@ def reconstruction_objective(model: Model, cfg: FitConfig) -> LatentLoss:
         d = None
         if continuous:
             loss = reconstruction(model, z, idx, ds, cfg.recon_floor, cfg.recon_derivatives,
-                                  cfg.recon_time_scale)
+                                  cfg.recon_time_scale, cfg.eta_weight)
         else:
             d = model.decoder(z)
             loss = dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=cfg.recon_floor,
-                                            time_scale=cfg.recon_time_scale,
+                                            time_scale=cfg.recon_time_scale, eta_weight=cfg.eta_weight,
                                             **recon_terms(d, ds, idx, cfg.recon_derivatives))
         if cfg.release_weight > 0:
             err, _ = landing_error(model, z, ds.tau[idx], decoded=d)
@@ -471,6 +471,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--release-weight", type=float, default=None,
                     help="override FitConfig.release_weight: the weight of the reconstructed throws' "
                          "landing error^2 [m^2] in the fit")
+    ap.add_argument("--eta-weight", type=float, default=None,
+                    help="override the weight [1/s^2] of eq. (3)'s release-time term (eta_hat - eta)^2 in "
+                         "the fit and in every TMO stage's reconstruction (FitConfig.eta_weight and "
+                         "TMOConfig.eta_weight)")
     ap.add_argument("--fit-grad-clip", type=float, default=None,
                     help="override FitConfig.grad_clip: the fit's global gradient-norm clip (0: off)")
     sub = ap.add_subparsers(dest="command")
@@ -559,6 +563,13 @@ def _train(args: argparse.Namespace) -> int:
             if value < 0:
                 raise ValueError(f"--{flag.replace('_', '-')} must be >= 0, got {value}")
             preset = dataclasses.replace(preset, fit=dataclasses.replace(preset.fit, **{field: value}))
+    if args.eta_weight is not None:
+        if args.eta_weight < 0:
+            raise ValueError(f"--eta-weight must be >= 0, got {args.eta_weight}")
+        preset = dataclasses.replace(preset, **{stage: dataclasses.replace(getattr(preset, stage),
+                                                                           eta_weight=args.eta_weight)
+                                                for stage in ("fit", "tmo", "window", "edge")
+                                                if getattr(preset, stage) is not None})
     if args.model != "dmmp" and args.tmo_steps is not None:
         raise ValueError(f"--tmo-steps: the {args.model.upper()} baseline has no TMO stage")
     suffix = _suffix(description.name)

@@ -58,6 +58,8 @@ class FitConfig:
     # eq. (3) alone). At 100, autoencoded training throws land 0.23 cm from their targets instead
     # of 3.2 cm, and flow samples before TMO 1.1 cm instead of 17 cm (docs/NOTES.md, section 11).
     release_weight: float = 100.0
+    # Weight [1/s^2] of eq. (3)'s release-time term (eta_hat - eta)^2 (1 is the paper's).
+    eta_weight: float = 1.0
     # Global gradient-norm clip (0: off). The landing loss has rare huge gradients (a ball that
     # barely reaches the target height): at release_weight 100 over 30,000 steps the fit blew up
     # three times without a clip, and the task coordinates of the latent were lost each time.
@@ -88,6 +90,7 @@ class TMOConfig:
     recon_floor: float = 0.1  # as FitConfig
     recon_derivatives: int = 2
     recon_time_scale: float = 0.25
+    eta_weight: float = 1.0  # as FitConfig
     task_weight: float = 100.0  # J_task is error^2 [m^2]; x100 makes 4 cm cost as much as 0.4 rad^2 s
     constraint_weight: float = 10000.0  # W, the same for every (normalised) row: a 3 % excess costs 9
     # Both weights grow geometrically over the run, by this factor at its end (1: constant, the

@@ -73,12 +73,13 @@ def recon_terms(d: dmmp.Decoded, ds: DatasetStates, idx: torch.Tensor, derivativ
 
 
 def reconstruction(model: dmmp.DMMP, z: torch.Tensor, idx: torch.Tensor, ds: DatasetStates, floor: float,
-                   derivatives: int, time_scale: float) -> torch.Tensor:
+                   derivatives: int, time_scale: float, eta_weight: float = 1.0) -> torch.Tensor:
     """Reconstruction loss (scalar) of DMMP latents ``z: (B, m)`` decoded on ``ds.t`` against dataset
     rows ``idx: (B,)`` (``dmmp.reconstruction_loss`` with its floor and derivative terms)."""
     d = model.decoder(z, ds.t, order=derivatives)
     return dmmp.reconstruction_loss(d.q, d.eta, ds.q[idx], ds.eta[idx], ds.t, floor=floor,
-                                    time_scale=time_scale, **recon_terms(d, ds, idx, derivatives))
+                                    time_scale=time_scale, eta_weight=eta_weight,
+                                    **recon_terms(d, ds, idx, derivatives))
 
 
 class TrainingCurve:

@@ -188,6 +188,20 @@ def test_reconstruction_weight_peaks_at_the_release():
     assert float(c[0, 300]) == pytest.approx(math.exp(-4.0), rel=1e-5)  # one second later
 
 
+def test_the_release_time_term_of_the_reconstruction_is_weighed_by_eta_weight():
+    g = torch.Generator().manual_seed(0)
+    t = torch.linspace(0, 5, 101)
+    q_hat, q = torch.randn(3, 101, 7, generator=g), torch.randn(3, 101, 7, generator=g)
+    eta_hat, eta = torch.tensor([1.9, 2.4, 2.0]), torch.tensor([2.0, 2.0, 2.1])
+    base = dmmp.reconstruction_loss(q_hat, eta_hat, q, eta, t, floor=0.1, eta_weight=0.0)
+    for w in (1.0, 100.0):
+        got = dmmp.reconstruction_loss(q_hat, eta_hat, q, eta, t, floor=0.1, eta_weight=w)
+        assert float(got - base) == pytest.approx(w * (0.01 + 0.16 + 0.01) / 3, rel=1e-5)
+    # the default is eq. (3)'s weight of 1
+    default = dmmp.reconstruction_loss(q_hat, eta_hat, q, eta, t, floor=0.1)
+    assert float(default - base) == pytest.approx(0.06, rel=1e-5)
+
+
 @pytest.mark.slow
 def test_flow_matching_learns_a_two_mode_conditional_distribution():
     # p(x | c): two equally likely modes at (+-(1 + c), c), std 0.1, for c in [0, 1].

@@ -328,7 +328,7 @@ def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_
     assert medians[100.0] < 0.5 * medians[0.0], medians
 
 
-@pytest.mark.parametrize("flag", ["--release-weight", "--fit-grad-clip"])
+@pytest.mark.parametrize("flag", ["--release-weight", "--fit-grad-clip", "--eta-weight"])
 def test_a_negative_fit_override_is_refused(flag, capsys):
     assert train.main(["--quick", flag, "-1", "--data", DATA]) == 2
     assert f"{flag} must be >= 0" in capsys.readouterr().err
@@ -345,9 +345,11 @@ def test_an_fr3_quick_run_on_a_handful_of_its_throws_writes_an_fr3_checkpoint(tm
     short = ["--fit-steps", "20", "--flow-steps", "20", "--tmo-steps", "5", "--window-steps", "5"]
     stages = str(tmp_path / "stages")
     args = ["--robot", "fr3", "--quick", "--data", str(tmp_path / "fr3.pt"), "--out-dir", stages,
-            "--checkpoint", str(ck), *short]
+            "--checkpoint", str(ck), "--eta-weight", "50", *short]
     assert train.main(args) == 0
     model, blob = checkpoint_io.load_checkpoint(ck)
+    # --eta-weight reaches the fit and every TMO stage's reconstruction, and is recorded with them
+    assert [blob["extra"][stage]["eta_weight"] for stage in ("fit", "tmo", "window")] == [50.0] * 3
     assert blob["robot"] == {"name": "fr3", "fingerprint": robots.FR3.fingerprint()}
     assert model.robot == robots.FR3
     limit = tuple(tuple(x) for x in blob["extra"]["window"]["window_limit"])
