@@ -521,3 +521,30 @@ def test_float32_derivatives_are_summed_in_float64_exactly_on_the_rows_asked_and
                 off = (y[0, ~in64] - x[0, ~in64]).abs().max()
                 assert 1e-12 * scale < float(off) < 1e-5 * scale, (rows, k)
             assert (mixed.dddq is None) == (order < 3)
+
+
+def test_the_shipped_fr3_model_releases_its_training_throws_when_and_where_they_were_released():
+    """The fit's shortcut (docs/NOTES.md section 28): with eq. (3)'s release-time weight of 1 beside
+    the landing loss, every decoded release time sat at one value, from one pose, and the FR3's
+    reach edge had no throw. Its model is trained with FitConfig.eta_weight = 100 now. Measured:
+    |eta_hat - eta| median 0.021 s (0.614 before), spread 0.49 of the data's (0.17), release
+    position 0.28 m off (0.58): TMO moves the releases, less than the shortcut did."""
+    import trajopt
+    import train_loop
+    from conftest import ROOT
+
+    model, blob = checkpoint_io.load_checkpoint(os.path.join(ROOT, "checkpoints", "dmmp_fr3.pt"))
+    assert blob["extra"]["fit"]["eta_weight"] == 100.0
+    data = trajopt.ThrowDataset.load(os.path.join(ROOT, "data", "throws_fr3.pt"))
+    ds = train_loop.dataset_states(data, model.cfg.encoder_points, "cpu")
+    with torch.no_grad():
+        z = model.encoder(ds.q, ds.eta)
+        eta_hat = model.decoder.release_time(z)
+        q_hat, dq_hat = dmmp.decode_between_rows(dmmp.BasisCache(model.decoder, torch.linspace(0, 5, 5001)),
+                                                 model.decoder, z, eta_hat)
+    gap = (eta_hat - data.eta).abs()
+    assert float(gap.median()) < 0.05 and float(eta_hat.std()) > 0.35 * float(data.eta.std())
+    # the release pose: the TCP's height and reach from the base axis, against the data's own
+    p_hat, _ = tt.release_state(q_hat, dq_hat, model.robot.model)
+    p, _ = tt.release_state(*trajopt.release(data.params, data.curve), model.robot.model)
+    assert float((p_hat - p).norm(dim=-1).median()) < 0.4

@@ -281,9 +281,9 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "window"
     # Settings added after the shipped model was trained go here, with the value that leaves it
     # unchanged (a default that moves off it makes this test fail until the model is retrained).
-    later = {"edge_share": 0.0, "edge_strip": 0.15, "release_penalty": 0.0}
+    later = {"edge_share": 0.0, "edge_strip": 0.15, "release_penalty": 0.0, "eta_weight": 1.0}
     added: dict = {"tmo": {"window_weight": 0.0, "window_offsets": (0.005, 0.010), "window_limit": (),
-                           "window_reach": 0.9, **later}, "window": later}
+                           "window_reach": 0.9, **later}, "window": later, "fit": {"eta_weight": 1.0}}
     # Where the default moved off the shipped model on purpose, with the measurement that allows it:
     # 20,000 fit and 16,000 TMO steps, compiled (docs/NOTES.md section 18), against the 30,000 and
     # 19,000 eager it was trained with; how a stage runs is not compared (train._stage does not either).
