@@ -58,7 +58,11 @@ class FitConfig:
     # eq. (3) alone). At 100, autoencoded training throws land 0.23 cm from their targets instead
     # of 3.2 cm, and flow samples before TMO 1.1 cm instead of 17 cm (docs/NOTES.md, section 11).
     release_weight: float = 100.0
-    # Weight [1/s^2] of eq. (3)'s release-time term (eta_hat - eta)^2 (1 is the paper's).
+    # Weight [1/s^2] of eq. (3)'s release-time term (eta_hat - eta)^2 (1 is the paper's). At 1 beside
+    # release_weight 100 the fit lands its reconstructions by decoding every release at one time and
+    # from one pose, not the data's (docs/NOTES.md section 28); at 100 it keeps the data's release
+    # times (0.002 s median), and the FR3's model is trained so. 1 stays the default until the
+    # Panda's model is retrained with it, so that `python train.py` reproduces the shipped one.
     eta_weight: float = 1.0
     # Global gradient-norm clip (0: off). The landing loss has rare huge gradients (a ball that
     # barely reaches the target height): at release_weight 100 over 30,000 steps the fit blew up
