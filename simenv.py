@@ -278,6 +278,50 @@ def raise_to_realtime(pgid: int, priority: int = REALTIME_PRIORITY) -> str:
     return f"SCHED_FIFO {priority}"
 
 
+def server_cpu() -> int | None:
+    """The CPU a server is pinned to: the highest-numbered one this process may run on, when it may run on
+    two or more (the others are left to the client and everything else); None on a single CPU, or where
+    the OS has no CPU affinity."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[-1] if len(cpus) >= 2 else None
+
+
+def client_cpus() -> set[int] | None:
+    """The CPUs a client of a pinned server should run on: every one this process may use but
+    :func:`server_cpu`'s (None where the server is not pinned). For ``os.sched_setaffinity``, e.g. in a
+    ``subprocess.Popen(preexec_fn=...)``."""
+    cpu = server_cpu()
+    return None if cpu is None else set(os.sched_getaffinity(0)) - {cpu}
+
+
+def leave_server_cpu() -> None:
+    """Bind the calling process to :func:`client_cpus` (nothing where the server is not pinned): a
+    client's ``preexec_fn``, so that the simulated controller's CPU stays its own."""
+    cpus = client_cpus()
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+
+
+def pin_to_cpu(pgid: int, cpu: int | None) -> str:
+    """Bind every thread of process group ``pgid`` to CPU ``cpu``; threads they start later inherit it.
+    Returns where they run: ``"CPU <cpu>"``, or ``"any CPU: <why>"``."""
+    if cpu is None:
+        return "any CPU: a single CPU, or no CPU affinity on this OS"
+    tids = _group_threads(pgid)
+    if not tids:
+        return "any CPU: no thread of the server was found"
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, {cpu})
+        except ProcessLookupError:
+            continue
+        except OSError as exc:
+            return f"any CPU: binding to CPU {cpu} failed ({exc})"
+    return f"CPU {cpu}"
+
+
 def busy_message(port: int) -> str:
     """Why a server cannot start on ``port``, and how to find what holds it."""
     return (f"port {port} is already in use on this host: another franka-sim server (libfranka "
@@ -298,6 +342,14 @@ class Server:
     With ``realtime`` (the default) its threads run under SCHED_FIFO (:data:`REALTIME_PRIORITY`), as the
     robot's controller would run on hardware of its own; :attr:`scheduling` says whether the OS allowed
     it (``"SCHED_FIFO 80"``) or why not (``"normal: ..."``), and the server runs either way.
+
+    With ``pin`` (the default) its threads are bound to one CPU (:func:`server_cpu`, the last of a host
+    with two or more), for the same reason: the controller's cycle is then never taken by the client's
+    loop, its gripper process or a test run, and its threads never migrate. Where SCHED_FIFO is refused
+    (a container without CAP_SYS_NICE) this is what keeps the simulated servo on time: on a 2-core host
+    at normal priority an unpinned server let the shipped FR3 plan's arm lag it by 9.7-18.2 mrad at the
+    release (three runs, 4.4-8.7 cm from the target), a pinned one by 0.9-3.9 mrad (1.3-2.4 cm);
+    docs/NOTES.md section 29. :attr:`cpus` says where its threads run.
     """
 
     host = HOST
@@ -305,9 +357,11 @@ class Server:
     def __init__(self, enforce_motion_limits: bool = True, enforce_comm_constraints: bool = False,
                  gripper: bool = True, env_dir: str | os.PathLike | None = None, port: int = COMMAND_PORT,
                  timeout: float = 60.0, log_path: str | os.PathLike | None = None, realtime: bool = True,
-                 feedforward_per_command: bool = False):
+                 feedforward_per_command: bool = False, pin: bool = True):
         self.realtime = realtime  # SCHED_FIFO for the server's threads, where the OS allows it
         self.scheduling = "not started"  # how its threads are scheduled, once started
+        self.pin = pin  # its threads bound to one CPU (server_cpu()), where the host has two or more
+        self.cpus = "not started"  # where its threads run, once started: "CPU <n>" or "any CPU: <why>"
         self.enforce_motion_limits = enforce_motion_limits  # abort on the FCI's joint limits, as the FR3
         self.enforce_comm_constraints = enforce_comm_constraints  # abort after 20 lost command cycles
         self.gripper = gripper  # also serve the gripper protocol, on GRIPPER_PORT
@@ -366,6 +420,7 @@ class Server:
             self._wait_ready()
             self.scheduling = (raise_to_realtime(self.process.pid) if self.realtime
                                else "normal: realtime=False")
+            self.cpus = pin_to_cpu(self.process.pid, server_cpu()) if self.pin else "any CPU: pin=False"
         except BaseException:
             self.stop()
             raise
@@ -498,12 +553,12 @@ def _serve(args) -> int:
     sim = server(enforce_motion_limits=args.enforce_motion_limits,
                  enforce_comm_constraints=args.enforce_comm_constraints, gripper=not args.no_gripper,
                  env_dir=args.dir, port=args.port, timeout=args.timeout, log_path=args.log,
-                 realtime=args.realtime)
+                 realtime=args.realtime, pin=args.pin)
     try:
         with sim:
             gripper = f", gripper on {GRIPPER_PORT}" if sim.gripper else ""
-            print(f"franka-sim ready on {sim.host}:{sim.port}{gripper}; scheduled {sim.scheduling}; log "
-                  f"{sim.log_path}; Ctrl-C stops it", flush=True)
+            print(f"franka-sim ready on {sim.host}:{sim.port}{gripper}; scheduled {sim.scheduling}, on "
+                  f"{sim.cpus}; log {sim.log_path}; Ctrl-C stops it", flush=True)
             # An idle server logs a reset and the ready line every second: show them once per idle spell.
             idle_lines, quiet, pending = (READY_LINE, "Robot state initialized"), False, ""
             with open(sim.log_path, errors="replace") as f:
@@ -551,6 +606,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-gripper", action="store_true", help=f"no gripper server (on {GRIPPER_PORT})")
     p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
                    help=f"its threads under SCHED_FIFO {REALTIME_PRIORITY} where the OS allows (default on)")
+    p.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
+                   help="its threads bound to the host's last CPU, where it has two or more (default on)")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the server to be ready")
     p.add_argument("--log", default=None, help="the server's log file (default a temp file)")
     args = ap.parse_args(argv)

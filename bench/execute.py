@@ -24,8 +24,9 @@ and the landing for each gripper offset; over every run, the share of lost cycle
 The simulator runs on this machine's CPU beside the client: its tracking is worse when another
 job loads the cores. Its threads run under SCHED_FIFO (``simenv.REALTIME_PRIORITY``) and the client's
 control loop just below it (``execute.py --scheduling fifo``), where the OS allows, as the robot's
-controller has hardware of its own; the scheduling each got, and the load average before and after
-and at each run, are in the report.
+controller has hardware of its own. On a host of two or more CPUs the simulator's threads are bound to
+the last one and every client to the others (``simenv.Server(pin=True)``, ``simenv.leave_server_cpu``).
+The scheduling each got, and the load average before and after and at each run, are in the report.
 
 Run (franka-sim's own env first: ``python simenv.py build``; no other franka-sim server may run,
 since libfranka only connects to port 1337)::
@@ -168,7 +169,7 @@ def run_execute(log: str, out: str, feedforward: str | None = None) -> tuple[int
         cmd += ["--feedforward", feedforward]
     try:
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT,
-                              stdin=subprocess.DEVNULL)
+                              stdin=subprocess.DEVNULL, preexec_fn=simenv.leave_server_cpu)
     except subprocess.TimeoutExpired:
         return -1, {}, f"execute.py did not finish within {RUN_TIMEOUT:.0f} s"
     doc = {}
@@ -448,6 +449,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with simenv.server(enforce_motion_limits=True, enforce_comm_constraints=args.comm,
                                feedforward_per_command=args.sim_feedforward_per_command) as sim:
+                sim.scheduling += f", on {sim.cpus}"
                 if args.sim_feedforward_per_command:
                     sim.scheduling += "; feedforward differenced per command (simenv.run_patched_server)"
                 print(f"bench/execute.py: franka-sim ready, scheduled {sim.scheduling} (its log: "

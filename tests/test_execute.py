@@ -21,6 +21,7 @@ import planlog
 import replay
 import robot
 import robots
+import simenv
 from conftest import ROOT, independent_landing_error
 from replay_checks import robot_ready_checks
 
@@ -29,12 +30,15 @@ TRACKING_MODEL = os.path.join(ROOT, "checkpoints", "tracking_fr3_franka_sim.json
 
 
 def run_execute(*args: str) -> subprocess.CompletedProcess:
+    """execute.py with ``args``, on the CPUs the simulator leaves, as a robot's own controller has its own
+    hardware."""
     return subprocess.run(
         [sys.executable, os.path.join(ROOT, "execute.py"), *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=180,
+        preexec_fn=simenv.leave_server_cpu,
     )
 
 
@@ -203,6 +207,7 @@ def test_ctrl_c_brings_the_arm_to_rest_through_libfranka_and_exits_130(franka_si
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=simenv.leave_server_cpu,
     )
     log = planlog.read_log(fr3_plan)
     time.sleep(6.0 + 0.5 * log.plans[-1].release_time)  # start-up, approach (< 4 s here), into the throw

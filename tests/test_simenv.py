@@ -283,6 +283,31 @@ def test_every_server_thread_runs_under_sched_fifo_where_the_os_allows_it():
         assert sim.scheduling == "normal: realtime=False"
 
 
+def test_every_server_thread_is_bound_to_the_last_cpu_and_its_clients_to_the_others():
+    built_env()
+    assert not simenv.port_in_use(TEST_PORT), f"something else listens on {TEST_PORT}; stop it first"
+    mine = sorted(os.sched_getaffinity(0))
+    if len(mine) < 2:
+        assert simenv.server_cpu() is None and simenv.client_cpus() is None
+        return
+    cpu = mine[-1]
+    assert simenv.server_cpu() == cpu and simenv.client_cpus() == set(mine[:-1])
+    with simenv.server(port=TEST_PORT, gripper=False, timeout=90.0) as sim:
+        tids = [int(t) for t in os.listdir(f"/proc/{sim.process.pid}/task")]
+        assert len(tids) > 1  # its physics, UDP and TCP threads, not only the main one
+        # what the OS reports for each thread, not what the server object says
+        assert all(os.sched_getaffinity(t) == {cpu} for t in tids)
+        assert sim.cpus == f"CPU {cpu}"
+        # a client started with leave_server_cpu runs everywhere but there
+        out = subprocess.run([sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+                             capture_output=True, text=True, preexec_fn=simenv.leave_server_cpu, check=True)
+        assert out.stdout.strip() == str(mine[:-1])
+    with simenv.server(port=TEST_PORT, gripper=False, timeout=90.0, pin=False) as sim:
+        tids = [int(t) for t in os.listdir(f"/proc/{sim.process.pid}/task")]
+        assert all(os.sched_getaffinity(t) == set(mine) for t in tids)
+        assert sim.cpus == "any CPU: pin=False"
+
+
 def test_an_exception_inside_the_block_stops_the_server(tmp_path):
     built_env()
     log = tmp_path / "server.log"
