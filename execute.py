@@ -89,6 +89,7 @@ GRIPPER_SPEED = 0.1  # [m/s] the Franka Hand's fastest
 OPEN_NOTICE = 0.1  # [s] the gripper process learns the open command's host time this far ahead
 OPEN_QUIET = 0.04  # [s] ... and stops polling this long before it (a poll blocks up to ~17 ms)
 SETTLE = 0.5  # [s] standing at the first configuration before the throw, and at the end after it
+LOST_WINDOW = 50  # [cycles] the window before a reflex in which lost cycles are counted and reported
 EXIT_OK, EXIT_PRECHECK, EXIT_INPUT, EXIT_ROBOT, EXIT_REFLEX, EXIT_CONNECT, EXIT_STOPPED = (
     0,
     1,
@@ -648,6 +649,17 @@ def stream(
     return run
 
 
+def lost_before(rows: np.ndarray, window: int = LOST_WINDOW) -> int:
+    """Cycles the robot's clock advanced with no answer from us in the last ``window`` rows of a run
+    (``rows: (C,)``, the stream row of each cycle). The robot extrapolates such a cycle at constant
+    acceleration; the stream resumed after a burst of them is differenced against that extrapolation,
+    and a throw's jerk then reads as a motion-generator discontinuity (docs/NOTES.md sections 17, 29)."""
+    if rows.size < 2:
+        return 0
+    recent = rows[rows >= rows[-1] - window]
+    return max(int(recent[-1] - recent[0]) + 1 - int(np.unique(recent).size), 0)
+
+
 def execution_of(
     run: Run, s: Stream, log: Log, gripper: GripperProcess | None, info: dict
 ) -> execlog.Execution:
@@ -859,6 +871,7 @@ def main(argv: list[str] | None = None) -> int:
             info["gripper_error"] = gripper.error
     expected = run.row + 1
     lost = max(expected - run.cycles, 0)
+    lost_recent = lost_before(run.rows) if run.outcome == "reflex" else 0
     info.update(
         {
             "outcome": run.outcome,
@@ -868,6 +881,7 @@ def main(argv: list[str] | None = None) -> int:
             "stream_rows": str(s.q.shape[0]),
             "last_row": str(run.row),
             "lost_cycles": str(lost),
+            "lost_before_abort": str(lost_recent),
             "where": s.phase(run.row) if run.row >= 0 else "before the first cycle",
             "throw_start_row": str(s.throw_start),
             "min_command_success_rate": f"{run.success_rate:.4f}",
@@ -883,7 +897,9 @@ def main(argv: list[str] | None = None) -> int:
     if run.outcome == "reflex":
         print(
             f"execute.py: the robot aborted the motion: {', '.join(run.errors) or run.message} at cycle "
-            f"{run.cycles}, {s.phase(run.row)}; nothing more was sent. Record: {out}",
+            f"{run.cycles}, {s.phase(run.row)}"
+            f"{f', {lost_recent} cycles lost in the {LOST_WINDOW} ms before it' if lost_recent else ''}; "
+            f"nothing more was sent. Record: {out}",
             file=sys.stderr,
         )
         code = EXIT_REFLEX

@@ -74,12 +74,16 @@ def fr3_run(franka_sim, fr3_plan):
     record = fr3_plan.replace(".mcap", ".exec.mcap")
     res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
     first = execlog.read_execution(record) if res.returncode == execute.EXIT_REFLEX else None
-    if first is not None and first.info.get("errors") == "joint_velocity_violation":
+    kick = first is not None and first.info.get("errors") == "joint_velocity_violation"
+    host = first is not None and int(first.info.get("lost_before_abort", "0")) > 0
+    if kick or host:
         # franka-sim's measured velocity now and then chatters at about 500 Hz above a command that
         # its pre-check held inside every limit, and trips this reflex alone where the command is near
         # its envelope (docs/NOTES.md section 21: 1-3 of 46-50 runs a benchmark, moving from throw to
-        # throw between runs). Said, its record kept beside, and run once more (from where the arm
-        # stopped: the approach test then judges an approach from there).
+        # throw between runs). And a burst of cycles this host did not answer in time is extrapolated
+        # by the robot, against which the resumed throw reads as a discontinuity (section 29). Neither
+        # is the plan's: said, its record kept beside, and run once more (from where the arm stopped:
+        # the approach test then judges an approach from there).
         warnings.warn(f"franka-sim aborted the shipped FR3 plan, run once more: {res.stderr.strip()}")
         os.replace(record, record.replace(".exec.mcap", ".first.exec.mcap"))
         res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
@@ -425,3 +429,12 @@ def test_a_run_stopped_before_the_throw_replays_to_one_json_object_and_fails(
     doc = json.loads(capsys.readouterr().out)
     assert doc["execution"]["outcome"] == "stopped" and doc["execution"]["tracking_max"] is None
     assert any(c["name"] == "executed: no reflex" and not c["ok"] for c in doc["checks"])
+
+
+def test_lost_cycles_are_counted_in_the_window_before_an_abort_only():
+    rows = np.concatenate([np.arange(0, 40), np.arange(48, 200), np.arange(203, 230)])
+    assert execute.lost_before(rows) == 3  # 200-202; the 8 lost at rows 40-47 are long before
+    assert execute.lost_before(rows, window=229) == 3 + 8
+    assert execute.lost_before(np.arange(300)) == 0
+    assert execute.lost_before(np.array([5, 6, 7, 7, 7])) == 0  # the final stand repeats the last row
+    assert execute.lost_before(np.zeros(0, dtype=np.int64)) == 0
