@@ -348,8 +348,9 @@ class Server:
     loop, its gripper process or a test run, and its threads never migrate. Where SCHED_FIFO is refused
     (a container without CAP_SYS_NICE) this is what keeps the simulated servo on time: on a 2-core host
     at normal priority an unpinned server let the shipped FR3 plan's arm lag it by 9.7-18.2 mrad at the
-    release (three runs, 4.4-8.7 cm from the target), a pinned one by 0.9-3.9 mrad (1.3-2.4 cm);
-    docs/NOTES.md section 29. :attr:`cpus` says where its threads run.
+    release (three runs, 4.4-8.7 cm from the target), a pinned one with its client on the other CPU
+    (:func:`leave_server_cpu`) by 2.3-2.5 mrad (1.4 cm); docs/NOTES.md section 29. :attr:`cpus` says
+    where its threads run.
     """
 
     host = HOST
