@@ -27,6 +27,7 @@ from replay_checks import robot_ready_checks
 
 FR3_CHECKPOINT = os.path.join(ROOT, "checkpoints", "dmmp_fr3.pt")
 TRACKING_MODEL = os.path.join(ROOT, "checkpoints", "tracking_fr3_franka_sim.json")
+HOST_ATTEMPTS = 3  # runs of the shipped FR3 plan while each ends in an abort that is the host's (fr3_run)
 
 
 def run_execute(*args: str) -> subprocess.CompletedProcess:
@@ -40,6 +41,20 @@ def run_execute(*args: str) -> subprocess.CompletedProcess:
         timeout=180,
         preexec_fn=simenv.leave_server_cpu,
     )
+
+
+def run_past_the_approach(*args: str) -> subprocess.CompletedProcess:
+    """execute.py with ``args``, run again (up to HOST_ATTEMPTS runs) while the robot aborts the approach.
+
+    franka-sim now and then aborts a smooth approach: its velocity kick, or lost cycles of this host
+    (docs/NOTES.md sections 17, 21 and 29; on CI the Panda plan's approach was aborted twice in a row
+    before the simulator had a CPU of its own). That is not the reflex of the throw a test is after."""
+    for _ in range(HOST_ATTEMPTS):
+        res = run_execute(*args)
+        if not (res.returncode == execute.EXIT_REFLEX and "before the throw" in res.stderr):
+            break
+        warnings.warn(f"franka-sim aborted the approach, run again: {res.stderr.strip()}")
+    return res
 
 
 @pytest.fixture(scope="module")
@@ -69,24 +84,27 @@ def fr3_plan(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def fr3_run(franka_sim, fr3_plan):
-    """The shipped FR3 plan run once on the simulator, from wherever the simulated arm stands, with the
-    shipped tracking model's feedforward (as the README runs it on franka-sim)."""
+    """The shipped FR3 plan run on the simulator, from wherever the simulated arm stands, with the
+    shipped tracking model's feedforward (as the README runs it on franka-sim); again, up to
+    HOST_ATTEMPTS runs in all, while a run ends in an abort that is the host's."""
     record = fr3_plan.replace(".mcap", ".exec.mcap")
-    res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
-    first = execlog.read_execution(record) if res.returncode == execute.EXIT_REFLEX else None
-    kick = first is not None and first.info.get("errors") == "joint_velocity_violation"
-    host = first is not None and int(first.info.get("lost_before_abort", "0")) > 0
-    if kick or host:
+    for attempt in range(1, HOST_ATTEMPTS + 1):
+        res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
+        ex = execlog.read_execution(record) if res.returncode == execute.EXIT_REFLEX else None
+        kick = ex is not None and ex.info.get("errors") == "joint_velocity_violation"
+        host = ex is not None and int(ex.info.get("lost_before_abort", "0")) > 0
+        if not (kick or host) or attempt == HOST_ATTEMPTS:
+            break
         # franka-sim's measured velocity now and then chatters at about 500 Hz above a command that
         # its pre-check held inside every limit, and trips this reflex alone where the command is near
         # its envelope (docs/NOTES.md section 21: 1-3 of 46-50 runs a benchmark, moving from throw to
         # throw between runs). And a burst of cycles this host did not answer in time is extrapolated
         # by the robot, against which the resumed throw reads as a discontinuity (section 29). Neither
-        # is the plan's: said, its record kept beside, and run once more (from where the arm stopped:
-        # the approach test then judges an approach from there).
-        warnings.warn(f"franka-sim aborted the shipped FR3 plan, run once more: {res.stderr.strip()}")
-        os.replace(record, record.replace(".exec.mcap", ".first.exec.mcap"))
-        res = run_execute(fr3_plan, "--robot-ip", franka_sim.host, "--feedforward", TRACKING_MODEL)
+        # is the plan's: said, its record kept beside, and run again (from where the arm stopped: the
+        # approach test then judges an approach from there). Any other reflex fails at once.
+        warnings.warn(f"franka-sim aborted the shipped FR3 plan (attempt {attempt}), run again: "
+                      f"{res.stderr.strip()}")
+        os.replace(record, record.replace(".exec.mcap", f".attempt{attempt}.exec.mcap"))
     return res, record
 
 
@@ -156,11 +174,7 @@ def test_a_log_with_a_10_mrad_step_is_refused_by_the_precheck_and_aborted_by_the
     res = run_execute(stepped, "--robot-ip", franka_sim.host)
     assert res.returncode == execute.EXIT_PRECHECK, res.stdout + res.stderr
     assert "controller velocity" in res.stderr and "fr3_joint4" in res.stderr and "1.50" in res.stderr
-    res = run_execute(stepped, "--robot-ip", franka_sim.host, "--no-precheck")
-    if res.returncode == execute.EXIT_REFLEX and "before the throw" in res.stderr:
-        # franka-sim now and then aborts a smooth approach (its kick, docs/NOTES.md sections 17 and 21):
-        # that is not the step's reflex, so run it once more, as the Panda plan's test does
-        res = run_execute(stepped, "--robot-ip", franka_sim.host, "--no-precheck")
+    res = run_past_the_approach(stepped, "--robot-ip", franka_sim.host, "--no-precheck")
     assert res.returncode == execute.EXIT_REFLEX, res.stdout + res.stderr
     assert "before the throw" not in res.stderr, res.stderr  # the throw itself was aborted
     assert "joint_motion_generator_velocity_discontinuity" in res.stderr
@@ -176,11 +190,7 @@ def test_a_panda_plan_is_refused_and_overridden_the_simulator_aborts_it_naming_t
 ):
     res = run_execute(far_throw_path, "--robot-ip", franka_sim.host)
     assert res.returncode == execute.EXIT_ROBOT and "a plan for the panda" in res.stderr
-    res = run_execute(far_throw_path, "--robot-ip", franka_sim.host, "--no-precheck")
-    if res.returncode == execute.EXIT_REFLEX and "before the throw" in res.stderr:
-        # franka-sim's measured velocity now and then kicks above a smooth command (docs/NOTES.md
-        # section 17) and aborts the approach: that is not the plan's reflex, so run it once more
-        res = run_execute(far_throw_path, "--robot-ip", franka_sim.host, "--no-precheck")
+    res = run_past_the_approach(far_throw_path, "--robot-ip", franka_sim.host, "--no-precheck")
     assert res.returncode == execute.EXIT_REFLEX, res.stdout + res.stderr
     assert "before the throw" not in res.stderr, res.stderr  # the throw itself was aborted
     reflexes = (
