@@ -289,16 +289,17 @@ def server_cpu() -> int | None:
 
 
 def client_cpus() -> set[int] | None:
-    """The CPUs a client of a pinned server should run on: every one this process may use but
-    :func:`server_cpu`'s (None where the server is not pinned). For ``os.sched_setaffinity``, e.g. in a
-    ``subprocess.Popen(preexec_fn=...)``."""
+    """The CPUs a client of a server started with ``pin=True`` should run on: every one this process may
+    use but :func:`server_cpu`'s (None on a host where such a server is not pinned: one CPU, or no CPU
+    affinity). For ``os.sched_setaffinity``, e.g. in a ``subprocess.Popen(preexec_fn=...)``."""
     cpu = server_cpu()
     return None if cpu is None else set(os.sched_getaffinity(0)) - {cpu}
 
 
 def leave_server_cpu() -> None:
-    """Bind the calling process to :func:`client_cpus` (nothing where the server is not pinned): a
-    client's ``preexec_fn``, so that the simulated controller's CPU stays its own."""
+    """Bind the calling process to :func:`client_cpus` (left as it is where those are None): the
+    ``preexec_fn`` of a client of a ``pin=True`` server, so that the simulated controller's CPU stays
+    its own. It does not ask the server: beside a ``pin=False`` one it only narrows the client."""
     cpus = client_cpus()
     if cpus:
         os.sched_setaffinity(0, cpus)
