@@ -30,6 +30,20 @@ def write_csv(rows: list[dict], path: str) -> None:
         w.writerows(rows)
 
 
+def cpu_steal_seconds() -> float | None:
+    """The time [s] this machine's CPUs have waited for their hypervisor since boot, summed over CPUs
+    (``/proc/stat``'s steal column); None where the OS does not report it. On a virtual machine a
+    vCPU that its host deschedules stops every thread on it, SCHED_FIFO or not."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if len(fields) < 9 or fields[0] != "cpu":
+        return None
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+
+
 def load_average() -> float:
     """The machine's 1-minute load average (0 where the platform has none)."""
     try:

@@ -19,7 +19,8 @@ Counted: accepted (exit 0, the throw ran to its end), aborted by a reflex (by th
 name), other failures (the pre-check refused, no connection, ...), landed (the ball released from
 the measured state lands within 4 cm). Over the accepted runs: the tracking error |q - q_planned|
 (max over the throw, and at the release), the measured release speed against the planned one,
-and the landing for each gripper offset; over every run, the share of lost cycles.
+and the landing for each gripper offset; over every run, the share of lost cycles, and the time the
+hypervisor took the CPUs away (``/proc/stat``'s steal) in the runs that lost cycles and in the rest.
 
 The simulator runs on this machine's CPU beside the client: its tracking is worse when another
 job loads the cores. Its threads run under SCHED_FIFO (``simenv.REALTIME_PRIORITY``) and the client's
@@ -68,7 +69,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from bench.common import load_average, load_note, publish, write_csv  # noqa: E402
+from bench.common import cpu_steal_seconds, load_average, load_note, publish, write_csv  # noqa: E402
 import planlog  # noqa: E402
 import robots  # noqa: E402
 import simenv  # noqa: E402
@@ -82,7 +83,7 @@ COLUMNS = ("target", "r", "h", "theta", "plan_ok", "exit", "outcome", "errors", 
            "tracking_max_mrad", "tracking_release_mrad", "release_speed_planned", "release_speed_measured",
            "landing_planned_mm", "landing_measured_mm", "tcp_peak_planned", "tcp_peak_measured",
            *(f"landed_{'m' if o < 0 else 'p' if o > 0 else ''}{abs(o)}ms" for o in OFFSETS_MS),
-           "comm", "load", "scheduling", "feedforward", "note")
+           "comm", "load", "steal_ms", "scheduling", "feedforward", "note")
 FAILED = {1: "refused by the pre-check", 2: "bad input", 4: "another robot's plan", 7: "no connection",
           -1: "timed out"}  # execute.py's exit codes without a run (its docstring)
 LANDED_AT = COLUMNS[COLUMNS.index("tcp_peak_measured") + 1: COLUMNS.index("comm")]
@@ -211,7 +212,11 @@ def execute_target(name: str, target: tuple, log: str, exec_path: str, comm: boo
     row = dict.fromkeys(COLUMNS, "")
     row.update(target=name, r=r, h=h, theta=theta, plan_ok=1, comm=int(comm), load=f"{load_average():.2f}",
                feedforward=feedforward or "")
+    steal0 = cpu_steal_seconds()
     code, doc, last = run_execute(log, exec_path, feedforward)
+    steal1 = cpu_steal_seconds()
+    if steal0 is not None and steal1 is not None:
+        row["steal_ms"] = f"{1e3 * (steal1 - steal0):.0f}"  # the hypervisor's, over the whole run
     row.update({"exit": code, "outcome": doc.get("outcome", FAILED.get(code, "failed")),
                 "errors": doc.get("errors", ""), "note": "" if code == 0 else last,
                 "scheduling": f"sim {sim_scheduling}; client {doc.get('scheduling', 'unknown')}"})
@@ -269,6 +274,18 @@ def _pct(k: int, of: int) -> str:
     return f"{k} of {of} ({100.0 * k / of:.0f} %)" if of else f"{k} of 0"
 
 
+def steal_split(rows: list[dict]) -> str:
+    """The CPUs' hypervisor steal per run (``steal_ms``), median / max, over the runs that lost cycles and
+    over those that lost none: whether lost cycles come with the host taking the vCPUs away."""
+    measured = [row for row in rows if str(row.get("steal_ms", "")) != "" and str(row["lost_cycles"]) != ""]
+    if not measured:
+        return "not measured (no /proc/stat steal, or rows from before it was recorded)"
+    lost = [row for row in measured if float(row["lost_cycles"]) > 0]
+    clean = [row for row in measured if float(row["lost_cycles"]) == 0]
+    return (f"{_med_max(_floats(lost, 'steal_ms'), 0)} ({len(lost)} runs); "
+            f"{_med_max(_floats(clean, 'steal_ms'), 0)} ({len(clean)} runs)")
+
+
 def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load1: float | None) -> str:
     """The markdown report: the counts, the accepted runs' tracking, release and landings, per-target rows."""
     n = len(rows)
@@ -311,6 +328,8 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
          f"{int(lost)} / {int(cycles)}" + (f" ({100.0 * lost / cycles:.3f} %)" if cycles else "")),
         (f"landed with the gripper off by {offsets} ms (of {len(accepted)} accepted)", at_offset),
         ("load average at the runs (1 min), median / max", _med_max(_floats(planned, "load"))),
+        ("hypervisor steal over a run [ms, all CPUs], median / max: runs with lost cycles; without",
+         steal_split(planned)),
         ("scheduling (the simulator's threads; the client's control loop)",
          "; ".join(f"{k} ({v})" for k, v in collections.Counter(
              row.get("scheduling") or "not recorded" for row in planned).most_common())),

@@ -448,3 +448,17 @@ def test_lost_cycles_are_counted_in_the_window_before_an_abort_only():
     assert execute.lost_before(np.arange(300)) == 0
     assert execute.lost_before(np.array([5, 6, 7, 7, 7])) == 0  # the final stand repeats the last row
     assert execute.lost_before(np.zeros(0, dtype=np.int64)) == 0
+
+
+def test_bench_execute_sets_hypervisor_steal_of_runs_with_lost_cycles_against_the_rest():
+    from bench import common
+    from bench import execute as bench_execute
+
+    rows = [{"steal_ms": "30", "lost_cycles": "7"}, {"steal_ms": "10", "lost_cycles": "1"},
+            {"steal_ms": "0", "lost_cycles": "0"}, {"steal_ms": "20", "lost_cycles": "0"},
+            {"steal_ms": "", "lost_cycles": "0"}, {"steal_ms": "5", "lost_cycles": ""}]
+    assert bench_execute.steal_split(rows) == "20 / 30 (2 runs); 10 / 20 (2 runs)"
+    assert bench_execute.steal_split([{"lost_cycles": "0"}]).startswith("not measured")
+    a = common.cpu_steal_seconds()
+    if os.path.exists("/proc/stat"):
+        assert a is not None and 0.0 <= a <= common.cpu_steal_seconds()
