@@ -183,9 +183,11 @@ def edge_continuation(window: TMOConfig, steps: int, share: float = 0.5, offset:
                                constraint_offset=offset, release_penalty=release_penalty)
 
 
-# step 4c of a robot with a reach edge (the FR3): 6,000 steps in one run gave the shipped FR3 model's
-# table (two rounds of 3,000) to within a kept sample per task (results/dmmp_fr3_edge6k_one_run.md)
-DEFAULT_EDGE_STEPS = 6000
+# step 4c of a robot with a reach edge (the FR3): 6,000 steps in one run gave the FR3 model of two
+# rounds of 3,000 to within a kept sample per task (results/dmmp_fr3_edge6k_one_run.md); 12,000 took
+# the release-time-weighted model's raw success from 96.7 / 97.0 % to 97.7 / 98.0 % and its fewest kept
+# from 89 to 91 (results/dmmp_fr3_edge12k.md, docs/NOTES.md section 32)
+DEFAULT_EDGE_STEPS = 12000
 DEFAULT_WINDOW_STEPS = 1500  # step 4b of the default preset
 DEFAULT_WINDOW_WEIGHT = 1.0  # chosen on bench/window_levers.py (docs/NOTES.md section 13)
 

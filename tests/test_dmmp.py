@@ -527,8 +527,9 @@ def test_the_shipped_fr3_model_releases_its_training_throws_when_and_where_they_
     """The fit's shortcut (docs/NOTES.md section 28): with eq. (3)'s release-time weight of 1 beside
     the landing loss, every decoded release time sat at one value, from one pose, and the FR3's
     reach edge had no throw. Its model is trained with FitConfig.eta_weight = 100 now. Measured:
-    |eta_hat - eta| median 0.021 s (0.614 before), spread 0.49 of the data's (0.17), release
-    position 0.28 m off (0.58): TMO moves the releases, less than the shortcut did."""
+    |eta_hat - eta| median 0.025 s (0.614 before), spread 0.39 of the data's (0.17), release
+    position 0.29 m off (0.58): TMO moves the releases, less than the shortcut did (with 6,000 steps
+    of step 4c instead of 12,000: 0.021 s, 0.49, 0.28 m)."""
     import trajopt
     import train_loop
     from conftest import ROOT
