@@ -296,6 +296,23 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     assert blob["config"] == dataclasses.asdict(default.model)
 
 
+
+def test_shipped_fr3_checkpoint_was_trained_with_the_readmes_fr3_command():
+    """The README's FR3 command (`train.py --robot fr3 --fit-steps 12000 --tmo-steps 19000
+    --eta-weight 100`, the default preset otherwise) must train what checkpoints/dmmp_fr3.pt holds:
+    its step 4c's 12,000 steps are the default now (train_config.DEFAULT_EDGE_STEPS)."""
+    _, blob = checkpoint_io.load_checkpoint(os.path.join(os.path.dirname(CHECKPOINT), "dmmp_fr3.pt"))
+    default = train.presets(robots.FR3)["default"]
+    assert blob["extra"]["preset"] == "default" and blob["stage"] == "edge"
+    flags = {"fit": {"steps": 12000, "eta_weight": 100.0}, "tmo": {"steps": 19000, "eta_weight": 100.0},
+             "window": {"eta_weight": 100.0}, "edge": {"eta_weight": 100.0}}
+    for stage in ("fit", "flow", "tmo", "window", "edge"):
+        expected = {**dataclasses.asdict(getattr(default, stage)), **flags.get(stage, {}), "compiled": None}
+        trained_with = {**blob["extra"][stage], "compiled": None}
+        assert trained_with == expected, stage
+    assert blob["extra"]["edge"]["steps"] == train_config.DEFAULT_EDGE_STEPS == 12000
+    assert blob["config"] == dataclasses.asdict(default.model)
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["dmmp", "discrete"])
 def test_the_release_loss_brings_autoencoded_landings_closer(kind, dataset, tmp_path):
