@@ -52,10 +52,33 @@ def load_average() -> float:
         return 0.0
 
 
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name, its logical CPU count and whether it has AVX-512, for a timing's report:
+    the same code runs 2.5x faster on one 2-core machine of this project's than on another
+    (``docs/NOTES.md``), so a time is read with the machine it was taken on. Linux's
+    ``/proc/cpuinfo``; ``platform.processor()`` elsewhere."""
+    names, flags = [], set()
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    names.append(value.strip())
+                elif key.strip() == "flags" and not flags:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    if not names:
+        import platform
+        return f"{platform.processor() or platform.machine() or 'unknown CPU'}, {os.cpu_count()} CPUs"
+    return f"{names[0]}, {len(names)} CPUs" + (", AVX-512" if "avx512f" in flags else "")
+
+
 def load_note(before: float, after: float, busy: float = 0.5) -> str:
-    """A line for a timing's report: the load average before and after it, and a warning when the
-    machine was busy when it started (another job's load inflates every time on 2 cores)."""
-    text = f"load average {before:.2f} before, {after:.2f} after (1 min)"
+    """A line for a timing's report: the load average before and after it, the CPU (:func:`cpu_model`),
+    and a warning when the machine was busy when it started (another job's load inflates every time
+    on 2 cores)."""
+    text = f"load average {before:.2f} before, {after:.2f} after (1 min); CPU {cpu_model()}"
     if before >= busy:
         text += (f"; WARNING: the machine was busy (>= {busy}) when the timing started: these are not "
                  "idle times")

@@ -462,3 +462,20 @@ def test_bench_execute_sets_hypervisor_steal_of_runs_with_lost_cycles_against_th
     a = common.cpu_steal_seconds()
     if os.path.exists("/proc/stat"):
         assert a is not None and 0.0 <= a <= common.cpu_steal_seconds()
+
+
+def test_timing_notes_name_the_cpu_they_were_taken_on(tmp_path):
+    from bench import common
+
+    info = tmp_path / "cpuinfo"
+    block = "processor\t: {k}\nmodel name\t: Test CPU 9000\nflags\t\t: fpu sse2 avx2 {extra}\n\n"
+    info.write_text(block.format(k=0, extra="avx512f") + block.format(k=1, extra="avx512f"))
+    assert common.cpu_model(str(info)) == "Test CPU 9000, 2 CPUs, AVX-512"
+    info.write_text(block.format(k=0, extra=""))
+    assert common.cpu_model(str(info)) == "Test CPU 9000, 1 CPUs"
+    note = common.load_note(0.2, 0.3)
+    assert "load average 0.20 before" in note and "CPU " in note and "WARNING" not in note
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            n = sum(line.startswith("processor") for line in f)
+        assert f", {n} CPUs" in common.cpu_model()
