@@ -128,6 +128,11 @@ class TMOConfig:
     # In the mean over every sampled time they weigh 1 / (times + release_points) each, so a
     # throw that lands by breaking the Cartesian cap at its release alone pays little for it.
     release_penalty: float = 0.0
+    # The misses' tail: tail_weight x the task weight x ReLU(error - tail_from)^2 [m^2], once more in
+    # the task loss (0: off). Success is an error under 4 cm; the squared error weighs a throw 4.5 cm
+    # off little more than one 3.5 cm off, and 2 % of the FR3's samples end just outside it.
+    tail_weight: float = 0.0
+    tail_from: float = 0.03  # [m]
     # Run the constraint rows (FK, RNEA, capsules and their backward) through torch.compile: the
     # same sums, fused; eager they are thousands of small per-joint products a step.
     compiled: bool = False
