@@ -267,6 +267,13 @@ def objective(q_eta: torch.Tensor, dq_eta: torch.Tensor, dddq: torch.Tensor, t: 
                      crosses=crosses)
 
 
+def tail_loss(err: torch.Tensor, start: float) -> torch.Tensor:
+    """``ReLU(err - start)^2 [m^2]`` of landing errors ``err: (...) [m]``, elementwise: the term TMO adds
+    for the throws that land just outside the success tolerance (``TMOConfig.tail_weight``); zero, with
+    a zero gradient, for every error at or below ``start`` [m]."""
+    return torch.relu(err - start) ** 2
+
+
 # --------------------------------------------------------------------------------------
 # Constraints: a registry of row categories
 # --------------------------------------------------------------------------------------

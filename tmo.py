@@ -85,7 +85,7 @@ def trajectory_manifold_optimisation(model: dmmp.DMMP, data: trajopt.ThrowDatase
         jerk = T * (d.dddq ** 2).sum(-1).mean()  # Monte Carlo estimate of the jerk integral
         task = (w_task * err ** 2).mean() + w1 * jerk
         if cfg.tail_weight > 0:  # the throws that land just outside the success tolerance, once more
-            task = task + cfg.tail_weight * (w_task * torch.relu(err - cfg.tail_from) ** 2).mean()
+            task = task + cfg.tail_weight * (w_task * tt.tail_loss(err, cfg.tail_from)).mean()
         if cfg.window_weight > 0 and cfg.window_offsets:
             off = torch.tensor(cfg.window_offsets, dtype=d.eta.dtype, device=device)
             off = torch.cat([-off, off])  # (2P,)

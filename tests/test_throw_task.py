@@ -458,3 +458,14 @@ def test_tmo_samples_tasks_inside_the_robots_space_and_the_pandas_draws_are_unch
     fr3 = tmo.sample_tasks(2000, torch.Generator().manual_seed(4), robots.FR3.task_space)
     assert bool(robots.FR3.task_space.contains(fr3).all())
     assert float(fr3[:, 0].max()) > 1.7  # and it reaches out to the edge
+
+
+def test_the_tail_loss_is_zero_up_to_its_start_and_the_squared_excess_beyond():
+    err = torch.tensor([0.0, 0.02, 0.03, 0.035, 0.05, 0.2], dtype=torch.float64, requires_grad=True)
+    loss = tt.tail_loss(err, 0.03)
+    expected = torch.tensor([0.0, 0.0, 0.0, 0.005 ** 2, 0.02 ** 2, 0.17 ** 2], dtype=torch.float64)
+    assert torch.allclose(loss, expected, rtol=0, atol=1e-15)
+    loss.sum().backward()
+    assert torch.allclose(err.grad, 2 * torch.clamp(err.detach() - 0.03, min=0), rtol=0, atol=1e-15)
+    x = torch.tensor([0.031, 0.04, 0.12], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda e: tt.tail_loss(e, 0.03), (x,))
