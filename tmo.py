@@ -1,4 +1,4 @@
-"""Step 4 of DMMP: Trajectory Manifold Optimisation (paper Sec. II-D, eq. (6)-(7)), and step 4b.
+"""Step 4 of DMMP: Trajectory Manifold Optimisation (paper Sec. II-D, eq. (6)-(7)), and steps 4b-4d.
 
 Only the decoder learns; the encoder and the latent flow stay frozen. Each step draws targets
 tau ~ U(T), one latent z ~ p(z | tau) each from the flow, decodes the throws at random times and
@@ -12,7 +12,10 @@ with C the robot's margined constraint rows (``throw_task.constraint_vector`` ag
 released at eta -+ ``TMOConfig.window_offsets``, where the robot's W* map allows them. Step 4c
 (``stage="edge"``, ``train_config.edge_continuation``, robots whose task space ends at a reach
 edge) continues 4b with half of each batch drawn near that edge, where every throw needs nearly
-the robot's whole Cartesian speed, and a smaller buffer inside the limits.
+the robot's whole Cartesian speed, and a smaller buffer inside the limits. Step 4d (``stage="tail"``,
+``train_config.tail_continuation``, the same robots) continues 4c with the misses' tail term:
+``tail_weight x w_task x ReLU(error - tail_from)^2`` (``throw_task.tail_loss``), for the throws that
+land just outside the success tolerance.
 
 Run by ``python train.py`` (``train.run_pipeline``). Units: rad, s, m.
 """

@@ -26,7 +26,8 @@ one row, its attempts and throws summed).
 
 Steps 2-4b write ``<out-dir>/{fit,flow,tmo,window}.pt`` (``checkpoint_io.save_checkpoint``; 4b is TMO
 continued with the release-window term, ``train_config.window_continuation``; a robot whose task
-space ends at a reach edge, the FR3, adds ``edge.pt``, step 4c, ``train_config.edge_continuation``)
+space ends at a reach edge, the FR3, adds ``edge.pt``, step 4c, ``train_config.edge_continuation``,
+and, with ``--tail-steps``, ``tail.pt``, step 4d, ``train_config.tail_continuation``)
 and a training curve per stage (``curve_<stage>.csv`` and ``.png``). The latest finished stage is
 loaded (its record holds every earlier stage's settings, compared with this run's), the stages
 before it are not needed, and a stage in progress resumes from its last partial checkpoint
@@ -76,7 +77,7 @@ import trajopt
 from robot import RobotDescription
 from tmo import trajectory_manifold_optimisation
 from train_config import (GMM_COMPONENTS, GMM_REGS, FitConfig, FlowConfig, Preset, TMOConfig, presets,
-                          quick_collection)
+                          quick_collection, tail_continuation)
 from train_loop import DatasetStates, Log, dataset_states, reconstruction, recon_terms, run_loop
 
 DEFAULT_ROBOT = "panda"  # the command line's robot when none is named (the one robot default)
@@ -217,7 +218,7 @@ def _stage(name: str, path: str, model: Model, preset_name: str, kinds: tuple,
         # A checkpoint older than a setting has no record of it: a missing key is not compared,
         # a missing field of a stage config is taken at its default (what the code did then).
         defaults = {"fit": FitConfig(), "flow": FlowConfig(), "tmo": TMOConfig(), "window": TMOConfig(),
-                    "edge": TMOConfig()}
+                    "edge": TMOConfig(), "tail": TMOConfig()}
         differ = []
         for k in same:
             if k not in made:
@@ -271,7 +272,7 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, description: Robo
         f"into {out_dir}, device {device}")
     stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
               ("tmo", trajectory_manifold_optimisation, preset.tmo))
-    for name in ("window", "edge"):  # the TMO continuations the preset has
+    for name in ("window", "edge", "tail"):  # the TMO continuations the preset has
         if getattr(preset, name) is not None:
             continued = functools.partial(trajectory_manifold_optimisation, stage=name)
             stages += ((name, continued, getattr(preset, name)),)
@@ -466,8 +467,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     ap.add_argument("--model", choices=("dmmp", "mmp", "mmfp"), default="dmmp",
                     help="dmmp (steps 2-4), or a Table I baseline: mmp (mixture prior) / mmfp (flow)")
-    for stage in ("fit", "flow", "tmo", "window", "edge"):
-        ap.add_argument(f"--{stage}-steps", type=int, default=None, help=f"override the {stage} steps")
+    for stage in ("fit", "flow", "tmo", "window", "edge", "tail"):
+        ap.add_argument(f"--{stage}-steps", type=int, default=None,
+                        help="add step 4d (TMO continued with the misses' tail term) of this many steps to a "
+                        "preset with step 4c" if stage == "tail" else f"override the {stage} steps")
     ap.add_argument("--release-weight", type=float, default=None,
                     help="override FitConfig.release_weight: the weight of the reconstructed throws' "
                          "landing error^2 [m^2] in the fit")
@@ -548,13 +551,17 @@ def _train(args: argparse.Namespace) -> int:
     description = robots.get(args.robot)
     name = "quick" if args.quick else "paper" if args.paper else "default"
     preset = presets(description)[name]
-    for stage in ("fit", "flow", "tmo", "window", "edge"):
+    for stage in ("fit", "flow", "tmo", "window", "edge", "tail"):
         steps = getattr(args, f"{stage}_steps")
         if steps is not None:
             if steps < 1:
                 raise ValueError(f"--{stage}-steps must be >= 1, got {steps}")
+            if stage == "tail" and preset.tail is None and preset.edge is not None:  # step 4d, opt-in
+                preset = dataclasses.replace(preset, tail=tail_continuation(preset.edge, steps))
             if getattr(preset, stage) is None:
-                raise ValueError(f"--{stage}-steps: the {name} preset has no {stage} stage")
+                needs = " (step 4d continues step 4c, which only a robot with a reach edge has)" \
+                    if stage == "tail" else ""
+                raise ValueError(f"--{stage}-steps: the {name} preset has no {stage} stage{needs}")
             stage_cfg = dataclasses.replace(getattr(preset, stage), steps=steps)
             preset = dataclasses.replace(preset, **{stage: stage_cfg})
     for flag, field in (("release_weight", "release_weight"), ("fit_grad_clip", "grad_clip")):
@@ -568,7 +575,7 @@ def _train(args: argparse.Namespace) -> int:
             raise ValueError(f"--eta-weight must be >= 0, got {args.eta_weight}")
         preset = dataclasses.replace(preset, **{stage: dataclasses.replace(getattr(preset, stage),
                                                                            eta_weight=args.eta_weight)
-                                                for stage in ("fit", "tmo", "window", "edge")
+                                                for stage in ("fit", "tmo", "window", "edge", "tail")
                                                 if getattr(preset, stage) is not None})
     if args.model != "dmmp" and args.tmo_steps is not None:
         raise ValueError(f"--tmo-steps: the {args.model.upper()} baseline has no TMO stage")
@@ -586,8 +593,8 @@ def _train(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"no dataset at {data}; make one with `python train.py collect{named}`")
     if args.model == "dmmp":
         run_pipeline(preset, data, out_dir, description, seed=args.seed, device=args.device)
-        last = ("edge.pt" if preset.edge is not None else "window.pt" if preset.window is not None
-                else "tmo.pt")
+        last = next(f"{stage}.pt" for stage in ("tail", "edge", "window", "tmo")
+                    if stage == "tmo" or getattr(preset, stage) is not None)
     else:
         run_baseline(preset, args.model, data, out_dir, description, seed=args.seed, device=args.device)
         last = f"{args.model}.pt"

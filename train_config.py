@@ -160,6 +160,9 @@ class Preset:
     tmo: TMOConfig
     window: TMOConfig | None = None  # step 4b: TMO continued with the release-tolerance term (None: none)
     edge: TMOConfig | None = None  # step 4c: 4b continued near the reach edge (None: none)
+    # step 4d: 4c continued with the misses' tail term (None: none; ``train.py --tail-steps`` adds it
+    # to a preset with a step 4c; not in the shipped FR3 model, docs/NOTES.md section 37)
+    tail: TMOConfig | None = None
     # MMP's mixtures: the (components, regularisation) candidates chosen among on held-out latents
     gmm_components: tuple = GMM_COMPONENTS
     gmm_regs: tuple = GMM_REGS
@@ -186,6 +189,16 @@ def edge_continuation(window: TMOConfig, steps: int, share: float = 0.5, offset:
     0.2-0.9 % over the cap there (docs/NOTES.md section 18)."""
     return dataclasses.replace(window, steps=steps, warmup=min(100, max(1, steps // 10)), edge_share=share,
                                constraint_offset=offset, release_penalty=release_penalty)
+
+
+def tail_continuation(edge: TMOConfig, steps: int, weight: float = 10.0, start: float = 0.03) -> TMOConfig:
+    """Step 4d: ``edge`` (step 4c) continued for ``steps`` steps with the tail term at ``weight``
+    (``TMOConfig.tail_weight``) from ``start`` [m] (``TMOConfig.tail_from``): the throws that land
+    just outside the 4 cm tolerance weigh more. After step 4c the FR3's misses were 2 % of its
+    samples, 0.04-0.5 m off, 27 % of them within 0.05 m. Measured: no gain over as many more steps
+    of step 4c, and the decoded release times closer together (docs/NOTES.md section 37)."""
+    return dataclasses.replace(edge, steps=steps, warmup=min(100, max(1, steps // 10)), tail_weight=weight,
+                               tail_from=start)
 
 
 # step 4c of a robot with a reach edge (the FR3): 6,000 steps in one run gave the FR3 model of two
@@ -220,6 +233,7 @@ def presets(description: RobotDescription, log: Log = print) -> dict[str, Preset
     tmo = TMOConfig(compiled=True)
     window = window_continuation(tmo, DEFAULT_WINDOW_STEPS, DEFAULT_WINDOW_WEIGHT, limit)
     edged = bool(description.task_space.edge)
+    edge = edge_continuation(window, DEFAULT_EDGE_STEPS) if edged else None  # step 4d: train.py --tail-steps
     small = dmmp.DMMPConfig(width=64, depth=2, time_width=32, n_bases=32, flow_width=64, flow_depth=2,
                             encoder_points=50)
     return {
@@ -228,8 +242,7 @@ def presets(description: RobotDescription, log: Log = print) -> dict[str, Preset
                         window_continuation(TMOConfig(steps=60, batch=16, times=16, recon_batch=16), 20,
                                             DEFAULT_WINDOW_WEIGHT, limit),
                         gmm_components=(1, 2), gmm_regs=(1e-2, 1e-1)),  # 4 candidates, not 24: seconds
-        "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), tmo, window,
-                          edge_continuation(window, DEFAULT_EDGE_STEPS) if edged else None),
+        "default": Preset("default", dmmp.DMMPConfig(), FitConfig(), FlowConfig(), tmo, window, edge),
         "paper": Preset("paper", dmmp.DMMPConfig(width=1024, depth=5, time_width=512, flow_width=1024,
                                                  flow_depth=5),
                         FitConfig(steps=20000), FlowConfig(steps=20000), TMOConfig(steps=10000)),

@@ -300,18 +300,49 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
 def test_shipped_fr3_checkpoint_was_trained_with_the_readmes_fr3_command():
     """The README's FR3 command (`train.py --robot fr3 --fit-steps 12000 --tmo-steps 19000
     --eta-weight 100`, the default preset otherwise) must train what checkpoints/dmmp_fr3.pt holds:
-    its step 4c's 12,000 steps are the default now (train_config.DEFAULT_EDGE_STEPS)."""
+    its step 4c's 12,000 steps are the default now (train_config.DEFAULT_EDGE_STEPS), and no step 4d."""
     _, blob = checkpoint_io.load_checkpoint(os.path.join(os.path.dirname(CHECKPOINT), "dmmp_fr3.pt"))
     default = train.presets(robots.FR3)["default"]
-    assert blob["extra"]["preset"] == "default" and blob["stage"] == "edge"
+    assert blob["extra"]["preset"] == "default" and blob["stage"] == "edge" and default.tail is None
     flags = {"fit": {"steps": 12000, "eta_weight": 100.0}, "tmo": {"steps": 19000, "eta_weight": 100.0},
              "window": {"eta_weight": 100.0}, "edge": {"eta_weight": 100.0}}
+    defaults = {"fit": train_config.FitConfig(), "flow": train_config.FlowConfig()}
     for stage in ("fit", "flow", "tmo", "window", "edge"):
         expected = {**dataclasses.asdict(getattr(default, stage)), **flags.get(stage, {}), "compiled": None}
-        trained_with = {**blob["extra"][stage], "compiled": None}
+        # a stage recorded before a field existed ran at that field's default (train._stage)
+        before = dataclasses.asdict(defaults.get(stage, train_config.TMOConfig()))
+        trained_with = {**before, **blob["extra"][stage], "compiled": None}
         assert trained_with == expected, stage
     assert blob["extra"]["edge"]["steps"] == train_config.DEFAULT_EDGE_STEPS == 12000
     assert blob["config"] == dataclasses.asdict(default.model)
+
+
+def test_tail_steps_add_step_4d_after_4c_and_are_refused_for_a_robot_without_an_edge(monkeypatch, tmp_path,
+                                                                                       capsys):
+    """`--tail-steps N` continues step 4c with the tail term (train_config.tail_continuation); the
+    Panda has no step 4c, so the flag is refused, naming why, before any data is read."""
+    seen = {}
+
+    def fake_pipeline(preset, data, out_dir, description, **kw):
+        seen["preset"] = preset
+        os.makedirs(out_dir, exist_ok=True)
+        torch.save({}, os.path.join(out_dir, "tail.pt"))
+
+    monkeypatch.setattr(train, "run_pipeline", fake_pipeline)
+    data = tmp_path / "throws.pt"
+    data.write_bytes(b"")
+    args = ["--robot", "fr3", "--data", str(data), "--tail-steps", "250", "--eta-weight", "100",
+            "--out-dir", str(tmp_path / "run"), "--checkpoint", str(tmp_path / "final.pt")]
+    assert train.main(args) == 0
+    preset = seen["preset"]
+    expected = dataclasses.replace(train_config.tail_continuation(preset.edge, 250), eta_weight=100.0)
+    assert preset.tail == expected and preset.tail.steps == 250
+    assert (preset.tail.tail_weight, preset.tail.tail_from, preset.edge.tail_weight) == (10.0, 0.03, 0.0)
+    assert (tmp_path / "final.pt").exists()  # the final model is step 4d's
+    code = train.main(["--robot", "panda", "--data", str(data), "--tail-steps", "250",
+                       "--out-dir", str(tmp_path / "p")])
+    assert code == 2 and "only a robot with a reach edge" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["dmmp", "discrete"])
