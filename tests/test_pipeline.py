@@ -281,7 +281,8 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
     assert blob["extra"]["preset"] == "default" and blob["stage"] == "window"
     # Settings added after the shipped model was trained go here, with the value that leaves it
     # unchanged (a default that moves off it makes this test fail until the model is retrained).
-    later = {"edge_share": 0.0, "edge_strip": 0.15, "release_penalty": 0.0, "eta_weight": 1.0}
+    later = {"edge_share": 0.0, "edge_strip": 0.15, "release_penalty": 0.0, "eta_weight": 1.0,
+             "tail_weight": 0.0, "tail_from": 0.03}
     added: dict = {"tmo": {"window_weight": 0.0, "window_offsets": (0.005, 0.010), "window_limit": (),
                            "window_reach": 0.9, **later}, "window": later, "fit": {"eta_weight": 1.0}}
     # Where the default moved off the shipped model on purpose, with the measurement that allows it:
