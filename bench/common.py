@@ -54,8 +54,8 @@ def load_average() -> float:
 
 def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
     """The CPU's model name, its logical CPU count and whether it has AVX-512, for a timing's report:
-    the same code runs 2.5x faster on one 2-core machine of this project's than on another
-    (``docs/NOTES.md``), so a time is read with the machine it was taken on. Linux's
+    the same code ran 2.0-2.6x faster on one 2-core machine of this project's than on another
+    (``docs/NOTES.md`` section 35), so a time is read with the machine it was taken on. Linux's
     ``/proc/cpuinfo``; ``platform.processor()`` elsewhere."""
     names, flags = [], set()
     try:
