@@ -76,8 +76,8 @@ import throw_task as tt
 import trajopt
 from robot import RobotDescription
 from tmo import trajectory_manifold_optimisation
-from train_config import (GMM_COMPONENTS, GMM_REGS, FitConfig, FlowConfig, Preset, TMOConfig, presets,
-                          quick_collection, tail_continuation)
+from train_config import (GMM_COMPONENTS, GMM_REGS, STAGES, FitConfig, FlowConfig, Preset, TMOConfig,
+                          presets, quick_collection, tail_continuation)
 from train_loop import DatasetStates, Log, dataset_states, reconstruction, recon_terms, run_loop
 
 DEFAULT_ROBOT = "panda"  # the command line's robot when none is named (the one robot default)
@@ -272,7 +272,7 @@ def run_pipeline(preset: Preset, data_path: str, out_dir: str, description: Robo
         f"into {out_dir}, device {device}")
     stages = (("fit", fit_manifold, preset.fit), ("flow", fit_flow, preset.flow),
               ("tmo", trajectory_manifold_optimisation, preset.tmo))
-    for name in ("window", "edge", "tail"):  # the TMO continuations the preset has
+    for name in STAGES[3:]:  # the TMO continuations the preset has (window, edge, tail)
         if getattr(preset, name) is not None:
             continued = functools.partial(trajectory_manifold_optimisation, stage=name)
             stages += ((name, continued, getattr(preset, name)),)
@@ -467,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     ap.add_argument("--model", choices=("dmmp", "mmp", "mmfp"), default="dmmp",
                     help="dmmp (steps 2-4), or a Table I baseline: mmp (mixture prior) / mmfp (flow)")
-    for stage in ("fit", "flow", "tmo", "window", "edge", "tail"):
+    for stage in STAGES:
         ap.add_argument(f"--{stage}-steps", type=int, default=None,
                         help="add step 4d (TMO continued with the misses' tail term) of this many steps to a "
                         "preset with step 4c" if stage == "tail" else f"override the {stage} steps")
@@ -551,7 +551,7 @@ def _train(args: argparse.Namespace) -> int:
     description = robots.get(args.robot)
     name = "quick" if args.quick else "paper" if args.paper else "default"
     preset = presets(description)[name]
-    for stage in ("fit", "flow", "tmo", "window", "edge", "tail"):
+    for stage in STAGES:
         steps = getattr(args, f"{stage}_steps")
         if steps is not None:
             if steps < 1:
@@ -575,8 +575,8 @@ def _train(args: argparse.Namespace) -> int:
             raise ValueError(f"--eta-weight must be >= 0, got {args.eta_weight}")
         preset = dataclasses.replace(preset, **{stage: dataclasses.replace(getattr(preset, stage),
                                                                            eta_weight=args.eta_weight)
-                                                for stage in ("fit", "tmo", "window", "edge", "tail")
-                                                if getattr(preset, stage) is not None})
+                                                for stage in STAGES
+                                                if stage != "flow" and getattr(preset, stage) is not None})
     if args.model != "dmmp" and args.tmo_steps is not None:
         raise ValueError(f"--tmo-steps: the {args.model.upper()} baseline has no TMO stage")
     suffix = _suffix(description.name)
@@ -593,8 +593,7 @@ def _train(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"no dataset at {data}; make one with `python train.py collect{named}`")
     if args.model == "dmmp":
         run_pipeline(preset, data, out_dir, description, seed=args.seed, device=args.device)
-        last = next(f"{stage}.pt" for stage in ("tail", "edge", "window", "tmo")
-                    if stage == "tmo" or getattr(preset, stage) is not None)
+        last = next(f"{stage}.pt" for stage in reversed(STAGES) if getattr(preset, stage) is not None)
     else:
         run_baseline(preset, args.model, data, out_dir, description, seed=args.seed, device=args.device)
         last = f"{args.model}.pt"

@@ -149,6 +149,10 @@ GMM_COMPONENTS = (1, 2, 3, 4, 6, 8)  # candidates for the MMP mixtures, chosen o
 GMM_REGS = (1e-3, 1e-2, 1e-1, 3e-1)
 
 
+# The pipeline's stages in order, each a field of :class:`Preset` (window, edge and tail may be None)
+STAGES = ("fit", "flow", "tmo", "window", "edge", "tail")
+
+
 @dataclasses.dataclass(frozen=True)
 class Preset:
     """Sizes and budgets of one pipeline run."""
@@ -233,7 +237,7 @@ def presets(description: RobotDescription, log: Log = print) -> dict[str, Preset
     tmo = TMOConfig(compiled=True)
     window = window_continuation(tmo, DEFAULT_WINDOW_STEPS, DEFAULT_WINDOW_WEIGHT, limit)
     edged = bool(description.task_space.edge)
-    edge = edge_continuation(window, DEFAULT_EDGE_STEPS) if edged else None  # step 4d: train.py --tail-steps
+    edge = edge_continuation(window, DEFAULT_EDGE_STEPS) if edged else None
     small = dmmp.DMMPConfig(width=64, depth=2, time_width=32, n_bases=32, flow_width=64, flow_depth=2,
                             encoder_points=50)
     return {
