@@ -74,11 +74,62 @@ def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
     return f"{names[0]}, {len(names)} CPUs" + (", AVX-512" if "avx512f" in flags else "")
 
 
-def load_note(before: float, after: float, busy: float = 0.5) -> str:
+# The reference workload's sizes: the flow sampler's products (100 latents, 256 wide, 3 layers, 5 steps)
+# and a sweep of 64 MB, about the float64 check's reads
+REFERENCE_GEMM = (100, 256, 15)
+REFERENCE_SWEEP_FLOATS = 1 << 24
+
+
+def host_reference(reps: int = 21) -> dict:
+    """[ms] the median time of two fixed workloads in this process's torch threads, so that a timing
+    says how fast the host was while it ran: ``gemm``, 15 float32 products of (100, 256) by (256, 256)
+    with a tanh after each (the flow sampler's shape, :data:`REFERENCE_GEMM`), and ``sweep``, one copy of
+    64 MB (:data:`REFERENCE_SWEEP_FLOATS` float32s). On a shared host the same code ran 1.3-2x slower at
+    one hour than at another with no load of its own and no steal (``docs/NOTES.md`` section 38); these
+    two move with it, where the load average does not."""
+    import time
+
+    import torch
+
+    n, width, products = REFERENCE_GEMM
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(n, width, generator=g)
+    w = torch.randn(width, width, generator=g) / width ** 0.5
+    src = torch.ones(REFERENCE_SWEEP_FLOATS)
+    dst = torch.empty_like(src)
+
+    def gemm():
+        y = x
+        for _ in range(products):
+            y = torch.tanh(y @ w)
+        return y
+
+    out = {}
+    for name, fn in (("gemm", gemm), ("sweep", lambda: dst.copy_(src))):
+        fn()  # warm
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            times.append(1e3 * (time.perf_counter() - t0))
+        out[name] = sorted(times)[reps // 2]
+    return out
+
+
+def reference_text(before: dict, after: dict) -> str:
+    """``host_reference`` before and after a timing, for its note."""
+    return (f"host reference (median ms, bench.common.host_reference): GEMM {before['gemm']:.2f} before, "
+            f"{after['gemm']:.2f} after; 64 MB sweep {before['sweep']:.2f} before, "
+            f"{after['sweep']:.2f} after")
+
+
+def load_note(before: float, after: float, busy: float = 0.5, reference: tuple | None = None) -> str:
     """A line for a timing's report: the load average before and after it, the CPU (:func:`cpu_model`),
-    and a warning when the machine was busy when it started (another job's load inflates every time
-    on 2 cores)."""
+    ``reference`` (``host_reference()`` before and after it, when given), and a warning when the machine
+    was busy when it started (another job's load inflates every time on 2 cores)."""
     text = f"load average {before:.2f} before, {after:.2f} after (1 min); CPU {cpu_model()}"
+    if reference is not None:
+        text += "; " + reference_text(*reference)
     if before >= busy:
         text += (f"; WARNING: the machine was busy (>= {busy}) when the timing started: these are not "
                  "idle times")

@@ -56,7 +56,7 @@ import kernels  # noqa: E402
 
 from planner import NoFeasiblePlan, Planner, PlannerConfig, on_grid  # noqa: E402
 
-from bench.common import load_average, load_note, pct, publish  # noqa: E402
+from bench.common import host_reference, load_average, load_note, pct, publish  # noqa: E402
 import throw_task as tt  # noqa: E402
 
 
@@ -267,12 +267,14 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     load0 = load_average()
-    print(f"bench/plan.py: load average {load0:.2f} at the start", flush=True)
+    ref0 = host_reference()
+    print(f"bench/plan.py: load average {load0:.2f} at the start; host reference GEMM {ref0['gemm']:.2f} ms, "
+          f"sweep {ref0['sweep']:.2f} ms", flush=True)
     if args.flow_steps < 1:
         raise SystemExit(f"bench/plan.py: --flow-steps {args.flow_steps}; accepted: an integer >= 1 (Euler "
                          "steps of the latent ODE)")
     if args.versus:
-        return versus(args, argv, load0)
+        return versus(args, argv, load0, ref0)
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     if args.budget_ms is not None and not args.budget_ms > 0:
         raise SystemExit(f"bench/plan.py: --budget-ms must be > 0 [ms], got {args.budget_ms}")
@@ -350,11 +352,12 @@ def main(argv=None) -> int:
                          + ", ".join(f"{k} {v:.1f}" for k, v in med.items())
                          + f"; outside the planner (request, summary, log hand-off, pipes) "
                          f"{client - sum(med.values()):.1f}; the median whole {client:.1f}")
-    publish("\n".join(lines + [""] + notes + [load_note(load0, load_average())]), args.out)
+    note = load_note(load0, load_average(), reference=(ref0, host_reference()))
+    publish("\n".join(lines + [""] + notes + [note]), args.out)
     return 0
 
 
-def versus(args: argparse.Namespace, argv: list | None, load0: float) -> int:
+def versus(args: argparse.Namespace, argv: list | None, load0: float, ref0: dict) -> int:
     """``--versus``: the planning calls of two checkpoints (aot kernels), interleaved."""
     planners = {}
     for path in (args.checkpoint, args.versus):
@@ -378,7 +381,7 @@ def versus(args: argparse.Namespace, argv: list | None, load0: float) -> int:
     (a, xa), (b, xb) = res.items()
     ratio = statistics.median(xb) / statistics.median(xa)
     lines += ["", f"median of {b.split(' ')[0]} / median of {a.split(' ')[0]}: {ratio:.3f}",
-              load_note(load0, load_average())]
+              load_note(load0, load_average(), reference=(ref0, host_reference()))]
     publish("\n".join(lines), args.out)
     return 0
 

@@ -39,7 +39,7 @@ import checkpoint_io  # noqa: E402
 import kernels  # noqa: E402
 
 from planner import NoFeasiblePlan, Planner, PlannerConfig  # noqa: E402
-from bench.common import load_average, load_note, pct, publish, write_csv  # noqa: E402
+from bench.common import host_reference, load_average, load_note, pct, publish, write_csv  # noqa: E402
 import plan  # noqa: E402
 import logwriter  # noqa: E402
 import planlog  # noqa: E402
@@ -91,6 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join("results", "track"))
     args = ap.parse_args(argv)
     load0 = load_average()
+    ref0 = host_reference()
     model, blob = checkpoint_io.load_checkpoint(args.checkpoint)
     loaded = None
     if args.kernels == "aot":
@@ -168,7 +169,8 @@ def main(argv=None) -> int:
                 else "- | ")
              + (f"{statistics.median(r['switches'] for r in planned):.0f}, "
                 f"{max(r['switches'] for r in planned)} |" if planned else "- |")]
-    publish("\n".join(lines + ["", load_note(load0, load_average())]), args.out + ".md")
+    note = load_note(load0, load_average(), reference=(ref0, host_reference()))
+    publish("\n".join(lines + ["", note]), args.out + ".md")
     return 0
 
 

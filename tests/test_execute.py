@@ -479,3 +479,15 @@ def test_timing_notes_name_the_cpu_they_were_taken_on(tmp_path):
         with open("/proc/cpuinfo") as f:
             n = sum(line.startswith("processor") for line in f)
         assert f", {n} CPUs" in common.cpu_model()
+
+
+def test_timing_notes_carry_the_host_reference_measured_before_and_after():
+    from bench import common
+
+    ref = common.host_reference(reps=3)
+    assert set(ref) == {"gemm", "sweep"} and all(0.0 < v < 1e4 for v in ref.values())
+    later = {"gemm": 2 * ref["gemm"], "sweep": ref["sweep"]}
+    note = common.load_note(0.2, 0.3, reference=(ref, later))
+    assert f"GEMM {ref['gemm']:.2f} before, {2 * ref['gemm']:.2f} after" in note
+    assert f"64 MB sweep {ref['sweep']:.2f} before" in note
+    assert "host reference" not in common.load_note(0.2, 0.3)
