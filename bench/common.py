@@ -81,12 +81,13 @@ REFERENCE_SWEEP_FLOATS = 1 << 24
 
 
 def host_reference(reps: int = 21) -> dict:
-    """[ms] the median time of two fixed workloads in this process's torch threads, so that a timing
-    says how fast the host was while it ran: ``gemm``, 15 float32 products of (100, 256) by (256, 256)
-    with a tanh after each (the flow sampler's shape, :data:`REFERENCE_GEMM`), and ``sweep``, one copy of
-    64 MB (:data:`REFERENCE_SWEEP_FLOATS` float32s). On a shared host the same code ran 1.3-2x slower at
-    one hour than at another with no load of its own and no steal (``docs/NOTES.md`` section 38); these
-    two move with it, where the load average does not."""
+    """[ms] the median time of three fixed workloads, so that a timing says how fast the host was while
+    it ran: ``gemm``, 15 float32 products of (100, 256) by (256, 256) with a tanh after each (the flow
+    sampler's shape, :data:`REFERENCE_GEMM`) in this process's torch threads; ``sweep``, one copy of 64 MB
+    (:data:`REFERENCE_SWEEP_FLOATS` float32s); ``python``, 100,000 additions in the interpreter (a
+    planning call's many small steps run at its speed). On a shared host the same code ran 1.3-2x
+    slower at one hour than at another with no load of its own and no steal (``docs/NOTES.md`` section
+    38): these say which of the three slowed with it, where the load average says nothing."""
     import time
 
     import torch
@@ -104,8 +105,14 @@ def host_reference(reps: int = 21) -> dict:
             y = torch.tanh(y @ w)
         return y
 
+    def python():
+        x = 0
+        for i in range(100_000):
+            x += i
+        return x
+
     out = {}
-    for name, fn in (("gemm", gemm), ("sweep", lambda: dst.copy_(src))):
+    for name, fn in (("gemm", gemm), ("sweep", lambda: dst.copy_(src)), ("python", python)):
         fn()  # warm
         times = []
         for _ in range(reps):
@@ -120,7 +127,8 @@ def reference_text(before: dict, after: dict) -> str:
     """``host_reference`` before and after a timing, for its note."""
     return (f"host reference (median ms, bench.common.host_reference): GEMM {before['gemm']:.2f} before, "
             f"{after['gemm']:.2f} after; 64 MB sweep {before['sweep']:.2f} before, "
-            f"{after['sweep']:.2f} after")
+            f"{after['sweep']:.2f} after; Python loop {before['python']:.2f} before, "
+            f"{after['python']:.2f} after")
 
 
 def load_note(before: float, after: float, busy: float = 0.5, reference: tuple | None = None) -> str:

@@ -269,7 +269,7 @@ def main(argv=None) -> int:
     load0 = load_average()
     ref0 = host_reference()
     print(f"bench/plan.py: load average {load0:.2f} at the start; host reference GEMM {ref0['gemm']:.2f} ms, "
-          f"sweep {ref0['sweep']:.2f} ms", flush=True)
+          f"sweep {ref0['sweep']:.2f} ms, Python loop {ref0['python']:.2f} ms", flush=True)
     if args.flow_steps < 1:
         raise SystemExit(f"bench/plan.py: --flow-steps {args.flow_steps}; accepted: an integer >= 1 (Euler "
                          "steps of the latent ODE)")

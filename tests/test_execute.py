@@ -485,8 +485,8 @@ def test_timing_notes_carry_the_host_reference_measured_before_and_after():
     from bench import common
 
     ref = common.host_reference(reps=3)
-    assert set(ref) == {"gemm", "sweep"} and all(0.0 < v < 1e4 for v in ref.values())
-    later = {"gemm": 2 * ref["gemm"], "sweep": ref["sweep"]}
+    assert set(ref) == {"gemm", "sweep", "python"} and all(0.0 < v < 1e4 for v in ref.values())
+    later = {**ref, "gemm": 2 * ref["gemm"]}
     note = common.load_note(0.2, 0.3, reference=(ref, later))
     assert f"GEMM {ref['gemm']:.2f} before, {2 * ref['gemm']:.2f} after" in note
     assert f"64 MB sweep {ref['sweep']:.2f} before" in note
