@@ -15,6 +15,8 @@ Commands:
     python train.py collect --robot fr3 --near-edge 0.08 --seed 1 --runs-per-task 256 --max-iters 3000 \
         --workdir runs/collect_fr3_edge --out data/throws_fr3_edge.pt   # more throws at the reach edge
     python train.py join data/throws_fr3.pt data/throws_fr3_edge.pt --out data/throws_fr3_joined.pt
+    python train.py continue checkpoints/dmmp_fr3.pt --data data/throws_fr3_joined.pt --steps 12000 \
+        --tail-weight 10 --eta-weight 1000 --seed 7 --out-dir runs/fr3_continued   # an experiment
 
 Collection works task by task (``collect.py``; ``cluster.py`` with ``--cluster``): each task is
 one unit, written to ``<workdir>/units/task_XX.pt`` as it finishes, so a killed run resumes
@@ -23,6 +25,12 @@ where it stopped, and the merged dataset (``trajopt.ThrowDataset``) is the same 
 within M [m] inside the robot's reach edge, where trajectory optimisation converges least; ``join``
 adds such a supplement (another ``--seed``) to a dataset (``ThrowDataset.join``: a task in both keeps
 one row, its attempts and throws summed).
+
+``continue`` runs the last TMO stage of a finished model once more, from its weights and with its
+recorded settings, for ``--steps`` steps, with the tail term's or the release-time term's weight
+changed (an experiment on a shipped model, ``docs/NOTES.md`` sections 37-38): the stage
+``continued``, resumable like any other, writes ``<out-dir>/continued.pt`` and its curve; the model it
+started from is named in the new checkpoint's record (``extra["continued_from"]``) and not changed.
 
 Steps 2-4b write ``<out-dir>/{fit,flow,tmo,window}.pt`` (``checkpoint_io.save_checkpoint``; 4b is TMO
 continued with the release-window term, ``train_config.window_continuation``; a robot whose task
@@ -491,12 +499,30 @@ def main(argv: list[str] | None = None) -> int:
     p_join = sub.add_parser("join", help="join datasets of one robot (a collection and its supplements)")
     p_join.add_argument("datasets", nargs="+", help="dataset files (train.py collect's --out)")
     p_join.add_argument("--out", required=True, help="the joined dataset file (never one of the inputs)")
+    p_cont = sub.add_parser("continue", help="run a finished model's last TMO stage once more, with changed "
+                            "weights (an experiment)")
+    p_cont.add_argument("model_path", metavar="CHECKPOINT",
+                        help="a DMMP checkpoint whose last stage is TMO (tmo, window, edge, tail, continued)")
+    p_cont.add_argument("--data", required=True, help="the dataset it was trained on (its digest is checked)")
+    p_cont.add_argument("--steps", type=int, required=True, help="TMO steps to run")
+    p_cont.add_argument("--out-dir", required=True, help="its partial checkpoints, curve and continued.pt")
+    p_cont.add_argument("--tail-weight", type=float, default=None,
+                        help="TMOConfig.tail_weight: the misses' tail term (default: the stage's own)")
+    p_cont.add_argument("--tail-from", type=float, default=None,
+                        help="TMOConfig.tail_from [m] (default: the stage's own)")
+    p_cont.add_argument("--eta-weight", type=float, default=None,
+                        help="TMOConfig.eta_weight [1/s^2]: the release-time term of the reconstruction "
+                        "(default: the stage's own)")
+    p_cont.add_argument("--seed", type=int, default=0)
+    p_cont.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     args = ap.parse_args(argv)
     try:
         if args.command is None:
             return _train(args)
         if args.command == "join":
             return _join(args.datasets, args.out)
+        if args.command == "continue":
+            return _continue(args)
         cfg = _collect_config(args)
         workdir = args.workdir or collect_workdir(cfg.robot)
         out = args.out or dataset_path(cfg.robot)
@@ -510,6 +536,51 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"train.py: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _as_tuples(value: object) -> object:
+    """A checkpoint's recorded setting with its lists back as the tuples of the config dataclasses."""
+    return tuple(_as_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def _continue(args: argparse.Namespace, log: Log = print) -> int:
+    """``train.py continue``: the last TMO stage of ``args.model_path``, from its weights and its recorded
+    :class:`TMOConfig`, run for ``args.steps`` more steps (a warm-up of a tenth of them, at most 100) with
+    the weights given on the command line, as the stage ``continued`` in ``args.out_dir``."""
+    model, blob = checkpoint_io.load_checkpoint(args.model_path, map_location=args.device)
+    stage, extra = blob.get("stage"), dict(blob.get("extra", {}))
+    tmo_stages = (*STAGES[2:], "continued")
+    if stage not in tmo_stages or not isinstance(extra.get(stage), dict):
+        raise ValueError(f"{args.model_path}: its last stage is {stage!r}, with no TMO settings recorded; "
+                         f"continue takes a DMMP model whose last stage is one of {', '.join(tmo_stages)}")
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    changes = {"steps": args.steps, "warmup": min(100, max(1, args.steps // 10))}
+    for name in ("tail_weight", "tail_from", "eta_weight"):
+        value = getattr(args, name)
+        if value is not None:
+            if not value >= 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
+            changes[name] = value
+    cfg = dataclasses.replace(TMOConfig(**{k: _as_tuples(v) for k, v in extra[stage].items()}), **changes)
+    data = _load_dataset(args.data, model.robot, log)
+    trained_on = extra.get("data_digest")
+    if trained_on and trained_on != data.digest():
+        raise ValueError(f"{args.model_path} was trained on the dataset with digest {trained_on[:16]} "
+                         f"({extra.get('data')}); --data {args.data} has {data.digest()[:16]}")
+    os.makedirs(args.out_dir, exist_ok=True)
+    out = os.path.join(args.out_dir, "continued.pt")
+    log(f"continue: {args.model_path} (stage {stage}) for {args.steps} TMO steps, seed {args.seed}, "
+        + ", ".join(f"{k} {v:g}" for k, v in changes.items() if k not in ("steps", "warmup")) + f" -> {out}")
+    t0 = time.perf_counter()
+    trajectory_manifold_optimisation(model, data, cfg, args.out_dir, log, seed=args.seed, device=args.device,
+                                     stage="continued")
+    origin = {"path": str(args.model_path), "sha256": checkpoint_io.identity(args.model_path, blob)["sha256"],
+              "stage": stage, "seed": args.seed, "seconds": time.perf_counter() - t0}
+    extra.update(continued=dataclasses.asdict(cfg), continued_from=[*extra.get("continued_from", []), origin])
+    checkpoint_io.save_checkpoint(out, model, "continued", extra)
+    log(f"continue: model -> {out}")
     return 0
 
 
