@@ -31,6 +31,13 @@ Run:
     python bench/plan.py --modes aot --budget-ms 50 --serve-requests 0   # re-targets under another budget
     python bench/plan.py --versus checkpoints/dmmp_fr3.pt --trials 200 --out results/plan_fr3_vs_panda.md
                                                    # the Panda's and the FR3's calls interleaved
+    python bench/plan.py --idle-ms 100 --trials 200 --out results/plan_idle.md
+                                                   # a call after 100 ms of idle against one right after
+
+``--idle-ms``: a robot program asks for a plan after waiting for its next target, not back to back as
+the rows above. Each trial sleeps that long, then times a planning call, then at once a second one for
+another target: the two kinds interleaved, so that a drift of the host falls on both. On this
+project's 2-vCPU virtual machine an idle vCPU comes back slower (``docs/NOTES.md`` section 38).
 Writes results/plan_timing.md (and prints it).
 """
 
@@ -152,6 +159,49 @@ def time_alternating(planners: dict, trials: int, n: int, seed: int) -> dict:
     return out
 
 
+def time_after_idle(planner, trials: int, n: int, seed: int, idle_s: float) -> dict:
+    """Each trial: ``idle_s`` [s] of sleep, a ``Planner.plan`` call, then at once another for a new target,
+    both timed from outside (a call with no plan included). -> {"after idle": [ms], "right after a
+    call": [ms]}."""
+    g = torch.Generator().manual_seed(seed)
+    planner.warm_up()
+    out = {"after idle": [], "right after a call": []}
+    for _ in range(trials):
+        time.sleep(idle_s)
+        for kind in out:
+            tau, _, _ = random_pair(g, planner.robot.task_space)
+            t0 = time.perf_counter()
+            try:
+                planner.plan(tau, n, generator=g)
+            except NoFeasiblePlan:
+                pass
+            out[kind].append(1e3 * (time.perf_counter() - t0))
+    return out
+
+
+def idle(args: argparse.Namespace, argv: list | None, load0: float, ref0: dict) -> int:
+    """``--idle-ms``: planning calls after an idle pause against calls right after a call (aot kernels)."""
+    model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
+    loaded, why = kernels.load(model.robot)
+    if loaded is None:
+        raise SystemExit(f"bench/plan.py: --idle-ms needs the aot kernels of the {model.robot.name}: {why}")
+    planner = Planner(model, PlannerConfig(flow_steps=args.flow_steps), kernels=loaded)
+    res = time_after_idle(planner, args.trials, args.n, args.seed, 1e-3 * args.idle_ms)
+    lines = [f"Measured by `python bench/plan.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+             f" ({args.trials} trials, each {args.idle_ms:g} ms of sleep, a planning call, then at once "
+             f"another; n = {args.n}, {torch.get_num_threads()} torch threads, aot kernels, checkpoint "
+             f"{args.checkpoint}). Times in ms, the call timed outside.", "",
+             "| planning to a checked throw | p50 | p99 | max | target | calls | notes |",
+             "|---|---|---|---|---|---|---|"]
+    for kind, xs in res.items():
+        lines.append(row(kind, xs, "p50 <= 15, p99 <= 25", ""))
+    ratio = statistics.median(res["after idle"]) / statistics.median(res["right after a call"])
+    lines += ["", f"median after idle / median right after a call: {ratio:.3f}",
+              load_note(load0, load_average(), reference=(ref0, host_reference()))]
+    publish("\n".join(lines), args.out)
+    return 0
+
+
 def slowest(calls: list, what: str, k: int = 3) -> str:
     """The ``k`` slowest calls whose kind starts with ``what``: wall ms, trial and target."""
     mine = sorted((c for c in calls if c[1].startswith(what)), reverse=True)[:k]
@@ -259,6 +309,9 @@ def main(argv=None) -> int:
     ap.add_argument("--versus", default=None, metavar="CHECKPOINT",
                     help="instead: planning calls of --checkpoint and of this checkpoint interleaved one "
                     "by one (aot kernels), --trials each, for a comparison no drift of the machine biases")
+    ap.add_argument("--idle-ms", type=float, default=None, metavar="MS",
+                    help="instead: --trials pairs of planning calls (aot kernels), one after MS ms of "
+                    "sleep, one right after it, as a robot program that waits for its targets asks")
     ap.add_argument("--flow-steps", type=int, default=PlannerConfig.flow_steps,
                     help="Euler steps of the planner's latent ODE, the --serve process's too (10: the "
                     "paper's ds = 0.1)")
@@ -275,6 +328,10 @@ def main(argv=None) -> int:
                          "steps of the latent ODE)")
     if args.versus:
         return versus(args, argv, load0, ref0)
+    if args.idle_ms is not None:
+        if not args.idle_ms >= 0:
+            raise SystemExit(f"bench/plan.py: --idle-ms {args.idle_ms}; accepted: a number of ms >= 0")
+        return idle(args, argv, load0, ref0)
     model, _ = checkpoint_io.load_checkpoint(args.checkpoint)
     if args.budget_ms is not None and not args.budget_ms > 0:
         raise SystemExit(f"bench/plan.py: --budget-ms must be > 0 [ms], got {args.budget_ms}")
