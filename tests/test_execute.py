@@ -491,3 +491,33 @@ def test_timing_notes_carry_the_host_reference_measured_before_and_after():
     assert f"GEMM {ref['gemm']:.2f} before, {2 * ref['gemm']:.2f} after" in note
     assert f"64 MB sweep {ref['sweep']:.2f} before" in note
     assert "host reference" not in common.load_note(0.2, 0.3)
+
+
+def test_idle_timing_pauses_before_every_other_call_and_counts_calls_with_no_plan():
+    """`bench/plan.py --idle-ms`: each trial sleeps, times one call, then at once another; a call with
+    no feasible plan is timed too."""
+    import time
+    import types
+
+    from bench import plan as bench_plan
+    from planner import NoFeasiblePlan
+
+    starts, ends = [], []
+
+    class FakePlanner:
+        robot = types.SimpleNamespace(task_space=robots.FR3.task_space)
+
+        def warm_up(self):
+            pass
+
+        def plan(self, tau, n, generator=None):
+            starts.append(time.perf_counter())
+            time.sleep(0.002)
+            ends.append(time.perf_counter())
+            if len(starts) % 3 == 0:
+                raise NoFeasiblePlan("none")
+
+    res = bench_plan.time_after_idle(FakePlanner(), trials=4, n=100, seed=0, idle_s=0.03)
+    assert [len(v) for v in res.values()] == [4, 4] and all(ms >= 2.0 for v in res.values() for ms in v)
+    gaps = [s - e for s, e in zip(starts[1:], ends[:-1])]  # before calls 2..8
+    assert all(g >= 0.03 for g in gaps[1::2]) and all(g < 0.01 for g in gaps[0::2])
