@@ -29,8 +29,10 @@ one row, its attempts and throws summed).
 ``continue`` runs the last TMO stage of a finished model once more, from its weights and with its
 recorded settings, for ``--steps`` steps, with the tail term's or the release-time term's weight
 changed (an experiment on a shipped model, ``docs/NOTES.md`` sections 37-38): the stage
-``continued``, resumable like any other, writes ``<out-dir>/continued.pt`` and its curve; the model it
-started from is named in the new checkpoint's record (``extra["continued_from"]``) and not changed.
+``continued``, writes ``<out-dir>/continued.pt`` and its curve; it resumes from its partial checkpoint
+only with the settings it started with (``continued.json``), and never overwrites a finished one. The
+model it started from is named in the new checkpoint's record (``extra["continued_from"]``) and not
+changed.
 
 Steps 2-4b write ``<out-dir>/{fit,flow,tmo,window}.pt`` (``checkpoint_io.save_checkpoint``; 4b is TMO
 continued with the release-window term, ``train_config.window_continuation``; a robot whose task
@@ -67,6 +69,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import json
 import os
 import sys
 import time
@@ -510,11 +513,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="TMOConfig.tail_weight: the misses' tail term (default: the stage's own)")
     p_cont.add_argument("--tail-from", type=float, default=None,
                         help="TMOConfig.tail_from [m] (default: the stage's own)")
-    p_cont.add_argument("--eta-weight", type=float, default=None,
+    # SUPPRESS: the same options given before ``continue`` are not overwritten by these defaults
+    p_cont.add_argument("--eta-weight", type=float, default=argparse.SUPPRESS,
                         help="TMOConfig.eta_weight [1/s^2]: the release-time term of the reconstruction "
                         "(default: the stage's own)")
-    p_cont.add_argument("--seed", type=int, default=0)
-    p_cont.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    p_cont.add_argument("--seed", type=int, default=argparse.SUPPRESS, help="(default 0)")
+    p_cont.add_argument("--device", default=argparse.SUPPRESS,
+                        help="torch device, e.g. cpu or cuda (default cpu)")
     args = ap.parse_args(argv)
     try:
         if args.command is None:
@@ -546,40 +551,80 @@ def _as_tuples(value: object) -> object:
 
 def _continue(args: argparse.Namespace, log: Log = print) -> int:
     """``train.py continue``: the last TMO stage of ``args.model_path``, from its weights and its recorded
-    :class:`TMOConfig`, run for ``args.steps`` more steps (a warm-up of a tenth of them, at most 100) with
-    the weights given on the command line, as the stage ``continued`` in ``args.out_dir``."""
-    model, blob = checkpoint_io.load_checkpoint(args.model_path, map_location=args.device)
+    :class:`TMOConfig`, run for ``args.steps`` steps (a warm-up of a tenth of them, at most 100) with the
+    weights given on the command line, as the stage ``continued`` in ``args.out_dir``. A stage whose
+    weights grew (step 4, ``weight_growth`` > 1) goes on at its final weights with no further growth and
+    lr 1e-4, as step 4b does (``train_config.window_continuation``). Its settings and source are written
+    to ``continued.json`` at the start; a rerun into the same directory resumes from the partial
+    checkpoint only with the same ones, and a finished ``continued.pt`` there is never overwritten."""
+    seed = getattr(args, "seed", 0)
+    device = getattr(args, "device", "cpu")
+    out = os.path.join(args.out_dir, "continued.pt")
+    if os.path.abspath(out) == os.path.abspath(args.model_path):
+        raise ValueError(f"--out-dir {args.out_dir} would overwrite the model it continues; use another one")
+    if os.path.exists(out):
+        raise ValueError(f"{out} exists (a finished continuation); use another --out-dir, or remove it")
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    model, blob = checkpoint_io.load_checkpoint(args.model_path, map_location="cpu")
+    model.to(device)
+    source_sha = checkpoint_io.identity(args.model_path, blob)["sha256"]  # before hours of training
+    if "robot_note" in blob:  # as a pipeline stage, not continued under limits it was not trained for
+        raise ValueError(blob["robot_note"].replace("; using the current one", "; retrain it with train.py"))
     stage, extra = blob.get("stage"), dict(blob.get("extra", {}))
     tmo_stages = (*STAGES[2:], "continued")
     if stage not in tmo_stages or not isinstance(extra.get(stage), dict):
         raise ValueError(f"{args.model_path}: its last stage is {stage!r}, with no TMO settings recorded; "
                          f"continue takes a DMMP model whose last stage is one of {', '.join(tmo_stages)}")
-    if args.steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    try:
+        cfg = TMOConfig(**{k: _as_tuples(v) for k, v in extra[stage].items()})
+    except TypeError as exc:
+        raise ValueError(f"{args.model_path}: its {stage} settings do not fit this code's TMOConfig "
+                         f"({exc}); retrain it with train.py") from None
     changes = {"steps": args.steps, "warmup": min(100, max(1, args.steps // 10))}
+    if cfg.weight_growth != 1.0:  # go on at the final weights (the stage's own end), not its start
+        changes.update(task_weight=cfg.task_weight * cfg.weight_growth, weight_growth=1.0, lr=1e-4,
+                       constraint_weight=cfg.constraint_weight * cfg.weight_growth)
     for name in ("tail_weight", "tail_from", "eta_weight"):
-        value = getattr(args, name)
+        value = getattr(args, name, None)
         if value is not None:
             if not value >= 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
             changes[name] = value
-    cfg = dataclasses.replace(TMOConfig(**{k: _as_tuples(v) for k, v in extra[stage].items()}), **changes)
+    cfg = dataclasses.replace(cfg, **changes)
     data = _load_dataset(args.data, model.robot, log)
     trained_on = extra.get("data_digest")
-    if trained_on and trained_on != data.digest():
+    if not trained_on:
+        log(f"continue: note: {args.model_path} records no dataset digest; --data {args.data} is taken "
+            "as its own")
+    elif trained_on != data.digest():
         raise ValueError(f"{args.model_path} was trained on the dataset with digest {trained_on[:16]} "
                          f"({extra.get('data')}); --data {args.data} has {data.digest()[:16]}")
+    settings = {"source": str(args.model_path), "source_sha256": source_sha, "stage": stage, "seed": seed,
+                "config": json.loads(json.dumps(dataclasses.asdict(cfg)))}
+    record = os.path.join(args.out_dir, "continued.json")
+    if os.path.exists(record):
+        with open(record) as f:
+            before = json.load(f)
+        if before != settings:
+            differ = sorted(k for k in settings if before.get(k) != settings[k])
+            raise ValueError(f"{args.out_dir} holds a continuation with other settings ({', '.join(differ)} "
+                             "differ); use another --out-dir, or remove it")
     os.makedirs(args.out_dir, exist_ok=True)
-    out = os.path.join(args.out_dir, "continued.pt")
-    log(f"continue: {args.model_path} (stage {stage}) for {args.steps} TMO steps, seed {args.seed}, "
-        + ", ".join(f"{k} {v:g}" for k, v in changes.items() if k not in ("steps", "warmup")) + f" -> {out}")
+    with open(record, "w") as f:
+        json.dump(settings, f, indent=1)
+    told = [f"{k} {v:g}" for k, v in changes.items() if k not in ("steps", "warmup")]
+    log(f"continue: {args.model_path} (stage {stage}) for {args.steps} TMO steps, seed {seed}"
+        + "".join(f", {t}" for t in told) + f" -> {out}")
     t0 = time.perf_counter()
-    trajectory_manifold_optimisation(model, data, cfg, args.out_dir, log, seed=args.seed, device=args.device,
+    trajectory_manifold_optimisation(model, data, cfg, args.out_dir, log, seed=seed, device=device,
                                      stage="continued")
-    origin = {"path": str(args.model_path), "sha256": checkpoint_io.identity(args.model_path, blob)["sha256"],
-              "stage": stage, "seed": args.seed, "seconds": time.perf_counter() - t0}
-    extra.update(continued=dataclasses.asdict(cfg), continued_from=[*extra.get("continued_from", []), origin])
-    checkpoint_io.save_checkpoint(out, model, "continued", extra)
+    before = extra.get("continued_from", [])
+    before = [{"path": before}] if isinstance(before, str) else list(before)  # an older record: one path
+    origin = {"path": str(args.model_path), "sha256": source_sha, "stage": stage, "seed": seed,
+              "config": dataclasses.asdict(cfg), "seconds": time.perf_counter() - t0}
+    extra.update(continued=dataclasses.asdict(cfg), continued_from=[*before, origin])
+    checkpoint_io.save_checkpoint(out, model.cpu(), "continued", extra)
     log(f"continue: model -> {out}")
     return 0
 

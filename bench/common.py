@@ -106,10 +106,10 @@ def host_reference(reps: int = 21) -> dict:
         return y
 
     def python():
-        x = 0
+        total = 0
         for i in range(100_000):
-            x += i
-        return x
+            total += i
+        return total
 
     out = {}
     for name, fn in (("gemm", gemm), ("sweep", lambda: dst.copy_(src)), ("python", python)):

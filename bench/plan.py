@@ -167,9 +167,9 @@ def time_after_idle(planner, trials: int, n: int, seed: int, idle_s: float) -> d
     planner.warm_up()
     out = {"after idle": [], "right after a call": []}
     for _ in range(trials):
+        targets = [random_pair(g, planner.robot.task_space)[0] for _ in out]  # drawn before the pause
         time.sleep(idle_s)
-        for kind in out:
-            tau, _, _ = random_pair(g, planner.robot.task_space)
+        for kind, tau in zip(out, targets):
             t0 = time.perf_counter()
             try:
                 planner.plan(tau, n, generator=g)

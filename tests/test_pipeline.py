@@ -419,21 +419,20 @@ def test_an_fr3_quick_run_on_a_handful_of_its_throws_writes_an_fr3_checkpoint(tm
 def test_continue_runs_the_last_tmo_stage_again_with_changed_weights_and_leaves_its_source(
         quick_run, tmp_path, capsys):
     """`train.py continue CHECKPOINT` (the experiments of docs/NOTES.md sections 37-38): the model's
-    recorded last TMO stage, from its weights, with the weights given changed; only the decoder
-    learns, the same seed gives the same model, and the source file is not touched."""
+    last TMO stage as its preset defines it, from its weights, with the weights given changed; only the
+    decoder learns, the same seed gives the same model (given before or after `continue`), the source
+    file is not touched, and a directory holding another continuation is refused."""
     out, ck = quick_run
     before = ck.read_bytes()
     src, blob = checkpoint_io.load_checkpoint(ck)
-    args = ["continue", str(ck), "--data", DATA, "--steps", "3", "--tail-weight", "10", "--eta-weight", "50",
-            "--seed", "3"]
-    assert train.main(args + ["--out-dir", str(tmp_path / "a")]) == 0
-    assert train.main(args + ["--out-dir", str(tmp_path / "b")]) == 0
+    common = ["--data", DATA, "--steps", "3", "--tail-weight", "10", "--eta-weight", "50"]
+    assert train.main(["continue", str(ck), *common, "--seed", "3", "--out-dir", str(tmp_path / "a")]) == 0
+    assert train.main(["--seed", "3", "continue", str(ck), *common, "--out-dir", str(tmp_path / "b")]) == 0
     assert ck.read_bytes() == before
     a, blob_a = checkpoint_io.load_checkpoint(tmp_path / "a" / "continued.pt")
     b, _ = checkpoint_io.load_checkpoint(tmp_path / "b" / "continued.pt")
-    recorded = blob["extra"][blob["stage"]]
-    stage_cfg = train_config.TMOConfig(**{k: train._as_tuples(v) for k, v in recorded.items()})
-    want = dataclasses.replace(stage_cfg, steps=3, warmup=1, tail_weight=10.0, eta_weight=50.0)
+    window = train.presets(PANDA)["quick"].window  # the quick run's last stage, as its preset makes it
+    want = dataclasses.replace(window, steps=3, warmup=1, tail_weight=10.0, eta_weight=50.0)
     assert blob_a["stage"] == "continued" and blob_a["extra"]["continued"] == dataclasses.asdict(want)
     origin = blob_a["extra"]["continued_from"]
     assert len(origin) == 1 and origin[0]["path"] == str(ck) and origin[0]["seed"] == 3
@@ -441,18 +440,26 @@ def test_continue_runs_the_last_tmo_stage_again_with_changed_weights_and_leaves_
     for name in ("encoder", "flow"):
         for (k, x), y in zip(getattr(src, name).state_dict().items(), getattr(a, name).state_dict().values()):
             assert torch.equal(x, y), k
-    moved = [not torch.equal(x, y) for x, y in zip(src.decoder.parameters(), a.decoder.parameters())]
-    assert any(moved)
+    assert any(not torch.equal(x, y) for x, y in zip(src.decoder.parameters(), a.decoder.parameters()))
     for x, y in zip(a.state_dict().values(), b.state_dict().values()):
         assert torch.equal(x, y)
-    # a continued model continues again, its record growing
-    assert train.main(["continue", str(tmp_path / "a" / "continued.pt"), "--data", DATA, "--steps", "1",
+    # a model whose record holds one path (an older form) continues, its record growing into a list
+    older = tmp_path / "older.pt"
+    checkpoint_io.save_checkpoint(older, a, "continued", {**blob_a["extra"], "continued_from": "x/tmo.pt"})
+    assert train.main(["continue", str(older), "--data", DATA, "--steps", "1",
                        "--out-dir", str(tmp_path / "c")]) == 0
     _, blob_c = checkpoint_io.load_checkpoint(tmp_path / "c" / "continued.pt")
-    assert [o["stage"] for o in blob_c["extra"]["continued_from"]] == [blob["stage"], "continued"]
+    assert [o["path"] for o in blob_c["extra"]["continued_from"]] == ["x/tmo.pt", str(older)]
     capsys.readouterr()
+    # refused: a finished continuation in the directory, one with other settings, a stage that is not TMO
+    assert train.main(["continue", str(ck), *common, "--seed", "3", "--out-dir", str(tmp_path / "a")]) == 2
+    assert "exists (a finished continuation)" in capsys.readouterr().err
+    (tmp_path / "a" / "continued.pt").unlink()
+    assert train.main(["continue", str(ck), *common, "--seed", "4", "--out-dir", str(tmp_path / "a")]) == 2
+    assert "other settings (seed differ)" in capsys.readouterr().err
     assert train.main(["continue", str(out / "stages" / "fit.pt"), "--data", DATA, "--steps", "3",
                        "--out-dir", str(tmp_path / "d")]) == 2
     assert "its last stage is 'fit'" in capsys.readouterr().err and not (tmp_path / "d").exists()
-    assert train.main(args[:5] + ["0", "--out-dir", str(tmp_path / "e")]) == 2
-    assert "--steps must be >= 1" in capsys.readouterr().err
+    assert train.main(["continue", str(ck), "--data", DATA, "--steps", "0",
+                       "--out-dir", str(tmp_path / "e")]) == 2
+    assert "--steps must be >= 1" in capsys.readouterr().err and not (tmp_path / "e").exists()
