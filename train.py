@@ -88,7 +88,7 @@ import trajopt
 from robot import RobotDescription
 from tmo import trajectory_manifold_optimisation
 from train_config import (GMM_COMPONENTS, GMM_REGS, STAGES, FitConfig, FlowConfig, Preset, TMOConfig,
-                          presets, quick_collection, tail_continuation)
+                          at_final_weights, presets, quick_collection, tail_continuation)
 from train_loop import DatasetStates, Log, dataset_states, reconstruction, recon_terms, run_loop
 
 DEFAULT_ROBOT = "panda"  # the command line's robot when none is named (the one robot default)
@@ -581,10 +581,9 @@ def _continue(args: argparse.Namespace, log: Log = print) -> int:
     except TypeError as exc:
         raise ValueError(f"{args.model_path}: its {stage} settings do not fit this code's TMOConfig "
                          f"({exc}); retrain it with train.py") from None
-    changes = {"steps": args.steps, "warmup": min(100, max(1, args.steps // 10))}
     if cfg.weight_growth != 1.0:  # go on at the final weights (the stage's own end), not its start
-        changes.update(task_weight=cfg.task_weight * cfg.weight_growth, weight_growth=1.0, lr=1e-4,
-                       constraint_weight=cfg.constraint_weight * cfg.weight_growth)
+        cfg = dataclasses.replace(at_final_weights(cfg), lr=1e-4)
+    changes = {"steps": args.steps, "warmup": min(100, max(1, args.steps // 10))}
     for name in ("tail_weight", "tail_from", "eta_weight"):
         value = getattr(args, name, None)
         if value is not None:

@@ -177,10 +177,15 @@ def window_continuation(tmo: TMOConfig, steps: int, weight: float, limit: tuple 
     growth), lr 1e-4 after 100 warm-up steps, with the release-tolerance term at ``weight``
     (``TMOConfig.window_weight``). A short continuation, because the full TMO run already holds
     the limits and lands; the term then widens the release windows (docs/NOTES.md section 13)."""
-    grow = tmo.weight_growth
-    return dataclasses.replace(tmo, steps=steps, task_weight=tmo.task_weight * grow,
-                               constraint_weight=tmo.constraint_weight * grow, weight_growth=1.0, lr=1e-4,
+    return dataclasses.replace(at_final_weights(tmo), steps=steps, lr=1e-4,
                                warmup=min(100, max(1, steps // 10)), window_weight=weight, window_limit=limit)
+
+
+def at_final_weights(cfg: TMOConfig) -> TMOConfig:
+    """``cfg`` with its task and constraint weights where its growth ends them, and no further growth."""
+    grow = cfg.weight_growth
+    return dataclasses.replace(cfg, task_weight=cfg.task_weight * grow,
+                               constraint_weight=cfg.constraint_weight * grow, weight_growth=1.0)
 
 
 def edge_continuation(window: TMOConfig, steps: int, share: float = 0.5, offset: float = 0.01,

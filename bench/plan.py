@@ -136,6 +136,17 @@ def time_planner(planner, trials: int, n: int, seed: int) -> dict:
     return out
 
 
+def timed_plan(planner, tau: torch.Tensor, n: int, g: torch.Generator) -> float:
+    """[ms] one ``Planner.plan(tau: (3,) [m], n)`` call timed from outside; a target with no feasible plan
+    is timed too."""
+    t0 = time.perf_counter()
+    try:
+        planner.plan(tau, n, generator=g)
+    except NoFeasiblePlan:
+        pass
+    return 1e3 * (time.perf_counter() - t0)
+
+
 def time_alternating(planners: dict, trials: int, n: int, seed: int) -> dict:
     """``Planner.plan`` of each planner in ``planners`` (name -> planner), timed from outside and
     interleaved call by call (the order turned every trial: A B, B A, ...), so that a drift of the
@@ -150,12 +161,7 @@ def time_alternating(planners: dict, trials: int, n: int, seed: int) -> dict:
         for name in (names if k % 2 == 0 else names[::-1]):
             planner, g = planners[name], gens[name]
             tau, _, _ = random_pair(g, planner.robot.task_space)
-            t0 = time.perf_counter()
-            try:
-                planner.plan(tau, n, generator=g)
-            except NoFeasiblePlan:
-                pass
-            out[name].append(1e3 * (time.perf_counter() - t0))
+            out[name].append(timed_plan(planner, tau, n, g))
     return out
 
 
@@ -170,12 +176,7 @@ def time_after_idle(planner, trials: int, n: int, seed: int, idle_s: float) -> d
         targets = [random_pair(g, planner.robot.task_space)[0] for _ in out]  # drawn before the pause
         time.sleep(idle_s)
         for kind, tau in zip(out, targets):
-            t0 = time.perf_counter()
-            try:
-                planner.plan(tau, n, generator=g)
-            except NoFeasiblePlan:
-                pass
-            out[kind].append(1e3 * (time.perf_counter() - t0))
+            out[kind].append(timed_plan(planner, tau, n, g))
     return out
 
 
