@@ -15,8 +15,9 @@ Commands:
     python train.py collect --robot fr3 --near-edge 0.08 --seed 1 --runs-per-task 256 --max-iters 3000 \
         --workdir runs/collect_fr3_edge --out data/throws_fr3_edge.pt   # more throws at the reach edge
     python train.py join data/throws_fr3.pt data/throws_fr3_edge.pt --out data/throws_fr3_joined.pt
-    python train.py continue checkpoints/dmmp_fr3.pt --data data/throws_fr3_joined.pt --steps 12000 \
-        --tail-weight 10 --eta-weight 1000 --seed 7 --out-dir runs/fr3_continued   # an experiment
+    python train.py continue runs/dmmp_fr3_edge.pt --data data/throws_fr3_joined.pt --steps 12000 \
+        --tail-weight 10 --eta-weight 300 --seed 7 --out-dir runs/fr3_tail   # then again, --seed 8: the
+                                                     # shipped FR3 model (README "The FR3")
 
 Collection works task by task (``collect.py``; ``cluster.py`` with ``--cluster``): each task is
 one unit, written to ``<workdir>/units/task_XX.pt`` as it finishes, so a killed run resumes

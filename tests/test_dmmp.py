@@ -526,10 +526,11 @@ def test_float32_derivatives_are_summed_in_float64_exactly_on_the_rows_asked_and
 def test_the_shipped_fr3_model_releases_its_training_throws_when_and_where_they_were_released():
     """The fit's shortcut (docs/NOTES.md section 28): with eq. (3)'s release-time weight of 1 beside
     the landing loss, every decoded release time sat at one value, from one pose, and the FR3's
-    reach edge had no throw. Its model is trained with FitConfig.eta_weight = 100 now. Measured:
-    |eta_hat - eta| median 0.025 s (0.614 before), spread 0.39 of the data's (0.17), release
-    position 0.29 m off (0.58): TMO moves the releases, less than the shortcut did (with 6,000 steps
-    of step 4c instead of 12,000: 0.021 s, 0.49, 0.28 m)."""
+    reach edge had no throw. Its model is trained with FitConfig.eta_weight = 100 now. Measured on
+    the shipped model (step 4c continued with the tail term, TMO's release-time weight 300):
+    |eta_hat - eta| median 0.026 s (0.614 before), spread 0.57 of the data's (0.17), release
+    position 0.34 m off (0.58): TMO moves the releases, less than the shortcut did (after step 4c
+    alone: 0.025 s, 0.39, 0.29 m; docs/NOTES.md section 39)."""
     import trajopt
     import train_loop
     from conftest import ROOT

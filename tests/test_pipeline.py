@@ -298,13 +298,17 @@ def test_shipped_checkpoint_was_trained_with_the_default_preset():
 
 
 
-def test_shipped_fr3_checkpoint_was_trained_with_the_readmes_fr3_command():
-    """The README's FR3 command (`train.py --robot fr3 --fit-steps 12000 --tmo-steps 19000
-    --eta-weight 100`, the default preset otherwise) must train what checkpoints/dmmp_fr3.pt holds:
-    its step 4c's 12,000 steps are the default now (train_config.DEFAULT_EDGE_STEPS), and no step 4d."""
+def test_shipped_fr3_checkpoint_is_the_readmes_fr3_command_continued_twice_with_the_tail_term():
+    """checkpoints/dmmp_fr3.pt is the README's FR3 command (`train.py --robot fr3 --fit-steps 12000
+    --tmo-steps 19000 --eta-weight 100`, the default preset otherwise; its step 4c's 12,000 steps are
+    train_config.DEFAULT_EDGE_STEPS), then step 4c continued twice for 12,000 steps with the tail term
+    at 10 and TMO's release-time weight at 300 (`train.py continue ... --tail-weight 10 --eta-weight
+    300 --seed 7`, then `continue` again with `--seed 8`; docs/NOTES.md section 39). The first
+    continuation is recorded as the stage `tail`: it ran before `train.py continue` existed, by the same
+    arithmetic, which that command reproduces to the weight (section 39)."""
     _, blob = checkpoint_io.load_checkpoint(os.path.join(os.path.dirname(CHECKPOINT), "dmmp_fr3.pt"))
     default = train.presets(robots.FR3)["default"]
-    assert blob["extra"]["preset"] == "default" and blob["stage"] == "edge" and default.tail is None
+    assert blob["extra"]["preset"] == "default" and blob["stage"] == "continued" and default.tail is None
     flags = {"fit": {"steps": 12000, "eta_weight": 100.0}, "tmo": {"steps": 19000, "eta_weight": 100.0},
              "window": {"eta_weight": 100.0}, "edge": {"eta_weight": 100.0}}
     defaults = {"fit": train_config.FitConfig(), "flow": train_config.FlowConfig()}
@@ -316,6 +320,17 @@ def test_shipped_fr3_checkpoint_was_trained_with_the_readmes_fr3_command():
         assert trained_with == expected, stage
     assert blob["extra"]["edge"]["steps"] == train_config.DEFAULT_EDGE_STEPS == 12000
     assert blob["config"] == dataclasses.asdict(default.model)
+    # the two continuations: what `train.py continue` makes of the edge stage with those flags
+    edge = dataclasses.replace(default.edge, eta_weight=100.0)
+    held = dataclasses.replace(edge, steps=12000, warmup=100, tail_weight=10.0, tail_from=0.03,
+                               eta_weight=300.0)
+    assert held == dataclasses.replace(train_config.tail_continuation(edge, 12000), eta_weight=300.0)
+    expected = {**dataclasses.asdict(held), "compiled": None}
+    assert {**blob["extra"]["tail"], "compiled": None} == expected
+    assert {**blob["extra"]["continued"], "compiled": None} == expected
+    (origin,) = blob["extra"]["continued_from"]
+    assert (origin["stage"], origin["seed"]) == ("tail", 8)
+    assert {**origin["config"], "compiled": None} == expected
 
 
 def test_tail_steps_add_step_4d_after_4c_and_are_refused_for_a_robot_without_an_edge(monkeypatch, tmp_path,
