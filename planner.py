@@ -51,6 +51,7 @@ Plan time runs from a plan's own t = 0; log time from the executed trajectory's 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import time
 
@@ -72,6 +73,16 @@ from planner_types import (ActivePlan, BadInput, Candidates, LandingPrediction, 
 __all__ = ["ActivePlan", "BadInput", "Candidates", "ExecutedThrow", "LandingPrediction", "NoFeasiblePlan",
            "Piece", "Planner", "PlannerConfig", "Replan", "Schedule", "Selection", "check_q_current",
            "grid_hermite", "nearest_rule", "nearest_switch", "on_grid", "target"]
+
+
+def _inference(verb):
+    """Run a planner verb under ``torch.inference_mode``: no autograd and no version counting on any
+    tensor it makes, the same numbers bit for bit, and about 5 % less time per call (0.8 ms of a
+    re-target, measured alternating call by call; ``docs/NOTES.md`` section 40). The tensors it
+    returns (a throw's latent and target among them) are inference tensors: read them, or
+    ``.clone()`` one to take gradients through it."""
+    wrapped = torch.inference_mode()(verb)
+    return functools.wraps(verb)(wrapped)
 
 
 @dataclasses.dataclass
@@ -189,6 +200,7 @@ class Planner:
         return self.check.landings.predict(plan, pieces, grid)
 
     # ---- the user's verbs -----------------------------------------------------------
+    @_inference
     def select(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None, *,
                seed: int | None = None, release_lead: float = 0.0, exhaustive: bool = False) -> Selection:
         """Plan from rest for ``tau: (3,)`` [m] from n candidates drawn from ``generator``: the
@@ -257,6 +269,7 @@ class Planner:
                              "total": 1e3 * (t2 - t0)},
                          throw=throw, reason=reason)
 
+    @_inference
     def plan(self, tau: torch.Tensor, n: int = 100, seed: int = 0, q_current: torch.Tensor | None = None,
              generator: torch.Generator | None = None, release_lead: float | None = None) -> ExecutedThrow:
         """Plan a throw at ``tau: (3,)`` [m] from n candidates (``seed`` or ``generator``).
@@ -295,6 +308,7 @@ class Planner:
                            "the throw starts; accepted: a lead shorter than the release time")
         return schedule
 
+    @_inference
     def retarget(self, throw: ExecutedThrow, tau2: torch.Tensor, at: float, n: int = 100, seed: int = 0,
                  generator: torch.Generator | None = None, budget_ms: float | None = None) -> ExecutedThrow:
         """Follow ``throw`` until log time ``at`` [s] (rounded to 1 ms), then switch to a plan for
@@ -321,6 +335,7 @@ class Planner:
                                                     self._checker(seed_, throw), start=start)
         return self._finish(schedule, checked, throw, seed_)
 
+    @_inference
     def track(self, throw: ExecutedThrow, reports: list, n: int = 100, seed: int = 0,
               generator: torch.Generator | None = None, budget_ms: float | None = None) -> ExecutedThrow:
         """Follow a moving box: ``reports`` is a list of (t [s], tau (3,) [m]) in time order.

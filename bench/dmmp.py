@@ -13,6 +13,9 @@ Run:
     python bench/dmmp.py --checkpoint runs/dmmp_quick/tmo.pt --before-tmo runs/dmmp_quick/flow.pt
     python bench/dmmp.py --robot fr3                       # checkpoints/dmmp_fr3.pt -> results/dmmp_fr3.md
 
+``--draws K`` pools K draws per task in the DMMFP and DMMFP + TMO rows (the sampling seed alone moves
+one draw's SR by up to 0.6 points at 99 %) and lists each draw's SR.
+
 The grids are the paper's, cut to the robot's task space (``RobotDescription.task_space``: the
 FR3's ends at its reach edge); a task where rejection sampling keeps nothing counts in the kept
 minimum as 0. The RS row judges what rejection sampling keeps (``Planner.select``); the shipped
@@ -78,6 +81,10 @@ def main(argv: list[str] | None = None) -> int:
                          "checkpoints/dmmp[_<robot>]_flow.pt)")
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--draws", type=int, default=1,
+                    help="the DMMFP and DMMFP + TMO rows pool this many draws of --samples latents per task, "
+                         "seeded --seed, --seed + 1, ...; each draw's SR is listed beside the pool's "
+                         "(default 1: one draw, as the RS row)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the rejection check")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="flow sampling temperature of the RS planner (1: the paper's sampler)")
@@ -87,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-adam", action="store_true",
                     help="skip the Adam TO timing of the first and last seen task (the ratio line)")
     args = ap.parse_args(argv)
+    if args.draws < 1 or args.samples < 1:
+        ap.error(f"--draws and --samples must be at least 1, got {args.draws} and {args.samples}")
     suffix = "" if args.robot == "panda" else f"_{args.robot}"
     args.checkpoint = args.checkpoint or os.path.join("checkpoints", f"dmmp{suffix}.pt")
     if args.before_tmo is None:
@@ -106,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench/dmmp.py: the {model.robot.name}'s model, {n_seen} seen and {n_unseen} unseen tasks inside "
           "its task space", flush=True)
     table, kept_all, plan_ms, adam_s, windows, per_task, shipped = {}, {}, [], [], {}, [], {}
+    per_draw = {}  # (row, grid) -> the SR [%] of each draw
     try:
         config = PlannerConfig(compiled=args.compile, temperature=args.temperature,
                                flow_steps=args.flow_steps)
@@ -116,12 +126,16 @@ def main(argv: list[str] | None = None) -> int:
     for grid, tasks in grids.items():
         for name, m in rows_of.items():
             parts = []
-            for i, tau in enumerate(tasks):
-                g = torch.Generator().manual_seed(args.seed * 1000 + i)
-                with torch.no_grad():
-                    z = m.flow.sample(dmmp.DMMP.condition(tau[None]).expand(args.samples, 2), generator=g,
-                                      d_nu=1.0 / args.flow_steps)
-                parts.append(judge(m, z, tau, t_dense))
+            for d in range(args.draws):  # draw d of task i is seeded (seed + d) * 1000 + i
+                drawn = []
+                for i, tau in enumerate(tasks):
+                    g = torch.Generator().manual_seed((args.seed + d) * 1000 + i)
+                    with torch.no_grad():
+                        z = m.flow.sample(dmmp.DMMP.condition(tau[None]).expand(args.samples, 2), generator=g,
+                                          d_nu=1.0 / args.flow_steps)
+                    drawn.append(judge(m, z, tau, t_dense))
+                per_draw.setdefault((name, grid), []).append(tt.summarise(drawn)["SR"])
+                parts += drawn
             table[(name, grid)] = tt.summarise(parts)
         parts, kept, widths = [], [], []
         ok, failures = 0, []  # the shipped path, below
@@ -178,7 +192,18 @@ def main(argv: list[str] | None = None) -> int:
     shipped_text = "; ".join(
         f"{g} {ok} of {n} tasks ({100.0 * ok / n:.1f} %)" + (f" (failed: {'; '.join(f)})" if f else "")
         for g, (ok, n, f) in shipped.items())
-    summary = [
+    summary = [] if args.draws == 1 else [
+        "", f"The DMMFP and DMMFP + TMO rows pool {args.draws} draws of {args.samples} latents per task "
+        f"(seeds {args.seed}..{args.seed + args.draws - 1}); the RS rows are one draw (seed {args.seed}). "
+        "SR per draw:"]
+    for (name, grid), srs in per_draw.items() if args.draws > 1 else ():
+        n = table[(name, grid)]["n"]
+        p = table[(name, grid)]["SR"] / 100.0
+        se = 100.0 * (p * (1.0 - p) / n) ** 0.5
+        summary.append(f"- {name}, {grid}: " + ", ".join(f"{x:.2f}" for x in srs)
+                       + f" %; pooled {100.0 * p:.2f} % of {n} (binomial standard error {se:.2f} points; "
+                       f"draws {min(srs):.2f}-{max(srs):.2f})")
+    summary += [
         "", f"RS on the shipped path (Planner.plan, one throw per task, a task without a feasible plan a "
         f"failure): {shipped_text}",
         "", f"RS kept per task: {kept_text} (of {args.samples})",

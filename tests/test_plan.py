@@ -1150,3 +1150,31 @@ def test_a_retarget_whose_candidates_all_release_too_soon_says_so(planner):
                             budget_ms=1e5)
     assert not kept.replans[-1].ok and kept.schedule.pieces is throw.schedule.pieces
     assert "can be joined" in kept.replans[-1].reason and "rows of" not in kept.replans[-1].reason
+
+
+def test_the_verbs_run_without_autograd_and_give_the_throw_they_give_with_it_bit_for_bit(planner,
+                                                                                          monkeypatch):
+    # each verb runs under torch.inference_mode (about 5 % less time); the undecorated verbs under
+    # no_grad must give the same arrays, predictions and margins, bit for bit
+    tau1, tau2 = pl.target(1.55, 0.12, theta=-0.2), pl.target(1.85, 0.25, theta=0.35)
+    runs = []
+    for undecorated in (False, True):
+        if undecorated:
+            for verb in ("select", "plan", "retarget", "track"):
+                monkeypatch.setattr(pl.Planner, verb, getattr(pl.Planner, verb).__wrapped__)
+        planner.plans._psi.clear()  # each run decodes its latents afresh
+        with torch.no_grad():
+            throw = planner.plan(tau1, 100, seed=3)
+            moved = planner.retarget(throw, tau2, pl.on_grid(0.5 * throw.release_time), 100, seed=4,
+                                     budget_ms=1e4)
+        runs.append((throw, moved))
+    assert runs[0][1].replans[-1].ok
+    for a, b in zip(*runs):
+        for name in ("q", "dq", "ddq", "dddq", "effort"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert a.predictions == b.predictions and dict(a.margins) == dict(b.margins)
+    z = runs[0][0].schedule.plans[-1].z
+    assert z.is_inference() and not runs[1][0].schedule.plans[-1].z.is_inference()
+    w = z.clone().requires_grad_(True)  # a clone of what a verb returns takes gradients
+    (w ** 2).sum().backward()
+    torch.testing.assert_close(w.grad, 2 * z.clone())
