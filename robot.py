@@ -90,10 +90,13 @@ class _Inertials:
 
 
 def _cached(build, model: ArmModel, dtype: torch.dtype, device: torch.device):
-    """``build(model, dtype, device)``, computed once per key and kept in ``_CACHE``."""
+    """``build(model, dtype, device)``, computed once per key and kept in ``_CACHE``. Built with
+    inference mode off, whoever asks first (a planner's verbs run under it): an inference tensor
+    kept here would make every later computation with gradients through it fail."""
     key = (build.__name__, model, dtype, device)
     if key not in _CACHE:
-        _CACHE[key] = build(model, dtype, device)
+        with torch.inference_mode(False):
+            _CACHE[key] = build(model, dtype, device)
     return _CACHE[key]
 
 

@@ -1157,6 +1157,7 @@ def test_the_verbs_run_without_autograd_and_give_the_throw_they_give_with_it_bit
     # each verb runs under torch.inference_mode (about 5 % less time); the undecorated verbs under
     # no_grad must give the same arrays, predictions and margins, bit for bit
     tau1, tau2 = pl.target(1.55, 0.12, theta=-0.2), pl.target(1.85, 0.25, theta=0.35)
+    reports = [(0.4, pl.target(1.7, 0.2, theta=0.1)), (0.55, pl.target(1.75, 0.15, theta=0.2))]
     runs = []
     for undecorated in (False, True):
         if undecorated:
@@ -1167,14 +1168,31 @@ def test_the_verbs_run_without_autograd_and_give_the_throw_they_give_with_it_bit
             throw = planner.plan(tau1, 100, seed=3)
             moved = planner.retarget(throw, tau2, pl.on_grid(0.5 * throw.release_time), 100, seed=4,
                                      budget_ms=1e4)
-        runs.append((throw, moved))
-    assert runs[0][1].replans[-1].ok
+            tracked = planner.track(throw, reports, 100, seed=5, budget_ms=1e4)
+        runs.append((throw, moved, tracked))
+    assert runs[0][1].replans[-1].ok and runs[0][2].replans and all(r.ok for r in runs[0][2].replans)
     for a, b in zip(*runs):
         for name in ("q", "dq", "ddq", "dddq", "effort"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
         assert a.predictions == b.predictions and dict(a.margins) == dict(b.margins)
-    z = runs[0][0].schedule.plans[-1].z
-    assert z.is_inference() and not runs[1][0].schedule.plans[-1].z.is_inference()
-    w = z.clone().requires_grad_(True)  # a clone of what a verb returns takes gradients
-    (w ** 2).sum().backward()
-    torch.testing.assert_close(w.grad, 2 * z.clone())
+    # the decorated verbs made inference tensors (no_grad alone would not), the undecorated ones did not
+    for decorated, plain in zip(*runs):
+        assert decorated.schedule.plans[-1].z.is_inference() and not plain.schedule.plans[-1].z.is_inference()
+
+
+def test_a_verb_that_runs_first_leaves_the_robots_constants_usable_with_gradients(monkeypatch):
+    # the robot's constants (inertials, capsule index) are cached on first use; an eager planner's
+    # first rows are computed inside a verb, under inference mode, and must not leave inference
+    # tensors there for a later computation with gradients (trajectory optimisation, TMO)
+    monkeypatch.setattr(robot, "_CACHE", {})
+    model, _ = checkpoint_io.load_checkpoint(CHECKPOINT)
+    eager = pl.Planner(model)  # no kernels: the rows run eager, inside the verb
+    eager.plan(pl.target(1.5, 0.1), 100, seed=0)
+    assert robot._CACHE, "the verb built no constants: the test does not test the cache"
+    arm = model.robot.model
+    q = torch.randn(4, 7, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    robot.inverse_dynamics(q, torch.ones_like(q), torch.ones_like(q), arm).square().sum().backward()
+    assert q.grad is not None and bool(torch.isfinite(q.grad).all())
+    g = torch.Generator().manual_seed(1)
+    q64 = (0.3 * torch.randn(2, 7, generator=g, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: robot.inverse_dynamics(x, torch.ones_like(x), x, arm), (q64,))
