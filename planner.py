@@ -51,7 +51,6 @@ Plan time runs from a plan's own t = 0; log time from the executed trajectory's 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import gc
 import time
 
@@ -81,8 +80,7 @@ def _inference(verb):
     re-target, measured alternating call by call; ``docs/NOTES.md`` section 40). The tensors it
     returns (a throw's latent and target among them) are inference tensors: read them, or
     ``.clone()`` one to take gradients through it."""
-    wrapped = torch.inference_mode()(verb)
-    return functools.wraps(verb)(wrapped)
+    return torch.inference_mode()(verb)  # functools.wraps'd by torch: ``__wrapped__`` is the verb
 
 
 @dataclasses.dataclass

@@ -192,17 +192,17 @@ def main(argv: list[str] | None = None) -> int:
     shipped_text = "; ".join(
         f"{g} {ok} of {n} tasks ({100.0 * ok / n:.1f} %)" + (f" (failed: {'; '.join(f)})" if f else "")
         for g, (ok, n, f) in shipped.items())
-    summary = [] if args.draws == 1 else [
-        "", f"The DMMFP and DMMFP + TMO rows pool {args.draws} draws of {args.samples} latents per task "
-        f"(seeds {args.seed}..{args.seed + args.draws - 1}); the RS rows are one draw (seed {args.seed}). "
-        "SR per draw:"]
-    for (name, grid), srs in per_draw.items() if args.draws > 1 else ():
-        n = table[(name, grid)]["n"]
-        p = table[(name, grid)]["SR"] / 100.0
-        se = 100.0 * (p * (1.0 - p) / n) ** 0.5
-        summary.append(f"- {name}, {grid}: " + ", ".join(f"{x:.2f}" for x in srs)
-                       + f" %; pooled {100.0 * p:.2f} % of {n} (binomial standard error {se:.2f} points; "
-                       f"draws {min(srs):.2f}-{max(srs):.2f})")
+    summary = []
+    if args.draws > 1:
+        summary += ["", f"The DMMFP and DMMFP + TMO rows pool {args.draws} draws of {args.samples} latents "
+                    f"per task (seeds {args.seed}..{args.seed + args.draws - 1}); the RS rows are one draw "
+                    f"(seed {args.seed}). SR per draw:"]
+        for (name, grid), srs in per_draw.items():
+            n, p = table[(name, grid)]["n"], table[(name, grid)]["SR"] / 100.0
+            se = 100.0 * (p * (1.0 - p) / n) ** 0.5
+            summary.append(f"- {name}, {grid}: " + ", ".join(f"{x:.2f}" for x in srs)
+                           + f" %; pooled {100.0 * p:.2f} % of {n} (binomial standard error {se:.2f} points; "
+                           f"draws {min(srs):.2f}-{max(srs):.2f})")
     summary += [
         "", f"RS on the shipped path (Planner.plan, one throw per task, a task without a feasible plan a "
         f"failure): {shipped_text}",
