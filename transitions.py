@@ -238,40 +238,38 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
 
     Every :data:`COARSE_EVERY`-th sample (and the last) first, then the others: a transition that
     breaks a row breaks it over tens of samples (a candidate's join tries a transition that fails
-    at 3 ms for 750 samples), so most failures end after the first eighth of the work; one that
-    holds costs the same states, in two calls.
+    at 3 ms for 750 samples), so most failures end after the first eighth of the work.
 
     ``report``: the compiled ``throw_task.state_report_rows`` of ``limits`` and the robot's nominal
     limits (``kernels.Kernels.report64``; states (7, N) each), run instead of the rows on two or more
-    states; a transition that holds then keeps its samples and what the report found at each
-    (:attr:`RuckigTransition.checked`)."""
+    samples. Then every sample's state is evaluated at once, the coarse ones are reported first,
+    and a transition they pass is reported whole (the coarse samples again: an eighth more of the
+    kernel's work, and less time than merging two reports). It keeps its samples and what the
+    report found at each (:attr:`RuckigTransition.checked`). Each state's report depends on that
+    state alone, so the verdict and the numbers are those of reporting the two parts apart."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     coarse = np.zeros(n, dtype=bool)
     coarse[::COARSE_EVERY] = True
     coarse[-1] = True
-    found = []
+    if report is not None and n >= 2:  # the kernels take 2 or more states
+        st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
+        states = [x[0].T.contiguous() for x in (st.q, st.dq, st.ddq, st.dddq)]  # (D, n) each
+        first = torch.from_numpy(np.flatnonzero(coarse))
+        if not bool(report(*(x.index_select(1, first) for x in states))[0].amax() <= 0):  # a NaN breaks
+            return False
+        rows, nominal, torque, tcp_speed = report(*states)
+        worst = rows.amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
+        if not bool(worst.amax() <= 0):
+            return False
+        tr.checked = CheckedSamples(report, st.q[0], st.dq[0], st.ddq[0], st.dddq[0], worst=worst,
+                                    nominal=nominal.T, torque=torque.T, tcp_speed=tcp_speed)
+        return True
     for part in (coarse, ~coarse):
         k = np.flatnonzero(part)
         if k.size == 0:
             continue
         st = tr.states(k / CONTROL_RATE_HZ)
-        if report is not None and k.size >= 2:  # the kernels take 2 or more states
-            out = report(*(x[0].T.contiguous() for x in (st.q, st.dq, st.ddq, st.dddq)))
-            worst = out[0].amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
-            found.append((k, st, worst, *out[1:]))
-        else:
-            rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled)
-            worst = rows.reshape(-1, rows.shape[-1]).amax(1)
-        if not bool(worst.amax() <= 0):  # a NaN row breaks
+        rows = tt.constraint_vector(st.q, st.dq, st.ddq, st.dddq, limits, model, compiled=compiled)
+        if not bool(rows.amax() <= 0):  # a NaN row breaks
             return False
-    if report is not None and sum(f[0].size for f in found) == n:  # every sample through the report
-        order = torch.from_numpy(np.argsort(np.concatenate([f[0] for f in found]), kind="stable"))
-
-        def merged(i: int) -> torch.Tensor:  # part i of every found, in sample order (samples last)
-            return torch.cat([f[i] for f in found], -1)[..., order]
-
-        states = [torch.cat([getattr(f[1], name)[0] for f in found], 0)[order]
-                  for name in ("q", "dq", "ddq", "dddq")]
-        tr.checked = CheckedSamples(report, *states, worst=merged(2), nominal=merged(3).T,
-                                    torque=merged(4).T, tcp_speed=merged(5))
     return True

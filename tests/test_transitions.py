@@ -122,6 +122,42 @@ def test_a_transition_is_checked_at_every_sample_once_and_a_break_between_the_fi
             assert len(seen) <= n // transitions.COARSE_EVERY + 2  # found among the first samples
 
 
+def test_a_transition_through_a_report_stops_at_a_coarse_break_and_keeps_every_samples_own_report():
+    """With a report (here the eager function the kernels compile), the coarse samples are reported
+    first and a break among them ends the check there; a transition that holds is then reported
+    whole, and what it keeps at each sample is that sample's own report, its states the closed form's."""
+    start, end = _dataset_states(0, 1.0), _dataset_states(5, 1.0)
+    tr = transitions.ruckig_transition(start, end, LIMITS, 1.0)
+    n = int(round(tr.duration * 1000)) + 1
+    every = tr.states(np.arange(n) / 1000.0)
+    cols = [x[0].T.contiguous() for x in (every.q, every.dq, every.ddq, every.dddq)]
+    want = tt.state_report_rows(*cols, LIMITS, robots.PANDA.limits, ARM)
+    assert bool(want[0].amax() <= 0)  # it holds
+    calls = []
+
+    def report(*states, bad=None):
+        calls.append(states[0].shape[1])
+        out = tt.state_report_rows(*states, LIMITS, robots.PANDA.limits, ARM)
+        if bad is not None:  # break a row at the sample whose q is sample bad's
+            hit = (states[0] == cols[0][:, bad:bad + 1]).all(0)
+            out = (torch.where(hit[None], torch.ones_like(out[0]), out[0]), *out[1:])
+        return out
+
+    coarse = len(range(0, n, transitions.COARSE_EVERY)) + ((n - 1) % transitions.COARSE_EVERY != 0)
+    assert transitions.transition_ok(tr, LIMITS, ARM, report=report) and calls == [coarse, n]
+    kept = tr.checked
+    assert kept is not None and kept.report is report
+    for got, state in zip((kept.q, kept.dq, kept.ddq, kept.dddq), (every.q, every.dq, every.ddq, every.dddq)):
+        assert torch.equal(got, state[0])
+    assert torch.equal(kept.worst, want[0].amax(0)) and torch.equal(kept.nominal, want[1].T)
+    assert torch.equal(kept.torque, want[2].T) and torch.equal(kept.tcp_speed, want[3])
+    for bad, reported in ((transitions.COARSE_EVERY, [coarse]), (n - 1, [coarse]), (3, [coarse, n])):
+        calls.clear()
+        tr.checked = None
+        assert transitions.transition_ok(tr, LIMITS, ARM, report=lambda *s, b=bad: report(*s, bad=b)) is False
+        assert calls == reported and tr.checked is None, bad
+
+
 def test_ruckig_transition_states_in_closed_form_equal_ruckigs_own_evaluation():
     rng = np.random.default_rng(3)
     lim = LIMITS
