@@ -67,14 +67,55 @@ class DMMPConfig:
 # --------------------------------------------------------------------------------------
 # Building blocks
 # --------------------------------------------------------------------------------------
-def mlp(n_in: int, n_out: int, width: int, depth: int) -> nn.Sequential:
+class GeluMLP(nn.Sequential):
+    """Linear and exact-GELU layers in turn, ending on a linear one (:func:`mlp`).
+
+    Where nothing can ask for gradients (``torch.no_grad`` or ``torch.inference_mode``, as the
+    planner runs), on float32 CPU inputs ``(B, n_in)``, B >= 1, each layer runs as one oneDNN linear
+    with its GELU fused (``torch.ops.mkldnn._linear_pointwise``, the kernel inductor uses for a
+    frozen CPU linear). torch's own linear calls MKL's GEMM, which on the AMD EPYC this project is
+    measured on takes 1.6x longer for the planner's (100, 256) x (256, 256) layers (91 against 58
+    us, 2 threads). The two agree to float32 rounding, not bit for bit: summed in another order,
+    a flow sample moves by about 1e-6 (``tests/test_dmmp.py``). With gradients on, or set
+    :attr:`fused` False, it is ``nn.Sequential``'s own forward. Its state dict is a Sequential's.
+    """
+
+    fused = True  # False: nn.Sequential's forward everywhere (to compare the two)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (self.fused and _onednn_linear() and not torch.is_grad_enabled() and x.dim() == 2
+                and x.shape[0] > 0 and x.dtype == torch.float32 and x.device.type == "cpu"):
+            return super().forward(x)
+        x = x.contiguous()
+        linear = torch.ops.mkldnn._linear_pointwise
+        layers = [m for m in self if isinstance(m, nn.Linear)]
+        for layer in layers[:-1]:
+            x = linear(x, layer.weight, layer.bias, "gelu", [], "none")  # GELU, exact (erf)
+        return linear(x, layers[-1].weight, layers[-1].bias, "none", [], "")
+
+
+def _onednn_linear() -> bool:
+    """Whether this torch build has oneDNN's fused linear (asked once)."""
+    global _ONEDNN
+    if _ONEDNN is None:
+        try:
+            _ONEDNN = bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+        except (AttributeError, RuntimeError):
+            _ONEDNN = False
+    return _ONEDNN
+
+
+_ONEDNN: bool | None = None
+
+
+def mlp(n_in: int, n_out: int, width: int, depth: int) -> GeluMLP:
     """GELU MLP with ``depth`` hidden layers."""
     layers, d = [], n_in
     for _ in range(depth):
         layers += [nn.Linear(d, width), nn.GELU()]
         d = width
     layers.append(nn.Linear(d, n_out))
-    return nn.Sequential(*layers)
+    return GeluMLP(*layers)
 
 
 def _gelu_derivatives(x: torch.Tensor) -> tuple[torch.Tensor, ...]:

@@ -105,10 +105,13 @@ class RejectionSampler:
                                     compiled=self.config.compiled, kernel=kernel)
 
     def sample(self, tau: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """n latents ``(n, m)`` from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``."""
+        """n latents ``(n, m)`` from p(z | tau) for the canonical (theta = 0) target of ``tau: (3,)``.
+        Without gradients, whatever the caller's mode: the flow's layers then run as the planner's
+        verbs run them (``dmmp.GeluMLP``), so these are the latents a plan draws, bit for bit."""
         cond = dmmp.DMMP.condition(tau.reshape(1, 3)).expand(n, 2).to(self.t.dtype)
-        return self.model.flow.sample(cond, generator=generator, d_nu=1.0 / self.config.flow_steps,
-                                      temperature=self.config.temperature)
+        with torch.no_grad():
+            return self.model.flow.sample(cond, generator=generator, d_nu=1.0 / self.config.flow_steps,
+                                          temperature=self.config.temperature)
 
     def screen(self, tau: torch.Tensor, n: int = 100, generator: torch.Generator | None = None,
                deadline: float | None = None, windows: bool = True) -> Screened:

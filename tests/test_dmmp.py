@@ -550,3 +550,43 @@ def test_the_shipped_fr3_model_releases_its_training_throws_when_and_where_they_
     p_hat, _ = tt.release_state(q_hat, dq_hat, model.robot.model)
     p, _ = tt.release_state(*trajopt.release(data.params, data.curve), model.robot.model)
     assert float((p_hat - p).norm(dim=-1).median()) < 0.4
+
+
+def test_an_mlp_without_gradients_runs_onednns_fused_layers_and_agrees_with_its_float64_sums(monkeypatch):
+    """Under no_grad / inference_mode a float32 GeluMLP runs each layer as one oneDNN linear with its
+    GELU fused; with gradients it is nn.Sequential's forward. Both agree with the same layers summed
+    in float64 to float32 rounding, and the gradients flow where they are asked for."""
+    torch.manual_seed(0)
+    net = dmmp.mlp(35, 32, 256, 4)
+    calls = []
+    fused = torch.ops.mkldnn._linear_pointwise
+    monkeypatch.setattr(torch.ops.mkldnn, "_linear_pointwise", lambda *a: calls.append(a[3]) or fused(*a))
+
+    def float64_sums(x):
+        x = x.double()
+        for layer in net:
+            x = torch.nn.functional.gelu(x) if isinstance(layer, torch.nn.GELU) else \
+                x @ layer.weight.double().T + layer.bias.double()
+        return x
+
+    for batch in (1, 100):
+        x = torch.randn(batch, 35)
+        want = float64_sums(x)
+        calls.clear()
+        with torch.inference_mode():
+            got = net(x)
+        assert calls == ["gelu"] * 4 + ["none"]  # the fused path ran, one call a layer
+        with torch.no_grad():
+            assert torch.equal(net(x), got)
+        plain = net(x.requires_grad_())  # gradients asked for: torch's own layers
+        assert len(calls) == 10 and plain.requires_grad
+        for y in (got, plain):
+            torch.testing.assert_close(y.double(), want, rtol=0, atol=1e-5)
+        plain.sum().backward()
+        assert x.grad is not None and net[0].weight.grad is not None
+        net.zero_grad()
+    calls.clear()
+    with torch.no_grad():
+        copy.deepcopy(net).double()(torch.randn(3, 35, dtype=torch.float64))  # float64: torch's own
+        assert net(torch.randn(0, 35)).shape == (0, 32)  # empty: torch's own
+    assert calls == []
