@@ -99,7 +99,8 @@ def _onednn_linear() -> bool:
     global _ONEDNN
     if _ONEDNN is None:
         try:
-            _ONEDNN = bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+            _ONEDNN = (bool(torch.backends.mkldnn.is_available())
+                       and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
         except (AttributeError, RuntimeError):
             _ONEDNN = False
     return _ONEDNN
