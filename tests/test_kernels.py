@@ -40,6 +40,22 @@ def built():
     return folder
 
 
+def test_a_compiled_kernel_refuses_a_strided_view_that_it_would_read_as_other_numbers(built):
+    """A package reads its inputs as dense arrays whatever their strides: a column slice of states
+    would be read as other states. It is refused, naming the input; its contiguous copy runs and
+    equals the eager function there."""
+    k, why = kernels.load(PANDA, built)
+    assert why is None
+    s32 = states_in_layout(300, torch.float32, 3)
+    view = [x[:, 100:200] for x in s32]
+    assert not view[0].is_contiguous()
+    with pytest.raises(ValueError, match=r"input 0 of shape \(7, 100\) is not contiguous"):
+        k.report32(*view)
+    got = k.rows32(*(x.contiguous() for x in view))
+    want = tt.constraint_rows(*view, tt.solver_limits(PANDA), PANDA.model)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=2e-5)
+
+
 @pytest.mark.slow
 def test_compiled_kernels_equal_the_eager_functions_for_any_number_of_states(built):
     k, why = kernels.load(PANDA, built)
