@@ -82,6 +82,16 @@ class GeluMLP(nn.Sequential):
 
     fused = True  # False: nn.Sequential's forward everywhere (to compare the two)
 
+    def __init__(self, *layers: nn.Module) -> None:
+        named = len(layers) == 1 and isinstance(layers[0], dict)  # nn.Sequential's own slicing
+        modules = list(layers[0].values()) if named else layers
+        kinds = [type(m) for m in modules]
+        want = [nn.Linear, nn.GELU] * (len(modules) // 2) + [nn.Linear]
+        if kinds != want or any(m.approximate != "none" for m in modules if isinstance(m, nn.GELU)):
+            raise ValueError(f"GeluMLP takes Linear, GELU (exact), ..., Linear layers, got "
+                             f"{[k.__name__ for k in kinds]}")
+        super().__init__(*layers)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.fused and _onednn_linear() and not torch.is_grad_enabled() and x.dim() == 2
                 and x.shape[0] > 0 and x.dtype == torch.float32 and x.device.type == "cpu"):

@@ -590,3 +590,16 @@ def test_an_mlp_without_gradients_runs_onednns_fused_layers_and_agrees_with_its_
         copy.deepcopy(net).double()(torch.randn(3, 35, dtype=torch.float64))  # float64: torch's own
         assert net(torch.randn(0, 35)).shape == (0, 32)  # empty: torch's own
     assert calls == []
+
+
+def test_a_gelu_mlp_is_only_linear_and_exact_gelu_layers_and_says_so():
+    """The fused forward relies on the layers' pattern: anything else is refused, a slice included
+    (a slice that ends on a GELU would lose it there)."""
+    lin, gelu = torch.nn.Linear(4, 4), torch.nn.GELU()
+    for bad in ((lin, torch.nn.ReLU(), lin), (lin, torch.nn.GELU(approximate="tanh"), lin), (lin, gelu)):
+        with pytest.raises(ValueError, match="Linear, GELU \\(exact\\), ..., Linear"):
+            dmmp.GeluMLP(*bad)
+    net = dmmp.mlp(4, 2, 8, 2)
+    assert isinstance(net[:3], dmmp.GeluMLP) and isinstance(net[-1], torch.nn.Linear)
+    with pytest.raises(ValueError, match="got \\['Linear', 'GELU'\\]"):
+        net[:2]
