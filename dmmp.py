@@ -1,5 +1,7 @@
 """The networks of DMMP: encoder, differentiable decoder, latent flow (paper Sec. II-B, II-C).
 
+- :class:`GeluMLP`: the networks' MLPs (:func:`mlp`); where no gradient is asked for, each layer
+  runs as one oneDNN linear with its GELU fused (float32 rounding of torch's own).
 - :class:`Encoder` g((q_1..q_L), eta) -> z in R^m.
 - :class:`Decoder` f(z, t) = (q(z, t), eta(z)) with the linear-basis form of eq. (4),
   u(z, t) = sum_b psi_b(z) phi_b(t), squashed into the joint range:
