@@ -74,36 +74,55 @@ class GeluMLP(nn.Sequential):
 
     Where nothing can ask for gradients (``torch.no_grad`` or ``torch.inference_mode``, as the
     planner runs), on float32 CPU inputs ``(B, n_in)``, B >= 1, each layer runs as one oneDNN linear
-    with its GELU fused (``torch.ops.mkldnn._linear_pointwise``, the kernel inductor uses for a
-    frozen CPU linear). torch's own linear calls MKL's GEMM, which on the AMD EPYC this project is
+    with its GELU fused (``torch.ops.mkldnn._linear_pointwise``, oneDNN's linear with a pointwise
+    post-op). torch's own linear calls MKL's GEMM, which on the AMD EPYC this project is
     measured on takes 1.6x longer for the planner's (100, 256) x (256, 256) layers (91 against 58
     us, 2 threads). The two agree to float32 rounding, not bit for bit: summed in another order,
-    a flow sample moves by about 1e-6 (``tests/test_dmmp.py``). With gradients on, or set
-    :attr:`fused` False, it is ``nn.Sequential``'s own forward. Its state dict is a Sequential's.
+    a flow sample moves by about 1e-6 (``tests/test_dmmp.py``). It is ``nn.Sequential``'s own
+    forward with gradients on, with :attr:`fused` False, with ``torch.backends.mkldnn`` disabled,
+    with a forward hook on a layer, for another input width or dtype, and once its layers no longer
+    follow the pattern (one appended, say). Its state dict is a Sequential's.
     """
 
     fused = True  # False: nn.Sequential's forward everywhere (to compare the two)
 
     def __init__(self, *layers: nn.Module) -> None:
         named = len(layers) == 1 and isinstance(layers[0], dict)  # nn.Sequential's own slicing
-        modules = list(layers[0].values()) if named else layers
-        kinds = [type(m) for m in modules]
-        want = [nn.Linear, nn.GELU] * (len(modules) // 2) + [nn.Linear]
-        if kinds != want or any(m.approximate != "none" for m in modules if isinstance(m, nn.GELU)):
+        modules = list(layers[0].values()) if named else list(layers)
+        if not _gelu_pattern(modules):
             raise ValueError(f"GeluMLP takes Linear, GELU (exact), ..., Linear layers, got "
-                             f"{[k.__name__ for k in kinds]}")
+                             f"{[type(m).__name__ for m in modules]}")
         super().__init__(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not (self.fused and _onednn_linear() and not torch.is_grad_enabled() and x.dim() == 2
-                and x.shape[0] > 0 and x.dtype == torch.float32 and x.device.type == "cpu"):
+        modules = tuple(self._modules.values())
+        if not (self.fused and not torch.is_grad_enabled() and _onednn_linear() and x.dim() == 2
+                and x.shape[0] > 0 and x.dtype == torch.float32 and x.device.type == "cpu"
+                and torch.backends.mkldnn.enabled and self._fusable(modules)
+                and x.shape[1] == modules[0].in_features):
             return super().forward(x)
         x = x.contiguous()
         linear = torch.ops.mkldnn._linear_pointwise
-        layers = [m for m in self if isinstance(m, nn.Linear)]
-        for layer in layers[:-1]:
+        for layer in modules[:-1:2]:
             x = linear(x, layer.weight, layer.bias, "gelu", [], "none")  # GELU, exact (erf)
-        return linear(x, layers[-1].weight, layers[-1].bias, "none", [], "")
+        return linear(x, modules[-1].weight, modules[-1].bias, "none", [], "")
+
+    def _fusable(self, modules: tuple) -> bool:
+        """The layers still follow the pattern (checked again after a change), in float32, and none
+        has a forward hook (the fused path calls no layer's forward)."""
+        if self.__dict__.get("_checked") != modules:
+            self.__dict__["_checked"] = modules if _gelu_pattern(list(modules)) else None
+            if self.__dict__["_checked"] is None:
+                return False
+        return not (any(m._forward_hooks or m._forward_pre_hooks for m in modules)
+                    or any(m.weight.dtype != torch.float32 for m in modules[::2]))
+
+
+def _gelu_pattern(modules: list) -> bool:
+    """Linear, exact GELU, ..., Linear."""
+    kinds = [type(m) for m in modules]
+    return (kinds == [nn.Linear, nn.GELU] * (len(modules) // 2) + [nn.Linear]
+            and all(m.approximate == "none" for m in modules[1::2]))
 
 
 def _onednn_linear() -> bool:

@@ -318,14 +318,18 @@ class _Package:
         self._loader = torch._C._aoti.AOTIModelPackageLoader(path, "model", False, 1, -1)
 
     def __call__(self, *tensors: torch.Tensor) -> torch.Tensor | tuple:
-        # a package reads its inputs as dense row-major arrays whatever their strides: a view such as
-        # (D, N)[:, a:b] gives numbers that mean nothing, without an error (measured: rows off by ~50)
-        for i, x in enumerate(tensors):
-            if not x.is_contiguous():
-                raise ValueError(f"compiled kernel input {i} of shape {tuple(x.shape)} is not contiguous "
-                                 f"(strides {x.stride()}); accepted: contiguous tensors (.contiguous())")
+        _require_contiguous(tensors)
         out = self._loader.run(list(tensors))
         return out[0] if len(out) == 1 else tuple(out)
+
+
+def _require_contiguous(tensors: tuple) -> None:
+    """A package reads its inputs as dense row-major arrays whatever their strides: a view such as
+    (D, N)[:, a:b] gives numbers that mean nothing, without an error (measured: rows off by ~50)."""
+    for i, x in enumerate(tensors):
+        if not x.is_contiguous():
+            raise ValueError(f"compiled kernel input {i} of shape {tuple(x.shape)} is not contiguous "
+                             f"(strides {x.stride()}); accepted: contiguous tensors (.contiguous())")
 
 
 def _load_package(path: str) -> Callable[..., torch.Tensor | tuple]:
@@ -333,4 +337,9 @@ def _load_package(path: str) -> Callable[..., torch.Tensor | tuple]:
         return _Package(path)
     from torch._inductor import aoti_load_package  # the public loader, slower to import
 
-    return aoti_load_package(path)
+    package = aoti_load_package(path)
+
+    def run(*tensors: torch.Tensor) -> torch.Tensor | tuple:
+        _require_contiguous(tensors)
+        return package(*tensors)
+    return run

@@ -224,7 +224,9 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
         if samples in broke:
             continue
         if deadline is not None:
-            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * (samples + 1), "checking a transition")
+            # its coarse samples are reported twice when it holds (transition_ok)
+            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * (samples + 1) * (1 + 1 / COARSE_EVERY),
+                           "checking a transition")
         if transition_ok(tr, limits, model, report=report):
             return tr, k + 1
         broke.add(samples)
@@ -242,21 +244,30 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
 
     ``report``: the compiled ``throw_task.state_report_rows`` of ``limits`` and the robot's nominal
     limits (``kernels.Kernels.report64``; states (7, N) each), run instead of the rows on two or more
-    samples. Then every sample's state is evaluated at once, the coarse ones are reported first,
-    and a transition they pass is reported whole (the coarse samples again: an eighth more of the
-    kernel's work, and less time than merging two reports). It keeps its samples and what the
-    report found at each (:attr:`RuckigTransition.checked`). Each state's report depends on that
-    state alone, so the verdict and the numbers are those of reporting the two parts apart."""
+    samples. Then every sample's state is evaluated at once (the coarse ones first, and alone, when
+    Ruckig itself evaluates them one by one: a profile the closed form does not unpack), the coarse
+    ones are reported first, and a transition they pass is reported whole (the coarse samples
+    again: an eighth more of the kernel's work, and less time than merging two reports). It keeps
+    its samples and what the report found at each (:attr:`RuckigTransition.checked`). Each state's
+    report depends on that state alone, so the verdict and the numbers are those of reporting the
+    two parts apart."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     coarse = np.zeros(n, dtype=bool)
     coarse[::COARSE_EVERY] = True
     coarse[-1] = True
     if report is not None and n >= 2:  # the kernels take 2 or more states
+        def columns(st: trajopt.States) -> list:  # (D, k) each
+            return [x[0].T.contiguous() for x in (st.q, st.dq, st.ddq, st.dddq)]
+
+        first = np.flatnonzero(coarse)
+        if not tr._exact:  # states through Ruckig, one sample at a time: the coarse ones first
+            if not bool(report(*columns(tr.states(first / CONTROL_RATE_HZ)))[0].amax() <= 0):
+                return False
         st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
-        states = [x[0].T.contiguous() for x in (st.q, st.dq, st.ddq, st.dddq)]  # (D, n) each
-        first = torch.from_numpy(np.flatnonzero(coarse))
-        if not bool(report(*(x.index_select(1, first) for x in states))[0].amax() <= 0):  # a NaN breaks
-            return False
+        states = columns(st)
+        picked = torch.from_numpy(first)
+        if tr._exact and not bool(report(*(x.index_select(1, picked) for x in states))[0].amax() <= 0):
+            return False  # (a NaN breaks too)
         rows, nominal, torque, tcp_speed = report(*states)
         worst = rows.amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
         if not bool(worst.amax() <= 0):

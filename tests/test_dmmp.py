@@ -603,3 +603,37 @@ def test_a_gelu_mlp_is_only_linear_and_exact_gelu_layers_and_says_so():
     assert isinstance(net[:3], dmmp.GeluMLP) and isinstance(net[-1], torch.nn.Linear)
     with pytest.raises(ValueError, match="got \\['Linear', 'GELU'\\]"):
         net[:2]
+
+
+def test_a_gelu_mlp_falls_back_to_torchs_own_layers_where_the_fused_path_would_not_be_them(monkeypatch):
+    """fused off, a forward hook on a layer, a layer appended after construction, torch's oneDNN
+    switched off: the Sequential's own forward, bit for bit, and the hook fires."""
+    torch.manual_seed(1)
+    net = dmmp.mlp(6, 3, 16, 2)
+    x = torch.randn(5, 6)
+    calls = []
+    fused = torch.ops.mkldnn._linear_pointwise
+    monkeypatch.setattr(torch.ops.mkldnn, "_linear_pointwise", lambda *a: calls.append(1) or fused(*a))
+
+    def plain(m):
+        with torch.no_grad():
+            return torch.nn.Sequential.forward(m, x)
+
+    with torch.no_grad():
+        net(x)
+        assert calls, "the fused path did not run: nothing below is a fallback"
+        calls.clear()
+        monkeypatch.setattr(dmmp.GeluMLP, "fused", False)
+        assert torch.equal(net(x), plain(net))
+        monkeypatch.setattr(dmmp.GeluMLP, "fused", True)
+        seen = []
+        want = plain(net)
+        hook = net[2].register_forward_hook(lambda *a: seen.append(1))
+        assert torch.equal(net(x), want) and seen == [1]  # the hooked layer's own forward ran
+        hook.remove()
+        with torch.backends.mkldnn.flags(enabled=False):
+            assert torch.equal(net(x), plain(net))
+        longer = copy.deepcopy(net)
+        longer.append(torch.nn.Sigmoid())
+        assert torch.equal(longer(x), plain(longer)) and bool((longer(x) > 0).all())
+    assert calls == []
