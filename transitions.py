@@ -260,14 +260,17 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
             return [x[0].T.contiguous() for x in (st.q, st.dq, st.ddq, st.dddq)]
 
         first = np.flatnonzero(coarse)
-        if not tr._exact:  # states through Ruckig, one sample at a time: the coarse ones first
-            if not bool(report(*columns(tr.states(first / CONTROL_RATE_HZ)))[0].amax() <= 0):
-                return False
-        st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
-        states = columns(st)
-        picked = torch.from_numpy(first)
-        if tr._exact and not bool(report(*(x.index_select(1, picked) for x in states))[0].amax() <= 0):
-            return False  # (a NaN breaks too)
+        if tr._exact:  # the closed form: every state at once, the coarse ones picked from them
+            st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
+            states = columns(st)
+            first_states = [x.index_select(1, torch.from_numpy(first)) for x in states]
+        else:  # Ruckig evaluates one sample at a time: the coarse ones alone first
+            st, first_states = None, columns(tr.states(first / CONTROL_RATE_HZ))
+        if not bool(report(*first_states)[0].amax() <= 0):  # a NaN breaks too
+            return False
+        if st is None:
+            st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
+            states = columns(st)
         rows, nominal, torque, tcp_speed = report(*states)
         worst = rows.amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
         if not bool(worst.amax() <= 0):
