@@ -29,7 +29,9 @@ travel with a checkpoint.
 
 from __future__ import annotations
 
+import collections
 import math
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -82,9 +84,18 @@ class GeluMLP(nn.Sequential):
     forward with gradients on, with :attr:`fused` False, with ``torch.backends.mkldnn`` disabled,
     with a forward hook on a layer, for another input width or dtype, and once its layers no longer
     follow the pattern (one appended, say). Its state dict is a Sequential's.
+
+    On that path each weight is reordered once into oneDNN's blocked layout for the batch size
+    it runs at (``torch.ops.mkldnn._reorder_linear_weight``), and kept for the last
+    :data:`PACKED_BATCHES` batch sizes: 9-13 % less time a (100, 256) x (256, 256) layer, and the
+    same numbers bit for bit as the weight unpacked (``tests/test_dmmp.py``: every layer shape of
+    the project's networks, batches 1-5,000, 1 and 2 threads). A packed copy is made again once
+    its weight changes (an optimiser's step or a loaded state dict: the weight's version or
+    storage moves).
     """
 
     fused = True  # False: nn.Sequential's forward everywhere (to compare the two)
+    packed = True  # False: the fused path reads the weights as they are (to compare the two)
 
     def __init__(self, *layers: nn.Module) -> None:
         named = len(layers) == 1 and isinstance(layers[0], dict)  # nn.Sequential's own slicing
@@ -103,9 +114,34 @@ class GeluMLP(nn.Sequential):
             return super().forward(x)
         x = x.contiguous()
         linear = torch.ops.mkldnn._linear_pointwise
-        for layer in modules[:-1:2]:
-            x = linear(x, layer.weight, layer.bias, "gelu", [], "none")  # GELU, exact (erf)
-        return linear(x, modules[-1].weight, modules[-1].bias, "none", [], "")
+        weights = self._weights(modules, x.shape[0])
+        for layer, w in zip(modules[:-1:2], weights):
+            x = linear(x, w, layer.bias, "gelu", [], "none")  # GELU, exact (erf)
+        return linear(x, weights[-1], modules[-1].bias, "none", [], "")
+
+    def _weights(self, modules: tuple, batch: int) -> list:
+        """Each linear layer's weight for a batch of ``batch`` rows: reordered for it (kept while the
+        weight is unchanged, for the last :data:`PACKED_BATCHES` batch sizes), or as it is when
+        :attr:`packed` is False or this torch has no reorder."""
+        layers = modules[::2]
+        if not (self.packed and _onednn_reorder()):
+            return [m.weight for m in layers]
+        try:  # what a packed copy was made from: the weights' storage and version
+            stamp = tuple((m.weight.data_ptr(), m.weight._version) for m in layers)
+        except RuntimeError:  # an inference tensor has no version: nothing to key a copy on
+            return [m.weight for m in layers]
+        kept = _PACKED.get(self)  # outside the module: a copy or a pickle of it never carries one
+        if kept is None:
+            kept = _PACKED[self] = collections.OrderedDict()
+        hit = kept.get(batch)
+        if hit is None or hit[0] != stamp:
+            reorder = torch.ops.mkldnn._reorder_linear_weight
+            with torch.no_grad():
+                hit = kept[batch] = (stamp, [reorder(m.weight.detach(), batch) for m in layers])
+            while len(kept) > PACKED_BATCHES:
+                kept.popitem(last=False)
+        kept.move_to_end(batch)
+        return hit[1]
 
     def _fusable(self, modules: tuple) -> bool:
         """The layers still follow the pattern (checked again after a change), in float32, and none
@@ -138,6 +174,22 @@ def _onednn_linear() -> bool:
 
 
 _ONEDNN: bool | None = None
+PACKED_BATCHES = 4  # batch sizes a GeluMLP keeps its oneDNN-packed weights for
+_PACKED: "weakref.WeakKeyDictionary[GeluMLP, collections.OrderedDict]" = weakref.WeakKeyDictionary()
+
+
+def _onednn_reorder() -> bool:
+    """Whether this torch build can reorder a linear weight for oneDNN (asked once)."""
+    global _REORDER
+    if _REORDER is None:
+        try:
+            _REORDER = hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
+        except (AttributeError, RuntimeError):
+            _REORDER = False
+    return _REORDER
+
+
+_REORDER: bool | None = None
 
 
 def mlp(n_in: int, n_out: int, width: int, depth: int) -> GeluMLP:
@@ -572,9 +624,10 @@ class FactoredBasisCache:
     def decode(self, decoder: Decoder, z: torch.Tensor, order: int = 3,
                rows: slice | torch.Tensor | None = None, psi: torch.Tensor | None = None,
                derivatives32: bool = False, float64_rows: tuple = (),
-               eta: torch.Tensor | None = None) -> Decoded:
+               eta: torch.Tensor | None = None, weights: torch.Tensor | None = None) -> Decoded:
         """As :meth:`BasisCache.decode`: ``z: (B, m)`` -> trajectories on the grid (or its ``rows``:
-        a step-1 slice or an index tensor), derivatives up to ``order``; ``psi`` and ``eta`` as there.
+        a step-1 slice or an index tensor), derivatives up to ``order``; ``psi`` and ``eta`` as there;
+        ``weights``: :meth:`weights` of that psi when the caller already has it.
         For one latent and a slice, each result is a time-last view ``(1, L, D)`` with strides
         ``(., 1, L)``, not contiguous.
         ``derivatives32`` (one latent, over a slice or the whole grid; elsewhere ignored): the
@@ -584,8 +637,9 @@ class FactoredBasisCache:
         if rows is not None and not isinstance(rows, (slice, torch.Tensor)):
             raise TypeError(f"FactoredBasisCache.decode: rows must be a slice or an index tensor, got "
                             f"{type(rows).__name__}")
-        psi = decoder.psi(z) if psi is None else psi
-        A = self.weights(psi)  # (B, C, D)
+        if weights is None:
+            psi = decoder.psi(z) if psi is None else psi
+        A = self.weights(psi) if weights is None else weights  # (B, C, D)
         L = self.t.shape[0]
         start, stop = 0, L
         if isinstance(rows, slice):

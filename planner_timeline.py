@@ -149,19 +149,27 @@ class PlanTrajectories:
         # What the robot is sent, in float64, on the 1 kHz grid: (4, L, width + 5).
         t64 = torch.linspace(0.0, self.horizon, n_dense, dtype=torch.float64, device=device)
         self.cache64 = dmmp.FactoredBasisCache(self.decoder64, t64)
-        # psi(z) of the last few latents decoded: a re-target decodes its new plan three times (the
-        # state it joins into, the executed trajectory, the states the float64 pass re-decodes), and
-        # the float64 copy of the decoder is fixed, so psi is a function of the latent alone
+        # psi(z), and the basis cache's weights of it, of the last few latents decoded: a re-target
+        # decodes its new plan three times (the state it joins into, the executed trajectory, the
+        # states the float64 pass re-decodes), and the float64 copy of the decoder is fixed, so both
+        # are functions of the latent alone
         self._psi = collections.OrderedDict()
 
     def psi(self, z: torch.Tensor) -> torch.Tensor:
         """``decoder64.psi(z)`` of latents ``z: (B, m)`` float64, ``(B, N_b)``: kept for the last
         :data:`PSI_KEPT` latents (keyed by their bytes), so that a plan decoded again costs no MLP."""
+        return self._latent(z)[0]
+
+    def _latent(self, z: torch.Tensor) -> tuple:
+        """``(psi, A)`` of latents ``z: (B, m)`` float64: ``decoder64.psi(z)`` and the basis cache's
+        weights of it (``dmmp.FactoredBasisCache.weights``, ``(B, width + 5, D)``), both kept for the
+        last :data:`PSI_KEPT` latents."""
         key = (tuple(z.shape), z.detach().cpu().numpy().tobytes())
         hit = self._psi.get(key)
         if hit is None:
             with torch.no_grad():
-                hit = self._psi[key] = self.decoder64.psi(z)
+                psi = self.decoder64.psi(z)
+                hit = self._psi[key] = (psi, self.cache64.weights(psi))
             while len(self._psi) > PSI_KEPT:
                 self._psi.popitem(last=False)
         else:
@@ -193,7 +201,8 @@ class PlanTrajectories:
                 rows = slice(int(k[0]), int(k[-1]) + 1) if consecutive else k  # a slice is a view: no copy
                 exact = tuple((math.ceil(lo * self.rate - 1e-6), math.floor(hi * self.rate + 1e-6) + 1)
                               for lo, hi in float64_spans)
-                d = self.cache64.decode(self.decoder64, z, order=order, rows=rows, psi=self.psi(z),
+                psi, weights = self._latent(z)
+                d = self.cache64.decode(self.decoder64, z, order=order, rows=rows, psi=psi, weights=weights,
                                         derivatives32=derivatives32, float64_rows=exact,
                                         eta=None if eta is None else eta.to(torch.float64).reshape(1))
             else:

@@ -592,6 +592,54 @@ def test_an_mlp_without_gradients_runs_onednns_fused_layers_and_agrees_with_its_
     assert calls == []
 
 
+def test_a_gelu_mlps_packed_weights_give_the_unpacked_numbers_bit_for_bit_and_follow_a_changed_weight(
+        monkeypatch):
+    """The fused path's weights reordered for each batch size: the same numbers bit for bit as the
+    weights read as they are (the project's layer widths, batches 1-5,000, 1 and 2 threads); a
+    weight changed by an optimiser's step, or by a loaded state dict, is packed again; only the
+    last PACKED_BATCHES batch sizes are kept."""
+    torch.manual_seed(3)
+    threads = torch.get_num_threads()
+    nets = [dmmp.mlp(35, 32, 256, 4), dmmp.mlp(3, 700, 128, 2), dmmp.mlp(32, 100, 256, 3)]
+    try:
+        for n_threads in (1, 2):
+            torch.set_num_threads(n_threads)
+            for net in nets:
+                for batch in (1, 2, 7, 100, 333, 5000):
+                    x = torch.randn(batch, net[0].in_features)
+                    with torch.no_grad():
+                        monkeypatch.setattr(dmmp.GeluMLP, "packed", False)
+                        want = net(x)
+                        monkeypatch.setattr(dmmp.GeluMLP, "packed", True)
+                        assert torch.equal(net(x), want), (net[0].in_features, batch, n_threads)
+    finally:
+        torch.set_num_threads(threads)
+    net, x = nets[0], torch.randn(100, 35)
+    assert len(dmmp._PACKED[net]) == dmmp.PACKED_BATCHES  # the last batch sizes only
+
+    def both():
+        with torch.no_grad():
+            monkeypatch.setattr(dmmp.GeluMLP, "packed", True)
+            got = net(x)
+            monkeypatch.setattr(dmmp.GeluMLP, "packed", False)
+            want = net(x)
+            monkeypatch.setattr(dmmp.GeluMLP, "packed", True)
+        return got, want
+
+    before, _ = both()
+    saved = copy.deepcopy(net.state_dict())
+    net(x).square().sum().backward()
+    torch.optim.SGD(net.parameters(), lr=0.5).step()
+    got, want = both()
+    assert torch.equal(got, want) and not torch.equal(got, before)  # packed again after the step
+    net.load_state_dict(saved)
+    got, want = both()
+    assert torch.equal(got, want) and torch.equal(got, before)  # and after the load
+    twin = copy.deepcopy(net)  # a used net copies (no oneDNN tensor rides along) and packs its own
+    with torch.no_grad():
+        assert torch.equal(twin(x), got) and dmmp._PACKED[twin] is not dmmp._PACKED[net]
+
+
 def test_a_gelu_mlp_is_only_linear_and_exact_gelu_layers_and_says_so():
     """The fused forward relies on the layers' pattern: anything else is refused, a slice included
     (a slice that ends on a GELU would lose it there)."""
