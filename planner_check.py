@@ -114,8 +114,10 @@ class ExecutedThrow:
                             "(Planner.plan, .retarget or .track)")
         self.robot = description
         self.schedule = schedule
-        # C order whatever the states' layout (a plan from rest's are time-last views)
-        arrays = [np.array(x, dtype=np.float64, order="C") for x in (t, *states, effort)]
+        # C order whatever the states' layout (a plan from rest's are time-last views), copied only
+        # where needed: the check hands over arrays nothing else holds, and an adopted throw's are
+        # already read-only
+        arrays = [np.array(x, dtype=np.float64, order="C", copy=None) for x in (t, *states, effort)]
         for a in arrays:
             a.flags.writeable = False
         self.t, self.q, self.dq, self.ddq, self.dddq, self.effort = arrays
