@@ -224,8 +224,9 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
         if samples in broke:
             continue
         if deadline is not None:
-            # its coarse samples are reported twice when it holds (transition_ok)
-            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * (samples + 1) * (1 + 1 / COARSE_EVERY),
+            # a profile Ruckig evaluates has its coarse samples reported twice when it holds (transition_ok)
+            again = 1.0 if tr._exact or report is None else 1.0 + 1.0 / COARSE_EVERY
+            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * (samples + 1) * again,
                            "checking a transition")
         if transition_ok(tr, limits, model, report=report):
             return tr, k + 1
@@ -238,19 +239,21 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
     """Every row of ``limits`` (``throw_task.row_layout``) <= 0 for the arm ``model`` at every 1 kHz
     sample of the transition, both ends included (eager, or through ``torch.compile``: ``compiled``).
 
-    Every :data:`COARSE_EVERY`-th sample (and the last) first, then the others: a transition that
-    breaks a row breaks it over tens of samples (a candidate's join tries a transition that fails
-    at 3 ms for 750 samples), so most failures end after the first eighth of the work.
+    Without a report, every :data:`COARSE_EVERY`-th sample (and the last) first, then the others: a
+    transition that breaks a row breaks it over tens of samples (a candidate's join tries a
+    transition that fails at 3 ms for 750 samples), so most failures end after the first eighth of
+    the work.
 
     ``report``: the compiled ``throw_task.state_report_rows`` of ``limits`` and the robot's nominal
     limits (``kernels.Kernels.report64``; states (7, N) each), run instead of the rows on two or more
-    samples. Then every sample's state is evaluated at once (the coarse ones first, and alone, when
-    Ruckig itself evaluates them one by one: a profile the closed form does not unpack), the coarse
-    ones are reported first, and a transition they pass is reported whole (the coarse samples
-    again: an eighth more of the kernel's work, and less time than merging two reports). It keeps
-    its samples and what the report found at each (:attr:`RuckigTransition.checked`). Each state's
-    report depends on that state alone, so the verdict and the numbers are those of reporting the
-    two parts apart."""
+    samples. Then every sample's state is evaluated at once and reported in one call: a package
+    call's fixed cost outweighs the samples' (0.29 ms for the ~80 coarse samples of a re-target's
+    transition, 0.64 ms for all ~640, medians), and 85 % of those transitions hold, so reporting the
+    coarse samples first cost more than it saved. Only a profile Ruckig itself evaluates one sample
+    at a time (one the closed form does not unpack) has its coarse samples evaluated and reported
+    first, and is reported whole when they pass (the coarse samples again). It keeps its samples and
+    what the report found at each (:attr:`RuckigTransition.checked`). Each state's report depends on
+    that state alone, so the verdict and the numbers are those of reporting the parts apart."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     coarse = np.zeros(n, dtype=bool)
     coarse[::COARSE_EVERY] = True
@@ -259,18 +262,12 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
         def columns(st: trajopt.States) -> list:  # (D, k) each
             return [x[0].T.contiguous() for x in (st.q, st.dq, st.ddq, st.dddq)]
 
-        first = np.flatnonzero(coarse)
-        if tr._exact:  # the closed form: every state at once, the coarse ones picked from them
-            st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
-            states = columns(st)
-            first_states = [x.index_select(1, torch.from_numpy(first)) for x in states]
-        else:  # Ruckig evaluates one sample at a time: the coarse ones alone first
-            st, first_states = None, columns(tr.states(first / CONTROL_RATE_HZ))
-        if not bool(report(*first_states)[0].amax() <= 0):  # a NaN breaks too
-            return False
-        if st is None:
-            st = tr.states(np.arange(n) / CONTROL_RATE_HZ)
-            states = columns(st)
+        if not tr._exact:  # Ruckig evaluates one sample at a time: the coarse ones alone first
+            first_states = columns(tr.states(np.flatnonzero(coarse) / CONTROL_RATE_HZ))
+            if not bool(report(*first_states)[0].amax() <= 0):  # a NaN breaks too
+                return False
+        st = tr.states(np.arange(n) / CONTROL_RATE_HZ)  # the closed form: every state at once
+        states = columns(st)
         rows, nominal, torque, tcp_speed = report(*states)
         worst = rows.amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
         if not bool(worst.amax() <= 0):

@@ -122,10 +122,12 @@ def test_a_transition_is_checked_at_every_sample_once_and_a_break_between_the_fi
             assert len(seen) <= n // transitions.COARSE_EVERY + 2  # found among the first samples
 
 
-def test_a_transition_through_a_report_stops_at_a_coarse_break_and_keeps_every_samples_own_report():
-    """With a report (here the eager function the kernels compile), the coarse samples are reported
-    first and a break among them ends the check there; a transition that holds is then reported
-    whole, and what it keeps at each sample is that sample's own report, its states the closed form's."""
+def test_a_transition_through_a_report_is_reported_whole_once_and_keeps_every_samples_own_report():
+    """With a report (here the eager function the kernels compile), a closed-form transition is
+    reported in one call of all its samples, whether it holds or where it breaks; what it keeps at
+    each sample is that sample's own report, its states the closed form's. A profile Ruckig
+    evaluates sample by sample has its coarse samples reported first, a break among them ending the
+    check there."""
     start, end = _dataset_states(0, 1.0), _dataset_states(5, 1.0)
     tr = transitions.ruckig_transition(start, end, LIMITS, 1.0)
     n = int(round(tr.duration * 1000)) + 1
@@ -135,27 +137,44 @@ def test_a_transition_through_a_report_stops_at_a_coarse_break_and_keeps_every_s
     assert bool(want[0].amax() <= 0)  # it holds
     calls = []
 
-    def report(*states, bad=None):
+    def report(*states, bad=None, ref=cols):
         calls.append(states[0].shape[1])
         out = tt.state_report_rows(*states, LIMITS, robots.PANDA.limits, ARM)
         if bad is not None:  # break a row at the sample whose q is sample bad's
-            hit = (states[0] == cols[0][:, bad:bad + 1]).all(0)
+            hit = (states[0] == ref[0][:, bad:bad + 1]).all(0)
             out = (torch.where(hit[None], torch.ones_like(out[0]), out[0]), *out[1:])
         return out
 
     coarse = len(range(0, n, transitions.COARSE_EVERY)) + ((n - 1) % transitions.COARSE_EVERY != 0)
-    assert transitions.transition_ok(tr, LIMITS, ARM, report=report) and calls == [coarse, n]
+    assert tr._exact  # the closed form
+    assert transitions.transition_ok(tr, LIMITS, ARM, report=report) and calls == [n]
     kept = tr.checked
     assert kept is not None and kept.report is report
     for got, state in zip((kept.q, kept.dq, kept.ddq, kept.dddq), (every.q, every.dq, every.ddq, every.dddq)):
         assert torch.equal(got, state[0])
     assert torch.equal(kept.worst, want[0].amax(0)) and torch.equal(kept.nominal, want[1].T)
     assert torch.equal(kept.torque, want[2].T) and torch.equal(kept.tcp_speed, want[3])
-    for bad, reported in ((transitions.COARSE_EVERY, [coarse]), (n - 1, [coarse]), (3, [coarse, n])):
+    for bad in (transitions.COARSE_EVERY, n - 1, 3):
         calls.clear()
         tr.checked = None
         assert transitions.transition_ok(tr, LIMITS, ARM, report=lambda *s, b=bad: report(*s, bad=b)) is False
-        assert calls == reported and tr.checked is None, bad
+        assert calls == [n] and tr.checked is None, bad
+    tr._exact = False  # as Ruckig's own evaluation: the coarse samples first
+    try:
+        slow = tr.states(np.arange(n) / 1000.0)  # its states as Ruckig evaluates them
+        ref = [x[0].T.contiguous() for x in (slow.q, slow.dq, slow.ddq, slow.dddq)]
+        for bad, reported in ((transitions.COARSE_EVERY, [coarse]), (n - 1, [coarse]), (3, [coarse, n]),
+                              (None, [coarse, n])):
+            calls.clear()
+            tr.checked = None
+            held = transitions.transition_ok(tr, LIMITS, ARM,
+                                             report=lambda *s, b=bad: report(*s, bad=b, ref=ref))
+            assert held is (bad is None) and calls == reported, bad
+            assert (tr.checked is not None) is held
+        worst = tt.state_report_rows(*ref, LIMITS, robots.PANDA.limits, ARM)[0].amax(0)
+        assert torch.equal(tr.checked.worst, worst)  # the last try held: each sample's own report
+    finally:
+        tr._exact = True
 
 
 def test_ruckig_transition_states_in_closed_form_equal_ruckigs_own_evaluation():
