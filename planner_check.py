@@ -287,21 +287,27 @@ class ThrowCheck:
         rate limits), go through the float64 pass, which decides them and gives their torques. Each
         state's rows depend on that state alone. ``PlannerConfig.check_rows32`` False: every state in
         float64. A transition's states that its own check evaluated through the same compiled float64
-        report (``transitions.RuckigTransition.checked``) are taken as it found them.
+        report (``transitions.RuckigTransition.checked``) are taken as it found them, and so is the
+        plan state it hands over to when that check reported it too (``CheckedSamples.handover``: the
+        plan's state at the switch, decoded in float64 once, when the transition was joined); that
+        state is written into ``st``, where it differs from the check's own decode of it by rounding
+        (about 5e-16 rad) at most.
 
         With ``check_rows32``, the plan pieces' derivatives in ``st`` were summed in float32
         (``PlanTrajectories.sample_pieces(derivatives32=True)``): the float64 pass first decodes the
         derivatives of the plan states it takes in float64 (the state a transition hands over to
         included), and writes them into ``st``."""
         k = self.kernels
+        report64 = None if k is None else k.report64
         states = (st.q, st.dq, st.ddq, st.dddq)
         n_states = t.shape[0]
         exact_mask = torch.full((n_states,), not self.config.check_rows32, dtype=torch.bool)
         # every state a transition owns and the plan state it hands over to (decoded in float64:
-        # :meth:`_handovers`) go through the float64 pass
+        # :meth:`_handovers`) go through the float64 pass, but for those the transition's own report
+        # took (:meth:`_kept_handovers`)
         owned = torch.zeros(n_states, dtype=torch.bool)
         handover = torch.zeros(n_states, dtype=torch.bool)
-        for lo, _ in self._handovers(schedule):
+        for lo, _ in self._handovers(schedule, report64):
             handover |= (t - lo).abs() < 1e-9
         # a transition's samples that its own check evaluated through this very float64 report
         # (``transitions.transition_ok``; ``st`` holds its states there): taken as it found them
@@ -311,10 +317,19 @@ class ThrowCheck:
                 mine = owned_samples(schedule.pieces, j, t)
                 owned |= mine
                 own = torch.nonzero(mine).flatten()
-                rows = pc.transition.checked_samples(t[own] - pc.t0, None if k is None else k.report64)
+                rows = pc.transition.checked_samples(t[own] - pc.t0, report64)
                 if own.numel() and rows is not None:
                     kept[own] = True
                     kept_parts.append((own, rows, pc.transition.checked))
+        # a plan state handed over to that the transition's report took: as it found it, that state
+        # written into ``st`` (the plan's own state at the switch, decoded once, in float64)
+        for at, h in self._kept_handovers(schedule, report64):
+            i = torch.nonzero((t - at).abs() < 1e-9).flatten()
+            if i.numel():
+                kept[i] = True
+                kept_parts.append((i, torch.zeros(i.numel(), dtype=torch.long), h))
+                for x, e in zip(states, (h.q, h.dq, h.ddq, h.dddq)):
+                    x[i] = e
         exact_mask = (exact_mask | owned | handover) & ~kept
         t0 = time.perf_counter()
         fast = torch.nonzero(~exact_mask & ~kept).flatten()
@@ -362,12 +377,30 @@ class ThrowCheck:
         return PerState(worst, nominal, speed), torque, ms32, ms64
 
     @staticmethod
-    def _handovers(schedule: Schedule) -> tuple:
+    def _handovers(schedule: Schedule, report: object | None = None) -> tuple:
         """``((t, t), ...)`` [s]: the log time of each plan piece's first sample after a transition (the
-        state it hands over to, which the float64 pass decides), as spans for ``float64_spans``."""
+        state it hands over to, which the float64 pass decides), as spans for ``float64_spans``; but
+        not those that the transition's check reported through ``report`` (:meth:`_kept_handovers`)."""
         pieces = schedule.pieces
+        kept = {at for at, _ in ThrowCheck._kept_handovers(schedule, report)}
         return tuple((pc.t0, pc.t0) for prev, pc in zip(pieces, pieces[1:])
-                     if pc.kind == "plan" and prev.kind != "plan")
+                     if pc.kind == "plan" and prev.kind != "plan" and pc.t0 not in kept)
+
+    @staticmethod
+    def _kept_handovers(schedule: Schedule, report: object | None) -> list:
+        """``[(t, handover), ...]``: the log time of each plan piece's first sample after a transition
+        whose check reported that plan state through ``report`` in the same call as its own samples
+        (``transitions.CheckedSamples.handover``: the plan's state at the switch, decoded in float64
+        when the transition was joined), with what it found there."""
+        if report is None:
+            return []
+        pieces = schedule.pieces
+        out = []
+        for prev, pc in zip(pieces, pieces[1:]):
+            c = prev.transition.checked if prev.kind != "plan" else None
+            if pc.kind == "plan" and c is not None and c.report is report and c.handover is not None:
+                out.append((pc.t0, c.handover))
+        return out
 
     def shared_samples(self, schedule: Schedule, previous: ExecutedThrow | None) -> int:
         """How many leading 1 kHz samples of ``schedule`` are ``previous``'s own: its pieces up to a
@@ -416,10 +449,11 @@ class ThrowCheck:
         # float64 at rest at the plans' ends, and within the window search (and a sample more on each
         # side) of the executed plan's release, where the landing and its window are read
         release, reach = schedule.plans[-1].release_time, self.config.window_cap + 2.0 / CONTROL_RATE_HZ
+        report64 = None if self.kernels is None else self.kernels.report64
         st_new = self.plans.sample_pieces(schedule.pieces, new_t, derivatives32=self.config.check_rows32,
                                           float64_spans=((release - reach, release + reach),
-                                                         *self._handovers(schedule)),
-                                          checked_by=None if self.kernels is None else self.kernels.report64)
+                                                         *self._handovers(schedule, report64)),
+                                          checked_by=report64)
         t1 = time.perf_counter()
         # The verdict (margined rows), the nominal margins and the effort for the log, per state from
         # the float32 or the float64 pass (:meth:`_report`), of the samples not shared with ``previous``.

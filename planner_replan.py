@@ -159,14 +159,18 @@ class Replanner:
             # no dense check of the candidate here: the caller's float64 1 kHz check of the joined
             # schedule covers [t*, T] (1.5 % of kept Panda candidates fail it; they cost a transition)
             release = float(cands.eta[i])
-            end = self.plans.plan_state(z, t_star, cands.theta, eta=cands.eta[i:i + 1])
+            # the state joined into, its jerk included: the transition's report takes it as one more
+            # column, for the executed check (``transitions.transition_ok``)
+            into = self.plans.plan_states(z, t_star, cands.theta, eta=cands.eta[i:i + 1])
+            end = Boundary(into.q[:, 0], into.dq[:, 0], into.ddq[:, 0])
             at_rest = float(current.dq.abs().max()) == 0.0 and float(current.ddq.abs().max()) == 0.0
             if t_star == 0.0 and at_rest and float((end.q - current.q).abs().max()) == 0.0:
                 whole = Piece("plan", t_now, t_now + T, z=z, theta=cands.theta)
                 yield Join([whole], t_now + release, i, tries)
                 continue
             tr, n_tried = transitions.transition_into(current, end, self.limits, self.robot.model,
-                                                      cfg.transitions, deadline, report=self._report64)
+                                                      cfg.transitions, deadline, report=self._report64,
+                                                      handover=into)
             tries += n_tried
             if tr is not None:
                 t1 = t_now + tr.duration

@@ -213,8 +213,15 @@ class PlanTrajectories:
                    eta: torch.Tensor | None = None) -> Boundary:
         """(q, dq, ddq) of plan ``z: (1, m)`` at plan time ``t`` [s], joint 1 turned by theta: each (1, 7).
         ``eta``: its release time when known (not needed here, so not decoded)."""
+        st = self.plan_states(z, t, theta, eta)
+        return Boundary(st.q[:, 0], st.dq[:, 0], st.ddq[:, 0])
+
+    def plan_states(self, z: torch.Tensor, t: float, theta: float,
+                    eta: torch.Tensor | None = None) -> trajopt.States:
+        """q, dq, ddq, dddq of plan ``z: (1, m)`` at plan time ``t`` [s], joint 1 turned by theta: each
+        (1, 1, 7), float64 (:meth:`plan_state` with the jerk)."""
         d = self.trajectory(z, torch.tensor([t], dtype=torch.float64), theta, eta=eta)
-        return Boundary(d.q[:, 0], d.dq[:, 0], d.ddq[:, 0])
+        return trajopt.States(d.q, d.dq, d.ddq, d.dddq)
 
     def sample_pieces(self, pieces: list, t: torch.Tensor, order: int = 3, derivatives32: bool = False,
                       float64_spans: tuple = (),

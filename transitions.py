@@ -82,7 +82,10 @@ class CheckedSamples:
     through ``report`` (a compiled ``throw_task.state_report_rows``, ``kernels.Kernels.report64``):
     the states ``q, dq, ddq, dddq: (n, D)`` and, per sample, its worst margined row ``(n,)``, its
     worst nominal row per category ``(n, n_cat)``, its torques ``(n, D)`` [N m] and TCP speed
-    ``(n,)`` [m/s]. The executed check takes them instead of evaluating the samples again."""
+    ``(n,)`` [m/s]. The executed check takes them instead of evaluating the samples again.
+    ``handover``: the same for the one state the transition hands over to (the plan's own state at
+    the switch, its jerk included), reported in the same call when :func:`transition_ok` was given
+    it; it does not enter the transition's verdict."""
 
     report: Callable
     q: torch.Tensor
@@ -93,6 +96,7 @@ class CheckedSamples:
     nominal: torch.Tensor
     torque: torch.Tensor
     tcp_speed: torch.Tensor
+    handover: "CheckedSamples | None" = None
 
 
 class RuckigTransition:
@@ -200,7 +204,8 @@ def ruckig_transition(start: Boundary, end: Boundary, limits: robot.Limits,
 
 def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model: robot.ArmModel,
                     cfg: TransitionConfig = TransitionConfig(), deadline: float | None = None,
-                    report: Callable | None = None) -> tuple[RuckigTransition | None, int]:
+                    report: Callable | None = None,
+                    handover: trajopt.States | None = None) -> tuple[RuckigTransition | None, int]:
     """The first of Ruckig's transitions at ``cfg.scales`` x the rate limits that holds every row
     of ``limits`` of the arm ``model`` at 1 kHz: ``(RuckigTransition or None, how many were
     tried)``. A transition that breaks a limit outside Ruckig's model (torque, Cartesian speed,
@@ -208,7 +213,8 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
     longer than ``cfg.max_duration`` is skipped. :class:`OutOfTime` when the check would end past
     ``deadline``. The check runs in float64, eager, or through ``report`` (the robot's compiled
     float64 report for ``limits``, ``kernels.Kernels.report64``: the transition returned keeps what
-    it found, :attr:`RuckigTransition.checked`)."""
+    it found, :attr:`RuckigTransition.checked`). ``handover``: the state it hands over to, as
+    :func:`transition_ok` takes it."""
     if not isinstance(model, robot.ArmModel):
         raise TypeError(f"transition_into(start, end, limits, model, cfg, deadline): model must be a "
                         f"robot.ArmModel (the robot's description.model), got {type(model).__name__}")
@@ -228,14 +234,15 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
             again = 1.0 if tr._exact or report is None else 1.0 + 1.0 / COARSE_EVERY
             check_deadline(deadline - 1e-6 * cfg.check_us_per_state * (samples + 1) * again,
                            "checking a transition")
-        if transition_ok(tr, limits, model, report=report):
+        if transition_ok(tr, limits, model, report=report, handover=handover):
             return tr, k + 1
         broke.add(samples)
     return None, len(cfg.scales)
 
 
 def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmModel,
-                  compiled: bool = False, report: Callable | None = None) -> bool:
+                  compiled: bool = False, report: Callable | None = None,
+                  handover: trajopt.States | None = None) -> bool:
     """Every row of ``limits`` (``throw_task.row_layout``) <= 0 for the arm ``model`` at every 1 kHz
     sample of the transition, both ends included (eager, or through ``torch.compile``: ``compiled``).
 
@@ -253,7 +260,12 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
     at a time (one the closed form does not unpack) has its coarse samples evaluated and reported
     first, and is reported whole when they pass (the coarse samples again). It keeps its samples and
     what the report found at each (:attr:`RuckigTransition.checked`). Each state's report depends on
-    that state alone, so the verdict and the numbers are those of reporting the parts apart."""
+    that state alone, so the verdict and the numbers are those of reporting the parts apart.
+
+    ``handover`` (with a report): the plan's state at the switch, ``q, dq, ddq, dddq`` each ``(1, 1,
+    D)`` float64 (its jerk, not the transition's), reported as one more column of the same call and
+    kept as ``checked.handover`` for the executed check, which would otherwise report that one state
+    in a call of its own. It does not enter the verdict."""
     n = int(round(tr.duration * CONTROL_RATE_HZ)) + 1
     coarse = np.zeros(n, dtype=bool)
     coarse[::COARSE_EVERY] = True
@@ -268,12 +280,19 @@ def transition_ok(tr: RuckigTransition, limits: robot.Limits, model: robot.ArmMo
                 return False
         st = tr.states(np.arange(n) / CONTROL_RATE_HZ)  # the closed form: every state at once
         states = columns(st)
+        if handover is not None:  # one more column: the state handed over to
+            extra = columns(handover)
+            states = [torch.cat([x, e], 1) for x, e in zip(states, extra)]
         rows, nominal, torque, tcp_speed = report(*states)
         worst = rows.amax(0)  # torch's amax keeps a NaN, so a NaN row breaks
-        if not bool(worst.amax() <= 0):
+        if not bool(worst[:n].amax() <= 0):
             return False
-        tr.checked = CheckedSamples(report, st.q[0], st.dq[0], st.ddq[0], st.dddq[0], worst=worst,
-                                    nominal=nominal.T, torque=torque.T, tcp_speed=tcp_speed)
+        after = None if handover is None else CheckedSamples(
+            report, *(x[0] for x in (handover.q, handover.dq, handover.ddq, handover.dddq)), worst=worst[n:],
+            nominal=nominal[:, n:].T, torque=torque[:, n:].T, tcp_speed=tcp_speed[n:])
+        tr.checked = CheckedSamples(report, st.q[0], st.dq[0], st.ddq[0], st.dddq[0], worst=worst[:n],
+                                    nominal=nominal[:, :n].T, torque=torque[:, :n].T, tcp_speed=tcp_speed[:n],
+                                    handover=after)
         return True
     for part in (coarse, ~coarse):
         k = np.flatnonzero(part)

@@ -222,6 +222,22 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-9)
     assert once.worst_row == pytest.approx(again.worst_row, abs=1e-12)
     assert once.margins == pytest.approx(dict(again.margins), abs=1e-12)
+    # the plan's state the transition hands over to went into the transition's own report: it is the
+    # plan's float64 state at the switch, its numbers are that state's own report, the executed throw
+    # holds it at that sample, and the executed check made no float64 call of its own for it
+    h, plan = kept.handover, c.schedule.pieces[2]
+    want = fast.plans.plan_states(plan.z, plan.offset, plan.theta)
+    for got, x in zip((h.q, h.dq, h.ddq, h.dddq), (want.q, want.dq, want.ddq, want.dddq)):
+        assert torch.equal(got, x[0])
+    alone = k.report64(*(torch.cat([x[0].T, x[0].T], 1).contiguous() for x in (want.q, want.dq, want.ddq,
+                                                                                 want.dddq)))
+    assert torch.equal(h.worst, alone[0].amax(0)[:1]) and torch.equal(h.nominal, alone[1].T[:1])
+    assert torch.equal(h.torque, alone[2].T[:1]) and torch.equal(h.tcp_speed, alone[3][:1])
+    i = int(round(plan.t0 * 1000))
+    for arr, x in zip((c.q, c.dq, c.ddq, c.dddq), (h.q, h.dq, h.ddq, h.dddq)):
+        assert np.array_equal(arr[i], x[0].numpy())
+    np.testing.assert_allclose(c.q[i], again.q[i], rtol=0, atol=1e-12)  # the check's own decode there
+    assert c.schedule.phases["rows64"] == 0.0 and again.schedule.phases["rows64"] > 0.0
 
 
 def test_the_fingerprint_changes_with_anything_of_the_description_it_compiles_in():

@@ -159,6 +159,18 @@ def test_a_transition_through_a_report_is_reported_whole_once_and_keeps_every_sa
         tr.checked = None
         assert transitions.transition_ok(tr, LIMITS, ARM, report=lambda *s, b=bad: report(*s, bad=b)) is False
         assert calls == [n] and tr.checked is None, bad
+    # the state handed over to, as one more column of the same call: its own report, kept apart, and
+    # outside the verdict (here a state beyond every limit: the transition still holds)
+    calls.clear()
+    tr.checked = None
+    far = trajopt.States(*(x[:, -1:] * 10.0 for x in (every.q, every.dq, every.ddq, every.dddq)))
+    assert transitions.transition_ok(tr, LIMITS, ARM, report=report, handover=far) and calls == [n + 1]
+    h = tr.checked.handover
+    twice = [torch.cat([x[0].T, x[0].T], 1) for x in (far.q, far.dq, far.ddq, far.dddq)]
+    alone = tt.state_report_rows(*twice, LIMITS, robots.PANDA.limits, ARM)
+    assert float(h.worst[0]) > 0 and torch.equal(h.worst, alone[0].amax(0)[:1])
+    assert torch.equal(h.q, far.q[0]) and torch.equal(h.torque, alone[2].T[:1])
+    assert torch.equal(tr.checked.worst, want[0].amax(0))  # the transition's own samples as before
     tr._exact = False  # as Ruckig's own evaluation: the coarse samples first
     try:
         slow = tr.states(np.arange(n) / 1000.0)  # its states as Ruckig evaluates them
