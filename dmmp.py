@@ -89,9 +89,10 @@ class GeluMLP(nn.Sequential):
     it runs at (``torch.ops.mkldnn._reorder_linear_weight``), and kept for the last
     :data:`PACKED_BATCHES` batch sizes: 9-13 % less time a (100, 256) x (256, 256) layer, and the
     same numbers bit for bit as the weight unpacked (``tests/test_dmmp.py``: every layer shape of
-    the project's networks, batches 1-5,000, 1 and 2 threads). A packed copy is made again once
-    its weight changes (an optimiser's step or a loaded state dict: the weight's version or
-    storage moves).
+    the project's networks, batches 1-5,000, 1 and 2 threads). A packed copy is made again once a
+    weight is replaced, or changed in place by torch's own operations (an optimiser's step, a loaded
+    state dict: its version counter moves). A change through ``.data``, which torch does not count,
+    is not seen: call :meth:`clear_packed` after one.
     """
 
     fused = True  # False: nn.Sequential's forward everywhere (to compare the two)
@@ -126,22 +127,27 @@ class GeluMLP(nn.Sequential):
         layers = modules[::2]
         if not (self.packed and _onednn_reorder()):
             return [m.weight for m in layers]
-        try:  # what a packed copy was made from: the weights' storage and version
-            stamp = tuple((m.weight.data_ptr(), m.weight._version) for m in layers)
+        weights = [m.weight for m in layers]
+        try:  # what a packed copy was made from: the weight tensors themselves, and their versions
+            versions = [w._version for w in weights]
         except RuntimeError:  # an inference tensor has no version: nothing to key a copy on
-            return [m.weight for m in layers]
+            return weights
         kept = _PACKED.get(self)  # outside the module: a copy or a pickle of it never carries one
         if kept is None:
             kept = _PACKED[self] = collections.OrderedDict()
         hit = kept.get(batch)
-        if hit is None or hit[0] != stamp:
+        if hit is None or hit[1] != versions or any(a is not b for a, b in zip(hit[0], weights)):
             reorder = torch.ops.mkldnn._reorder_linear_weight
             with torch.no_grad():
-                hit = kept[batch] = (stamp, [reorder(m.weight.detach(), batch) for m in layers])
+                hit = kept[batch] = (weights, versions, [reorder(w.detach(), batch) for w in weights])
             while len(kept) > PACKED_BATCHES:
                 kept.popitem(last=False)
         kept.move_to_end(batch)
-        return hit[1]
+        return hit[2]
+
+    def clear_packed(self) -> None:
+        """Forget the packed weights (after a change through ``.data``, which torch does not count)."""
+        _PACKED.pop(self, None)
 
     def _fusable(self, modules: tuple) -> bool:
         """The layers still follow the pattern (checked again after a change), in float32, and none

@@ -296,7 +296,7 @@ class ThrowCheck:
         With ``check_rows32``, the plan pieces' derivatives in ``st`` were summed in float32
         (``PlanTrajectories.sample_pieces(derivatives32=True)``): the float64 pass first decodes the
         derivatives of the plan states it takes in float64 (the state a transition hands over to
-        included), and writes them into ``st``."""
+        included, unless its transition's report took it, above), and writes them into ``st``."""
         k = self.kernels
         report64 = None if k is None else k.report64
         states = (st.q, st.dq, st.ddq, st.dddq)

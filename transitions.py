@@ -232,8 +232,8 @@ def transition_into(start: Boundary, end: Boundary, limits: robot.Limits, model:
         if deadline is not None:
             # a profile Ruckig evaluates has its coarse samples reported twice when it holds (transition_ok)
             again = 1.0 if tr._exact or report is None else 1.0 + 1.0 / COARSE_EVERY
-            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * (samples + 1) * again,
-                           "checking a transition")
+            states = (samples + 1) * again + (handover is not None)  # the handed-over state: one more
+            check_deadline(deadline - 1e-6 * cfg.check_us_per_state * states, "checking a transition")
         if transition_ok(tr, limits, model, report=report, handover=handover):
             return tr, k + 1
         broke.add(samples)

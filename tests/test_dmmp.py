@@ -635,6 +635,14 @@ def test_a_gelu_mlps_packed_weights_give_the_unpacked_numbers_bit_for_bit_and_fo
     net.load_state_dict(saved)
     got, want = both()
     assert torch.equal(got, want) and torch.equal(got, before)  # and after the load
+    net[0].weight = torch.nn.Parameter(2.0 * net[0].weight.detach())  # a weight replaced
+    got, want = both()
+    assert torch.equal(got, want) and not torch.equal(got, before)
+    with torch.no_grad():
+        net[0].weight.data.mul_(0.5)  # torch does not count a change through .data: cleared by hand
+    net.clear_packed()
+    got, want = both()
+    assert torch.equal(got, want) and torch.equal(got, before)
     twin = copy.deepcopy(net)  # a used net copies (no oneDNN tensor rides along) and packs its own
     with torch.no_grad():
         assert torch.equal(twin(x), got) and dmmp._PACKED[twin] is not dmmp._PACKED[net]

@@ -237,7 +237,18 @@ def test_a_planner_with_the_kernels_plans_what_the_eager_planner_plans(built):
     for arr, x in zip((c.q, c.dq, c.ddq, c.dddq), (h.q, h.dq, h.ddq, h.dddq)):
         assert np.array_equal(arr[i], x[0].numpy())
     np.testing.assert_allclose(c.q[i], again.q[i], rtol=0, atol=1e-12)  # the check's own decode there
-    assert c.schedule.phases["rows64"] == 0.0 and again.schedule.phases["rows64"] > 0.0
+    assert c.schedule.phases["rows64"] == 0.0
+    # the control: the same kept transition without its handover; the check then decides that one
+    # state in a float64 call of its own, from its own decode, and judges the throw the same
+    tr.checked = dataclasses.replace(kept, handover=None)
+    try:
+        control = fast.check.execute(c.schedule, None)
+    finally:
+        tr.checked = kept
+    assert control.schedule.phases["rows64"] > 0.0
+    np.testing.assert_allclose(control.q, c.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(control.effort, c.effort, rtol=0, atol=1e-9)
+    assert control.worst_row == pytest.approx(c.worst_row, abs=1e-12)
 
 
 def test_the_fingerprint_changes_with_anything_of_the_description_it_compiles_in():
