@@ -124,10 +124,9 @@ class GeluMLP(nn.Sequential):
         """Each linear layer's weight for a batch of ``batch`` rows: reordered for it (kept while the
         weight is unchanged, for the last :data:`PACKED_BATCHES` batch sizes), or as it is when
         :attr:`packed` is False or this torch has no reorder."""
-        layers = modules[::2]
+        weights = [m.weight for m in modules[::2]]
         if not (self.packed and _onednn_reorder()):
-            return [m.weight for m in layers]
-        weights = [m.weight for m in layers]
+            return weights
         try:  # what a packed copy was made from: the weight tensors themselves, and their versions
             versions = [w._version for w in weights]
         except RuntimeError:  # an inference tensor has no version: nothing to key a copy on
@@ -643,9 +642,8 @@ class FactoredBasisCache:
         if rows is not None and not isinstance(rows, (slice, torch.Tensor)):
             raise TypeError(f"FactoredBasisCache.decode: rows must be a slice or an index tensor, got "
                             f"{type(rows).__name__}")
-        if weights is None:
-            psi = decoder.psi(z) if psi is None else psi
-        A = self.weights(psi) if weights is None else weights  # (B, C, D)
+        # (B, C, D)
+        A = weights if weights is not None else self.weights(decoder.psi(z) if psi is None else psi)
         L = self.t.shape[0]
         start, stop = 0, L
         if isinstance(rows, slice):

@@ -304,11 +304,13 @@ class ThrowCheck:
         exact_mask = torch.full((n_states,), not self.config.check_rows32, dtype=torch.bool)
         # every state a transition owns and the plan state it hands over to (decoded in float64:
         # :meth:`_handovers`) go through the float64 pass, but for those the transition's own report
-        # took (:meth:`_kept_handovers`)
+        # took
         owned = torch.zeros(n_states, dtype=torch.bool)
         handover = torch.zeros(n_states, dtype=torch.bool)
-        for lo, _ in self._handovers(schedule, report64):
-            handover |= (t - lo).abs() < 1e-9
+        handovers = self._handovers(schedule, report64)
+        for at, h in handovers:
+            if h is None:
+                handover |= (t - at).abs() < 1e-9
         # a transition's samples that its own check evaluated through this very float64 report
         # (``transitions.transition_ok``; ``st`` holds its states there): taken as it found them
         kept, kept_parts = torch.zeros(n_states, dtype=torch.bool), []
@@ -323,7 +325,9 @@ class ThrowCheck:
                     kept_parts.append((own, rows, pc.transition.checked))
         # a plan state handed over to that the transition's report took: as it found it, that state
         # written into ``st`` (the plan's own state at the switch, decoded once, in float64)
-        for at, h in self._kept_handovers(schedule, report64):
+        for at, h in handovers:
+            if h is None:
+                continue
             i = torch.nonzero((t - at).abs() < 1e-9).flatten()
             if i.numel():
                 kept[i] = True
@@ -377,29 +381,20 @@ class ThrowCheck:
         return PerState(worst, nominal, speed), torque, ms32, ms64
 
     @staticmethod
-    def _handovers(schedule: Schedule, report: object | None = None) -> tuple:
-        """``((t, t), ...)`` [s]: the log time of each plan piece's first sample after a transition (the
-        state it hands over to, which the float64 pass decides), as spans for ``float64_spans``; but
-        not those that the transition's check reported through ``report`` (:meth:`_kept_handovers`)."""
-        pieces = schedule.pieces
-        kept = {at for at, _ in ThrowCheck._kept_handovers(schedule, report)}
-        return tuple((pc.t0, pc.t0) for prev, pc in zip(pieces, pieces[1:])
-                     if pc.kind == "plan" and prev.kind != "plan" and pc.t0 not in kept)
-
-    @staticmethod
-    def _kept_handovers(schedule: Schedule, report: object | None) -> list:
-        """``[(t, handover), ...]``: the log time of each plan piece's first sample after a transition
-        whose check reported that plan state through ``report`` in the same call as its own samples
+    def _handovers(schedule: Schedule, report: object | None) -> list:
+        """``[(t, handover), ...]``: the log time [s] of each plan piece's first sample after a
+        transition (the state it hands over to), with what that transition's check found there when
+        it reported the state through ``report`` in the same call as its own samples
         (``transitions.CheckedSamples.handover``: the plan's state at the switch, decoded in float64
-        when the transition was joined), with what it found there."""
-        if report is None:
-            return []
+        when the transition was joined), else None: the float64 pass decides it."""
         pieces = schedule.pieces
         out = []
         for prev, pc in zip(pieces, pieces[1:]):
-            c = prev.transition.checked if prev.kind != "plan" else None
-            if pc.kind == "plan" and c is not None and c.report is report and c.handover is not None:
-                out.append((pc.t0, c.handover))
+            if pc.kind != "plan" or prev.kind == "plan":
+                continue
+            c = prev.transition.checked
+            kept = c is not None and report is not None and c.report is report and c.handover is not None
+            out.append((pc.t0, c.handover if kept else None))
         return out
 
     def shared_samples(self, schedule: Schedule, previous: ExecutedThrow | None) -> int:
@@ -450,9 +445,9 @@ class ThrowCheck:
         # side) of the executed plan's release, where the landing and its window are read
         release, reach = schedule.plans[-1].release_time, self.config.window_cap + 2.0 / CONTROL_RATE_HZ
         report64 = None if self.kernels is None else self.kernels.report64
+        decided = [(at, at) for at, h in self._handovers(schedule, report64) if h is None]  # float64 pass
         st_new = self.plans.sample_pieces(schedule.pieces, new_t, derivatives32=self.config.check_rows32,
-                                          float64_spans=((release - reach, release + reach),
-                                                         *self._handovers(schedule, report64)),
+                                          float64_spans=((release - reach, release + reach), *decided),
                                           checked_by=report64)
         t1 = time.perf_counter()
         # The verdict (margined rows), the nominal margins and the effort for the log, per state from
