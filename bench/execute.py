@@ -6,6 +6,9 @@ For ``--targets`` targets drawn uniformly over the FR3's task space (``robots.FR
 ``planner.Planner.plan`` (n = ``--n``, seed = the target's index) and writes its plan log into
 ``--workdir`` with ``logwriter.write_plan_log``, as ``plan.py --out`` does. ``--logs DIR`` takes
 the plan logs in DIR instead (every ``*.mcap`` but ``*.exec.mcap``); nothing is planned.
+``--velocity-margin SHARE`` plans within the joint velocity limits shrunk by SHARE first, and within
+the FR3's own margin where no candidate holds there (:class:`PlanMaker`); the report says which each
+target got.
 
 Then ONE franka-sim server (``simenv.server``: ``--enforce-motion-limits`` always, franka-sim's
 ``--enforce-comm-constraints`` with ``--comm``) serves every run: ``python execute.py LOG
@@ -37,6 +40,7 @@ since libfranka only connects to port 1337)::
     python bench/execute.py --logs runs/mylogs --out /tmp/ex  # existing plan logs, results elsewhere
     python bench/execute.py --comm                          # abort after 20 lost cycles, as the FCI
     python bench/execute.py --fresh                         # redo the targets already in the .csv
+    python bench/execute.py --velocity-margin 0.1 --out /tmp/vm  # plan with 10 % of velocity headroom
 
 ``--sim-feedforward-per-command`` runs franka-sim with its position feedforward differenced per
 command instead of per physics step (``simenv.run_patched_server``; docs/NOTES.md section 21): a
@@ -55,6 +59,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import csv
 import json
 import math
@@ -83,7 +88,7 @@ COLUMNS = ("target", "r", "h", "theta", "plan_ok", "exit", "outcome", "errors", 
            "tracking_max_mrad", "tracking_release_mrad", "release_speed_planned", "release_speed_measured",
            "landing_planned_mm", "landing_measured_mm", "tcp_peak_planned", "tcp_peak_measured",
            *(f"landed_{'m' if o < 0 else 'p' if o > 0 else ''}{abs(o)}ms" for o in OFFSETS_MS),
-           "comm", "load", "steal_ms", "scheduling", "feedforward", "note")
+           "comm", "load", "steal_ms", "scheduling", "feedforward", "velocity_margin", "note")
 FAILED = {1: "refused by the pre-check", 2: "bad input", 4: "another robot's plan", 7: "no connection",
           -1: "timed out"}  # execute.py's exit codes without a run (its docstring)
 LANDED_AT = COLUMNS[COLUMNS.index("tcp_peak_measured") + 1: COLUMNS.index("comm")]
@@ -121,13 +126,25 @@ def logs_in(folder: str) -> list[tuple[str, str, tuple[float, float, float]]]:
 
 
 class PlanMaker:
-    """The model's planner, built on first use (loading the model and its kernels takes seconds)."""
+    """The model's planner, built on first use (loading the model and its kernels takes seconds).
 
-    def __init__(self, checkpoint: str, n: int):
-        self.checkpoint, self.n = checkpoint, n
-        self._planner = self._blob = None
+    ``velocity_margin``: plan within the FR3's joint velocity limits (and the position-based
+    envelope's deceleration) shrunk by this share first, and within its own ``SafetyMargin``
+    where no candidate holds there (None: its own only). A commanded velocity that keeps that much
+    room to the envelope leaves room for what the simulator's servo adds to it (``docs/NOTES.md``
+    section 43). The description's fingerprint does not hold the margin, so the plans are FR3 plans
+    still; the compiled kernels hold it, so the wider margin plans eager. :attr:`last_margin` is the
+    share the last plan was made within."""
+
+    def __init__(self, checkpoint: str, n: int, velocity_margin: float | None = None):
+        self.checkpoint, self.n, self.velocity_margin = checkpoint, n, velocity_margin
+        self._planners = []  # [(velocity margin share, planner)], tried in order
+        self._blob = None
+        self.last_margin: float | None = None
 
     def _load(self) -> None:
+        import copy
+
         import checkpoint_io
         import kernels
         import planner as pl
@@ -136,27 +153,44 @@ class PlanMaker:
         if model.robot.name != robots.FR3.name:
             raise ValueError(f"{self.checkpoint} was trained for the {model.robot.name}; this bench runs the "
                              f"FR3 (train one with `python train.py --robot fr3`)")
+        own = model.robot.margin
+        own_share = own.rate if own.velocity is None else own.velocity
+        if self.velocity_margin is not None and self.velocity_margin != own_share:
+            wider = copy.copy(model)  # the same networks, another description
+            wider.robot = dataclasses.replace(model.robot, margin=dataclasses.replace(
+                own, velocity=self.velocity_margin))
+            self._planners.append((self.velocity_margin, pl.Planner(wider, pl.PlannerConfig())))
+            print(f"bench/execute.py: planning within a velocity margin of {self.velocity_margin:g} eager "
+                  f"(the compiled kernels hold the FR3's own margins), then within its own {own_share:g} "
+                  f"where no candidate holds", file=sys.stderr, flush=True)
         loaded, why = kernels.load(model.robot)
         if why:
             print(f"bench/execute.py: {why}", file=sys.stderr, flush=True)
-        self._planner = pl.Planner(model, pl.PlannerConfig(), loaded)
+        self._planners.append((own_share, pl.Planner(model, pl.PlannerConfig(), loaded)))
 
     def plan(self, target: tuple[float, float, float], seed: int, path: str) -> str:
         """Plan ``target`` (r, h, theta) and write its log to ``path``; "" when written, else why not."""
         import logwriter
         import planner as pl
 
-        if self._planner is None:
+        if not self._planners:
             self._load()
         r, h, theta = target
-        try:
-            throw = self._planner.plan(pl.target(r, h, theta), self.n, seed=seed)
-        except (pl.NoFeasiblePlan, pl.BadInput) as exc:
-            return f"no plan: {exc}"
-        argv = ("bench/execute.py", f"seed {seed}")
-        source = logwriter.LogSource.of_checkpoint(self.checkpoint, self._blob, argv)
-        logwriter.write_plan_log(path, throw, source)
-        return ""
+        self.last_margin, why = None, ""
+        for margin, planner in self._planners:
+            try:
+                throw = planner.plan(pl.target(r, h, theta), self.n, seed=seed)
+            except pl.BadInput as exc:
+                return f"no plan: {exc}"
+            except pl.NoFeasiblePlan as exc:
+                why = f"no plan: {exc}"
+                continue
+            self.last_margin = margin
+            argv = ("bench/execute.py", f"seed {seed}")
+            source = logwriter.LogSource.of_checkpoint(self.checkpoint, self._blob, argv)
+            logwriter.write_plan_log(path, throw, source)
+            return ""
+        return why
 
 
 # --------------------------------------------------------------------------------------
@@ -315,6 +349,10 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
          f"{len(reflex)}" + (f": {why_reflex}" if reflex else "")),
         ("other failures",
          f"{len(others)}" + (f": {why_other}" if others else "")),
+        *([("planned within a velocity margin of", ", ".join(
+            f"{v}: {c}" for v, c in sorted(collections.Counter(row["velocity_margin"] for row in planned
+                                                               if row.get("velocity_margin")).items())))]
+          if any(row.get("velocity_margin") for row in planned) else []),
         (f"landed within {tol_mm / 10:g} cm (from the measured release state)",
          f"{_pct(len(landed), n)} targets ({sum(row in accepted for row in landed)} of them accepted runs)"),
         ("tracking max over the throw [mrad], median / max",
@@ -373,6 +411,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--theta-max", type=float, default=1.0, help="[rad] targets' azimuth in [-max, max]")
     ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="the FR3 model that plans them")
     ap.add_argument("--n", type=int, default=100, help="candidates per plan")
+    ap.add_argument("--velocity-margin", type=float, default=None, metavar="SHARE",
+                    help="plan within the joint velocity limits shrunk by this share (0 <= SHARE < 1), "
+                         "and within the FR3's own margin (0.03) where no candidate holds there (default: "
+                         "its own)")
     ap.add_argument("--logs", default=None, metavar="DIR",
                     help="run the plan logs in DIR instead of planning")
     ap.add_argument("--workdir", default=os.path.join("runs", "bench_execute"),
@@ -390,6 +432,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.targets < 1 or args.n < 1 or not 0 <= args.theta_max <= math.pi:
         print("bench/execute.py: --targets and --n must be >= 1, --theta-max in [0, pi]", file=sys.stderr)
+        return 2
+    if args.velocity_margin is not None and not 0 <= args.velocity_margin < 1:
+        print(f"bench/execute.py: --velocity-margin {args.velocity_margin:g}; accepted: a share in [0, 1)",
+              file=sys.stderr)
         return 2
     os.chdir(ROOT)
     out = args.out or os.path.join("results", "execute_fr3" + ("_comm" if args.comm else "")
@@ -412,6 +458,9 @@ def main(argv: list[str] | None = None) -> int:
                 for k, tau in enumerate(targets)]
         source = (f"{args.targets} targets uniform over the FR3's task space, theta in +-{args.theta_max:g} "
                   f"rad, seed {args.seed}, planned by {args.checkpoint} with n = {args.n}")
+    if args.velocity_margin is not None and not args.logs:
+        source += (f", within its joint velocity limits shrunk by {args.velocity_margin:.0%} (by its own "
+                   f"margin where no candidate held)")
     if args.feedforward:
         source += f"; run with the feedforward of the tracking model {args.feedforward}"
     old = []
@@ -440,8 +489,8 @@ def main(argv: list[str] | None = None) -> int:
             write_csv([{c: row.get(c, "") for c in COLUMNS} for row in ordered], out + ".csv")
 
     # Plan first, with the machine to itself: the simulator is not running yet.
-    maker = None if args.logs else PlanMaker(args.checkpoint, args.n)
-    runs = []
+    maker = None if args.logs else PlanMaker(args.checkpoint, args.n, args.velocity_margin)
+    runs, margins = [], {}  # margins: the velocity margin each target was planned within (--velocity-margin)
     for k, (name, log, target) in enumerate(pending):
         if maker is not None and (args.fresh or not os.path.exists(log)):
             try:
@@ -457,7 +506,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[plan {k + 1}/{len(pending)}] {describe_row(row)}", flush=True)
                 save()
                 continue
-            print(f"[plan {k + 1}/{len(pending)}] {name}: planned, {log}", flush=True)
+            margins[name] = maker.last_margin
+            print(f"[plan {k + 1}/{len(pending)}] {name}: planned, {log}"
+                  + (f" (velocity margin {maker.last_margin:g})" if args.velocity_margin is not None else ""),
+                  flush=True)
         runs.append((name, log, target))
 
     load0 = load1 = None
@@ -480,6 +532,8 @@ def main(argv: list[str] | None = None) -> int:
                         os.remove(exec_path)  # never judge a record of an earlier run
                     rows[name] = execute_target(name, target, log, exec_path, args.comm, sim.scheduling,
                                                  args.feedforward)
+                    if margins.get(name) is not None:
+                        rows[name]["velocity_margin"] = f"{margins[name]:g}"
                     print(f"[run {k + 1}/{len(runs)}] {describe_row(rows[name])}", flush=True)
                     save()
                 load1 = load_average()

@@ -131,8 +131,9 @@ def summary(runs: list) -> list:
         out.append(f"- {start}: met in {met} of {len(idle)}; {spans}")
     both = sum(all(r.met(k) for k in ROWS) for r in idle)
     out.append(f"- every target in the same run: {both} of {len(idle)}")
-    # the host's speed, by the GEMM reference before the run (of the references, the one that follows
-    # the medians most closely on this host): the faster half against the slower
+    # the host's speed, by the GEMM reference before the run (of the three references, the one that
+    # followed the re-target's medians most closely on the EPYC, docs/NOTES.md section 43): the faster
+    # half against the slower
     fast = sorted(idle, key=lambda r: r.host[REFERENCE]["before"])
     for label, part in (("faster", fast[: (len(fast) + 1) // 2]), ("slower", fast[(len(fast) + 1) // 2:])):
         if part:
@@ -152,10 +153,11 @@ def summary(runs: list) -> list:
 
 
 def _pearson(x: list, y: list) -> float:
-    mx, my = statistics.fmean(x), statistics.fmean(y)
-    sxy = sum((a - mx) * (b - my) for a, b in zip(x, y))
-    sx, sy = sum((a - mx) ** 2 for a in x) ** 0.5, sum((b - my) ** 2 for b in y) ** 0.5
-    return sxy / (sx * sy) if sx > 0 and sy > 0 else float("nan")
+    """Pearson's r of ``x`` and ``y`` (NaN where either is constant)."""
+    try:
+        return statistics.correlation(x, y)
+    except statistics.StatisticsError:
+        return float("nan")
 
 
 def figure(runs: list, path: str) -> None:

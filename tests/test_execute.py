@@ -464,6 +464,35 @@ def test_bench_execute_sets_hypervisor_steal_of_runs_with_lost_cycles_against_th
         assert a is not None and 0.0 <= a <= common.cpu_steal_seconds()
 
 
+def test_bench_execute_plans_within_a_velocity_margin_first_then_the_fr3s_own_where_none_holds(tmp_path):
+    import throw_task as tt
+    from bench import execute as bench_execute
+
+    def past(limits, log):  # [rad/s] how far the log's velocities go past the envelope of ``limits``
+        lo, hi = limits.velocity_bounds(log.q)
+        return float(np.maximum(log.dq - hi, lo - log.dq).max())
+
+    own = tt.solver_limits(robots.FR3)
+    wider = tt.solver_limits(robots.FR3, robot.SafetyMargin(velocity=0.1))
+    logs, made = {}, {}
+    # bench/execute.py's targets of seed 0: target_008, whose plan within the FR3's own margin leaves less
+    # than 10 % of room, and target_004, at the reach's edge, where no candidate holds within 10 %
+    targets = bench_execute.draw_targets(9, 0, 1.0, robots.FR3.task_space)
+    cases = {"near": (targets[8], 8), "edge": (targets[4], 4)}
+    for margin in (None, 0.1):
+        maker = bench_execute.PlanMaker(bench_execute.DEFAULT_CHECKPOINT, 100, margin)
+        for name, (target, seed) in cases.items():
+            path = str(tmp_path / f"{name}_{margin}.mcap")
+            assert maker.plan(target, seed, path) == ""
+            logs[name, margin], made[name, margin] = planlog.read_log(path), maker.last_margin
+    assert made == {("near", None): 0.03, ("edge", None): 0.03, ("near", 0.1): 0.1, ("edge", 0.1): 0.03}
+    assert past(wider, logs["near", 0.1]) <= 1e-9
+    # within the FR3's own 3 %: within it, and past the 10 % envelope somewhere
+    assert past(own, logs["near", None]) <= 1e-9 < past(wider, logs["near", None])
+    assert past(own, logs["edge", 0.1]) <= 1e-9 < past(wider, logs["edge", 0.1])
+    assert bench_execute.main(["--velocity-margin", "1", "--out", str(tmp_path / "x")]) == 2
+
+
 def test_timing_notes_name_the_cpu_they_were_taken_on(tmp_path):
     from bench import common
 
