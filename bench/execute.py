@@ -59,8 +59,8 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -130,11 +130,11 @@ class PlanMaker:
 
     ``velocity_margin``: plan within the FR3's joint velocity limits (and the position-based
     envelope's deceleration) shrunk by this share first, and within its own ``SafetyMargin``
-    where no candidate holds there (None: its own only). A commanded velocity that keeps that much
-    room to the envelope leaves room for what the simulator's servo adds to it (``docs/NOTES.md``
-    section 43). The description's fingerprint does not hold the margin, so the plans are FR3 plans
-    still; the compiled kernels hold it, so the wider margin plans eager. :attr:`last_margin` is the
-    share the last plan was made within."""
+    where no candidate holds there (None: its own only): more room for what the simulator's servo
+    adds to a commanded velocity (``docs/NOTES.md`` section 43 measures what a 10 % margin did: too
+    little to decide a pass). The description's fingerprint does not hold the margin, so the plans
+    are FR3 plans still; the compiled kernels hold it, so the wider margin plans eager.
+    :attr:`last_margin` is the share the last plan was made within."""
 
     def __init__(self, checkpoint: str, n: int, velocity_margin: float | None = None):
         self.checkpoint, self.n, self.velocity_margin = checkpoint, n, velocity_margin
@@ -437,6 +437,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench/execute.py: --velocity-margin {args.velocity_margin:g}; accepted: a share in [0, 1)",
               file=sys.stderr)
         return 2
+    if args.velocity_margin is not None and args.logs:
+        print("bench/execute.py: --velocity-margin plans the targets, and --logs runs logs already planned; "
+              "give one of them", file=sys.stderr)
+        return 2
     os.chdir(ROOT)
     out = args.out or os.path.join("results", "execute_fr3" + ("_comm" if args.comm else "")
                                    + ("_patched" if args.sim_feedforward_per_command else ""))
@@ -458,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
                 for k, tau in enumerate(targets)]
         source = (f"{args.targets} targets uniform over the FR3's task space, theta in +-{args.theta_max:g} "
                   f"rad, seed {args.seed}, planned by {args.checkpoint} with n = {args.n}")
-    if args.velocity_margin is not None and not args.logs:
+    if args.velocity_margin is not None:
         source += (f", within its joint velocity limits shrunk by {args.velocity_margin:.0%} (by its own "
                    f"margin where no candidate held)")
     if args.feedforward:

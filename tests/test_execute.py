@@ -491,6 +491,8 @@ def test_bench_execute_plans_within_a_velocity_margin_first_then_the_fr3s_own_wh
     assert past(own, logs["near", None]) <= 1e-9 < past(wider, logs["near", None])
     assert past(own, logs["edge", 0.1]) <= 1e-9 < past(wider, logs["edge", 0.1])
     assert bench_execute.main(["--velocity-margin", "1", "--out", str(tmp_path / "x")]) == 2
+    both = ["--velocity-margin", "0.1", "--logs", str(tmp_path), "--out", str(tmp_path / "x")]
+    assert bench_execute.main(both) == 2  # nothing to plan within it
 
 
 def test_timing_notes_name_the_cpu_they_were_taken_on(tmp_path):
