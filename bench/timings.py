@@ -4,8 +4,9 @@ follow the host's own speed.
 ``bench/plan.py --out results/plan_timing_<name>_<HHMM>.md`` writes one run: planning, re-targeting and
 ``--serve`` (p50 / p99 / max [ms]), the load average at its start and the host reference
 (``bench.common.host_reference``: a GEMM, a 64 MB copy and a Python loop, timed before and after the
-run). On a shared host the same code runs 1.3-2x slower at one minute than at another with no load of
-its own, so one run says little; this reads all of a name's runs, says which targets each met (the
+run). On a shared host the same code ran up to 2x slower at one hour than at another, and 1.6x
+between runs three minutes apart, with no load of its own (docs/NOTES.md section 43), so one run says
+little; this reads all of a name's runs, says which targets each met (the
 targets of ``bench/plan.py``), and draws each run's medians against its host reference. Nothing is
 measured here: it reads the runs' own files. A run that started at load >= 0.5 is listed, marked,
 and not counted (a timing counts only on an idle machine).
