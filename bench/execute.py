@@ -40,7 +40,7 @@ since libfranka only connects to port 1337)::
     python bench/execute.py --logs runs/mylogs --out /tmp/ex  # existing plan logs, results elsewhere
     python bench/execute.py --comm                          # abort after 20 lost cycles, as the FCI
     python bench/execute.py --fresh                         # redo the targets already in the .csv
-    python bench/execute.py --velocity-margin 0.1 --out /tmp/vm  # plan with 10 % of velocity headroom
+    python bench/execute.py --velocity-margin 0.1 --workdir runs/vm --out /tmp/vm  # 10 % velocity headroom
 
 ``--sim-feedforward-per-command`` runs franka-sim with its position feedforward differenced per
 command instead of per physics step (``simenv.run_patched_server``; docs/NOTES.md section 21): a
@@ -64,6 +64,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -88,7 +89,8 @@ COLUMNS = ("target", "r", "h", "theta", "plan_ok", "exit", "outcome", "errors", 
            "tracking_max_mrad", "tracking_release_mrad", "release_speed_planned", "release_speed_measured",
            "landing_planned_mm", "landing_measured_mm", "tcp_peak_planned", "tcp_peak_measured",
            *(f"landed_{'m' if o < 0 else 'p' if o > 0 else ''}{abs(o)}ms" for o in OFFSETS_MS),
-           "comm", "load", "steal_ms", "scheduling", "feedforward", "velocity_margin", "note")
+           "comm", "load", "steal_ms", "scheduling", "feedforward", "velocity_margin_asked",
+           "velocity_margin", "note")
 FAILED = {1: "refused by the pre-check", 2: "bad input", 4: "another robot's plan", 7: "no connection",
           -1: "timed out"}  # execute.py's exit codes without a run (its docstring)
 LANDED_AT = COLUMNS[COLUMNS.index("tcp_peak_measured") + 1: COLUMNS.index("comm")]
@@ -123,6 +125,23 @@ def logs_in(folder: str) -> list[tuple[str, str, tuple[float, float, float]]]:
             r, theta, h = (float(x) for x in tt.polar_from_task(tau))
             out.append((f[: -len(".mcap")], path, (round(r, 4), round(h, 4), round(theta, 4))))
     return out
+
+
+def margin_note(asked: float, used: float) -> str:
+    """The plan log's record of a ``--velocity-margin`` plan (in its command's argv)."""
+    return f"velocity margin {asked!r}, planned within {used!r}"  # repr: read back exactly
+
+
+def planned_margin(log: str) -> tuple[float | None, float | None]:
+    """``(asked, used)``: the ``--velocity-margin`` a plan log of this bench was planned with, and the
+    margin it was planned within (:func:`margin_note`); ``(None, None)`` for one planned without.
+    Raises ``planlog.LogError`` for a file that is not a readable plan log."""
+    argv = json.loads(planlog.read_log(log).metadata.get("command", {}).get("argv", "[]"))
+    for a in argv:
+        m = re.fullmatch(r"velocity margin (\S+), planned within (\S+)", str(a))
+        if m:
+            return float(m.group(1)), float(m.group(2))
+    return None, None
 
 
 class PlanMaker:
@@ -186,7 +205,8 @@ class PlanMaker:
                 why = f"no plan: {exc}"
                 continue
             self.last_margin = margin
-            argv = ("bench/execute.py", f"seed {seed}")
+            argv = ("bench/execute.py", f"seed {seed}", *(
+                () if self.velocity_margin is None else (margin_note(self.velocity_margin, margin),)))
             source = logwriter.LogSource.of_checkpoint(self.checkpoint, self._blob, argv)
             logwriter.write_plan_log(path, throw, source)
             return ""
@@ -412,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="the FR3 model that plans them")
     ap.add_argument("--n", type=int, default=100, help="candidates per plan")
     ap.add_argument("--velocity-margin", type=float, default=None, metavar="SHARE",
-                    help="plan within the joint velocity limits shrunk by this share (0 <= SHARE < 1), "
+                    help="plan within the joint velocity limits shrunk by this share (0.03 <= SHARE < 1), "
                          "and within the FR3's own margin (0.03) where no candidate holds there (default: "
                          "its own)")
     ap.add_argument("--logs", default=None, metavar="DIR",
@@ -433,9 +453,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.targets < 1 or args.n < 1 or not 0 <= args.theta_max <= math.pi:
         print("bench/execute.py: --targets and --n must be >= 1, --theta-max in [0, pi]", file=sys.stderr)
         return 2
-    if args.velocity_margin is not None and not 0 <= args.velocity_margin < 1:
-        print(f"bench/execute.py: --velocity-margin {args.velocity_margin:g}; accepted: a share in [0, 1)",
-              file=sys.stderr)
+    own = robots.FR3.margin.rate if robots.FR3.margin.velocity is None else robots.FR3.margin.velocity
+    if args.velocity_margin is not None and not own <= args.velocity_margin < 1:
+        print(f"bench/execute.py: --velocity-margin {args.velocity_margin:g}; accepted: a share in "
+              f"[{own:g}, 1), no less than the FR3's own margin", file=sys.stderr)
         return 2
     if args.velocity_margin is not None and args.logs:
         print("bench/execute.py: --velocity-margin plans the targets, and --logs runs logs already planned; "
@@ -463,8 +484,8 @@ def main(argv: list[str] | None = None) -> int:
         source = (f"{args.targets} targets uniform over the FR3's task space, theta in +-{args.theta_max:g} "
                   f"rad, seed {args.seed}, planned by {args.checkpoint} with n = {args.n}")
     if args.velocity_margin is not None:
-        source += (f", within its joint velocity limits shrunk by {args.velocity_margin:.0%} (by its own "
-                   f"margin where no candidate held)")
+        source += (f", within its joint velocity limits shrunk by {100 * args.velocity_margin:g} % (by its "
+                   f"own margin where no candidate held)")
     if args.feedforward:
         source += f"; run with the feedforward of the tracking model {args.feedforward}"
     old = []
@@ -478,8 +499,10 @@ def main(argv: list[str] | None = None) -> int:
               f"dropped ({', '.join(dropped[:5])}{', ...' if len(dropped) > 5 else ''})", flush=True)
     # a run with another feedforward (or none) than this one's is redone, not mixed in; a target
     # with no plan is one either way
+    asked = "" if args.velocity_margin is None else f"{args.velocity_margin:g}"
     done = {row["target"]: row for row in old if row["target"] in wanted
-            and (row.get("plan_ok") == "0" or row.get("feedforward", "") == (args.feedforward or ""))}
+            and (row.get("plan_ok") == "0" or (row.get("feedforward", "") == (args.feedforward or "")
+                                               and row.get("velocity_margin_asked", "") == asked))}
     pending = [t for t in todo if t[0] not in done]
     if pending and simenv.port_in_use(simenv.COMMAND_PORT):
         print(f"bench/execute.py: cannot run the simulator: {simenv.busy_message(simenv.COMMAND_PORT)}",
@@ -496,7 +519,15 @@ def main(argv: list[str] | None = None) -> int:
     maker = None if args.logs else PlanMaker(args.checkpoint, args.n, args.velocity_margin)
     runs, margins = [], {}  # margins: the velocity margin each target was planned within (--velocity-margin)
     for k, (name, log, target) in enumerate(pending):
-        if maker is not None and (args.fresh or not os.path.exists(log)):
+        reuse = maker is not None and not args.fresh and os.path.exists(log)
+        if reuse:  # a log planned before, kept only when it was planned as this run asks
+            try:
+                was_asked, used = planned_margin(log)
+            except planlog.LogError:  # unreadable: planned again
+                was_asked, used = math.nan, None
+            reuse = was_asked == args.velocity_margin
+            margins[name] = used
+        if maker is not None and not reuse:
             try:
                 why = maker.plan(target, int(name.rsplit("_", 1)[-1]), log)
             except (FileNotFoundError, ValueError) as exc:
@@ -505,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
             if why:
                 row = dict.fromkeys(COLUMNS, "")
                 row.update(target=name, r=target[0], h=target[1], theta=target[2], plan_ok=0,
-                           comm=int(args.comm), note=why)
+                           comm=int(args.comm), velocity_margin_asked=asked, note=why)
                 rows[name] = row
                 print(f"[plan {k + 1}/{len(pending)}] {describe_row(row)}", flush=True)
                 save()
@@ -536,6 +567,7 @@ def main(argv: list[str] | None = None) -> int:
                         os.remove(exec_path)  # never judge a record of an earlier run
                     rows[name] = execute_target(name, target, log, exec_path, args.comm, sim.scheduling,
                                                  args.feedforward)
+                    rows[name]["velocity_margin_asked"] = asked
                     if margins.get(name) is not None:
                         rows[name]["velocity_margin"] = f"{margins[name]:g}"
                     print(f"[run {k + 1}/{len(runs)}] {describe_row(rows[name])}", flush=True)

@@ -29,13 +29,15 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# The rows of a bench/plan.py table this reads (their names' start), and the targets (ms) they are
-# held to: (statistic, bound) pairs over p50 / p99 / max
+# The rows of a bench/plan.py table this reads (their names' start; the AOT mode's rows, each ending
+# in ", aot", where a mode is named), and the targets (ms) they are held to: (statistic, bound) pairs
+# over p50 / p99 / max
 ROWS = {
     "planning": ("planning to a checked throw", (("p50", 15.0), ("p99", 25.0))),
     "retarget": ("re-targeting (the call, timed outside)", (("p50", 15.0), ("max", 50.0))),
     "serve": ("--serve answer (client side)", (("p50", 25.0), ("p99", 50.0))),
 }
+MODED = ("planning", "retarget")  # rows bench/plan.py writes once per mode (--modes)
 STATS = ("p50", "p99", "max")
 REFERENCE = "gemm"  # the host reference the runs are set against (bench.common.host_reference)
 IDLE_LOAD = 0.5  # a run counts when the 1-min load average at its start is below this
@@ -46,13 +48,12 @@ MAX_KEPT = 3  # at most this many of 200 re-targets may keep the current plan
 class Run:
     """One bench/plan.py run: ``name`` its file's stem; ``figures[row][stat]`` [ms]; ``load`` the 1-min
     load average at its start; ``host[bench][when]`` the host reference [ms] (bench in gemm / sweep /
-    python, when in before / after); ``kept`` how many re-targets kept the current plan (None: not
-    read)."""
+    python, when in before / after); ``kept`` how many of the re-targets kept the current plan."""
     name: str
     figures: dict
     load: float
     host: dict
-    kept: int | None
+    kept: int
 
     @property
     def idle(self) -> bool:
@@ -60,7 +61,7 @@ class Run:
 
     def met(self, row: str) -> bool:
         ok = all(self.figures[row][s] <= b for s, b in ROWS[row][1])
-        if row == "retarget" and self.kept is not None:
+        if row == "retarget":
             ok = ok and self.kept <= MAX_KEPT
         return ok
 
@@ -77,13 +78,21 @@ def read_run(path: str) -> Run:
     lacks, on anything else)."""
     with open(path) as f:
         text = f.read()
-    figures = {}
+    figures, kept = {}, None
     for key, (start, _) in ROWS.items():
-        m = re.search(r"^\| " + re.escape(start) + r"[^|]*\| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|", text, re.M)
+        name = re.escape(start) + (r"[^|]*, aot " if key in MODED else r"[^|]*")
+        m = re.search(r"^\| " + name + r"\| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|(.*)$", text, re.M)
         if m is None:
-            raise ValueError(f"{path}: no row starting {start!r} with p50 / p99 / max; is it a "
+            mode = " for the aot mode" if key in MODED else ""
+            raise ValueError(f"{path}: no row starting {start!r}{mode} with p50 / p99 / max; is it a "
                              f"bench/plan.py --out file with --modes aot and --serve-requests?")
-        figures[key] = dict(zip(STATS, map(float, m.groups())))
+        figures[key] = dict(zip(STATS, map(float, m.groups()[:3])))
+        if key == "retarget":  # how many kept their plan: in that row's notes
+            k = re.search(r"kept the current plan: (\d+)", m.group(4))
+            if k is None:
+                raise ValueError(f"{path}: the aot re-targeting row does not say how many kept the "
+                                 f"current plan")
+            kept = int(k.group(1))
     load = _number(r"load average ([\d.]+) before", text, path)
     host = {}
     for key, label in (("gemm", "GEMM"), ("sweep", "64 MB sweep"), ("python", "Python loop")):
@@ -91,8 +100,6 @@ def read_run(path: str) -> Run:
         if m is None:
             raise ValueError(f"{path}: no host reference {label!r} (before, after)")
         host[key] = {"before": float(m.group(1)), "after": float(m.group(2))}
-    m = re.search(r"kept the current plan: (\d+)", text)
-    kept = None if m is None else int(m.group(1))
     return Run(os.path.splitext(os.path.basename(path))[0], figures, load, host, kept)
 
 
@@ -109,7 +116,7 @@ def table(runs: list) -> str:
             vals = " / ".join(f"**{r.figures[row][s]:.1f}**" if r.figures[row][s] > bounds[s]
                               else f"{r.figures[row][s]:.1f}" for s in stats)
             if row == "retarget":
-                vals += f" ({r.kept if r.kept is not None else '?'})"
+                vals += f" (**{r.kept}**)" if r.kept > MAX_KEPT else f" ({r.kept})"
             cells.append(vals)
         every = ("yes" if all(r.met(k) for k in ROWS) else "no") if r.idle else "not idle: not counted"
         lines.append(f"| {r.name} | {r.load:.2f} | {r.host['gemm']['before']:.2f} / "

@@ -464,7 +464,8 @@ def test_bench_execute_sets_hypervisor_steal_of_runs_with_lost_cycles_against_th
         assert a is not None and 0.0 <= a <= common.cpu_steal_seconds()
 
 
-def test_bench_execute_plans_within_a_velocity_margin_first_then_the_fr3s_own_where_none_holds(tmp_path):
+def test_bench_execute_plans_within_a_velocity_margin_first_then_the_fr3s_own_where_none_holds(
+        tmp_path, capsys):
     import throw_task as tt
     from bench import execute as bench_execute
 
@@ -485,14 +486,21 @@ def test_bench_execute_plans_within_a_velocity_margin_first_then_the_fr3s_own_wh
             path = str(tmp_path / f"{name}_{margin}.mcap")
             assert maker.plan(target, seed, path) == ""
             logs[name, margin], made[name, margin] = planlog.read_log(path), maker.last_margin
+            # the log says how it was planned, so that a later run reuses it only when it asks the same
+            recorded = (None, None) if margin is None else (margin, made[name, margin])
+            assert bench_execute.planned_margin(path) == recorded
     assert made == {("near", None): 0.03, ("edge", None): 0.03, ("near", 0.1): 0.1, ("edge", 0.1): 0.03}
     assert past(wider, logs["near", 0.1]) <= 1e-9
     # within the FR3's own 3 %: within it, and past the 10 % envelope somewhere
     assert past(own, logs["near", None]) <= 1e-9 < past(wider, logs["near", None])
     assert past(own, logs["edge", 0.1]) <= 1e-9 < past(wider, logs["edge", 0.1])
-    assert bench_execute.main(["--velocity-margin", "1", "--out", str(tmp_path / "x")]) == 2
+    capsys.readouterr()
+    for bad in ("1", "0.01"):  # a share of all, or less than the FR3's own 3 %
+        assert bench_execute.main(["--velocity-margin", bad, "--out", str(tmp_path / "x")]) == 2
+        assert "accepted: a share in [0.03, 1)" in capsys.readouterr().err
     both = ["--velocity-margin", "0.1", "--logs", str(tmp_path), "--out", str(tmp_path / "x")]
     assert bench_execute.main(both) == 2  # nothing to plan within it
+    assert "give one of them" in capsys.readouterr().err
 
 
 def test_timing_notes_name_the_cpu_they_were_taken_on(tmp_path):

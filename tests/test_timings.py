@@ -59,6 +59,7 @@ def test_each_target_is_missed_past_its_own_bound_and_a_busy_run_is_not_idle(tim
     assert timings.read_run(_write(tmp_path, "b", plan=15.0)).met("planning")
     assert not timings.read_run(_write(tmp_path, "c", remax=50.1)).met("retarget")
     assert not timings.read_run(_write(tmp_path, "d", kept=4)).met("retarget")
+    assert "(**4**)" in timings.table([timings.read_run(_write(tmp_path, "d", kept=4))])
     assert not timings.read_run(_write(tmp_path, "e", load=0.5)).idle
     runs = [timings.read_run(_write(tmp_path, n, **f))
             for n, f in (("f", {}), ("g", {"plan": 30.0}), ("h", {"load": 0.9}))]
@@ -68,9 +69,25 @@ def test_each_target_is_missed_past_its_own_bound_and_a_busy_run_is_not_idle(tim
     assert "not idle: not counted" in timings.table(runs)
 
 
+def test_the_aot_modes_rows_are_read_where_the_eager_modes_come_first(timings, tmp_path):
+    eager = ("| planning to a checked throw (the call, timed outside), eager | 40.0 | 60.0 | 70.0 | x |\n"
+             "| re-targeting (the call, timed outside), eager | 50.0 | 70.0 | 80.0 | x | 200 | "
+             "kept the current plan: 9 |\n")
+    rule = "|---|---|---|---|---|---|---|\n"
+    path = tmp_path / "both.md"
+    path.write_text(RUN.format(plan=12.3, remax=27.8, kept=3, load=0.47).replace(rule, rule + eager))
+    r = timings.read_run(str(path))
+    assert r.figures["planning"]["p50"] == 12.3 and r.figures["retarget"]["max"] == 27.8 and r.kept == 3
+
+
 def test_a_file_that_is_not_a_timing_run_is_refused_by_name(timings, tmp_path):
     path = tmp_path / "notes.md"
     path.write_text("# some notes\n| a | 1 | 2 | 3 |\n")
     with pytest.raises(ValueError, match="notes.md.*planning to a checked throw"):
         timings.read_run(str(path))
     assert timings.main(["--runs", "no_such_dir/*.md", "--out", str(tmp_path / "x")]) == 2
+    silent = tmp_path / "silent.md"  # a re-targeting row that does not say how many kept their plan
+    text = RUN.format(plan=12.3, remax=27.8, kept=3, load=0.47)
+    silent.write_text(text.replace("kept the current plan: 3", "-"))
+    with pytest.raises(ValueError, match="silent.md.*kept the current plan"):
+        timings.read_run(str(silent))
