@@ -127,6 +127,13 @@ def logs_in(folder: str) -> list[tuple[str, str, tuple[float, float, float]]]:
     return out
 
 
+def own_velocity_margin(description: object) -> float:
+    """The share by which ``description``'s own ``SafetyMargin`` shrinks its joint velocity limits (as
+    ``Limits.with_margin`` reads it)."""
+    m = description.margin
+    return m.rate if m.velocity is None else m.velocity
+
+
 def margin_note(asked: float, used: float) -> str:
     """The plan log's record of a ``--velocity-margin`` plan (in its command's argv)."""
     return f"velocity margin {asked!r}, planned within {used!r}"  # repr: read back exactly
@@ -172,12 +179,11 @@ class PlanMaker:
         if model.robot.name != robots.FR3.name:
             raise ValueError(f"{self.checkpoint} was trained for the {model.robot.name}; this bench runs the "
                              f"FR3 (train one with `python train.py --robot fr3`)")
-        own = model.robot.margin
-        own_share = own.rate if own.velocity is None else own.velocity
+        own_share = own_velocity_margin(model.robot)
         if self.velocity_margin is not None and self.velocity_margin != own_share:
             wider = copy.copy(model)  # the same networks, another description
             wider.robot = dataclasses.replace(model.robot, margin=dataclasses.replace(
-                own, velocity=self.velocity_margin))
+                model.robot.margin, velocity=self.velocity_margin))
             self._planners.append((self.velocity_margin, pl.Planner(wider, pl.PlannerConfig())))
             print(f"bench/execute.py: planning within a velocity margin of {self.velocity_margin:g} eager "
                   f"(the compiled kernels hold the FR3's own margins), then within its own {own_share:g} "
@@ -360,6 +366,7 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
     ratio = [float(row["tcp_peak_measured"]) / float(row["tcp_peak_planned"]) for row in accepted
              if str(row["tcp_peak_measured"]) != "" and str(row["tcp_peak_planned"]) != ""]
     peak = _floats(accepted, "tcp_peak_measured")
+    margins = collections.Counter(row["velocity_margin"] for row in planned if row.get("velocity_margin"))
     at_offset = " / ".join(str(sum(int(row[c]) for row in accepted if str(row[c]) != "")) for c in LANDED_AT)
     offsets = " / ".join(f"{o:+d}" for o in OFFSETS_MS)
     table = [
@@ -369,10 +376,9 @@ def summary(rows: list[dict], source: str, comm: bool, load0: float | None, load
          f"{len(reflex)}" + (f": {why_reflex}" if reflex else "")),
         ("other failures",
          f"{len(others)}" + (f": {why_other}" if others else "")),
-        *([("planned within a velocity margin of", ", ".join(
-            f"{v}: {c}" for v, c in sorted(collections.Counter(row["velocity_margin"] for row in planned
-                                                               if row.get("velocity_margin")).items())))]
-          if any(row.get("velocity_margin") for row in planned) else []),
+        *([("planned within a velocity margin of",
+             ", ".join(f"{v}: {c}" for v, c in sorted(margins.items())))]
+          if margins else []),
         (f"landed within {tol_mm / 10:g} cm (from the measured release state)",
          f"{_pct(len(landed), n)} targets ({sum(row in accepted for row in landed)} of them accepted runs)"),
         ("tracking max over the throw [mrad], median / max",
@@ -453,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.targets < 1 or args.n < 1 or not 0 <= args.theta_max <= math.pi:
         print("bench/execute.py: --targets and --n must be >= 1, --theta-max in [0, pi]", file=sys.stderr)
         return 2
-    own = robots.FR3.margin.rate if robots.FR3.margin.velocity is None else robots.FR3.margin.velocity
+    own = own_velocity_margin(robots.FR3)
     if args.velocity_margin is not None and not own <= args.velocity_margin < 1:
         print(f"bench/execute.py: --velocity-margin {args.velocity_margin:g}; accepted: a share in "
               f"[{own:g}, 1), no less than the FR3's own margin", file=sys.stderr)

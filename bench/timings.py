@@ -65,6 +65,11 @@ class Run:
             ok = ok and self.kept <= MAX_KEPT
         return ok
 
+    @property
+    def met_all(self) -> bool:
+        """Every target met in this run."""
+        return all(self.met(row) for row in ROWS)
+
 
 def _number(pattern: str, text: str, path: str) -> float:
     m = re.search(pattern, text)
@@ -111,14 +116,12 @@ def table(runs: list) -> str:
     for r in runs:
         cells = []
         for row in ROWS:
-            stats = [s for s, _ in ROWS[row][1]]
-            bounds = dict(ROWS[row][1])
-            vals = " / ".join(f"**{r.figures[row][s]:.1f}**" if r.figures[row][s] > bounds[s]
-                              else f"{r.figures[row][s]:.1f}" for s in stats)
+            vals = " / ".join(f"**{r.figures[row][s]:.1f}**" if r.figures[row][s] > b
+                              else f"{r.figures[row][s]:.1f}" for s, b in ROWS[row][1])
             if row == "retarget":
                 vals += f" (**{r.kept}**)" if r.kept > MAX_KEPT else f" ({r.kept})"
             cells.append(vals)
-        every = ("yes" if all(r.met(k) for k in ROWS) else "no") if r.idle else "not idle: not counted"
+        every = ("yes" if r.met_all else "no") if r.idle else "not idle: not counted"
         lines.append(f"| {r.name} | {r.load:.2f} | {r.host['gemm']['before']:.2f} / "
                      f"{r.host['python']['before']:.2f} | " + " | ".join(cells) + f" | {every} |")
     return "\n".join(lines)
@@ -137,7 +140,7 @@ def summary(runs: list) -> list:
             f"(median {statistics.median(r.figures[row][s] for r in idle):.1f}; target <= {b:g})"
             for s, b in targets)
         out.append(f"- {start}: met in {met} of {len(idle)}; {spans}")
-    both = sum(all(r.met(k) for k in ROWS) for r in idle)
+    both = sum(r.met_all for r in idle)
     out.append(f"- every target in the same run: {both} of {len(idle)}")
     # the host's speed, by the GEMM reference before the run (of the three references, the one that
     # followed the re-target's medians most closely on the EPYC, docs/NOTES.md section 43): the faster
@@ -149,7 +152,7 @@ def summary(runs: list) -> list:
             p50 = statistics.median(r.figures["retarget"]["p50"] for r in part)
             out.append(f"- the {label} half by the GEMM reference before the run ({lo:.2f}-{hi:.2f} ms, "
                        f"{len(part)} runs): re-target p50 median {p50:.1f} ms; every target met in "
-                       f"{sum(all(r.met(k) for k in ROWS) for r in part)}")
+                       f"{sum(r.met_all for r in part)}")
     if len(idle) > 2:
         y = [r.figures["retarget"]["p50"] for r in idle]
         r_of = {b: [_pearson([r.host[b][w] for r in idle], y) for w in ("before", "after")]
@@ -181,7 +184,7 @@ def figure(runs: list, path: str) -> None:
     for ax, row in zip(axes, ROWS):
         p50 = dict(ROWS[row][1])["p50"]
         for r in idle:
-            ok = all(r.met(k) for k in ROWS)
+            ok = r.met_all
             ax.scatter(r.host[REFERENCE]["before"], r.figures[row]["p50"], marker="o" if ok else "x",
                        c="tab:green" if r.met(row) else "tab:red", s=28)
         ax.axhline(p50, ls="--", c="k", lw=0.8)
